@@ -1,0 +1,64 @@
+//! Cascade PD, the paper's first baseline: an outer PD on the joint error gives the desired
+//! motor angle, an inner PD on the motor-angle error gives the torque.
+
+use crate::controller::{Controller, Measurement, Terms};
+use crate::math::DirtyDerivative;
+use crate::reference::RefSample;
+
+/// Gains of the cascade PD (SI: kp1 rad/rad, kd1 s, kp2 N·m/rad, kd2 N·m·s/rad).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PdGains {
+    /// Outer proportional gain.
+    pub kp1: f64,
+    /// Outer derivative gain, s.
+    pub kd1: f64,
+    /// Inner proportional gain, N·m/rad.
+    pub kp2: f64,
+    /// Inner derivative gain, N·m·s/rad.
+    pub kd2: f64,
+    /// Cut-off of the derivative filters, rad/s.
+    pub derivative_cutoff: f64,
+}
+
+/// The cascade PD's state: the two error-derivative filters.
+#[derive(Clone, Copy, Debug)]
+pub struct CascadePd {
+    gains: PdGains,
+    dt: f64,
+    d_outer: DirtyDerivative,
+    d_inner: DirtyDerivative,
+}
+
+impl CascadePd {
+    /// Cascade PD with `gains` at period `dt`.
+    pub fn new(gains: PdGains, dt: f64) -> Self {
+        let d = DirtyDerivative::new(gains.derivative_cutoff, dt);
+        Self { gains, dt, d_outer: d, d_inner: d }
+    }
+
+    fn motor_setpoint(&mut self, m: &Measurement, r: &RefSample) -> (f64, f64) {
+        let e = r.d[0] - m.q;
+        let de = self.d_outer.update(e, self.dt);
+        (e, r.d[0] + self.gains.kp1 * e + self.gains.kd1 * de)
+    }
+}
+
+impl Controller for CascadePd {
+    fn reset(&mut self, m: &Measurement, r: &RefSample) {
+        let e = r.d[0] - m.q;
+        self.d_outer.reset(e, 0.0);
+        let theta_d = r.d[0] + self.gains.kp1 * e;
+        self.d_inner.reset(theta_d - m.theta, 0.0);
+    }
+
+    /// θ_d = q_r + kp1 e + kd1 ė (outer, e = q_r − q), τ = kp2 ε + kd2 ε̇ (inner,
+    /// ε = θ_d − θ). The reference feeds forward into θ_d so that, unloaded, the motor moves
+    /// with the reference and the outer loop only corrects.
+    fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms) {
+        let (e, theta_d) = self.motor_setpoint(m, r);
+        let eps = theta_d - m.theta;
+        let deps = self.d_inner.update(eps, self.dt);
+        let torque = self.gains.kp2 * eps + self.gains.kd2 * deps;
+        (torque, Terms { e1: e, ..Terms::default() })
+    }
+}

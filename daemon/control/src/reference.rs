@@ -1,0 +1,136 @@
+//! Reference trajectories with analytic derivatives 0..4 (the surface of eq. 11 needs q_r up
+//! to q_r⁽³⁾, the torque law of eq. 13 needs q_r⁽⁴⁾).
+
+/// The reference and its derivatives at one instant: `d[k]` = q_r⁽ᵏ⁾, rad/sᵏ.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RefSample {
+    /// q_r, q̇_r, q̈_r, q_r⁽³⁾, q_r⁽⁴⁾.
+    pub d: [f64; 5],
+}
+
+/// Most sine components a [`Reference`] holds (fixed, so it never allocates).
+pub const MAX_SINES: usize = 8;
+
+/// One component a·sin(ω t + φ).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Sine {
+    /// Amplitude, rad.
+    pub amplitude: f64,
+    /// Angular frequency, rad/s.
+    pub omega: f64,
+    /// Phase, rad.
+    pub phase: f64,
+}
+
+/// q_r(t) = offset + Σ aᵢ sin(ωᵢ t + φᵢ), with analytic derivatives.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reference {
+    offset: f64,
+    sines: [Sine; MAX_SINES],
+    count: usize,
+}
+
+/// Why a reference could not be built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReferenceError {
+    /// More than [`MAX_SINES`] components.
+    TooManySines,
+    /// A value was NaN or infinite.
+    NotFinite,
+}
+
+impl Reference {
+    /// The paper's knee reference (section 5): q_r = 20 sin(0.5 t − 0.5π) + 20 degrees,
+    /// from 0° to 40° with period 4π s, starting at rest at 0°.
+    pub fn paper_knee() -> Self {
+        let d = core::f64::consts::PI / 180.0;
+        Self::from_degrees(20.0, &[(20.0, 0.5, -0.5 * core::f64::consts::PI)]).unwrap_or(Self::constant(20.0 * d))
+    }
+
+    /// A constant reference (holding a posture), rad.
+    pub fn constant(q: f64) -> Self {
+        Self { offset: if q.is_finite() { q } else { 0.0 }, sines: [Sine::default(); MAX_SINES], count: 0 }
+    }
+
+    /// A sum of sines given at the edge in degrees: `offset_deg + Σ amp_deg sin(ω t + φ)`,
+    /// each component `(amp_deg, omega_rad_per_s, phase_rad)`.
+    pub fn from_degrees(offset_deg: f64, sines: &[(f64, f64, f64)]) -> Result<Self, ReferenceError> {
+        let d = core::f64::consts::PI / 180.0;
+        let mut r = Self::constant(0.0);
+        if sines.len() > MAX_SINES {
+            return Err(ReferenceError::TooManySines);
+        }
+        if !offset_deg.is_finite() {
+            return Err(ReferenceError::NotFinite);
+        }
+        r.offset = offset_deg * d;
+        for (slot, &(a, w, p)) in r.sines.iter_mut().zip(sines) {
+            if !(a.is_finite() && w.is_finite() && p.is_finite()) {
+                return Err(ReferenceError::NotFinite);
+            }
+            *slot = Sine { amplitude: a * d, omega: w, phase: p };
+        }
+        r.count = sines.len();
+        Ok(r)
+    }
+
+    /// The same trajectory shifted so that it starts (t = 0) at `q0`, rad.
+    pub fn starting_at(mut self, q0: f64) -> Self {
+        let now = self.sample(0.0).d[0];
+        if q0.is_finite() {
+            self.offset += q0 - now;
+        }
+        self
+    }
+
+    /// q_r and its first four derivatives at time `t`, s.
+    pub fn sample(&self, t: f64) -> RefSample {
+        let mut d = [self.offset, 0.0, 0.0, 0.0, 0.0];
+        for s in &self.sines[..self.count] {
+            let (sn, cs) = libm::sincos(s.omega * t + s.phase);
+            let w = s.omega;
+            let a = s.amplitude;
+            d[0] += a * sn;
+            d[1] += a * w * cs;
+            d[2] -= a * w * w * sn;
+            d[3] -= a * w * w * w * cs;
+            d[4] += a * w * w * w * w * sn;
+        }
+        RefSample { d }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The paper's reference spans 0°..40°, starts at rest, and its derivatives agree with
+    /// finite differences of the lower derivative.
+    #[test]
+    fn paper_reference_shape_and_derivatives() {
+        let r = Reference::paper_knee();
+        let deg = 180.0 / core::f64::consts::PI;
+        let s0 = r.sample(0.0);
+        assert!((s0.d[0] * deg).abs() < 1e-12 && s0.d[1].abs() < 1e-12);
+        let top = r.sample(2.0 * core::f64::consts::PI);
+        assert!((top.d[0] * deg - 40.0).abs() < 1e-9);
+        let h = 1e-5;
+        for t in [0.3, 1.7, 5.0, 11.2] {
+            let a = r.sample(t - h);
+            let b = r.sample(t + h);
+            let m = r.sample(t);
+            for k in 0..4 {
+                let fd = (b.d[k] - a.d[k]) / (2.0 * h);
+                assert!((fd - m.d[k + 1]).abs() < 1e-6, "k={k} t={t}");
+            }
+        }
+    }
+
+    /// Bad edge input is rejected, not silently used.
+    #[test]
+    fn rejects_bad_sines() {
+        assert_eq!(Reference::from_degrees(f64::NAN, &[]), Err(ReferenceError::NotFinite));
+        assert_eq!(Reference::from_degrees(0.0, &[(1.0, f64::INFINITY, 0.0)]), Err(ReferenceError::NotFinite));
+        assert_eq!(Reference::from_degrees(0.0, &[(1.0, 1.0, 0.0); 9]), Err(ReferenceError::TooManySines));
+    }
+}

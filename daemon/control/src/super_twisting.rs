@@ -1,0 +1,41 @@
+//! The super-twisting law of eq. 10: u_m = −k1 |s|^½ sign(s) + z_m, ż_m = −k2 sign(s) − k3 z_m.
+
+use crate::math::sign;
+
+/// Gains k1, k2, k3 of eq. 10.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SuperTwistingGains {
+    /// k1 (proportional, on |s|^½).
+    pub k1: f64,
+    /// k2 (integral of sign(s)).
+    pub k2: f64,
+    /// k3 (leak of z_m).
+    pub k3: f64,
+}
+
+impl SuperTwistingGains {
+    /// The paper's k1 = 15, k2 = 24, k3 = 1 (section 5). Fails eq. 25.
+    pub const PAPER: SuperTwistingGains = SuperTwistingGains { k1: 15.0, k2: 24.0, k3: 1.0 };
+}
+
+/// The super-twisting state z_m.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SuperTwisting {
+    /// z_m of eq. 10.
+    pub z_m: f64,
+}
+
+impl SuperTwisting {
+    /// u_m of eq. 10 for the current `s`.
+    #[inline]
+    pub fn output(&self, g: &SuperTwistingGains, s: f64) -> f64 {
+        -g.k1 * libm::sqrt(libm::fabs(s)) * sign(s) + self.z_m
+    }
+
+    /// z_m of eq. 10 advanced over `dt`. The leak −k3 z_m is integrated implicitly, so the
+    /// update stays stable for any k3·dt.
+    #[inline]
+    pub fn advance(&mut self, g: &SuperTwistingGains, s: f64, dt: f64) {
+        self.z_m = (self.z_m - dt * g.k2 * sign(s)) / (1.0 + dt * g.k3);
+    }
+}

@@ -1,0 +1,427 @@
+//! exod's configuration: TOML, unknown fields rejected, every error naming the file, the key
+//! and what is wrong. The default (the paper's knee on the simulated rig) is embedded in the
+//! binary and shipped as `config/exod.toml`.
+
+use exo_control::controller::AnyController;
+use exo_control::model::NominalModel;
+use exo_control::observer::{Exponents, ObserverGains};
+use exo_control::pd::{CascadePd, PdGains};
+use exo_control::smc::{ConventionalSmc, SmcGains};
+use exo_control::sosmcc::{Sosmcc, SosmccGains};
+use exo_control::super_twisting::SuperTwistingGains;
+use exo_control::surface::SurfaceGains;
+use exo_control::ControllerKind;
+use exo_drivers::plant::{LoadParams, PlantParams};
+use serde::Deserialize;
+use std::path::Path;
+
+/// The default configuration, embedded so that `exod` runs with no file at all.
+pub const DEFAULT_CONFIG: &str = include_str!("../../config/exod.toml");
+
+/// The whole configuration.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The control loop.
+    #[serde(rename = "loop")]
+    pub control_loop: LoopConfig,
+    /// The simulated rig's plant (the "truth" the simulated rig integrates).
+    pub plant: PlantParams,
+    /// The offline experiments (`exod simulate`).
+    pub experiments: ExperimentConfig,
+    /// The joints, 1 to 6.
+    #[serde(rename = "joint")]
+    pub joints: Vec<JointConfig>,
+}
+
+/// Timing of the control loop.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Control period, s (default 0.001).
+    pub period_s: f64,
+}
+
+/// The paper's experiment scenarios as the simulated rig reproduces them.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// The load at the end of the shank in the "load" scenario.
+    pub load: LoadParams,
+    /// Amplitude of the link-side (unmatched) disturbance w1, N·m, with the paper's profile.
+    pub unmatched_amplitude_nm: f64,
+    /// Amplitude of the matched disturbance at the control input, N·m (paper: 0.066).
+    pub matched_amplitude_nm: f64,
+}
+
+/// Which law is active on a joint.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerName {
+    /// Cascade PD.
+    Pd,
+    /// Conventional SMC.
+    Smc,
+    /// SOSMCC.
+    Sosmcc,
+}
+
+impl From<ControllerName> for ControllerKind {
+    fn from(c: ControllerName) -> Self {
+        match c {
+            ControllerName::Pd => ControllerKind::Pd,
+            ControllerName::Smc => ControllerKind::Smc,
+            ControllerName::Sosmcc => ControllerKind::Sosmcc,
+        }
+    }
+}
+
+/// One joint: its active law, the gains of all three (so it can switch live), its nominal
+/// model and its limits.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JointConfig {
+    /// A name for people ("knee").
+    pub name: String,
+    /// The law that runs at start.
+    pub controller: ControllerName,
+    /// Output limit of the control law, N·m.
+    pub torque_limit_nm: f64,
+    /// Time constant of the bumpless transfer at a live switch, s.
+    pub transfer_tau_s: f64,
+    /// What the controller believes about the plant.
+    pub model: ModelConfig,
+    /// Cascade PD gains.
+    pub pd: PdConfig,
+    /// Conventional SMC gains.
+    pub smc: SmcConfig,
+    /// SOSMCC gains.
+    pub sosmcc: SosmccConfig,
+}
+
+/// Which normalisation of eqs. 2, 3 the model-based laws use.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Normalisation {
+    /// b1 = 1, a3 = 0 (the paper as printed).
+    Paper,
+    /// b1 = K/M, a3 = K/J + K/M.
+    Physical,
+}
+
+/// The controller's nominal plant.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// J, kg·m².
+    pub motor_inertia: f64,
+    /// K, N·m/rad.
+    pub stiffness: f64,
+    /// M, kg·m² (without any load: the controller does not know the load).
+    pub link_inertia: f64,
+}
+
+/// Cascade PD gains (SI).
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PdConfig {
+    /// Outer proportional gain, rad/rad.
+    pub kp1: f64,
+    /// Outer derivative gain, s.
+    pub kd1: f64,
+    /// Inner proportional gain, N·m/rad.
+    pub kp2: f64,
+    /// Inner derivative gain, N·m·s/rad.
+    pub kd2: f64,
+    /// Derivative filter cut-off, rad/s.
+    pub derivative_cutoff: f64,
+}
+
+/// Conventional SMC gains.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SmcConfig {
+    /// Normalisation of the model.
+    pub normalisation: Normalisation,
+    /// Surface zero z (eq. 11 pole placement).
+    pub z: f64,
+    /// Surface double pole ω_p.
+    pub omega_p: f64,
+    /// Reaching gain k_s.
+    pub k_s: f64,
+    /// Velocity filter cut-off, rad/s.
+    pub velocity_cutoff: f64,
+}
+
+/// One observer's gains.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ObserverConfig {
+    /// λ1..λ5 of the Hurwitz polynomial before scaling.
+    pub lambda: [f64; 5],
+    /// Root scaling ω (λj → λj ω^(6−j)); 1 keeps λ as given.
+    pub bandwidth: f64,
+    /// γ of the exponents.
+    pub gamma: f64,
+    /// "homogeneous" (1 + iγ, default) or "printed" ((6−i)γ + 1).
+    pub exponents: ExponentReading,
+    /// Euler substeps per period.
+    pub substeps: u32,
+}
+
+/// Which reading of Lemma 2's exponents.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ExponentReading {
+    /// Row i: 1 + iγ.
+    Homogeneous,
+    /// Row i: (6 − i)γ + 1.
+    Printed,
+}
+
+/// SOSMCC gains.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SosmccConfig {
+    /// Normalisation of the model.
+    pub normalisation: Normalisation,
+    /// Surface zero z.
+    pub z: f64,
+    /// Surface double pole ω_p.
+    pub omega_p: f64,
+    /// Super-twisting k1.
+    pub k1: f64,
+    /// Super-twisting k2.
+    pub k2: f64,
+    /// Super-twisting k3.
+    pub k3: f64,
+    /// Unmatched observer (eq. 8).
+    pub observer_unmatched: ObserverConfig,
+    /// Matched observer (eq. 9).
+    pub observer_matched: ObserverConfig,
+}
+
+/// A configuration error: where and what.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Read {
+        /// The file.
+        file: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// TOML syntax or schema error (unknown key, wrong type, missing key).
+    #[error("{file}: {message}")]
+    Parse {
+        /// The file.
+        file: String,
+        /// toml's message, which names the key and shows the line.
+        message: String,
+    },
+    /// A value outside what exod accepts.
+    #[error("{file}: key `{key}`: {problem}")]
+    Invalid {
+        /// The file.
+        file: String,
+        /// The dotted key.
+        key: String,
+        /// What is wrong.
+        problem: String,
+    },
+}
+
+impl Config {
+    /// The embedded default.
+    pub fn default_config() -> Self {
+        Self::parse(DEFAULT_CONFIG, "<built-in exod.toml>").expect("the embedded config is valid (tested)")
+    }
+
+    /// Read and validate `path`.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: file.clone(), source })?;
+        Self::parse(&text, &file)
+    }
+
+    /// Parse and validate TOML `text` that came from `file`.
+    pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
+        let c: Config =
+            toml::from_str(text).map_err(|e| ConfigError::Parse { file: file.into(), message: e.to_string() })?;
+        c.validate(file)?;
+        Ok(c)
+    }
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let bad = |key: &str, problem: &str| ConfigError::Invalid {
+            file: file.into(),
+            key: key.into(),
+            problem: problem.into(),
+        };
+        let p = self.control_loop.period_s;
+        if !(p.is_finite() && (1e-4..=0.1).contains(&p)) {
+            return Err(bad("loop.period_s", "must be between 0.0001 and 0.1 s"));
+        }
+        self.plant.validate().map_err(|m| {
+            let (k, what) = m.split_once(' ').unwrap_or((m, ""));
+            bad(&format!("plant.{k}"), what)
+        })?;
+        let e = &self.experiments;
+        for (k, v) in [
+            ("experiments.load.mass", e.load.mass),
+            ("experiments.load.distance", e.load.distance),
+            ("experiments.unmatched_amplitude_nm", e.unmatched_amplitude_nm),
+            ("experiments.matched_amplitude_nm", e.matched_amplitude_nm),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(k, "must be a finite number >= 0"));
+            }
+        }
+        if self.joints.is_empty() || self.joints.len() > 6 {
+            return Err(bad("joint", "there must be 1 to 6 [[joint]] tables"));
+        }
+        for (i, j) in self.joints.iter().enumerate() {
+            j.validate(i).map_err(|(k, m)| bad(&format!("joint[{i}].{k}"), &m))?;
+        }
+        Ok(())
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), (String, String)> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err((key.into(), format!("must be a finite number > 0 (got {v})")))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), (String, String)> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err((key.into(), format!("must be a finite number >= 0 (got {v})")))
+    }
+}
+
+impl JointConfig {
+    fn validate(&self, _index: usize) -> Result<(), (String, String)> {
+        positive("torque_limit_nm", self.torque_limit_nm)?;
+        non_negative("transfer_tau_s", self.transfer_tau_s)?;
+        positive("model.motor_inertia", self.model.motor_inertia)?;
+        positive("model.stiffness", self.model.stiffness)?;
+        positive("model.link_inertia", self.model.link_inertia)?;
+        let pd = &self.pd;
+        for (k, v) in [("pd.kp1", pd.kp1), ("pd.kd1", pd.kd1), ("pd.kp2", pd.kp2), ("pd.kd2", pd.kd2)] {
+            non_negative(k, v)?;
+        }
+        positive("pd.derivative_cutoff", pd.derivative_cutoff)?;
+        positive("smc.z", self.smc.z)?;
+        positive("smc.omega_p", self.smc.omega_p)?;
+        non_negative("smc.k_s", self.smc.k_s)?;
+        positive("smc.velocity_cutoff", self.smc.velocity_cutoff)?;
+        let s = &self.sosmcc;
+        positive("sosmcc.z", s.z)?;
+        positive("sosmcc.omega_p", s.omega_p)?;
+        positive("sosmcc.k1", s.k1)?;
+        positive("sosmcc.k2", s.k2)?;
+        positive("sosmcc.k3", s.k3)?;
+        for (name, o) in
+            [("sosmcc.observer_unmatched", &s.observer_unmatched), ("sosmcc.observer_matched", &s.observer_matched)]
+        {
+            for (i, &l) in o.lambda.iter().enumerate() {
+                positive(&format!("{name}.lambda[{i}]"), l)?;
+            }
+            positive(&format!("{name}.bandwidth"), o.bandwidth)?;
+            if !(o.gamma.is_finite() && o.gamma > -0.2 && o.gamma < 0.0) {
+                return Err((format!("{name}.gamma"), format!("must be in (-1/5, 0) (got {})", o.gamma)));
+            }
+            if o.substeps == 0 || o.substeps > 100 {
+                return Err((format!("{name}.substeps"), "must be in 1..=100".into()));
+            }
+        }
+        Ok(())
+    }
+
+    /// The nominal model under `n`.
+    pub fn nominal(&self, n: Normalisation) -> NominalModel {
+        let m = &self.model;
+        match n {
+            Normalisation::Paper => NominalModel::paper(m.motor_inertia),
+            Normalisation::Physical => NominalModel::physical(m.motor_inertia, m.stiffness, m.link_inertia),
+        }
+    }
+
+    /// SOSMCC gains as the control crate takes them.
+    pub fn sosmcc_gains(&self) -> SosmccGains {
+        let s = &self.sosmcc;
+        let obs = |o: &ObserverConfig| {
+            let exponents = match o.exponents {
+                ExponentReading::Homogeneous => Exponents::Homogeneous { gamma: o.gamma },
+                ExponentReading::Printed => Exponents::Printed { gamma: o.gamma },
+            };
+            ObserverGains { lambda: o.lambda, exponents, substeps: o.substeps }.scaled(o.bandwidth)
+        };
+        SosmccGains {
+            surface: SurfaceGains::from_poles(s.z, s.omega_p),
+            super_twisting: SuperTwistingGains { k1: s.k1, k2: s.k2, k3: s.k3 },
+            observer_unmatched: obs(&s.observer_unmatched),
+            observer_matched: obs(&s.observer_matched),
+            model: self.nominal(s.normalisation),
+        }
+    }
+
+    /// SMC gains as the control crate takes them.
+    pub fn smc_gains(&self) -> SmcGains {
+        let s = &self.smc;
+        SmcGains {
+            surface: SurfaceGains::from_poles(s.z, s.omega_p),
+            k_s: s.k_s,
+            velocity_cutoff: s.velocity_cutoff,
+            model: self.nominal(s.normalisation),
+        }
+    }
+
+    /// PD gains as the control crate takes them.
+    pub fn pd_gains(&self) -> PdGains {
+        let p = &self.pd;
+        PdGains { kp1: p.kp1, kd1: p.kd1, kp2: p.kp2, kd2: p.kd2, derivative_cutoff: p.derivative_cutoff }
+    }
+
+    /// A fresh instance of law `kind` with this joint's gains at period `dt`.
+    pub fn build(&self, kind: ControllerKind, dt: f64) -> AnyController {
+        match kind {
+            ControllerKind::Pd => AnyController::Pd(CascadePd::new(self.pd_gains(), dt)),
+            ControllerKind::Smc => AnyController::Smc(ConventionalSmc::new(self.smc_gains(), dt)),
+            ControllerKind::Sosmcc => AnyController::Sosmcc(Sosmcc::new(self.sosmcc_gains(), dt)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shipped config parses and validates.
+    #[test]
+    fn default_config_is_valid() {
+        let c = Config::default_config();
+        assert_eq!(c.joints.len(), 1);
+    }
+
+    /// An unknown key is rejected and named.
+    #[test]
+    fn unknown_key_is_rejected() {
+        let text = DEFAULT_CONFIG.replace("[loop]", "[loop]\nperiod_ms = 1");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("period_ms"), "{e}");
+    }
+
+    /// A bad value names its key.
+    #[test]
+    fn bad_value_names_key() {
+        let text = DEFAULT_CONFIG.replace("torque_limit_nm = ", "torque_limit_nm = -");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("joint[0].torque_limit_nm"), "{e}");
+    }
+}

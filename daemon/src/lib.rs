@@ -1,0 +1,7 @@
+//! exod, the exo daemon, as a library: configuration, the offline experiments and their
+//! report. The binary (`src/main.rs`) is the command line around it.
+
+pub mod config;
+pub mod report;
+pub mod simulate;
+pub mod tune;

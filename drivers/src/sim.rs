@@ -1,0 +1,94 @@
+//! The simulated rig: one [`Plant`] per joint behind the [`Rig`] trait. Each
+//! [`Rig::begin_cycle`] advances every plant by exactly one period, so the same code runs in
+//! real time (the daemon's clock paces it) and on a virtual clock (`exod simulate`).
+
+use crate::plant::{Plant, PlantTruth};
+use crate::rig::{JointReading, Rig, RigFault};
+
+/// Simulated joints on a shared period.
+#[derive(Clone, Debug)]
+pub struct SimRig {
+    plants: Vec<Plant>,
+    /// Written torques waiting to take effect, `delay + 1` per joint, oldest first.
+    pending: Vec<Vec<f64>>,
+    /// What each joint applied over the period that just ended.
+    applied: Vec<f64>,
+    enabled: bool,
+    period: f64,
+}
+
+impl SimRig {
+    /// A rig of `plants`, advanced by `period` seconds per cycle. A torque written in cycle k
+    /// takes effect `delay_periods` cycles later, as a CiA 402 drive in cyclic synchronous
+    /// mode latches its target at the next SYNC.
+    pub fn new(plants: Vec<Plant>, period: f64, delay_periods: usize) -> Self {
+        let n = plants.len();
+        Self { plants, pending: vec![vec![0.0; delay_periods + 1]; n], applied: vec![0.0; n], enabled: false, period }
+    }
+
+    /// The true state of joint `i` (for logging and scoring; a real rig has no such thing).
+    pub fn truth(&self, i: usize) -> Option<PlantTruth> {
+        let tau = self.applied(i);
+        self.plants.get(i).map(|p| p.truth(tau))
+    }
+
+    /// The plant of joint `i`.
+    pub fn plant(&self, i: usize) -> Option<&Plant> {
+        self.plants.get(i)
+    }
+
+    /// The torque joint `i` applied over the period that just ended, N·m.
+    pub fn applied(&self, i: usize) -> f64 {
+        self.applied.get(i).copied().unwrap_or(0.0)
+    }
+}
+
+impl Rig for SimRig {
+    fn joints(&self) -> usize {
+        self.plants.len()
+    }
+
+    fn begin_cycle(&mut self) -> Result<(), RigFault> {
+        for ((plant, queue), applied) in self.plants.iter_mut().zip(&mut self.pending).zip(&mut self.applied) {
+            let tau = if self.enabled { queue[0] } else { 0.0 };
+            plant.advance(tau, self.period);
+            *applied = tau;
+        }
+        Ok(())
+    }
+
+    fn read(&mut self, readings: &mut [JointReading]) -> Result<(), RigFault> {
+        for (i, (r, p)) in readings.iter_mut().zip(&self.plants).enumerate() {
+            let (q, theta) = p.encoders();
+            *r = JointReading { q, theta, torque_actual: self.applied(i), fresh: true };
+        }
+        Ok(())
+    }
+
+    fn write(&mut self, torque_nm: &[f64]) -> Result<(), RigFault> {
+        for (queue, &t) in self.pending.iter_mut().zip(torque_nm) {
+            queue.rotate_left(1);
+            if let Some(last) = queue.last_mut() {
+                *last = if t.is_finite() { t } else { 0.0 };
+            }
+        }
+        Ok(())
+    }
+
+    fn set_enabled(&mut self, enabled: bool) -> Result<(), RigFault> {
+        if !enabled {
+            // A disabled drive forgets its targets: nothing queued acts after re-enabling.
+            self.pending.iter_mut().for_each(|q| q.fill(0.0));
+        }
+        self.enabled = enabled;
+        Ok(())
+    }
+
+    fn is_enabled(&self) -> bool {
+        self.enabled
+    }
+
+    fn reset_fault(&mut self) -> Result<(), RigFault> {
+        Ok(())
+    }
+}
