@@ -1,0 +1,565 @@
+//! Opening the exo services over iceoryx2 0.10, identically in every process.
+//!
+//! The daemon and every client call these functions instead of using the iceoryx2 service
+//! builders directly, so that all of them request exactly the same QoS ([`qos`]); iceoryx2
+//! rejects an `open` whose requirements the existing service does not meet, which turns a QoS
+//! mismatch into a clear setup error.
+//!
+//! Everything here is setup code (allocates, makes syscalls) and must run before the real-time
+//! loop starts. See `docs/ipc.md` for what the per-cycle calls (`loan`/`send`/`receive`) cost.
+//!
+//! ```no_run
+//! use exo_ipc_types::{bus, StateSample};
+//!
+//! # fn main() -> Result<(), bus::BusError> {
+//! let report = bus::cleanup_dead_nodes(bus::Config::global_config())?; // before create_node
+//! let node = bus::create_node("exod")?;
+//! let ns = bus::Namespace::default(); // "exo"
+//! let state_pub = bus::open_state_publisher(&node, &ns)?;
+//! let mut sample = StateSample::new();
+//! sample.sequence = 1;
+//! state_pub.send_copy(sample).ok(); // never blocks
+//! # let _ = report;
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! # Threads
+//!
+//! [`Ipc`] (`iceoryx2::service::ipc::Service`) uses iceoryx2's single-threaded policy: ports
+//! hold `Rc`s and are neither `Send` nor `Sync`. Create every port in the thread that uses it.
+//! The [`BusNode`] itself is `Send`.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use iceoryx2::node::{NodeBuilder, NodeCleanupFailure, NodeState};
+use iceoryx2::prelude::{BackpressureStrategy, CallbackProgression, NodeName, ServiceName};
+use iceoryx2::signal_handling_mode::SignalHandlingMode;
+
+pub use iceoryx2::config::Config;
+pub use iceoryx2::port::update_connections::UpdateConnections;
+
+use crate::{
+    Command, CommandReply, Event, StateSample, SupervisorHeartbeat, COMMAND_SUFFIX, DEFAULT_PREFIX, EVENTS_SUFFIX,
+    HEARTBEAT_SUFFIX, STATE_SUFFIX,
+};
+
+/// The iceoryx2 service flavour used for every exo service: inter-process, POSIX shared memory
+/// under `/dev/shm`, single-threaded ports.
+pub type Ipc = iceoryx2::service::ipc::Service;
+/// An iceoryx2 node of the [`Ipc`] flavour.
+pub type BusNode = iceoryx2::node::Node<Ipc>;
+/// Publisher of [`StateSample`] (exod).
+pub type StatePublisher = iceoryx2::port::publisher::Publisher<Ipc, StateSample, ()>;
+/// Subscriber of [`StateSample`].
+pub type StateSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, StateSample, ()>;
+/// A received [`StateSample`] (derefs to it; releases the shared-memory slot on drop).
+pub type StateSampleRef = iceoryx2::sample::Sample<Ipc, StateSample, ()>;
+/// Publisher of [`Event`] (exod).
+pub type EventPublisher = iceoryx2::port::publisher::Publisher<Ipc, Event, ()>;
+/// Subscriber of [`Event`].
+pub type EventSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, Event, ()>;
+/// A received [`Event`].
+pub type EventRef = iceoryx2::sample::Sample<Ipc, Event, ()>;
+/// Publisher of [`SupervisorHeartbeat`] (the supervisor).
+pub type HeartbeatPublisher = iceoryx2::port::publisher::Publisher<Ipc, SupervisorHeartbeat, ()>;
+/// Subscriber of [`SupervisorHeartbeat`] (exod).
+pub type HeartbeatSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, SupervisorHeartbeat, ()>;
+/// Server side of the command service (exod): `receive()` yields [`ActiveCommand`]s.
+pub type CommandServer = iceoryx2::port::server::Server<Ipc, Command, (), CommandReply, ()>;
+/// Client side of the command service: `send_copy(cmd)` yields a [`PendingReply`].
+pub type CommandClient = iceoryx2::port::client::Client<Ipc, Command, (), CommandReply, ()>;
+/// A received command on the server; derefs to [`Command`], answer with
+/// `send_copy(CommandReply)`. Dropping it ends the request.
+pub type ActiveCommand = iceoryx2::active_request::ActiveRequest<Ipc, Command, (), CommandReply, ()>;
+/// A sent command on the client; poll `receive()` for the [`CommandReply`].
+pub type PendingReply = iceoryx2::pending_response::PendingResponse<Ipc, Command, (), CommandReply, ()>;
+/// A received [`CommandReply`].
+pub type ReplyRef = iceoryx2::response::Response<Ipc, CommandReply, ()>;
+
+/// The QoS every exo service is created and opened with.
+///
+/// Changing a value here changes what a *creating* process sets and what an *opening* process
+/// requires (iceoryx2 checks `existing >= required`), so all processes must be rebuilt together.
+pub mod qos {
+    /// `exo/state`: max publishers. exod is the only intended publisher; the second slot is
+    /// slack for a stale port of a crashed exod that has not been cleaned up yet.
+    pub const STATE_MAX_PUBLISHERS: usize = 2;
+    /// `exo/state`: max subscribers (loggers, GUIs, supervisor, CLIs).
+    pub const STATE_MAX_SUBSCRIBERS: usize = 16;
+    /// `exo/state`: max processes that may have the service open at once.
+    pub const STATE_MAX_NODES: usize = 32;
+    /// `exo/state`: largest buffer a subscriber may ask for: 4096 samples ≈ 4 s at 1 kHz, so a
+    /// logger survives scheduler hiccups.
+    pub const STATE_SUBSCRIBER_MAX_BUFFER: usize = 4096;
+    /// `exo/state`: samples a subscriber may hold (borrow) at the same time.
+    pub const STATE_SUBSCRIBER_MAX_BORROWED: usize = 4;
+    /// `exo/state`: samples the publisher may loan at the same time.
+    pub const STATE_PUBLISHER_MAX_LOANED: usize = 2;
+    /// `exo/state`: history delivered to late subscribers (none: state is a stream).
+    pub const STATE_HISTORY: usize = 0;
+    /// `exo/state`: shared-memory slots the publisher preallocates.
+    ///
+    /// iceoryx2's worst case is `max_subscribers × (max_buffer + max_borrowed) + history +
+    /// loaned` = 65 602 slots (≈ 69 MB for a 1 KB sample). With safe overflow every subscriber
+    /// queue holds a suffix of the most recent samples, so the slots in use are bounded by
+    /// `max_buffer + subscribers × borrowed + loaned + history`; this is that bound with the
+    /// buffer term doubled as margin (8 258 slots ≈ 9 MB). If it were ever exceeded, `loan`
+    /// fails with `OutOfMemory` (the cycle skips publishing) — it never blocks.
+    pub const STATE_PREALLOCATED_SAMPLES: usize = 2 * STATE_SUBSCRIBER_MAX_BUFFER
+        + STATE_MAX_SUBSCRIBERS * STATE_SUBSCRIBER_MAX_BORROWED
+        + STATE_PUBLISHER_MAX_LOANED
+        + STATE_HISTORY;
+
+    /// `exo/events`: max publishers (exod + slack).
+    pub const EVENTS_MAX_PUBLISHERS: usize = 2;
+    /// `exo/events`: max subscribers.
+    pub const EVENTS_MAX_SUBSCRIBERS: usize = 16;
+    /// `exo/events`: max nodes.
+    pub const EVENTS_MAX_NODES: usize = 32;
+    /// `exo/events`: largest subscriber buffer.
+    pub const EVENTS_SUBSCRIBER_MAX_BUFFER: usize = 256;
+    /// `exo/events`: samples a subscriber may borrow at once.
+    pub const EVENTS_SUBSCRIBER_MAX_BORROWED: usize = 2;
+    /// `exo/events`: samples the publisher may loan at once.
+    pub const EVENTS_PUBLISHER_MAX_LOANED: usize = 2;
+    /// `exo/events`: the most recent events a late subscriber receives on connection, so a CLI
+    /// started after a fault still sees it.
+    pub const EVENTS_HISTORY: usize = 16;
+
+    /// `exo/supervisor-heartbeat`: max publishers (supervisor + slack).
+    pub const HEARTBEAT_MAX_PUBLISHERS: usize = 2;
+    /// `exo/supervisor-heartbeat`: max subscribers (exod, loggers).
+    pub const HEARTBEAT_MAX_SUBSCRIBERS: usize = 4;
+    /// `exo/supervisor-heartbeat`: max nodes.
+    pub const HEARTBEAT_MAX_NODES: usize = 8;
+    /// `exo/supervisor-heartbeat`: subscriber buffer (only the newest matters).
+    pub const HEARTBEAT_SUBSCRIBER_BUFFER: usize = 4;
+    /// `exo/supervisor-heartbeat`: samples a subscriber may borrow at once.
+    pub const HEARTBEAT_SUBSCRIBER_MAX_BORROWED: usize = 2;
+
+    /// `exo/command`: max servers (exod + slack for a stale port).
+    pub const COMMAND_MAX_SERVERS: usize = 2;
+    /// `exo/command`: max clients.
+    pub const COMMAND_MAX_CLIENTS: usize = 16;
+    /// `exo/command`: max nodes.
+    pub const COMMAND_MAX_NODES: usize = 32;
+    /// `exo/command`: requests one client may have in flight.
+    pub const COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
+    /// `exo/command`: responses buffered per pending request.
+    pub const COMMAND_MAX_RESPONSE_BUFFER: usize = 4;
+    /// `exo/command`: requests a client may loan at once.
+    pub const COMMAND_MAX_LOANED_REQUESTS: usize = 2;
+    /// `exo/command`: responses a client may borrow per pending request.
+    pub const COMMAND_MAX_BORROWED_RESPONSES: usize = 2;
+    /// `exo/command`: responses the server loans per request (exod sends exactly one).
+    pub const COMMAND_MAX_LOANED_RESPONSES_PER_REQUEST: usize = 1;
+}
+
+/// Why a bus setup call failed. iceoryx2's own error values are carried as text: these calls
+/// are setup-time only, and callers only log or abort on them.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BusError {
+    /// The service-name prefix given to [`Namespace::new`] is not acceptable.
+    #[error("invalid service-name prefix {prefix:?}: {reason}")]
+    InvalidPrefix {
+        /// The rejected prefix.
+        prefix: String,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// iceoryx2 rejected a service name.
+    #[error("invalid service name {name:?}: {reason}")]
+    InvalidServiceName {
+        /// The rejected name.
+        name: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// iceoryx2 rejected a node name.
+    #[error("invalid node name {name:?}: {reason}")]
+    InvalidNodeName {
+        /// The rejected name.
+        name: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// The iceoryx2 node could not be created.
+    #[error("cannot create iceoryx2 node {name:?}: {reason}")]
+    Node {
+        /// The node name.
+        name: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// The service could not be opened or created (e.g. it exists with incompatible QoS or a
+    /// different payload type / protocol version).
+    #[error("cannot open or create service {service:?}: {reason}")]
+    Service {
+        /// Full service name.
+        service: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// A port could not be created on an open service (e.g. too many subscribers).
+    #[error("cannot create {port} on {service:?}: {reason}")]
+    Port {
+        /// Full service name.
+        service: String,
+        /// Which kind of port.
+        port: &'static str,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// A subscriber asked for a buffer larger than the service allows.
+    #[error("buffer of {requested} samples on {service:?} exceeds the service maximum of {max}")]
+    BufferTooLarge {
+        /// Full service name.
+        service: String,
+        /// Requested buffer size.
+        requested: usize,
+        /// The service's maximum ([`qos`]).
+        max: usize,
+    },
+    /// The list of iceoryx2 nodes could not be read.
+    #[error("cannot list iceoryx2 nodes: {0}")]
+    NodeList(String),
+}
+
+/// The service-name prefix under which all exo services live: `"{prefix}/state"`,
+/// `"{prefix}/events"`, ... The default is [`DEFAULT_PREFIX`] (`"exo"`); tests use
+/// [`Namespace::isolated`] so that they can run in parallel with each other and with a live
+/// daemon.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Namespace {
+    prefix: String,
+}
+
+impl Namespace {
+    /// A namespace with `prefix`: one or more `/`-separated segments of ASCII letters, digits,
+    /// `_`, `-` and `.`.
+    pub fn new(prefix: impl Into<String>) -> Result<Self, BusError> {
+        let prefix = prefix.into();
+        let reason = if prefix.is_empty() {
+            Some("must not be empty")
+        } else if prefix.split('/').any(str::is_empty) {
+            Some("segments between '/' must not be empty (no leading, trailing or double '/')")
+        } else if !prefix.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.' | b'/')) {
+            Some("only ASCII letters, digits, '_', '-', '.' and '/' are allowed")
+        } else if prefix.len() + 1 + HEARTBEAT_SUFFIX.len() > ServiceName::max_len() {
+            Some("too long for the longest service name")
+        } else {
+            None
+        };
+        match reason {
+            Some(reason) => Err(BusError::InvalidPrefix { prefix, reason }),
+            None => Ok(Namespace { prefix }),
+        }
+    }
+
+    /// A namespace unique to this process and call, `"exotest/<pid>/<n>/<label>"`, for tests.
+    /// `label` is sanitised to the allowed characters.
+    pub fn isolated(label: &str) -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let label: String = label
+            .chars()
+            .take(64)
+            .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.') { c } else { '_' })
+            .collect();
+        let label = if label.is_empty() { "t".to_owned() } else { label };
+        Namespace { prefix: format!("exotest/{}/{n}/{label}", std::process::id()) }
+    }
+
+    /// The prefix, e.g. `"exo"`.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The full service name for `suffix`, e.g. `"exo/state"`.
+    pub fn full_name(&self, suffix: &str) -> String {
+        format!("{}/{suffix}", self.prefix)
+    }
+
+    /// The iceoryx2 [`ServiceName`] for `suffix`.
+    pub fn service_name(&self, suffix: &str) -> Result<ServiceName, BusError> {
+        let name = self.full_name(suffix);
+        ServiceName::new(&name).map_err(|e| BusError::InvalidServiceName { reason: e.to_string(), name })
+    }
+}
+
+impl Default for Namespace {
+    /// The production namespace, [`DEFAULT_PREFIX`].
+    fn default() -> Self {
+        Namespace { prefix: DEFAULT_PREFIX.to_owned() }
+    }
+}
+
+/// Creates a node named `name` with the global iceoryx2 config (see
+/// [`create_node_with_config`]).
+pub fn create_node(name: &str) -> Result<BusNode, BusError> {
+    create_node_with_config(name, Config::global_config())
+}
+
+/// Creates a node named `name` (shown by `iox2 node list`; need not be unique) with `config`.
+///
+/// The node is created with [`SignalHandlingMode::Disabled`]: iceoryx2 then never treats
+/// SIGINT/SIGTERM itself — exo processes own their signal handling.
+///
+/// With the default config iceoryx2 also removes the resources of dead nodes while creating a
+/// node (`global.node.cleanup-dead-nodes-on-creation = true`), silently; call
+/// [`cleanup_dead_nodes`] first if you want to know how many there were.
+pub fn create_node_with_config(name: &str, config: &Config) -> Result<BusNode, BusError> {
+    let node_name = NodeName::new(name)
+        .map_err(|e| BusError::InvalidNodeName { name: name.to_owned(), reason: format!("{e:?}") })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .config(config)
+        .create::<Ipc>()
+        .map_err(|e| BusError::Node { name: name.to_owned(), reason: e.to_string() })
+}
+
+/// Outcome of [`cleanup_dead_nodes`]: how many nodes were found in each state.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CleanupReport {
+    /// Dead nodes (their process is gone, e.g. SIGKILLed) whose stale resources — shared memory,
+    /// port registrations in services, node files — were removed by this call.
+    pub cleaned: usize,
+    /// Dead nodes that another process was cleaning up or had just cleaned up.
+    pub cleaned_by_other: usize,
+    /// Dead nodes that could not be cleaned up (e.g. insufficient permissions, different
+    /// iceoryx2 version).
+    pub failed: usize,
+    /// Live nodes seen.
+    pub alive: usize,
+    /// Nodes whose state could not be determined (no permission to inspect them).
+    pub inaccessible: usize,
+    /// Nodes with inconsistent resources (iceoryx2 reports them as undefined).
+    pub undefined: usize,
+}
+
+/// Finds the nodes of processes that died without cleaning up (SIGKILL, crash, power loss of a
+/// container) and removes their stale resources, so that a restarted exod can create its
+/// publishers and server again. Uses `Node::<Ipc>::list` and
+/// `DeadNodeView::try_remove_stale_resources` (non-blocking: a node another process is cleaning
+/// up is counted in [`CleanupReport::cleaned_by_other`]).
+///
+/// Call it before [`create_node`]: node creation silently performs the same cleanup with the
+/// default config, after which this function would report 0.
+pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, BusError> {
+    let mut report = CleanupReport::default();
+    BusNode::list(config, |state| {
+        match state {
+            NodeState::Dead(view) => match view.try_remove_stale_resources() {
+                Ok(()) => report.cleaned += 1,
+                Err(
+                    NodeCleanupFailure::ResourcesAlreadyCleanedUp
+                    | NodeCleanupFailure::AnotherInstanceIsCleaningUpTheNode,
+                ) => report.cleaned_by_other += 1,
+                Err(_) => report.failed += 1,
+            },
+            NodeState::Alive(_) => report.alive += 1,
+            NodeState::Inaccessible(_) => report.inaccessible += 1,
+            NodeState::Undefined(_) => report.undefined += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| BusError::NodeList(e.to_string()))?;
+    Ok(report)
+}
+
+fn service_error(ns: &Namespace, suffix: &str, e: impl core::fmt::Display) -> BusError {
+    BusError::Service { service: ns.full_name(suffix), reason: e.to_string() }
+}
+
+fn port_error(ns: &Namespace, suffix: &str, port: &'static str, e: impl core::fmt::Display) -> BusError {
+    BusError::Port { service: ns.full_name(suffix), port, reason: e.to_string() }
+}
+
+fn check_buffer(ns: &Namespace, suffix: &str, requested: usize, max: usize) -> Result<(), BusError> {
+    if requested > max {
+        return Err(BusError::BufferTooLarge { service: ns.full_name(suffix), requested, max });
+    }
+    Ok(())
+}
+
+type StateService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, StateSample, ()>;
+type EventsService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, Event, ()>;
+type HeartbeatService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, SupervisorHeartbeat, ()>;
+type CommandService =
+    iceoryx2::service::port_factory::request_response::PortFactory<Ipc, Command, (), CommandReply, ()>;
+
+fn state_service(node: &BusNode, ns: &Namespace) -> Result<StateService, BusError> {
+    use qos::*;
+    node.service_builder(&ns.service_name(STATE_SUFFIX)?)
+        .publish_subscribe::<StateSample>()
+        .enable_safe_overflow(true)
+        .history_size(STATE_HISTORY)
+        .subscriber_max_buffer_size(STATE_SUBSCRIBER_MAX_BUFFER)
+        .subscriber_max_borrowed_samples(STATE_SUBSCRIBER_MAX_BORROWED)
+        .max_publishers(STATE_MAX_PUBLISHERS)
+        .max_subscribers(STATE_MAX_SUBSCRIBERS)
+        .max_nodes(STATE_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| service_error(ns, STATE_SUFFIX, e))
+}
+
+fn events_service(node: &BusNode, ns: &Namespace) -> Result<EventsService, BusError> {
+    use qos::*;
+    node.service_builder(&ns.service_name(EVENTS_SUFFIX)?)
+        .publish_subscribe::<Event>()
+        .enable_safe_overflow(true)
+        .history_size(EVENTS_HISTORY)
+        .subscriber_max_buffer_size(EVENTS_SUBSCRIBER_MAX_BUFFER)
+        .subscriber_max_borrowed_samples(EVENTS_SUBSCRIBER_MAX_BORROWED)
+        .max_publishers(EVENTS_MAX_PUBLISHERS)
+        .max_subscribers(EVENTS_MAX_SUBSCRIBERS)
+        .max_nodes(EVENTS_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| service_error(ns, EVENTS_SUFFIX, e))
+}
+
+fn heartbeat_service(node: &BusNode, ns: &Namespace) -> Result<HeartbeatService, BusError> {
+    use qos::*;
+    node.service_builder(&ns.service_name(HEARTBEAT_SUFFIX)?)
+        .publish_subscribe::<SupervisorHeartbeat>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(HEARTBEAT_SUBSCRIBER_BUFFER)
+        .subscriber_max_borrowed_samples(HEARTBEAT_SUBSCRIBER_MAX_BORROWED)
+        .max_publishers(HEARTBEAT_MAX_PUBLISHERS)
+        .max_subscribers(HEARTBEAT_MAX_SUBSCRIBERS)
+        .max_nodes(HEARTBEAT_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| service_error(ns, HEARTBEAT_SUFFIX, e))
+}
+
+fn command_service(node: &BusNode, ns: &Namespace) -> Result<CommandService, BusError> {
+    use qos::*;
+    node.service_builder(&ns.service_name(COMMAND_SUFFIX)?)
+        .request_response::<Command, CommandReply>()
+        // A full request queue must not silently drop the oldest command (it may be a Stop);
+        // clients get back-pressure instead (see open_command_client).
+        .enable_safe_overflow_for_requests(false)
+        // The daemon must never wait for a slow client: overwrite its oldest reply.
+        .enable_safe_overflow_for_responses(true)
+        // A client may send e.g. Stop and exit without waiting; exod still executes it.
+        .enable_fire_and_forget_requests(true)
+        .max_active_requests_per_client(COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT)
+        .max_response_buffer_size(COMMAND_MAX_RESPONSE_BUFFER)
+        .max_loaned_requests(COMMAND_MAX_LOANED_REQUESTS)
+        .max_borrowed_responses_per_pending_response(COMMAND_MAX_BORROWED_RESPONSES)
+        .max_servers(COMMAND_MAX_SERVERS)
+        .max_clients(COMMAND_MAX_CLIENTS)
+        .max_nodes(COMMAND_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| service_error(ns, COMMAND_SUFFIX, e))
+}
+
+/// Opens (or creates) `{ns}/state` and creates exod's publisher.
+///
+/// Never blocks: the service overflows safely (a full subscriber queue loses its *oldest*
+/// sample, visible as a `sequence` gap), and the back-pressure strategy is `DiscardData` as a
+/// second guard. The publisher preallocates [`qos::STATE_PREALLOCATED_SAMPLES`] slots.
+pub fn open_state_publisher(node: &BusNode, ns: &Namespace) -> Result<StatePublisher, BusError> {
+    let service = state_service(node, ns)?;
+    service
+        .publisher_builder()
+        .max_loaned_samples(qos::STATE_PUBLISHER_MAX_LOANED)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .override_sample_preallocation(|worst_case| worst_case.min(qos::STATE_PREALLOCATED_SAMPLES))
+        .create()
+        .map_err(|e| port_error(ns, STATE_SUFFIX, "publisher", e))
+}
+
+/// Opens (or creates) `{ns}/state` and creates a subscriber that buffers up to `buffer_size`
+/// samples (1..=[`qos::STATE_SUBSCRIBER_MAX_BUFFER`]; 0 is treated as 1). A logger wants the
+/// maximum; a display wants a few. Once the buffer is full the oldest samples are overwritten.
+pub fn open_state_subscriber(node: &BusNode, ns: &Namespace, buffer_size: usize) -> Result<StateSubscriber, BusError> {
+    check_buffer(ns, STATE_SUFFIX, buffer_size, qos::STATE_SUBSCRIBER_MAX_BUFFER)?;
+    let service = state_service(node, ns)?;
+    service
+        .subscriber_builder()
+        .buffer_size(buffer_size.max(1))
+        .create()
+        .map_err(|e| port_error(ns, STATE_SUFFIX, "subscriber", e))
+}
+
+/// Opens (or creates) `{ns}/events` and creates exod's event publisher (never blocks, like
+/// [`open_state_publisher`]). The last [`qos::EVENTS_HISTORY`] events are replayed to each new
+/// subscriber when the publisher next sends or calls `update_connections()`.
+pub fn open_events_publisher(node: &BusNode, ns: &Namespace) -> Result<EventPublisher, BusError> {
+    let service = events_service(node, ns)?;
+    service
+        .publisher_builder()
+        .max_loaned_samples(qos::EVENTS_PUBLISHER_MAX_LOANED)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| port_error(ns, EVENTS_SUFFIX, "publisher", e))
+}
+
+/// Opens (or creates) `{ns}/events` and creates a subscriber buffering up to `buffer_size`
+/// events (1..=[`qos::EVENTS_SUBSCRIBER_MAX_BUFFER`]; 0 is treated as 1). It requests the full
+/// history that fits its buffer.
+pub fn open_events_subscriber(node: &BusNode, ns: &Namespace, buffer_size: usize) -> Result<EventSubscriber, BusError> {
+    check_buffer(ns, EVENTS_SUFFIX, buffer_size, qos::EVENTS_SUBSCRIBER_MAX_BUFFER)?;
+    let service = events_service(node, ns)?;
+    service
+        .subscriber_builder()
+        .buffer_size(buffer_size.max(1))
+        .history_request(qos::EVENTS_HISTORY.min(buffer_size.max(1)))
+        .create()
+        .map_err(|e| port_error(ns, EVENTS_SUFFIX, "subscriber", e))
+}
+
+/// Opens (or creates) `{ns}/supervisor-heartbeat` and creates the supervisor's publisher
+/// (never blocks).
+pub fn open_heartbeat_publisher(node: &BusNode, ns: &Namespace) -> Result<HeartbeatPublisher, BusError> {
+    let service = heartbeat_service(node, ns)?;
+    service
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| port_error(ns, HEARTBEAT_SUFFIX, "publisher", e))
+}
+
+/// Opens (or creates) `{ns}/supervisor-heartbeat` and creates a subscriber with a
+/// [`qos::HEARTBEAT_SUBSCRIBER_BUFFER`]-sample buffer (drain it and keep the newest).
+pub fn open_heartbeat_subscriber(node: &BusNode, ns: &Namespace) -> Result<HeartbeatSubscriber, BusError> {
+    let service = heartbeat_service(node, ns)?;
+    service
+        .subscriber_builder()
+        .buffer_size(qos::HEARTBEAT_SUBSCRIBER_BUFFER)
+        .create()
+        .map_err(|e| port_error(ns, HEARTBEAT_SUFFIX, "subscriber", e))
+}
+
+/// Opens (or creates) `{ns}/command` and creates exod's server. Poll it with
+/// `server.receive()` (non-blocking; `Ok(None)` when idle) and answer each
+/// [`ActiveCommand`] once with `send_copy(reply)`. Replies never block the server
+/// (`DiscardData`, and the response queue overflows safely).
+pub fn open_command_server(node: &BusNode, ns: &Namespace) -> Result<CommandServer, BusError> {
+    let service = command_service(node, ns)?;
+    service
+        .server_builder()
+        .max_loaned_responses_per_request(qos::COMMAND_MAX_LOANED_RESPONSES_PER_REQUEST)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| port_error(ns, COMMAND_SUFFIX, "server", e))
+}
+
+/// Opens (or creates) `{ns}/command` and creates a client. `client.send_copy(cmd)` returns a
+/// [`PendingReply`]; poll its `receive()` with a timeout. If the server's queue for this client
+/// is full the request is discarded (`DiscardData`) rather than blocking the client, so a
+/// client must treat "no reply within its timeout" as failure.
+pub fn open_command_client(node: &BusNode, ns: &Namespace) -> Result<CommandClient, BusError> {
+    let service = command_service(node, ns)?;
+    service
+        .client_builder()
+        .max_active_requests(qos::COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| port_error(ns, COMMAND_SUFFIX, "client", e))
+}

@@ -1,0 +1,267 @@
+//! Wire codes: the small integer enums stored inside the payloads.
+//!
+//! Payload fields hold the raw integer; these enums are the typed view. Every enum has
+//! `TryFrom<raw>` / `from_raw` (returns [`UnknownValue`], never panics), `to_raw`, a stable
+//! lower-case `name()` for logs and CLIs, `from_name` (case-insensitive, `-` and `_` are
+//! equivalent) and `ALL` (every variant in wire order).
+//!
+//! Codes that a zeroed buffer must not accidentally mean (event/command kinds, gain ids) start
+//! at 1, so an all-zero payload decodes as an error rather than as a valid request.
+
+use core::fmt;
+
+/// A raw wire value that does not correspond to any variant of the expected enum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {type_name} value {value}")]
+pub struct UnknownValue {
+    /// Name of the enum that was being decoded, e.g. `"Controller"`.
+    pub type_name: &'static str,
+    /// The raw value found on the wire.
+    pub value: u32,
+}
+
+/// A name that does not correspond to any variant of the expected enum (see `from_name`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {type_name} name")]
+pub struct UnknownName {
+    /// Name of the enum that was being parsed, e.g. `"GainId"`.
+    pub type_name: &'static str,
+}
+
+/// Compares a user-supplied name with a canonical snake_case name, ignoring ASCII case and
+/// treating `-` like `_`.
+fn name_matches(candidate: &str, canonical: &str) -> bool {
+    candidate.len() == canonical.len()
+        && candidate.bytes().zip(canonical.bytes()).all(|(a, b)| {
+            let a = if a == b'-' { b'_' } else { a.to_ascii_lowercase() };
+            a == b
+        })
+}
+
+macro_rules! wire_enum {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident : $repr:ident {
+            $(
+                $(#[$vmeta:meta])*
+                $variant:ident = $value:literal => $text:literal
+            ),+ $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        #[repr($repr)]
+        pub enum $name {
+            $(
+                $(#[$vmeta])*
+                $variant = $value,
+            )+
+        }
+
+        impl $name {
+            /// Every variant, in wire-value order.
+            pub const ALL: &'static [$name] = &[$($name::$variant),+];
+
+            /// The raw wire value.
+            pub const fn to_raw(self) -> $repr {
+                self as $repr
+            }
+
+            /// Decodes a raw wire value. Never panics.
+            pub const fn from_raw(raw: $repr) -> Result<Self, UnknownValue> {
+                match raw {
+                    $($value => Ok($name::$variant),)+
+                    _ => Err(UnknownValue { type_name: stringify!($name), value: raw as u32 }),
+                }
+            }
+
+            /// Stable lower-case snake_case name, for logs and command lines.
+            pub const fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text,)+
+                }
+            }
+
+            /// Parses a name as produced by [`Self::name`], ignoring ASCII case and treating
+            /// `-` like `_`.
+            pub fn from_name(name: &str) -> Result<Self, UnknownName> {
+                Self::ALL
+                    .iter()
+                    .copied()
+                    .find(|v| name_matches(name, v.name()))
+                    .ok_or(UnknownName { type_name: stringify!($name) })
+            }
+        }
+
+        impl TryFrom<$repr> for $name {
+            type Error = UnknownValue;
+
+            fn try_from(raw: $repr) -> Result<Self, UnknownValue> {
+                Self::from_raw(raw)
+            }
+        }
+
+        impl From<$name> for $repr {
+            fn from(value: $name) -> $repr {
+                value.to_raw()
+            }
+        }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl core::str::FromStr for $name {
+            type Err = UnknownName;
+
+            fn from_str(s: &str) -> Result<Self, UnknownName> {
+                Self::from_name(s)
+            }
+        }
+    };
+}
+
+wire_enum! {
+    /// Operating mode of the daemon as a whole ([`crate::StateSample::mode`]).
+    pub enum DaemonMode: u8 {
+        /// Idle: running, publishing state, motors not driven. The mode after start-up.
+        Disabled = 0 => "disabled",
+        /// At least one joint is enabled and driven by its controller.
+        Enabled = 1 => "enabled",
+        /// A stop was requested; torques are being ramped down before returning to `Disabled`.
+        Stopping = 2 => "stopping",
+        /// A fault latched; motors are not driven until the fault is reset.
+        Fault = 3 => "fault",
+    }
+}
+
+wire_enum! {
+    /// Control law driving a joint ([`crate::JointState::controller`], [`crate::Command`]).
+    pub enum Controller: u8 {
+        /// Cascade PD baseline (gains [`GainId::Kp1`], [`GainId::Kd1`], [`GainId::Kp2`],
+        /// [`GainId::Kd2`]).
+        Pd = 0 => "pd",
+        /// Conventional sliding-mode control baseline (surface gains and [`GainId::Ks`]).
+        Smc = 1 => "smc",
+        /// Second-order sliding-mode composite control: super-twisting on the sliding surface
+        /// plus the two finite-time disturbance observers.
+        Sosmcc = 2 => "sosmcc",
+    }
+}
+
+wire_enum! {
+    /// Mode of one joint ([`crate::JointState::mode`]).
+    pub enum JointMode: u8 {
+        /// Not driven; torque command is zero.
+        Disabled = 0 => "disabled",
+        /// Enabled and tracking its reference.
+        Tracking = 1 => "tracking",
+        /// Enabled and holding a fixed position (no trajectory active).
+        Holding = 2 => "holding",
+        /// Faulted; not driven until the fault is reset.
+        Fault = 3 => "fault",
+    }
+}
+
+wire_enum! {
+    /// What an [`crate::Event`] reports.
+    pub enum EventKind: u16 {
+        /// The daemon or a joint changed mode. `old_value`/`new_value` hold the raw
+        /// [`DaemonMode`] (joint = [`crate::NO_JOINT`]) or [`JointMode`] values.
+        ModeChanged = 1 => "mode_changed",
+        /// A fault was raised. `code` is the fault bit index / fault code.
+        FaultRaised = 2 => "fault_raised",
+        /// A fault was cleared. `code` as for `FaultRaised`.
+        FaultCleared = 3 => "fault_cleared",
+        /// A parameter changed. `code` is the raw [`GainId`]; `old_value`/`new_value` in SI.
+        ParameterChanged = 4 => "parameter_changed",
+        /// The controller of a joint changed; `old_value`/`new_value` hold raw [`Controller`]s.
+        ControllerChanged = 5 => "controller_changed",
+        /// A command was rejected. `code` is the raw [`ReasonCode`].
+        CommandRejected = 6 => "command_rejected",
+        /// The daemon started (first event after start-up). `code` is
+        /// [`crate::PROTOCOL_VERSION`].
+        DaemonStarted = 7 => "daemon_started",
+    }
+}
+
+wire_enum! {
+    /// What a [`crate::Command`] asks for.
+    pub enum CommandKind: u16 {
+        /// Enable the addressed joint(s) with their current controller.
+        Enable = 1 => "enable",
+        /// Disable the addressed joint(s) (zero torque immediately).
+        Disable = 2 => "disable",
+        /// Switch the addressed joint to `controller`.
+        SetController = 3 => "set_controller",
+        /// Apply the `gains` list to the addressed joint (all-or-nothing, after the gain check).
+        SetGains = 4 => "set_gains",
+        /// Start the configured reference trajectory on the addressed joint(s).
+        StartTrajectory = 5 => "start_trajectory",
+        /// Stop the trajectory and hold position.
+        StopTrajectory = 6 => "stop_trajectory",
+        /// Clear latched faults (only if their cause is gone).
+        ResetFault = 7 => "reset_fault",
+        /// Controlled stop of everything: ramp torques down, then disable.
+        Stop = 8 => "stop",
+    }
+}
+
+wire_enum! {
+    /// Identifies one tunable gain in [`crate::GainSetting`] and in
+    /// [`EventKind::ParameterChanged`] events. All values SI.
+    pub enum GainId: u16 {
+        /// Super-twisting gain k1 (SOSMCC).
+        K1 = 1 => "k1",
+        /// Super-twisting gain k2 (SOSMCC).
+        K2 = 2 => "k2",
+        /// Super-twisting gain k3 (SOSMCC).
+        K3 = 3 => "k3",
+        /// Sliding-surface pole placement: real pole `z` (SOSMCC and SMC), rad/s.
+        SurfaceZ = 4 => "surface_z",
+        /// Sliding-surface pole placement: natural frequency ω_p (SOSMCC and SMC), rad/s.
+        SurfaceOmegaP = 5 => "surface_omega_p",
+        /// Bandwidth scaling ω of the unmatched-disturbance finite-time observer, rad/s.
+        ObserverBandwidth1 = 6 => "observer_bandwidth1",
+        /// Bandwidth scaling ω of the matched-disturbance finite-time observer, rad/s.
+        ObserverBandwidth2 = 7 => "observer_bandwidth2",
+        /// Cascade PD outer proportional gain, rad/rad.
+        Kp1 = 8 => "kp1",
+        /// Cascade PD outer derivative gain, s.
+        Kd1 = 9 => "kd1",
+        /// Cascade PD inner proportional gain, N·m/rad.
+        Kp2 = 10 => "kp2",
+        /// Cascade PD inner derivative gain, N·m·s/rad.
+        Kd2 = 11 => "kd2",
+        /// Conventional SMC reaching-law gain k_s.
+        Ks = 12 => "ks",
+    }
+}
+
+wire_enum! {
+    /// Why a [`crate::CommandReply`] was accepted or rejected.
+    pub enum ReasonCode: u16 {
+        /// Accepted.
+        Ok = 0 => "ok",
+        /// `kind` is not a known [`CommandKind`] (or a field held an unknown code).
+        UnknownCommand = 1 => "unknown_command",
+        /// `joint` does not exist or is not allowed for this command.
+        BadJoint = 2 => "bad_joint",
+        /// A value is NaN or infinite.
+        NotFinite = 3 => "not_finite",
+        /// A value is outside its configured bounds.
+        OutOfBounds = 4 => "out_of_bounds",
+        /// The gain checker rejected the resulting gain set.
+        GainCheckFailed = 5 => "gain_check_failed",
+        /// The command is not allowed in the current mode.
+        WrongMode = 6 => "wrong_mode",
+        /// The daemon cannot take the command right now (e.g. a transition is in progress).
+        Busy = 7 => "busy",
+        /// A latched fault prevents the command; reset the fault first.
+        FaultActive = 8 => "fault_active",
+        /// The command's `protocol_version` differs from the daemon's.
+        ProtocolMismatch = 9 => "protocol_mismatch",
+    }
+}

@@ -1,0 +1,433 @@
+//! The wire layout is a contract between separately built processes: pin every size, alignment,
+//! field offset, type name and code value. If a test here fails you changed the protocol —
+//! bump `PROTOCOL_VERSION` and the `::vN` type names, then update this file and docs/ipc.md.
+
+use core::mem::{align_of, offset_of, size_of};
+
+use exo_ipc_types::*;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Checks that `$ty` has exactly the listed fields at the listed offsets with the listed sizes,
+/// back to back (no implicit padding), and the given total size and alignment.
+macro_rules! assert_layout {
+    ($ty:ty, size = $size:expr, align = $align:expr, [$(($field:ident, $offset:expr, $fsize:expr)),+ $(,)?]) => {{
+        assert_eq!(size_of::<$ty>(), $size, "size of {}", stringify!($ty));
+        assert_eq!(align_of::<$ty>(), $align, "align of {}", stringify!($ty));
+        let mut expected_next = 0usize;
+        $(
+            assert_eq!(
+                offset_of!($ty, $field), $offset,
+                "offset of {}::{}", stringify!($ty), stringify!($field)
+            );
+            assert_eq!(
+                offset_of!($ty, $field), expected_next,
+                "implicit padding before {}::{}", stringify!($ty), stringify!($field)
+            );
+            expected_next = $offset + $fsize;
+        )+
+        assert_eq!(expected_next, $size, "implicit tail padding in {}", stringify!($ty));
+    }};
+}
+
+#[test]
+fn protocol_constants() {
+    assert_eq!(PROTOCOL_VERSION, 1);
+    assert_eq!(MAX_JOINTS, 6);
+    assert_eq!(ORIGIN_LEN, 32);
+    assert_eq!(EVENT_REASON_LEN, 64);
+    assert_eq!(REPLY_REASON_LEN, 96);
+    assert_eq!(MAX_GAINS_PER_COMMAND, 8);
+    assert_eq!(NO_JOINT, 0xFF);
+    assert_eq!(ALL_JOINTS, 0xFF);
+}
+
+#[test]
+fn service_names() {
+    assert_eq!(STATE_SERVICE, "exo/state");
+    assert_eq!(EVENTS_SERVICE, "exo/events");
+    assert_eq!(COMMAND_SERVICE, "exo/command");
+    assert_eq!(HEARTBEAT_SERVICE, "exo/supervisor-heartbeat");
+    let ns = bus::Namespace::default();
+    assert_eq!(ns.prefix(), DEFAULT_PREFIX);
+    assert_eq!(ns.full_name(STATE_SUFFIX), STATE_SERVICE);
+    assert_eq!(ns.full_name(EVENTS_SUFFIX), EVENTS_SERVICE);
+    assert_eq!(ns.full_name(COMMAND_SUFFIX), COMMAND_SERVICE);
+    assert_eq!(ns.full_name(HEARTBEAT_SUFFIX), HEARTBEAT_SERVICE);
+    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, COMMAND_SUFFIX, HEARTBEAT_SUFFIX] {
+        assert_eq!(ns.service_name(suffix).unwrap().as_str(), ns.full_name(suffix));
+    }
+}
+
+#[test]
+fn namespace_validation() {
+    assert!(bus::Namespace::new("exo").is_ok());
+    assert!(bus::Namespace::new("exo/lab-2/rig_1.a").is_ok());
+    for bad in ["", "/exo", "exo/", "exo//x", "exo state", "exö", &"x".repeat(300)] {
+        assert!(
+            matches!(bus::Namespace::new(bad), Err(bus::BusError::InvalidPrefix { .. })),
+            "{bad:?} should be rejected"
+        );
+    }
+    let a = bus::Namespace::isolated("some test/with spaces");
+    let b = bus::Namespace::isolated("some test/with spaces");
+    assert_ne!(a, b);
+    assert!(bus::Namespace::new(a.prefix()).is_ok(), "{}", a.prefix());
+}
+
+#[test]
+fn percentiles_and_timing_layout() {
+    assert_layout!(Percentiles, size = 32, align = 8, [(p50, 0, 8), (p99, 8, 8), (p999, 16, 8), (max, 24, 8),]);
+    assert_layout!(
+        LoopTiming,
+        size = 104,
+        align = 8,
+        [
+            (cycles, 0, 8),
+            (overruns, 8, 8),
+            (consecutive_overruns, 16, 8),
+            (wake_latency_ns, 24, 32),
+            (compute_ns, 56, 32),
+            (allocations_in_loop, 88, 8),
+            (minor_faults_in_loop, 96, 8),
+        ]
+    );
+}
+
+#[test]
+fn joint_state_layout() {
+    assert_layout!(
+        JointState,
+        size = 144,
+        align = 8,
+        [
+            (q, 0, 8),
+            (theta, 8, 8),
+            (x2_hat, 16, 8),
+            (x4_hat, 24, 8),
+            (z0_hat, 32, 8),
+            (z1_hat, 40, 8),
+            (eta0_hat, 48, 8),
+            (q_r, 56, 40),
+            (e1, 96, 8),
+            (s, 104, 8),
+            (u_m, 112, 8),
+            (z_m, 120, 8),
+            (torque_command, 128, 8),
+            (controller, 136, 1),
+            (mode, 137, 1),
+            (trajectory_active, 138, 1),
+            (flags, 139, 1),
+            (reserved, 140, 4),
+        ]
+    );
+}
+
+#[test]
+fn state_sample_layout() {
+    assert_layout!(
+        StateSample,
+        size = 1008,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (joint_count, 4, 1),
+            (mode, 5, 1),
+            (no_rt, 6, 1),
+            (reserved0, 7, 1),
+            (sequence, 8, 8),
+            (monotonic_ns, 16, 8),
+            (cycle, 24, 8),
+            (fault_bits, 32, 8),
+            (timing, 40, 104),
+            (joints, 144, 144 * MAX_JOINTS),
+        ]
+    );
+}
+
+#[test]
+fn event_layout() {
+    assert_layout!(
+        Event,
+        size = 144,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (kind, 4, 2),
+            (joint, 6, 1),
+            (reserved0, 7, 1),
+            (sequence, 8, 8),
+            (monotonic_ns, 16, 8),
+            (code, 24, 4),
+            (reserved1, 28, 4),
+            (old_value, 32, 8),
+            (new_value, 40, 8),
+            (origin, 48, ORIGIN_LEN),
+            (reason, 80, EVENT_REASON_LEN),
+        ]
+    );
+}
+
+#[test]
+fn command_layout() {
+    assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
+    assert_layout!(
+        Command,
+        size = 184,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (kind, 4, 2),
+            (joint, 6, 1),
+            (controller, 7, 1),
+            (request_id, 8, 8),
+            (origin, 16, ORIGIN_LEN),
+            (gain_count, 48, 1),
+            (reserved, 49, 7),
+            (gains, 56, 16 * MAX_GAINS_PER_COMMAND),
+        ]
+    );
+    assert_layout!(
+        CommandReply,
+        size = 112,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (reason_code, 4, 2),
+            (accepted, 6, 1),
+            (reserved, 7, 1),
+            (request_id, 8, 8),
+            (reason_text, 16, REPLY_REASON_LEN),
+        ]
+    );
+}
+
+#[test]
+fn heartbeat_layout() {
+    assert_layout!(
+        SupervisorHeartbeat,
+        size = 32,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (healthy, 4, 1),
+            (reserved, 5, 3),
+            (sequence, 8, 8),
+            (monotonic_ns, 16, 8),
+            (last_seen_exod_sequence, 24, 8),
+        ]
+    );
+}
+
+/// The iceoryx2 type name is what makes incompatible peers fail at `open` time.
+#[test]
+fn type_names_are_explicit_and_versioned() {
+    // SAFETY: `type_name` is an unsafe trait fn only because implementing it wrongly is unsound;
+    // calling it is harmless.
+    let names = unsafe {
+        [
+            (<StateSample as ZeroCopySend>::type_name(), StateSample::TYPE_NAME),
+            (<Event as ZeroCopySend>::type_name(), Event::TYPE_NAME),
+            (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
+            (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
+            (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v1"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v1"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v1"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v1"),
+        ]
+    };
+    let suffix = format!("::v{PROTOCOL_VERSION}");
+    for (derived, declared) in names {
+        assert_eq!(derived, declared);
+        assert!(derived.starts_with("exo::"), "{derived}");
+        assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
+    }
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v1");
+}
+
+#[test]
+fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
+    let s = StateSample::new();
+    assert!(s.has_current_protocol());
+    assert_eq!(s.reserved0, 0);
+    assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
+    assert_eq!(s, StateSample::default());
+    assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
+    assert!(Command::new(CommandKind::Stop).has_current_protocol());
+    assert!(CommandReply::accept(7).has_current_protocol());
+    assert!(CommandReply::reject(7, ReasonCode::Busy, "x").has_current_protocol());
+    assert!(SupervisorHeartbeat::new().has_current_protocol());
+}
+
+/// Wire values are part of the protocol: pin every one.
+#[test]
+fn code_values_are_pinned() {
+    let daemon: Vec<(u8, &str)> = DaemonMode::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(daemon, [(0, "disabled"), (1, "enabled"), (2, "stopping"), (3, "fault")]);
+
+    let ctl: Vec<(u8, &str)> = Controller::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(ctl, [(0, "pd"), (1, "smc"), (2, "sosmcc")]);
+
+    let joint: Vec<(u8, &str)> = JointMode::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(joint, [(0, "disabled"), (1, "tracking"), (2, "holding"), (3, "fault")]);
+
+    let ev: Vec<(u16, &str)> = EventKind::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(
+        ev,
+        [
+            (1, "mode_changed"),
+            (2, "fault_raised"),
+            (3, "fault_cleared"),
+            (4, "parameter_changed"),
+            (5, "controller_changed"),
+            (6, "command_rejected"),
+            (7, "daemon_started"),
+        ]
+    );
+
+    let cmd: Vec<(u16, &str)> = CommandKind::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(
+        cmd,
+        [
+            (1, "enable"),
+            (2, "disable"),
+            (3, "set_controller"),
+            (4, "set_gains"),
+            (5, "start_trajectory"),
+            (6, "stop_trajectory"),
+            (7, "reset_fault"),
+            (8, "stop"),
+        ]
+    );
+
+    let gains: Vec<(u16, &str)> = GainId::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(
+        gains,
+        [
+            (1, "k1"),
+            (2, "k2"),
+            (3, "k3"),
+            (4, "surface_z"),
+            (5, "surface_omega_p"),
+            (6, "observer_bandwidth1"),
+            (7, "observer_bandwidth2"),
+            (8, "kp1"),
+            (9, "kd1"),
+            (10, "kp2"),
+            (11, "kd2"),
+            (12, "ks"),
+        ]
+    );
+
+    let reasons: Vec<(u16, &str)> = ReasonCode::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(
+        reasons,
+        [
+            (0, "ok"),
+            (1, "unknown_command"),
+            (2, "bad_joint"),
+            (3, "not_finite"),
+            (4, "out_of_bounds"),
+            (5, "gain_check_failed"),
+            (6, "wrong_mode"),
+            (7, "busy"),
+            (8, "fault_active"),
+            (9, "protocol_mismatch"),
+        ]
+    );
+}
+
+/// Every raw value decodes to `Ok` exactly for the listed variants and to `UnknownValue`
+/// otherwise — without panicking.
+#[test]
+fn decoders_never_panic_and_round_trip() {
+    for raw in 0..=u8::MAX {
+        for (ok, known) in [
+            (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
+            (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+        ] {
+            assert_eq!(ok, known, "raw {raw}");
+        }
+    }
+    for raw in 0..=u16::MAX {
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
+        assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 9);
+    }
+    let err = Controller::try_from(7u8).unwrap_err();
+    assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });
+    assert_eq!(err.to_string(), "unknown Controller value 7");
+
+    for &g in GainId::ALL {
+        assert_eq!(GainId::from_raw(g.to_raw()), Ok(g));
+        assert_eq!(GainId::from_name(g.name()), Ok(g));
+        assert_eq!(g.name().parse::<GainId>(), Ok(g));
+        assert_eq!(u16::from(g), g.to_raw());
+    }
+    assert_eq!(GainId::from_name("K1"), Ok(GainId::K1));
+    assert_eq!(GainId::from_name("surface-omega-p"), Ok(GainId::SurfaceOmegaP));
+    assert_eq!(GainId::from_name("Observer_Bandwidth2"), Ok(GainId::ObserverBandwidth2));
+    assert!(GainId::from_name("k4").is_err());
+    assert!(GainId::from_name("").is_err());
+    assert!(GainId::from_name("k1 ").is_err());
+    assert_eq!(Controller::from_name("SOSMCC"), Ok(Controller::Sosmcc));
+    assert_eq!(Controller::Sosmcc.to_string(), "sosmcc");
+    assert_eq!(CommandKind::from_name("reset-fault"), Ok(CommandKind::ResetFault));
+}
+
+#[test]
+fn typed_accessors_reject_garbage_without_panicking() {
+    let mut s = StateSample::new();
+    s.mode = 200;
+    s.joint_count = 200; // corrupt: more than MAX_JOINTS
+    assert!(s.mode().is_err());
+    assert_eq!(s.joints().len(), MAX_JOINTS);
+    s.joint_count = 2;
+    assert_eq!(s.joints().len(), 2);
+    s.set_mode(DaemonMode::Fault);
+    assert_eq!(s.mode(), Ok(DaemonMode::Fault));
+    s.fault_bits = 1 << 5;
+    assert!(s.has_fault(5));
+    assert!(!s.has_fault(4));
+    assert!(!s.has_fault(64));
+    assert!(!s.has_fault(u32::MAX));
+
+    let mut j = JointState::ZERO;
+    j.controller = 99;
+    j.mode = 99;
+    assert!(j.controller().is_err());
+    assert!(j.mode().is_err());
+    j.set_controller(Controller::Smc);
+    j.set_mode(JointMode::Holding);
+    j.set_trajectory_active(true);
+    j.flags = JOINT_FLAG_SATURATED;
+    assert_eq!(j.controller(), Ok(Controller::Smc));
+    assert_eq!(j.mode(), Ok(JointMode::Holding));
+    assert!(j.is_trajectory_active());
+    assert!(j.is_saturated());
+    assert!(!j.is_non_finite());
+
+    let mut c = Command::new(CommandKind::SetGains);
+    c.gain_count = 255; // corrupt
+    assert_eq!(c.gains().len(), MAX_GAINS_PER_COMMAND);
+    assert!(c.push_gain(GainId::K1, 1.0).is_err());
+    c.gain_count = 0;
+    for i in 0..MAX_GAINS_PER_COMMAND {
+        c.push_gain(GainId::Kp1, i as f64).unwrap();
+    }
+    assert_eq!(c.push_gain(GainId::Kp1, 9.0), Err(GainsFull));
+    assert_eq!(c.gains().len(), MAX_GAINS_PER_COMMAND);
+    c.kind = 0;
+    assert!(c.kind().is_err(), "a zeroed kind must not decode as a command");
+    c.gains[0].id = 0;
+    assert!(c.gains[0].id().is_err(), "an empty gain slot must not decode as a gain");
+
+    let e = Event::new(EventKind::CommandRejected);
+    assert_eq!(e.joint(), None);
+    let mut r = CommandReply::accept(1);
+    assert!(r.is_accepted());
+    r.reason_code = 1000;
+    assert!(r.reason_code().is_err());
+}
