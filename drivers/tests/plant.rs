@@ -14,7 +14,7 @@ fn params() -> PlantParams {
             preload: 40.0,
             pulley_radius: 0.03,
             friction_coefficient: 0.08,
-            curvature: 1.5708,
+            curvature: std::f64::consts::FRAC_PI_2,
             friction_smoothing: 0.02,
             backlash: 0.000873,
         },
