@@ -16,3 +16,5 @@ echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --release -- -D warnings
 echo "== cargo test"
 cargo test --workspace --release
+echo "== systemd units"
+bash tests/systemd/verify.sh
