@@ -18,3 +18,5 @@ echo "== cargo test"
 cargo test --workspace --release
 echo "== systemd units"
 bash tests/systemd/verify.sh
+echo "== vcan loopback suite"
+bash tests/vcan/run.sh
