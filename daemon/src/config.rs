@@ -25,6 +25,10 @@ pub struct Config {
     /// The control loop.
     #[serde(rename = "loop")]
     pub control_loop: LoopConfig,
+    /// The rig the daemon drives.
+    pub rig: RigConfig,
+    /// Inter-process communication.
+    pub ipc: IpcConfig,
     /// The simulated rig's plant (the "truth" the simulated rig integrates).
     pub plant: PlantParams,
     /// The offline experiments (`exod simulate`).
@@ -34,12 +38,47 @@ pub struct Config {
     pub joints: Vec<JointConfig>,
 }
 
-/// Timing of the control loop.
+/// Timing and scheduling of the control loop.
 #[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LoopConfig {
     /// Control period, s (default 0.001).
     pub period_s: f64,
+    /// SCHED_FIFO priority of the control thread, 1..=99.
+    pub priority: u8,
+    /// CPU the control thread is pinned to (clamped to the CPUs that exist).
+    pub cpu: usize,
+    /// This many overruns in a row trigger a protective stop.
+    pub overrun_limit: u32,
+    /// Time over which a controlled stop ramps the torque to zero, s.
+    pub stop_ramp_s: f64,
+}
+
+/// Which rig the daemon drives.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum RigKind {
+    /// The simulated knee of `[plant]`, advanced one period per cycle.
+    Sim,
+}
+
+/// The rig.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RigConfig {
+    /// Which rig.
+    pub kind: RigKind,
+    /// Enable and start the trajectory right after start-up. Allowed only on the simulated
+    /// rig: on hardware, motion needs an explicit enable.
+    pub auto_start: bool,
+}
+
+/// Inter-process communication.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IpcConfig {
+    /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/command, ...).
+    pub prefix: String,
 }
 
 /// The paper's experiment scenarios as the simulated rig reproduces them.
@@ -262,6 +301,21 @@ impl Config {
         let p = self.control_loop.period_s;
         if !(p.is_finite() && (1e-4..=0.1).contains(&p)) {
             return Err(bad("loop.period_s", "must be between 0.0001 and 0.1 s"));
+        }
+        let l = &self.control_loop;
+        if !(1..=99).contains(&l.priority) {
+            return Err(bad("loop.priority", "must be a SCHED_FIFO priority in 1..=99"));
+        }
+        if l.overrun_limit == 0 {
+            return Err(bad("loop.overrun_limit", "must be >= 1"));
+        }
+        if !(l.stop_ramp_s.is_finite() && (0.0..=10.0).contains(&l.stop_ramp_s)) {
+            return Err(bad("loop.stop_ramp_s", "must be between 0 and 10 s"));
+        }
+        if self.ipc.prefix.is_empty()
+            || !self.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || "-_/".contains(c))
+        {
+            return Err(bad("ipc.prefix", "must be non-empty ASCII letters, digits, '-', '_' or '/'"));
         }
         self.plant.validate().map_err(|m| {
             let (k, what) = m.split_once(' ').unwrap_or((m, ""));

@@ -2,6 +2,9 @@
 //! report. The binary (`src/main.rs`) is the command line around it.
 
 pub mod config;
+pub mod control_loop;
 pub mod report;
+pub mod rt;
+pub mod run;
 pub mod simulate;
 pub mod tune;

@@ -11,6 +11,10 @@ use exo_daemon::config::Config;
 use exo_daemon::simulate::{self, controller_name, RunSpec, Scenario};
 use std::path::PathBuf;
 
+// Every thread counts its heap allocations: the control thread publishes that it makes none.
+#[global_allocator]
+static ALLOCATOR: exo_daemon::rt::alloc_count::CountingAllocator = exo_daemon::rt::alloc_count::CountingAllocator;
+
 #[derive(Parser)]
 #[command(name = "exod", version, about = "exo: real-time SOSMCC control of a series-elastic knee exoskeleton")]
 struct Cli {
@@ -37,6 +41,21 @@ enum ControllerArg {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the real-time control daemon (the simulated rig by default).
+    Run {
+        /// Configuration file (default: the built-in one, = config/exod.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Stop (controlled: torque ramps to zero) after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Write the loop's timing and allocation statistics here at exit (JSON).
+        #[arg(long)]
+        stats_json: Option<PathBuf>,
+        /// Development only: run without SCHED_FIFO and mlockall (no real-time guarantees).
+        #[arg(long)]
+        no_rt: bool,
+    },
     /// Run the paper's experiments offline on the simulated knee (virtual clock).
     Simulate {
         /// Scenario.
@@ -127,6 +146,34 @@ fn threads() -> usize {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run { config, duration, stats_json, no_rt } => {
+            if let Some(d) = duration {
+                if !(d.is_finite() && d > 0.0) {
+                    bail!("--duration must be a positive number of seconds, got {d}");
+                }
+            }
+            let config = load_config(&config)?;
+            let stats = exo_daemon::run::run(exo_daemon::run::RunOptions {
+                config,
+                duration,
+                stats_json: stats_json.clone(),
+                no_rt,
+            })?;
+            println!(
+                "exod: {} cycles, {} overruns, wake latency p99.9 {} µs max {} µs, allocations in loop {}, minor faults in loop {}",
+                stats.cycles,
+                stats.overruns,
+                stats.wake_latency_ns.p999 / 1000,
+                stats.wake_latency_ns.max / 1000,
+                stats.allocations_in_loop,
+                stats.minor_faults_in_loop
+            );
+            if let Some(path) = stats_json {
+                std::fs::write(&path, serde_json::to_string_pretty(&stats)? + "\n")
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+            Ok(())
+        }
         Command::Simulate { scenario, controller, duration, mismatch, config, out, paper_baselines } => {
             if !(duration.is_finite() && duration > 0.0 && duration <= 3600.0) {
                 bail!("--duration must be in (0, 3600] s, got {duration}");

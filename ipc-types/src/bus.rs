@@ -563,3 +563,10 @@ pub fn open_command_client(node: &BusNode, ns: &Namespace) -> Result<CommandClie
         .create()
         .map_err(|e| port_error(ns, COMMAND_SUFFIX, "client", e))
 }
+
+/// Set iceoryx2's own log level from `IOX2_LOG_LEVEL` if given, else to errors only: its
+/// warnings (e.g. "no config file was loaded", which is expected with the default config) would
+/// otherwise interleave with every exo process's output.
+pub fn init_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}

@@ -1,0 +1,529 @@
+//! One control cycle, independent of threads and clocks: read the rig, step every joint's law,
+//! limit, write the rig, fill the state sample; and the commands applied at cycle boundaries.
+//! Everything here runs on the real-time thread: no allocation after construction, no locks,
+//! no formatting, no syscalls but the rig's.
+
+use crate::config::{Config, JointConfig};
+use exo_control::controller::{AnyController, JointController, Measurement, Output};
+use exo_control::{ControllerKind, RefSample, Reference};
+use exo_drivers::{JointReading, Rig, RigFault};
+use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, JointMode, JointState, ReasonCode, StateSample};
+
+/// Fault bits of [`StateSample::fault_bits`] (the bit index is the event code).
+pub mod fault {
+    /// Too many consecutive overruns of the control period.
+    pub const OVERRUN: u32 = 0;
+    /// A non-finite value appeared in a control step.
+    pub const NON_FINITE: u32 = 1;
+    /// The rig reported a sensor timeout.
+    pub const SENSOR_TIMEOUT: u32 = 2;
+    /// The rig reported a drive fault.
+    pub const DRIVE: u32 = 3;
+    /// A node's heartbeat stopped.
+    pub const HEARTBEAT: u32 = 4;
+    /// The bus reported an error (bus-off, error passive, controller problem).
+    pub const BUS: u32 = 5;
+    /// Sending or receiving on the bus failed.
+    pub const IO: u32 = 6;
+    /// A protective stop was commanded (supervisor or operator).
+    pub const PROTECTIVE_STOP: u32 = 7;
+    /// Name of a fault bit, for people.
+    pub fn name(bit: u32) -> &'static str {
+        match bit {
+            OVERRUN => "overrun",
+            NON_FINITE => "non-finite value",
+            SENSOR_TIMEOUT => "sensor timeout",
+            DRIVE => "drive fault",
+            HEARTBEAT => "heartbeat timeout",
+            BUS => "bus error",
+            IO => "bus I/O error",
+            PROTECTIVE_STOP => "protective stop",
+            _ => "unknown",
+        }
+    }
+}
+
+/// A command as the real-time thread takes it: already validated and, for gains and laws,
+/// already built off the real-time thread, so applying it is a copy.
+#[derive(Clone, Copy, Debug)]
+// Not boxed: the control thread would free the box, and it must not touch the allocator.
+#[allow(clippy::large_enum_variant)]
+pub enum RtCommand {
+    /// Enable the drives and hold the current position.
+    Enable,
+    /// Zero torque and disable now.
+    Disable,
+    /// Replace joint `joint`'s law (a controller switch or new gains), bumplessly.
+    SetLaw {
+        /// Joint index.
+        joint: u8,
+        /// The new law, freshly built.
+        law: AnyController,
+        /// Which gain changed (for the event), if this is a gain change.
+        gain: Option<(u16, f64, f64)>,
+    },
+    /// Start the reference trajectory from where each joint is.
+    StartTrajectory,
+    /// Stop the trajectory and hold where the reference is.
+    StopTrajectory,
+    /// Clear latched faults.
+    ResetFault,
+    /// Controlled stop: ramp torque to zero, then disable.
+    Stop,
+    /// Protective stop (category 0): zero torque, disable, latch a fault.
+    ProtectiveStop,
+}
+
+/// A request on its way to the real-time thread.
+#[derive(Clone, Copy, Debug)]
+pub struct RtRequest {
+    /// The client's request id, echoed in the reply.
+    pub id: u64,
+    /// What to do.
+    pub command: RtCommand,
+    /// Who asked (for events).
+    pub origin: [u8; ipc::ORIGIN_LEN],
+}
+
+/// The real-time thread's answer.
+#[derive(Clone, Copy, Debug)]
+pub struct RtReply {
+    /// The request id.
+    pub id: u64,
+    /// Ok or why not.
+    pub reason: ReasonCode,
+    /// A short reason for people.
+    pub text: &'static str,
+}
+
+/// One joint's runtime state.
+#[derive(Clone, Copy, Debug)]
+struct Joint {
+    controller: JointController,
+    trajectory: Reference,
+    trajectory_start: f64,
+    trajectory_active: bool,
+    hold: f64,
+    last: Output,
+    torque: f64,
+}
+
+/// The control loop's state: the rig, the joints, the mode and the latched faults.
+pub struct ControlLoop<R: Rig> {
+    rig: R,
+    period: f64,
+    stop_ramp: f64,
+    torque_limits: Vec<f64>,
+    transfer_tau: Vec<f64>,
+    joints: Vec<Joint>,
+    readings: Vec<JointReading>,
+    torques: Vec<f64>,
+    mode: DaemonMode,
+    ramp_elapsed: f64,
+    ramp_from: Vec<f64>,
+    fault_bits: u64,
+    cycle: u64,
+    event_sequence: u64,
+    now_ns: u64,
+    squared_error_sum: f64,
+    error_samples: u64,
+}
+
+/// Where events go (the real-time thread pushes them into a ring; tests collect them).
+pub trait EventSink {
+    /// Take one event; returns false if it had to be dropped.
+    fn emit(&mut self, e: Event) -> bool;
+}
+
+impl<R: Rig> ControlLoop<R> {
+    /// A loop for `rig` with the joints of `config`. Allocates everything it will need.
+    pub fn new(rig: R, config: &Config) -> Self {
+        let dt = config.control_loop.period_s;
+        let n = config.joints.len();
+        let joints = config.joints.iter().map(|j| Joint::new(j, dt)).collect();
+        Self {
+            rig,
+            period: dt,
+            stop_ramp: config.control_loop.stop_ramp_s,
+            torque_limits: config.joints.iter().map(|j| j.torque_limit_nm).collect(),
+            transfer_tau: config.joints.iter().map(|j| j.transfer_tau_s).collect(),
+            joints,
+            readings: vec![JointReading::default(); n],
+            torques: vec![0.0; n],
+            mode: DaemonMode::Disabled,
+            ramp_elapsed: 0.0,
+            ramp_from: vec![0.0; n],
+            fault_bits: 0,
+            cycle: 0,
+            event_sequence: 0,
+            now_ns: 0,
+            squared_error_sum: 0.0,
+            error_samples: 0,
+        }
+    }
+
+    /// The rig.
+    pub fn rig(&self) -> &R {
+        &self.rig
+    }
+
+    /// The daemon's mode.
+    pub fn mode(&self) -> DaemonMode {
+        self.mode
+    }
+
+    /// Latched faults.
+    pub fn fault_bits(&self) -> u64 {
+        self.fault_bits
+    }
+
+    /// RMS tracking error over every enabled cycle so far, degrees.
+    pub fn rms_error_deg(&self) -> f64 {
+        if self.error_samples == 0 {
+            0.0
+        } else {
+            (self.squared_error_sum / self.error_samples as f64).sqrt().to_degrees()
+        }
+    }
+
+    /// The torques last written, N·m.
+    pub fn torques(&self) -> &[f64] {
+        &self.torques
+    }
+
+    fn time(&self) -> f64 {
+        self.cycle as f64 * self.period
+    }
+
+    fn event(
+        &mut self,
+        sink: &mut impl EventSink,
+        kind: EventKind,
+        joint: u8,
+        code: u32,
+        (old, new): (f64, f64),
+        origin: &[u8; ipc::ORIGIN_LEN],
+    ) {
+        self.event_sequence += 1;
+        let mut e = Event::new(kind);
+        e.sequence = self.event_sequence;
+        e.monotonic_ns = self.now_ns;
+        e.joint = joint;
+        e.code = code;
+        e.old_value = old;
+        e.new_value = new;
+        e.origin = *origin;
+        let _ = sink.emit(e);
+    }
+
+    fn set_mode(&mut self, sink: &mut impl EventSink, mode: DaemonMode, origin: &[u8; ipc::ORIGIN_LEN]) {
+        if mode != self.mode {
+            let old = self.mode;
+            self.mode = mode;
+            self.event(
+                sink,
+                EventKind::ModeChanged,
+                ipc::NO_JOINT,
+                0,
+                (old.to_raw() as f64, mode.to_raw() as f64),
+                origin,
+            );
+        }
+    }
+
+    /// Latch fault `bit`, cut the torque and disable (stop category 0): the next write is zero.
+    pub fn raise_fault(&mut self, sink: &mut impl EventSink, bit: u32, origin: &[u8; ipc::ORIGIN_LEN]) {
+        let mask = 1u64 << bit;
+        if self.fault_bits & mask == 0 {
+            self.fault_bits |= mask;
+            self.event(sink, EventKind::FaultRaised, ipc::NO_JOINT, bit, (0.0, 1.0), origin);
+        }
+        self.torques.fill(0.0);
+        let _ = self.rig.write(&self.torques);
+        let _ = self.rig.set_enabled(false);
+        self.set_mode(sink, DaemonMode::Fault, origin);
+    }
+
+    fn rig_fault(&mut self, sink: &mut impl EventSink, f: RigFault) {
+        let bit = match f {
+            RigFault::SensorTimeout { .. } => fault::SENSOR_TIMEOUT,
+            RigFault::DriveFault { .. } => fault::DRIVE,
+            RigFault::HeartbeatTimeout { .. } => fault::HEARTBEAT,
+            RigFault::BusError { .. } => fault::BUS,
+            RigFault::SendFailed { .. } | RigFault::ReceiveFailed { .. } => fault::IO,
+        };
+        self.raise_fault(sink, bit, &origin_bytes("rig"));
+    }
+
+    fn measurement(&self, i: usize) -> Measurement {
+        let r = &self.readings[i];
+        Measurement { q: r.q, theta: r.theta, torque_applied: r.torque_actual }
+    }
+
+    fn reference(&self, i: usize) -> RefSample {
+        let j = &self.joints[i];
+        if j.trajectory_active {
+            j.trajectory.sample(self.time() - j.trajectory_start)
+        } else {
+            RefSample { d: [j.hold, 0.0, 0.0, 0.0, 0.0] }
+        }
+    }
+
+    /// Apply one request at the cycle boundary.
+    pub fn apply(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
+        let ok = |text| RtReply { id: req.id, reason: ReasonCode::Ok, text };
+        let no = |reason, text| RtReply { id: req.id, reason, text };
+        let faulted = self.mode == DaemonMode::Fault;
+        match req.command {
+            RtCommand::Enable => {
+                if faulted {
+                    return no(ReasonCode::FaultActive, "a fault is latched: reset-fault first");
+                }
+                if self.mode == DaemonMode::Enabled {
+                    return ok("already enabled");
+                }
+                if self.rig.set_enabled(true).is_err() {
+                    return no(ReasonCode::Busy, "the rig refused to enable");
+                }
+                for i in 0..self.joints.len() {
+                    let m = self.measurement(i);
+                    let j = &mut self.joints[i];
+                    j.hold = m.q;
+                    j.trajectory_active = false;
+                    let r = RefSample { d: [m.q, 0.0, 0.0, 0.0, 0.0] };
+                    j.controller.reset(&Measurement { torque_applied: 0.0, ..m }, &r);
+                }
+                self.set_mode(sink, DaemonMode::Enabled, &req.origin);
+                ok("enabled")
+            }
+            RtCommand::Disable => {
+                self.torques.fill(0.0);
+                let _ = self.rig.write(&self.torques);
+                let _ = self.rig.set_enabled(false);
+                if !faulted {
+                    self.set_mode(sink, DaemonMode::Disabled, &req.origin);
+                }
+                ok("disabled")
+            }
+            RtCommand::SetLaw { joint, law, gain } => {
+                let i = joint as usize;
+                if i >= self.joints.len() {
+                    return no(ReasonCode::BadJoint, "no such joint");
+                }
+                let m = self.measurement(i);
+                let r = self.reference(i);
+                let old = self.joints[i].controller.law().kind();
+                let m = Measurement { torque_applied: self.joints[i].torque, ..m };
+                self.joints[i].controller.switch_to(law, &m, &r);
+                match gain {
+                    Some((id, was, now)) => {
+                        self.event(sink, EventKind::ParameterChanged, joint, id as u32, (was, now), &req.origin)
+                    }
+                    None => self.event(
+                        sink,
+                        EventKind::ControllerChanged,
+                        joint,
+                        0,
+                        (wire(old) as f64, wire(law.kind()) as f64),
+                        &req.origin,
+                    ),
+                }
+                ok("applied")
+            }
+            RtCommand::StartTrajectory => {
+                if self.mode != DaemonMode::Enabled {
+                    return no(ReasonCode::WrongMode, "enable first");
+                }
+                let t = self.time();
+                for i in 0..self.joints.len() {
+                    let q = self.readings[i].q;
+                    let j = &mut self.joints[i];
+                    if !j.trajectory_active {
+                        j.trajectory = Reference::paper_knee().starting_at(q);
+                        j.trajectory_start = t;
+                        j.trajectory_active = true;
+                    }
+                }
+                ok("trajectory started")
+            }
+            RtCommand::StopTrajectory => {
+                for i in 0..self.joints.len() {
+                    let r = self.reference(i);
+                    let j = &mut self.joints[i];
+                    j.hold = r.d[0];
+                    j.trajectory_active = false;
+                }
+                ok("holding")
+            }
+            RtCommand::ResetFault => {
+                if !faulted {
+                    return ok("no fault latched");
+                }
+                if self.rig.reset_fault().is_err() {
+                    return no(ReasonCode::Busy, "the rig could not reset its fault");
+                }
+                let bits = self.fault_bits;
+                self.fault_bits = 0;
+                for bit in 0..64 {
+                    if bits & (1 << bit) != 0 {
+                        self.event(sink, EventKind::FaultCleared, ipc::NO_JOINT, bit, (1.0, 0.0), &req.origin);
+                    }
+                }
+                self.set_mode(sink, DaemonMode::Disabled, &req.origin);
+                ok("faults cleared; the drives stay disabled until enable")
+            }
+            RtCommand::Stop => {
+                if self.mode == DaemonMode::Enabled {
+                    self.begin_stop(sink, &req.origin);
+                }
+                ok("stopping")
+            }
+            RtCommand::ProtectiveStop => {
+                self.raise_fault(sink, fault::PROTECTIVE_STOP, &req.origin);
+                ok("protective stop: torque off, fault latched")
+            }
+        }
+    }
+
+    /// Begin the controlled stop: torque ramps to zero over the configured time, then the rig is
+    /// disabled (stop category 1).
+    pub fn begin_stop(&mut self, sink: &mut impl EventSink, origin: &[u8; ipc::ORIGIN_LEN]) {
+        if self.mode == DaemonMode::Enabled {
+            self.ramp_elapsed = 0.0;
+            self.ramp_from.copy_from_slice(&self.torques);
+            self.set_mode(sink, DaemonMode::Stopping, origin);
+        }
+    }
+
+    /// Whether the loop is idle: nothing is driven (no stop ramp in progress).
+    pub fn is_idle(&self) -> bool {
+        matches!(self.mode, DaemonMode::Disabled | DaemonMode::Fault)
+    }
+
+    /// One control cycle at monotonic time `now_ns`: begin, read, control, limit, write, and
+    /// the joints' part of `sample`.
+    pub fn cycle(&mut self, now_ns: u64, sink: &mut impl EventSink, sample: &mut StateSample) {
+        self.now_ns = now_ns;
+        self.cycle += 1;
+        if let Err(f) = self.rig.begin_cycle() {
+            self.rig_fault(sink, f);
+        }
+        if let Err(f) = self.rig.read(&mut self.readings) {
+            self.rig_fault(sink, f);
+        }
+        let driving = matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping);
+        if self.mode == DaemonMode::Stopping {
+            self.ramp_elapsed += self.period;
+        }
+        let ramp = (1.0 - self.ramp_elapsed / self.stop_ramp.max(self.period)).max(0.0);
+        let mut non_finite = false;
+        for i in 0..self.joints.len() {
+            let m = self.measurement(i);
+            let r = self.reference(i);
+            let out = self.joints[i].controller.step(&m, &r);
+            non_finite |= out.non_finite;
+            let j = &mut self.joints[i];
+            j.last = out;
+            let limit = self.torque_limits[i];
+            j.torque = match self.mode {
+                DaemonMode::Enabled => out.torque.clamp(-limit, limit),
+                DaemonMode::Stopping => self.ramp_from[i] * ramp,
+                _ => 0.0,
+            };
+            self.torques[i] = j.torque;
+            if driving && j.trajectory_active {
+                self.squared_error_sum += out.terms.e1 * out.terms.e1;
+                self.error_samples += 1;
+            }
+        }
+        if non_finite && driving {
+            self.raise_fault(sink, fault::NON_FINITE, &origin_bytes("control"));
+        }
+        if let Err(f) = self.rig.write(&self.torques) {
+            self.rig_fault(sink, f);
+        }
+        if self.mode == DaemonMode::Stopping && ramp == 0.0 {
+            // The ramp has reached zero torque (just written): now disable.
+            let _ = self.rig.set_enabled(false);
+            self.set_mode(sink, DaemonMode::Disabled, &origin_bytes("stop"));
+        }
+        self.fill(now_ns, sample);
+    }
+
+    fn fill(&self, now_ns: u64, s: &mut StateSample) {
+        s.protocol_version = ipc::PROTOCOL_VERSION;
+        s.monotonic_ns = now_ns;
+        s.cycle = self.cycle;
+        s.mode = self.mode.to_raw();
+        s.fault_bits = self.fault_bits;
+        s.joint_count = self.joints.len() as u8;
+        for (i, (j, slot)) in self.joints.iter().zip(s.joints.iter_mut()).enumerate() {
+            let r = &self.readings[i];
+            let t = &j.last.terms;
+            let mode = match self.mode {
+                DaemonMode::Fault => JointMode::Fault,
+                DaemonMode::Enabled | DaemonMode::Stopping if j.trajectory_active => JointMode::Tracking,
+                DaemonMode::Enabled | DaemonMode::Stopping => JointMode::Holding,
+                DaemonMode::Disabled => JointMode::Disabled,
+            };
+            *slot = JointState {
+                q: r.q,
+                theta: r.theta,
+                x2_hat: t.x2_hat,
+                x4_hat: t.x4_hat,
+                z0_hat: t.z0_hat,
+                z1_hat: t.z1_hat,
+                eta0_hat: t.eta0_hat,
+                q_r: self.reference(i).d,
+                e1: t.e1,
+                s: t.s,
+                u_m: t.u_m,
+                z_m: t.z_m,
+                torque_command: j.torque,
+                controller: wire(j.controller.law().kind()),
+                mode: mode.to_raw(),
+                trajectory_active: u8::from(j.trajectory_active),
+                flags: (u8::from(j.last.saturated) * ipc::JOINT_FLAG_SATURATED)
+                    | (u8::from(j.last.non_finite) * ipc::JOINT_FLAG_NON_FINITE),
+                reserved: [0; 4],
+            };
+        }
+    }
+
+    /// Time constant of joint `i`'s bumpless transfer, s.
+    pub fn transfer_tau(&self, i: usize) -> f64 {
+        self.transfer_tau.get(i).copied().unwrap_or(0.0)
+    }
+}
+
+impl Joint {
+    fn new(j: &JointConfig, dt: f64) -> Self {
+        let law = j.build(j.controller.into(), dt);
+        Self {
+            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s),
+            trajectory: Reference::paper_knee(),
+            trajectory_start: 0.0,
+            trajectory_active: false,
+            hold: 0.0,
+            last: Output::default(),
+            torque: 0.0,
+        }
+    }
+}
+
+/// The wire code of a law.
+pub fn wire(k: ControllerKind) -> u8 {
+    match k {
+        ControllerKind::Pd => ipc::Controller::Pd.to_raw(),
+        ControllerKind::Smc => ipc::Controller::Smc.to_raw(),
+        ControllerKind::Sosmcc => ipc::Controller::Sosmcc.to_raw(),
+    }
+}
+
+/// A fixed origin name (no allocation).
+pub fn origin_bytes(name: &str) -> [u8; ipc::ORIGIN_LEN] {
+    let mut o = [0u8; ipc::ORIGIN_LEN];
+    let n = name.len().min(ipc::ORIGIN_LEN);
+    o[..n].copy_from_slice(&name.as_bytes()[..n]);
+    o
+}
