@@ -1,0 +1,154 @@
+//! One iceoryx2 node per client and the ports it needs, always through
+//! [`exo_ipc_types::bus`].
+//!
+//! Opening a port never needs exod: `bus` opens *or creates* each service with the daemon's
+//! QoS, and iceoryx2 connects the ports of a (re)started exod to existing clients by itself.
+//! So "connected to exod" means "samples arrive" (state) or "a server answered" (commands),
+//! never "the open succeeded". [`retry`] is for long-running clients whose setup can fail
+//! transiently (e.g. a service being cleaned up after a crashed exod).
+
+use std::time::{Duration, Instant};
+
+use exo_ipc_types::bus::{self, BusError, BusNode, Namespace};
+
+/// A client's iceoryx2 node and the namespace (service-name prefix) it talks in.
+pub struct Bus {
+    node: BusNode,
+    ns: Namespace,
+}
+
+impl Bus {
+    /// Creates a node called `node_name` (e.g. `"exo-logger"`) for the services under `ns`.
+    pub fn new(node_name: &str, ns: Namespace) -> Result<Bus, BusError> {
+        Ok(Bus { node: bus::create_node(node_name)?, ns })
+    }
+
+    /// The iceoryx2 node.
+    pub fn node(&self) -> &BusNode {
+        &self.node
+    }
+
+    /// The namespace.
+    pub fn ns(&self) -> &Namespace {
+        &self.ns
+    }
+
+    /// A subscriber of `{ns}/state` buffering `buffer` samples.
+    pub fn state_subscriber(&self, buffer: usize) -> Result<bus::StateSubscriber, BusError> {
+        bus::open_state_subscriber(&self.node, &self.ns, buffer)
+    }
+
+    /// A subscriber of `{ns}/events` buffering `buffer` events (it also gets the recent history).
+    pub fn events_subscriber(&self, buffer: usize) -> Result<bus::EventSubscriber, BusError> {
+        bus::open_events_subscriber(&self.node, &self.ns, buffer)
+    }
+
+    /// A client of `{ns}/command`.
+    pub fn command_client(&self) -> Result<bus::CommandClient, BusError> {
+        bus::open_command_client(&self.node, &self.ns)
+    }
+
+    /// The publisher of `{ns}/supervisor-heartbeat`.
+    pub fn heartbeat_publisher(&self) -> Result<bus::HeartbeatPublisher, BusError> {
+        bus::open_heartbeat_publisher(&self.node, &self.ns)
+    }
+}
+
+/// Parses a `--prefix` argument into a [`Namespace`] (for clap's `value_parser`).
+pub fn parse_prefix(s: &str) -> Result<Namespace, String> {
+    Namespace::new(s).map_err(|e| e.to_string())
+}
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, else to `Error`: its warnings (e.g. "No
+/// config file was loaded") are noise for a CLI and would garble a TUI.
+pub fn quiet_iceoryx2_logs() {
+    use iceoryx2::prelude::{set_log_level_from_env_or, LogLevel};
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+/// Calls `attempt` until it succeeds or `give_up()` returns true, sleeping `interval` between
+/// attempts and logging failures to stderr as `"{who}: {what}: {error}, retrying"` (the first
+/// one, then every 30 s). Returns `None` if it gave up.
+pub fn retry<T>(
+    who: &str,
+    what: &str,
+    interval: Duration,
+    give_up: &dyn Fn() -> bool,
+    mut attempt: impl FnMut() -> Result<T, BusError>,
+) -> Option<T> {
+    let mut last_log: Option<Instant> = None;
+    let mut failures = 0u64;
+    loop {
+        if give_up() {
+            return None;
+        }
+        match attempt() {
+            Ok(v) => {
+                if failures > 0 {
+                    eprintln!("{who}: {what}: succeeded after {failures} failed attempts");
+                }
+                return Some(v);
+            }
+            Err(e) => {
+                failures += 1;
+                if last_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) {
+                    eprintln!("{who}: {what}: {e}, retrying every {} ms", interval.as_millis());
+                    last_log = Some(Instant::now());
+                }
+            }
+        }
+        std::thread::sleep(interval);
+    }
+}
+
+/// Whether this process runs as root (the owner of `/proc/self`). The exo clients must run as
+/// the user `exo` on a rig: files root creates under `/tmp/iceoryx2` are unusable for exod
+/// (see docs/deploy.md).
+pub fn running_as_root() -> bool {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata("/proc/self").map(|m| m.uid() == 0).unwrap_or(false)
+}
+
+/// Prints a warning to stderr when running as root against the production namespace.
+pub fn warn_if_root(who: &str, ns: &Namespace) {
+    if ns.prefix() == exo_ipc_types::DEFAULT_PREFIX && running_as_root() {
+        eprintln!(
+            "{who}: warning: running as root; iceoryx2 files created now are root-owned and exod \
+             (user exo) cannot use them. Run as exo: sudo -u exo {who} ..."
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cell::Cell;
+
+    #[test]
+    fn prefix_parser_accepts_good_and_rejects_bad_prefixes() {
+        assert_eq!(parse_prefix("exo").unwrap().prefix(), "exo");
+        assert_eq!(parse_prefix("lab/exo2").unwrap().full_name("state"), "lab/exo2/state");
+        assert!(parse_prefix("").unwrap_err().contains("must not be empty"));
+        assert!(parse_prefix("a//b").is_err());
+        assert!(parse_prefix("exo bad").is_err());
+    }
+
+    #[test]
+    fn retry_stops_on_success_or_when_told_to_give_up() {
+        let calls = Cell::new(0);
+        let got = retry("t", "open", Duration::from_millis(1), &|| false, || {
+            calls.set(calls.get() + 1);
+            if calls.get() < 3 {
+                Err(BusError::NodeList("transient".into()))
+            } else {
+                Ok(7)
+            }
+        });
+        assert_eq!(got, Some(7));
+        assert_eq!(calls.get(), 3);
+
+        let got: Option<()> =
+            retry("t", "open", Duration::from_millis(1), &|| true, || Err(BusError::NodeList("x".into())));
+        assert_eq!(got, None);
+    }
+}

@@ -1,0 +1,252 @@
+//! `exoctl`: status and control of exod from the command line (see the `exoctl` crate
+//! documentation for the exit statuses, and docs/clients.md).
+
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::{Parser, Subcommand};
+use exo_client_common::command::CommandSender;
+use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root, Bus};
+use exo_client_common::format::reply_text;
+use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
+use exoctl::args::{check_gains, parse_gain, parse_joint, parse_timeout};
+use exoctl::status;
+
+const EXIT_REJECTED: u8 = 1;
+const EXIT_USAGE: u8 = 2;
+const EXIT_NOT_RUNNING: u8 = 3;
+const EXIT_IPC: u8 = 4;
+
+#[derive(Parser)]
+#[command(
+    name = "exoctl",
+    version,
+    about = "Status and control of exod.",
+    after_help = "Exit status: 0 accepted, 1 rejected, 2 bad arguments (nothing sent), 3 exod is not running, 4 iceoryx2 error."
+)]
+struct Cli {
+    /// Service-name prefix of the exod to talk to.
+    #[arg(long, global = true, default_value = "exo", value_parser = parse_prefix)]
+    prefix: Namespace,
+    /// How long to wait for exod's reply (or state): 2, 1.5s, 500ms.
+    #[arg(long, global = true, default_value = "2s", value_parser = parse_timeout)]
+    timeout: Duration,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Show one state sample: mode, faults, joints, loop timing.
+    Status {
+        /// Print a JSON object (SI units) instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Enable joint(s): drive them with their current controller.
+    Enable {
+        /// Joint index or `all`.
+        #[arg(long, default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+    },
+    /// Disable joint(s): zero torque at once.
+    Disable {
+        /// Joint index or `all`.
+        #[arg(long, default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+    },
+    /// Controlled stop of everything: ramp torques down, then disable.
+    Stop,
+    /// Switch a joint's control law.
+    SetController {
+        /// Joint index or `all`.
+        #[arg(value_parser = parse_joint)]
+        joint: u8,
+        /// pd, smc or sosmcc.
+        #[arg(value_parser = parse_controller)]
+        controller: Controller,
+    },
+    /// Set gains (all-or-nothing; exod checks them again), e.g. `set-gains 0 k1=18 k2=24`.
+    SetGains {
+        /// Joint index or `all`.
+        #[arg(value_parser = parse_joint)]
+        joint: u8,
+        /// NAME=VALUE pairs; names: k1 k2 k3 surface_z surface_omega_p observer_bandwidth1
+        /// observer_bandwidth2 kp1 kd1 kp2 kd2 ks. Values SI, finite.
+        #[arg(required = true, value_parser = parse_gain, value_name = "NAME=VALUE")]
+        gains: Vec<(GainId, f64)>,
+    },
+    /// Start the configured reference trajectory.
+    StartTrajectory {
+        /// Joint index or `all`.
+        #[arg(long, default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+    },
+    /// Stop the trajectory and hold position.
+    StopTrajectory {
+        /// Joint index or `all`.
+        #[arg(long, default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+    },
+    /// Clear latched faults whose cause is gone.
+    ResetFault,
+}
+
+fn parse_controller(s: &str) -> Result<Controller, String> {
+    Controller::from_name(s).map_err(|_| format!("controller must be pd, smc or sosmcc, got {s:?}"))
+}
+
+fn origin() -> String {
+    let user = std::env::var("SUDO_USER").or_else(|_| std::env::var("USER")).unwrap_or_default();
+    if user.is_empty() {
+        "exoctl".to_owned()
+    } else {
+        format!("exoctl/{user}")
+    }
+}
+
+fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
+    Ok(Some(match cmd {
+        Cmd::Status { .. } => return Ok(None),
+        Cmd::Enable { joint } => Command::new(CommandKind::Enable).with_joint(*joint),
+        Cmd::Disable { joint } => Command::new(CommandKind::Disable).with_joint(*joint),
+        Cmd::Stop => Command::new(CommandKind::Stop).with_joint(ALL_JOINTS),
+        Cmd::SetController { joint, controller } => {
+            Command::new(CommandKind::SetController).with_joint(*joint).with_controller(*controller)
+        }
+        Cmd::SetGains { joint, gains } => {
+            check_gains(gains)?;
+            let mut c = Command::new(CommandKind::SetGains).with_joint(*joint);
+            for (id, v) in gains {
+                c.push_gain(*id, *v).map_err(|e| e.to_string())?;
+            }
+            c
+        }
+        Cmd::StartTrajectory { joint } => Command::new(CommandKind::StartTrajectory).with_joint(*joint),
+        Cmd::StopTrajectory { joint } => Command::new(CommandKind::StopTrajectory).with_joint(*joint),
+        Cmd::ResetFault => Command::new(CommandKind::ResetFault).with_joint(ALL_JOINTS),
+    }))
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // Everything is checked before the bus is touched.
+    let command = match build(&cli.command) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("exoctl: {e}");
+            return ExitCode::from(EXIT_USAGE);
+        }
+    };
+    quiet_iceoryx2_logs();
+    warn_if_root("exoctl", &cli.prefix);
+    let bus = match Bus::new("exoctl", cli.prefix.clone()) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("exoctl: {e}");
+            return ExitCode::from(EXIT_IPC);
+        }
+    };
+    match (&cli.command, command) {
+        (Cmd::Status { json }, _) => status_cmd(&bus, *json, cli.timeout),
+        (_, Some(cmd)) => command_cmd(&bus, cmd, cli.timeout),
+        (_, None) => ExitCode::from(EXIT_USAGE),
+    }
+}
+
+fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
+    let sub = match bus.state_subscriber(4) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("exoctl: {e}");
+            return ExitCode::from(EXIT_IPC);
+        }
+    };
+    let start = Instant::now();
+    loop {
+        match sub.receive() {
+            Ok(Some(sample)) => {
+                if json {
+                    println!("{}", status::json(&sample));
+                } else {
+                    print!("{}", status::text(&sample));
+                }
+                return ExitCode::SUCCESS;
+            }
+            Ok(None) => {}
+            Err(e) => {
+                eprintln!("exoctl: receiving state: {e:?}");
+                return ExitCode::from(EXIT_IPC);
+            }
+        }
+        if start.elapsed() >= timeout {
+            eprintln!(
+                "exoctl: exod is not running (no state sample on {} within {:.1} s)",
+                bus.ns().full_name("state"),
+                timeout.as_secs_f64()
+            );
+            return ExitCode::from(EXIT_NOT_RUNNING);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn command_cmd(bus: &Bus, cmd: Command, timeout: Duration) -> ExitCode {
+    let mut sender = match CommandSender::new(bus, &origin()) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("exoctl: {e}");
+            return ExitCode::from(EXIT_IPC);
+        }
+    };
+    match sender.send_and_wait(cmd, timeout) {
+        Ok(reply) => {
+            println!("{}", reply_text(&reply));
+            if reply.is_accepted() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(EXIT_REJECTED)
+            }
+        }
+        Err(e) if e.is_not_running() => {
+            eprintln!("exoctl: {e}");
+            ExitCode::from(EXIT_NOT_RUNNING)
+        }
+        Err(e) => {
+            eprintln!("exoctl: {e}");
+            ExitCode::from(EXIT_IPC)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_maps_to_commands() {
+        let parse = |args: &[&str]| Cli::try_parse_from(std::iter::once("exoctl").chain(args.iter().copied()));
+        let c = parse(&["set-gains", "0", "k1=18", "K2=24.5"]).unwrap();
+        let cmd = build(&c.command).unwrap().unwrap();
+        assert_eq!(cmd.kind(), Ok(CommandKind::SetGains));
+        assert_eq!(cmd.joint, 0);
+        assert_eq!(cmd.gains().len(), 2);
+        assert_eq!((cmd.gains()[1].id(), cmd.gains()[1].value), (Ok(GainId::K2), 24.5));
+
+        let c = parse(&["set-controller", "all", "SOSMCC"]).unwrap();
+        let cmd = build(&c.command).unwrap().unwrap();
+        assert_eq!((cmd.joint, cmd.controller()), (ALL_JOINTS, Ok(Controller::Sosmcc)));
+
+        let c = parse(&["--timeout", "250ms", "enable", "--joint", "1"]).unwrap();
+        assert_eq!(c.timeout, Duration::from_millis(250));
+        assert_eq!(build(&c.command).unwrap().unwrap().joint, 1);
+        assert_eq!(build(&parse(&["stop"]).unwrap().command).unwrap().unwrap().kind(), Ok(CommandKind::Stop));
+
+        assert!(parse(&["set-gains", "0", "k1=nan"]).is_err());
+        assert!(parse(&["set-gains", "0"]).is_err());
+        assert!(parse(&["set-controller", "0", "lqr"]).is_err());
+        let dup = parse(&["set-gains", "0", "k1=1", "k1=2"]).unwrap();
+        assert!(build(&dup.command).unwrap_err().contains("twice"));
+    }
+}

@@ -1,0 +1,154 @@
+//! `exoctl status`: one state sample as text or as a JSON object.
+
+use serde::Serialize;
+
+use exo_client_common::format::{
+    controller_name, fault_bit_list, joint_line, joint_mode_name, mode_name, sample_header, timing_text,
+};
+use exo_client_common::json::{Num, TimingJson};
+use exo_ipc_types::StateSample;
+
+/// One joint in `status --json` (SI: rad, N·m).
+#[derive(Debug, Serialize)]
+pub struct JointStatus {
+    /// Joint index.
+    pub index: usize,
+    /// `pd`, `smc`, `sosmcc`.
+    pub controller: String,
+    /// `disabled`, `tracking`, `holding`, `fault`.
+    pub mode: String,
+    /// Whether a trajectory runs.
+    pub trajectory_active: bool,
+    /// Joint angle q, rad.
+    pub q: Num,
+    /// Reference q_r, rad.
+    pub q_r: Num,
+    /// Tracking error e1 = q_r − q, rad.
+    pub error: Num,
+    /// Torque command, N·m.
+    pub torque: Num,
+    /// Motor angle θ, rad.
+    pub theta: Num,
+    /// The torque was limited this cycle.
+    pub saturated: bool,
+    /// The law produced a non-finite value this cycle.
+    pub non_finite: bool,
+}
+
+/// The `status --json` object.
+#[derive(Debug, Serialize)]
+pub struct Status {
+    /// Sample sequence.
+    pub sequence: u64,
+    /// exod's CLOCK_MONOTONIC time, ns.
+    pub monotonic_ns: u64,
+    /// Control cycle.
+    pub cycle: u64,
+    /// `disabled`, `enabled`, `stopping`, `fault`.
+    pub mode: String,
+    /// exod runs without real-time privileges.
+    pub no_rt: bool,
+    /// Raw fault word.
+    pub fault_bits: u64,
+    /// Indices of the set fault bits.
+    pub faults: Vec<u32>,
+    /// Loop timing.
+    pub timing: TimingJson,
+    /// The joints.
+    pub joints: Vec<JointStatus>,
+}
+
+impl From<&StateSample> for Status {
+    fn from(s: &StateSample) -> Status {
+        Status {
+            sequence: s.sequence,
+            monotonic_ns: s.monotonic_ns,
+            cycle: s.cycle,
+            mode: mode_name(s.mode),
+            no_rt: s.is_no_rt(),
+            fault_bits: s.fault_bits,
+            faults: fault_bit_list(s.fault_bits),
+            timing: (&s.timing).into(),
+            joints: s
+                .joints()
+                .iter()
+                .enumerate()
+                .map(|(index, j)| JointStatus {
+                    index,
+                    controller: controller_name(j.controller),
+                    mode: joint_mode_name(j.mode),
+                    trajectory_active: j.is_trajectory_active(),
+                    q: j.q.into(),
+                    q_r: j.q_r[0].into(),
+                    error: j.e1.into(),
+                    torque: j.torque_command.into(),
+                    theta: j.theta.into(),
+                    saturated: j.is_saturated(),
+                    non_finite: j.is_non_finite(),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// The JSON text of [`Status`].
+pub fn json(s: &StateSample) -> String {
+    serde_json::to_string_pretty(&Status::from(s)).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
+}
+
+/// The human-readable text (degrees for angles).
+pub fn text(s: &StateSample) -> String {
+    let mut out = sample_header(s);
+    out.push('\n');
+    out.push_str(&format!("timing: {}\n", timing_text(s)));
+    if s.joints().is_empty() {
+        out.push_str("no joints\n");
+    }
+    for (i, j) in s.joints().iter().enumerate() {
+        out.push_str(&joint_line(i, j));
+        out.push('\n');
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use exo_ipc_types::{Controller, DaemonMode};
+
+    fn sample() -> StateSample {
+        let mut s = StateSample::new();
+        s.sequence = 77;
+        s.joint_count = 1;
+        s.set_mode(DaemonMode::Enabled);
+        s.fault_bits = 0b100;
+        s.timing.overruns = 3;
+        s.joints[0].q = 0.25;
+        s.joints[0].q_r[0] = 0.26;
+        s.joints[0].e1 = 0.01;
+        s.joints[0].torque_command = 2.5;
+        s.joints[0].set_controller(Controller::Smc);
+        s
+    }
+
+    #[test]
+    fn json_has_mode_faults_joints_and_timing() {
+        let v: serde_json::Value = serde_json::from_str(&json(&sample())).unwrap();
+        assert_eq!(v["mode"], "enabled");
+        assert_eq!(v["faults"], serde_json::json!([2]));
+        assert_eq!(v["timing"]["overruns"], 3);
+        let j = &v["joints"][0];
+        assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
+        assert_eq!(j["torque"], 2.5);
+        assert_eq!(j["controller"], "smc");
+    }
+
+    #[test]
+    fn text_shows_degrees_and_the_controller() {
+        let t = text(&sample());
+        assert!(t.contains("mode enabled") && t.contains("bit 2"), "{t}");
+        assert!(t.contains("joint 0: smc"), "{t}");
+        assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
+        assert!(t.contains("overruns 3"), "{t}");
+    }
+}

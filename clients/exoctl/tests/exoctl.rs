@@ -1,0 +1,156 @@
+//! exoctl end to end: the real binary against the fake exod (or against nothing), each test in
+//! its own `Namespace::isolated` prefix.
+
+use std::process::{Command as Process, Output};
+use std::time::Duration;
+
+use exo_client_common::fake::{FakeDaemon, FakeOptions};
+use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::{CommandKind, Controller, DaemonMode, GainId};
+
+fn exoctl(ns: &Namespace, args: &[&str]) -> Output {
+    Process::new(env!("CARGO_BIN_EXE_exoctl")).args(["--prefix", ns.prefix()]).args(args).output().expect("run exoctl")
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+#[test]
+fn non_finite_or_garbage_gains_are_rejected_locally_with_status_2_before_sending() {
+    let ns = Namespace::isolated("ctl_nan");
+    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    for (arg, needle) in [
+        ("k1=nan", "not a finite number"),
+        ("k1=inf", "not a finite number"),
+        ("k2=-1e400", "not a finite number"),
+        ("k1=abc", "not a number"),
+        ("bogus=1", "unknown gain"),
+        ("k1", "NAME=VALUE"),
+    ] {
+        let out = exoctl(&ns, &["set-gains", "0", "k2=24", arg]);
+        assert_eq!(out.status.code(), Some(2), "{arg}");
+        assert!(text(&out.stderr).contains(needle), "{arg}: {}", text(&out.stderr));
+    }
+    let out = exoctl(&ns, &["set-gains", "0", "k1=1", "k1=2"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("twice"));
+    let out = exoctl(&ns, &["set-controller", "9", "pd"]);
+    assert_eq!(out.status.code(), Some(2));
+    // Give a stray request time to arrive: there must be none.
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(fake.commands().is_empty(), "nothing was sent: {:?}", fake.commands());
+}
+
+#[test]
+fn accepted_commands_print_accepted_and_exit_0() {
+    let ns = Namespace::isolated("ctl_ok");
+    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+
+    let out = exoctl(&ns, &["enable"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert_eq!(text(&out.stdout).trim(), "accepted");
+
+    let out = exoctl(&ns, &["set-gains", "0", "k1=18.5", "surface-omega-p=96"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let out = exoctl(&ns, &["set-controller", "0", "pd"]);
+    assert_eq!(out.status.code(), Some(0));
+    for args in
+        [&["start-trajectory"][..], &["stop-trajectory"], &["disable", "--joint", "0"], &["stop"], &["reset-fault"]]
+    {
+        let out = exoctl(&ns, args);
+        assert_eq!(out.status.code(), Some(0), "{args:?}: {}", text(&out.stderr));
+    }
+
+    let cmds = fake.commands();
+    let kinds: Vec<_> = cmds.iter().map(|c| c.kind().unwrap()).collect();
+    assert_eq!(
+        kinds,
+        vec![
+            CommandKind::Enable,
+            CommandKind::SetGains,
+            CommandKind::SetController,
+            CommandKind::StartTrajectory,
+            CommandKind::StopTrajectory,
+            CommandKind::Disable,
+            CommandKind::Stop,
+            CommandKind::ResetFault,
+        ],
+        "each command exactly once"
+    );
+    assert!(cmds.iter().all(|c| c.origin().starts_with("exoctl")));
+    let gains = cmds[1].gains();
+    assert_eq!((gains[0].id(), gains[0].value), (Ok(GainId::K1), 18.5));
+    assert_eq!((gains[1].id(), gains[1].value), (Ok(GainId::SurfaceOmegaP), 96.0));
+    assert_eq!(cmds[2].controller(), Ok(Controller::Pd));
+    assert_eq!(cmds[5].joint, 0);
+}
+
+#[test]
+fn rejected_commands_print_the_reason_and_exit_1() {
+    let ns = Namespace::isolated("ctl_rejected");
+    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 1, ..FakeOptions::default() });
+    // Joint 3 is a valid index for exoctl but not on this one-joint rig: exod says no.
+    let out = exoctl(&ns, &["set-controller", "3", "smc"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(text(&out.stdout).trim(), "rejected: no joint 3 (bad_joint)");
+
+    let fault = FakeDaemon::spawn(
+        &Namespace::isolated("ctl_fault"),
+        FakeOptions { initial_mode: DaemonMode::Fault, ..FakeOptions::default() },
+    );
+    let out = exoctl(fault.namespace(), &["enable"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(text(&out.stdout).starts_with("rejected: reset the fault first (fault_active)"), "{}", text(&out.stdout));
+    assert_eq!(fake.commands().len(), 1);
+}
+
+#[test]
+fn exit_3_when_exod_is_not_running_or_not_answering() {
+    let ns = Namespace::isolated("ctl_nothing");
+    let out = exoctl(&ns, &["--timeout", "300ms", "stop"]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(text(&out.stderr).contains("exod is not running"), "{}", text(&out.stderr));
+
+    let out = exoctl(&ns, &["--timeout", "300ms", "status"]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(text(&out.stderr).contains("exod is not running"), "{}", text(&out.stderr));
+
+    let mute = Namespace::isolated("ctl_mute");
+    let fake = FakeDaemon::spawn(&mute, FakeOptions { answer_commands: false, ..FakeOptions::default() });
+    let out = exoctl(&mute, &["--timeout", "300ms", "enable"]);
+    assert_eq!(out.status.code(), Some(3));
+    assert!(text(&out.stderr).contains("exod is not running or not answering"), "{}", text(&out.stderr));
+    assert_eq!(fake.commands().len(), 1, "the request reached the server exactly once");
+}
+
+#[test]
+fn status_prints_text_or_a_json_object() {
+    let ns = Namespace::isolated("ctl_status");
+    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    fake.set_mutator(|s| {
+        s.joints[0].q = 30f64.to_radians();
+        s.joints[0].q_r[0] = 31f64.to_radians();
+        s.joints[0].e1 = 1f64.to_radians();
+        s.fault_bits = 1 << 4;
+    });
+    let out = exoctl(&ns, &["status"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let t = text(&out.stdout);
+    assert!(t.contains("mode disabled") && t.contains("bit 4") && t.contains("NO REAL-TIME"), "{t}");
+    assert!(t.contains("joint 0: sosmcc disabled, q 30.000°, q_r 31.000°, error 1.000°"), "{t}");
+    assert!(t.contains("joint 1: sosmcc"), "{t}");
+    assert!(t.contains("wake latency p50 8.0 µs"), "{t}");
+
+    let out = exoctl(&ns, &["status", "--json"]);
+    assert_eq!(out.status.code(), Some(0));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("a JSON object");
+    assert_eq!(v["mode"], "disabled");
+    assert_eq!(v["faults"], serde_json::json!([4]));
+    assert_eq!(v["no_rt"], true);
+    assert_eq!(v["joints"].as_array().unwrap().len(), 2);
+    assert!((v["joints"][0]["q"].as_f64().unwrap() - 30f64.to_radians()).abs() < 1e-12);
+    assert_eq!(v["joints"][0]["controller"], "sosmcc");
+    assert!(v["joints"][0]["torque"].is_number() && v["joints"][0]["error"].is_number());
+    assert_eq!(v["timing"]["wake_latency_ns"]["p999"], 21_000);
+}

@@ -1,0 +1,62 @@
+//! State samples to CSV: `exo-logger export FILE --csv OUT`.
+//!
+//! One row per sample: `t_s` (seconds since the file's first sample, from exod's monotonic
+//! time), `seq`, `monotonic_ns`, `mode`, then per joint `jN_q, jN_theta, jN_q_r, jN_e1,
+//! jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat` (SI: rad, rad/s,
+//! N·m; `NaN`/`inf` as such). Columns for the largest joint count in the file; a sample with
+//! fewer joints leaves its extra cells empty.
+
+use std::io::{self, Write};
+
+use crate::verify::Contents;
+
+/// The per-joint column names, after the `jN_` prefix.
+pub const JOINT_COLUMNS: [&str; 11] =
+    ["q", "theta", "q_r", "e1", "torque", "s", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat"];
+
+/// Writes the CSV of `c`'s state samples to `out`; returns the number of rows.
+pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
+    let joints = c.states.iter().map(|s| s.state.joints.len()).max().unwrap_or(0);
+    let mut header = String::from("t_s,seq,monotonic_ns,mode");
+    for j in 0..joints {
+        for col in JOINT_COLUMNS {
+            header.push_str(&format!(",j{j}_{col}"));
+        }
+    }
+    writeln!(out, "{header}")?;
+    let t0 = c.states.first().map(|s| s.state.monotonic_ns).unwrap_or(0);
+    let mut rows = 0;
+    let mut line = String::with_capacity(512);
+    for rec in &c.states {
+        let s = &rec.state;
+        line.clear();
+        let t = s.monotonic_ns.wrapping_sub(t0) as i64 as f64 / 1e9;
+        line.push_str(&format!("{t},{},{},{}", s.sequence, s.monotonic_ns, s.mode));
+        for j in 0..joints {
+            match s.joints.get(j) {
+                Some(js) => {
+                    for v in [
+                        js.q.0,
+                        js.theta.0,
+                        js.q_r[0].0,
+                        js.e1.0,
+                        js.torque_command.0,
+                        js.s.0,
+                        js.x2_hat.0,
+                        js.x4_hat.0,
+                        js.z0_hat.0,
+                        js.z1_hat.0,
+                        js.eta0_hat.0,
+                    ] {
+                        line.push_str(&format!(",{v}"));
+                    }
+                }
+                None => line.push_str(&",".repeat(JOINT_COLUMNS.len())),
+            }
+        }
+        writeln!(out, "{line}")?;
+        rows += 1;
+    }
+    out.flush()?;
+    Ok(rows)
+}

@@ -1,0 +1,278 @@
+//! One MCAP log file.
+//!
+//! Layout: header; a metadata record `exo-logger` (versions, start time, namespace) and, if
+//! known, `exod-config` (exod's TOML text); three JSON channels `exo/state`, `exo/events`,
+//! `exo/gaps`, each with its JSON schema; lz4-compressed chunks; and, when the file is closed
+//! properly, the summary (statistics, chunk and metadata indexes) and footer.
+//!
+//! Chunks are assembled in memory and written whole (`disable_seeking`), so the file on disk
+//! only ever grows by complete chunks: after a SIGKILL everything up to the last completed
+//! chunk is readable. Per message: `publish_time` = exod's CLOCK_MONOTONIC stamp of the
+//! sample (`monotonic_ns`), `log_time` = CLOCK_REALTIME when the logger received it (ns since
+//! the Unix epoch), `sequence` = the low 32 bits of the sample's sequence.
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{self, BufWriter, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use exo_client_common::json::{
+    self, EventJson, GapJson, StateJson, EVENTS_TOPIC, EVENT_SCHEMA_NAME, GAPS_TOPIC, GAP_SCHEMA_NAME,
+    STATE_SCHEMA_NAME, STATE_TOPIC,
+};
+use exo_ipc_types::{Event, StateSample};
+use mcap::records::{MessageHeader, Metadata};
+use mcap::{Compression, WriteOptions, Writer};
+
+/// Target uncompressed chunk size; chunks are also closed by time (see [`LogFile::flush_chunk`]).
+pub const CHUNK_SIZE: u64 = 1024 * 1024;
+
+/// Why a log file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum FileError {
+    /// A file system operation failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: io::Error,
+    },
+    /// The MCAP writer failed (usually an I/O error underneath).
+    #[error("{path}: MCAP write failed: {source}")]
+    Mcap {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: mcap::McapError,
+    },
+}
+
+/// A buffered file that knows its position without asking the kernel.
+struct Sink {
+    inner: BufWriter<File>,
+    pos: u64,
+}
+
+impl Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.pos += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl Seek for Sink {
+    fn seek(&mut self, pos: SeekFrom) -> io::Result<u64> {
+        if pos == SeekFrom::Current(0) {
+            return Ok(self.pos);
+        }
+        self.pos = self.inner.seek(pos)?;
+        Ok(self.pos)
+    }
+
+    fn stream_position(&mut self) -> io::Result<u64> {
+        Ok(self.pos)
+    }
+}
+
+/// What goes into a file's `exo-logger` metadata record besides versions and times.
+#[derive(Debug, Clone, Default)]
+pub struct FileMeta {
+    /// The iceoryx2 namespace prefix recorded from.
+    pub prefix: String,
+    /// Index of this file in the recording (1, 2, ... after rotations).
+    pub file_index: u64,
+    /// exod's configuration: (path, TOML text), if known.
+    pub exod_config: Option<(PathBuf, String)>,
+}
+
+/// An open MCAP log file.
+pub struct LogFile {
+    writer: Writer<Sink>,
+    path: PathBuf,
+    state_channel: u16,
+    events_channel: u16,
+    gaps_channel: u16,
+    opened: Instant,
+    last_chunk: Instant,
+    buf: Vec<u8>,
+    state_messages: u64,
+}
+
+fn schema_bytes(v: serde_json::Value) -> Vec<u8> {
+    serde_json::to_vec_pretty(&v).unwrap_or_default()
+}
+
+impl LogFile {
+    /// Creates `path` (which must not exist) and writes header, metadata, schemas and
+    /// channels.
+    pub fn create(path: &Path, meta: &FileMeta) -> Result<LogFile, FileError> {
+        let io_err = |source| FileError::Io { path: path.to_owned(), source };
+        let mcap_err = |source| FileError::Mcap { path: path.to_owned(), source };
+        let file = OpenOptions::new().write(true).create_new(true).open(path).map_err(io_err)?;
+        let sink = Sink { inner: BufWriter::with_capacity(256 * 1024, file), pos: 0 };
+        let options = WriteOptions::new()
+            .compression(Some(Compression::Lz4))
+            .chunk_size(Some(CHUNK_SIZE))
+            .disable_seeking(true)
+            .library(format!("exo-logger/{} {}", env!("CARGO_PKG_VERSION"), mcap::LIBRARY_IDENTIFIER))
+            .profile("");
+        let mut writer = options.create(sink).map_err(mcap_err)?;
+
+        let now_rt = exo_client_common::clock::realtime_ns();
+        let mut info = BTreeMap::new();
+        info.insert("logger_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned());
+        info.insert("mcap_library".to_owned(), mcap::LIBRARY_IDENTIFIER.to_owned());
+        info.insert("ipc_protocol_version".to_owned(), exo_ipc_types::PROTOCOL_VERSION.to_string());
+        info.insert("state_type".to_owned(), StateSample::TYPE_NAME.to_owned());
+        info.insert("event_type".to_owned(), Event::TYPE_NAME.to_owned());
+        info.insert("start_time_utc".to_owned(), exo_client_common::clock::utc_rfc3339(now_rt));
+        info.insert("start_unix_ns".to_owned(), now_rt.to_string());
+        info.insert("start_monotonic_ns".to_owned(), exo_client_common::clock::monotonic_ns().to_string());
+        info.insert("prefix".to_owned(), meta.prefix.clone());
+        info.insert("file_index".to_owned(), meta.file_index.to_string());
+        if let Ok(host) = std::fs::read_to_string("/proc/sys/kernel/hostname") {
+            info.insert("hostname".to_owned(), host.trim().to_owned());
+        }
+        info.insert(
+            "time_bases".to_owned(),
+            "publish_time = exod CLOCK_MONOTONIC (sample monotonic_ns); log_time = logger CLOCK_REALTIME at receipt"
+                .to_owned(),
+        );
+        writer.write_metadata(&Metadata { name: "exo-logger".to_owned(), metadata: info }).map_err(mcap_err)?;
+        if let Some((cfg_path, text)) = &meta.exod_config {
+            let mut m = BTreeMap::new();
+            m.insert("path".to_owned(), cfg_path.display().to_string());
+            m.insert("toml".to_owned(), text.clone());
+            writer.write_metadata(&Metadata { name: "exod-config".to_owned(), metadata: m }).map_err(mcap_err)?;
+        }
+
+        let mut channel = |topic: &str, schema_name: &str, schema: serde_json::Value, service: String, ty: &str| {
+            let schema_id = writer.add_schema(schema_name, "jsonschema", &schema_bytes(schema))?;
+            let mut m = BTreeMap::new();
+            m.insert("service".to_owned(), service);
+            m.insert("ipc_type".to_owned(), ty.to_owned());
+            writer.add_channel(schema_id, topic, "json", &m)
+        };
+        let ns = &meta.prefix;
+        let state_channel = channel(
+            STATE_TOPIC,
+            STATE_SCHEMA_NAME,
+            json::state_schema(),
+            format!("{ns}/state"),
+            StateSample::TYPE_NAME,
+        )
+        .map_err(mcap_err)?;
+        let events_channel =
+            channel(EVENTS_TOPIC, EVENT_SCHEMA_NAME, json::event_schema(), format!("{ns}/events"), Event::TYPE_NAME)
+                .map_err(mcap_err)?;
+        let gaps_channel = channel(GAPS_TOPIC, GAP_SCHEMA_NAME, json::gap_schema(), "exo-logger".to_owned(), "exo.Gap")
+            .map_err(mcap_err)?;
+        let mut f = LogFile {
+            writer,
+            path: path.to_owned(),
+            state_channel,
+            events_channel,
+            gaps_channel,
+            opened: Instant::now(),
+            last_chunk: Instant::now(),
+            buf: Vec::with_capacity(4096),
+            state_messages: 0,
+        };
+        // Schemas and channels are in the first chunk: make them durable at once.
+        f.flush_chunk()?;
+        Ok(f)
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> FileError {
+        FileError::Mcap { path: self.path.clone(), source }
+    }
+
+    fn write(&mut self, channel_id: u16, sequence: u32, log_time: u64, publish_time: u64) -> Result<(), FileError> {
+        let header = MessageHeader { channel_id, sequence, log_time, publish_time };
+        let r = self.writer.write_to_known_channel(&header, &self.buf);
+        r.map_err(|e| self.mcap_err(e))
+    }
+
+    /// Writes a state sample received at `log_time` (CLOCK_REALTIME ns).
+    pub fn write_state(&mut self, s: &StateSample, log_time: u64) -> Result<(), FileError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, &StateJson::from(s)).map_err(|e| self.json_err(e))?;
+        self.state_messages += 1;
+        self.write(self.state_channel, s.sequence as u32, log_time, s.monotonic_ns)
+    }
+
+    /// Writes an event received at `log_time`.
+    pub fn write_event(&mut self, e: &Event, log_time: u64) -> Result<(), FileError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, &EventJson::from(e)).map_err(|e| self.json_err(e))?;
+        self.write(self.events_channel, e.sequence as u32, log_time, e.monotonic_ns)
+    }
+
+    /// Writes a gap record; `publish_time` is the exod time it refers to.
+    pub fn write_gap(&mut self, g: &GapJson, log_time: u64, publish_time: u64) -> Result<(), FileError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, g).map_err(|e| self.json_err(e))?;
+        self.write(self.gaps_channel, g.after_sequence as u32, log_time, publish_time)
+    }
+
+    fn json_err(&self, e: serde_json::Error) -> FileError {
+        FileError::Io { path: self.path.clone(), source: io::Error::other(e) }
+    }
+
+    /// Closes the current chunk and hands everything to the kernel (no fsync): from now on a
+    /// SIGKILL cannot lose what was written so far.
+    pub fn flush_chunk(&mut self) -> Result<(), FileError> {
+        self.last_chunk = Instant::now();
+        let r = self.writer.flush();
+        r.map_err(|e| self.mcap_err(e))
+    }
+
+    /// Time since the last [`LogFile::flush_chunk`].
+    pub fn since_last_chunk(&self) -> std::time::Duration {
+        self.last_chunk.elapsed()
+    }
+
+    /// Time since the file was created.
+    pub fn age(&self) -> std::time::Duration {
+        self.opened.elapsed()
+    }
+
+    /// Bytes of the file as the kernel has them (complete chunks and records: call it after
+    /// [`LogFile::flush_chunk`]).
+    pub fn size(&self) -> u64 {
+        std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0)
+    }
+
+    /// State samples written to this file.
+    pub fn state_messages(&self) -> u64 {
+        self.state_messages
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Writes the summary and footer, flushes and fsyncs. Returns the path.
+    pub fn finish(mut self) -> Result<PathBuf, FileError> {
+        let r = self.writer.finish();
+        r.map_err(|e| self.mcap_err(e))?;
+        let path = self.path.clone();
+        let mut sink = self.into_sink();
+        let io_err = |source| FileError::Io { path: path.clone(), source };
+        sink.inner.flush().map_err(io_err)?;
+        sink.inner.get_ref().sync_all().map_err(io_err)?;
+        Ok(path)
+    }
+
+    fn into_sink(self) -> Sink {
+        self.writer.into_inner()
+    }
+}

@@ -1,0 +1,225 @@
+//! `exo-logger`: records exod's state and events to MCAP files (`record`), checks a file
+//! (`verify`) and converts one to CSV (`export`). See the crate documentation of
+//! `exo_logger` and docs/clients.md.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs};
+use exo_ipc_types::bus::Namespace;
+use exo_logger::record::{self, RecordConfig};
+use exo_logger::{export, verify};
+
+/// Where exod's configuration lives on a rig; recorded in the file metadata if readable.
+const DEFAULT_EXOD_CONFIG: &str = "/etc/exo/exod.toml";
+
+#[derive(Parser)]
+#[command(
+    name = "exo-logger",
+    version,
+    about = "Record exod's state and events to MCAP files; verify and export them."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Record until SIGTERM/SIGINT (`exo-logger --out DIR` is the same as `record --dir DIR`).
+    Record(RecordArgs),
+    /// Check a file: samples, time span, gaps, lost samples; reads files cut short by a kill.
+    /// Exit status 0: complete; 1: truncated or damaged (what could be read is reported);
+    /// 2: not readable as MCAP.
+    Verify {
+        /// The MCAP file.
+        file: PathBuf,
+    },
+    /// Write the state samples of a file as CSV (SI units).
+    Export {
+        /// The MCAP file.
+        file: PathBuf,
+        /// Output CSV file (`-` for standard output).
+        #[arg(long, value_name = "OUT")]
+        csv: PathBuf,
+    },
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    /// Directory for the MCAP files (created if missing).
+    #[arg(long, visible_alias = "out", value_name = "DIR")]
+    dir: PathBuf,
+    /// Start a new file when the current one reaches N MiB.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    rotate_mb: Option<u64>,
+    /// Start a new file when the current one is S seconds old.
+    #[arg(long, value_name = "S", value_parser = clap::value_parser!(u64).range(1..=31_536_000))]
+    rotate_s: Option<u64>,
+    /// Service-name prefix of the exod to record.
+    #[arg(long, default_value = "exo", value_parser = parse_prefix)]
+    prefix: Namespace,
+    /// exod's configuration file to embed in each file's metadata (default: /etc/exo/exod.toml
+    /// if it exists).
+    #[arg(long, value_name = "FILE")]
+    exod_config: Option<PathBuf>,
+    /// Close a chunk at least every MS milliseconds: at most that much is lost to a SIGKILL.
+    #[arg(long, value_name = "MS", default_value_t = 100, value_parser = clap::value_parser!(u64).range(10..=10_000))]
+    chunk_ms: u64,
+}
+
+/// `exo-logger --out DIR ...` / `exo-logger --dir DIR ...` mean `exo-logger record ...`.
+fn normalise_args(mut args: Vec<String>) -> Vec<String> {
+    if let Some(first) = args.get(1) {
+        let is_record_flag = ["--out", "--dir"].iter().any(|f| first == f || first.starts_with(&format!("{f}=")));
+        if is_record_flag {
+            args.insert(1, "record".to_owned());
+        }
+    }
+    args
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse_from(normalise_args(std::env::args().collect()));
+    match cli.command {
+        Command::Record(a) => record_cmd(a),
+        Command::Verify { file } => verify_cmd(&file),
+        Command::Export { file, csv } => export_cmd(&file, &csv),
+    }
+}
+
+fn record_cmd(a: RecordArgs) -> ExitCode {
+    quiet_iceoryx2_logs();
+    let exod_config = match &a.exod_config {
+        Some(path) => match std::fs::read_to_string(path) {
+            Ok(text) => Some((path.clone(), text)),
+            Err(e) => {
+                eprintln!("exo-logger: cannot read --exod-config {}: {e}", path.display());
+                return ExitCode::from(2);
+            }
+        },
+        None => std::fs::read_to_string(DEFAULT_EXOD_CONFIG).ok().map(|t| (PathBuf::from(DEFAULT_EXOD_CONFIG), t)),
+    };
+    let stop = match exo_client_common::signals::termination_flag() {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("exo-logger: cannot install signal handlers: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let mut cfg = RecordConfig::new(a.dir, a.prefix);
+    cfg.rotate_bytes = a.rotate_mb.map(|mb| mb * 1024 * 1024);
+    cfg.rotate_after = a.rotate_s.map(Duration::from_secs);
+    cfg.chunk_interval = Duration::from_millis(a.chunk_ms);
+    cfg.exod_config = exod_config;
+    match record::run(&cfg, &stop) {
+        Ok(o) => {
+            let s = o.stats;
+            eprintln!(
+                "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} exod restarts, {} discontinuities in {} file(s)",
+                s.samples,
+                o.events,
+                s.gaps,
+                s.lost,
+                s.restarts,
+                s.discontinuities,
+                o.files.len()
+            );
+            for f in &o.files {
+                eprintln!("exo-logger: wrote {}", f.display());
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e @ record::RecordError::Dir { .. }) => {
+            eprintln!("exo-logger: {e}");
+            ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("exo-logger: recording failed: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn verify_cmd(file: &std::path::Path) -> ExitCode {
+    match verify::read(file) {
+        Ok(c) => {
+            let r = verify::report(&c);
+            print!("{}", verify::render(file, &c, &r));
+            if c.complete {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            eprintln!("exo-logger: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn export_cmd(file: &std::path::Path, csv: &std::path::Path) -> ExitCode {
+    let c = match verify::read(file) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("exo-logger: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if !c.complete {
+        eprintln!(
+            "exo-logger: warning: {} is truncated or damaged; exporting what was recovered ({})",
+            file.display(),
+            c.damage.as_deref().unwrap_or("no footer")
+        );
+    }
+    let result = if csv.as_os_str() == "-" {
+        let stdout = std::io::stdout();
+        let mut lock = stdout.lock();
+        export::write_csv(&c, &mut lock)
+    } else {
+        match std::fs::File::create(csv) {
+            Ok(f) => {
+                let mut w = std::io::BufWriter::new(f);
+                export::write_csv(&c, &mut w).and_then(|n| w.flush().map(|_| n))
+            }
+            Err(e) => {
+                eprintln!("exo-logger: cannot create {}: {e}", csv.display());
+                return ExitCode::from(2);
+            }
+        }
+    };
+    match result {
+        Ok(rows) => {
+            if csv.as_os_str() != "-" {
+                eprintln!("exo-logger: wrote {rows} rows to {}", csv.display());
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("exo-logger: writing {}: {e}", csv.display());
+            ExitCode::from(1)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn out_and_dir_without_subcommand_mean_record() {
+        let v = |s: &[&str]| s.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        assert_eq!(normalise_args(v(&["exo-logger", "--out", "d"])), v(&["exo-logger", "record", "--out", "d"]));
+        assert_eq!(normalise_args(v(&["exo-logger", "--dir=d"])), v(&["exo-logger", "record", "--dir=d"]));
+        assert_eq!(normalise_args(v(&["exo-logger", "verify", "f"])), v(&["exo-logger", "verify", "f"]));
+        let cli = Cli::try_parse_from(normalise_args(v(&["exo-logger", "--out", "d", "--rotate-mb", "5"]))).unwrap();
+        assert!(matches!(cli.command, Command::Record(RecordArgs { rotate_mb: Some(5), .. })));
+        assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--rotate-mb", "0"])).is_err());
+        assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--prefix", "a//b"])).is_err());
+    }
+}

@@ -1,0 +1,127 @@
+//! `exo-monitor [--control] [--prefix exo]`: the terminal UI (see the `exo_monitor` crate
+//! documentation and docs/clients.md).
+
+use std::io::IsTerminal;
+use std::process::ExitCode;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Parser;
+use exo_client_common::command::{CommandSender, InFlight, DEFAULT_TIMEOUT};
+use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root, Bus};
+use exo_client_common::format::reply_text;
+use exo_ipc_types::bus::Namespace;
+use exo_monitor::app::{Action, App, Key};
+use exo_monitor::ui;
+use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind, KeyModifiers};
+
+#[derive(Parser)]
+#[command(name = "exo-monitor", version, about = "Live view of exod: plots, loop timing, mode, faults. s = stop.")]
+struct Cli {
+    /// Allow e/d (enable/disable) and 1/2/3 (controller); without it only s (stop) sends.
+    #[arg(long)]
+    control: bool,
+    /// Service-name prefix of the exod to watch.
+    #[arg(long, default_value = "exo", value_parser = parse_prefix)]
+    prefix: Namespace,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if !std::io::stdout().is_terminal() {
+        eprintln!("exo-monitor: standard output is not a terminal; use exoctl status for scripts");
+        return ExitCode::from(2);
+    }
+    quiet_iceoryx2_logs();
+    warn_if_root("exo-monitor", &cli.prefix);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("exo-monitor: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn key_of(code: KeyCode, mods: KeyModifiers) -> Option<Key> {
+    Some(match code {
+        KeyCode::Char('c') if mods.contains(KeyModifiers::CONTROL) => Key::CtrlC,
+        KeyCode::Char(c) => Key::Char(c),
+        KeyCode::Left => Key::Left,
+        KeyCode::Right => Key::Right,
+        KeyCode::Up => Key::Up,
+        KeyCode::Down => Key::Down,
+        KeyCode::Esc => Key::Esc,
+        _ => return None,
+    })
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let user = std::env::var("SUDO_USER").or_else(|_| std::env::var("USER")).unwrap_or_default();
+    let origin = if user.is_empty() { "exo-monitor".to_owned() } else { format!("exo-monitor/{user}") };
+    let bus = Bus::new("exo-monitor", cli.prefix.clone()).context("iceoryx2 node")?;
+    let states = bus.state_subscriber(1024).context("state subscriber")?;
+    let events = bus.events_subscriber(64).context("events subscriber")?;
+    let mut sender = CommandSender::new(&bus, &origin).context("command client")?;
+    let stop = exo_client_common::signals::termination_flag().context("signal handlers")?;
+
+    let mut app = App::new(cli.control, cli.prefix.prefix());
+    let mut inflight: Vec<(InFlight, String)> = Vec::new();
+    let mut terminal = ratatui::try_init().context("terminal")?;
+    let result = (|| -> anyhow::Result<()> {
+        while !stop.load(Ordering::SeqCst) {
+            let now = Instant::now();
+            while let Ok(Some(s)) = states.receive() {
+                app.on_sample(&s, now);
+            }
+            while let Ok(Some(e)) = events.receive() {
+                app.on_event(&e);
+            }
+            inflight.retain_mut(|(f, label)| match sender.poll(f) {
+                Ok(Some(reply)) => {
+                    app.set_message(format!("{label}: {}", reply_text(&reply)), now);
+                    false
+                }
+                Ok(None) if f.elapsed() >= DEFAULT_TIMEOUT => {
+                    app.set_message(format!("{label}: {}", f.timeout_error(DEFAULT_TIMEOUT)), now);
+                    false
+                }
+                Ok(None) => true,
+                Err(e) => {
+                    app.set_message(format!("{label}: {e}"), now);
+                    false
+                }
+            });
+            terminal.draw(|frame| ui::render(frame, &app, now))?;
+            if event::poll(Duration::from_millis(50))? {
+                if let TermEvent::Key(k) = event::read()? {
+                    if k.kind != KeyEventKind::Press {
+                        continue;
+                    }
+                    let Some(key) = key_of(k.code, k.modifiers) else { continue };
+                    match app.on_key(key, Instant::now()) {
+                        Action::Quit => break,
+                        Action::None => {}
+                        Action::Send(cmd, label) => {
+                            if inflight.len() >= 3 {
+                                // Stop must always get through: make room for it.
+                                inflight.remove(0);
+                            }
+                            match sender.start(*cmd) {
+                                Ok(f) => {
+                                    app.set_message(format!("{label}: sent, waiting for exod…"), Instant::now());
+                                    inflight.push((f, label));
+                                }
+                                Err(e) => app.set_message(format!("{label}: {e}"), Instant::now()),
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    })();
+    ratatui::restore();
+    result
+}

@@ -1,0 +1,149 @@
+//! `exo-supervisor`: the independent safety-envelope watch over exod (see the `exo_supervisor`
+//! crate documentation and docs/clients.md).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root};
+use exo_ipc_types::bus::Namespace;
+use exo_supervisor::config;
+
+#[derive(Parser)]
+#[command(
+    name = "exo-supervisor",
+    version,
+    about = "Watch exod against a safety envelope; stop it on a breach; publish the supervisor heartbeat."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run until SIGTERM/SIGINT.
+    Run {
+        /// TOML config: a [supervisor] table (its own file or exod's). Default: built in.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Service-name prefix of the exod to watch.
+        #[arg(long, default_value = "exo", value_parser = parse_prefix)]
+        prefix: Namespace,
+        /// Persist the latch here (overrides supervisor.latch_file).
+        #[arg(long, value_name = "FILE")]
+        latch_file: Option<PathBuf>,
+    },
+    /// Print the effective configuration and exit (status 2 if it is invalid).
+    CheckConfig {
+        /// TOML config (default: built in).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+    /// Remove the persisted latch (operator action; restart the supervisor afterwards).
+    ClearLatch {
+        /// TOML config naming supervisor.latch_file.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// The latch file (overrides the config).
+        #[arg(long, value_name = "FILE")]
+        latch_file: Option<PathBuf>,
+    },
+}
+
+fn load(path: Option<&std::path::Path>) -> Result<config::SupervisorConfig, ExitCode> {
+    config::load(path).map_err(|e| {
+        eprintln!("exo-supervisor: invalid configuration: {e}");
+        ExitCode::from(2)
+    })
+}
+
+fn main() -> ExitCode {
+    match Cli::parse().command {
+        Cmd::Run { config, prefix, latch_file } => {
+            let mut cfg = match load(config.as_deref()) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            if latch_file.is_some() {
+                cfg.latch_file = latch_file;
+            }
+            quiet_iceoryx2_logs();
+            warn_if_root("exo-supervisor", &prefix);
+            let stop = match exo_client_common::signals::termination_flag() {
+                Ok(f) => f,
+                Err(e) => {
+                    eprintln!("exo-supervisor: cannot install signal handlers: {e}");
+                    return ExitCode::from(1);
+                }
+            };
+            match exo_supervisor::run::run(&cfg, &prefix, &stop) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("exo-supervisor: {e}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+        Cmd::CheckConfig { config } => match load(config.as_deref()) {
+            Ok(c) => {
+                println!("source: {}", c.source);
+                println!("deadline: {} ms", c.deadline.as_millis());
+                println!("heartbeat period: {} ms", c.heartbeat_period.as_millis());
+                println!("stop retry: {} ms", c.stop_retry.as_millis());
+                match &c.latch_file {
+                    Some(p) => println!("latch file: {}", p.display()),
+                    None => println!("latch file: none (the latch lives in the process)"),
+                }
+                for (i, e) in c.envelopes.iter().enumerate() {
+                    println!(
+                        "joint {i}: q in [{:.4}, {:.4}] rad ([{:.1}°, {:.1}°]), |dq/dt| <= {} rad/s, |tau| <= {} N·m, K = {} N·m/rad, |K(θ−q)| <= {} N·m, |θ−q| <= {} rad",
+                        e.q_min,
+                        e.q_max,
+                        e.q_min.to_degrees(),
+                        e.q_max.to_degrees(),
+                        e.max_velocity,
+                        e.max_motor_torque,
+                        e.stiffness,
+                        e.max_interaction_torque,
+                        e.max_deflection
+                    );
+                }
+                ExitCode::SUCCESS
+            }
+            Err(code) => code,
+        },
+        Cmd::ClearLatch { config, latch_file } => {
+            let path = match latch_file {
+                Some(p) => p,
+                None => match load(config.as_deref()) {
+                    Ok(c) => match c.latch_file {
+                        Some(p) => p,
+                        None => {
+                            eprintln!(
+                                "exo-supervisor: no latch_file configured: the latch lives in the running process; \
+                                 restarting exo-supervisor clears it"
+                            );
+                            return ExitCode::from(2);
+                        }
+                    },
+                    Err(code) => return code,
+                },
+            };
+            match std::fs::remove_file(&path) {
+                Ok(()) => {
+                    println!("latch cleared ({}); restart exo-supervisor to report healthy again", path.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                    println!("no latch set ({} does not exist)", path.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("exo-supervisor: cannot remove {}: {e}", path.display());
+                    ExitCode::from(1)
+                }
+            }
+        }
+    }
+}
