@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# (e) An independent CANopen stack: a CiA 402 drive and a CiA 406 encoder made of PyPI
+# `canopen` LocalNodes (canopen_drive.py: SDO servers, NMT slaves and heartbeats of the
+# package; object dictionaries, PDO rules, CiA 402 and a flexible knee written from the wire
+# contract only). CanRig brings them up, enables the drive and drives the knee along the
+# reference in lockstep. Python under TCG is slow: a longer period, fewer cycles.
+source "$(dirname "$0")/can-rig-common.bash"
+if [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.03; else CAN_PERIOD=0.005; fi
+can_write_config "$VCAN_OUT/rig.toml"
+rm -f "$VCAN_OUT/py.ready"
+"$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
+    --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" >"$VCAN_OUT/py.out" 2>&1 &
+py=$!
+trap 'kill -TERM "$py" 2>/dev/null; [ -n "$rec" ] && kill -TERM "$rec" 2>/dev/null' EXIT
+vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
+before="$(vcan_rx_count "$VCAN_IF")"
+candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
+rec=$!
+vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
+can_loop --cycles 900 --enable-at 50 --reference sine || { cat "$VCAN_OUT/py.out"; vcan_fail "can_closed_loop exited with $?"; }
+kill -TERM "$rec" "$py"
+wait "$py"
+echo "--- canopen_drive.py:"
+tail -n 3 "$VCAN_OUT/py.out"
+can_check python-drive "$VCAN_OUT"

@@ -1,0 +1,110 @@
+# shellcheck shell=bash
+# Shared by the CAN rig cases (05-09): `source "$(dirname "$0")/can-rig-common.bash"`.
+# Not a case itself (the runner only runs cases/*.sh).
+source "$VCAN_HELPERS/lib.sh"
+
+CAN_CASES="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+SIM="$EXO_BIN_DIR/exo-rig-sim"
+LOOP="$EXO_BIN_DIR/examples/can_closed_loop"
+[ -x "$SIM" ] || vcan_fail "no $SIM (prebuild hook prebuild.d/can-rig.sh)"
+[ -x "$LOOP" ] || vcan_fail "no $LOOP (prebuild hook prebuild.d/can-rig.sh)"
+
+# Loop period: 1 kHz natively; under QEMU/TCG (~13x slower, and jittery: the simulator answers
+# SYNC in ~3-5 ms on average there, with stalls of up to ~200 ms when the host is busy) 10 ms,
+# a 90 % deadline and 20 missing cycles in a row before a sensor fault. The simulator runs in lockstep with a 1 ms plant
+# period either way, so the control problem is the same.
+if [ "${VCAN_MODE:-native}" = vm ]; then
+    CAN_PERIOD="${CAN_PERIOD:-0.01}"
+    CAN_DEADLINE=0.9
+    CAN_MISSING=20
+    CAN_HB_PERIOD=0.1
+    CAN_HB_TIMEOUT=1.0
+    CAN_CONSUMER=1.0
+    CAN_SDO_TIMEOUT=2.0
+    CAN_BOOT=20.0
+else
+    CAN_PERIOD="${CAN_PERIOD:-0.001}"
+    CAN_DEADLINE=0.8
+    CAN_MISSING=3
+    CAN_HB_PERIOD=0.05
+    CAN_HB_TIMEOUT=0.3
+    CAN_CONSUMER=0.3
+    CAN_SDO_TIMEOUT=0.5
+    CAN_BOOT=5.0
+fi
+CAN_DT=0.001
+# Real-time priorities when we can have them (root in the guest): less jitter, same logic.
+RT=()
+if command -v chrt >/dev/null 2>&1 && chrt -f 10 true 2>/dev/null; then
+    RT=(chrt -f 50)
+fi
+
+# can_write_config FILE: the [rig.can] section both sides use.
+can_write_config() {
+    cat >"$1" <<TOML
+# written by $(basename "$0") (VCAN_MODE=${VCAN_MODE:-native})
+[rig]
+kind = "can"
+
+[rig.can]
+interface = "$VCAN_IF"
+master_node_id = 127
+master_heartbeat_period_s = $CAN_HB_PERIOD
+node_heartbeat_period_s = $CAN_HB_PERIOD
+heartbeat_timeout_s = $CAN_HB_TIMEOUT
+drive_heartbeat_consumer_timeout_s = $CAN_CONSUMER
+sync_deadline_fraction = $CAN_DEADLINE
+missing_pdo_limit = $CAN_MISSING
+sdo_timeout_s = $CAN_SDO_TIMEOUT
+sdo_retries = 2
+boot_timeout_s = $CAN_BOOT
+fault_reset_timeout_s = $CAN_HB_TIMEOUT
+nmt_reset = "communication"
+
+[[rig.can.joint]]
+drive_node = 1
+encoder_node = 2
+motor_increments_per_rev = 4096
+gear_ratio = 30.0
+pulley_ratio = 1.0
+rated_torque_mnm = 250
+encoder_counts_per_rev = 131072
+encoder_zero_offset = 1000
+TOML
+}
+
+SIM_PID=""
+# can_start_sim ARGS...: exo-rig-sim in the background, recording to $VCAN_OUT/bus.log; waits
+# until its sockets are bound.
+can_start_sim() {
+    rm -f "$VCAN_OUT/sim.ready"
+    "${RT[@]}" "$SIM" --interface "$VCAN_IF" --can-config "$VCAN_OUT/rig.toml" --period "$CAN_DT" \
+        --record "$VCAN_OUT/bus.log" --summary "$VCAN_OUT/sim.json" --ready-file "$VCAN_OUT/sim.ready" \
+        --verbose "$@" 2>"$VCAN_OUT/sim.err" &
+    SIM_PID=$!
+    vcan_wait_for 20 test -e "$VCAN_OUT/sim.ready" || { cat "$VCAN_OUT/sim.err"; vcan_fail "exo-rig-sim did not start"; }
+}
+
+# can_stop_sim: SIGTERM, wait, show its last words.
+can_stop_sim() {
+    [ -n "$SIM_PID" ] || return 0
+    kill -TERM "$SIM_PID" 2>/dev/null
+    wait "$SIM_PID"
+    local rc=$?
+    SIM_PID=""
+    echo "--- exo-rig-sim (rc=$rc), last lines:"
+    tail -n 5 "$VCAN_OUT/sim.err"
+    [ "$rc" -eq 0 ] || vcan_fail "exo-rig-sim exited with $rc"
+}
+trap 'if [ -n "$SIM_PID" ]; then kill -TERM "$SIM_PID" 2>/dev/null; fi' EXIT
+
+# can_loop ARGS...: the closed-loop example with the config, period and control step.
+can_loop() {
+    "${RT[@]}" "$LOOP" --config "$VCAN_OUT/rig.toml" --period "$CAN_PERIOD" --control-dt "$CAN_DT" \
+        --json "$VCAN_OUT/loop.json" "$@"
+}
+
+# can_check CHECK ARGS...: the capture/report checks in can_check.py (stdlib only).
+can_check() {
+    "$VCAN_PYTHON" "$CAN_CASES/can_check.py" "$@"
+}
