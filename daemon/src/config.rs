@@ -36,6 +36,10 @@ pub struct Config {
     /// The joints, 1 to 6.
     #[serde(rename = "joint")]
     pub joints: Vec<JointConfig>,
+    /// exo-supervisor's own table (its envelope), kept in the same file; exod only checks the
+    /// heartbeat settings here and leaves the rest to the supervisor.
+    #[serde(default)]
+    pub supervisor: Option<toml::Table>,
 }
 
 /// Timing and scheduling of the control loop.
@@ -60,10 +64,12 @@ pub struct LoopConfig {
 pub enum RigKind {
     /// The simulated knee of `[plant]`, advanced one period per cycle.
     Sim,
+    /// The CANopen drive and joint encoder of `[rig.can]` over SocketCAN.
+    Can,
 }
 
 /// The rig.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RigConfig {
     /// Which rig.
@@ -71,6 +77,8 @@ pub struct RigConfig {
     /// Enable and start the trajectory right after start-up. Allowed only on the simulated
     /// rig: on hardware, motion needs an explicit enable.
     pub auto_start: bool,
+    /// The CAN rig (required when `kind = "can"`).
+    pub can: Option<exo_drivers::can::CanRigConfig>,
 }
 
 /// Inter-process communication.
@@ -79,6 +87,9 @@ pub struct RigConfig {
 pub struct IpcConfig {
     /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/command, ...).
     pub prefix: String,
+    /// Once a supervisor heartbeat has been seen, its absence for this long while the drive is
+    /// enabled is a fault (controlled stop), s.
+    pub supervisor_timeout_s: f64,
 }
 
 /// The paper's experiment scenarios as the simulated rig reproduces them.
@@ -103,6 +114,16 @@ pub enum ControllerName {
     Smc,
     /// SOSMCC.
     Sosmcc,
+}
+
+impl From<ControllerKind> for ControllerName {
+    fn from(c: ControllerKind) -> Self {
+        match c {
+            ControllerKind::Pd => ControllerName::Pd,
+            ControllerKind::Smc => ControllerName::Smc,
+            ControllerKind::Sosmcc => ControllerName::Sosmcc,
+        }
+    }
 }
 
 impl From<ControllerName> for ControllerKind {
@@ -130,12 +151,44 @@ pub struct JointConfig {
     pub transfer_tau_s: f64,
     /// What the controller believes about the plant.
     pub model: ModelConfig,
+    /// The safety limits the daemon enforces every cycle (docs/safety.md).
+    pub limits: LimitsConfig,
     /// Cascade PD gains.
     pub pd: PdConfig,
     /// Conventional SMC gains.
     pub smc: SmcConfig,
     /// SOSMCC gains.
     pub sosmcc: SosmccConfig,
+}
+
+/// A joint's safety limits, in degrees at this edge (SI inside).
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// Soft range of motion [min, max], deg: reaching it makes the joint transparent.
+    pub rom_soft_deg: [f64; 2],
+    /// Hard range of motion [min, max], deg: crossing it cuts the torque.
+    pub rom_hard_deg: [f64; 2],
+    /// Largest joint speed, deg/s.
+    pub max_velocity_deg_s: f64,
+    /// Largest torque slew, N·m/s.
+    pub max_torque_rate_nm_s: f64,
+    /// Largest interaction torque K·|θ − q|, N·m.
+    pub max_interaction_torque_nm: f64,
+    /// Following error allowed at standstill, deg.
+    pub following_error_floor_deg: f64,
+    /// Additional following error per deg/s of reference speed, s.
+    pub following_error_per_speed_s: f64,
+    /// Largest θ − q the spring can show, deg.
+    pub max_deflection_deg: f64,
+    /// Largest change of an encoder in one period, deg.
+    pub max_encoder_step_deg: f64,
+    /// Cycles the joint encoder may stay unchanged while the motor moves.
+    pub encoder_freeze_cycles: u32,
+    /// Motor motion over those cycles that must show at the joint, deg.
+    pub encoder_freeze_motion_deg: f64,
+    /// Coulomb friction compensated in transparent mode, N·m.
+    pub friction_compensation_nm: f64,
 }
 
 /// Which normalisation of eqs. 2, 3 the model-based laws use.
@@ -312,6 +365,22 @@ impl Config {
         if !(l.stop_ramp_s.is_finite() && (0.0..=10.0).contains(&l.stop_ramp_s)) {
             return Err(bad("loop.stop_ramp_s", "must be between 0 and 10 s"));
         }
+        match (self.rig.kind, &self.rig.can) {
+            (RigKind::Can, None) => return Err(bad("rig.can", "kind = \"can\" needs a [rig.can] table")),
+            (RigKind::Can, Some(_)) if self.rig.auto_start => {
+                return Err(bad("rig.auto_start", "must be false on the CAN rig: motion on hardware needs an explicit enable"))
+            }
+            (RigKind::Can, Some(can)) => {
+                can.validate_for_period(p).map_err(|e| bad("rig.can", &e.to_string()))?;
+                if can.joints.len() != self.joints.len() {
+                    return Err(bad("rig.can.joint", "needs one [[rig.can.joint]] per [[joint]]"));
+                }
+            }
+            (RigKind::Sim, _) => {}
+        }
+        if !(self.ipc.supervisor_timeout_s.is_finite() && (0.01..=10.0).contains(&self.ipc.supervisor_timeout_s)) {
+            return Err(bad("ipc.supervisor_timeout_s", "must be between 0.01 and 10 s"));
+        }
         if self.ipc.prefix.is_empty()
             || !self.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || "-_/".contains(c))
         {
@@ -362,6 +431,34 @@ impl JointConfig {
     fn validate(&self, _index: usize) -> Result<(), (String, String)> {
         positive("torque_limit_nm", self.torque_limit_nm)?;
         non_negative("transfer_tau_s", self.transfer_tau_s)?;
+        let l = &self.limits;
+        for (k, v) in [
+            ("limits.max_velocity_deg_s", l.max_velocity_deg_s),
+            ("limits.max_torque_rate_nm_s", l.max_torque_rate_nm_s),
+            ("limits.max_interaction_torque_nm", l.max_interaction_torque_nm),
+            ("limits.following_error_floor_deg", l.following_error_floor_deg),
+            ("limits.max_deflection_deg", l.max_deflection_deg),
+            ("limits.max_encoder_step_deg", l.max_encoder_step_deg),
+            ("limits.encoder_freeze_motion_deg", l.encoder_freeze_motion_deg),
+        ] {
+            positive(k, v)?;
+        }
+        non_negative("limits.following_error_per_speed_s", l.following_error_per_speed_s)?;
+        non_negative("limits.friction_compensation_nm", l.friction_compensation_nm)?;
+        if l.encoder_freeze_cycles == 0 {
+            return Err(("limits.encoder_freeze_cycles".into(), "must be >= 1".into()));
+        }
+        let [hard_lo, hard_hi] = l.rom_hard_deg;
+        let [soft_lo, soft_hi] = l.rom_soft_deg;
+        if !(hard_lo.is_finite() && hard_hi.is_finite() && soft_lo.is_finite() && soft_hi.is_finite()) {
+            return Err(("limits.rom_soft_deg".into(), "range limits must be finite".into()));
+        }
+        if !(hard_lo < soft_lo && soft_lo < soft_hi && soft_hi < hard_hi) {
+            return Err((
+                "limits.rom_soft_deg".into(),
+                format!("need hard min < soft min < soft max < hard max (got soft {:?}, hard {:?})", l.rom_soft_deg, l.rom_hard_deg),
+            ));
+        }
         positive("model.motor_inertia", self.model.motor_inertia)?;
         positive("model.stiffness", self.model.stiffness)?;
         positive("model.link_inertia", self.model.link_inertia)?;

@@ -9,39 +9,8 @@ use exo_control::{ControllerKind, RefSample, Reference};
 use exo_drivers::{JointReading, Rig, RigFault};
 use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, JointMode, JointState, ReasonCode, StateSample};
 
-/// Fault bits of [`StateSample::fault_bits`] (the bit index is the event code).
-pub mod fault {
-    /// Too many consecutive overruns of the control period.
-    pub const OVERRUN: u32 = 0;
-    /// A non-finite value appeared in a control step.
-    pub const NON_FINITE: u32 = 1;
-    /// The rig reported a sensor timeout.
-    pub const SENSOR_TIMEOUT: u32 = 2;
-    /// The rig reported a drive fault.
-    pub const DRIVE: u32 = 3;
-    /// A node's heartbeat stopped.
-    pub const HEARTBEAT: u32 = 4;
-    /// The bus reported an error (bus-off, error passive, controller problem).
-    pub const BUS: u32 = 5;
-    /// Sending or receiving on the bus failed.
-    pub const IO: u32 = 6;
-    /// A protective stop was commanded (supervisor or operator).
-    pub const PROTECTIVE_STOP: u32 = 7;
-    /// Name of a fault bit, for people.
-    pub fn name(bit: u32) -> &'static str {
-        match bit {
-            OVERRUN => "overrun",
-            NON_FINITE => "non-finite value",
-            SENSOR_TIMEOUT => "sensor timeout",
-            DRIVE => "drive fault",
-            HEARTBEAT => "heartbeat timeout",
-            BUS => "bus error",
-            IO => "bus I/O error",
-            PROTECTIVE_STOP => "protective stop",
-            _ => "unknown",
-        }
-    }
-}
+pub use crate::safety::fault;
+use crate::safety::{cause_present, reaction, slew, Limits, Monitor, Reaction};
 
 /// A command as the real-time thread takes it: already validated and, for gains and laws,
 /// already built off the real-time thread, so applying it is a copy.
@@ -70,8 +39,10 @@ pub enum RtCommand {
     ResetFault,
     /// Controlled stop: ramp torque to zero, then disable.
     Stop,
-    /// Protective stop (category 0): zero torque, disable, latch a fault.
+    /// Protective stop (the supervisor asked): latch a fault, reaction per docs/safety.md.
     ProtectiveStop,
+    /// The supervisor's heartbeat stopped while the drive was enabled.
+    SupervisorLost,
 }
 
 /// A request on its way to the real-time thread.
@@ -119,8 +90,13 @@ pub struct ControlLoop<R: Rig> {
     readings: Vec<JointReading>,
     torques: Vec<f64>,
     mode: DaemonMode,
-    ramp_elapsed: f64,
+    /// Time into the torque ramp of a controlled stop (commanded, or a category-1 fault).
+    ramp: Option<f64>,
     ramp_from: Vec<f64>,
+    /// Latched in a soft-limit fault: friction compensation only, drive enabled.
+    transparent: bool,
+    limits: Vec<Limits>,
+    monitors: Vec<Monitor>,
     fault_bits: u64,
     cycle: u64,
     event_sequence: u64,
@@ -151,8 +127,11 @@ impl<R: Rig> ControlLoop<R> {
             readings: vec![JointReading::default(); n],
             torques: vec![0.0; n],
             mode: DaemonMode::Disabled,
-            ramp_elapsed: 0.0,
+            ramp: None,
             ramp_from: vec![0.0; n],
+            transparent: false,
+            limits: config.joints.iter().map(|j| Limits::from_config(&j.limits, j.model.stiffness)).collect(),
+            monitors: vec![Monitor::default(); n],
             fault_bits: 0,
             cycle: 0,
             event_sequence: 0,
@@ -165,6 +144,11 @@ impl<R: Rig> ControlLoop<R> {
     /// The rig.
     pub fn rig(&self) -> &R {
         &self.rig
+    }
+
+    /// The rig, mutable (tests inject faults through it).
+    pub fn rig_mut(&mut self) -> &mut R {
+        &mut self.rig
     }
 
     /// The daemon's mode.
@@ -231,16 +215,50 @@ impl<R: Rig> ControlLoop<R> {
         }
     }
 
-    /// Latch fault `bit`, cut the torque and disable (stop category 0): the next write is zero.
+    /// Latch fault `bit` and react as [`reaction`] says: cut (zero torque and disable now, the
+    /// next write is zero), ramp (controlled stop, then disable) or transparent. A stronger
+    /// reaction overrides a weaker one in progress, never the reverse.
     pub fn raise_fault(&mut self, sink: &mut impl EventSink, bit: u32, origin: &[u8; ipc::ORIGIN_LEN]) {
         let mask = 1u64 << bit;
-        if self.fault_bits & mask == 0 {
-            self.fault_bits |= mask;
+        let first = self.fault_bits & mask == 0;
+        self.fault_bits |= mask;
+        if first {
             self.event(sink, EventKind::FaultRaised, ipc::NO_JOINT, bit, (0.0, 1.0), origin);
         }
-        self.torques.fill(0.0);
-        let _ = self.rig.write(&self.torques);
-        let _ = self.rig.set_enabled(false);
+        let was_faulted = self.mode == DaemonMode::Fault;
+        let current = if !was_faulted {
+            None
+        } else if self.transparent {
+            Some(Reaction::Transparent)
+        } else if self.ramp.is_some() {
+            Some(Reaction::Ramp)
+        } else {
+            Some(Reaction::Cut)
+        };
+        let wanted = reaction(bit);
+        if current.is_some_and(|c| c >= wanted) {
+            return;
+        }
+        match wanted {
+            Reaction::Cut => {
+                self.ramp = None;
+                self.transparent = false;
+                self.torques.fill(0.0);
+                let _ = self.rig.write(&self.torques);
+                let _ = self.rig.set_enabled(false);
+            }
+            Reaction::Ramp => {
+                self.transparent = false;
+                if self.ramp.is_none() {
+                    self.ramp = Some(0.0);
+                    self.ramp_from.copy_from_slice(&self.torques);
+                }
+                if !self.rig.is_enabled() {
+                    self.ramp = None;
+                }
+            }
+            Reaction::Transparent => self.transparent = self.rig.is_enabled(),
+        }
         self.set_mode(sink, DaemonMode::Fault, origin);
     }
 
@@ -359,11 +377,19 @@ impl<R: Rig> ControlLoop<R> {
                 if !faulted {
                     return ok("no fault latched");
                 }
+                let cause = (0..self.joints.len())
+                    .find_map(|i| cause_present(&self.limits[i], self.readings[i].q, self.readings[i].theta));
+                if cause.is_some() {
+                    return no(ReasonCode::FaultActive, "the cause is still present (encoders or range of motion)");
+                }
                 if self.rig.reset_fault().is_err() {
                     return no(ReasonCode::Busy, "the rig could not reset its fault");
                 }
                 let bits = self.fault_bits;
                 self.fault_bits = 0;
+                self.ramp = None;
+                self.transparent = false;
+                let _ = self.rig.set_enabled(false);
                 for bit in 0..64 {
                     if bits & (1 << bit) != 0 {
                         self.event(sink, EventKind::FaultCleared, ipc::NO_JOINT, bit, (1.0, 0.0), &req.origin);
@@ -380,7 +406,13 @@ impl<R: Rig> ControlLoop<R> {
             }
             RtCommand::ProtectiveStop => {
                 self.raise_fault(sink, fault::PROTECTIVE_STOP, &req.origin);
-                ok("protective stop: torque off, fault latched")
+                ok("protective stop: torque ramped off, fault latched")
+            }
+            RtCommand::SupervisorLost => {
+                if self.rig.is_enabled() {
+                    self.raise_fault(sink, fault::SUPERVISOR_LOST, &req.origin);
+                }
+                ok("supervisor lost")
             }
         }
     }
@@ -389,7 +421,7 @@ impl<R: Rig> ControlLoop<R> {
     /// disabled (stop category 1).
     pub fn begin_stop(&mut self, sink: &mut impl EventSink, origin: &[u8; ipc::ORIGIN_LEN]) {
         if self.mode == DaemonMode::Enabled {
-            self.ramp_elapsed = 0.0;
+            self.ramp = Some(0.0);
             self.ramp_from.copy_from_slice(&self.torques);
             self.set_mode(sink, DaemonMode::Stopping, origin);
         }
@@ -397,11 +429,11 @@ impl<R: Rig> ControlLoop<R> {
 
     /// Whether the loop is idle: nothing is driven (no stop ramp in progress).
     pub fn is_idle(&self) -> bool {
-        matches!(self.mode, DaemonMode::Disabled | DaemonMode::Fault)
+        self.ramp.is_none() && !self.transparent && matches!(self.mode, DaemonMode::Disabled | DaemonMode::Fault)
     }
 
-    /// One control cycle at monotonic time `now_ns`: begin, read, control, limit, write, and
-    /// the joints' part of `sample`.
+    /// One control cycle at monotonic time `now_ns`: begin, read, check the sensors, control,
+    /// check the motion, limit, write, and the joints' part of `sample`.
     pub fn cycle(&mut self, now_ns: u64, sink: &mut impl EventSink, sample: &mut StateSample) {
         self.now_ns = now_ns;
         self.cycle += 1;
@@ -411,41 +443,65 @@ impl<R: Rig> ControlLoop<R> {
         if let Err(f) = self.rig.read(&mut self.readings) {
             self.rig_fault(sink, f);
         }
-        let driving = matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping);
-        if self.mode == DaemonMode::Stopping {
-            self.ramp_elapsed += self.period;
+        let dt = self.period;
+        let mut breach = None;
+        for (i, m) in self.monitors.iter_mut().enumerate() {
+            let r = &self.readings[i];
+            breach = breach.or(m.check_sensors(&self.limits[i], r.q, r.theta, dt));
         }
-        let ramp = (1.0 - self.ramp_elapsed / self.stop_ramp.max(self.period)).max(0.0);
+        if let Some(elapsed) = self.ramp.as_mut() {
+            *elapsed += dt;
+        }
+        let ramp = self.ramp.map(|e| (1.0 - e / self.stop_ramp.max(dt)).max(0.0));
         let mut non_finite = false;
         for i in 0..self.joints.len() {
             let m = self.measurement(i);
             let r = self.reference(i);
             let out = self.joints[i].controller.step(&m, &r);
             non_finite |= out.non_finite;
-            let j = &mut self.joints[i];
-            j.last = out;
+            if self.mode == DaemonMode::Enabled {
+                breach = breach.or(self.monitors[i].check_motion(&self.limits[i], m.q, m.theta, r.d[0], r.d[1]));
+            }
+            let (l, previous) = (&self.limits[i], self.joints[i].torque);
             let limit = self.torque_limits[i];
-            j.torque = match self.mode {
-                DaemonMode::Enabled => out.torque.clamp(-limit, limit),
-                DaemonMode::Stopping => self.ramp_from[i] * ramp,
+            let torque = match (ramp, self.mode) {
+                (Some(k), _) => self.ramp_from[i] * k,
+                (None, DaemonMode::Enabled) => slew(previous, out.torque.clamp(-limit, limit), l.max_torque_rate, dt),
+                (None, DaemonMode::Fault) if self.transparent => {
+                    slew(previous, self.monitors[i].transparent_torque(l).clamp(-limit, limit), l.max_torque_rate, dt)
+                }
                 _ => 0.0,
             };
-            self.torques[i] = j.torque;
-            if driving && j.trajectory_active {
+            let j = &mut self.joints[i];
+            j.last = out;
+            j.torque = torque;
+            self.torques[i] = torque;
+            if self.mode == DaemonMode::Enabled && j.trajectory_active {
                 self.squared_error_sum += out.terms.e1 * out.terms.e1;
                 self.error_samples += 1;
             }
         }
-        if non_finite && driving {
-            self.raise_fault(sink, fault::NON_FINITE, &origin_bytes("control"));
+        if non_finite && matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping) {
+            breach = breach.or(Some(fault::NON_FINITE));
+        }
+        if let Some(bit) = breach {
+            // The breach reacts before the torque leaves: a cut writes zero here.
+            self.raise_fault(sink, bit, &origin_bytes("safety"));
+            if self.ramp.is_none() && !self.transparent {
+                self.torques.fill(0.0);
+                self.joints.iter_mut().for_each(|j| j.torque = 0.0);
+            }
         }
         if let Err(f) = self.rig.write(&self.torques) {
             self.rig_fault(sink, f);
         }
-        if self.mode == DaemonMode::Stopping && ramp == 0.0 {
+        if ramp == Some(0.0) {
             // The ramp has reached zero torque (just written): now disable.
+            self.ramp = None;
             let _ = self.rig.set_enabled(false);
-            self.set_mode(sink, DaemonMode::Disabled, &origin_bytes("stop"));
+            if self.mode == DaemonMode::Stopping {
+                self.set_mode(sink, DaemonMode::Disabled, &origin_bytes("stop"));
+            }
         }
         self.fill(now_ns, sample);
     }

@@ -6,5 +6,6 @@ pub mod control_loop;
 pub mod report;
 pub mod rt;
 pub mod run;
+pub mod safety;
 pub mod simulate;
 pub mod tune;

@@ -144,6 +144,9 @@ fn threads() -> usize {
 }
 
 fn main() -> Result<()> {
+    // Die quietly on a closed pipe (`exod simulate | head`) like any Unix tool, not with a panic.
+    // SAFETY: setting a signal disposition to the default before any thread exists.
+    let _ = unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGPIPE, nix::sys::signal::SigHandler::SigDfl) };
     let cli = Cli::parse();
     match cli.command {
         Command::Run { config, duration, stats_json, no_rt } => {
@@ -263,8 +266,15 @@ fn main() -> Result<()> {
                 println!("{}: {} points, criterion = worst RMS error over no-load, load, unmatched, matched ({duration} s each)", controller_name(k), found.len());
                 for c in found.iter().take(top) {
                     println!(
-                        "  worst {:8.4}°  [{:.4} {:.4} {:.4} {:.4}]  {}",
-                        c.score, c.rms_deg[0], c.rms_deg[1], c.rms_deg[2], c.rms_deg[3], c.label
+                        "  worst {:8.4}°  [{:.4} {:.4} {:.4} {:.4}]  TV {:9.1} N·m/s  {}{}",
+                        c.score,
+                        c.rms_deg[0],
+                        c.rms_deg[1],
+                        c.rms_deg[2],
+                        c.rms_deg[3],
+                        c.tv_max,
+                        c.label,
+                        c.fault.as_ref().map_or(String::new(), |f| format!("  FAULT {f}"))
                     );
                 }
             }

@@ -209,13 +209,13 @@ pub fn write_svg(path: &Path, run: &Run) -> std::io::Result<()> {
 }
 
 fn table(out: &mut String, runs: &[Run]) {
-    out.push_str("| scenario | controller | rms error (°) | max error (°) | max after 2 s (°) | convergence (s) | control TV (N·m/s) | rms torque (N·m) | d1 est. rms err (rad/s²) | d2 est. rms err (rad/s²) |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("| scenario | controller | rms error (°) | max error (°) | max after 2 s (°) | convergence (s) | control TV (N·m/s) | rms torque (N·m) | d1 est. rms err (rad/s²) | d2 est. rms err (rad/s²) | safety fault |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     let opt = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
     for r in runs {
         let s = &r.summary;
         let _ = writeln!(
             out,
-            "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.2} | {:.3} | {} | {} |",
+            "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.2} | {:.3} | {} | {} | {} |",
             s.scenario,
             s.controller,
             s.rms_error_deg,
@@ -225,7 +225,8 @@ fn table(out: &mut String, runs: &[Run]) {
             s.control_tv_nm_per_s,
             s.rms_torque_nm,
             opt(s.d1_estimate_rms_error),
-            opt(s.d2_estimate_rms_error)
+            opt(s.d2_estimate_rms_error),
+            s.fault.as_deref().unwrap_or("none")
         );
     }
 }

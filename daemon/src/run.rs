@@ -22,10 +22,11 @@ use anyhow::{bail, Context, Result};
 use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_drivers::plant::{LoadParams, Plant};
+use exo_drivers::can::CanRig;
 use exo_drivers::sim::SimRig;
 use exo_drivers::Rig;
 use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{self as ipc, CommandKind, CommandReply, Event, GainId, Percentiles, ReasonCode, StateSample};
+use exo_ipc_types::{self as ipc, CommandKind, CommandReply, DaemonMode, Event, GainId, Percentiles, ReasonCode, StateSample};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
@@ -97,13 +98,61 @@ impl EventSink for RingSink<'_> {
     }
 }
 
-/// Build the rig the config names.
-fn build_rig(config: &Config) -> Result<SimRig> {
-    match config.rig.kind {
-        RigKind::Sim => {
-            let plants = config.joints.iter().map(|_| Plant::new(config.plant, LoadParams::default(), 0.0)).collect();
-            Ok(SimRig::new(plants, config.control_loop.period_s, config.plant.actuation_delay_periods as usize))
+/// The rig the config names: one type for the loop, statically dispatched.
+enum AnyRig {
+    Sim(SimRig),
+    Can(Box<CanRig>),
+}
+
+macro_rules! delegate {
+    ($self:ident, $r:ident => $e:expr) => {
+        match $self {
+            AnyRig::Sim($r) => $e,
+            AnyRig::Can($r) => $e,
         }
+    };
+}
+
+impl Rig for AnyRig {
+    fn joints(&self) -> usize {
+        delegate!(self, r => r.joints())
+    }
+    fn begin_cycle(&mut self) -> Result<(), exo_drivers::RigFault> {
+        delegate!(self, r => r.begin_cycle())
+    }
+    fn read(&mut self, readings: &mut [exo_drivers::JointReading]) -> Result<(), exo_drivers::RigFault> {
+        delegate!(self, r => r.read(readings))
+    }
+    fn write(&mut self, torque_nm: &[f64]) -> Result<(), exo_drivers::RigFault> {
+        delegate!(self, r => r.write(torque_nm))
+    }
+    fn set_enabled(&mut self, enabled: bool) -> Result<(), exo_drivers::RigFault> {
+        delegate!(self, r => r.set_enabled(enabled))
+    }
+    fn is_enabled(&self) -> bool {
+        delegate!(self, r => r.is_enabled())
+    }
+    fn reset_fault(&mut self) -> Result<(), exo_drivers::RigFault> {
+        delegate!(self, r => r.reset_fault())
+    }
+}
+
+/// Build the rig the config names. The CAN rig is brought up here, off the control thread
+/// (it blocks on SDO answers), and left disabled with zero torque.
+fn build_rig(config: &Config) -> Result<AnyRig> {
+    let period = config.control_loop.period_s;
+    match (config.rig.kind, &config.rig.can) {
+        (RigKind::Sim, _) => {
+            let plants = config.joints.iter().map(|_| Plant::new(config.plant, LoadParams::default(), 0.0)).collect();
+            Ok(AnyRig::Sim(SimRig::new(plants, period, config.plant.actuation_delay_periods as usize)))
+        }
+        (RigKind::Can, Some(can)) => {
+            let rig = CanRig::bring_up(can, Duration::from_secs_f64(period))
+                .with_context(|| format!("bringing up the CAN rig on {}", can.interface))?;
+            println!("exod: CAN rig on {} brought up: drives disabled, torque zero", can.interface);
+            Ok(AnyRig::Can(Box::new(rig)))
+        }
+        (RigKind::Can, None) => bail!("rig.kind = \"can\" without [rig.can]"),
     }
 }
 
@@ -408,6 +457,7 @@ impl Status {
 #[allow(clippy::too_many_arguments)]
 fn bus_thread(
     ns: Namespace,
+    supervisor_timeout: Duration,
     mut desk: CommandDesk,
     no_rt: bool,
     shared: &Shared,
@@ -420,7 +470,11 @@ fn bus_thread(
     let state_pub = bus::open_state_publisher(&node, &ns)?;
     let events_pub = bus::open_events_publisher(&node, &ns)?;
     let server = bus::open_command_server(&node, &ns)?;
+    let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
     shared.bus_ready.store(true, Ordering::Release);
+    let mut last_heartbeat: Option<Instant> = None;
+    let mut supervisor_lost_sent = false;
+    let mut latest_mode = DaemonMode::Disabled;
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
     let _ = events_pub.send_copy(started);
@@ -438,8 +492,22 @@ fn bus_thread(
                 faults_seen = f.saturating_sub(shared.fault_base.load(Ordering::Acquire));
             }
         }
+        while let Some(hb) = heartbeat.receive()? {
+            if hb.healthy != 0 {
+                last_heartbeat = Some(Instant::now());
+                supervisor_lost_sent = false;
+            }
+        }
+        if let Some(t) = last_heartbeat {
+            let driving = matches!(latest_mode, DaemonMode::Enabled | DaemonMode::Stopping);
+            if driving && !supervisor_lost_sent && t.elapsed() > supervisor_timeout {
+                let origin = origin_bytes("exod-bus");
+                supervisor_lost_sent = requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
+            }
+        }
         while let Some(mut s) = states.pop() {
             busy = true;
+            latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
             s.timing.minor_faults_in_loop = faults_seen;
             let _ = state_pub.send_copy(s);
             status.take(&s, no_rt, start);
@@ -560,12 +628,13 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         period: lc.period_s,
     };
 
+    let supervisor_timeout = Duration::from_secs_f64(cfg.ipc.supervisor_timeout_s);
     let bus = {
         let shared = shared.clone();
         let no_rt = opts.no_rt;
         std::thread::Builder::new()
             .name("exod-bus".into())
-            .spawn(move || bus_thread(ns, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx))?
+            .spawn(move || bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx))?
     };
     while !shared.bus_ready.load(Ordering::Acquire) {
         if bus.is_finished() {

@@ -3,11 +3,12 @@
 //! [`Rig::begin_cycle`] per period, so a 30 s run takes milliseconds.
 
 use crate::config::{Config, JointConfig};
-use exo_control::controller::{JointController, Measurement, Terms};
+use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use exo_control::controller::Terms;
 use exo_control::{ControllerKind, Reference};
 use exo_drivers::plant::{Disturbance, LoadParams, Plant};
 use exo_drivers::sim::SimRig;
-use exo_drivers::{JointReading, Rig};
+use exo_ipc_types::{Event, EventKind, StateSample};
 use serde::Serialize;
 
 /// One of the paper's scenarios.
@@ -92,6 +93,8 @@ pub struct RunSummary {
     pub d1_estimate_rms_error: Option<f64>,
     /// RMS of η̂0 − d2, rad/s² (SOSMCC only).
     pub d2_estimate_rms_error: Option<f64>,
+    /// The first fault the daemon's safety monitor raised, if any ("name at t s").
+    pub fault: Option<String>,
 }
 
 /// What one run produced.
@@ -118,57 +121,80 @@ pub struct RunSpec {
 const DEG: f64 = 180.0 / core::f64::consts::PI;
 
 /// Run one experiment: joint 0 of `config` with its gains for `spec.kind`, against the
-/// simulated knee of `config.plant` in `spec.scenario`.
+/// simulated knee of `config.plant` in `spec.scenario`. It is the daemon's own control loop
+/// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled and
+/// started at t = 0, one cycle per period, as fast as the CPU goes. A run that trips the safety
+/// monitor carries the fault in its summary, and the knee's motion after it (torque cut).
 pub fn run(config: &Config, joint: &JointConfig, spec: &RunSpec) -> Run {
     let dt = config.control_loop.period_s;
     let exp = &config.experiments;
     let load = if spec.scenario == Scenario::Load { exp.load } else { LoadParams::default() };
-    let reference = Reference::paper_knee();
-    let mut plant = Plant::new(config.plant.mismatched(spec.mismatch), load, reference.sample(0.0).d[0]);
+    let mut plant = Plant::new(config.plant.mismatched(spec.mismatch), load, Reference::paper_knee().sample(0.0).d[0]);
     match spec.scenario {
         Scenario::Unmatched => plant.w1 = Disturbance::PaperProfile { amplitude: exp.unmatched_amplitude_nm },
         Scenario::Matched => plant.w2 = Disturbance::PaperProfile { amplitude: exp.matched_amplitude_nm },
         _ => {}
     }
-    let mut rig = SimRig::new(vec![plant], dt, config.plant.actuation_delay_periods as usize);
-    let _ = rig.set_enabled(true);
-    let nominal = match joint.build(spec.kind, dt) {
-        exo_control::AnyController::Smc(_) => joint.nominal(joint.smc.normalisation),
+    let rig = SimRig::new(vec![plant], dt, config.plant.actuation_delay_periods as usize);
+    let nominal = match spec.kind {
+        ControllerKind::Smc => joint.nominal(joint.smc.normalisation),
         _ => joint.nominal(joint.sosmcc.normalisation),
     };
-    let mut controller =
-        JointController::new(joint.build(spec.kind, dt), joint.torque_limit_nm, dt, joint.transfer_tau_s);
+    let mut one = config.clone();
+    one.joints = vec![JointConfig { controller: spec.kind.into(), ..joint.clone() }];
+    let mut lp = ControlLoop::new(rig, &one);
+    let mut events = FirstFault::default();
+    let origin = origin_bytes("simulate");
+    for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
+        lp.apply(&RtRequest { id: 0, command, origin }, &mut events);
+    }
     let steps = (spec.duration / dt).round() as usize;
     let mut samples = Vec::with_capacity(steps);
-    let mut reading = [JointReading::default()];
+    let mut state = StateSample::new();
     for k in 0..steps {
-        let _ = rig.begin_cycle();
-        let _ = rig.read(&mut reading);
         let t = (k + 1) as f64 * dt;
-        let r = reference.sample(t);
-        let applied = reading[0].torque_actual;
-        let m = Measurement { q: reading[0].q, theta: reading[0].theta, torque_applied: applied };
-        if k == 0 {
-            controller.reset(&m, &r);
-        }
-        let truth = rig.truth(0).unwrap_or_default();
-        let out = controller.step(&m, &r);
-        let _ = rig.write(&[out.torque]);
+        lp.cycle((t * 1e9) as u64, &mut events, &mut state);
+        let truth = lp.rig().truth(0).unwrap_or_default();
+        let applied = lp.rig().applied(0);
+        let js = &state.joints[0];
         let x3 = truth.theta - truth.q;
-        let j = nominal.inertia_motor;
         samples.push(Sample {
             t,
-            q_r: r.d[0],
+            q_r: js.q_r[0],
             q: truth.q,
             theta: truth.theta,
-            torque: out.torque,
-            terms: out.terms,
+            torque: js.torque_command,
+            terms: Terms {
+                e1: js.e1,
+                s: js.s,
+                u_m: js.u_m,
+                z_m: js.z_m,
+                x2_hat: js.x2_hat,
+                x4_hat: js.x4_hat,
+                z0_hat: js.z0_hat,
+                z1_hat: js.z1_hat,
+                eta0_hat: js.eta0_hat,
+            },
             d1: truth.ddq - nominal.b1 * x3,
-            d2: (truth.ddtheta - truth.ddq) - applied / j + nominal.a3 * x3,
+            d2: (truth.ddtheta - truth.ddq) - applied / nominal.inertia_motor + nominal.a3 * x3,
         });
     }
-    let summary = summarise(spec, &samples);
+    let mut summary = summarise(spec, &samples);
+    summary.fault = events.0.map(|(code, ns)| format!("{} at {:.3} s", fault::name(code), ns as f64 * 1e-9));
     Run { summary, samples }
+}
+
+/// Keeps the first fault a run raised, with its time.
+#[derive(Default)]
+struct FirstFault(Option<(u32, u64)>);
+
+impl EventSink for FirstFault {
+    fn emit(&mut self, e: Event) -> bool {
+        if e.kind() == Ok(EventKind::FaultRaised) && self.0.is_none() {
+            self.0 = Some((e.code, e.monotonic_ns));
+        }
+        true
+    }
 }
 
 fn rms(it: impl Iterator<Item = f64>) -> f64 {
@@ -201,6 +227,7 @@ fn summarise(spec: &RunSpec, samples: &[Sample]) -> RunSummary {
         rms_torque_nm: rms(samples.iter().map(|s| s.torque)),
         d1_estimate_rms_error: sosmcc.then(|| rms(samples.iter().map(|s| s.terms.z0_hat - s.d1))),
         d2_estimate_rms_error: sosmcc.then(|| rms(samples.iter().map(|s| s.terms.eta0_hat - s.d2))),
+        fault: None,
     }
 }
 

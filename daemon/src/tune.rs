@@ -1,6 +1,6 @@
 //! The equal-effort gain search (`exod tune`): for each law, the same number of grid points
-//! and the same criterion — the worst RMS tracking error over the four scenarios — so that
-//! no baseline is tuned to lose. SOSMCC's grid follows the paper's design method: both
+//! and the same criterion — the worst RMS tracking error over the four scenarios, among the
+//! points that never trip the daemon's safety monitor — so that no baseline is tuned to lose. SOSMCC's grid follows the paper's design method: both
 //! observer polynomials keep the paper's root pattern scaled by a bandwidth, the surface keeps
 //! its poles, and k1 sits 10 % above eq. 25's bound for the chosen k2.
 
@@ -18,6 +18,11 @@ pub struct Candidate {
     pub rms_deg: [f64; 4],
     /// The criterion: the worst of them (infinite if a run diverged).
     pub score: f64,
+    /// The largest control total variation over the scenarios, N·m/s (chattering).
+    pub tv_max: f64,
+    /// The first safety fault any of its runs raised: such a point is not admissible, whatever
+    /// its error (it is ranked after every point that ran clean).
+    pub fault: Option<String>,
     /// Human-readable values of the searched parameters.
     pub label: String,
 }
@@ -44,7 +49,7 @@ pub fn candidates(base: &JointConfig, kind: ControllerKind) -> Vec<(JointConfig,
         ControllerKind::Pd => grid([
             [16.0, 32.0, 64.0, 128.0],
             [0.0, 0.01, 0.05, 0.2],
-            [100.0, 200.0, 400.0, 800.0],
+            [50.0, 100.0, 200.0, 400.0],
             [0.3, 1.0, 3.0, 8.0],
         ])
         .into_iter()
@@ -59,10 +64,10 @@ pub fn candidates(base: &JointConfig, kind: ControllerKind) -> Vec<(JointConfig,
         })
         .collect(),
         ControllerKind::Smc => grid([
-            [192.0, 384.0, 768.0, 1536.0],
-            [128.0, 256.0, 512.0, 1024.0],
-            [3e6, 3e7, 3e8, 3e9],
-            [1000.0, 2000.0, 4000.0, 8000.0],
+            [48.0, 96.0, 192.0, 384.0],
+            [16.0, 64.0, 256.0, 1024.0],
+            [3e4, 3e5, 3e6, 3e7],
+            [250.0, 1000.0, 4000.0, 8000.0],
         ])
         .into_iter()
         .map(|[wp, z, ks, vc]| {
@@ -114,8 +119,12 @@ pub fn search(config: &Config, kind: ControllerKind, duration: f64, threads: usi
                         .iter()
                         .map(|(joint, label)| {
                             let mut rms_deg = [0.0; 4];
+                            let mut tv_max = 0.0f64;
+                            let mut fault = None;
                             for (slot, &scenario) in rms_deg.iter_mut().zip(Scenario::ALL.iter()) {
                                 let r = run(config, joint, &RunSpec { scenario, kind, duration, mismatch: 0.0 });
+                                tv_max = tv_max.max(r.summary.control_tv_nm_per_s);
+                                fault = fault.or(r.summary.fault.map(|f| format!("{}: {f}", scenario.name())));
                                 *slot = if r.summary.rms_error_deg.is_finite() {
                                     r.summary.rms_error_deg
                                 } else {
@@ -123,7 +132,7 @@ pub fn search(config: &Config, kind: ControllerKind, duration: f64, threads: usi
                                 };
                             }
                             let score = rms_deg.iter().cloned().fold(0.0, f64::max);
-                            Candidate { joint: joint.clone(), rms_deg, score, label: label.clone() }
+                            Candidate { joint: joint.clone(), rms_deg, score, tv_max, fault, label: label.clone() }
                         })
                         .collect::<Vec<_>>()
                 })
@@ -131,6 +140,6 @@ pub fn search(config: &Config, kind: ControllerKind, duration: f64, threads: usi
             .collect();
         handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
     });
-    out.sort_by(|a, b| a.score.total_cmp(&b.score));
+    out.sort_by(|a, b| (a.fault.is_some(), a.score).partial_cmp(&(b.fault.is_some(), b.score)).unwrap_or(std::cmp::Ordering::Equal));
     out
 }

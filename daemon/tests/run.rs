@@ -127,7 +127,7 @@ fn state_stream_commands_and_sigterm() {
         last_sample = Some(*s);
     }
     let s = last_sample.unwrap();
-    assert_eq!(s.mode(), Ok(DaemonMode::Disabled));
+    assert_eq!(s.mode(), Ok(DaemonMode::Disabled), "fault bits {:#x}", s.fault_bits);
     assert_eq!(s.joints()[0].torque_command, 0.0, "torque in the last sample");
     assert!(s.no_rt != 0, "--no-rt is marked in the state");
 }
@@ -238,4 +238,51 @@ fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
     // point.
     let text = String::from_utf8_lossy(&out.stdout);
     eprintln!("cleanup reported by exod: {}", text.contains("dead iceoryx2 node"));
+}
+
+/// exod stops on its own when the supervisor's heartbeat stops while the drive is enabled: a
+/// latched supervisor-lost fault (controlled stop), with no supervisor process involved.
+#[test]
+fn supervisor_heartbeat_loss_stops_the_drive() {
+    let (cfg, ns) = config("hb", |t| t);
+    let mut child = spawn(&["--no-rt"], &cfg);
+    let node = bus::create_node("exod-test-hb").unwrap();
+    let start = Instant::now();
+    let sub = loop {
+        match bus::open_state_subscriber(&node, &ns, 4096) {
+            Ok(s) => break s,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("{e}"),
+        }
+    };
+    let hb = bus::open_heartbeat_publisher(&node, &ns).unwrap();
+    let mut beat = exo_ipc_types::SupervisorHeartbeat::new();
+    beat.healthy = 1;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(1500) {
+        beat.sequence += 1;
+        hb.send_copy(beat).unwrap();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut last = None;
+    while let Some(s) = sub.receive().unwrap() {
+        last = Some(*s);
+    }
+    assert_eq!(last.map(|s| s.fault_bits), Some(0), "no fault while the supervisor beats");
+    // The supervisor dies.
+    let t1 = Instant::now();
+    let mut faulted = None;
+    while t1.elapsed() < Duration::from_secs(3) && faulted.is_none() {
+        while let Some(s) = sub.receive().unwrap() {
+            if s.fault_bits != 0 {
+                faulted = Some(*s);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let s = faulted.expect("exod latched a fault after the heartbeat stopped");
+    assert_eq!(s.fault_bits, 1 << exo_daemon::safety::fault::SUPERVISOR_LOST);
+    assert_eq!(s.mode(), Ok(DaemonMode::Fault));
+    child.kill().unwrap();
+    child.wait().unwrap();
 }

@@ -26,13 +26,13 @@ fn sosmcc_beats_both_baselines_in_every_scenario() {
 }
 
 /// The paper's verbatim gains (b1 = 1, unscaled λ, k1 = 15) do not track the SI plant: the
-/// error grows far beyond the trajectory's own 40°.
+/// knee runs away until the daemon's safety monitor stops it.
 #[test]
 fn paper_verbatim_gains_do_not_track_the_si_plant() {
     let cfg = Config::default_config();
     let (_, kind, joint) = exo_daemon::simulate::paper_variants(&cfg.joints[0]).remove(0);
     let r = run(&cfg, &joint, &RunSpec { scenario: Scenario::NoLoad, kind, duration: 10.0, mismatch: 0.0 });
-    assert!(r.summary.max_abs_error_deg > 40.0, "{:?}", r.summary);
+    assert!(r.summary.fault.is_some() && r.summary.max_abs_error_deg > 1.0, "{:?}", r.summary);
 }
 
 /// Conventional SMC chatters: its control total variation is many times SOSMCC's.

@@ -117,13 +117,18 @@ impl Controller for AnyController {
     }
 }
 
+/// Time constant of the torque average a live switch starts from, s.
+pub const TRANSFER_SMOOTHING_S: f64 = 0.02;
+
 /// One joint's controller as the loop runs it: the active law, its torque limit, and the
 /// bumpless-transfer offset.
 ///
 /// Switching laws live would step the torque (each law has its own internal state), so at a
-/// switch the difference between the torque last applied and the new law's first torque is
-/// kept as an offset that decays with time constant `transfer_tau`: the motor sees a
-/// continuous torque and the new law takes over smoothly.
+/// switch the difference between the torque the old law was applying and the new law's first
+/// torque is kept as an offset that decays with time constant `transfer_tau`: the motor sees a
+/// continuous torque and the new law takes over smoothly. "The torque the old law was applying"
+/// is its output averaged over 20 ms: a chattering law (SMC) has no meaningful instantaneous
+/// value, and holding one of its peaks for `transfer_tau` would wind the spring.
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
     law: AnyController,
@@ -132,6 +137,9 @@ pub struct JointController {
     offset: f64,
     pending_transfer: bool,
     restart: bool,
+    /// The output torque low-passed over ~20 ms: where a transfer starts from.
+    smoothed: f64,
+    smoothing: f64,
 }
 
 impl JointController {
@@ -139,7 +147,16 @@ impl JointController {
     /// bumpless transfer time constant `transfer_tau` s.
     pub fn new(law: AnyController, torque_limit: f64, dt: f64, transfer_tau: f64) -> Self {
         let transfer_decay = if transfer_tau > 0.0 { libm::exp(-dt / transfer_tau) } else { 0.0 };
-        Self { law, torque_limit, transfer_decay, offset: 0.0, pending_transfer: false, restart: false }
+        Self {
+            law,
+            torque_limit,
+            transfer_decay,
+            offset: 0.0,
+            pending_transfer: false,
+            restart: false,
+            smoothed: 0.0,
+            smoothing: libm::exp(-dt / TRANSFER_SMOOTHING_S),
+        }
     }
 
     /// The active law.
@@ -155,7 +172,8 @@ impl JointController {
         self.restart = false;
     }
 
-    /// Switch to `law` at the next step, bumplessly with respect to `m.torque_applied`.
+    /// Switch to `law` at the next step, bumplessly with respect to the torque this controller
+    /// has been giving (its 20 ms average).
     pub fn switch_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) {
         law.reset(m, r);
         self.law = law;
@@ -186,13 +204,14 @@ impl JointController {
             return zero;
         }
         if self.pending_transfer {
-            self.offset = m.torque_applied - raw;
+            self.offset = self.smoothed - raw;
             self.pending_transfer = false;
         } else {
             self.offset *= self.transfer_decay;
         }
         let wanted = raw + self.offset;
         let torque = clamp_sym(wanted, self.torque_limit);
+        self.smoothed = self.smoothing * self.smoothed + (1.0 - self.smoothing) * torque;
         Output { torque, non_finite: false, saturated: torque != wanted, terms }
     }
 }

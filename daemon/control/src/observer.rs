@@ -101,7 +101,12 @@ impl FiniteTimeObserver {
 
     /// Start from a measured value `y` and derivative estimate `dy`, disturbances unknown (0).
     pub fn reset(&mut self, y: f64, dy: f64) {
-        self.state = [y, dy, 0.0, 0.0, 0.0];
+        self.reset_with_disturbance(y, dy, 0.0);
+    }
+
+    /// Start from `y`, `dy` and a disturbance estimate `d` (its derivatives 0).
+    pub fn reset_with_disturbance(&mut self, y: f64, dy: f64, d: f64) {
+        self.state = [y, dy, if d.is_finite() { d } else { 0.0 }, 0.0, 0.0];
         self.y_prev = y;
     }
 

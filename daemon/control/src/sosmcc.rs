@@ -83,9 +83,15 @@ impl Sosmcc {
 }
 
 impl Controller for Sosmcc {
+    /// Start the observers as if the joint were at rest where it is: ẍ2 = ẍ4 = 0 gives
+    /// d1 = −b1·x3 (the spring holding gravity) and d2 = a3·x3 − J⁻¹τ. Starting them at zero
+    /// instead would make the first cycles fight a phantom disturbance the size of gravity, a
+    /// torque transient at every enable and every switch to SOSMCC.
     fn reset(&mut self, m: &Measurement, _r: &RefSample) {
-        self.unmatched.reset(m.q, 0.0);
-        self.matched.reset(m.theta - m.q, 0.0);
+        let NominalModel { inertia_motor: j, b1, a3 } = self.gains.model;
+        let x3 = m.theta - m.q;
+        self.unmatched.reset_with_disturbance(m.q, 0.0, -b1 * x3);
+        self.matched.reset_with_disturbance(x3, 0.0, a3 * x3 - m.torque_applied / j);
         self.st = SuperTwisting::default();
         self.last_requested = m.torque_applied;
         self.x3_prev = m.theta - m.q;

@@ -119,8 +119,9 @@ fn step_allocates_nothing() {
     assert_eq!(after - before, 0, "allocations during 15000 controller steps");
 }
 
-/// Switching laws live is bumpless: the torque right after the switch equals the torque
-/// applied before it, and the offset decays.
+/// Switching laws live is bumpless: the torque right after the switch equals the torque the
+/// old law was giving (steady, so its 20 ms average equals its last value), and the offset
+/// decays.
 #[test]
 fn live_switch_is_bumpless() {
     let r = Reference::paper_knee();
@@ -128,11 +129,14 @@ fn live_switch_is_bumpless() {
     let mut c = JointController::new(pd, 15.0, DT, 0.2);
     let m = Measurement { q: 0.1, theta: 0.13, torque_applied: 0.0 };
     c.reset(&m, &r.sample(0.0));
-    let before = c.step(&m, &r.sample(0.001)).torque;
+    let mut before = 0.0;
+    for _ in 0..500 {
+        before = c.step(&m, &r.sample(0.0)).torque;
+    }
     let m = Measurement { torque_applied: before, ..m };
     c.switch_to(sos, &m, &r.sample(0.002));
     let first = c.step(&m, &r.sample(0.002)).torque;
-    assert!((first - before).abs() < 1e-9, "before {before}, after {first}");
+    assert!((first - before).abs() < 1e-6 * (1.0 + before.abs()), "before {before}, after {first}");
     let mut last = first;
     for k in 3..2000 {
         last = c.step(&Measurement { torque_applied: last, ..m }, &r.sample(k as f64 * DT)).torque;
