@@ -368,7 +368,10 @@ impl Config {
         match (self.rig.kind, &self.rig.can) {
             (RigKind::Can, None) => return Err(bad("rig.can", "kind = \"can\" needs a [rig.can] table")),
             (RigKind::Can, Some(_)) if self.rig.auto_start => {
-                return Err(bad("rig.auto_start", "must be false on the CAN rig: motion on hardware needs an explicit enable"))
+                return Err(bad(
+                    "rig.auto_start",
+                    "must be false on the CAN rig: motion on hardware needs an explicit enable",
+                ))
             }
             (RigKind::Can, Some(can)) => {
                 can.validate_for_period(p).map_err(|e| bad("rig.can", &e.to_string()))?;
@@ -456,7 +459,10 @@ impl JointConfig {
         if !(hard_lo < soft_lo && soft_lo < soft_hi && soft_hi < hard_hi) {
             return Err((
                 "limits.rom_soft_deg".into(),
-                format!("need hard min < soft min < soft max < hard max (got soft {:?}, hard {:?})", l.rom_soft_deg, l.rom_hard_deg),
+                format!(
+                    "need hard min < soft min < soft max < hard max (got soft {:?}, hard {:?})",
+                    l.rom_soft_deg, l.rom_hard_deg
+                ),
             ));
         }
         positive("model.motor_inertia", self.model.motor_inertia)?;

@@ -146,7 +146,8 @@ fn threads() -> usize {
 fn main() -> Result<()> {
     // Die quietly on a closed pipe (`exod simulate | head`) like any Unix tool, not with a panic.
     // SAFETY: setting a signal disposition to the default before any thread exists.
-    let _ = unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGPIPE, nix::sys::signal::SigHandler::SigDfl) };
+    let _ =
+        unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGPIPE, nix::sys::signal::SigHandler::SigDfl) };
     let cli = Cli::parse();
     match cli.command {
         Command::Run { config, duration, stats_json, no_rt } => {

@@ -21,12 +21,14 @@ use crate::rt::spsc::{self, Consumer, Producer};
 use anyhow::{bail, Context, Result};
 use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
-use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::can::CanRig;
+use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::Rig;
 use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{self as ipc, CommandKind, CommandReply, DaemonMode, Event, GainId, Percentiles, ReasonCode, StateSample};
+use exo_ipc_types::{
+    self as ipc, CommandKind, CommandReply, DaemonMode, Event, GainId, Percentiles, ReasonCode, StateSample,
+};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
@@ -502,7 +504,8 @@ fn bus_thread(
             let driving = matches!(latest_mode, DaemonMode::Enabled | DaemonMode::Stopping);
             if driving && !supervisor_lost_sent && t.elapsed() > supervisor_timeout {
                 let origin = origin_bytes("exod-bus");
-                supervisor_lost_sent = requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
+                supervisor_lost_sent =
+                    requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
             }
         }
         while let Some(mut s) = states.pop() {
@@ -632,9 +635,9 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let bus = {
         let shared = shared.clone();
         let no_rt = opts.no_rt;
-        std::thread::Builder::new()
-            .name("exod-bus".into())
-            .spawn(move || bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx))?
+        std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
+            bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
+        })?
     };
     while !shared.bus_ready.load(Ordering::Acquire) {
         if bus.is_finished() {

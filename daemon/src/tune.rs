@@ -46,23 +46,20 @@ fn grid<const N: usize>(axes: [[f64; LEVELS]; N]) -> Vec<[f64; N]> {
 /// The candidates for `kind` around the joint `base`.
 pub fn candidates(base: &JointConfig, kind: ControllerKind) -> Vec<(JointConfig, String)> {
     match kind {
-        ControllerKind::Pd => grid([
-            [16.0, 32.0, 64.0, 128.0],
-            [0.0, 0.01, 0.05, 0.2],
-            [50.0, 100.0, 200.0, 400.0],
-            [0.3, 1.0, 3.0, 8.0],
-        ])
-        .into_iter()
-        .map(|[kp1, kd1, kp2, kd2]| {
-            let mut j = base.clone();
-            j.controller = crate::config::ControllerName::Pd;
-            j.pd.kp1 = kp1;
-            j.pd.kd1 = kd1;
-            j.pd.kp2 = kp2;
-            j.pd.kd2 = kd2;
-            (j, format!("kp1={kp1} kd1={kd1} kp2={kp2} kd2={kd2}"))
-        })
-        .collect(),
+        ControllerKind::Pd => {
+            grid([[16.0, 32.0, 64.0, 128.0], [0.0, 0.01, 0.05, 0.2], [50.0, 100.0, 200.0, 400.0], [0.3, 1.0, 3.0, 8.0]])
+                .into_iter()
+                .map(|[kp1, kd1, kp2, kd2]| {
+                    let mut j = base.clone();
+                    j.controller = crate::config::ControllerName::Pd;
+                    j.pd.kp1 = kp1;
+                    j.pd.kd1 = kd1;
+                    j.pd.kp2 = kp2;
+                    j.pd.kd2 = kd2;
+                    (j, format!("kp1={kp1} kd1={kd1} kp2={kp2} kd2={kd2}"))
+                })
+                .collect()
+        }
         ControllerKind::Smc => grid([
             [48.0, 96.0, 192.0, 384.0],
             [16.0, 64.0, 256.0, 1024.0],
@@ -140,6 +137,8 @@ pub fn search(config: &Config, kind: ControllerKind, duration: f64, threads: usi
             .collect();
         handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
     });
-    out.sort_by(|a, b| (a.fault.is_some(), a.score).partial_cmp(&(b.fault.is_some(), b.score)).unwrap_or(std::cmp::Ordering::Equal));
+    out.sort_by(|a, b| {
+        (a.fault.is_some(), a.score).partial_cmp(&(b.fault.is_some(), b.score)).unwrap_or(std::cmp::Ordering::Equal)
+    });
     out
 }

@@ -124,7 +124,11 @@ fn until_fault(lp: &mut ControlLoop<Injecting>, ev: &mut Events, max: u64) -> (u
     (0, max)
 }
 
-fn injected(cfg: &Config, at: u64, f: impl FnMut(u64, &mut JointReading) + 'static) -> (ControlLoop<Injecting>, Events) {
+fn injected(
+    cfg: &Config,
+    at: u64,
+    f: impl FnMut(u64, &mut JointReading) + 'static,
+) -> (ControlLoop<Injecting>, Events) {
     let mut r = rig(cfg);
     let mut f = f;
     r.corrupt = Some(Box::new(move |cycle, reading| {
