@@ -13,11 +13,12 @@ chmod 644 "$cfg"
 chmod 777 "$VCAN_OUT"
 as_nobody=(setpriv --reuid=65534 --regid=65534 --clear-groups --inh-caps=-all --bounding-set=-all --)
 
-# A private /tmp: iceoryx2 keeps its files in /tmp/iceoryx2, which earlier root runs may own.
+# A private /tmp/iceoryx2 (iceoryx2's directory, which earlier root runs may own 0750), in a
+# private mount namespace. Only that directory: the workspace itself may live under /tmp.
 unshare -m bash -s "$exod" "$cfg" "$VCAN_OUT" "${as_nobody[@]}" <<'INNER'
 set -u
 exod=$1 cfg=$2 out=$3; shift 3
-mount -t tmpfs tmpfs /tmp || exit 10
+mkdir -p /tmp/iceoryx2 && mount -t tmpfs -o mode=1777 tmpfs /tmp/iceoryx2 || exit 10
 echo "== without the rlimits"
 "$@" "$exod" run --duration 1 --config "$cfg" >"$out/refused.out" 2>"$out/refused.err"
 rc=$?
