@@ -1,0 +1,94 @@
+//! `exod simulate` speed: simulated seconds per wall second of
+//! `exod simulate --scenario all --controller all --out DIR`, the figure being
+//! 12 runs × 30 s / wall time (median of `repeats` invocations, process start and all the
+//! CSV/SVG/report output included). exod also runs the SOSMCC verbatim variants in the same
+//! invocation (counted from the CSV files it writes); `details.all_runs_speedup` counts them.
+
+use super::Common;
+use anyhow::{bail, Context, Result};
+use exo_bench::env::Environment;
+use exo_bench::metric::{HarnessOutput, Metric};
+use exo_bench::stats::{median, round3};
+use serde_json::json;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+/// `exo-bench simulate`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Invocations (the median wall time is used).
+    #[arg(long, env = "SIM_REPEATS", default_value_t = 3)]
+    pub repeats: usize,
+}
+
+const MAIN_RUNS: f64 = 12.0;
+const RUN_SECONDS: f64 = 30.0;
+
+/// Run and write `<out>/simulate.json`.
+pub fn run(c: &Common, a: &Args) -> Result<()> {
+    let mut env = Environment::capture(None);
+    let mut out = HarnessOutput::new("simulate", &env);
+    let dir = c.scratch("simulate")?;
+    let mut walls = Vec::new();
+    let mut csvs = Vec::new();
+    let mut errors = Vec::new();
+    for i in 0..a.repeats.max(1) {
+        let sim_out = dir.join(format!("run{}", i + 1));
+        let _ = std::fs::remove_dir_all(&sim_out);
+        let res = (|| -> Result<(f64, usize)> {
+            let t = Instant::now();
+            let status = Command::new(&c.exod)
+                .args(["simulate", "--scenario", "all", "--controller", "all", "--out"])
+                .arg(&sim_out)
+                .stdin(Stdio::null())
+                .stdout(std::fs::File::create(dir.join(format!("run{}.log", i + 1)))?)
+                .stderr(Stdio::inherit())
+                .status()
+                .with_context(|| format!("cannot start {}", c.exod.display()))?;
+            let wall = t.elapsed().as_secs_f64();
+            if !status.success() {
+                bail!("exod simulate exited with {status}");
+            }
+            let n = std::fs::read_dir(&sim_out)?
+                .filter_map(|e| e.ok())
+                .filter(|e| e.path().extension().is_some_and(|x| x == "csv"))
+                .count();
+            Ok((wall, n))
+        })();
+        match res {
+            Ok((w, n)) => {
+                println!("simulate: run {}: {w:.3} s wall, {n} runs written", i + 1);
+                walls.push(w);
+                csvs.push(n);
+            }
+            Err(e) => {
+                println!("simulate: run {}: failed: {e:#}", i + 1);
+                errors.push(format!("{e:#}"));
+            }
+        }
+        // Keep only the last invocation's outputs.
+        if i + 1 < a.repeats {
+            let _ = std::fs::remove_dir_all(&sim_out);
+        }
+    }
+    env.finish();
+    out.env = serde_json::to_value(&env)?;
+    let wall = median(&walls);
+    let speedup = wall.map(|w| round3(MAIN_RUNS * RUN_SECONDS / w));
+    let all_runs = csvs.last().copied().unwrap_or(0) as f64;
+    let why = if errors.is_empty() { "exod simulate did not run".to_owned() } else { errors.join("; ") };
+    out.metrics.insert("simulate_speedup".into(), Metric::maybe(speedup, "x", None, &why));
+    out.details = json!({
+        "command": format!("{} simulate --scenario all --controller all --out DIR", c.exod.display()),
+        "wall_s": walls,
+        "median_wall_s": wall,
+        "formula": "12 runs x 30 s / median wall time",
+        "runs_written": all_runs,
+        "all_runs_speedup": wall.map(|w| round3(all_runs * RUN_SECONDS / w)),
+        "threads": env.cpus,
+        "errors": errors,
+    });
+    out.write(&c.out("simulate.json"))?;
+    out.print();
+    Ok(())
+}
