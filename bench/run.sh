@@ -2,7 +2,8 @@
 # bench/run.sh -- exo's benchmarks, one command.
 #
 #   bench/run.sh                      install what is missing, build, run everything (~4 min)
-#   BENCH_ONLY="wake ipc" bench/run.sh    only these harnesses (then the report)
+#   BENCH_ONLY="wake ipc" bench/run.sh    only these harnesses (then the report, which keeps the
+#                                         other harnesses' last figures from bench/out)
 #
 # Installs rt-tests (cyclictest) and stress-ng with apt if missing, builds exod, exo-bench,
 # exo-can-echo (and exo-logger if it builds) in release, runs the harnesses, writes
@@ -94,7 +95,16 @@ harness() {
     return 0
 }
 
-rm -f "$OUT"/{wake,wake-calibration,step,ipc,churn,can,scale,simulate,logger,results}.json
+# Forget the previous figures of the harnesses that run now (the others' stay for the report).
+for h in wake ipc churn scale step simulate logger vcan; do
+    selected "$h" || continue
+    case "$h" in
+        wake) rm -f "$OUT/wake.json" "$OUT/wake-calibration.json" ;;
+        vcan) rm -f "$OUT/can.json" ;;
+        *) rm -f "$OUT/$h.json" ;;
+    esac
+done
+rm -f "$OUT/results.json"
 T_ALL=$SECONDS
 
 # 1. wake-up latency against cyclictest, under stress-ng

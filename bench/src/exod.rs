@@ -20,6 +20,8 @@ pub struct ConfigEdit {
     pub joints: Option<usize>,
     /// `[loop] period_s`.
     pub period_s: Option<f64>,
+    /// `[loop] overrun_limit`.
+    pub overrun_limit: Option<u32>,
     /// Drive the CAN rig: `[rig] kind = "can"`, `auto_start = false`, and this `[rig.can]`.
     pub can_rig: Option<toml::Table>,
 }
@@ -37,6 +39,9 @@ pub fn edited_config(base: &str, edit: &ConfigEdit) -> Result<String> {
         }
         if let Some(p) = edit.period_s {
             lp.insert("period_s".into(), toml::Value::Float(p));
+        }
+        if let Some(n) = edit.overrun_limit {
+            lp.insert("overrun_limit".into(), toml::Value::Integer(i64::from(n)));
         }
     }
     if let Some(can) = &edit.can_rig {

@@ -121,6 +121,9 @@ fn can_rig_table(a: &ExodCanConfigArgs) -> Result<toml::Table> {
 pub fn exod_can_config(c: &Common, a: &ExodCanConfigArgs) -> Result<()> {
     let edit = exo_bench::exod::ConfigEdit {
         period_s: Some(a.period_s),
+        // Under emulation a cycle overruns often; the protective stop after 10 in a row would
+        // turn the measurement into one of the fault path.
+        overrun_limit: a.slow.then_some(1_000_000),
         prefix: Some(exo_bench::exod::bench_prefix("can")),
         can_rig: Some(can_rig_table(a)?),
         ..Default::default()
