@@ -85,7 +85,6 @@ pub struct ControlLoop<R: Rig> {
     period: f64,
     stop_ramp: f64,
     torque_limits: Vec<f64>,
-    transfer_tau: Vec<f64>,
     joints: Vec<Joint>,
     readings: Vec<JointReading>,
     torques: Vec<f64>,
@@ -122,7 +121,6 @@ impl<R: Rig> ControlLoop<R> {
             period: dt,
             stop_ramp: config.control_loop.stop_ramp_s,
             torque_limits: config.joints.iter().map(|j| j.torque_limit_nm).collect(),
-            transfer_tau: config.joints.iter().map(|j| j.transfer_tau_s).collect(),
             joints,
             readings: vec![JointReading::default(); n],
             torques: vec![0.0; n],
@@ -544,11 +542,6 @@ impl<R: Rig> ControlLoop<R> {
                 reserved: [0; 4],
             };
         }
-    }
-
-    /// Time constant of joint `i`'s bumpless transfer, s.
-    pub fn transfer_tau(&self, i: usize) -> f64 {
-        self.transfer_tau.get(i).copied().unwrap_or(0.0)
     }
 }
 

@@ -142,5 +142,4 @@ fn live_switch_is_bumpless() {
         last = c.step(&Measurement { torque_applied: last, ..m }, &r.sample(k as f64 * DT)).torque;
     }
     assert!(last.is_finite());
-    let _ = c.law().kind();
 }

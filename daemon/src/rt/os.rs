@@ -53,24 +53,18 @@ impl std::fmt::Display for MissingPrivileges {
     }
 }
 
-fn has_cap_sys_nice() -> bool {
-    // CAP_SYS_NICE is bit 23 of the effective set.
+/// Whether capability `bit` is in the effective set (/proc/self/status, CapEff).
+fn has_capability(bit: u32) -> bool {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
             s.lines().find_map(|l| l.strip_prefix("CapEff:")).and_then(|h| u64::from_str_radix(h.trim(), 16).ok())
         })
-        .is_some_and(|caps| caps & (1 << 23) != 0)
+        .is_some_and(|caps| caps & (1 << bit) != 0)
 }
 
-fn has_cap_ipc_lock() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find_map(|l| l.strip_prefix("CapEff:")).and_then(|h| u64::from_str_radix(h.trim(), 16).ok())
-        })
-        .is_some_and(|caps| caps & (1 << 14) != 0)
-}
+const CAP_IPC_LOCK: u32 = 14;
+const CAP_SYS_NICE: u32 = 23;
 
 /// Check that SCHED_FIFO at `priority` and mlockall of `lock_bytes` are allowed: either
 /// RLIMIT_RTPRIO ≥ priority or CAP_SYS_NICE, and RLIMIT_MEMLOCK ≥ lock_bytes (or unlimited)
@@ -78,13 +72,13 @@ fn has_cap_ipc_lock() -> bool {
 pub fn check_rt_privileges(priority: u8, lock_bytes: u64) -> Result<(), MissingPrivileges> {
     let mut missing = Vec::new();
     let rtprio = getrlimit(Resource::RLIMIT_RTPRIO).map(|(soft, _)| soft).unwrap_or(0);
-    if rtprio < priority as u64 && !has_cap_sys_nice() {
+    if rtprio < priority as u64 && !has_capability(CAP_SYS_NICE) {
         missing.push(format!(
             "SCHED_FIFO priority {priority}: RLIMIT_RTPRIO is {rtprio} (need >= {priority}) and CAP_SYS_NICE is not held"
         ));
     }
     let memlock = getrlimit(Resource::RLIMIT_MEMLOCK).map(|(soft, _)| soft).unwrap_or(0);
-    if memlock != nix::libc::RLIM_INFINITY && memlock < lock_bytes && !has_cap_ipc_lock() {
+    if memlock != nix::libc::RLIM_INFINITY && memlock < lock_bytes && !has_capability(CAP_IPC_LOCK) {
         missing.push(format!(
             "mlockall: RLIMIT_MEMLOCK is {} KiB (need unlimited or >= {} KiB) and CAP_IPC_LOCK is not held",
             memlock / 1024,
@@ -144,7 +138,7 @@ pub fn prefault_stack(bytes: usize) {
     std::hint::black_box(touch(bytes / CHUNK));
 }
 
-/// Whether the process may switch a thread to SCHED_FIFO right now (probe, then revert).
+/// CPUs this process may run on (the control thread's CPU is clamped to them).
 pub fn number_of_cpus() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
