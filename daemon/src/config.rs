@@ -56,6 +56,19 @@ pub struct LoopConfig {
     pub overrun_limit: u32,
     /// Time over which a controlled stop ramps the torque to zero, s.
     pub stop_ramp_s: f64,
+    /// The control law's time step, s, when it is not the wall-clock period: only for a rig
+    /// emulator in lockstep (`exo-rig-sim --mode lockstep`), whose knee advances this much per
+    /// SYNC however long the wall-clock period is (a slow VM runs the 1 ms problem at 10 ms).
+    /// On hardware it must be absent: the knee moves in wall-clock time.
+    #[serde(default)]
+    pub control_dt_s: Option<f64>,
+}
+
+impl LoopConfig {
+    /// The control step, s: `control_dt_s` if set, else the period.
+    pub fn control_dt(&self) -> f64 {
+        self.control_dt_s.unwrap_or(self.period_s)
+    }
 }
 
 /// Which rig the daemon drives.
@@ -365,6 +378,17 @@ impl Config {
         if !(l.stop_ramp_s.is_finite() && (0.0..=10.0).contains(&l.stop_ramp_s)) {
             return Err(bad("loop.stop_ramp_s", "must be between 0 and 10 s"));
         }
+        if let Some(dt) = l.control_dt_s {
+            if !(dt.is_finite() && 1e-4 <= dt && dt <= p) {
+                return Err(bad("loop.control_dt_s", "must be between 0.0001 s and loop.period_s"));
+            }
+            if dt != p && self.rig.kind != RigKind::Can {
+                return Err(bad(
+                    "loop.control_dt_s",
+                    "differs from loop.period_s only for a lockstep CAN rig emulator (rig.kind = \"can\")",
+                ));
+            }
+        }
         match (self.rig.kind, &self.rig.can) {
             (RigKind::Can, None) => return Err(bad("rig.can", "kind = \"can\" needs a [rig.can] table")),
             (RigKind::Can, Some(_)) if self.rig.auto_start => {
@@ -580,5 +604,19 @@ mod tests {
         let text = DEFAULT_CONFIG.replace("torque_limit_nm = ", "torque_limit_nm = -");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(e.contains("joint[0].torque_limit_nm"), "{e}");
+    }
+
+    /// A control step apart from the period is only for the lockstep CAN emulator, and never
+    /// longer than the period.
+    #[test]
+    fn control_dt_only_for_a_can_rig() {
+        let text = DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.01\ncontrol_dt_s = 0.001");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("loop.control_dt_s") && e.contains("lockstep"), "{e}");
+        let text = DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.001\ncontrol_dt_s = 0.002");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("loop.control_dt_s"), "{e}");
+        let text = DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.001\ncontrol_dt_s = 0.001");
+        assert_eq!(Config::parse(&text, "x.toml").unwrap().control_loop.control_dt(), 0.001);
     }
 }

@@ -113,7 +113,7 @@ pub trait EventSink {
 impl<R: Rig> ControlLoop<R> {
     /// A loop for `rig` with the joints of `config`. Allocates everything it will need.
     pub fn new(rig: R, config: &Config) -> Self {
-        let dt = config.control_loop.period_s;
+        let dt = config.control_loop.control_dt();
         let n = config.joints.len();
         let joints = config.joints.iter().map(|j| Joint::new(j, dt)).collect();
         Self {

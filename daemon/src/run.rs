@@ -628,7 +628,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let desk = CommandDesk {
         joints: cfg.joints.clone(),
         active: cfg.joints.iter().map(|j| j.controller.into()).collect(),
-        period: lc.period_s,
+        period: lc.control_dt(),
     };
 
     let supervisor_timeout = Duration::from_secs_f64(cfg.ipc.supervisor_timeout_s);

@@ -126,7 +126,7 @@ const DEG: f64 = 180.0 / core::f64::consts::PI;
 /// started at t = 0, one cycle per period, as fast as the CPU goes. A run that trips the safety
 /// monitor carries the fault in its summary, and the knee's motion after it (torque cut).
 pub fn run(config: &Config, joint: &JointConfig, spec: &RunSpec) -> Run {
-    let dt = config.control_loop.period_s;
+    let dt = config.control_loop.control_dt();
     let exp = &config.experiments;
     let load = if spec.scenario == Scenario::Load { exp.load } else { LoadParams::default() };
     let mut plant = Plant::new(config.plant.mismatched(spec.mismatch), load, Reference::paper_knee().sample(0.0).d[0]);
