@@ -216,6 +216,8 @@ pub struct Plant {
     /// [q, q̇, θ, θ̇].
     state: [f64; 4],
     t: f64,
+    /// Plant time at which w1 and w2 start their profiles.
+    disturbance_origin: f64,
 }
 
 /// The plant's true state, for logging and for scoring estimators.
@@ -255,7 +257,14 @@ impl Plant {
             w2: Disturbance::None,
             state: [q0, 0.0, theta0, 0.0],
             t: 0.0,
+            disturbance_origin: 0.0,
         }
+    }
+
+    /// Start the disturbance profiles (w1, w2) from now instead of from t = 0: an experiment
+    /// on the CAN rig begins when the drive is enabled, not when the emulator powers on.
+    pub fn start_disturbances_now(&mut self) {
+        self.disturbance_origin = self.t;
     }
 
     /// Link inertia M about the knee, kg·m².
@@ -284,6 +293,7 @@ impl Plant {
         let [q, dq, theta, dtheta] = *x;
         let spring = self.p.spring.stiffness * self.slack(theta - q);
         let friction = self.p.cable.coulomb() * (dtheta / self.p.cable.friction_smoothing).tanh();
+        let t = t - self.disturbance_origin;
         let ddtheta = (tau + self.w2.at(t) - self.p.motor.damping * dtheta - friction - spring) / self.p.motor.inertia;
         let ddq = (spring - self.gravity * q.sin() + self.w1.at(t)) / self.link_inertia;
         ([dq, ddq, dtheta, ddtheta], spring)

@@ -122,3 +122,33 @@ fn validation_names_the_parameter() {
     p.substeps = 0;
     assert!(p.validate().unwrap_err().starts_with("substeps"));
 }
+
+/// A disturbance profile started late acts exactly as the same profile started at t = 0,
+/// shifted: the CAN emulator starts it at the drive's first enable.
+#[test]
+fn disturbances_can_start_late() {
+    use exo_drivers::plant::Disturbance;
+    let w2 = Disturbance::PaperProfile { amplitude: 0.066 };
+    let mut early = Plant::new(params(), LoadParams::default(), 0.0);
+    early.w2 = w2;
+    let mut late = early;
+    late.w2 = w2;
+    let hold = 2.0;
+    for _ in 0..2000 {
+        late.advance(0.0, 1e-3);
+    }
+    // Both at rest at q = 0 with no torque: equal states, only the clocks differ.
+    late.start_disturbances_now();
+    for _ in 0..8000 {
+        early.advance(hold, 1e-3);
+        late.advance(hold, 1e-3);
+    }
+    let (e, l) = (early.truth(hold), late.truth(hold));
+    assert!((e.q - l.q).abs() < 1e-12 && (e.theta - l.theta).abs() < 1e-12, "{e:?} vs {l:?}");
+    // And the profile did act (the 5 s step is inside the 8 s).
+    let mut none = Plant::new(params(), LoadParams::default(), 0.0);
+    for _ in 0..8000 {
+        none.advance(hold, 1e-3);
+    }
+    assert!((none.truth(hold).theta - e.theta).abs() > 1e-6);
+}

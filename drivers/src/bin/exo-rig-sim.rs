@@ -23,10 +23,31 @@ use exo_drivers::can::emu::{plant_from_toml, EmuJointSpec, EmuOptions, RigEmulat
 use exo_drivers::can::socket::{monotonic_ns, wait_readable, SocketCanBus, SocketOpts, ALL_ERROR_CLASSES};
 use exo_drivers::can::CanRigConfig;
 use exo_drivers::canopen::CanFrame;
-use exo_drivers::plant::LoadParams;
+use exo_drivers::plant::{Disturbance, LoadParams};
 
 /// The workspace's config: its `[plant]` is the default knee.
 const DEFAULT_EXOD_TOML: &str = include_str!("../../../config/exod.toml");
+
+/// One of the paper's experiments (section 5), as `exod simulate --scenario` runs them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Scenario {
+    /// No load, no external disturbance.
+    NoLoad,
+    /// The `[experiments]` load at the end of the shank.
+    Load,
+    /// The link-side (unmatched) disturbance profile of `[experiments]`.
+    Unmatched,
+    /// The matched disturbance profile of `[experiments]` at the motor.
+    Matched,
+}
+
+/// The part of exod.toml's `[experiments]` the scenarios use.
+#[derive(Debug, Default, serde::Deserialize)]
+struct Experiments {
+    load: LoadParams,
+    unmatched_amplitude_nm: f64,
+    matched_amplitude_nm: f64,
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum Mode {
@@ -62,6 +83,11 @@ struct Cli {
     /// Initial knee angle, rad (at rest, the spring holding gravity).
     #[arg(long, default_value_t = 0.0)]
     q0: f64,
+    /// One of the paper's experiments with the `[experiments]` of --plant-config: its load or
+    /// disturbance profile (counted from the drive's first enable). Overrides --load-mass and
+    /// --load-distance.
+    #[arg(long, value_enum)]
+    scenario: Option<Scenario>,
     /// End load mass, kg.
     #[arg(long, default_value_t = 0.0)]
     load_mass: f64,
@@ -87,7 +113,11 @@ struct Cli {
     actuation_delay: Option<u32>,
     /// A timed fault, KIND[:key=value]... (repeatable): drop-pdo:node=2:at=2.0:for=0.05,
     /// freeze-encoder:at=3, `emcy:at=4[:code=0x2310]`, `drive-fault:at=4[:emcy=1]`,
-    /// stop-heartbeat:node=1:at=5, `silent:at=6[:node=N][:for=D]`, `bus-off:at=7[:for=D]`.
+    /// stop-heartbeat:node=1:at=5, `silent:at=6[:node=N][:for=D]`, `bus-off:at=7[:for=D]`,
+    /// `error-warning:at=1[:tx=96][:rx=0][:for=D]`, `error-passive:at=2[:tx=128][:rx=0][:for=D]`,
+    /// `lossy:at=1[:node=N][:pdo=P][:for=D]:drop=0.05[:seed=1]` (each TPDO dropped with that
+    /// probability, deterministic per seed), `delay-pdo:at=1[:node=N][:pdo=P][:for=D]:by=0.0008`
+    /// (TPDOs sent that many wall seconds after their SYNC).
     /// Times are simulated seconds (SYNCs × period in lockstep).
     #[arg(long = "inject", value_name = "SPEC")]
     injections: Vec<String>,
@@ -139,9 +169,25 @@ fn build(cli: &Cli) -> Result<(String, RigEmulator)> {
         None => DEFAULT_EXOD_TOML.to_string(),
     };
     let plant = plant_from_toml(&plant_text).map_err(|e| anyhow::anyhow!("[plant]: {e}"))?;
-    let load = LoadParams { mass: cli.load_mass, distance: cli.load_distance };
+    let mut load = LoadParams { mass: cli.load_mass, distance: cli.load_distance };
+    let exp = match cli.scenario {
+        Some(_) => experiments(&plant_text)?,
+        None => Experiments::default(),
+    };
+    if cli.scenario == Some(Scenario::Load) {
+        load = exp.load;
+    }
     let mut joints =
         EmuJointSpec::from_config(&cfg, plant, load, cli.q0, cli.motor_offset).map_err(anyhow::Error::msg)?;
+    for j in &mut joints {
+        match cli.scenario {
+            Some(Scenario::Unmatched) => {
+                j.plant.w1 = Disturbance::PaperProfile { amplitude: exp.unmatched_amplitude_nm }
+            }
+            Some(Scenario::Matched) => j.plant.w2 = Disturbance::PaperProfile { amplitude: exp.matched_amplitude_nm },
+            _ => {}
+        }
+    }
     if let Some(r) = cli.rated_torque_mnm {
         for j in &mut joints {
             j.scaling.rated_torque_mnm = r;
@@ -163,6 +209,26 @@ fn build(cli: &Cli) -> Result<(String, RigEmulator)> {
     };
     let emu = RigEmulator::new(joints, opts).map_err(anyhow::Error::msg)?;
     Ok((cli.interface.clone().unwrap_or(cfg.interface), emu))
+}
+
+/// `[experiments]` of an exod.toml.
+fn experiments(text: &str) -> Result<Experiments> {
+    #[derive(serde::Deserialize)]
+    struct Doc {
+        experiments: Experiments,
+    }
+    let exp = toml::from_str::<Doc>(text).context("[experiments] (needed by --scenario)")?.experiments;
+    for (k, v) in [
+        ("load.mass", exp.load.mass),
+        ("load.distance", exp.load.distance),
+        ("unmatched_amplitude_nm", exp.unmatched_amplitude_nm),
+        ("matched_amplitude_nm", exp.matched_amplitude_nm),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("[experiments] {k} = {v}: must be a finite number >= 0");
+        }
+    }
+    Ok(exp)
 }
 
 struct Counters {
