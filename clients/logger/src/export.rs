@@ -1,23 +1,24 @@
 //! State samples to CSV: `exo-logger export FILE --csv OUT`.
 //!
 //! One row per sample: `t_s` (seconds since the file's first sample, from exod's monotonic
-//! time), `seq`, `monotonic_ns`, `mode`, then per joint `jN_q, jN_theta, jN_q_r, jN_e1,
-//! jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat` (SI: rad, rad/s,
-//! N·m; `NaN`/`inf` as such). Columns for the largest joint count in the file; a sample with
-//! fewer joints leaves its extra cells empty.
+//! time), `seq`, `monotonic_ns`, `mode`, `fault_bits`, then per joint `jN_q, jN_theta, jN_q_r,
+//! jN_e1, jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat, jN_tracking`
+//! (SI: rad, rad/s, N·m; `NaN`/`inf` as such; `tracking` is 1 while the joint follows its
+//! trajectory, the samples an experiment is scored on). Columns for the largest joint count in
+//! the file; a sample with fewer joints leaves its extra cells empty.
 
 use std::io::{self, Write};
 
 use crate::verify::Contents;
 
 /// The per-joint column names, after the `jN_` prefix.
-pub const JOINT_COLUMNS: [&str; 11] =
-    ["q", "theta", "q_r", "e1", "torque", "s", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat"];
+pub const JOINT_COLUMNS: [&str; 12] =
+    ["q", "theta", "q_r", "e1", "torque", "s", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat", "tracking"];
 
 /// Writes the CSV of `c`'s state samples to `out`; returns the number of rows.
 pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
     let joints = c.states.iter().map(|s| s.state.joints.len()).max().unwrap_or(0);
-    let mut header = String::from("t_s,seq,monotonic_ns,mode");
+    let mut header = String::from("t_s,seq,monotonic_ns,mode,fault_bits");
     for j in 0..joints {
         for col in JOINT_COLUMNS {
             header.push_str(&format!(",j{j}_{col}"));
@@ -31,7 +32,7 @@ pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
         let s = &rec.state;
         line.clear();
         let t = s.monotonic_ns.wrapping_sub(t0) as i64 as f64 / 1e9;
-        line.push_str(&format!("{t},{},{},{}", s.sequence, s.monotonic_ns, s.mode));
+        line.push_str(&format!("{t},{},{},{},{}", s.sequence, s.monotonic_ns, s.mode, s.fault_bits));
         for j in 0..joints {
             match s.joints.get(j) {
                 Some(js) => {
@@ -50,6 +51,7 @@ pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
                     ] {
                         line.push_str(&format!(",{v}"));
                     }
+                    line.push_str(if js.trajectory_active { ",1" } else { ",0" });
                 }
                 None => line.push_str(&",".repeat(JOINT_COLUMNS.len())),
             }
