@@ -2,7 +2,7 @@
 //! the unmatched-disturbance observer (eq. 8) observes x1 with input b1·x3, the matched one
 //! (eq. 9) observes x3 with input J⁻¹τ − a3·x3.
 
-use crate::math::sign;
+use crate::math::{pow_positive, sign};
 
 /// The exponents ν on the five correction terms, top row (x̂ of the measured state) first.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -156,7 +156,7 @@ impl FiniteTimeObserver {
         let sg = sign(e);
         match self.gains.exponents {
             Exponents::Homogeneous { gamma } | Exponents::Printed { gamma } => {
-                let g = libm::pow(a, gamma);
+                let g = pow_positive(a, gamma);
                 let mut p = [0.0; 5];
                 let mut acc = a;
                 for v in p.iter_mut() {
@@ -170,7 +170,7 @@ impl FiniteTimeObserver {
                     [p[4], p[3], p[2], p[1], p[0]]
                 }
             }
-            Exponents::Custom(_) => core::array::from_fn(|i| sg * libm::pow(a, self.nu[i])),
+            Exponents::Custom(_) => core::array::from_fn(|i| sg * pow_positive(a, self.nu[i])),
         }
     }
 
