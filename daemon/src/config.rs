@@ -103,6 +103,17 @@ pub struct IpcConfig {
     /// Once a supervisor heartbeat has been seen, its absence for this long while the drive is
     /// enabled is a fault (controlled stop), s.
     pub supervisor_timeout_s: f64,
+    /// A command issued (its `issued_ns`, the sender's CLOCK_MONOTONIC) longer ago than this when
+    /// exod's bus thread takes it is rejected as stale, s (default 0.25). A command that waited
+    /// that long was decided on a state of the knee that no longer holds.
+    #[serde(default = "default_command_max_age_s")]
+    pub command_max_age_s: f64,
+}
+
+/// The default of [`IpcConfig::command_max_age_s`]: 250 ms, far above a healthy round trip
+/// (sub-millisecond), far below a human's reaction to what the knee is doing.
+pub const fn default_command_max_age_s() -> f64 {
+    0.25
 }
 
 /// The paper's experiment scenarios as the simulated rig reproduces them.
@@ -408,6 +419,12 @@ impl Config {
         if !(self.ipc.supervisor_timeout_s.is_finite() && (0.01..=10.0).contains(&self.ipc.supervisor_timeout_s)) {
             return Err(bad("ipc.supervisor_timeout_s", "must be between 0.01 and 10 s"));
         }
+        if !(self.ipc.command_max_age_s.is_finite() && (0.01..=2.0).contains(&self.ipc.command_max_age_s)) {
+            return Err(bad(
+                "ipc.command_max_age_s",
+                "must be between 0.01 and 2 s: older commands are a stale stream, not a slow client",
+            ));
+        }
         if self.ipc.prefix.is_empty()
             || !self.ipc.prefix.chars().all(|c| c.is_ascii_alphanumeric() || "-_/".contains(c))
         {
@@ -521,6 +538,19 @@ impl JointConfig {
                 return Err((format!("{name}.substeps"), "must be in 1..=100".into()));
             }
         }
+        // The law runs on λ_k·bandwidth^k: a bandwidth that is positive but extreme (1e-300,
+        // 1e100) makes those 0 or inf, an observer that never converges or always blows up.
+        let g = self.sosmcc_gains();
+        for (name, o) in
+            [("sosmcc.observer_unmatched", g.observer_unmatched), ("sosmcc.observer_matched", g.observer_matched)]
+        {
+            if !o.lambda.iter().all(|l| l.is_finite() && *l >= f64::MIN_POSITIVE) {
+                return Err((
+                    format!("{name}.bandwidth"),
+                    format!("scales the observer gains out of range (λ·bandwidth^k = {:?})", o.lambda),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -604,6 +634,30 @@ mod tests {
         let text = DEFAULT_CONFIG.replace("torque_limit_nm = ", "torque_limit_nm = -");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(e.contains("joint[0].torque_limit_nm"), "{e}");
+    }
+
+    /// The command age limit defaults to 0.25 s and is range-checked by name.
+    #[test]
+    fn command_max_age_defaults_and_is_validated() {
+        let text = DEFAULT_CONFIG.replace("command_max_age_s = 0.25\n", "");
+        assert_eq!(Config::parse(&text, "x.toml").unwrap().ipc.command_max_age_s, 0.25);
+        for bad_value in ["0", "-1", "5.0", "nan"] {
+            let text = DEFAULT_CONFIG.replace("command_max_age_s = 0.25", &format!("command_max_age_s = {bad_value}"));
+            let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+            assert!(e.contains("ipc.command_max_age_s"), "{bad_value}: {e}");
+        }
+    }
+
+    /// A positive but extreme observer bandwidth is rejected: the scaled gains would vanish or
+    /// overflow (found by the config fuzz target).
+    #[test]
+    fn extreme_observer_bandwidth_is_rejected() {
+        for bw in ["1.012e-320", "1e100"] {
+            let text = DEFAULT_CONFIG.replacen("bandwidth = 40.0", &format!("bandwidth = {bw}"), 1);
+            assert_ne!(text, DEFAULT_CONFIG);
+            let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+            assert!(e.contains("observer_unmatched.bandwidth"), "{e}");
+        }
     }
 
     /// A control step apart from the period is only for the lockstep CAN emulator, and never

@@ -15,6 +15,7 @@
 use crate::config::{Config, JointConfig, RigKind};
 use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtReply, RtRequest};
 use crate::rt::alloc_count::thread_allocations;
+use crate::rt::deadline::Deadlines;
 use crate::rt::histogram::{Histogram, Summary};
 use crate::rt::os;
 use crate::rt::spsc::{self, Consumer, Producer};
@@ -73,7 +74,7 @@ struct Shared {
 pub struct RunStats {
     /// Cycles run.
     pub cycles: u64,
-    /// Cycles that overran their period.
+    /// Period boundaries missed (a stall of k periods counts k).
     pub overruns: u64,
     /// Wake-up latency: actual wake − deadline, ns (after warm-up).
     pub wake_latency_ns: Summary,
@@ -183,12 +184,13 @@ fn control_thread<R: Rig>(
     let mut compute_hist = Histogram::default();
     let mut sample = StateSample::new();
     sample.no_rt = u8::from(no_rt);
-    let (mut overruns, mut consecutive, mut sequence) = (0u64, 0u32, 0u64);
+    let mut sequence = 0u64;
     let mut alloc_base = 0u64;
     let start = os::now_ns();
-    let mut deadline = start + period_ns;
+    let mut deadlines = Deadlines::new(start, period_ns, overrun_limit);
     let mut stopping = false;
     loop {
+        let deadline = deadlines.deadline_ns();
         os::sleep_until(deadline);
         let wake = os::now_ns();
         let late = wake.saturating_sub(deadline);
@@ -210,19 +212,20 @@ fn control_thread<R: Rig>(
             shared.fault_base.store(os::thread_minor_faults(), Ordering::Release);
             shared.warm.store(true, Ordering::Release);
         }
-        // Overrun accounting: if this cycle ran past the next deadline, skip to the next period
-        // boundary instead of bursting through the missed ones.
-        deadline += period_ns;
+        // Overrun accounting: every period boundary this cycle's end passed is a cycle without a
+        // fresh torque (a stall of k periods counts k, all in a row); the next deadline is the
+        // next boundary, no burst through the missed ones.
         let end = os::now_ns();
-        if end >= deadline {
-            overruns += 1;
-            consecutive += 1;
-            deadline += (end - deadline) / period_ns * period_ns + period_ns;
-            if consecutive == overrun_limit {
-                lp.raise_fault(&mut sink, fault::OVERRUN, &origin_bytes("loop"));
+        if deadlines.cycle_ended(end).limit_reached {
+            // Cut: raise_fault writes zero torque to the rig now, so the torque acting from the
+            // next period on is zero. The sample already filled by this cycle is brought up to
+            // date, so the state stream shows the fault with the torque that is really applied.
+            lp.raise_fault(&mut sink, fault::OVERRUN, &origin_bytes("loop"));
+            sample.fault_bits = lp.fault_bits();
+            sample.mode = lp.mode().to_raw();
+            for (slot, t) in sample.joints.iter_mut().zip(lp.torques()) {
+                slot.torque_command = *t;
             }
-        } else {
-            consecutive = 0;
         }
         if cycles > WARMUP_CYCLES {
             wake_hist.record(late);
@@ -230,8 +233,8 @@ fn control_thread<R: Rig>(
         }
         let t = &mut sample.timing;
         t.cycles = cycles;
-        t.overruns = overruns;
-        t.consecutive_overruns = consecutive as u64;
+        t.overruns = deadlines.overruns();
+        t.consecutive_overruns = deadlines.consecutive();
         if cycles.is_multiple_of(64) {
             t.wake_latency_ns = percentiles(wake_hist.summary());
             t.compute_ns = percentiles(compute_hist.summary());
@@ -250,7 +253,7 @@ fn control_thread<R: Rig>(
     let minor_faults = os::thread_minor_faults().saturating_sub(shared.fault_base.load(Ordering::Acquire));
     RunStats {
         cycles: shared.rt_cycles.load(Ordering::Relaxed),
-        overruns,
+        overruns: deadlines.overruns(),
         wake_latency_ns: wake_hist.summary(),
         compute_ns: compute_hist.summary(),
         allocations_in_loop: allocations,
@@ -304,11 +307,104 @@ fn set_gain(j: &mut JointConfig, id: GainId, value: f64) -> f64 {
     std::mem::replace(slot, value)
 }
 
+/// A command stamped this far in the future of exod's CLOCK_MONOTONIC is rejected. Sender and
+/// exod read the same clock on the same host, so a correct sender is never ahead at all; the
+/// margin only absorbs nothing-but-rounding, and a stamp beyond it is a bug or a forgery.
+const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+/// Senders remembered at once (each for at most `command_max_age_s`): bounds the bus thread's
+/// memory whatever the clients do.
+const MAX_SENDERS: usize = 1024;
+/// Request ids remembered per sender (within `command_max_age_s`).
+const MAX_IDS_PER_SENDER: usize = 64;
+
+/// Who sent a command: its origin and the sender instance in the high half of its request id.
+type SenderKey = ([u8; ipc::ORIGIN_LEN], u32);
+
+/// What the desk remembers of one sender, for at most `command_max_age_s`: anything older is
+/// rejected as stale anyway, so forgetting it then cannot let a replay through.
+#[derive(Default)]
+struct SenderLog {
+    /// The newest `issued_ns` that passed the check.
+    last_issued_ns: u64,
+    /// Request ids seen, with their `issued_ns`, oldest first.
+    ids: std::collections::VecDeque<(u64, u64)>,
+}
+
+/// The freshness gate of case 6 (a stale command stream): every command but `stop` must be
+/// stamped, no older than `ipc.command_max_age_s`, not from the future, and not a replay.
+struct Freshness {
+    max_age_ns: u64,
+    senders: HashMap<SenderKey, SenderLog>,
+}
+
+impl Freshness {
+    fn new(max_age_s: f64) -> Self {
+        Freshness { max_age_ns: (max_age_s * 1e9) as u64, senders: HashMap::new() }
+    }
+
+    /// Check `cmd` taken at exod's monotonic `now_ns`; a command that passes is remembered.
+    fn check(&mut self, cmd: &ipc::Command, now_ns: u64) -> Result<(), (ReasonCode, String)> {
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let issued = cmd.issued_ns;
+        if issued == 0 {
+            return Err((ReasonCode::Stale, "not stamped (issued_ns = 0): the sender gave no time of issue".into()));
+        }
+        if issued > now_ns.saturating_add(FUTURE_TOLERANCE_NS) {
+            return Err((
+                ReasonCode::Stale,
+                format!("issued {:.1} ms in the future of exod's CLOCK_MONOTONIC", ms(issued - now_ns)),
+            ));
+        }
+        let age = now_ns.saturating_sub(issued);
+        if age > self.max_age_ns {
+            return Err((
+                ReasonCode::Stale,
+                format!(
+                    "issued {:.1} ms ago, older than ipc.command_max_age_s = {:.1} ms",
+                    ms(age),
+                    ms(self.max_age_ns)
+                ),
+            ));
+        }
+        let horizon = now_ns.saturating_sub(self.max_age_ns.saturating_add(FUTURE_TOLERANCE_NS));
+        self.senders.retain(|_, log| {
+            while log.ids.front().is_some_and(|&(_, t)| t < horizon) {
+                log.ids.pop_front();
+            }
+            !log.ids.is_empty() || log.last_issued_ns >= horizon
+        });
+        let key: SenderKey = (cmd.origin, (cmd.request_id >> 32) as u32);
+        if !self.senders.contains_key(&key) && self.senders.len() >= MAX_SENDERS {
+            return Err((ReasonCode::Busy, format!("more than {MAX_SENDERS} command senders within the age limit")));
+        }
+        let log = self.senders.entry(key).or_default();
+        if log.ids.iter().any(|&(id, _)| id == cmd.request_id) {
+            return Err((ReasonCode::Replayed, format!("request id {:#x} was already answered", cmd.request_id)));
+        }
+        if issued < log.last_issued_ns {
+            return Err((
+                ReasonCode::Replayed,
+                format!(
+                    "issued {:.1} ms before the last command accepted from this sender",
+                    ms(log.last_issued_ns - issued)
+                ),
+            ));
+        }
+        if log.ids.len() >= MAX_IDS_PER_SENDER {
+            log.ids.pop_front();
+        }
+        log.ids.push_back((cmd.request_id, issued));
+        log.last_issued_ns = issued;
+        Ok(())
+    }
+}
+
 /// The bus thread's view of the joints, used to validate commands and build laws.
 struct CommandDesk {
     joints: Vec<JointConfig>,
     active: Vec<ControllerKind>,
     period: f64,
+    freshness: Freshness,
 }
 
 /// A validated command, or why not. Gains changes carry the joint config to commit once the
@@ -333,7 +429,8 @@ impl CommandDesk {
         }
     }
 
-    fn decide(&self, cmd: &ipc::Command) -> Decision {
+    /// Validate `cmd`, taken at exod's monotonic `now_ns`.
+    fn decide(&mut self, cmd: &ipc::Command, now_ns: u64) -> Decision {
         if !cmd.has_current_protocol() {
             return Decision::Reject(
                 ReasonCode::ProtocolMismatch,
@@ -344,6 +441,13 @@ impl CommandDesk {
             Ok(k) => k,
             Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
         };
+        // A stop only takes torque away (a ramp, never a drop): it must work however late or
+        // often it arrives. Everything else that is stale, early or replayed is refused.
+        if kind != CommandKind::Stop {
+            if let Err((reason, text)) = self.freshness.check(cmd, now_ns) {
+                return Decision::Reject(reason, text);
+            }
+        }
         match kind {
             CommandKind::Enable => Decision::Forward(RtCommand::Enable, None),
             CommandKind::Disable => Decision::Forward(RtCommand::Disable, None),
@@ -522,7 +626,7 @@ fn bus_thread(
         while let Some(request) = server.receive()? {
             busy = true;
             let cmd: ipc::Command = *request;
-            match desk.decide(&cmd) {
+            match desk.decide(&cmd, os::now_ns()) {
                 Decision::Reject(reason, text) => {
                     let _ = request.send_copy(CommandReply::reject(cmd.request_id, reason, &text));
                 }
@@ -613,8 +717,6 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         );
     }
 
-    let rig = build_rig(cfg)?;
-    let lp = ControlLoop::new(rig, cfg);
     let shared = Arc::new(Shared::default());
     let (state_tx, state_rx) = spsc::channel::<StateSample>(4096);
     let (event_tx, event_rx) = spsc::channel::<Event>(256);
@@ -629,6 +731,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         joints: cfg.joints.clone(),
         active: cfg.joints.iter().map(|j| j.controller.into()).collect(),
         period: lc.control_dt(),
+        freshness: Freshness::new(cfg.ipc.command_max_age_s),
     };
 
     let supervisor_timeout = Duration::from_secs_f64(cfg.ipc.supervisor_timeout_s);
@@ -649,6 +752,19 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         std::thread::sleep(Duration::from_millis(5));
     }
 
+    // The rig last, right before the loop: once the CAN bring-up is done the drives watch
+    // exod's heartbeat, which only the loop sends; everything slow (memory, iceoryx2 services)
+    // is ready by now, so the first cycle follows within the drives' consumer time.
+    let rig = match build_rig(cfg) {
+        Ok(rig) => rig,
+        Err(e) => {
+            // Let the IPC thread take its services down before the error ends the process.
+            shared.rt_done.store(true, Ordering::Release);
+            let _ = bus.join();
+            return Err(e);
+        }
+    };
+    let lp = ControlLoop::new(rig, cfg);
     let period_ns = (lc.period_s * 1e9).round() as u64;
     let stop_after_ns = opts.duration.map(|d| (d * 1e9) as u64);
     let (priority, cpu, no_rt) = (lc.priority, lc.cpu.min(os::number_of_cpus() - 1), opts.no_rt);
@@ -700,4 +816,139 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     shared.rt_done.store(true, Ordering::Release);
     bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const NOW: u64 = 1_000_000_000_000; // exod's monotonic now, ns
+    const MS: u64 = 1_000_000;
+
+    fn desk() -> CommandDesk {
+        let cfg = Config::default_config();
+        CommandDesk {
+            joints: cfg.joints.clone(),
+            active: cfg.joints.iter().map(|j| j.controller.into()).collect(),
+            period: cfg.control_loop.control_dt(),
+            freshness: Freshness::new(cfg.ipc.command_max_age_s),
+        }
+    }
+
+    fn cmd(kind: CommandKind, origin: &str, id: u64, issued_ns: u64) -> ipc::Command {
+        ipc::Command::new(kind).with_origin(origin).with_request_id(id).with_issued_ns(issued_ns)
+    }
+
+    fn reason(d: Decision) -> Option<(ReasonCode, String)> {
+        match d {
+            Decision::Forward(..) => None,
+            Decision::Reject(r, t) => Some((r, t)),
+        }
+    }
+
+    #[test]
+    fn a_fresh_command_is_forwarded() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 1, NOW - MS), NOW)).is_none());
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 2, NOW), NOW)).is_none());
+        // Exactly at the limit (0.25 s) is still in time.
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 7, NOW - 250 * MS), NOW)).is_none());
+    }
+
+    #[test]
+    fn a_stale_command_is_rejected_with_its_age() {
+        let mut d = desk();
+        let (r, text) = reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1, NOW - 1_000 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("1000.0 ms ago") && text.contains("command_max_age_s"), "{text}");
+        let (r, _) = reason(d.decide(&cmd(CommandKind::SetController, "m", 2, NOW - 251 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+    }
+
+    #[test]
+    fn an_unstamped_command_is_stale() {
+        let mut d = desk();
+        let (r, text) = reason(d.decide(&ipc::Command::new(CommandKind::Enable), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("not stamped"), "{text}");
+    }
+
+    #[test]
+    fn a_command_from_the_future_is_rejected_beyond_the_tolerance() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "a", 1, NOW + FUTURE_TOLERANCE_NS), NOW)).is_none());
+        let (r, text) = reason(d.decide(&cmd(CommandKind::Enable, "a", 2, NOW + 5 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("future"), "{text}");
+    }
+
+    #[test]
+    fn a_replayed_request_id_is_rejected_even_if_fresh() {
+        let mut d = desk();
+        let c = cmd(CommandKind::Enable, "exoctl", 5 << 32 | 1, NOW - 10 * MS);
+        assert!(reason(d.decide(&c, NOW)).is_none());
+        let (r, text) = reason(d.decide(&c, NOW + MS)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        assert!(text.contains("already answered"), "{text}");
+        // The same id with a newer stamp is still a replay.
+        let (r, _) = reason(d.decide(&c.with_issued_ns(NOW), NOW + MS)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        // A rejected command's id is remembered too: a replay of it is refused as a replay.
+        let mut bad = cmd(CommandKind::SetGains, "exoctl", 5 << 32 | 2, NOW).with_joint(0);
+        bad.push_gain(ipc::GainId::K1, f64::NAN).unwrap();
+        assert_eq!(reason(d.decide(&bad, NOW)).unwrap().0, ReasonCode::NotFinite);
+        assert_eq!(reason(d.decide(&bad, NOW)).unwrap().0, ReasonCode::Replayed);
+    }
+
+    #[test]
+    fn a_command_older_than_the_last_accepted_from_its_sender_is_a_replay() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 9 << 32 | 2, NOW - 5 * MS), NOW)).is_none());
+        let (r, text) =
+            reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 9 << 32 | 1, NOW - 20 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        assert!(text.contains("before the last command"), "{text}");
+        // Another sender instance (another pid) with the same origin is ordered on its own, and
+        // so is another origin.
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 8 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 9 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
+    }
+
+    #[test]
+    fn stop_is_never_refused_for_its_age_or_as_a_replay() {
+        let mut d = desk();
+        let stop = cmd(CommandKind::Stop, "exo-supervisor", 3, NOW - 10_000 * MS);
+        for _ in 0..3 {
+            assert!(reason(d.decide(&stop, NOW)).is_none());
+        }
+        assert!(reason(d.decide(&ipc::Command::new(CommandKind::Stop), NOW)).is_none());
+    }
+
+    #[test]
+    fn the_memory_of_senders_is_bounded_and_forgotten_after_the_age_limit() {
+        let mut d = desk();
+        for i in 0..2000u64 {
+            let c = cmd(CommandKind::Enable, &format!("s{i}"), 1, NOW);
+            let r = reason(d.decide(&c, NOW));
+            if i < MAX_SENDERS as u64 {
+                assert!(r.is_none());
+            } else {
+                assert_eq!(r.unwrap().0, ReasonCode::Busy);
+            }
+        }
+        assert_eq!(d.freshness.senders.len(), MAX_SENDERS);
+        // A second later all of them are past the age limit and forgotten.
+        let later = NOW + 1_000 * MS;
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "new", 1, later), later)).is_none());
+        assert_eq!(d.freshness.senders.len(), 1);
+        // Many ids from one sender: the log stays bounded, ordering still catches old stamps.
+        for n in 0..500u64 {
+            let _ = d.decide(&cmd(CommandKind::Enable, "busy", n, later + n), later + n);
+        }
+        assert!(d.freshness.senders.values().all(|l| l.ids.len() <= MAX_IDS_PER_SENDER));
+        assert_eq!(
+            reason(d.decide(&cmd(CommandKind::Enable, "busy", 3, later + 3), later + 500)).unwrap().0,
+            ReasonCode::Replayed
+        );
+    }
 }

@@ -1,8 +1,13 @@
 //! `exod run` as a process: state stream continuity to a separate subscriber, the command round
-//! trip, SIGTERM, the privilege check, and the control thread's allocation/page-fault record.
+//! trip, SIGTERM, the privilege check, the control thread's allocation/page-fault record, and
+//! the fault-injection cases that need a whole process: a stalled process (SIGSTOP, case 21's
+//! monotonic jump), CPU stress (case 17), a stale command stream (case 6).
 
+use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{Command, CommandKind, CommandReply, Controller, DaemonMode, GainId, ReasonCode};
+use exo_ipc_types::{Command, CommandKind, CommandReply, Controller, DaemonMode, GainId, ReasonCode, StateSample};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
 use std::path::PathBuf;
 use std::process::{Child, Command as Process, Stdio};
 use std::time::{Duration, Instant};
@@ -11,10 +16,20 @@ fn exod() -> Process {
     Process::new(env!("CARGO_BIN_EXE_exod"))
 }
 
-/// A config like the shipped one but on its own iceoryx2 prefix, so tests never meet each other.
+/// The overrun limit of tests about something else. A stall counts every period it lasts, so on
+/// a loaded test machine (parallel tests, builds, a VM's stolen time) ten missed periods in a
+/// row happen without real-time guarantees, and the consecutive-overrun stop would latch a fault
+/// in the middle of a test of commands or heartbeats. The stop itself is tested on its own, with
+/// the limit put back ([`overrun_stop_at`]).
+const LOAD_TOLERANT_OVERRUN_LIMIT: &str = "overrun_limit = 1000000";
+
+/// A config like the shipped one but on its own iceoryx2 prefix, so tests never meet each other,
+/// with the load-tolerant overrun limit.
 fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Namespace) {
     let prefix = format!("exotest_{}_{label}", std::process::id());
-    let text = exo_daemon::config::DEFAULT_CONFIG.replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""));
+    let text = exo_daemon::config::DEFAULT_CONFIG
+        .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
+        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT);
     let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("exod.toml");
@@ -26,7 +41,14 @@ fn is_root() -> bool {
     nix::unistd::geteuid().is_root()
 }
 
+/// CLOCK_MONOTONIC now, ns: the clock exod checks a command's `issued_ns` against.
+fn now_ns() -> u64 {
+    exo_daemon::rt::os::now_ns()
+}
+
+/// Sends `cmd` (stamped now unless the caller stamped it) and waits for the reply.
 fn wait_reply(client: &bus::CommandClient, cmd: Command) -> CommandReply {
+    let cmd = if cmd.issued_ns == 0 { cmd.with_issued_ns(now_ns()) } else { cmd };
     let pending = client.send_copy(cmd).expect("send command");
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(5) {
@@ -163,7 +185,7 @@ fn refuses_without_privileges() {
 /// locked) it also takes no page faults. Reported by `--stats-json`.
 #[test]
 fn control_thread_allocates_nothing() {
-    let (cfg, _) = config("alloc", |t| t.replace("overrun_limit = 10", "overrun_limit = 100000"));
+    let (cfg, _) = config("alloc", |t| t);
     let stats = std::env::temp_dir().join(format!("exod-stats-{}.json", std::process::id()));
     let rt = is_root();
     let mut args = vec!["--duration", "2", "--stats-json", stats.to_str().unwrap()];
@@ -285,4 +307,315 @@ fn supervisor_heartbeat_loss_stops_the_drive() {
     assert_eq!(s.mode(), Ok(DaemonMode::Fault));
     child.kill().unwrap();
     child.wait().unwrap();
+}
+
+/// Real-time scheduling when the test can have it (root), so that the machine's other load does
+/// not trip the loop's own overrun stop in the middle of a test about something else.
+fn rt_args() -> Vec<&'static str> {
+    if is_root() {
+        vec![]
+    } else {
+        vec!["--no-rt"]
+    }
+}
+
+/// The consecutive-overrun stop at `limit` (the shipped config says 10).
+fn overrun_stop_at(limit: u32) -> impl Fn(String) -> String {
+    move |t| t.replace(LOAD_TOLERANT_OVERRUN_LIMIT, &format!("overrun_limit = {limit}"))
+}
+
+/// An exod child that is killed if the test fails before it ends it.
+struct Running(Child);
+
+impl std::ops::Deref for Running {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Running {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn signal(child: &Child, sig: Signal) {
+    kill(Pid::from_raw(child.id() as i32), sig).expect("signal exod");
+}
+
+fn open_state(node: &bus::BusNode, ns: &Namespace) -> bus::StateSubscriber {
+    let start = Instant::now();
+    loop {
+        match bus::open_state_subscriber(node, ns, 4096) {
+            Ok(s) => return s,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("exod's state service never appeared: {e}"),
+        }
+    }
+}
+
+/// Drains `sub` into `seen` until `done(seen)` holds or `timeout` passes; returns whether it held.
+fn collect_until(
+    sub: &bus::StateSubscriber,
+    seen: &mut Vec<StateSample>,
+    timeout: Duration,
+    done: impl Fn(&[StateSample]) -> bool,
+) -> bool {
+    let t0 = Instant::now();
+    loop {
+        while let Some(s) = sub.receive().unwrap() {
+            seen.push(*s);
+        }
+        if done(seen) {
+            return true;
+        }
+        if t0.elapsed() > timeout {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// Sequence gaps in what a subscriber received.
+fn gaps(seen: &[StateSample]) -> usize {
+    seen.windows(2).filter(|w| w[1].sequence != w[0].sequence + 1).count()
+}
+
+const OVERRUN: u64 = 1 << fault::OVERRUN;
+
+/// Waits until exod has run enabled and fault-free for 300 cycles. A fault the machine's load
+/// caused before the injection (the overrun stop is live in these tests) is reset and the drive
+/// enabled again, at most a few times: the injection must start from a clean state.
+fn clean_and_enabled(
+    client: &bus::CommandClient,
+    sub: &bus::StateSubscriber,
+    seen: &mut Vec<StateSample>,
+    next_id: &mut u64,
+) -> StateSample {
+    for _ in 0..5 {
+        let from = seen.len();
+        let ok = collect_until(sub, seen, Duration::from_secs(10), |s| {
+            let run = &s[from..];
+            run.iter().any(|l| l.fault_bits != 0)
+                || run.iter().rev().take_while(|l| l.mode() == Ok(DaemonMode::Enabled)).count() > 300
+        });
+        let last = *seen.last().expect("exod publishes");
+        if ok && last.fault_bits == 0 && last.mode() == Ok(DaemonMode::Enabled) {
+            return last;
+        }
+        eprintln!("exod not clean before the injection (fault bits {:#x}): reset and enable", last.fault_bits);
+        for kind in [CommandKind::ResetFault, CommandKind::Enable] {
+            *next_id += 1;
+            let r = wait_reply(client, Command::new(kind).with_origin("exod-test").with_request_id(*next_id));
+            eprintln!("{kind}: {} {}", r.is_accepted(), r.reason_text());
+        }
+    }
+    panic!("exod never ran enabled and fault-free for 300 cycles");
+}
+
+/// Case 17/21 (a stall; for the process, the monotonic clock jumping ahead): exod SIGSTOPped
+/// for 50 ms (50 periods) counts 50 missed periods in a row, not one, so the consecutive-overrun
+/// stop (10) trips: the overrun fault alone is latched, mode fault, and the torque is zero in
+/// the very cycle whose accounting reached the limit (the first cycle after the stall) and in
+/// every cycle after; the loop keeps cycling. After reset-fault and enable, a 2 ms stall is
+/// counted (at least one missed period) and trips the stop exactly if its run reached the limit.
+#[test]
+fn a_stalled_process_counts_every_missed_period_and_cuts_the_torque() {
+    let (cfg, ns) = config("stall", overrun_stop_at(10));
+    let mut child = Running(spawn(&rt_args(), &cfg));
+    let node = bus::create_node("exod-test-stall").unwrap();
+    let sub = open_state(&node, &ns);
+    let client = bus::open_command_client(&node, &ns).unwrap();
+    let mut seen = Vec::new();
+    let mut id = 0;
+    let before = clean_and_enabled(&client, &sub, &mut seen, &mut id);
+    assert!(before.joints()[0].torque_command != 0.0, "the knee is driven before the stall");
+    let from = seen.len();
+
+    signal(&child, Signal::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(50));
+    signal(&child, Signal::SIGCONT);
+    let faulted = |s: &[StateSample]| s[from..].iter().any(|l| l.fault_bits != 0);
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(5), faulted), "no fault after a 50 ms stall");
+    // Everything up to the fault and 300 cycles beyond it.
+    let at = from + seen[from..].iter().position(|s| s.fault_bits != 0).unwrap();
+    let cycle = seen[at].cycle;
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(5), |s| s.last().unwrap().cycle > cycle + 300));
+    let detect = seen[at];
+    let k = detect.timing.consecutive_overruns;
+    assert_eq!(detect.fault_bits, OVERRUN, "the overrun fault (code 0) alone");
+    assert_eq!(detect.mode(), Ok(DaemonMode::Fault));
+    assert!(k >= 45, "a 50 ms stall at 1 ms is ~50 missed periods in a row, counted {k}");
+    assert!(detect.timing.overruns >= before.timing.overruns + 45);
+    let prev = seen[at - 1];
+    assert_eq!(prev.sequence + 1, detect.sequence);
+    assert!(
+        prev.fault_bits == 0 && prev.timing.consecutive_overruns < 10,
+        "the limit was reached in the cutting cycle"
+    );
+    for s in &seen[at..] {
+        assert_eq!(s.joints()[0].torque_command, 0.0, "torque after the cut, cycle {}", s.cycle);
+        assert_eq!((s.fault_bits, s.mode()), (OVERRUN, Ok(DaemonMode::Fault)));
+    }
+    eprintln!(
+        "50 ms stall: {k} missed periods in a row; fault and zero torque in cycle {} (the first after the stall; \
+         the cycle before it: torque {:.3} N·m)",
+        detect.cycle,
+        prev.joints()[0].torque_command
+    );
+
+    // Recovery, then a stall below the limit.
+    let before = clean_and_enabled(&client, &sub, &mut seen, &mut id);
+    let from = seen.len();
+    signal(&child, Signal::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(2));
+    signal(&child, Signal::SIGCONT);
+    let cycle = before.cycle;
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(5), |s| s.last().unwrap().cycle > cycle + 300));
+    let after = &seen[from..];
+    let k = after.iter().map(|s| s.timing.consecutive_overruns).max().unwrap();
+    let last = after.last().unwrap();
+    assert!(last.timing.overruns > before.timing.overruns, "a 2 ms stall misses at least one period");
+    assert_eq!(last.fault_bits & OVERRUN != 0, k >= 10, "the stop trips exactly when {k} in a row reach the limit 10");
+    eprintln!("2 ms stall: {k} missed periods in a row, fault: {}", last.fault_bits & OVERRUN != 0);
+    assert_eq!(gaps(&seen), 0, "the state stream lost nothing across the stalls");
+    signal(&child, Signal::SIGTERM);
+    assert_eq!(child.wait().unwrap().code(), Some(0));
+}
+
+/// Case 17: exod (ordinary scheduling) under `stress-ng --cpu 2` for 4 s. No timing is asserted,
+/// only consistency: the overrun and cycle counts in the last published sample equal the ones
+/// in `--stats-json`; every boundary either ran a cycle or was counted as missed; every sample
+/// showing 10 or more consecutive overruns also shows the latched overrun fault and zero torque;
+/// and a latched overrun fault was preceded by such a run (when the stream has no gap).
+#[test]
+fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
+    let has_stress = Process::new("stress-ng").arg("--version").output().is_ok_and(|o| o.status.success());
+    if !has_stress {
+        eprintln!(
+            "\n!!!!!!!! stress-ng is NOT installed: fault-injection case 17 (CPU stress) was NOT RUN.\n\
+             !!!!!!!! apt-get install stress-ng; EXO_REQUIRE_STRESS=1 turns this into a failure.\n"
+        );
+        assert_ne!(std::env::var("EXO_REQUIRE_STRESS").as_deref(), Ok("1"), "EXO_REQUIRE_STRESS=1: stress-ng missing");
+        return;
+    }
+    let (cfg, ns) = config("stress", overrun_stop_at(10));
+    let stats = std::env::temp_dir().join(format!("exod-stress-{}.json", std::process::id()));
+    let duration_s = 5u64;
+    let d = duration_s.to_string();
+    let mut child = Running(spawn(&["--no-rt", "--duration", &d, "--stats-json", stats.to_str().unwrap()], &cfg));
+    let node = bus::create_node("exod-test-stress").unwrap();
+    let sub = open_state(&node, &ns);
+    let mut seen = Vec::new();
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| !s.is_empty()));
+    let mut stress = Process::new("stress-ng")
+        .args(["--cpu", "2", "--timeout", "4s", "--quiet"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("stress-ng starts");
+    let status = loop {
+        while let Some(s) = sub.receive().unwrap() {
+            seen.push(*s);
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    let _ = stress.kill();
+    let _ = stress.wait();
+    std::thread::sleep(Duration::from_millis(100));
+    while let Some(s) = sub.receive().unwrap() {
+        seen.push(*s);
+    }
+    assert!(status.success(), "exod exit status {status}");
+    let st: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&stats);
+    let last = seen.last().unwrap();
+    let (cycles, overruns) = (st["cycles"].as_u64().unwrap(), st["overruns"].as_u64().unwrap());
+    let fault_bits = st["fault_bits"].as_u64().unwrap();
+    assert_eq!(last.timing.cycles, cycles, "cycles: last sample vs --stats-json");
+    assert_eq!(last.timing.overruns, overruns, "overruns: last sample vs --stats-json");
+    assert_eq!(last.fault_bits, fault_bits);
+    assert!(
+        cycles + overruns + 1 >= duration_s * 1000,
+        "{cycles} cycles + {overruns} missed < {duration_s} s of periods"
+    );
+    let limit = 10;
+    let max_run = seen.iter().map(|s| s.timing.consecutive_overruns).max().unwrap();
+    for s in seen.iter().filter(|s| s.timing.consecutive_overruns >= limit) {
+        assert!(s.fault_bits & OVERRUN != 0, "cycle {}: {limit}+ in a row without the fault", s.cycle);
+        assert_eq!(s.joints()[0].torque_command, 0.0, "cycle {}: torque after the cut", s.cycle);
+    }
+    let tripped = fault_bits & OVERRUN != 0;
+    if max_run >= limit {
+        assert!(tripped);
+    }
+    let gap_count = gaps(&seen);
+    if tripped && gap_count == 0 {
+        assert!(max_run >= limit, "overrun fault without {limit} in a row in the stream");
+    }
+    eprintln!(
+        "stress-ng --cpu 2: {cycles} cycles, {overruns} missed periods, longest run {max_run}, overrun stop: {tripped}, \
+         stream gaps {gap_count}, exod lost_samples {}",
+        st["lost_samples"]
+    );
+}
+
+/// Case 6: a stale command stream. Commands stamped 1 s in the past or 1 s in the future are
+/// rejected as stale (a stale enable does not enable), a replay of an answered request and a
+/// command issued before the last accepted one from the same sender as replayed; a fresh one is
+/// accepted, and an old `stop` still works. The loop runs on: no fault, no sequence gap.
+#[test]
+fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
+    let (cfg, ns) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
+    let mut child = Running(spawn(&rt_args(), &cfg));
+    let node = bus::create_node("exod-test-stale").unwrap();
+    let sub = open_state(&node, &ns);
+    let client = bus::open_command_client(&node, &ns).unwrap();
+    let mut seen = Vec::new();
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > 200));
+    let sender = 77u64 << 32;
+    let cmd = |kind, n: u64, issued: u64| {
+        Command::new(kind).with_origin("exod-test").with_request_id(sender | n).with_issued_ns(issued)
+    };
+
+    let r = wait_reply(&client, cmd(CommandKind::Enable, 1, now_ns() - 1_000_000_000));
+    assert!(!r.is_accepted());
+    assert_eq!(r.reason_code(), Ok(ReasonCode::Stale), "{}", r.reason_text());
+    assert!(r.reason_text().contains("ms ago") && r.reason_text().contains("command_max_age_s"), "{}", r.reason_text());
+    let r = wait_reply(&client, cmd(CommandKind::Enable, 2, now_ns() + 1_000_000_000));
+    assert_eq!(r.reason_code(), Ok(ReasonCode::Stale), "{}", r.reason_text());
+    assert!(r.reason_text().contains("future"), "{}", r.reason_text());
+
+    let fresh = cmd(CommandKind::SetController, 3, now_ns()).with_joint(0).with_controller(Controller::Pd);
+    let r = wait_reply(&client, fresh);
+    assert!(r.is_accepted(), "fresh: {}", r.reason_text());
+    let r = wait_reply(&client, fresh);
+    assert_eq!(r.reason_code(), Ok(ReasonCode::Replayed), "{}", r.reason_text());
+    let older = cmd(CommandKind::Enable, 4, fresh.issued_ns - 1_000_000);
+    let r = wait_reply(&client, older);
+    assert_eq!(r.reason_code(), Ok(ReasonCode::Replayed), "{}", r.reason_text());
+    let r = wait_reply(&client, cmd(CommandKind::Stop, 5, now_ns() - 10_000_000_000));
+    assert!(r.is_accepted(), "an old stop still stops: {}", r.reason_text());
+
+    let n = seen.len();
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(5), |s| s.len() > n + 300));
+    for s in &seen {
+        assert_eq!(s.mode(), Ok(DaemonMode::Disabled), "nothing enabled the drive (cycle {})", s.cycle);
+        assert_eq!(s.fault_bits, 0);
+        assert_eq!(s.joints()[0].torque_command, 0.0);
+    }
+    assert_eq!(gaps(&seen), 0, "the loop ran on without a gap");
+    signal(&child, Signal::SIGTERM);
+    assert_eq!(child.wait().unwrap().code(), Some(0));
 }

@@ -263,5 +263,11 @@ wire_enum! {
         FaultActive = 8 => "fault_active",
         /// The command's `protocol_version` differs from the daemon's.
         ProtocolMismatch = 9 => "protocol_mismatch",
+        /// The command's `issued_ns` is older than `ipc.command_max_age_s`, unset, or in the
+        /// future: a stale (or forged) command stream must not move the knee.
+        Stale = 10 => "stale",
+        /// The command repeats one already answered (same origin and request id) or was issued
+        /// before the last one accepted from the same sender.
+        Replayed = 11 => "replayed",
     }
 }

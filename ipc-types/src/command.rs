@@ -11,7 +11,7 @@ use crate::{ALL_JOINTS, MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REP
 /// One `(gain, value)` pair of a [`CommandKind::SetGains`] command.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::GainSetting::v1")]
+#[type_name("exo::GainSetting::v2")]
 pub struct GainSetting {
     /// Raw [`GainId`]; read with [`GainSetting::id`]. 0 marks an unused slot.
     pub id: u16,
@@ -50,6 +50,13 @@ pub struct GainsFull;
 /// | `SetController`   | `joint`, `controller`                  |
 /// | `SetGains`        | `joint`, `gain_count`, `gains`         |
 ///
+/// Every command carries the sender's `CLOCK_MONOTONIC` time of issue (`issued_ns`; same host,
+/// so comparable across processes). exod rejects a command older than `ipc.command_max_age_s`
+/// or from the future ([`ReasonCode::Stale`]), and a replay ([`ReasonCode::Replayed`]): a
+/// request id it has already seen, or a command issued before the last one it accepted from the
+/// same sender (origin and the high half of the request id). A command that cannot move the
+/// knee, [`CommandKind::Stop`], is exempt: a stop must always work.
+///
 /// ```
 /// use exo_ipc_types::{Command, CommandKind, GainId};
 ///
@@ -60,7 +67,7 @@ pub struct GainsFull;
 /// ```
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::Command::v1")]
+#[type_name("exo::Command::v2")]
 pub struct Command {
     /// [`PROTOCOL_VERSION`] of the sender; exod rejects other versions with
     /// [`ReasonCode::ProtocolMismatch`].
@@ -71,8 +78,14 @@ pub struct Command {
     pub joint: u8,
     /// Raw [`Controller`] for [`CommandKind::SetController`]; read with [`Command::controller`].
     pub controller: u8,
-    /// Request id chosen by the client; echoed in [`CommandReply::request_id`].
+    /// Request id chosen by the client; echoed in [`CommandReply::request_id`]. Its high 32 bits
+    /// name the sender instance (exo-client-common puts the pid there), its low 32 bits count;
+    /// exod orders commands per origin and sender instance.
     pub request_id: u64,
+    /// The sender's `CLOCK_MONOTONIC` when it issued the command, ns (`clock_gettime`; the
+    /// clients' `CommandSender` stamps it on every send); 0 means "not stamped" and is rejected
+    /// as stale.
+    pub issued_ns: u64,
     /// Who asks (program / user name): NUL-padded UTF-8 (ASCII recommended).
     pub origin: [u8; ORIGIN_LEN],
     /// Number of meaningful entries in `gains` (≤ [`MAX_GAINS_PER_COMMAND`]).
@@ -85,10 +98,11 @@ pub struct Command {
 
 impl Command {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::Command::v1";
+    pub const TYPE_NAME: &'static str = "exo::Command::v2";
 
     /// A command of `kind` with the current [`PROTOCOL_VERSION`], addressed to [`ALL_JOINTS`],
-    /// request id 0, controller PD, no gains, empty origin.
+    /// request id 0, controller PD, no gains, empty origin, not stamped (`issued_ns` 0: stamp
+    /// it with [`Command::with_issued_ns`] before sending).
     pub const fn new(kind: CommandKind) -> Self {
         Command {
             protocol_version: PROTOCOL_VERSION,
@@ -96,6 +110,7 @@ impl Command {
             joint: ALL_JOINTS,
             controller: 0,
             request_id: 0,
+            issued_ns: 0,
             origin: [0; ORIGIN_LEN],
             gain_count: 0,
             reserved: [0; 7],
@@ -118,6 +133,12 @@ impl Command {
     /// Returns the command with `request_id` set.
     pub const fn with_request_id(mut self, request_id: u64) -> Self {
         self.request_id = request_id;
+        self
+    }
+
+    /// Returns the command with `issued_ns` set (the sender's `CLOCK_MONOTONIC`, ns).
+    pub const fn with_issued_ns(mut self, issued_ns: u64) -> Self {
+        self.issued_ns = issued_ns;
         self
     }
 
@@ -185,7 +206,7 @@ impl Command {
 /// exod's answer to one [`Command`].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("exo::CommandReply::v1")]
+#[type_name("exo::CommandReply::v2")]
 pub struct CommandReply {
     /// [`PROTOCOL_VERSION`] of the daemon.
     pub protocol_version: u32,
@@ -203,7 +224,7 @@ pub struct CommandReply {
 
 impl CommandReply {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::CommandReply::v1";
+    pub const TYPE_NAME: &'static str = "exo::CommandReply::v2";
 
     /// An acceptance of request `request_id` ([`ReasonCode::Ok`], empty text).
     pub const fn accept(request_id: u64) -> Self {

@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 1);
+    assert_eq!(PROTOCOL_VERSION, 2);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -172,7 +172,7 @@ fn command_layout() {
     assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
     assert_layout!(
         Command,
-        size = 184,
+        size = 192,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -180,10 +180,11 @@ fn command_layout() {
             (joint, 6, 1),
             (controller, 7, 1),
             (request_id, 8, 8),
-            (origin, 16, ORIGIN_LEN),
-            (gain_count, 48, 1),
-            (reserved, 49, 7),
-            (gains, 56, 16 * MAX_GAINS_PER_COMMAND),
+            (issued_ns, 16, 8),
+            (origin, 24, ORIGIN_LEN),
+            (gain_count, 56, 1),
+            (reserved, 57, 7),
+            (gains, 64, 16 * MAX_GAINS_PER_COMMAND),
         ]
     );
     assert_layout!(
@@ -230,10 +231,10 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v1"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v1"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v1"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v1"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -242,7 +243,7 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v1");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
 }
 
 #[test]
@@ -333,6 +334,8 @@ fn code_values_are_pinned() {
             (7, "busy"),
             (8, "fault_active"),
             (9, "protocol_mismatch"),
+            (10, "stale"),
+            (11, "replayed"),
         ]
     );
 }
@@ -354,7 +357,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 9);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

@@ -7,12 +7,18 @@
 //! [`InFlight::poll`] then sends it again (same request id) every [`RESEND_INTERVAL`] until a
 //! server is there or the caller gives up. A request that reached a server is never re-sent
 //! (it could run twice).
+//!
+//! Every send stamps the command with the sender's `CLOCK_MONOTONIC` ([`crate::clock::monotonic_ns`]): exod
+//! rejects a command older than its `ipc.command_max_age_s`, so a stale command stream (a client
+//! that hung between building and sending, a queue that delivered late) never moves the knee. A
+//! re-send to a server that was not there yet gets a fresh stamp: exod never saw the first one.
 
 use std::time::{Duration, Instant};
 
 use exo_ipc_types::bus::{BusError, CommandClient, PendingReply};
 use exo_ipc_types::{Command, CommandReply};
 
+use crate::clock::monotonic_ns;
 use crate::connect::Bus;
 
 /// How often a request that reached no server is sent again.
@@ -74,8 +80,8 @@ impl CommandSender {
         &self.origin
     }
 
-    /// Stamps `cmd` with a fresh request id and this sender's origin and sends it. Returns at
-    /// once; poll the result.
+    /// Stamps `cmd` with a fresh request id, this sender's origin and the time of issue, and sends
+    /// it. Returns at once; poll the result.
     pub fn start(&mut self, mut cmd: Command) -> Result<InFlight, CommandError> {
         self.counter = self.counter.wrapping_add(1);
         cmd.request_id = self.id_base | (self.counter & 0xFFFF_FFFF);
@@ -118,6 +124,8 @@ pub struct InFlight {
 impl InFlight {
     fn send(&mut self, client: &CommandClient) -> Result<(), CommandError> {
         self.pending = None; // frees its request slot first
+                             // Stamped at each send: only a send that reached no server is ever repeated.
+        self.cmd.issued_ns = monotonic_ns();
         let pending = client.send_copy(self.cmd).map_err(|e| CommandError::Send(format!("{e:?}")))?;
         self.last_send = Instant::now();
         if pending.number_of_server_connections() > 0 {
@@ -127,7 +135,7 @@ impl InFlight {
         Ok(())
     }
 
-    /// The command as sent (with its request id and origin).
+    /// The command as sent (with its request id, origin and time of issue).
     pub fn command(&self) -> &Command {
         &self.cmd
     }
