@@ -59,8 +59,9 @@ pub enum UnitsError {
     /// `motor_increments_per_rev` is 0.
     #[error("motor increments per revolution must be > 0")]
     ZeroIncrements,
-    /// A ratio is not finite and positive.
-    #[error("transmission ratio {0} must be finite and > 0")]
+    /// A ratio is not finite and positive, or so extreme that a conversion factor would
+    /// overflow or vanish.
+    #[error("transmission ratio {0} must be finite and > 0, and give finite, non-zero conversions")]
     BadRatio(f64),
     /// `rated_torque_mnm` is 0.
     #[error("rated torque must be > 0")]
@@ -146,11 +147,22 @@ impl Scaling {
             VelocityUnit::IncrementsPerSecond => rad_per_increment,
             VelocityUnit::RevolutionsPerMinute => s_motor * TAU / (60.0 * n),
         };
+        let nm_per_per_mille = f64::from(p.rated_torque_mnm) * 1e-6;
+        // A finite, positive N can still be extreme enough (subnormal, or near f64::MAX) that a
+        // factor is infinite or zero: every wire value would then read as ±inf or 0.
+        let finite_over_wire_range = rad_per_increment.is_normal()
+            && rad_s_per_velocity_unit.is_normal()
+            && (f64::from(i32::MAX) * rad_per_increment).is_finite()
+            && (f64::from(i32::MAX) * rad_s_per_velocity_unit).is_finite()
+            && (f64::from(i16::MAX) * nm_per_per_mille * n).is_finite();
+        if !finite_over_wire_range {
+            return Err(UnitsError::BadRatio(n));
+        }
         Ok(Self {
             p,
             rad_per_increment,
             rad_s_per_velocity_unit,
-            nm_per_per_mille: f64::from(p.rated_torque_mnm) * 1e-6,
+            nm_per_per_mille,
             torque_ratio: s_motor * n,
             rad_per_count: s_enc * TAU / p.encoder_counts_per_rev as f64,
         })
@@ -286,6 +298,15 @@ mod tests {
             p.pulley_ratio = 1e200;
         };
         assert!(matches!(bad(huge), UnitsError::BadRatio(_)));
+        // Found by tests/fuzz (can_frames): a product that is finite and positive but subnormal
+        // made every position read as -inf; one near f64::MAX made it read as 0.
+        let tiny = |p: &mut ScalingParams| {
+            p.gear_ratio = 8.854494587438971e-159;
+            p.pulley_ratio = 8.854494587438971e-159;
+        };
+        assert!(matches!(bad(tiny), UnitsError::BadRatio(_)));
+        assert!(matches!(bad(|p| p.gear_ratio = 1e305), UnitsError::BadRatio(_)));
+        assert!(matches!(bad(|p| p.gear_ratio = 1e-310), UnitsError::BadRatio(_)));
         assert_eq!(bad(|p| p.rated_torque_mnm = 0), UnitsError::ZeroRatedTorque);
         assert_eq!(bad(|p| p.encoder_counts_per_rev = 0), UnitsError::BadEncoderResolution(0));
         assert!(matches!(bad(|p| p.encoder_counts_per_rev = (1 << 32) + 1), UnitsError::BadEncoderResolution(_)));
