@@ -5,6 +5,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
+# The CPU-stress overrun test (safety case 17) loads the machine with stress-ng.
+command -v stress-ng >/dev/null 2>&1 || need_apt+=(stress-ng)
+# libfuzzer-sys (the fuzz targets) compiles libFuzzer's C++.
+command -v c++ >/dev/null 2>&1 || need_apt+=(g++)
 if [ ${#need_apt[@]} -gt 0 ] && [ "$(id -u)" = 0 ]; then
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
 fi
@@ -17,8 +21,11 @@ cargo fmt --all --check
 echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --release -- -D warnings
 echo "== cargo test"
-cargo test --workspace --release
+EXO_REQUIRE_STRESS=1 cargo test --workspace --release
 echo "== systemd units"
 bash tests/systemd/verify.sh
 echo "== vcan loopback suite"
 bash tests/vcan/run.sh
+echo "== fuzz (${FUZZ_SECONDS:-10} s per target)"
+rustfmt --edition 2021 --config-path rustfmt.toml --check tests/fuzz/fuzz_targets/*.rs
+bash tests/fuzz/run.sh
