@@ -265,7 +265,7 @@ impl<R: Rig> ControlLoop<R> {
             RigFault::SensorTimeout { .. } => fault::SENSOR_TIMEOUT,
             RigFault::DriveFault { .. } => fault::DRIVE,
             RigFault::HeartbeatTimeout { .. } => fault::HEARTBEAT,
-            RigFault::BusError { .. } => fault::BUS,
+            RigFault::BusError { .. } | RigFault::BusConflict { .. } => fault::BUS,
             RigFault::SendFailed { .. } | RigFault::ReceiveFailed { .. } => fault::IO,
         };
         self.raise_fault(sink, bit, &origin_bytes("rig"));

@@ -87,6 +87,7 @@ fn fault_kind(f: &RigFault) -> &'static str {
         RigFault::DriveFault { .. } => "drive_fault",
         RigFault::HeartbeatTimeout { .. } => "heartbeat_timeout",
         RigFault::BusError { .. } => "bus_error",
+        RigFault::BusConflict { .. } => "bus_conflict",
         RigFault::SendFailed { .. } => "send_failed",
         RigFault::ReceiveFailed { .. } => "receive_failed",
     }
@@ -194,7 +195,10 @@ fn main() -> Result<()> {
         read_wait.push(monotonic_ns().saturating_sub(sync));
         let r = readings[0];
         let enabled = rig.is_enabled();
-        let torque = if enabled && r.fresh {
+        // As exod's loop does: once running, a cycle without a fresh sample runs the law on the
+        // held one (the rig counts the miss; missing_pdo_limit in a row is a fault); only the
+        // start waits for a fresh sample.
+        let torque = if enabled && (r.fresh || enabled_at.is_some()) {
             if enabled_at.is_none() {
                 enabled_at = Some(k);
                 first_enabled_at.get_or_insert(k);
@@ -294,6 +298,10 @@ fn main() -> Result<()> {
         "heartbeats_sent": st.heartbeats_sent, "rx_frames": st.rx_frames,
         "missing_pdos": st.missing_pdos, "late_pdos": st.late_pdos, "duplicate_pdos": st.duplicate_pdos,
         "bad_pdos": st.bad_pdos, "error_frames": st.error_frames, "emcys": st.emcys,
+        "error_warnings": st.error_warnings, "error_passives": st.error_passives,
+        "max_tx_error_counter": st.max_tx_error_counter, "max_rx_error_counter": st.max_rx_error_counter,
+        "foreign_frames": st.foreign_frames,
+        "missing_total": js.map(|s| s.missing_total),
         "send_failures": st.send_failures, "fault_events": st.fault_events,
         "complete_cycles": st.complete_cycles,
         "max_pdo_latency_us": st.max_pdo_latency_ns as f64 / 1000.0,

@@ -48,6 +48,14 @@ pub enum RigFault {
         /// Error class bits from the error frame's CAN id.
         class: u32,
     },
+    /// A frame arrived with a COB-ID that only exod produces on this bus (NMT 0x000, SYNC
+    /// 0x080, a drive's RPDO1 0x200 + n, exod's heartbeat 0x700 + master): a second producer
+    /// is on the bus, and the drives may be obeying it.
+    #[error("CAN bus conflict: another node sent COB-ID {cob_id:#05x}, which only exod may produce")]
+    BusConflict {
+        /// The CAN id of the foreign frame.
+        cob_id: u32,
+    },
     /// Sending failed (ENOBUFS, ENETDOWN, ...): the errno.
     #[error("CAN send failed (errno {errno})")]
     SendFailed {

@@ -10,10 +10,11 @@
 
 use super::{monotonic_ns, pin_to_cpu, set_fifo, Common};
 use anyhow::{Context, Result};
-use exo_bench::can::{bus_load, BusPlan, RawCan, ANSWER_ID, SYNC_ID, WORST_CASE_FRAME_BITS};
+use exo_bench::can::{RawCan, ANSWER_ID, SYNC_ID};
 use exo_bench::env::Environment;
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{percentiles, ratio, round3, Percentiles};
+use exo_drivers::can::config::{frame_bits_worst_case, BusPlan};
 use serde_json::json;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -253,39 +254,42 @@ fn read_rtt(path: &std::path::Path) -> Option<(Percentiles, serde_json::Value)> 
     (v.get("samples")?.as_u64()? > 0).then_some((p, v))
 }
 
+/// The plan exod's config validation checks (`exo_drivers::can::config::BusPlan`), with the
+/// CAN rig's default heartbeat periods (50 ms).
+fn bus_plan(period_s: f64, bitrate: f64) -> BusPlan {
+    BusPlan { period_s, bitrate_bps: bitrate, node_heartbeat_period_s: 0.05, master_heartbeat_period_s: 0.05 }
+}
+
 /// The markdown bus-load table.
 pub fn bus_load_table(a: &BusLoadArgs) -> String {
+    let plan = bus_plan(a.period_s, a.bitrate);
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "Classic CAN at {:.0} kbit/s, {} ms cycle: per cycle one SYNC for the bus; per joint RPDO1, drive TPDO1, drive TPDO2, encoder TPDO1; heartbeats of 2 nodes per joint and of exod every 50 ms, amortised.\n",
+        "Classic CAN at {:.0} kbit/s, {} ms cycle (`exo_drivers::can::config::BusPlan`, what exod's config validation checks against `rig.can.max_bus_load`): per cycle one SYNC for the bus; per joint RPDO1, drive TPDO1, drive TPDO2, encoder TPDO1; heartbeats of 2 nodes per joint and of exod every 50 ms, amortised. Every frame at the worst case for its data length (SYNC {} bits, RPDO1 {}, TPDO1/TPDO2 {} each, encoder TPDO1 {}, heartbeat {}; an 8-byte frame would be {}).\n",
         a.bitrate / 1e3,
-        a.period_s * 1e3
+        a.period_s * 1e3,
+        frame_bits_worst_case(0),
+        frame_bits_worst_case(4),
+        frame_bits_worst_case(6),
+        frame_bits_worst_case(4),
+        frame_bits_worst_case(1),
+        frame_bits_worst_case(8),
     );
-    let _ = writeln!(s, "| joints | bits/cycle, every frame {WORST_CASE_FRAME_BITS} bits | load | bits/cycle, real lengths (worst-case stuffing) | load |");
-    let _ = writeln!(s, "|---:|---:|---:|---:|---:|");
+    let _ = writeln!(s, "| joints | bits/cycle | load |");
+    let _ = writeln!(s, "|---:|---:|---:|");
     for n in 1..=a.joints {
-        let w = BusPlan::WORST_CASE;
-        let r = BusPlan::WIRE_CONTRACT;
-        let _ = writeln!(
-            s,
-            "| {n} | {:.1} | {:.1} % | {:.1} | {:.1} % |",
-            w.bits_per_cycle(n, a.period_s),
-            100.0 * bus_load(n, a.period_s, a.bitrate),
-            r.bits_per_cycle(n, a.period_s),
-            100.0 * r.load(n, a.period_s, a.bitrate)
-        );
+        let _ = writeln!(s, "| {n} | {:.1} | {:.1} % |", plan.bits_per_cycle(n), 100.0 * plan.load(n));
     }
     let _ = writeln!(s);
-    for (name, plan) in [("every frame 135 bits", BusPlan::WORST_CASE), ("real lengths", BusPlan::WIRE_CONTRACT)] {
-        let _ = writeln!(
-            s,
-            "Joints per bus ({name}): {} at ≤ 100 %, {} at ≤ 70 %, {} at ≤ 50 %.",
-            plan.max_joints(a.period_s, a.bitrate, 1.0),
-            plan.max_joints(a.period_s, a.bitrate, 0.7),
-            plan.max_joints(a.period_s, a.bitrate, 0.5)
-        );
-    }
+    let _ = writeln!(
+        s,
+        "Each joint adds {:.1} % of the bus. Joints per bus: {} at ≤ 100 %, {} at ≤ 70 %, {} at ≤ 50 % (the default `max_bus_load`).",
+        100.0 * plan.load_per_joint(),
+        plan.max_joints(1.0),
+        plan.max_joints(0.7),
+        plan.max_joints(0.5)
+    );
     s
 }
 
@@ -327,14 +331,9 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     }
     out.metrics.insert("vcan_turnaround_ratio".into(), m);
     let table = BusLoadArgs { period_s: 0.001, bitrate: 1e6, joints: 6 };
+    let plan = bus_plan(0.001, 1e6);
     let loads: Vec<_> = (1..=6)
-        .map(|n| {
-            json!({
-                "joints": n,
-                "load_worst_case_135": round3(bus_load(n, 0.001, 1e6)),
-                "load_real_lengths": round3(BusPlan::WIRE_CONTRACT.load(n, 0.001, 1e6)),
-            })
-        })
+        .map(|n| json!({ "joints": n, "bits_per_cycle": plan.bits_per_cycle(n), "load": round3(plan.load(n)) }))
         .collect();
     out.details = json!({
         "reference": reference.as_ref().map(|(_, v)| v.clone()),
@@ -343,11 +342,11 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
         "exod": exod.as_ref().map(|(_, v)| v.clone()),
         "exod_file": exod_path,
         "bus_load_1mbit_1ms": loads,
+        "load_per_joint_1mbit_1ms": round3(plan.load_per_joint()),
         "joints_per_bus_1mbit_1ms": {
-            "worst_case_135_at_100pct": BusPlan::WORST_CASE.max_joints(0.001, 1e6, 1.0),
-            "worst_case_135_at_70pct": BusPlan::WORST_CASE.max_joints(0.001, 1e6, 0.7),
-            "real_lengths_at_100pct": BusPlan::WIRE_CONTRACT.max_joints(0.001, 1e6, 1.0),
-            "real_lengths_at_70pct": BusPlan::WIRE_CONTRACT.max_joints(0.001, 1e6, 0.7),
+            "at_100pct": plan.max_joints(1.0),
+            "at_70pct": plan.max_joints(0.7),
+            "at_50pct": plan.max_joints(0.5),
         },
         "bus_load_table_md": bus_load_table(&table),
     });

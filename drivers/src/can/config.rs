@@ -1,6 +1,17 @@
 //! [`CanRigConfig`]: what the CAN rig needs to know, as exod's config holds it under
 //! `[rig.can]` with one `[[rig.can.joint]]` per joint. Unknown keys are rejected; every value is
 //! checked by [`CanRigConfig::validate`], whose errors name the key (relative to `rig.can`).
+//!
+//! # Bus load
+//!
+//! [`BusPlan`] is the bus budget a config implies: per cycle one SYNC (0 data bytes) for the
+//! bus and, per joint, the drive's RPDO1 (4 bytes), TPDO1 (6) and TPDO2 (6) and the encoder's
+//! TPDO1 (4); the heartbeats (1 byte) of both nodes of every joint and exod's own, averaged
+//! over their periods. Every frame is charged its classic-CAN worst case for its data length
+//! ([`frame_bits_worst_case`]: 11-bit id, maximal bit stuffing, interframe space; 135 bits for
+//! 8 bytes). [`CanRigConfig::validate_for_period`] rejects a plan above `max_bus_load`: on a
+//! fuller bus the lowest-priority TPDOs (the encoder's) miss their deadline first, and the
+//! retransmissions after an error have no room.
 
 use serde::Deserialize;
 
@@ -129,6 +140,99 @@ fn d_boot() -> f64 {
 fn d_reset() -> f64 {
     0.5
 }
+fn d_bitrate() -> u32 {
+    1_000_000
+}
+fn d_max_load() -> f64 {
+    0.5
+}
+
+/// Worst-case length on the wire of a classic CAN data frame with an 11-bit identifier and
+/// `data_bytes` (0..=8, more counts as 8) data bytes, in bits: 47 fixed bits (frame, CRC, ACK,
+/// EOF and the 3-bit interframe space) + 8 per data byte + the stuff bits, at most one per 4
+/// bits of the 34 + 8n stuffed ones (Davis et al. 2007). 0 bytes: 55, 8 bytes: 135.
+pub const fn frame_bits_worst_case(data_bytes: u32) -> u32 {
+    let n = if data_bytes > 8 { 8 } else { data_bytes };
+    47 + 8 * n + (34 + 8 * n - 1) / 4
+}
+
+/// Data lengths of the frames of the wire contract ([`crate::canopen::pdo`]).
+const SYNC_BYTES: u32 = 0;
+const RPDO1_BYTES: u32 = 4;
+const DRIVE_TPDO1_BYTES: u32 = 6;
+const DRIVE_TPDO2_BYTES: u32 = 6;
+const ENCODER_TPDO1_BYTES: u32 = 4;
+const HEARTBEAT_BYTES: u32 = 1;
+
+/// The bus budget of a CAN rig: what one bus carries per cycle, charged at the worst case.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BusPlan {
+    /// Loop period: one SYNC and one set of PDOs per period, s.
+    pub period_s: f64,
+    /// Bit rate of the bus, bit/s.
+    pub bitrate_bps: f64,
+    /// Heartbeat period of every node, s (0: none).
+    pub node_heartbeat_period_s: f64,
+    /// Period of exod's own heartbeat, s (0: none).
+    pub master_heartbeat_period_s: f64,
+}
+
+impl BusPlan {
+    /// The SYNC's bits per cycle, shared by all joints.
+    pub const SYNC_BITS: u32 = frame_bits_worst_case(SYNC_BYTES);
+    /// The cyclic PDOs of one joint per cycle, bits: RPDO1, drive TPDO1 and TPDO2, encoder
+    /// TPDO1.
+    pub const PDO_BITS_PER_JOINT: u32 = frame_bits_worst_case(RPDO1_BYTES)
+        + frame_bits_worst_case(DRIVE_TPDO1_BYTES)
+        + frame_bits_worst_case(DRIVE_TPDO2_BYTES)
+        + frame_bits_worst_case(ENCODER_TPDO1_BYTES);
+    /// One heartbeat frame, bits.
+    pub const HEARTBEAT_BITS: u32 = frame_bits_worst_case(HEARTBEAT_BYTES);
+    /// CANopen nodes per joint, each with its heartbeat: the drive and the joint encoder.
+    pub const NODES_PER_JOINT: u32 = 2;
+
+    fn heartbeat_bits_per_cycle(&self, period: f64) -> f64 {
+        if period > 0.0 {
+            f64::from(Self::HEARTBEAT_BITS) * self.period_s / period
+        } else {
+            0.0
+        }
+    }
+
+    /// Bits one joint adds per cycle: its PDOs and its nodes' heartbeats.
+    pub fn bits_per_joint(&self) -> f64 {
+        f64::from(Self::PDO_BITS_PER_JOINT)
+            + f64::from(Self::NODES_PER_JOINT) * self.heartbeat_bits_per_cycle(self.node_heartbeat_period_s)
+    }
+
+    /// Bits on the bus per cycle with `joints` joints.
+    pub fn bits_per_cycle(&self, joints: usize) -> f64 {
+        f64::from(Self::SYNC_BITS)
+            + self.heartbeat_bits_per_cycle(self.master_heartbeat_period_s)
+            + joints as f64 * self.bits_per_joint()
+    }
+
+    /// The fraction of the bus's capacity (1.0 = 100 %) that `joints` joints use; infinite
+    /// for a period or bit rate that is not positive.
+    pub fn load(&self, joints: usize) -> f64 {
+        let capacity = self.period_s * self.bitrate_bps;
+        if !(capacity.is_finite() && capacity > 0.0) {
+            return f64::INFINITY;
+        }
+        self.bits_per_cycle(joints) / capacity
+    }
+
+    /// The fraction one joint adds ([`BusPlan::load`] of n + 1 joints minus that of n).
+    pub fn load_per_joint(&self) -> f64 {
+        self.load(1) - self.load(0)
+    }
+
+    /// The most joints whose load stays at or below `max_load` (0 if not even one fits), up to
+    /// [`CanRigConfig::MAX_JOINTS`].
+    pub fn max_joints(&self, max_load: f64) -> usize {
+        (1..=CanRigConfig::MAX_JOINTS).take_while(|&n| self.load(n) <= max_load).last().unwrap_or(0)
+    }
+}
 
 /// The CAN rig (`[rig.can]`). Times are in seconds; the defaults suit a real 1 Mbit/s bus
 /// at 1 kHz, and every one of them can be raised for a slow bus or a virtual machine.
@@ -184,6 +288,15 @@ pub struct CanRigConfig {
     /// How bring-up resets the nodes (`nmt_reset`: "communication" (default), "node", "none").
     #[serde(default)]
     pub nmt_reset: NmtReset,
+    /// Bit rate of the bus, bit/s (`bitrate_bps`, default 1 000 000; classic CAN, 10 000 to
+    /// 1 000 000). Only for the bus-load check: the interface's bit rate is set by the system
+    /// (systemd-networkd), not by exod.
+    #[serde(default = "d_bitrate")]
+    pub bitrate_bps: u32,
+    /// The most of the bus's capacity the plan may use, a fraction (`max_bus_load`, default
+    /// 0.5, in (0, 1]): [`CanRigConfig::validate_for_period`] rejects more (see [`BusPlan`]).
+    #[serde(default = "d_max_load")]
+    pub max_bus_load: f64,
     /// The joints, in the rig's joint order (`[[rig.can.joint]]`).
     #[serde(rename = "joint")]
     pub joints: Vec<CanJointConfig>,
@@ -291,6 +404,16 @@ impl CanRigConfig {
         if !(1..=1000).contains(&self.missing_pdo_limit) {
             return Err(err("missing_pdo_limit", format!("{} must be in 1..=1000", self.missing_pdo_limit)));
         }
+        if !(10_000..=1_000_000).contains(&self.bitrate_bps) {
+            return Err(err(
+                "bitrate_bps",
+                format!("{} bit/s must be in 10000..=1000000 (classic CAN)", self.bitrate_bps),
+            ));
+        }
+        let l = self.max_bus_load;
+        if !(l.is_finite() && l > 0.0 && l <= 1.0) {
+            return Err(err("max_bus_load", format!("{l} must be in (0, 1]: a fraction of the bus's capacity")));
+        }
         if self.sdo_retries > 10 {
             return Err(err("sdo_retries", format!("{} must be at most 10", self.sdo_retries)));
         }
@@ -354,7 +477,35 @@ impl CanRigConfig {
                 format!("{} s must be at least two loop periods ({} s)", self.heartbeat_timeout_s, 2.0 * period_s),
             ));
         }
+        let plan = self.bus_plan(period_s);
+        let load = plan.load(self.joints.len());
+        if load > self.max_bus_load {
+            return Err(err(
+                "max_bus_load",
+                format!(
+                    "{} joint(s) at a {} s period on {} bit/s load the bus to {:.1} % (worst case, {:.1} bits per \
+                     cycle), above max_bus_load = {:.1} %; {} joint(s) fit",
+                    self.joints.len(),
+                    period_s,
+                    self.bitrate_bps,
+                    100.0 * load,
+                    plan.bits_per_cycle(self.joints.len()),
+                    100.0 * self.max_bus_load,
+                    plan.max_joints(self.max_bus_load)
+                ),
+            ));
+        }
         Ok(())
+    }
+
+    /// The bus budget of this config at a loop period of `period_s`.
+    pub fn bus_plan(&self, period_s: f64) -> BusPlan {
+        BusPlan {
+            period_s,
+            bitrate_bps: f64::from(self.bitrate_bps),
+            node_heartbeat_period_s: self.node_heartbeat_period_s,
+            master_heartbeat_period_s: self.master_heartbeat_period_s,
+        }
     }
 }
 
@@ -375,6 +526,8 @@ sdo_retries = 2
 boot_timeout_s = 5.0
 fault_reset_timeout_s = 0.5
 nmt_reset = "communication"
+bitrate_bps = 1000000
+max_bus_load = 0.5
 
 [[rig.can.joint]]
 drive_node = 1
@@ -456,6 +609,11 @@ mod tests {
             (|c| c.node_heartbeat_period_s = 70.0, "node_heartbeat_period_s"),
             (|c| c.sdo_timeout_s = -1.0, "sdo_timeout_s"),
             (|c| c.sdo_retries = 11, "sdo_retries"),
+            (|c| c.bitrate_bps = 2_000_000, "bitrate_bps"),
+            (|c| c.bitrate_bps = 0, "bitrate_bps"),
+            (|c| c.max_bus_load = 0.0, "max_bus_load"),
+            (|c| c.max_bus_load = 1.5, "max_bus_load"),
+            (|c| c.max_bus_load = f64::NAN, "max_bus_load"),
             (|c| c.joints.clear(), "joint"),
             (|c| c.joints[0].gear_ratio = 0.0, "joint[0].gear_ratio"),
             (|c| c.joints[0].pulley_ratio = f64::INFINITY, "joint[0].pulley_ratio"),
@@ -474,6 +632,59 @@ mod tests {
         let c = example();
         assert_eq!(c.validate_for_period(0.1).unwrap_err().key, "master_heartbeat_period_s");
         assert_eq!(c.validate_for_period(0.0).unwrap_err().key, "(loop period)");
+    }
+
+    #[test]
+    fn worst_case_frame_lengths() {
+        assert_eq!(frame_bits_worst_case(8), 135);
+        assert_eq!(frame_bits_worst_case(9), 135);
+        assert_eq!(frame_bits_worst_case(0), 55);
+        assert_eq!(frame_bits_worst_case(1), 65);
+        assert_eq!(frame_bits_worst_case(4), 95);
+        assert_eq!(frame_bits_worst_case(6), 115);
+        assert_eq!(BusPlan::PDO_BITS_PER_JOINT, 95 + 115 + 115 + 95);
+    }
+
+    #[test]
+    fn one_joint_at_1khz_on_1mbit_and_the_joints_that_fit() {
+        let plan = example().bus_plan(0.001);
+        // SYNC 55 + exod's heartbeat 65/50 + 420 PDO bits + 2 heartbeats 65/50 = 478.9 bits.
+        assert!((plan.bits_per_cycle(1) - 478.9).abs() < 1e-9, "{}", plan.bits_per_cycle(1));
+        assert!((plan.load(1) - 0.4789).abs() < 1e-9);
+        assert!((plan.load_per_joint() - 0.4226).abs() < 1e-9);
+        // 2 joints: 90.1 %: one joint per bus at the default 50 %, two up to 100 %.
+        assert!((plan.load(2) - 0.9015).abs() < 1e-9);
+        assert_eq!(plan.max_joints(0.5), 1);
+        assert_eq!(plan.max_joints(1.0), 2);
+        assert_eq!(plan.max_joints(0.4), 0);
+        // at 500 Hz twice as many
+        assert_eq!(example().bus_plan(0.002).max_joints(0.5), 2);
+        assert!(example().bus_plan(0.0).load(1).is_infinite());
+    }
+
+    #[test]
+    fn a_plan_over_max_bus_load_is_rejected_with_the_load_and_what_fits() {
+        let mut c = example();
+        c.validate_for_period(0.001).unwrap();
+        let mut j = c.joints[0].clone();
+        j.drive_node = 3;
+        j.encoder_node = 4;
+        c.joints.push(j);
+        let e = c.validate_for_period(0.001).unwrap_err();
+        assert_eq!(e.key, "max_bus_load");
+        assert!(
+            e.reason.contains("90.1 %") && e.reason.contains("901.5 bits") && e.reason.contains("1 joint(s) fit"),
+            "{e}"
+        );
+        // the same two joints at 2 ms, or with a higher ceiling, are fine
+        c.validate_for_period(0.002).unwrap();
+        c.max_bus_load = 0.95;
+        c.validate_for_period(0.001).unwrap();
+        // a slow bus takes fewer
+        c.max_bus_load = 0.5;
+        c.bitrate_bps = 500_000;
+        let e = c.validate_for_period(0.002).unwrap_err();
+        assert!(e.reason.contains("on 500000 bit/s") && e.reason.contains("1 joint(s) fit"), "{e}");
     }
 
     #[test]

@@ -30,9 +30,23 @@
 //! | EMCY (error code ≠ 0) from a joint's drive or encoder | [`RigFault::DriveFault`] with the code |
 //! | statusword fault bit; the drive leaving Operation enabled unasked | [`RigFault::DriveFault`] |
 //! | a node's heartbeat older than `heartbeat_timeout_s`, or not Operational | [`RigFault::HeartbeatTimeout`] |
-//! | error frame: bus-off, error-passive, controller problem (warning, overflow) | [`RigFault::BusError`] |
+//! | error frame: bus-off, error-passive (the passive bit, or an error counter ≥ 128 in data 6/7), RX/TX overflow | [`RigFault::BusError`] |
+//! | error frame: error-warning (a counter ≥ 96) | none: counted ([`CanRigStats::error_warnings`]), the counters' maxima kept |
+//! | a frame with a COB-ID only exod produces (NMT, SYNC, a drive's RPDO1, exod's heartbeat) | [`RigFault::BusConflict`] |
 //! | a send fails (ENOBUFS, ENETDOWN, ...) | [`RigFault::SendFailed`] |
 //! | a receive fails | [`RigFault::ReceiveFailed`] |
+//!
+//! A missing TPDO is counted per kind ([`CanJointStatus::missing_in_row`], `missing_total`,
+//! [`CanRigStats::missing_pdos`]); the reading then holds the last good value of what that TPDO
+//! carries (θ and the statusword, velocity and torque, or q), and is not `fresh` when the
+//! drive's TPDO1 or the encoder's is missing; only `missing_pdo_limit` misses in a row are a
+//! fault. An isolated loss costs the law one cycle on a measurement one period old, which it
+//! tolerates; a run of them means the sensor is gone.
+//!
+//! exod's socket does not receive its own frames, so a frame with one of exod's COB-IDs comes
+//! from a second producer (a misconfigured node, a tool, a spoofer). The drives may already
+//! have obeyed it; exod cannot undo that, but it stops commanding anything but Disable voltage
+//! with zero torque until an operator resets.
 //!
 //! Nothing on the per-cycle path allocates; it blocks only in [`CanBus::wait`] up to the
 //! deadline.
@@ -120,6 +134,17 @@ pub struct CanRigStats {
     pub bad_pdos: u64,
     /// Error frames received.
     pub error_frames: u64,
+    /// Error frames reporting error-warning (a TX or RX error counter at 96 or more) without
+    /// error-passive: the bus is degrading but frames still get through, so no fault.
+    pub error_warnings: u64,
+    /// Error frames reporting error-passive (each one latches [`RigFault::BusError`]).
+    pub error_passives: u64,
+    /// Largest transmit error counter an error frame reported (data\[6\]), 0 if none did.
+    pub max_tx_error_counter: u8,
+    /// Largest receive error counter an error frame reported (data\[7\]), 0 if none did.
+    pub max_rx_error_counter: u8,
+    /// Frames with a COB-ID only exod produces (each one latches [`RigFault::BusConflict`]).
+    pub foreign_frames: u64,
     /// EMCY frames received (including error resets).
     pub emcys: u64,
     /// Sends that failed.
@@ -441,11 +466,33 @@ impl<B: CanBus> CanRig<B> {
                 if e.is_bus_off() {
                     self.bus_off = true;
                 }
-                let controller = e.class.contains(ErrorClass::CONTROLLER)
-                    && (e.controller.warning() || e.controller.overflow() || e.controller.passive());
-                if e.is_bus_off() || e.is_error_passive() || controller {
+                // Error-passive by the counters too (ISO 11898-1: > 127), in case a driver
+                // reports the counters without the status bit.
+                let mut passive_count = false;
+                if let Some(c) = e.counters {
+                    self.stats.max_tx_error_counter = self.stats.max_tx_error_counter.max(c.tx);
+                    self.stats.max_rx_error_counter = self.stats.max_rx_error_counter.max(c.rx);
+                    passive_count = c.tx >= 128 || c.rx >= 128;
+                }
+                let passive = e.is_error_passive() || passive_count;
+                let overflow = e.class.contains(ErrorClass::CONTROLLER) && e.controller.overflow();
+                if passive {
+                    self.stats.error_passives += 1;
+                } else if e.class.contains(ErrorClass::CONTROLLER) && e.controller.warning() {
+                    // A warning loses no frame yet: counted for the operator, no fault.
+                    self.stats.error_warnings += 1;
+                }
+                // Error-passive: this controller's error flags no longer destroy frames and it
+                // must wait before sending, so frames may be late or lost unnoticed; overflow:
+                // frames were lost. Either way the next measurement cannot be trusted.
+                if e.is_bus_off() || passive || overflow {
                     self.raise(RigFault::BusError { class: e.class.0 });
                 }
+            }
+            CobKind::Nmt | CobKind::Sync => self.foreign(f.id),
+            CobKind::Heartbeat(node) if node == self.master => self.foreign(f.id),
+            CobKind::Rpdo { number: 1, node } if matches!(self.roles[usize::from(node.get())], Role::Drive(_)) => {
+                self.foreign(f.id)
             }
             CobKind::Heartbeat(node) => {
                 let running = self.running;
@@ -531,6 +578,12 @@ impl<B: CanBus> CanRig<B> {
             self.stats.sum_pdo_latency_ns += lat;
             self.stats.max_pdo_latency_ns = self.stats.max_pdo_latency_ns.max(lat);
         }
+    }
+
+    /// A frame only exod may produce came from somebody else.
+    fn foreign(&mut self, cob_id: u32) {
+        self.stats.foreign_frames += 1;
+        self.raise(RigFault::BusConflict { cob_id });
     }
 
     fn drain(&mut self, collecting: bool) {

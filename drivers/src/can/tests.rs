@@ -10,7 +10,7 @@ use crate::can::emu::inject::Injection;
 use crate::can::emu::{plant_from_toml, EmuJointSpec, EmuOptions, RigEmulator};
 use crate::can::{BringUpError, CanRig, CanRigConfig};
 use crate::canopen::cia402::DriveState;
-use crate::canopen::error_frame::ErrorClass;
+use crate::canopen::error_frame::{ControllerStatus, ErrorClass};
 use crate::canopen::nmt::{encode_command, NmtCommand, NmtTarget};
 use crate::canopen::pdo::{self, DriveRpdo1};
 use crate::canopen::sdo::{encode_download, encode_upload, SdoError, SdoWrite};
@@ -236,37 +236,42 @@ fn every_cycle_is_sync_then_tpdos_then_exactly_one_rpdo() {
 fn the_knee_follows_a_setpoint_in_closed_loop() {
     let mut rig = up(&[]);
     enable(&mut rig);
+    let rms = track(&mut rig, 3000, |_| ());
+    assert!(rms < 1.0, "RMS error {rms}°");
+    assert_eq!(rig.stats().missing_pdos, 0);
+}
+
+/// The cascade PD follows 0° → 20° → 0° (period π s) for `cycles` cycles, every step
+/// checked to succeed; `each` sees every reading. The RMS tracking error after 0.5 s, degrees.
+fn track(rig: &mut TestRig, cycles: u32, mut each: impl FnMut(&JointReading)) -> f64 {
     let dt = PERIOD.as_secs_f64();
     let gains = PdGains { kp1: 32.0, kd1: 0.05, kp2: 200.0, kd2: 1.0, derivative_cutoff: 200.0 };
     let mut pd = CascadePd::new(gains, dt);
     // 0° to 20° and back, period π s
     let reference = Reference::from_degrees(10.0, &[(10.0, 2.0, -core::f64::consts::FRAC_PI_2)]).unwrap();
     let reference = reference.starting_at(0.0);
-    let first = step(&mut rig, 0.0).reading;
+    let first = step(rig, 0.0).reading;
     let m = |r: &JointReading| Measurement { q: r.q, theta: r.theta, torque_applied: r.torque_actual };
     pd.reset(&m(&first), &reference.sample(0.0));
     let mut sq = 0.0;
     let mut n = 0;
-    let mut reading = first;
-    for k in 1..=3000 {
-        let t = k as f64 * dt;
+    for k in 1..=cycles {
+        let t = f64::from(k) * dt;
         let r = reference.sample(t);
-        let s = step_with(&mut rig, |rd| pd.step(&m(rd), &r).0.clamp(-15.0, 15.0));
+        let s = step_with(rig, |rd| pd.step(&m(rd), &r).0.clamp(-15.0, 15.0));
         assert!(s.read.is_ok() && s.write.is_ok(), "{s:?}");
-        reading = s.reading;
+        let reading = s.reading;
+        each(&reading);
         if t > 0.5 {
             sq += (reading.q - r.d[0]).powi(2);
             n += 1;
         }
-        // the rig's q agrees with the plant's
+        // the rig's q agrees with the plant's (up to the one cycle a lost sample is held)
         let truth = rig.bus().peer.truth(0).unwrap();
-        assert!((reading.q - truth.q).abs() < 1e-3, "q {} vs {}", reading.q, truth.q);
+        assert!((reading.q - truth.q).abs() < 2e-3, "q {} vs {}", reading.q, truth.q);
+        assert!(reading.q.to_degrees().abs() < 25.0, "q {}°", reading.q.to_degrees());
     }
-    let rms = (sq / f64::from(n)).sqrt().to_degrees();
-    assert!(rms < 1.0, "RMS error {rms}°");
-    let q = reading.q.to_degrees();
-    assert!(q.abs() < 20.0, "final q {q}°");
-    assert_eq!(rig.stats().missing_pdos, 0);
+    (sq / f64::from(n)).sqrt().to_degrees()
 }
 
 /// Runs enabled with a holding torque until the fault latches; checks that the first RPDO1 at
@@ -466,7 +471,6 @@ fn leaving_operation_enabled_unasked_is_a_fault_not_a_re_enable() {
     enable(&mut rig);
     // somebody else (a service tool) sends a quick stop by SDO
     let n1 = NodeId::new(1).unwrap();
-    rig.bus_mut().inject(CanFrame::from_array(0x000, [0; 2])); // harmless: NMT with bad command
     let mut out = vec![];
     let now = rig.bus().now_ns();
     rig.bus_mut().peer.on_frame(now, &encode_download(n1, &SdoWrite::u16(0x6040, 0, 0x0002)), &mut out);
@@ -596,6 +600,8 @@ fn two_joints_are_brought_up_and_driven_independently() {
     j.encoder_node = 4;
     j.motor_inverted = true;
     c.joints.push(j);
+    // two joints at 1 kHz load a 1 Mbit/s bus to 90 %: above the default ceiling
+    c.max_bus_load = 0.95;
     let mut rig = up_with(&c, emulator(&c, &["drop-pdo:node=4:at=0.2"], 0.0));
     assert_eq!(rig.joints(), 2);
     rig.set_enabled(true).unwrap();
@@ -762,7 +768,19 @@ mod no_alloc {
     #[test]
     fn cycles_faults_and_resets_do_not_allocate() {
         let c = cfg();
-        let emu = emulator(&c, &["emcy:at=0.3", "drop-pdo:node=2:at=0.5:for=0.01", "bus-off:at=0.7:for=0.05"], 0.0);
+        let emu = emulator(
+            &c,
+            &[
+                "emcy:at=0.3",
+                "drop-pdo:node=2:at=0.5:for=0.01",
+                "bus-off:at=0.7:for=0.05",
+                "error-warning:at=0.2",
+                "error-passive:at=0.25:for=0.01",
+                "lossy:at=0.4:for=0.05:drop=0.3",
+                "delay-pdo:at=0.6:for=0.02:by=0.0008",
+            ],
+            0.0,
+        );
         let mut rig = CanRig::bring_up_on(Paused(MemBus::new(emu)), &c, PERIOD).unwrap();
         let mut readings = [JointReading::default()];
         ON.with(|on| on.set(true));
@@ -778,12 +796,17 @@ mod no_alloc {
             if k == 990 {
                 let _ = rig.set_enabled(false);
             }
+            if k == 850 {
+                paused(|| rig.bus_mut().0.inject(CanFrame::from_array(0x201, [0x0F, 0, 0, 1])));
+            }
             let _ = rig.is_enabled();
             let _ = rig.joint_status(0);
             paused(|| rig.bus_mut().0.advance_to(start + P_NS));
         }
         ON.with(|on| on.set(false));
-        assert!(rig.stats().fault_events >= 3, "{:?}", rig.stats());
+        let st = rig.stats();
+        assert!(st.fault_events >= 3 && st.error_warnings == 1 && st.foreign_frames == 1, "{st:?}");
+        assert!(st.late_pdos > 0 && st.missing_pdos > 0, "{st:?}");
         assert_eq!(ALLOCS.with(|n| n.get()), 0);
     }
 }
@@ -793,4 +816,190 @@ fn the_socketcan_rig_can_move_to_the_real_time_thread() {
     fn assert_send<T: Send>() {}
     assert_send::<CanRig<crate::can::SocketCanBus>>();
     assert_send::<BringUpError>();
+}
+
+#[test]
+fn error_warning_is_counted_not_a_fault() {
+    let mut rig = up(&["error-warning:at=0.05:for=0.1:tx=100"]);
+    enable(&mut rig);
+    for _ in 0..300 {
+        let s = step(&mut rig, 0.3);
+        assert!(s.begin.is_ok() && s.read.is_ok() && s.write.is_ok(), "{s:?}");
+    }
+    assert!(rig.is_enabled());
+    let st = rig.stats();
+    // the warning and the return to error-active
+    assert_eq!((st.error_frames, st.error_warnings, st.error_passives), (2, 1, 0), "{st:?}");
+    assert_eq!((st.max_tx_error_counter, st.max_rx_error_counter), (100, 0));
+    // an RX warning injected directly, with the counters: the same
+    rig.bus_mut().inject(CanFrame::from_array(
+        CAN_ERR_FLAG | ErrorClass::CONTROLLER | ErrorClass::COUNTERS,
+        [0, ControllerStatus::RX_WARNING, 0, 0, 0, 0, 3, 120],
+    ));
+    assert!(step(&mut rig, 0.3).begin.is_ok());
+    assert_eq!((rig.stats().error_warnings, rig.stats().max_rx_error_counter), (2, 120));
+}
+
+#[test]
+fn error_passive_after_a_warning_is_a_bus_error_in_the_same_cycle() {
+    let (rig, fault, lag) = fault_case(&["error-warning:at=0.05:tx=100", "error-passive:at=0.1:tx=130:rx=7"], 0.1);
+    assert_eq!(fault, RigFault::BusError { class: ErrorClass::CONTROLLER | ErrorClass::COUNTERS });
+    assert_eq!(lag, 0);
+    let st = rig.stats();
+    assert_eq!((st.error_warnings, st.error_passives), (1, 1), "{st:?}");
+    assert_eq!((st.max_tx_error_counter, st.max_rx_error_counter), (130, 7));
+}
+
+#[test]
+fn an_error_counter_at_128_is_error_passive_even_without_the_status_bit() {
+    let mut rig = up(&[]);
+    enable(&mut rig);
+    rig.bus_mut().inject(CanFrame::from_array(CAN_ERR_FLAG | ErrorClass::COUNTERS, [0, 0, 0, 0, 0, 0, 0, 128]));
+    let t = rig.bus().now_ns();
+    let s = step(&mut rig, 0.3);
+    assert_eq!(s.begin, Err(RigFault::BusError { class: ErrorClass::COUNTERS }));
+    assert!(rpdos_after(&rig, t).iter().all(is_safe));
+    assert_eq!(rig.stats().error_passives, 1);
+    // an overflow (frames lost) is a bus error too
+    let mut rig = up(&[]);
+    enable(&mut rig);
+    let ovf = [0, ControllerStatus::RX_OVERFLOW | ControllerStatus::RX_WARNING, 0, 0, 0, 0, 0, 0];
+    rig.bus_mut().inject(CanFrame::from_array(CAN_ERR_FLAG | ErrorClass::CONTROLLER, ovf));
+    assert_eq!(step(&mut rig, 0.3).begin, Err(RigFault::BusError { class: ErrorClass::CONTROLLER }));
+}
+
+#[test]
+fn five_percent_tpdo_loss_is_counted_held_and_tracked_without_a_fault() {
+    let mut c = cfg();
+    // With i.i.d. losses of p per TPDO, a run of L in a row starts with probability about
+    // p^L per TPDO: at p = 0.05 and the default L = 3 that is 3.75e-4 per cycle for three
+    // TPDOs, one sensor timeout every ~2.7 s at 1 kHz. L = 6 makes it ~5e-8.
+    c.missing_pdo_limit = 6;
+    let mut rig = up_with(&c, emulator(&c, &["lossy:at=0.02:drop=0.05:seed=1"], 0.0));
+    enable(&mut rig);
+    let mut prev: Option<JointReading> = None;
+    let (mut stale, mut held) = (0u32, 0u32);
+    let rms = track(&mut rig, 3000, |r| {
+        if let Some(p) = prev {
+            if !r.fresh {
+                stale += 1;
+                // what did not arrive is the last good value
+                if r.q == p.q || r.theta == p.theta {
+                    held += 1;
+                }
+            }
+        }
+        prev = Some(*r);
+    });
+    assert!(rms < 1.0, "RMS error {rms}° under 5 % loss");
+    let st = *rig.stats();
+    let emu = rig.bus().peer.summary();
+    assert_eq!(rig.latched_fault(), None);
+    assert!(rig.is_enabled());
+    // every lost TPDO is one missing TPDO of its cycle, nothing else is missing
+    assert_eq!(st.missing_pdos, emu.tpdos_lost, "{st:?}");
+    let fraction = st.missing_pdos as f64 / (3.0 * emu.syncs as f64);
+    assert!((0.04..0.06).contains(&fraction), "{fraction}");
+    let status = rig.joint_status(0).unwrap();
+    assert_eq!(status.missing_total.iter().sum::<u64>(), st.missing_pdos);
+    assert!(stale > 100 && held == stale, "{stale} stale, {held} held");
+    // the same seed, the same losses
+    let mut again = up_with(&c, emulator(&c, &["lossy:at=0.02:drop=0.05:seed=1"], 0.0));
+    enable(&mut again);
+    track(&mut again, 3000, |_| ());
+    assert_eq!(again.joint_status(0).unwrap().missing_total, status.missing_total);
+}
+
+#[test]
+fn heavy_tpdo_loss_trips_the_sensor_timeout_at_the_limit() {
+    let (rig, fault, lag) = fault_case(&["lossy:at=0.1:drop=0.9:seed=2"], 0.1);
+    assert_eq!(fault, RigFault::SensorTimeout { joint: 0 });
+    // missing_pdo_limit = 3: not before the third cycle of the loss
+    assert!(lag >= 2, "{lag}");
+    assert!(rig.bus().peer.summary().tpdos_lost > 0);
+}
+
+#[test]
+fn a_delay_below_the_deadline_only_adds_latency() {
+    let mut rig = up(&["delay-pdo:node=1:at=0.05:for=0.2:by=0.0003"]);
+    enable(&mut rig);
+    for _ in 0..400 {
+        let s = step(&mut rig, 0.3);
+        assert!(s.read.is_ok() && s.reading.fresh, "{s:?}");
+    }
+    let st = rig.stats();
+    assert_eq!((st.missing_pdos, st.late_pdos), (0, 0), "{st:?}");
+    assert!(st.max_pdo_latency_ns >= 350_000 && st.max_pdo_latency_ns < 600_000, "{st:?}");
+    assert!(rig.bus().peer.summary().tpdos_delayed >= 300);
+}
+
+#[test]
+fn a_short_delay_past_the_deadline_is_missing_then_late_not_a_fault() {
+    let mut rig = up(&["delay-pdo:node=2:at=0.05:for=0.0015:by=0.0008"]);
+    enable(&mut rig);
+    for _ in 0..200 {
+        let s = step(&mut rig, 0.3);
+        assert!(s.read.is_ok(), "{s:?}");
+    }
+    assert_eq!(rig.joint_status(0).unwrap().missing_total, [0, 0, 2]);
+    assert_eq!(rig.stats().late_pdos, 2);
+    assert!(rig.is_enabled());
+}
+
+#[test]
+fn tpdos_late_every_cycle_are_a_sensor_timeout() {
+    let (rig, fault, lag) = fault_case(&["delay-pdo:node=2:at=0.1:by=0.0008"], 0.1);
+    assert_eq!(fault, RigFault::SensorTimeout { joint: 0 });
+    assert_eq!(lag, 2);
+    assert!(rig.stats().late_pdos >= 2);
+}
+
+#[test]
+fn a_frame_with_one_of_exods_cob_ids_is_a_bus_conflict_and_only_safe_frames_follow() {
+    let spoofs: [(u32, &[u8]); 4] = [
+        (0x201, &[0x0F, 0x00, 0x00, 0x01]), // RPDO1 of drive 1: enable, 256 per mille
+        (0x080, &[]),                       // SYNC
+        (0x000, &[0x01, 0x01]),             // NMT start node 1
+        (0x77F, &[0x05]),                   // exod's heartbeat
+    ];
+    for (id, data) in spoofs {
+        let mut rig = up(&[]);
+        enable(&mut rig);
+        for _ in 0..20 {
+            assert!(step(&mut rig, 0.5).read.is_ok());
+        }
+        let mut f = CanFrame::from_array(id, [0; 8]);
+        f.len = data.len() as u8;
+        f.data[..data.len()].copy_from_slice(data);
+        rig.bus_mut().inject(f);
+        let t = rig.bus().now_ns();
+        let s = step(&mut rig, 0.5);
+        let fault = RigFault::BusConflict { cob_id: id };
+        assert_eq!(s.begin, Err(fault), "{id:#x}");
+        assert!(fault.to_string().contains(&format!("{id:#05x}")), "{fault}");
+        for _ in 0..20 {
+            let s = step(&mut rig, 0.5);
+            assert_eq!(s.write, Err(fault));
+        }
+        let after = rpdos_after(&rig, t);
+        assert_eq!(after.len(), 21);
+        assert!(after.iter().all(is_safe), "{id:#x}: {after:?}");
+        assert_eq!(rig.stats().foreign_frames, 1);
+        assert!(!rig.is_enabled());
+        // reset, and the drive stays disabled until asked
+        rig.reset_fault().unwrap();
+        assert!(step(&mut rig, 0.5).read.is_ok());
+        assert!(!rig.is_enabled());
+    }
+    // frames exod does not produce are no conflict: an RPDO1 to a node exod does not drive,
+    // another node's heartbeat, TIME
+    let mut rig = up(&[]);
+    enable(&mut rig);
+    for id in [0x202, 0x203, 0x705, 0x100, 0x301] {
+        rig.bus_mut().inject(CanFrame::from_array(id, [0; 4]));
+    }
+    for _ in 0..5 {
+        assert!(step(&mut rig, 0.5).begin.is_ok());
+    }
+    assert_eq!(rig.stats().foreign_frames, 0);
 }

@@ -1,5 +1,5 @@
 # shellcheck shell=bash
-# Shared by the CAN rig cases (05-09): `source "$(dirname "$0")/can-rig-common.bash"`.
+# Shared by the CAN rig cases (05-09, 14-16): `source "$(dirname "$0")/can-rig-common.bash"`.
 # Not a case itself (the runner only runs cases/*.sh).
 source "$VCAN_HELPERS/lib.sh"
 

@@ -1,4 +1,4 @@
-"""Checks of the CAN rig cases (05-09) on a candump -L capture and the reports of
+"""Checks of the CAN rig cases (05-09, 14-16) on a candump -L capture and the reports of
 can_closed_loop (loop.json) and exo-rig-sim (sim.json). Python stdlib only.
 
     can_check.py bring-up    DIR HB_MS CONSUMER_MS
@@ -6,6 +6,9 @@ can_closed_loop (loop.json) and exo-rig-sim (sim.json). Python stdlib only.
     can_check.py faults      DIR EXPECTED...      (e.g. "DriveFault { joint: 0, code: 8976 }")
     can_check.py bus-off     DIR
     can_check.py python-drive DIR
+    can_check.py lossy       DIR PERIOD_S [vm|native]   (case 14: ~5 % of TPDOs lost, no fault)
+    can_check.py error-counters DIR TX RX              (case 15: warning counted, passive latched)
+    can_check.py spoof       DIR                       (case 16: a second producer of 0x201)
 
 DIR holds bus.log, loop.json and (except python-drive) sim.json. Prints what it measured as
 JSON lines starting with "measured:"; exits 1 with the reasons on the first failed check.
@@ -396,9 +399,113 @@ def cmd_python_drive(d):
     finish()
 
 
+def cmd_lossy(d, period_s, mode="native"):
+    """Case 14: exo-rig-sim drops each TPDO with probability ~5 %. The rig counts every loss as
+    a missing TPDO of its cycle, holds the last good value, raises nothing (missing_pdo_limit in
+    a row never happens), and the knee still follows the reference."""
+    vm = mode == "vm"
+    loop = load(f"{d}/loop.json")
+    sim = load(f"{d}/sim.json")
+    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
+    check(loop["faults"] == [], f"faults: {loop['faults']}")
+    check(loop["enabled_at_cycle"] is not None, "never enabled")
+    rms = loop["rms_error_deg"]
+    check(rms is not None and rms < 1.0, f"RMS tracking error {rms}° under 5 % loss (want < 1°)")
+    lost, sent = sim["tpdos_lost"], sim["tpdos"]
+    frac = lost / (lost + sent) if lost + sent else 0.0
+    check(0.035 <= frac <= 0.065, f"the simulator lost {lost} of {lost + sent} TPDOs ({frac:.2%}), want ~5 %")
+    missing = loop["stats"]["missing_pdos"]
+    # A lost TPDO is missing in its cycle, unless a late frame of the cycle before arrived in
+    # the window instead (jitter in the VM); on top, the VM's own late frames.
+    extra = (0.10 if vm else 0.01) * 3 * loop["cycles"]
+    check(missing >= 0.9 * lost, f"the rig counted {missing} missing TPDOs for {lost} lost")
+    check(missing <= lost + extra, f"the rig counted {missing} missing TPDOs for {lost} lost (+{extra:.0f} allowed)")
+    check(sim["joints"][0]["torque_while_disabled"] == 0, "torque applied outside Operation enabled")
+    check(sim["joints"][0]["enable_entries"] == 1, f"enable entries {sim['joints'][0]['enable_entries']}")
+    measured(tpdos_lost=lost, tpdos_sent=sent, lost_fraction=round(frac, 4), missing_pdos=missing,
+             missing_per_cycle=round(missing / loop["cycles"], 4), missing_total=loop["stats"].get("missing_total"),
+             late_pdos=loop["stats"]["late_pdos"], rms_error_deg=rms, max_error_deg=round(loop["max_error_deg"], 4),
+             overruns=loop["overruns"])
+    finish()
+
+
+def cmd_error_counters(d, tx, rx):
+    """Case 15: an error-warning error frame (counters in data 6/7) is counted and the drive
+    stays enabled; the error-passive one later latches BusError, the RPDO1 of its detection
+    cycle and every later one is safe."""
+    tx, rx = int(tx), int(rx)
+    frames = parse(f"{d}/bus.log")
+    loop = load(f"{d}/loop.json")
+    sim = load(f"{d}/sim.json")
+    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
+    errs = [f for f in frames if f.id & ERR_FLAG]
+    print("error frames in the capture:", [f.text for f in errs])
+    crtl = [f for f in errs if f.id & 0x004 and len(f.data) == 8]
+    warn = [f for f in crtl if f.data[1] & 0x0C and not f.data[1] & 0x30]
+    passive = [f for f in crtl if f.data[1] & 0x30]
+    if not check(warn and passive, "vcan did not deliver the emulated warning and passive error frames"):
+        finish()
+    check(sim["error_frames"] == 2, f"the simulator sent {sim['error_frames']} error frames")
+    st = loop["stats"]
+    check(st["error_warnings"] >= 1, f"error warnings counted: {st['error_warnings']}")
+    check(st["error_passives"] >= 1, f"error-passive frames counted: {st['error_passives']}")
+    check(st["max_tx_error_counter"] == tx and st["max_rx_error_counter"] == rx,
+          f"error counters max {st['max_tx_error_counter']}/{st['max_rx_error_counter']}, want {tx}/{rx}")
+    # between the warning and the passive frame the drive was still driven
+    between = [f for f in frames if warn[0].t < f.t < passive[0].t]
+    check(any(operation_enabled(statusword(f)) for f in between), "the drive was not enabled after the warning")
+    driven = [r for r in (rpdo(f) for f in between) if r and not safe(r)]
+    check(driven, "no enabling RPDO1 between the warning and the passive frame: the warning stopped the drive")
+    # the passive one: the only fault, with its cause
+    only_passive = dict(sim, events=[e for e in sim["events"] if "ErrorWarning" not in e])
+    rows = fault_checks(frames, loop, only_passive, [f"BusError {{ class: {0x204} }}"])
+    for r in rows:
+        measured(**r)
+    measured(error_warnings=st["error_warnings"], error_passives=st["error_passives"],
+             max_tx_error_counter=st["max_tx_error_counter"], max_rx_error_counter=st["max_rx_error_counter"],
+             enabled_rpdos_between_warning_and_passive=len(driven))
+    finish()
+
+
+def cmd_spoof(d):
+    """Case 16: cansend puts RPDO1 0x201 frames (controlword 0x001F: bit 4, which exod never
+    sets, marks them) on the bus during a closed-loop run. The rig latches BusConflict; from
+    its detection cycle on, every RPDO1 exod sends is Disable voltage / zero torque."""
+    frames = parse(f"{d}/bus.log")
+    loop = load(f"{d}/loop.json")
+    sim = load(f"{d}/sim.json")
+    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
+    spoof = [f for f in frames if rpdo(f) and rpdo(f)[0] & 0x10]
+    ours = [f for f in frames if not (rpdo(f) and rpdo(f)[0] & 0x10)]
+    if not check(len(spoof) >= 1, "no spoofed 0x201 frame in the capture"):
+        finish()
+    t_spoof = spoof[0].t
+    rows = fault_checks(ours, loop, dict(sim, events=[]), [f"BusConflict {{ cob_id: {0x201} }}"])
+    after = after_start(ours)
+    syncs = [f.t for f in after if f.id == 0x080]
+    before = [rpdo(f) for f in after if rpdo(f) and f.t < t_spoof]
+    check(any(not safe(r) for r in before), "exod was not driving the knee before the spoofed frames")
+    # exod's RPDO1s from the first spoofed frame to its first safe one (at most this cycle's)
+    first = [rpdo(f) for f in after if rpdo(f) and f.t > t_spoof]
+    n_unsafe = next((i for i, r in enumerate(first) if safe(r)), len(first))
+    check(n_unsafe <= 1, f"{n_unsafe} enabling RPDO1s from exod after the spoofed frame (at most the one of its cycle)")
+    check(first and all(safe(r) for r in first[n_unsafe:]), "an enabling RPDO1 from exod after the first safe one")
+    c = sum(1 for t in syncs if t <= t_spoof) - 1  # the cycle in which the spoofed frame came
+    st = loop["stats"]
+    check(st["foreign_frames"] >= 1, f"foreign frames counted: {st['foreign_frames']}")
+    for r in rows:
+        if loop["faults"]:
+            r["cycles_spoof_to_detection"] = loop["faults"][0]["cycle"] - c
+        measured(**r)
+    measured(spoofed_frames=len(spoof), foreign_frames=st["foreign_frames"], unsafe_rpdos_after_spoof=n_unsafe,
+             drive_enable_entries=sim["joints"][0]["enable_entries"], final_drive_state=sim["joints"][0]["state"])
+    finish()
+
+
 def main():
     cmds = {"bring-up": cmd_bring_up, "closed-loop": cmd_closed_loop, "faults": cmd_faults,
-            "bus-off": cmd_bus_off, "python-drive": cmd_python_drive}
+            "bus-off": cmd_bus_off, "python-drive": cmd_python_drive, "lossy": cmd_lossy,
+            "error-counters": cmd_error_counters, "spoof": cmd_spoof}
     if len(sys.argv) < 3 or sys.argv[1] not in cmds:
         print(__doc__)
         sys.exit(2)

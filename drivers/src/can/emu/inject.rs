@@ -11,8 +11,17 @@
 //! | `stop-heartbeat` | `node` (default: every node), `at`, `for` | no heartbeats |
 //! | `silent` | `node` (default: every node), `at`, `for` | the node sends nothing at all (it still receives) |
 //! | `bus-off` | `at`, `for` | an error frame CAN_ERR_BUSOFF at `at`, CAN_ERR_RESTARTED after `for` |
+//! | `error-warning` | `at`, `for`, `tx` (default 96), `rx` (default 0) | an error frame CAN_ERR_CRTL (TX or RX warning, by which counter is ≥ 96) with the counters in data 6/7 (CAN_ERR_CNT) at `at`; back to error-active (counters 0) after `for` |
+//! | `error-passive` | `at`, `for`, `tx` (default 128), `rx` (default 0) | the same with the TX/RX passive bits (counter ≥ 128) |
+//! | `lossy` | `node` (default: every node), `pdo` (1 or 2; default all), `at`, `for`, `drop` (probability, default 0.05), `seed` (default 1) | each TPDO is dropped with probability `drop`, from a deterministic generator per injection (the same seed gives the same losses) |
+//! | `delay-pdo` | `node`, `pdo`, `at`, `for`, `by` (s, default 0.0008) | the TPDOs go out `by` seconds of the emulator's clock (the wall clock on vcan) after their SYNC instead of at once |
 //!
 //! Without `for`, a window lasts to the end.
+//!
+//! `delay-pdo` delays by time, not by SYNCs, in lockstep too: a late frame is what a loaded or
+//! disturbed bus produces, and what the master's deadline (`sync_deadline_fraction`) is there
+//! for. Below the deadline the frame still counts for its cycle (only the latency grows);
+//! beyond it the cycle misses it and the next cycle's drain counts it late.
 
 /// What is injected.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -31,6 +40,14 @@ pub enum InjectKind {
     Silent,
     /// Bus-off error frame, restart after the window.
     BusOff,
+    /// Error-warning error frame, error-active after the window.
+    ErrorWarning,
+    /// Error-passive error frame, error-active after the window.
+    ErrorPassive,
+    /// Each TPDO dropped with a probability.
+    Lossy,
+    /// TPDOs sent late.
+    DelayPdo,
 }
 
 /// One injection.
@@ -50,6 +67,16 @@ pub struct Injection {
     pub code: u16,
     /// `drive-fault`: also send an EMCY.
     pub emcy: bool,
+    /// `error-warning` / `error-passive`: the TX error counter reported in data\[6\].
+    pub tx_errors: u8,
+    /// `error-warning` / `error-passive`: the RX error counter reported in data\[7\].
+    pub rx_errors: u8,
+    /// `lossy`: the probability of dropping each TPDO, 0..=1.
+    pub drop: f64,
+    /// `lossy`: the generator's seed.
+    pub seed: u64,
+    /// `delay-pdo`: the delay, s.
+    pub delay_s: f64,
 }
 
 impl Injection {
@@ -74,13 +101,32 @@ impl Injection {
             "stop-heartbeat" => InjectKind::StopHeartbeat,
             "silent" => InjectKind::Silent,
             "bus-off" => InjectKind::BusOff,
+            "error-warning" => InjectKind::ErrorWarning,
+            "error-passive" => InjectKind::ErrorPassive,
+            "lossy" => InjectKind::Lossy,
+            "delay-pdo" => InjectKind::DelayPdo,
             other => {
                 return Err(format!(
-                    "{spec:?}: unknown kind {other:?} (drop-pdo, freeze-encoder, emcy, drive-fault, stop-heartbeat, silent, bus-off)"
+                    "{spec:?}: unknown kind {other:?} (drop-pdo, freeze-encoder, emcy, drive-fault, stop-heartbeat, silent, bus-off, error-warning, error-passive, lossy, delay-pdo)"
                 ))
             }
         };
-        let mut inj = Injection { kind, node: None, pdo: None, at: 0.0, duration: None, code: 0x2310, emcy: false };
+        let mut inj = Injection {
+            kind,
+            node: None,
+            pdo: None,
+            at: 0.0,
+            duration: None,
+            code: 0x2310,
+            emcy: false,
+            tx_errors: if kind == InjectKind::ErrorPassive { 128 } else { 96 },
+            rx_errors: 0,
+            drop: 0.05,
+            seed: 1,
+            delay_s: 0.0008,
+        };
+        let pdo_kind = matches!(kind, InjectKind::DropPdo | InjectKind::Lossy | InjectKind::DelayPdo);
+        let counter_kind = matches!(kind, InjectKind::ErrorWarning | InjectKind::ErrorPassive);
         for p in parts {
             let (k, v) = p.split_once('=').ok_or_else(|| format!("{spec:?}: {p:?} is not key=value"))?;
             let num = |v: &str| -> Result<f64, String> {
@@ -106,7 +152,7 @@ impl Injection {
                     }
                     inj.node = Some(n as u8);
                 }
-                "pdo" if kind == InjectKind::DropPdo => {
+                "pdo" if pdo_kind => {
                     let n = int(v)?;
                     if !(1..=2).contains(&n) {
                         return Err(format!("{spec:?}: pdo={v} must be 1 or 2"));
@@ -117,6 +163,30 @@ impl Injection {
                     inj.code = u16::try_from(int(v)?).map_err(|_| format!("{spec:?}: code={v} is not a u16"))?
                 }
                 "emcy" if kind == InjectKind::DriveFault => inj.emcy = int(v)? != 0,
+                "tx" | "rx" if counter_kind => {
+                    let n = u8::try_from(int(v)?).map_err(|_| format!("{spec:?}: {k}={v} is not a counter 0..=255"))?;
+                    if k == "tx" {
+                        inj.tx_errors = n;
+                    } else {
+                        inj.rx_errors = n;
+                    }
+                }
+                "drop" if kind == InjectKind::Lossy => {
+                    inj.drop = v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|p| (0.0..=1.0).contains(p))
+                        .ok_or_else(|| format!("{spec:?}: drop={v} is not a probability in 0..=1"))?
+                }
+                "seed" if kind == InjectKind::Lossy => {
+                    inj.seed = v.parse::<u64>().map_err(|_| format!("{spec:?}: seed={v} is not an integer"))?
+                }
+                "by" if kind == InjectKind::DelayPdo => {
+                    inj.delay_s = num(v)?;
+                    if inj.delay_s > 10.0 {
+                        return Err(format!("{spec:?}: by={v} must be at most 10 s"));
+                    }
+                }
                 _ => return Err(format!("{spec:?}: key {k:?} does not apply to this kind")),
             }
         }
@@ -141,9 +211,33 @@ mod tests {
         assert!(Injection::parse("stop-heartbeat:node=1:at=5").is_ok());
         assert!(Injection::parse("silent:at=6").is_ok());
         assert!(Injection::parse("bus-off:at=7:for=0.5").is_ok());
-        for bad in
-            ["nope:at=1", "emcy:at=-1", "emcy:pdo=1", "drop-pdo:pdo=3", "silent:node=0", "emcy:at", "emcy:code=0x1FFFF"]
-        {
+        let i = Injection::parse("error-warning:at=1").unwrap();
+        assert_eq!((i.kind, i.tx_errors, i.rx_errors), (InjectKind::ErrorWarning, 96, 0));
+        let i = Injection::parse("error-passive:at=1:for=0.2:rx=130:tx=5").unwrap();
+        assert_eq!((i.kind, i.tx_errors, i.rx_errors, i.duration), (InjectKind::ErrorPassive, 5, 130, Some(0.2)));
+        let i = Injection::parse("lossy:node=1:at=0.5:for=2:drop=0.05:seed=7").unwrap();
+        assert_eq!((i.kind, i.node, i.drop, i.seed), (InjectKind::Lossy, Some(1), 0.05, 7));
+        assert_eq!(Injection::parse("lossy:pdo=2").unwrap().pdo, Some(2));
+        let i = Injection::parse("delay-pdo:node=2:at=0.1:by=0.0008").unwrap();
+        assert_eq!((i.kind, i.delay_s), (InjectKind::DelayPdo, 0.0008));
+        for bad in [
+            "nope:at=1",
+            "emcy:at=-1",
+            "emcy:pdo=1",
+            "drop-pdo:pdo=3",
+            "silent:node=0",
+            "emcy:at",
+            "emcy:code=0x1FFFF",
+            "lossy:drop=1.5",
+            "lossy:drop=-0.1",
+            "lossy:drop=nan",
+            "lossy:seed=x",
+            "delay-pdo:by=-1",
+            "delay-pdo:by=11",
+            "error-warning:tx=256",
+            "error-passive:drop=0.5",
+            "emcy:by=1",
+        ] {
             assert!(Injection::parse(bad).is_err(), "{bad}");
         }
     }

@@ -213,8 +213,14 @@ pub struct EmuSummary {
     pub heartbeats: u64,
     /// EMCYs sent.
     pub emcys: u64,
-    /// Error frames sent (bus-off emulation).
+    /// Error frames sent (bus-off, error-warning, error-passive emulation).
     pub error_frames: u64,
+    /// TPDOs dropped by `drop-pdo` or `lossy` (not sent at all).
+    pub tpdos_dropped: u64,
+    /// TPDOs dropped by `lossy` alone.
+    pub tpdos_lost: u64,
+    /// TPDOs sent late by `delay-pdo`.
+    pub tpdos_delayed: u64,
     /// Per joint.
     pub joints: Vec<JointSummary>,
     /// What happened, in order ("t=1.234 node 1: Switch on disabled -> Ready to switch on").
@@ -233,7 +239,25 @@ pub struct RigEmulator {
     syncs: u64,
     fired: Vec<bool>,
     ended: Vec<bool>,
+    /// Per injection: the state of its loss generator (`lossy`).
+    rng: Vec<u64>,
+    /// TPDOs held back by `delay-pdo`: (due, producing node, frame), in order of sending.
+    delayed: Vec<(u64, u8, CanFrame)>,
     summary: EmuSummary,
+}
+
+/// SplitMix64: a small, fast, well-mixed generator; deterministic per seed.
+fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// A uniform draw in [0, 1).
+fn uniform(state: &mut u64) -> f64 {
+    (splitmix64(state) >> 11) as f64 / (1u64 << 53) as f64
 }
 
 fn state_name(s: DriveState) -> &'static str {
@@ -365,8 +389,11 @@ impl RigEmulator {
             syncs: 0,
             fired: vec![false; k],
             ended: vec![false; k],
+            rng: Vec::new(),
+            delayed: Vec::new(),
             summary: EmuSummary::default(),
         };
+        emu.rng = emu.opts.injections.iter().map(|i| i.seed).collect();
         for i in 0..emu.joints.len() {
             emu.update_joint_objects(i);
         }
@@ -437,6 +464,9 @@ impl RigEmulator {
                 t = t.min(n.hb_next);
             }
         }
+        for d in &self.delayed {
+            t = t.min(d.0);
+        }
         t.max(self.now)
     }
 
@@ -496,6 +526,25 @@ impl RigEmulator {
                         self.summary.error_frames += 1;
                         out.push(CanFrame::from_array(CAN_ERR_FLAG | ErrorClass::BUS_OFF, [0; 8]));
                     }
+                    InjectKind::ErrorWarning | InjectKind::ErrorPassive => {
+                        use crate::canopen::error_frame::ControllerStatus as C;
+                        let (tx, rx) = (inj.tx_errors, inj.rx_errors);
+                        let (level, tx_bit, rx_bit) = if inj.kind == InjectKind::ErrorWarning {
+                            (96, C::TX_WARNING, C::RX_WARNING)
+                        } else {
+                            (128, C::TX_PASSIVE, C::RX_PASSIVE)
+                        };
+                        let mut status =
+                            (if tx >= level { tx_bit } else { 0 }) | (if rx >= level { rx_bit } else { 0 });
+                        if status == 0 {
+                            status = tx_bit;
+                        }
+                        self.summary.error_frames += 1;
+                        out.push(CanFrame::from_array(
+                            CAN_ERR_FLAG | ErrorClass::CONTROLLER | ErrorClass::COUNTERS,
+                            [0, status, 0, 0, 0, 0, tx, rx],
+                        ));
+                    }
                     InjectKind::FreezeEncoder => {
                         for j in 0..self.joints.len() {
                             let enc = self.encoder_node(j);
@@ -515,6 +564,14 @@ impl RigEmulator {
                     InjectKind::BusOff => {
                         self.summary.error_frames += 1;
                         out.push(CanFrame::from_array(CAN_ERR_FLAG | ErrorClass::RESTARTED, [0; 8]));
+                    }
+                    InjectKind::ErrorWarning | InjectKind::ErrorPassive => {
+                        self.summary.error_frames += 1;
+                        let active = crate::canopen::error_frame::ControllerStatus::ACTIVE;
+                        out.push(CanFrame::from_array(
+                            CAN_ERR_FLAG | ErrorClass::CONTROLLER | ErrorClass::COUNTERS,
+                            [0, active, 0, 0, 0, 0, 0, 0],
+                        ));
                     }
                     InjectKind::FreezeEncoder => {
                         for j in &mut self.joints {
@@ -562,6 +619,11 @@ impl RigEmulator {
         self.joints[j].state = s;
         if s == DriveState::OperationEnabled {
             self.joints[j].summary.enable_entries += 1;
+            if self.joints[j].summary.enable_entries == 1 {
+                // The experiment's disturbance profile counts from the first enable, as in
+                // `exod simulate` where enable and t = 0 coincide.
+                self.joints[j].plant.start_disturbances_now();
+            }
         }
         if s != DriveState::OperationEnabled {
             let jt = &mut self.joints[j];
@@ -705,15 +767,22 @@ impl RigEmulator {
                         && i.pdo.is_none_or(|p| u16::from(p) == number)
                         && i.active(self.sim_time())
                 });
-                if dropped {
+                let Some(f) = self.nodes[k].od.tpdo_on_sync(number, self.nodes[k].sync_count) else { continue };
+                if dropped || self.lost(id, number) {
+                    if !self.silent(id) {
+                        self.summary.tpdos_dropped += 1;
+                    }
                     continue;
                 }
-                if let Some(f) = self.nodes[k].od.tpdo_on_sync(number, self.nodes[k].sync_count) {
-                    if !self.silent(id) {
-                        self.summary.tpdos += 1;
-                    }
-                    self.emit(id, f, out);
+                if !self.silent(id) {
+                    self.summary.tpdos += 1;
                 }
+                if let Some(by) = self.delay_of(id, number) {
+                    self.summary.tpdos_delayed += 1;
+                    self.delayed.push((self.now + (by * 1e9).round() as u64, id, f));
+                    continue;
+                }
+                self.emit(id, f, out);
             }
         }
         // Latch the targets received since the last SYNC.
@@ -729,6 +798,57 @@ impl RigEmulator {
                 jt.applied_pm = jt.queue.pop_front().unwrap_or(0);
             }
             jt.summary.max_abs_torque_per_mille = jt.summary.max_abs_torque_per_mille.max(jt.applied_pm.unsigned_abs());
+        }
+    }
+
+    /// Whether an active `lossy` injection drops node `id`'s TPDO `number` this time (one draw
+    /// per injection and TPDO, so the losses depend only on the seed and the TPDO sequence).
+    fn lost(&mut self, id: u8, number: u16) -> bool {
+        let t = self.sim_time();
+        let mut lost = false;
+        for k in 0..self.opts.injections.len() {
+            let i = self.opts.injections[k];
+            if i.kind == InjectKind::Lossy
+                && i.concerns(id)
+                && i.pdo.is_none_or(|p| u16::from(p) == number)
+                && i.active(t)
+                && uniform(&mut self.rng[k]) < i.drop
+            {
+                lost = true;
+            }
+        }
+        if lost {
+            self.summary.tpdos_lost += 1;
+        }
+        lost
+    }
+
+    /// The delay of node `id`'s TPDO `number` by an active `delay-pdo` injection, s.
+    fn delay_of(&self, id: u8, number: u16) -> Option<f64> {
+        let t = self.sim_time();
+        self.opts
+            .injections
+            .iter()
+            .filter(|i| {
+                i.kind == InjectKind::DelayPdo
+                    && i.concerns(id)
+                    && i.pdo.is_none_or(|p| u16::from(p) == number)
+                    && i.active(t)
+            })
+            .map(|i| i.delay_s)
+            .reduce(f64::max)
+    }
+
+    /// Sends the delayed TPDOs that are due, in the order they were held back.
+    fn release_delayed(&mut self, out: &mut Vec<CanFrame>) {
+        if self.delayed.is_empty() {
+            return;
+        }
+        let now = self.now;
+        let due: Vec<(u64, u8, CanFrame)> = self.delayed.iter().copied().filter(|d| d.0 <= now).collect();
+        self.delayed.retain(|d| d.0 > now);
+        for (_, id, f) in due {
+            self.emit(id, f, out);
         }
     }
 
@@ -960,6 +1080,7 @@ impl RigEmulator {
         }
         self.catch_up_real_time();
         self.process_injections(out);
+        self.release_delayed(out);
     }
 }
 
