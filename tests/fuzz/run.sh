@@ -6,7 +6,6 @@
 #
 #   FUZZ_SECONDS=3600 tests/fuzz/run.sh          # long run
 #   FUZZ_TARGETS="config cia402" tests/fuzz/run.sh # a subset
-#   EXO_FUZZ_STRICT=1 tests/fuzz/run.sh           # also the known, not yet fixed findings
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"

@@ -117,7 +117,8 @@ struct Cli {
     /// `error-warning:at=1[:tx=96][:rx=0][:for=D]`, `error-passive:at=2[:tx=128][:rx=0][:for=D]`,
     /// `lossy:at=1[:node=N][:pdo=P][:for=D]:drop=0.05[:seed=1]` (each TPDO dropped with that
     /// probability, deterministic per seed), `delay-pdo:at=1[:node=N][:pdo=P][:for=D]:by=0.0008`
-    /// (TPDOs sent that many wall seconds after their SYNC).
+    /// (TPDOs sent that many wall seconds after their SYNC), `slip-encoder:at=8[:deg=15][:for=D]`
+    /// (the joint encoder reads off by that many degrees: it slipped on its shaft).
     /// Times are simulated seconds (SYNCs × period in lockstep).
     #[arg(long = "inject", value_name = "SPEC")]
     injections: Vec<String>,

@@ -26,6 +26,9 @@ pub fn format_frame(frame: &CanFrame) -> String {
     }
     if frame.id & CAN_RTR_FLAG != 0 && frame.id & CAN_ERR_FLAG == 0 {
         s.push('R');
+        if frame.len > 0 {
+            let _ = write!(s, "{}", frame.len.min(8));
+        }
         return s;
     }
     for b in frame.payload() {
@@ -34,27 +37,56 @@ pub fn format_frame(frame: &CanFrame) -> String {
     s
 }
 
-/// Parses a candump `-L` line: (wall time ns, interface, frame).
+/// Parses a candump `-L` line: (wall time ns, interface, frame). `None` for anything candump
+/// does not write (a time that overflows, a µs field that is not six digits).
 pub fn parse_line(line: &str) -> Option<(u64, String, CanFrame)> {
     let mut it = line.split_whitespace();
     let ts = it.next()?.strip_prefix('(')?.strip_suffix(')')?;
     let (sec, usec) = ts.split_once('.')?;
-    let wall = sec.parse::<u64>().ok()? * 1_000_000_000 + usec.parse::<u64>().ok()? * 1000;
+    if !digits(sec) || !digits(usec) || usec.len() != 6 {
+        return None;
+    }
+    let wall = sec.parse::<u64>().ok()?.checked_mul(1_000_000_000)?.checked_add(usec.parse::<u64>().ok()? * 1000)?;
     let ifname = it.next()?.to_string();
     Some((wall, ifname, parse_frame(it.next()?)?))
 }
 
-/// Parses `ID#DATA` (`ID#R` for remote frames).
+fn digits(s: &str) -> bool {
+    !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit())
+}
+
+/// Parses `ID#DATA` (`ID#R` or `ID#R<len>` for remote frames) as candump writes it: 3 hex
+/// digits for a standard id (≤ 0x7FF), 8 for an extended id (≤ 0x1FFFFFFF) or an error frame
+/// (0x2000_0000 | class); anything else is `None`.
 pub fn parse_frame(s: &str) -> Option<CanFrame> {
     let (id, data) = s.split_once('#')?;
-    let mut raw = u32::from_str_radix(id, 16).ok()?;
-    if id.len() == 8 && raw & CAN_ERR_FLAG == 0 {
-        raw |= CAN_EFF_FLAG;
+    if !id.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
     }
-    if data.starts_with('R') {
-        return Some(CanFrame { id: raw | CAN_RTR_FLAG, len: 0, data: [0; 8] });
+    let raw = u32::from_str_radix(id, 16).ok()?;
+    let raw = match id.len() {
+        3 if raw <= 0x7FF => raw,
+        8 if raw & !CAN_ERR_FLAG <= 0x1FFF_FFFF => {
+            if raw & CAN_ERR_FLAG == 0 {
+                raw | CAN_EFF_FLAG
+            } else {
+                raw
+            }
+        }
+        _ => return None,
+    };
+    if let Some(len) = data.strip_prefix('R') {
+        let len = match len.as_bytes() {
+            [] => 0,
+            [d @ b'0'..=b'8'] => d - b'0',
+            _ => return None,
+        };
+        if raw & CAN_ERR_FLAG != 0 {
+            return None;
+        }
+        return Some(CanFrame { id: raw | CAN_RTR_FLAG, len, data: [0; 8] });
     }
-    if data.len() % 2 != 0 || data.len() > 16 {
+    if data.len() % 2 != 0 || data.len() > 16 || !data.bytes().all(|b| b.is_ascii_hexdigit()) {
         return None;
     }
     let mut bytes = [0u8; 8];
@@ -82,7 +114,20 @@ mod tests {
             assert_eq!(parse_line(&line), Some((1_700_000_000_123_456_000, "vcan0".into(), f)));
         }
         assert_eq!(parse_frame("456#R").unwrap().id, 0x456 | CAN_RTR_FLAG);
+        assert_eq!(parse_frame("456#R3").unwrap().len, 3);
         assert_eq!(parse_frame("12#1"), None);
         assert_eq!(parse_line("garbage"), None);
+    }
+
+    /// What the fuzz target found: inputs candump never writes are rejected, not misread.
+    #[test]
+    fn malformed_lines_are_rejected() {
+        assert_eq!(parse_line("(99999999999999.000000) vcan0 123#"), None);
+        assert_eq!(parse_line("(1.5) vcan0 123#"), None);
+        assert_eq!(parse_line("(+1.000000) vcan0 123#"), None);
+        for bad in ["5212#", "FFF#", "FFFFFFFF#", "20000040#R", "123#+F", "123#R00", "+23#", "12#", "1234#"] {
+            assert_eq!(parse_frame(bad), None, "{bad}");
+        }
+        assert!(parse_frame("7FF#").is_some() && parse_frame("1FFFFFFF#").is_some());
     }
 }

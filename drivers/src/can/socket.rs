@@ -21,6 +21,10 @@ use crate::canopen::CanFrame;
 /// Every SocketCAN error class (`CAN_ERR_MASK`): bus-off, controller problems, restarts, ...
 pub const ALL_ERROR_CLASSES: u32 = 0x1FFF_FFFF;
 
+/// The oldest a received frame is taken to be, ns: far beyond any healthy queueing (one cycle),
+/// below the default heartbeat timeout (0.25 s).
+const MAX_RX_AGE_NS: u64 = 100_000_000;
+
 /// The monotonic clock, ns.
 pub fn monotonic_ns() -> u64 {
     clock_gettime(ClockId::CLOCK_MONOTONIC).map(timespec_ns).unwrap_or(0)
@@ -132,9 +136,13 @@ impl CanBus for SocketCanBus {
         let Some((frame, wall)) = self.try_recv_wall()? else {
             return Ok(None);
         };
-        // Carry the kernel's wall-clock arrival time over to the monotonic clock.
+        // Carry the kernel's wall-clock arrival time over to the monotonic clock. The age is
+        // bounded: a wall-clock step between arrival and read (NTP, `date -s`) must not make a
+        // fresh heartbeat look an hour old (a false timeout); a backward step saturates at 0.
+        // A frame really older than the bound only follows a stall the overrun stop has
+        // already acted on.
         let mono = monotonic_ns();
-        let age = realtime_ns().saturating_sub(wall);
+        let age = realtime_ns().saturating_sub(wall).min(MAX_RX_AGE_NS);
         Ok(Some(RxFrame { frame, t_ns: mono.saturating_sub(age) }))
     }
 

@@ -359,48 +359,20 @@ fn check_candump(text: &str) {
     if let Some(f) = candump::parse_frame(text) {
         check_candump_frame(&f, text);
     }
-    if !strict() && timestamp_overflows(text) {
-        return;
-    }
     if let Some((wall, ifname, f)) = candump::parse_line(text) {
         check_candump_frame(&f, text);
         let line = candump::format_line(wall, &ifname, &f);
-        if strict() {
-            assert_eq!(candump::parse_line(&line), Some((wall, ifname, f)), "{text:?} re-formatted as {line:?}");
-        }
+        assert_eq!(candump::parse_line(&line), Some((wall, ifname, f)), "{text:?} re-formatted as {line:?}");
     }
 }
 
 fn check_candump_frame(f: &CanFrame, text: &str) {
     assert!(f.len <= 8, "{text:?} parsed with dlc {}", f.len);
-    if !strict() {
-        return;
-    }
     if !f.has_flags() {
         assert_eq!(f.id & !CAN_SFF_MASK, 0, "{text:?} parsed as standard id {:#x} (more than 11 bits)", f.id);
     }
     let s = candump::format_frame(f);
     assert_eq!(candump::parse_frame(&s), Some(*f), "{text:?} parsed as {f:?}, formatted as {s:?}");
-}
-
-/// Known finding (tests/fuzz/README.md): `parse_line` multiplies the timestamp without
-/// checking, which panics with overflow checks on. Lines that would hit it are skipped unless
-/// `EXO_FUZZ_STRICT=1`, so that the routine run stays green until candump.rs is fixed.
-fn timestamp_overflows(line: &str) -> bool {
-    let ts = line.split_whitespace().next().and_then(|t| t.strip_prefix('(')).and_then(|t| t.strip_suffix(')'));
-    let Some((sec, usec)) = ts.and_then(|t| t.split_once('.')) else { return false };
-    // parse_line multiplies the seconds before it even parses the microseconds.
-    let Ok(sec) = sec.parse::<u64>() else { return false };
-    let Some(sec_ns) = sec.checked_mul(1_000_000_000) else { return true };
-    let Ok(usec) = usec.parse::<u64>() else { return false };
-    usec.checked_mul(1000).and_then(|u| u.checked_add(sec_ns)).is_none()
-}
-
-/// Also check findings that need a fix outside the fuzzers' reach (tests/fuzz/README.md,
-/// "Known findings"); off by default so that the routine run stays green until they are fixed.
-fn strict() -> bool {
-    static STRICT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *STRICT.get_or_init(|| std::env::var_os("EXO_FUZZ_STRICT").is_some_and(|v| v == "1"))
 }
 
 fuzz_target!(|data: &[u8]| {

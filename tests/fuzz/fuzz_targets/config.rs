@@ -254,13 +254,11 @@ fn check_config(c: &Config) {
             assert!(o.gamma.is_finite() && o.gamma > -0.2 && o.gamma < 0.0, "gamma {}", o.gamma);
             assert!((1..=100).contains(&o.substeps));
         }
-        if strict() {
-            // What the accepted values turn into: the observer's scaled coefficients
-            // (λj·ω^(6−j)) must stay finite, or the law runs on infinities.
-            let g = j.sosmcc_gains();
-            for l in g.observer_unmatched.lambda.iter().chain(g.observer_matched.lambda.iter()) {
-                assert!(l.is_finite() && *l > 0.0, "accepted observer gains scale to {l} ({:?})", j.sosmcc);
-            }
+        // What the accepted values turn into: the observer's scaled coefficients
+        // (λj·ω^(6−j)) must stay finite, or the law runs on infinities.
+        let g = j.sosmcc_gains();
+        for l in g.observer_unmatched.lambda.iter().chain(g.observer_matched.lambda.iter()) {
+            assert!(l.is_finite() && *l > 0.0, "accepted observer gains scale to {l} ({:?})", j.sosmcc);
         }
     }
 }
@@ -304,21 +302,12 @@ fn check_can(c: &CanRigConfig) {
         }
         let s = j.scaling().expect("validate accepted the joint's scaling");
         assert!(s.reduction().is_finite() && s.reduction() > 0.0);
-        if strict() {
-            // The conversion factors of an accepted scaling must be finite.
-            let theta = s.theta_from_increments(i32::MAX);
-            let omega = s.joint_velocity_from_wire(i32::MAX);
-            let tau = s.joint_torque_from_per_mille(i16::MAX);
-            assert!(theta.is_finite() && omega.is_finite() && tau.is_finite(), "{j:?}: {theta} {omega} {tau}");
-        }
+        // The conversion factors of an accepted scaling must be finite.
+        let theta = s.theta_from_increments(i32::MAX);
+        let omega = s.joint_velocity_from_wire(i32::MAX);
+        let tau = s.joint_torque_from_per_mille(i16::MAX);
+        assert!(theta.is_finite() && omega.is_finite() && tau.is_finite(), "{j:?}: {theta} {omega} {tau}");
     }
-}
-
-/// Also check findings that need a fix outside the fuzzers' reach (tests/fuzz/README.md,
-/// "Known findings"); off by default so that the routine run stays green until they are fixed.
-fn strict() -> bool {
-    static STRICT: OnceLock<bool> = OnceLock::new();
-    *STRICT.get_or_init(|| std::env::var_os("EXO_FUZZ_STRICT").is_some_and(|v| v == "1"))
 }
 
 fn check_text(text: &str) {

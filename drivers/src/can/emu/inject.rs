@@ -48,6 +48,9 @@ pub enum InjectKind {
     Lossy,
     /// TPDOs sent late.
     DelayPdo,
+    /// The joint encoder slipped on its shaft: its reading is off by `slip_deg` (a
+    /// disagreement with the motor encoder the spring cannot explain).
+    SlipEncoder,
 }
 
 /// One injection.
@@ -77,6 +80,8 @@ pub struct Injection {
     pub seed: u64,
     /// `delay-pdo`: the delay, s.
     pub delay_s: f64,
+    /// `slip-encoder`: the offset of the joint encoder's reading, degrees.
+    pub slip_deg: f64,
 }
 
 impl Injection {
@@ -105,9 +110,10 @@ impl Injection {
             "error-passive" => InjectKind::ErrorPassive,
             "lossy" => InjectKind::Lossy,
             "delay-pdo" => InjectKind::DelayPdo,
+            "slip-encoder" => InjectKind::SlipEncoder,
             other => {
                 return Err(format!(
-                    "{spec:?}: unknown kind {other:?} (drop-pdo, freeze-encoder, emcy, drive-fault, stop-heartbeat, silent, bus-off, error-warning, error-passive, lossy, delay-pdo)"
+                    "{spec:?}: unknown kind {other:?} (drop-pdo, freeze-encoder, emcy, drive-fault, stop-heartbeat, silent, bus-off, error-warning, error-passive, lossy, delay-pdo, slip-encoder)"
                 ))
             }
         };
@@ -124,6 +130,7 @@ impl Injection {
             drop: 0.05,
             seed: 1,
             delay_s: 0.0008,
+            slip_deg: 15.0,
         };
         let pdo_kind = matches!(kind, InjectKind::DropPdo | InjectKind::Lossy | InjectKind::DelayPdo);
         let counter_kind = matches!(kind, InjectKind::ErrorWarning | InjectKind::ErrorPassive);
@@ -187,6 +194,13 @@ impl Injection {
                         return Err(format!("{spec:?}: by={v} must be at most 10 s"));
                     }
                 }
+                "deg" if kind == InjectKind::SlipEncoder => {
+                    inj.slip_deg = v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|d| d.is_finite() && d.abs() <= 360.0)
+                        .ok_or_else(|| format!("{spec:?}: deg={v} is not an angle within ±360°"))?
+                }
                 _ => return Err(format!("{spec:?}: key {k:?} does not apply to this kind")),
             }
         }
@@ -220,6 +234,9 @@ mod tests {
         assert_eq!(Injection::parse("lossy:pdo=2").unwrap().pdo, Some(2));
         let i = Injection::parse("delay-pdo:node=2:at=0.1:by=0.0008").unwrap();
         assert_eq!((i.kind, i.delay_s), (InjectKind::DelayPdo, 0.0008));
+        let i = Injection::parse("slip-encoder:node=2:at=8:deg=-12.5").unwrap();
+        assert_eq!((i.kind, i.node, i.slip_deg), (InjectKind::SlipEncoder, Some(2), -12.5));
+        assert_eq!(Injection::parse("slip-encoder:at=1").unwrap().slip_deg, 15.0);
         for bad in [
             "nope:at=1",
             "emcy:at=-1",
@@ -234,6 +251,9 @@ mod tests {
             "lossy:seed=x",
             "delay-pdo:by=-1",
             "delay-pdo:by=11",
+            "slip-encoder:deg=400",
+            "slip-encoder:deg=nan",
+            "emcy:deg=3",
             "error-warning:tx=256",
             "error-passive:drop=0.5",
             "emcy:by=1",

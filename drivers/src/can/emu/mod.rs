@@ -170,6 +170,8 @@ struct JointEmu {
     applied_pm: i16,
     consumer: Consumer,
     frozen: Option<u32>,
+    /// `slip-encoder`: added to q in the joint encoder's reading, rad.
+    slip: f64,
     summary: JointSummary,
 }
 
@@ -369,6 +371,7 @@ impl RigEmulator {
                 applied_pm: 0,
                 consumer: Consumer::default(),
                 frozen: None,
+                slip: 0.0,
                 summary: JointSummary::default(),
             });
         }
@@ -554,6 +557,13 @@ impl RigEmulator {
                             }
                         }
                     }
+                    InjectKind::SlipEncoder => {
+                        for j in 0..self.joints.len() {
+                            if inj.concerns(self.encoder_node(j)) {
+                                self.joints[j].slip = inj.slip_deg.to_radians();
+                            }
+                        }
+                    }
                     _ => {}
                 }
             }
@@ -576,6 +586,11 @@ impl RigEmulator {
                     InjectKind::FreezeEncoder => {
                         for j in &mut self.joints {
                             j.frozen = None;
+                        }
+                    }
+                    InjectKind::SlipEncoder => {
+                        for j in &mut self.joints {
+                            j.slip = 0.0;
                         }
                     }
                     _ => {}
@@ -704,7 +719,7 @@ impl RigEmulator {
         let t = jt.plant.truth(0.0);
         let pos = jt.scaling.increments_from_theta(t.theta).wrapping_add(jt.motor_offset);
         let vel = jt.scaling.wire_velocity_from_joint(t.dtheta);
-        let counts = jt.frozen.unwrap_or_else(|| jt.scaling.encoder_from_q(t.q));
+        let counts = jt.frozen.unwrap_or_else(|| jt.scaling.encoder_from_q(t.q + jt.slip));
         let pm = jt.applied_pm;
         if let Some(od) = self.node_od_mut(drive) {
             od.set(0x6064, 0, pos as u32);
