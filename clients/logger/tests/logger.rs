@@ -289,7 +289,9 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let mut lines = body.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(&header[..5], &["t_s", "seq", "monotonic_ns", "mode", "fault_bits"]);
-    for col in ["j0_q", "j0_theta", "j0_q_r", "j0_e1", "j0_torque", "j0_s", "j0_z0_hat", "j0_eta0_hat", "j0_tracking", "j1_q"] {
+    for col in
+        ["j0_q", "j0_theta", "j0_q_r", "j0_e1", "j0_torque", "j0_s", "j0_z0_hat", "j0_eta0_hat", "j0_tracking", "j1_q"]
+    {
         assert!(header.contains(&col), "column {col}");
     }
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
