@@ -37,6 +37,7 @@
 #   VCAN_FORCE=vm|native       force the mode (same as --vm / --native)
 #   VCAN_CASE_TIMEOUT=SECS     per-case timeout (default 300 native, 1800 in the VM)
 #   VCAN_VM_TIMEOUT=SECS       whole-VM timeout (default 5400)
+#   VCAN_OUT_DIR=DIR           results here instead of tests/vcan/work/out (two runs at once)
 #   VCAN_VM_CPUS / VCAN_VM_MEMORY   (default 2 / 2G)
 #   VCAN_TIME_SCALE            override the timeout scale given to cases
 #   VCAN_KERNEL_PKG            use this kernel package instead of asking apt what
@@ -50,7 +51,7 @@ set -uo pipefail
 VCAN_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 EXO_ROOT="$(cd "$VCAN_DIR/../.." && pwd)"
 WORK="$VCAN_DIR/work"
-OUT="$WORK/out"
+OUT="${VCAN_OUT_DIR:-$WORK/out}"
 VENV="$WORK/venv"
 KDIR="$WORK/kernel"
 SELF="$VCAN_DIR/run.sh"
@@ -399,8 +400,8 @@ host_main() {
     exec 9>"$WORK/.lock"
     flock -w 7200 9 || die "could not get $WORK/.lock"
 
-    rm -rf "$WORK/out.prev"
-    [ -d "$OUT" ] && mv "$OUT" "$WORK/out.prev"
+    rm -rf "$OUT.prev"
+    [ -d "$OUT" ] && mv "$OUT" "$OUT.prev"
     mkdir -p "$OUT"
     # Kept outside out/ so that a --no-build run reuses the last prebuild's list.
     VCAN_TEST_BINS="$WORK/test-bins.tsv"

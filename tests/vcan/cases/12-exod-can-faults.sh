@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# exod on the CAN rig, faults injected by exo-rig-sim while exod drives the knee along its
+# trajectory (simulated seconds, lockstep): a drive fault (statusword fault bit) at 2 s, the
+# joint encoder's PDOs gone for 60 ms (beyond rig.can.missing_pdo_limit) at 7 s, the joint
+# encoder slipping 15° on its shaft at 12 s (an encoder disagreement the spring cannot explain;
+# it stays, so reset is refused). After the first two the operator resets, enables and restarts
+# the trajectory. For each: the fault is latched (the expected code, in order), the RPDO1 exod
+# sends in the detecting cycle (the first frame after it saw the cause) commands zero torque or
+# a disable while the one before drove the knee, and every RPDO1 until the reset is safe.
+source "$(dirname "$0")/exod-common.bash"
+cfg="$VCAN_OUT/exod.toml"
+exod_write_config "$cfg"
+can_start_sim --mode lockstep --plant-config "$cfg" \
+    --inject drive-fault:node=1:at=2.0 \
+    --inject drop-pdo:node=2:at=7.0:for=0.06 \
+    --inject slip-encoder:node=2:at=12.0:deg=15
+exod_start "$cfg"
+
+# drive: enable, wait for enabled, start the trajectory.
+drive() {
+    exoctl_ enable || vcan_fail "enable refused"
+    exod_wait_mode enabled 30 || vcan_fail "exod did not reach enabled"
+    exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+}
+drive
+for fault in "drive fault" "sensor timeout"; do
+    exod_wait_mode fault 120 || vcan_fail "no fault raised (expected: $fault)"
+    echo "fault: $(exod_field 's["faults"]')"
+    vcan_wait_for 30 exoctl_ reset-fault || vcan_fail "reset-fault refused after $fault"
+    exod_wait_mode disabled 30 || vcan_fail "not disabled after the reset"
+    drive
+done
+exod_wait_mode fault 120 || vcan_fail "no fault raised (expected: encoder disagreement)"
+echo "fault: $(exod_field 's["faults"]')"
+if exoctl_ reset-fault; then vcan_fail "reset-fault accepted while the encoders disagree"; fi
+exod_track_cycles 300
+exod_stop
+can_stop_sim
+exod_check faults "$VCAN_OUT" "$CAN_PERIOD" 3 2 15 14

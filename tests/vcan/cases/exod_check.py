@@ -1,0 +1,235 @@
+"""Checks of the cases that run exod itself on the CAN rig (11-13). Python stdlib only.
+
+    exod_check.py closed-loop DIR PERIOD_S SECONDS CONTROL_DT_S
+    exod_check.py faults      DIR PERIOD_S FAULT_CODE...
+    exod_check.py sigstop     DIR PERIOD_S STOPPED_NS CONSUMER_S WATCHDOG_S
+    exod_check.py python-drive DIR PERIOD_S
+
+DIR holds bus.log (every frame on the bus, candump -L, recorded by exo-rig-sim), state.csv
+(exod's state samples as exo-logger recorded and exported them), stats.json (exod's
+--stats-json) and, for closed-loop, sim/summary.json (`exod simulate` on the same config and
+scenario). Frame parsing and the per-SYNC grouping are can_check.py's.
+"""
+
+import csv
+import math
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from can_check import (  # noqa: E402
+    check, finish, interval_stats, load, measured, operation_enabled, parse, per_sync, rpdo, safe, statusword)
+
+SYNC = 0x080
+RPDO1 = 0x201
+NMT_START = ("000#0101", "000#0102")
+
+
+def stops(r):
+    """An RPDO1 (controlword, torque) that commands zero torque or a disable."""
+    cw, torque = r
+    return torque == 0 or cw & 0x0F != 0x0F
+
+
+def driving(r):
+    """An RPDO1 that keeps Operation enabled with a torque."""
+    cw, torque = r
+    return torque != 0 and cw & 0x0F == 0x0F
+
+
+def states(d):
+    with open(f"{d}/state.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def loop_frames(d):
+    """The frames from NMT Start on: exod's control loop sends one SYNC per cycle from there,
+    so the n-th SYNC is the SYNC of cycle n (state.csv's `seq`)."""
+    frames = parse(f"{d}/bus.log")
+    t_start = max(f.t for f in frames if f.text in NMT_START)
+    return [f for f in frames if f.t >= t_start]
+
+
+def rpdo_per_cycle(frames):
+    """{cycle: (controlword, torque)} of the RPDO1 exod sent after that cycle's SYNC."""
+    out = {}
+    for n, ids_frames in enumerate(frames_per_sync(frames), start=1):
+        r = [rpdo(f) for f in ids_frames if f.id == RPDO1]
+        if r:
+            out[n] = r[0]
+    return out
+
+
+def frames_per_sync(frames):
+    groups = []
+    for f in frames:
+        if f.id == SYNC:
+            groups.append([])
+        elif groups:
+            groups[-1].append(f)
+    return groups
+
+
+def capture_checks(d, frames, period_s, stats):
+    """One SYNC per cycle at the configured period, exactly one RPDO1 after each."""
+    syncs = [f.t for f in frames if f.id == SYNC]
+    check(len(syncs) == stats["cycles"], f"{len(syncs)} SYNCs on the bus for {stats['cycles']} cycles of exod")
+    between = per_sync(frames)[:-1]
+    one = sum(1 for ids in between if ids.count(RPDO1) == 1)
+    check(one == len(between), f"{len(between) - one} of {len(between)} SYNC periods without exactly one RPDO1")
+    iv = interval_stats(syncs, period_s)
+    median_us = sorted((b - a) / 1000.0 for a, b in zip(syncs, syncs[1:]))[len(syncs) // 2 - 1]
+    check(abs(median_us / (period_s * 1e6) - 1.0) <= 0.10,
+          f"median SYNC interval {median_us:.0f} us, configured {period_s * 1e6:.0f} us")
+    return iv, median_us, f"{one}/{len(between)}"
+
+
+def cmd_closed_loop(d, period_s, seconds, control_dt_s):
+    """exod on the CAN rig tracks as `exod simulate` predicts: the RMS error over the first
+    SECONDS of the trajectory (SECONDS / CONTROL_DT_S samples) within 5 % of simulate's."""
+    period_s, seconds, dt = float(period_s), float(seconds), float(control_dt_s)
+    stats = load(f"{d}/stats.json")
+    rows = states(d)
+    tracking = [r for r in rows if r["j0_tracking"] == "1" and r["mode"] == "enabled"]
+    n = int(round(seconds / dt))
+    check(len(tracking) >= n, f"only {len(tracking)} tracking samples recorded, need {n}")
+    window = tracking[:n]
+    seqs = [int(r["seq"]) for r in window]
+    check(all(b == a + 1 for a, b in zip(seqs, seqs[1:])), "the recorded tracking samples are not contiguous")
+    check(all(r["fault_bits"] == "0" for r in rows), "a fault was raised")
+    rms = math.degrees(math.sqrt(sum(float(r["j0_e1"]) ** 2 for r in window) / max(1, len(window))))
+    summary = load(f"{d}/sim/summary.json")
+    runs = summary["runs"] if isinstance(summary, dict) and "runs" in summary else summary
+    sim = [r for r in runs if r["controller"] == "sosmcc" and r["scenario"] == "matched"]
+    check(len(sim) == 1, "no matched/sosmcc run in sim/summary.json")
+    sim_rms = sim[0]["rms_error_deg"] if sim else float("nan")
+    ratio = rms / sim_rms if sim_rms else float("nan")
+    check(abs(ratio - 1.0) <= 0.05, f"RMS error {rms:.5f}° on the CAN rig vs {sim_rms:.5f}° simulated (ratio {ratio:.3f})")
+    frames = loop_frames(d)
+    iv, median_us, one = capture_checks(d, frames, period_s, stats)
+    torques = [t for _, t in rpdo_per_cycle(frames).values()]
+    measured(rms_error_deg=round(rms, 5), simulate_rms_error_deg=round(sim_rms, 5), ratio=round(ratio, 4),
+             samples=len(window), max_abs_error_deg=round(max(abs(math.degrees(float(r["j0_e1"]))) for r in window), 4),
+             sync_interval=iv, sync_median_us=median_us, one_rpdo1_per_sync=one, cycles=stats["cycles"],
+             overruns=stats["overruns"], max_abs_torque_per_mille=max(abs(t) for t in torques) if torques else None)
+    finish()
+
+
+def cmd_faults(d, period_s, *codes):
+    """Each fault in CODES is raised, in this order (cycles non-decreasing: one cause may trip
+    several, a slipped encoder is a jump and then a disagreement); the RPDO1 of the detecting
+    cycle (the first frame exod puts on the bus after it saw the cause) commands zero torque or a
+    disable; the one before it drove the knee, unless an earlier fault already stopped it; and
+    every RPDO1 until the fault is reset commands zero torque or a disable."""
+    codes = [int(c) for c in codes]
+    stats = load(f"{d}/stats.json")
+    rows = states(d)
+    frames = loop_frames(d)
+    capture_checks(d, frames, float(period_s), stats)
+    rp = rpdo_per_cycle(frames)
+    raised = []  # (cycle, new bits)
+    prev = 0
+    for r in rows:
+        bits = int(r["fault_bits"])
+        if bits & ~prev:
+            raised.append((int(r["seq"]), bits & ~prev))
+        prev = bits
+    names = [[b for b in range(32) if new >> b & 1] for _, new in raised]
+    first = {}
+    for cycle, new in raised:
+        for b in range(32):
+            if new >> b & 1 and b not in first:
+                first[b] = cycle
+    order = [first.get(c) for c in codes]
+    check(all(c is not None for c in order) and order == sorted(order),
+          f"faults raised {names} at cycles {[c for c, _ in raised]}, expected {codes} in this order")
+    bits_at = {int(r["seq"]): int(r["fault_bits"]) for r in rows}
+    results = []
+    for code in codes:
+        cycle = first.get(code)
+        if cycle is None:
+            continue
+        at, before = rp.get(cycle), rp.get(cycle - 1)
+        check(at is not None and stops(at), f"fault {code}: RPDO1 of the detecting cycle {cycle} is {at}: neither zero torque nor a disable")
+        already = bits_at.get(cycle - 1, 0)
+        if not already:
+            check(before is not None and driving(before), f"fault {code}: exod was not driving before it ({before})")
+        # Until the reset (the first sample without the bit), every RPDO1 is safe.
+        later = [int(r["seq"]) for r in rows if int(r["seq"]) > cycle and not int(r["fault_bits"]) >> code & 1]
+        until = later[0] if later else max(rp) + 1
+        unsafe = [c for c in range(cycle, until) if c in rp and not stops(rp[c])]
+        check(not unsafe, f"fault {code}: RPDO1s with torque in cycles {unsafe[:5]} before the reset")
+        with_it = [new for c, new in raised if c == cycle][0]
+        results.append({"code": code, "cycle": cycle, "raised_with": [b for b in range(32) if with_it >> b & 1],
+                        "already_latched": [b for b in range(32) if already >> b & 1],
+                        "rpdo1_detecting_cycle": at, "rpdo1_before": before, "safe_cycles_until_reset": until - cycle})
+    measured(faults=results, cycles=stats["cycles"], overruns=stats["overruns"])
+    finish()
+
+
+def cmd_sigstop(d, period_s, stopped_ns, consumer_s, watchdog_s):
+    """exod SIGSTOPped at STOPPED_NS (wall clock, the capture's clock): the drive faults on its
+    own heartbeat consumer (EMCY 0x8130) before WATCHDOG_S has passed, and after SIGCONT no RPDO1
+    is unsafe and the drive never returns to Operation enabled."""
+    stopped, consumer, watchdog = int(stopped_ns), float(consumer_s), float(watchdog_s)
+    frames = loop_frames(d)
+    before = [f for f in frames if f.t < stopped]
+    after = [f for f in frames if f.t >= stopped]
+    emcy = lambda f: f.id == 0x081 and len(f.data) >= 2 and int.from_bytes(f.data[0:2], "little") == 0x8130  # noqa: E731
+    check(not any(emcy(f) for f in before), "the drive's heartbeat consumer tripped before the SIGSTOP")
+    check(any(operation_enabled(statusword(f)) for f in before), "the drive was not in Operation enabled before the SIGSTOP")
+    trips = [f for f in after if emcy(f)]
+    check(bool(trips), "no EMCY 0x8130 (heartbeat consumer) from the drive after the SIGSTOP")
+    dt = (trips[0].t - stopped) / 1e9 if trips else float("nan")
+    check(dt < watchdog, f"the drive stopped {dt:.3f} s after the SIGSTOP, not before systemd's watchdog ({watchdog} s)")
+    # exod may finish a cycle or two between `date` and the signal; from the trip on it is frozen
+    # or, resumed, must see the fault.
+    tripped = [f for f in after if trips and f.t > trips[0].t]
+    unsafe = [f for f in tripped if f.id == RPDO1 and not safe(rpdo(f))]
+    check(not unsafe, f"{len(unsafe)} unsafe RPDO1s after the drive faulted, first {unsafe[:1]}")
+    again = [f for f in tripped if operation_enabled(statusword(f))]
+    check(not again, f"the drive returned to Operation enabled after the SIGSTOP ({again[:1]})")
+    rows = states(d)
+    bits = max((int(r["fault_bits"]) for r in rows), default=0)
+    check(bits >> 3 & 1 == 1, f"exod did not latch the drive fault after SIGCONT (fault bits {bits:#x})")
+    syncs = [f.t for f in after if f.id == SYNC]
+    stall = max((b - a for a, b in zip(syncs, syncs[1:])), default=0) / 1e9
+    measured(stop_to_drive_fault_s=round(dt, 4), consumer_s=consumer, watchdog_s=watchdog,
+             margin_s=round(watchdog - dt, 4), fault_bits_after_resume=bits, exod_silent_s=round(stall, 3))
+    finish()
+
+
+def cmd_python_drive(d, period_s):
+    """exod brought up the independent stack's nodes, enabled the drive and tracked with it: no
+    fault, the drive in Operation enabled, torque commanded and reported, a small error."""
+    stats = load(f"{d}/stats.json")
+    rows = states(d)
+    frames = loop_frames(d)
+    capture_checks(d, frames, float(period_s), stats)
+    check(all(r["fault_bits"] == "0" for r in rows), "a fault was raised")
+    check(any(operation_enabled(statusword(f)) for f in frames), "the Python drive never reported Operation enabled")
+    moving = [rpdo(f) for f in frames if f.id == RPDO1 and rpdo(f) and rpdo(f)[1] != 0]
+    check(len(moving) > 100, f"only {len(moving)} RPDO1 with torque")
+    tq = [f for f in frames if f.id == 0x281 and len(f.data) == 6 and f.data[4:6] != b"\0\0"]
+    check(len(tq) > 100, "the Python drive never reported a torque actual")
+    # Scored while enabled: the controlled stop at the end ramps the torque away on purpose.
+    tracking = [r for r in rows if r["j0_tracking"] == "1" and r["mode"] == "enabled"]
+    check(len(tracking) > 800, f"only {len(tracking)} tracking samples")
+    rms = math.degrees(math.sqrt(sum(float(r["j0_e1"]) ** 2 for r in tracking) / max(1, len(tracking))))
+    check(rms < 1.0, f"RMS tracking error {rms:.4f}° (want < 1°)")
+    measured(rms_error_deg=round(rms, 5), tracking_samples=len(tracking), rpdos_with_torque=len(moving),
+             cycles=stats["cycles"], overruns=stats["overruns"])
+    finish()
+
+
+def main():
+    cmds = {"closed-loop": cmd_closed_loop, "faults": cmd_faults, "sigstop": cmd_sigstop,
+            "python-drive": cmd_python_drive}
+    if len(sys.argv) < 3 or sys.argv[1] not in cmds:
+        print(__doc__)
+        sys.exit(2)
+    cmds[sys.argv[1]](*sys.argv[2:])
+
+
+if __name__ == "__main__":
+    main()
