@@ -1,6 +1,6 @@
 """Checks of the cases that run exod itself on the CAN rig (11-13). Python stdlib only.
 
-    exod_check.py closed-loop DIR PERIOD_S SECONDS CONTROL_DT_S
+    exod_check.py closed-loop DIR PERIOD_S SECONDS CONTROL_DT_S [TOLERANCE]
     exod_check.py faults      DIR PERIOD_S FAULT_CODE...
     exod_check.py sigstop     DIR PERIOD_S STOPPED_NS CONSUMER_S WATCHDOG_S
     exod_check.py python-drive DIR PERIOD_S
@@ -84,10 +84,11 @@ def capture_checks(d, frames, period_s, stats):
     return iv, median_us, f"{one}/{len(between)}"
 
 
-def cmd_closed_loop(d, period_s, seconds, control_dt_s):
+def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     """exod on the CAN rig tracks as `exod simulate` predicts: the RMS error over the first
-    SECONDS of the trajectory (SECONDS / CONTROL_DT_S samples) within 5 % of simulate's."""
-    period_s, seconds, dt = float(period_s), float(seconds), float(control_dt_s)
+    SECONDS of the trajectory (SECONDS / CONTROL_DT_S samples) within TOLERANCE (5 %) of
+    simulate's."""
+    period_s, seconds, dt, tol = float(period_s), float(seconds), float(control_dt_s), float(tolerance)
     stats = load(f"{d}/stats.json")
     rows = states(d)
     tracking = [r for r in rows if r["j0_tracking"] == "1" and r["mode"] == "enabled"]
@@ -104,12 +105,22 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s):
     check(len(sim) == 1, "no matched/sosmcc run in sim/summary.json")
     sim_rms = sim[0]["rms_error_deg"] if sim else float("nan")
     ratio = rms / sim_rms if sim_rms else float("nan")
-    check(abs(ratio - 1.0) <= 0.05, f"RMS error {rms:.5f}° on the CAN rig vs {sim_rms:.5f}° simulated (ratio {ratio:.3f})")
+    check(abs(ratio - 1.0) <= tol, f"RMS error {rms:.5f}° on the CAN rig vs {sim_rms:.5f}° simulated (ratio {ratio:.3f}, allowed ±{tol:.0%})")
     frames = loop_frames(d)
     iv, median_us, one = capture_checks(d, frames, period_s, stats)
     torques = [t for _, t in rpdo_per_cycle(frames).values()]
-    measured(rms_error_deg=round(rms, 5), simulate_rms_error_deg=round(sim_rms, 5), ratio=round(ratio, 4),
-             samples=len(window), max_abs_error_deg=round(max(abs(math.degrees(float(r["j0_e1"]))) for r in window), 4),
+    # Periods of the window whose RPDO1 went out before all three TPDOs were in: the law
+    # stepped on a held measurement there.
+    groups = frames_per_sync(frames)
+    window_cycles = set(seqs)
+    late = 0
+    for n, fr in enumerate(groups, start=1):
+        ids = [f.id for f in fr]
+        if n in window_cycles and RPDO1 in ids:
+            k = ids.index(RPDO1)
+            late += not all(x in ids[:k] for x in (0x181, 0x281, 0x182))
+    measured(rms_error_deg=round(rms, 5), simulate_rms_error_deg=round(sim_rms, 5), ratio=round(ratio, 4), tolerance=tol,
+             samples=len(window), late_periods_in_window=late, max_abs_error_deg=round(max(abs(math.degrees(float(r["j0_e1"]))) for r in window), 4),
              sync_interval=iv, sync_median_us=median_us, one_rpdo1_per_sync=one, cycles=stats["cycles"],
              overruns=stats["overruns"], max_abs_torque_per_mille=max(abs(t) for t in torques) if torques else None)
     finish()
