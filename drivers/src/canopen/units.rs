@@ -243,8 +243,9 @@ impl Scaling {
         let d = (c + cpr - u64::from(self.p.encoder_offset)) % cpr;
         let d = if d > cpr / 2 { d as i64 - cpr as i64 } else { d as i64 };
         let q = d as f64 * self.rad_per_count;
-        // an inverted encoder maps +π to -π: keep the interval half-open at -π
-        Ok(if q <= -PI { q + TAU } else { q })
+        // an inverted encoder maps +π to -π: keep the interval half-open at -π; the half turn
+        // itself may round one ulp past π (cpr/2 · 2π/cpr), found by the fuzz target
+        Ok(if q <= -PI { q + TAU } else { q }.min(PI))
     }
 
     /// The joint encoder value for a joint angle q, rad (any q; it is wrapped, NaN gives
@@ -279,6 +280,27 @@ mod tests {
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()))
+    }
+
+    /// The half turn reads +π, not one ulp past it (the fuzz target's finding: 50 of 100 counts
+    /// with a pulley ratio that made the product round up).
+    #[test]
+    fn half_turn_stays_inside_the_interval() {
+        for cpr in [100u64, 131072, 4096, 3] {
+            for inverted in [false, true] {
+                let p = ScalingParams {
+                    encoder_counts_per_rev: cpr,
+                    encoder_offset: 0,
+                    encoder_inverted: inverted,
+                    ..params()
+                };
+                let s = Scaling::new(p).unwrap();
+                for c in 0..cpr.min(4096) as u32 {
+                    let q = s.q_from_encoder(c).unwrap();
+                    assert!(q > -PI && q <= PI, "{c}/{cpr} (inverted {inverted}): {q}");
+                }
+            }
+        }
     }
 
     #[test]
