@@ -24,8 +24,8 @@ can_stop_sim
     grep -E '^matched' || vcan_fail "exod simulate failed"
 # Within 5 % natively. Under TCG the run is not the same experiment twice: when the guest stalls
 # (tens to hundreds of ms) TPDOs miss their deadline and the law steps on held measurements.
-# Three VM runs gave ratios of 0.993, 1.054 and 1.220, the worst with an error burst where the
-# late periods cluster. So the VM checks only that exod tracks like simulate (within 50 %: no
+# Four VM runs gave ratios of 0.993, 1.054, 1.220 and 0.934, the worst with an error burst where
+# the late periods cluster. So the VM checks only that exod tracks like simulate (within 50 %: no
 # systematic error, no instability) and prints the ratio and the late periods; the 5 % is the
 # native check.
 if [ "${VCAN_MODE:-native}" = vm ]; then tolerance=0.50; else tolerance=0.05; fi
