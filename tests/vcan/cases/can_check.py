@@ -187,15 +187,40 @@ def cmd_bring_up(d, hb_ms, consumer_ms):
     finish()
 
 
-def per_sync(frames):
-    """The ids between consecutive SYNCs (the frames before the first SYNC dropped)."""
+def frames_per_sync(frames):
+    """The frames between consecutive SYNCs (the frames before the first SYNC dropped)."""
     out = []
     for f in frames:
         if f.id == 0x080:
             out.append([])
         elif out:
-            out[-1].append(f.id)
+            out[-1].append(f)
     return out
+
+
+def per_sync(frames):
+    """The ids between consecutive SYNCs."""
+    return [[f.id for f in group] for group in frames_per_sync(frames)]
+
+
+def rpdo_after_tpdos(ids):
+    """One SYNC period's ids: the drive's RPDO1 went out after this cycle's three TPDOs."""
+    return 0x201 in ids and all(x in ids[: ids.index(0x201)] for x in (0x181, 0x281, 0x182))
+
+
+def ran_clean(loop):
+    """can_closed_loop brought the rig up, enabled it and raised no fault."""
+    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
+    check(loop["faults"] == [], f"faults: {loop['faults']}")
+    check(loop["enabled_at_cycle"] is not None, "never enabled")
+
+
+def run_commands(cmds, doc):
+    """`PROG CHECK ARGS...`: runs cmds[CHECK](*ARGS), or prints `doc` and exits 2."""
+    if len(sys.argv) < 3 or sys.argv[1] not in cmds:
+        print(doc)
+        sys.exit(2)
+    cmds[sys.argv[1]](*sys.argv[2:])
 
 
 def interval_stats(ts, period_s):
@@ -218,9 +243,7 @@ def cmd_closed_loop(d, period_s, mode="native"):
     frames = parse(f"{d}/bus.log")
     loop = load(f"{d}/loop.json")
     sim = load(f"{d}/sim.json")
-    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
-    check(loop["faults"] == [], f"faults: {loop['faults']}")
-    check(loop["enabled_at_cycle"] is not None, "never enabled")
+    ran_clean(loop)
     rms = loop["rms_error_deg"]
     check(rms is not None and rms < 1.0, f"RMS tracking error {rms}° (want < 1°)")
     check(loop["cycles_without_exactly_one_rpdo"] == 0, f"{loop['cycles_without_exactly_one_rpdo']} cycles without exactly one RPDO1 (rig side)")
@@ -230,7 +253,7 @@ def cmd_closed_loop(d, period_s, mode="native"):
     between = per_sync(after)[:-1]
     one = sum(1 for ids in between if ids.count(0x201) == 1)
     check(one == len(between), f"{len(between) - one} of {len(between)} SYNC periods without exactly one RPDO1 (capture)")
-    in_order = sum(1 for ids in between if 0x201 in ids and all(x in ids[: ids.index(0x201)] for x in (0x181, 0x281, 0x182)))
+    in_order = sum(1 for ids in between if rpdo_after_tpdos(ids))
     need = 0.85 if vm else 0.99
     check(in_order >= need * len(between), f"RPDO1 after this cycle's three TPDOs in only {in_order} of {len(between)} periods (need {need:.0%})")
     missing = loop["stats"]["missing_pdos"]
@@ -383,9 +406,7 @@ def cmd_bus_off(d):
 def cmd_python_drive(d):
     frames = parse(f"{d}/bus.log")
     loop = load(f"{d}/loop.json")
-    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
-    check(loop["faults"] == [], f"faults: {loop['faults']}")
-    check(loop["enabled_at_cycle"] is not None, "never enabled")
+    ran_clean(loop)
     check(any(operation_enabled(statusword(f)) for f in frames), "the Python drive never reported Operation enabled")
     moving = [rpdo(f) for f in frames if rpdo(f) and rpdo(f)[1] != 0]
     check(len(moving) > 100, f"only {len(moving)} RPDO1 with torque")
@@ -406,9 +427,7 @@ def cmd_lossy(d, period_s, mode="native"):
     vm = mode == "vm"
     loop = load(f"{d}/loop.json")
     sim = load(f"{d}/sim.json")
-    check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
-    check(loop["faults"] == [], f"faults: {loop['faults']}")
-    check(loop["enabled_at_cycle"] is not None, "never enabled")
+    ran_clean(loop)
     rms = loop["rms_error_deg"]
     check(rms is not None and rms < 1.0, f"RMS tracking error {rms}° under 5 % loss (want < 1°)")
     lost, sent = sim["tpdos_lost"], sim["tpdos"]
@@ -506,10 +525,7 @@ def main():
     cmds = {"bring-up": cmd_bring_up, "closed-loop": cmd_closed_loop, "faults": cmd_faults,
             "bus-off": cmd_bus_off, "python-drive": cmd_python_drive, "lossy": cmd_lossy,
             "error-counters": cmd_error_counters, "spoof": cmd_spoof}
-    if len(sys.argv) < 3 or sys.argv[1] not in cmds:
-        print(__doc__)
-        sys.exit(2)
-    cmds[sys.argv[1]](*sys.argv[2:])
+    run_commands(cmds, __doc__)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from can_check import (  # noqa: E402
-    check, finish, interval_stats, load, measured, operation_enabled, parse, per_sync, rpdo, safe, statusword)
+    check, finish, frames_per_sync, interval_stats, load, measured, operation_enabled, parse, per_sync, rpdo,
+    rpdo_after_tpdos, run_commands, safe, statusword)
 
 SYNC = 0x080
 RPDO1 = 0x201
@@ -58,16 +59,6 @@ def rpdo_per_cycle(frames):
         if r:
             out[n] = r[0]
     return out
-
-
-def frames_per_sync(frames):
-    groups = []
-    for f in frames:
-        if f.id == SYNC:
-            groups.append([])
-        elif groups:
-            groups[-1].append(f)
-    return groups
 
 
 def capture_checks(d, frames, period_s, stats):
@@ -111,14 +102,9 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     torques = [t for _, t in rpdo_per_cycle(frames).values()]
     # Periods of the window whose RPDO1 went out before all three TPDOs were in: the law
     # stepped on a held measurement there.
-    groups = frames_per_sync(frames)
     window_cycles = set(seqs)
-    late = 0
-    for n, fr in enumerate(groups, start=1):
-        ids = [f.id for f in fr]
-        if n in window_cycles and RPDO1 in ids:
-            k = ids.index(RPDO1)
-            late += not all(x in ids[:k] for x in (0x181, 0x281, 0x182))
+    late = sum(1 for n, ids in enumerate(per_sync(frames), start=1)
+               if n in window_cycles and RPDO1 in ids and not rpdo_after_tpdos(ids))
     measured(rms_error_deg=round(rms, 5), simulate_rms_error_deg=round(sim_rms, 5), ratio=round(ratio, 4), tolerance=tol,
              samples=len(window), late_periods_in_window=late, max_abs_error_deg=round(max(abs(math.degrees(float(r["j0_e1"]))) for r in window), 4),
              sync_interval=iv, sync_median_us=median_us, one_rpdo1_per_sync=one, cycles=stats["cycles"],
@@ -236,10 +222,7 @@ def cmd_python_drive(d, period_s):
 def main():
     cmds = {"closed-loop": cmd_closed_loop, "faults": cmd_faults, "sigstop": cmd_sigstop,
             "python-drive": cmd_python_drive}
-    if len(sys.argv) < 3 or sys.argv[1] not in cmds:
-        print(__doc__)
-        sys.exit(2)
-    cmds[sys.argv[1]](*sys.argv[2:])
+    run_commands(cmds, __doc__)
 
 
 if __name__ == "__main__":
