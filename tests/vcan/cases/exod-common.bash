@@ -43,10 +43,9 @@ exod_field() {
 
 # exod_wait_mode MODE SECS: until exod reports MODE (scaled timeout).
 exod_wait_mode() {
-    # shellcheck disable=SC2016
-    vcan_wait_for "$2" bash -c '[ "$("$0" --prefix "$1" --timeout "$2" status --json 2>/dev/null | "$3" -c "import json, sys; print(json.load(sys.stdin)[\"mode\"])")" = "$4" ]' \
-        "$EXOCTL" "$EXOD_PREFIX" "$EXOCTL_TIMEOUT" "$VCAN_PYTHON" "$1"
+    vcan_wait_for "$2" exod_mode_is "$1"
 }
+exod_mode_is() { [ "$(exod_field 's["mode"]')" = "$1" ]; }
 
 LOGGER_PID="" EXOD_PID=""
 # exod_start CFG: exo-logger recording into $VCAN_OUT/log, then exod (real-time: root in the
