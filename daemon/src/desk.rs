@@ -1,0 +1,405 @@
+//! The command desk: what exod makes of a command before the control thread sees it. It runs on
+//! the bus thread, owns no thread and no port, and is unit-tested here without either:
+//! protocol and freshness (stale, future, replayed), the joint, the gains' bounds and the gain
+//! checker, and the law built off the real-time thread so that applying it is a copy.
+
+use crate::config::{Config, JointConfig};
+use crate::control_loop::RtCommand;
+use exo_control::gains::{check_sosmcc, CheckBounds};
+use exo_control::ControllerKind;
+use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
+use std::collections::HashMap;
+
+/// Bounds a gain must lie in to be accepted over IPC (beyond being finite).
+fn gain_bounds(id: GainId) -> (f64, f64) {
+    match id {
+        GainId::K1 | GainId::K2 => (1e-6, 1e7),
+        GainId::K3 => (1e-6, 1e3),
+        GainId::SurfaceZ | GainId::SurfaceOmegaP => (1e-3, 5e3),
+        GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => (1e-3, 1e3),
+        GainId::Kp1 => (0.0, 1e3),
+        GainId::Kd1 => (0.0, 10.0),
+        GainId::Kp2 => (0.0, 1e4),
+        GainId::Kd2 => (0.0, 1e3),
+        GainId::Ks => (0.0, 1e10),
+    }
+}
+
+/// Apply `id = value` to a joint's configuration; returns the old value.
+fn set_gain(j: &mut JointConfig, id: GainId, value: f64) -> f64 {
+    let slot = match id {
+        GainId::K1 => &mut j.sosmcc.k1,
+        GainId::K2 => &mut j.sosmcc.k2,
+        GainId::K3 => &mut j.sosmcc.k3,
+        GainId::SurfaceZ => &mut j.sosmcc.z,
+        GainId::SurfaceOmegaP => &mut j.sosmcc.omega_p,
+        GainId::ObserverBandwidth1 => &mut j.sosmcc.observer_unmatched.bandwidth,
+        GainId::ObserverBandwidth2 => &mut j.sosmcc.observer_matched.bandwidth,
+        GainId::Kp1 => &mut j.pd.kp1,
+        GainId::Kd1 => &mut j.pd.kd1,
+        GainId::Kp2 => &mut j.pd.kp2,
+        GainId::Kd2 => &mut j.pd.kd2,
+        GainId::Ks => &mut j.smc.k_s,
+    };
+    std::mem::replace(slot, value)
+}
+
+/// A command stamped this far in the future of exod's CLOCK_MONOTONIC is rejected. Sender and
+/// exod read the same clock on the same host, so a correct sender is never ahead at all; the
+/// margin only absorbs nothing-but-rounding, and a stamp beyond it is a bug or a forgery.
+const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+/// Senders remembered at once (each for at most `command_max_age_s`): bounds the bus thread's
+/// memory whatever the clients do.
+const MAX_SENDERS: usize = 1024;
+/// Request ids remembered per sender (within `command_max_age_s`).
+const MAX_IDS_PER_SENDER: usize = 64;
+
+/// Who sent a command: its origin and the sender instance in the high half of its request id.
+type SenderKey = ([u8; ipc::ORIGIN_LEN], u32);
+
+/// What the desk remembers of one sender, for at most `command_max_age_s`: anything older is
+/// rejected as stale anyway, so forgetting it then cannot let a replay through.
+#[derive(Default)]
+struct SenderLog {
+    /// The newest `issued_ns` that passed the check.
+    last_issued_ns: u64,
+    /// Request ids seen, with their `issued_ns`, oldest first.
+    ids: std::collections::VecDeque<(u64, u64)>,
+}
+
+/// The freshness gate of case 6 (a stale command stream): every command but `stop` must be
+/// stamped, no older than `ipc.command_max_age_s`, not from the future, and not a replay.
+struct Freshness {
+    max_age_ns: u64,
+    senders: HashMap<SenderKey, SenderLog>,
+}
+
+impl Freshness {
+    fn new(max_age_s: f64) -> Self {
+        Freshness { max_age_ns: (max_age_s * 1e9) as u64, senders: HashMap::new() }
+    }
+
+    /// Check `cmd` taken at exod's monotonic `now_ns`; a command that passes is remembered.
+    fn check(&mut self, cmd: &ipc::Command, now_ns: u64) -> Result<(), (ReasonCode, String)> {
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let issued = cmd.issued_ns;
+        if issued == 0 {
+            return Err((ReasonCode::Stale, "not stamped (issued_ns = 0): the sender gave no time of issue".into()));
+        }
+        if issued > now_ns.saturating_add(FUTURE_TOLERANCE_NS) {
+            return Err((
+                ReasonCode::Stale,
+                format!("issued {:.1} ms in the future of exod's CLOCK_MONOTONIC", ms(issued - now_ns)),
+            ));
+        }
+        let age = now_ns.saturating_sub(issued);
+        if age > self.max_age_ns {
+            return Err((
+                ReasonCode::Stale,
+                format!(
+                    "issued {:.1} ms ago, older than ipc.command_max_age_s = {:.1} ms",
+                    ms(age),
+                    ms(self.max_age_ns)
+                ),
+            ));
+        }
+        let horizon = now_ns.saturating_sub(self.max_age_ns.saturating_add(FUTURE_TOLERANCE_NS));
+        self.senders.retain(|_, log| {
+            while log.ids.front().is_some_and(|&(_, t)| t < horizon) {
+                log.ids.pop_front();
+            }
+            !log.ids.is_empty() || log.last_issued_ns >= horizon
+        });
+        let key: SenderKey = (cmd.origin, (cmd.request_id >> 32) as u32);
+        if !self.senders.contains_key(&key) && self.senders.len() >= MAX_SENDERS {
+            return Err((ReasonCode::Busy, format!("more than {MAX_SENDERS} command senders within the age limit")));
+        }
+        let log = self.senders.entry(key).or_default();
+        if log.ids.iter().any(|&(id, _)| id == cmd.request_id) {
+            return Err((ReasonCode::Replayed, format!("request id {:#x} was already answered", cmd.request_id)));
+        }
+        if issued < log.last_issued_ns {
+            return Err((
+                ReasonCode::Replayed,
+                format!(
+                    "issued {:.1} ms before the last command accepted from this sender",
+                    ms(log.last_issued_ns - issued)
+                ),
+            ));
+        }
+        if log.ids.len() >= MAX_IDS_PER_SENDER {
+            log.ids.pop_front();
+        }
+        log.ids.push_back((cmd.request_id, issued));
+        log.last_issued_ns = issued;
+        Ok(())
+    }
+}
+
+/// The bus thread's view of the joints, used to validate commands and build laws.
+pub struct CommandDesk {
+    joints: Vec<JointConfig>,
+    active: Vec<ControllerKind>,
+    period: f64,
+    freshness: Freshness,
+}
+
+/// A validated command, or why not. Gains changes carry the joint config to commit once the
+/// control thread accepted.
+#[allow(clippy::large_enum_variant)] // lives for one request on the bus thread
+pub enum Decision {
+    /// Valid: hand this to the control thread (and commit this once it accepted).
+    Forward(RtCommand, Option<Commit>),
+    /// Refused: the reply's reason code and text.
+    Reject(ReasonCode, String),
+}
+
+/// What the desk records once the control thread accepted a law change: joint, its new
+/// configuration, its active law.
+pub type Commit = (usize, JointConfig, ControllerKind);
+
+impl CommandDesk {
+    /// A desk for the joints of `config`, as exod starts.
+    pub fn new(config: &Config) -> Self {
+        CommandDesk {
+            joints: config.joints.clone(),
+            active: config.joints.iter().map(|j| j.controller.into()).collect(),
+            period: config.control_loop.control_dt(),
+            freshness: Freshness::new(config.ipc.command_max_age_s),
+        }
+    }
+
+    /// Record a law change the control thread accepted: the joint's configuration and active
+    /// law are what later commands are validated against.
+    pub fn commit(&mut self, (j, cfg, kind): Commit) {
+        self.joints[j] = cfg;
+        self.active[j] = kind;
+    }
+
+    fn joint(&self, cmd: &ipc::Command) -> Result<usize, (ReasonCode, String)> {
+        let j = cmd.joint as usize;
+        if j < self.joints.len() {
+            Ok(j)
+        } else {
+            Err((ReasonCode::BadJoint, format!("joint {} does not exist (0..{})", cmd.joint, self.joints.len())))
+        }
+    }
+
+    /// Validate `cmd`, taken at exod's monotonic `now_ns`.
+    pub fn decide(&mut self, cmd: &ipc::Command, now_ns: u64) -> Decision {
+        if !cmd.has_current_protocol() {
+            return Decision::Reject(
+                ReasonCode::ProtocolMismatch,
+                format!("protocol {} (exod speaks {})", cmd.protocol_version, ipc::PROTOCOL_VERSION),
+            );
+        }
+        let kind = match cmd.kind() {
+            Ok(k) => k,
+            Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
+        };
+        // A stop only takes torque away (a ramp, never a drop): it must work however late or
+        // often it arrives. Everything else that is stale, early or replayed is refused.
+        if kind != CommandKind::Stop {
+            if let Err((reason, text)) = self.freshness.check(cmd, now_ns) {
+                return Decision::Reject(reason, text);
+            }
+        }
+        match kind {
+            CommandKind::Enable => Decision::Forward(RtCommand::Enable, None),
+            CommandKind::Disable => Decision::Forward(RtCommand::Disable, None),
+            CommandKind::StartTrajectory => Decision::Forward(RtCommand::StartTrajectory, None),
+            CommandKind::StopTrajectory => Decision::Forward(RtCommand::StopTrajectory, None),
+            CommandKind::ResetFault => Decision::Forward(RtCommand::ResetFault, None),
+            CommandKind::Stop if cmd.origin() == "exo-supervisor" => Decision::Forward(RtCommand::ProtectiveStop, None),
+            CommandKind::Stop => Decision::Forward(RtCommand::Stop, None),
+            CommandKind::SetController => {
+                let j = match self.joint(cmd) {
+                    Ok(j) => j,
+                    Err((reason, text)) => return Decision::Reject(reason, text),
+                };
+                let kind = match cmd.controller() {
+                    Ok(ipc::Controller::Pd) => ControllerKind::Pd,
+                    Ok(ipc::Controller::Smc) => ControllerKind::Smc,
+                    Ok(ipc::Controller::Sosmcc) => ControllerKind::Sosmcc,
+                    Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
+                };
+                let law = self.joints[j].build(kind, self.period);
+                Decision::Forward(
+                    RtCommand::SetLaw { joint: j as u8, law, gain: None },
+                    Some((j, self.joints[j].clone(), kind)),
+                )
+            }
+            CommandKind::SetGains => {
+                let j = match self.joint(cmd) {
+                    Ok(j) => j,
+                    Err((reason, text)) => return Decision::Reject(reason, text),
+                };
+                if cmd.gains().is_empty() {
+                    return Decision::Reject(ReasonCode::OutOfBounds, "no gains given".into());
+                }
+                let mut next = self.joints[j].clone();
+                let mut changed = None;
+                for g in cmd.gains() {
+                    let id = match g.id() {
+                        Ok(id) => id,
+                        Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
+                    };
+                    if !g.value.is_finite() {
+                        return Decision::Reject(
+                            ReasonCode::NotFinite,
+                            format!("{} = {} is not a finite number", id.name(), g.value),
+                        );
+                    }
+                    let (lo, hi) = gain_bounds(id);
+                    if g.value < lo || g.value > hi {
+                        return Decision::Reject(
+                            ReasonCode::OutOfBounds,
+                            format!("{} = {} is outside [{lo}, {hi}]", id.name(), g.value),
+                        );
+                    }
+                    let old = set_gain(&mut next, id, g.value);
+                    changed = Some((id.to_raw(), old, g.value));
+                }
+                let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
+                if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
+                    return Decision::Reject(
+                        ReasonCode::GainCheckFailed,
+                        format!("{} fails: {}", c.source, c.requirement),
+                    );
+                }
+                let kind = self.active[j];
+                let law = next.build(kind, self.period);
+                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind)))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const NOW: u64 = 1_000_000_000_000; // exod's monotonic now, ns
+    const MS: u64 = 1_000_000;
+
+    fn desk() -> CommandDesk {
+        CommandDesk::new(&Config::default_config())
+    }
+
+    fn cmd(kind: CommandKind, origin: &str, id: u64, issued_ns: u64) -> ipc::Command {
+        ipc::Command::new(kind).with_origin(origin).with_request_id(id).with_issued_ns(issued_ns)
+    }
+
+    fn reason(d: Decision) -> Option<(ReasonCode, String)> {
+        match d {
+            Decision::Forward(..) => None,
+            Decision::Reject(r, t) => Some((r, t)),
+        }
+    }
+
+    #[test]
+    fn a_fresh_command_is_forwarded() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 1, NOW - MS), NOW)).is_none());
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 2, NOW), NOW)).is_none());
+        // Exactly at the limit (0.25 s) is still in time.
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 7, NOW - 250 * MS), NOW)).is_none());
+    }
+
+    #[test]
+    fn a_stale_command_is_rejected_with_its_age() {
+        let mut d = desk();
+        let (r, text) = reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1, NOW - 1_000 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("1000.0 ms ago") && text.contains("command_max_age_s"), "{text}");
+        let (r, _) = reason(d.decide(&cmd(CommandKind::SetController, "m", 2, NOW - 251 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+    }
+
+    #[test]
+    fn an_unstamped_command_is_stale() {
+        let mut d = desk();
+        let (r, text) = reason(d.decide(&ipc::Command::new(CommandKind::Enable), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("not stamped"), "{text}");
+    }
+
+    #[test]
+    fn a_command_from_the_future_is_rejected_beyond_the_tolerance() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "a", 1, NOW + FUTURE_TOLERANCE_NS), NOW)).is_none());
+        let (r, text) = reason(d.decide(&cmd(CommandKind::Enable, "a", 2, NOW + 5 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Stale);
+        assert!(text.contains("future"), "{text}");
+    }
+
+    #[test]
+    fn a_replayed_request_id_is_rejected_even_if_fresh() {
+        let mut d = desk();
+        let c = cmd(CommandKind::Enable, "exoctl", 5 << 32 | 1, NOW - 10 * MS);
+        assert!(reason(d.decide(&c, NOW)).is_none());
+        let (r, text) = reason(d.decide(&c, NOW + MS)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        assert!(text.contains("already answered"), "{text}");
+        // The same id with a newer stamp is still a replay.
+        let (r, _) = reason(d.decide(&c.with_issued_ns(NOW), NOW + MS)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        // A rejected command's id is remembered too: a replay of it is refused as a replay.
+        let mut bad = cmd(CommandKind::SetGains, "exoctl", 5 << 32 | 2, NOW).with_joint(0);
+        bad.push_gain(ipc::GainId::K1, f64::NAN).unwrap();
+        assert_eq!(reason(d.decide(&bad, NOW)).unwrap().0, ReasonCode::NotFinite);
+        assert_eq!(reason(d.decide(&bad, NOW)).unwrap().0, ReasonCode::Replayed);
+    }
+
+    #[test]
+    fn a_command_older_than_the_last_accepted_from_its_sender_is_a_replay() {
+        let mut d = desk();
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 9 << 32 | 2, NOW - 5 * MS), NOW)).is_none());
+        let (r, text) =
+            reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 9 << 32 | 1, NOW - 20 * MS), NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Replayed);
+        assert!(text.contains("before the last command"), "{text}");
+        // Another sender instance (another pid) with the same origin is ordered on its own, and
+        // so is another origin.
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 8 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
+        assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 9 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
+    }
+
+    #[test]
+    fn stop_is_never_refused_for_its_age_or_as_a_replay() {
+        let mut d = desk();
+        let stop = cmd(CommandKind::Stop, "exo-supervisor", 3, NOW - 10_000 * MS);
+        for _ in 0..3 {
+            assert!(reason(d.decide(&stop, NOW)).is_none());
+        }
+        assert!(reason(d.decide(&ipc::Command::new(CommandKind::Stop), NOW)).is_none());
+    }
+
+    #[test]
+    fn the_memory_of_senders_is_bounded_and_forgotten_after_the_age_limit() {
+        let mut d = desk();
+        for i in 0..2000u64 {
+            let c = cmd(CommandKind::Enable, &format!("s{i}"), 1, NOW);
+            let r = reason(d.decide(&c, NOW));
+            if i < MAX_SENDERS as u64 {
+                assert!(r.is_none());
+            } else {
+                assert_eq!(r.unwrap().0, ReasonCode::Busy);
+            }
+        }
+        assert_eq!(d.freshness.senders.len(), MAX_SENDERS);
+        // A second later all of them are past the age limit and forgotten.
+        let later = NOW + 1_000 * MS;
+        assert!(reason(d.decide(&cmd(CommandKind::Enable, "new", 1, later), later)).is_none());
+        assert_eq!(d.freshness.senders.len(), 1);
+        // Many ids from one sender: the log stays bounded, ordering still catches old stamps.
+        for n in 0..500u64 {
+            let _ = d.decide(&cmd(CommandKind::Enable, "busy", n, later + n), later + n);
+        }
+        assert!(d.freshness.senders.values().all(|l| l.ids.len() <= MAX_IDS_PER_SENDER));
+        assert_eq!(
+            reason(d.decide(&cmd(CommandKind::Enable, "busy", 3, later + 3), later + 500)).unwrap().0,
+            ReasonCode::Replayed
+        );
+    }
+}

@@ -1,0 +1,223 @@
+//! `exod run`: the real-time daemon. Three threads, each with one job:
+//!
+//! - the **control thread** (SCHED_FIFO, pinned, memory locked): sleep to the absolute
+//!   deadline, apply queued commands, run one [`ControlLoop::cycle`], account timing, hand the
+//!   state sample to the bus thread. It never calls iceoryx2 (its `send` allocates per loan and
+//!   maps shared memory when a subscriber connects, see docs/ipc.md), never formats, never locks;
+//! - the **bus thread** (ordinary scheduling): owns the iceoryx2 node and ports, publishes what
+//!   the control thread handed over, validates commands and builds new laws, answers requests,
+//!   prints the status line;
+//! - the **main thread**: signals, sd_notify (READY, WATCHDOG, STOPPING), joins, writes the
+//!   stats file.
+//!
+//! They talk only through the wait-free rings of [`crate::rt::spsc`] and a few atomics.
+
+mod bus_thread;
+mod control_thread;
+mod rig;
+
+use crate::config::Config;
+use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtRequest};
+use crate::desk::CommandDesk;
+use crate::rt::histogram::Summary;
+use crate::rt::os;
+use crate::rt::spsc;
+use anyhow::{bail, Context, Result};
+use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::{Event, StateSample};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How `exod run` was asked to run.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// The configuration.
+    pub config: Config,
+    /// Stop (controlled) after this many seconds.
+    pub duration: Option<f64>,
+    /// Write the loop's statistics here at exit.
+    pub stats_json: Option<PathBuf>,
+    /// Run without real-time privileges (development only).
+    pub no_rt: bool,
+}
+
+/// Cycles before the allocation and page-fault baselines are taken: start-up work (first
+/// iceoryx2 hand-over, lazy statics) is allowed there, not after.
+const WARMUP_CYCLES: u64 = 200;
+/// Memory that mlockall will pin (RLIMIT_MEMLOCK must allow it): the binary, the iceoryx2
+/// segments (~10 MB for the state service) and the rings.
+const LOCK_BYTES: u64 = 256 << 20;
+
+/// State shared between the threads: progress counters and flags only.
+#[derive(Default)]
+struct Shared {
+    stop: AtomicBool,
+    rt_done: AtomicBool,
+    rt_cycles: AtomicU64,
+    rt_tid: AtomicI32,
+    warm: AtomicBool,
+    lost_samples: AtomicU64,
+    bus_ready: AtomicBool,
+    fault_base: AtomicU64,
+}
+
+/// What the control thread reports at exit.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunStats {
+    /// Cycles run.
+    pub cycles: u64,
+    /// Period boundaries missed (a stall of k periods counts k).
+    pub overruns: u64,
+    /// Wake-up latency: actual wake − deadline, ns (after warm-up).
+    pub wake_latency_ns: Summary,
+    /// Time from wake to the state hand-over, ns (after warm-up).
+    pub compute_ns: Summary,
+    /// Heap allocations on the control thread after warm-up.
+    pub allocations_in_loop: u64,
+    /// Minor page faults of the control thread after warm-up.
+    pub minor_faults_in_loop: u64,
+    /// RMS tracking error over the cycles with an active trajectory, degrees.
+    pub rms_error_deg: f64,
+    /// Samples the bus thread could not take in time (ring full).
+    pub lost_samples: u64,
+    /// Whether it ran without real-time privileges.
+    pub no_rt: bool,
+    /// Latched fault bits at exit.
+    pub fault_bits: u64,
+}
+
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
+extern "C" fn on_signal(_: nix::libc::c_int) {
+    SIGNALLED.store(true, Ordering::Relaxed);
+}
+
+fn install_signal_handlers() -> Result<()> {
+    use nix::sys::signal::{sigaction, SaFlags, SigAction, SigHandler, SigSet, Signal};
+    let action = SigAction::new(SigHandler::Handler(on_signal), SaFlags::SA_RESTART, SigSet::empty());
+    for sig in [Signal::SIGINT, Signal::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe { sigaction(sig, &action) }.with_context(|| format!("cannot install a handler for {sig}"))?;
+    }
+    Ok(())
+}
+
+/// Run the daemon until a signal, `--duration`, or a fatal error.
+pub fn run(opts: RunOptions) -> Result<RunStats> {
+    let cfg = &opts.config;
+    let lc = cfg.control_loop;
+    if !opts.no_rt {
+        if let Err(missing) = os::check_rt_privileges(lc.priority, LOCK_BYTES) {
+            bail!("{missing}");
+        }
+        os::lock_memory().map_err(anyhow::Error::msg)?;
+    } else {
+        eprintln!("exod: --no-rt: ordinary scheduling, no memory locking; timing figures are not real-time");
+    }
+    install_signal_handlers()?;
+    bus::init_logging();
+    let ns = Namespace::new(cfg.ipc.prefix.clone())?;
+    let cleaned = bus::cleanup_dead_nodes(bus::Config::global_config())?;
+    if cleaned.cleaned > 0 {
+        println!(
+            "exod: removed the resources of {} dead iceoryx2 node(s) (a previous exod was killed?)",
+            cleaned.cleaned
+        );
+    }
+
+    let shared = Arc::new(Shared::default());
+    let (state_tx, state_rx) = spsc::channel::<StateSample>(4096);
+    let (event_tx, event_rx) = spsc::channel::<Event>(256);
+    let (mut req_tx, req_rx) = spsc::channel::<RtRequest>(64);
+    let (reply_tx, reply_rx) = spsc::channel::<RtReply>(64);
+    if cfg.rig.auto_start {
+        for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
+            let _ = req_tx.push(RtRequest { id: 0, command, origin: origin_bytes("auto_start") });
+        }
+    }
+    let desk = CommandDesk::new(cfg);
+
+    let supervisor_timeout = Duration::from_secs_f64(cfg.ipc.supervisor_timeout_s);
+    let bus = {
+        let shared = shared.clone();
+        let no_rt = opts.no_rt;
+        std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
+            bus_thread::bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
+        })?
+    };
+    while !shared.bus_ready.load(Ordering::Acquire) {
+        if bus.is_finished() {
+            return match bus.join() {
+                Ok(Err(e)) => Err(e.context("the IPC thread could not start")),
+                _ => bail!("the IPC thread stopped at start-up"),
+            };
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // The rig last, right before the loop: once the CAN bring-up is done the drives watch
+    // exod's heartbeat, which only the loop sends; everything slow (memory, iceoryx2 services)
+    // is ready by now, so the first cycle follows within the drives' consumer time.
+    let rig = match rig::build_rig(cfg) {
+        Ok(rig) => rig,
+        Err(e) => {
+            // Let the IPC thread take its services down before the error ends the process.
+            shared.rt_done.store(true, Ordering::Release);
+            let _ = bus.join();
+            return Err(e);
+        }
+    };
+    let lp = ControlLoop::new(rig, cfg);
+    let period_ns = (lc.period_s * 1e9).round() as u64;
+    let stop_after_ns = opts.duration.map(|d| (d * 1e9) as u64);
+    let (priority, cpu, no_rt) = (lc.priority, lc.cpu.min(os::number_of_cpus() - 1), opts.no_rt);
+    let overrun_limit = lc.overrun_limit;
+    let rt = {
+        let shared = shared.clone();
+        std::thread::Builder::new().name("exod-rt".into()).spawn(move || -> Result<RunStats, String> {
+            if !no_rt {
+                os::set_fifo(priority)?;
+                os::pin_to_cpu(cpu)?;
+            }
+            let stats = control_thread::control_thread(
+                lp,
+                period_ns,
+                overrun_limit,
+                stop_after_ns,
+                no_rt,
+                &shared,
+                req_rx,
+                reply_tx,
+                state_tx,
+                event_tx,
+            );
+            shared.rt_done.store(true, Ordering::Release);
+            Ok(stats)
+        })?
+    };
+
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+    let watchdog = sd_notify::watchdog_enabled();
+    let mut last_cycles = 0;
+    let mut last_ping = Instant::now();
+    while !rt.is_finished() {
+        if SIGNALLED.load(Ordering::Relaxed) && !shared.stop.swap(true, Ordering::Relaxed) {
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+        }
+        if let Some(interval) = watchdog {
+            // Fed only while the control thread makes progress.
+            let cycles = shared.rt_cycles.load(Ordering::Relaxed);
+            if cycles > last_cycles && last_ping.elapsed() >= interval / 4 {
+                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                last_ping = Instant::now();
+                last_cycles = cycles;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let stats = rt.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?.map_err(anyhow::Error::msg)?;
+    shared.rt_done.store(true, Ordering::Release);
+    bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
+    Ok(stats)
+}
