@@ -3,6 +3,11 @@
 # every cargo test, and the system-level suites. Exit status 0 only if all of it passed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+started=$SECONDS
+trap 'echo "run-all: $((SECONDS - started)) s (exit $?)"' EXIT
+# One build for clippy, the tests, the vcan prebuild: the `ci` profile (release optimisation, no
+# LTO; Cargo.toml says why). The shipped binaries keep the release profile.
+export EXO_PROFILE=ci
 
 need_apt=()
 # The CPU-stress overrun test (safety case 17) loads the machine with stress-ng.
@@ -19,9 +24,9 @@ python3 -c 'import mcap' 2>/dev/null || python3 -m pip install --quiet mcap || p
 echo "== cargo fmt --check"
 cargo fmt --all --check
 echo "== cargo clippy -D warnings"
-cargo clippy --workspace --all-targets --release -- -D warnings
+cargo clippy --workspace --all-targets --profile "$EXO_PROFILE" -- -D warnings
 echo "== cargo test"
-EXO_REQUIRE_STRESS=1 cargo test --workspace --release
+EXO_REQUIRE_STRESS=1 cargo test --workspace --profile "$EXO_PROFILE"
 echo "== systemd units"
 bash tests/systemd/verify.sh
 echo "== vcan loopback suite"

@@ -9,7 +9,7 @@
 #   1. installs the Debian packages it needs (qemu, kmod, iproute2, can-utils, busybox-static, ...)
 #   2. creates a Python venv in tests/vcan/work/venv with tests/vcan/requirements.txt
 #      (virtme-ng, canopen, ...)
-#   3. PREBUILD (on the host, never in the VM): cargo build --release --workspace --bins, test
+#   3. PREBUILD (on the host, never in the VM): cargo build --profile $EXO_PROFILE --workspace --bins, test
 #      binaries, and every tests/vcan/prebuild.d/*.sh hook  -> see prebuild() below
 #   4. if the running kernel can create a vcan interface, runs the suite natively; otherwise it
 #      fetches Debian's PREEMPT_RT kernel into tests/vcan/work/kernel (and builds virtiofsd once
@@ -22,7 +22,9 @@
 # Cases are tests/vcan/cases/*.sh, run in lexical order, each with a per-case timeout.
 # Exit 0 = pass, anything else = fail. Every case gets these environment variables:
 #   VCAN_IF          the vcan interface, up (vcan0)
-#   EXO_BIN_DIR      target/release of the workspace (binaries built by the prebuild step)
+#   EXO_BIN_DIR      target/$EXO_PROFILE of the workspace (binaries built by the prebuild step)
+#   EXO_PROFILE      the cargo profile of those binaries (default ci: the test suite's build,
+#                    shared with tests/run-all.sh's cargo test; release for the shipped build)
 #   EXO_ROOT         the workspace root
 #   VCAN_OUT         a writable, per-case directory for logs and captures
 #   VCAN_TEST_BINS   a TSV (package<TAB>target<TAB>kind<TAB>path) of prebuilt cargo test binaries
@@ -55,6 +57,7 @@ OUT="${VCAN_OUT_DIR:-$WORK/out}"
 VENV="$WORK/venv"
 KDIR="$WORK/kernel"
 SELF="$VCAN_DIR/run.sh"
+export EXO_PROFILE="${EXO_PROFILE:-ci}"
 
 APT_PACKAGES=(qemu-system-x86 kmod iproute2 can-utils busybox-static python3-venv util-linux coreutils)
 
@@ -281,7 +284,7 @@ ensure_virtiofsd() {
 # The VM must not build anything (it has no writable target dir and would be ~13x slower).
 # To extend: add a line at EXTEND HERE below, or drop a bash snippet into
 # tests/vcan/prebuild.d/NAME.sh (sourced in a subshell with EXO_ROOT, EXO_BIN_DIR, OUT and
-# VCAN_TEST_BINS set; it can call `record_test_bins cargo test --release -p CRATE --no-run ...`).
+# VCAN_TEST_BINS set; it can call `record_test_bins cargo test --profile "$EXO_PROFILE" -p CRATE --no-run ...`).
 # ---------------------------------------------------------------------------------------------
 record_test_bins() {
     # Runs a `cargo test --no-run` command and appends its test executables to $VCAN_TEST_BINS.
@@ -303,10 +306,10 @@ EOF
 
 prebuild() {
     : >"$VCAN_TEST_BINS"
-    log "prebuild: cargo build --release --workspace --bins"
-    (cd "$EXO_ROOT" && cargo build --release --workspace --bins) >>"$OUT/prebuild.log" 2>&1 || return 1
-    log "prebuild: cargo test --release -p exo-drivers --no-run"
-    record_test_bins cargo test --release -p exo-drivers --no-run || return 1
+    log "prebuild: cargo build --profile $EXO_PROFILE --workspace --bins"
+    (cd "$EXO_ROOT" && cargo build --profile "$EXO_PROFILE" --workspace --bins) >>"$OUT/prebuild.log" 2>&1 || return 1
+    log "prebuild: cargo test --profile $EXO_PROFILE -p exo-drivers --no-run"
+    record_test_bins cargo test --profile "$EXO_PROFILE" -p exo-drivers --no-run || return 1
     # ---- EXTEND HERE (or in prebuild.d/) ------------------------------------------------------
     local hook
     for hook in "$VCAN_DIR"/prebuild.d/*.sh; do
@@ -414,7 +417,7 @@ host_main() {
         log "install steps: $(elapsed "$step")s"
     fi
 
-    EXO_BIN_DIR="$(target_dir)/release"
+    EXO_BIN_DIR="$(target_dir)/$EXO_PROFILE"
     local extra_fail=0
     if [ "$skip_build" != 1 ]; then
         step="$(now)"
