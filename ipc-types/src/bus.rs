@@ -40,8 +40,8 @@ pub use iceoryx2::config::Config;
 pub use iceoryx2::port::update_connections::UpdateConnections;
 
 use crate::{
-    Command, CommandReply, Event, StateSample, SupervisorHeartbeat, COMMAND_SUFFIX, DEFAULT_PREFIX, EVENTS_SUFFIX,
-    HEARTBEAT_SUFFIX, STATE_SUFFIX,
+    Command, CommandReply, Event, LoggerStatus, StateSample, SupervisorHeartbeat, COMMAND_SUFFIX, DEFAULT_PREFIX,
+    EVENTS_SUFFIX, HEARTBEAT_SUFFIX, LOGGER_STATUS_SUFFIX, STATE_SUFFIX,
 };
 
 /// The iceoryx2 service flavour used for every exo service: inter-process, POSIX shared memory
@@ -65,6 +65,10 @@ pub type EventRef = iceoryx2::sample::Sample<Ipc, Event, ()>;
 pub type HeartbeatPublisher = iceoryx2::port::publisher::Publisher<Ipc, SupervisorHeartbeat, ()>;
 /// Subscriber of [`SupervisorHeartbeat`] (exod).
 pub type HeartbeatSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, SupervisorHeartbeat, ()>;
+/// Publisher of [`LoggerStatus`] (exo-logger).
+pub type LoggerStatusPublisher = iceoryx2::port::publisher::Publisher<Ipc, LoggerStatus, ()>;
+/// Subscriber of [`LoggerStatus`] (exod, the supervisor, exoctl, exo-monitor).
+pub type LoggerStatusSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, LoggerStatus, ()>;
 /// Server side of the command service (exod): `receive()` yields [`ActiveCommand`]s.
 pub type CommandServer = iceoryx2::port::server::Server<Ipc, Command, (), CommandReply, ()>;
 /// Client side of the command service: `send_copy(cmd)` yields a [`PendingReply`].
@@ -137,6 +141,18 @@ pub mod qos {
     pub const HEARTBEAT_SUBSCRIBER_BUFFER: usize = 4;
     /// `exo/supervisor-heartbeat`: samples a subscriber may borrow at once.
     pub const HEARTBEAT_SUBSCRIBER_MAX_BORROWED: usize = 2;
+
+    /// `exo/logger-status`: max publishers (exo-logger + slack for a stale port).
+    pub const LOGGER_STATUS_MAX_PUBLISHERS: usize = 2;
+    /// `exo/logger-status`: max subscribers (exod, supervisor, monitors, CLIs).
+    pub const LOGGER_STATUS_MAX_SUBSCRIBERS: usize = 16;
+    /// `exo/logger-status`: max nodes.
+    pub const LOGGER_STATUS_MAX_NODES: usize = 32;
+    /// `exo/logger-status`: subscriber buffer (only the newest matters).
+    pub const LOGGER_STATUS_SUBSCRIBER_BUFFER: usize = 4;
+    /// `exo/logger-status`: the latest status is delivered to a late subscriber (`exoctl
+    /// status`, a restarted exod) as soon as the logger next updates its connections.
+    pub const LOGGER_STATUS_HISTORY: usize = 1;
 
     /// `exo/command`: max servers (exod + slack for a stale port).
     pub const COMMAND_MAX_SERVERS: usize = 2;
@@ -387,6 +403,7 @@ fn check_buffer(ns: &Namespace, suffix: &str, requested: usize, max: usize) -> R
 type StateService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, StateSample, ()>;
 type EventsService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, Event, ()>;
 type HeartbeatService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, SupervisorHeartbeat, ()>;
+type LoggerStatusService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, LoggerStatus, ()>;
 type CommandService =
     iceoryx2::service::port_factory::request_response::PortFactory<Ipc, Command, (), CommandReply, ()>;
 
@@ -433,6 +450,21 @@ fn heartbeat_service(node: &BusNode, ns: &Namespace) -> Result<HeartbeatService,
         .max_nodes(HEARTBEAT_MAX_NODES)
         .open_or_create()
         .map_err(|e| service_error(ns, HEARTBEAT_SUFFIX, e))
+}
+
+fn logger_status_service(node: &BusNode, ns: &Namespace) -> Result<LoggerStatusService, BusError> {
+    use qos::*;
+    node.service_builder(&ns.service_name(LOGGER_STATUS_SUFFIX)?)
+        .publish_subscribe::<LoggerStatus>()
+        .enable_safe_overflow(true)
+        .history_size(LOGGER_STATUS_HISTORY)
+        .subscriber_max_buffer_size(LOGGER_STATUS_SUBSCRIBER_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(LOGGER_STATUS_MAX_PUBLISHERS)
+        .max_subscribers(LOGGER_STATUS_MAX_SUBSCRIBERS)
+        .max_nodes(LOGGER_STATUS_MAX_NODES)
+        .open_or_create()
+        .map_err(|e| service_error(ns, LOGGER_STATUS_SUFFIX, e))
 }
 
 fn command_service(node: &BusNode, ns: &Namespace) -> Result<CommandService, BusError> {
@@ -534,6 +566,36 @@ pub fn open_heartbeat_subscriber(node: &BusNode, ns: &Namespace) -> Result<Heart
         .buffer_size(qos::HEARTBEAT_SUBSCRIBER_BUFFER)
         .create()
         .map_err(|e| port_error(ns, HEARTBEAT_SUFFIX, "subscriber", e))
+}
+
+/// Opens (or creates) `{ns}/logger-status` and creates exo-logger's publisher (never blocks).
+/// The logger calls `update_connections()` every loop so that a late subscriber gets the
+/// latest status ([`qos::LOGGER_STATUS_HISTORY`]) at once.
+pub fn open_logger_status_publisher(node: &BusNode, ns: &Namespace) -> Result<LoggerStatusPublisher, BusError> {
+    let service = logger_status_service(node, ns)?;
+    service
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| port_error(ns, LOGGER_STATUS_SUFFIX, "publisher", e))
+}
+
+/// Opens (or creates) `{ns}/logger-status` and creates a subscriber (drain it and keep the
+/// newest). Also returns how many publishers (running loggers) the service has right now, so
+/// that a one-shot reader knows whether a status is worth waiting for.
+pub fn open_logger_status_subscriber(
+    node: &BusNode,
+    ns: &Namespace,
+) -> Result<(LoggerStatusSubscriber, usize), BusError> {
+    let service = logger_status_service(node, ns)?;
+    let sub = service
+        .subscriber_builder()
+        .buffer_size(qos::LOGGER_STATUS_SUBSCRIBER_BUFFER)
+        .history_request(qos::LOGGER_STATUS_HISTORY)
+        .create()
+        .map_err(|e| port_error(ns, LOGGER_STATUS_SUFFIX, "subscriber", e))?;
+    Ok((sub, iceoryx2::prelude::PortFactory::dynamic_config(&service).number_of_publishers()))
 }
 
 /// Opens (or creates) `{ns}/command` and creates exod's server. Poll it with

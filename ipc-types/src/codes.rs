@@ -184,6 +184,14 @@ wire_enum! {
         /// The daemon started (first event after start-up). `code` is
         /// [`crate::PROTOCOL_VERSION`].
         DaemonStarted = 7 => "daemon_started",
+        /// exo-logger stopped recording (disk full or another write error) and drops what it
+        /// receives: exod turned its [`crate::LoggerStatus`] into this event. `old_value` = the
+        /// samples it had dropped before, `new_value` = bytes free on its file system,
+        /// `reason` = the logger's reason. exod keeps driving: the log is not a safety function.
+        LoggerDegraded = 8 => "logger_degraded",
+        /// exo-logger records again. `old_value` = the samples it dropped in all (since it
+        /// started), `new_value` = bytes free on its file system.
+        LoggerRecovered = 9 => "logger_recovered",
     }
 }
 
@@ -206,6 +214,17 @@ wire_enum! {
         ResetFault = 7 => "reset_fault",
         /// Controlled stop of everything: ramp torques down, then disable.
         Stop = 8 => "stop",
+    }
+}
+
+wire_enum! {
+    /// Whether exo-logger records ([`crate::LoggerStatus::health`]).
+    pub enum LoggerHealth: u8 {
+        /// Every sample it receives is written to the log.
+        Healthy = 1 => "healthy",
+        /// It cannot write (disk full, I/O error): it keeps receiving, counts what it drops
+        /// and retries until the file system takes data again.
+        Degraded = 2 => "degraded",
     }
 }
 

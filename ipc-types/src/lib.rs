@@ -1,10 +1,10 @@
 //! The one place that defines what crosses a process boundary in exo.
 //!
 //! Everything `exod` publishes or accepts over iceoryx2 is declared here: the fixed-layout
-//! payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`], [`SupervisorHeartbeat`]),
-//! the wire codes inside them (small `#[repr(u8/u16)]` enums with never-panicking decoders),
-//! the service names, and, in [`bus`], the one set of QoS settings with which every process
-//! opens those services.
+//! payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`], [`SupervisorHeartbeat`],
+//! [`LoggerStatus`]), the wire codes inside them (small `#[repr(u8/u16)]` enums with
+//! never-panicking decoders), the service names, and, in [`bus`], the one set of QoS settings
+//! with which every process opens those services.
 //!
 //! # Layout rules
 //!
@@ -13,7 +13,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v2"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v3"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -28,23 +28,26 @@ mod codes;
 mod command;
 mod event;
 mod heartbeat;
+mod logger;
 mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, ReasonCode, UnknownName, UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, LoggerHealth, ReasonCode, UnknownName,
+    UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
 pub use heartbeat::SupervisorHeartbeat;
+pub use logger::LoggerStatus;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v2`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v3`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;
@@ -54,6 +57,10 @@ pub const ORIGIN_LEN: usize = 32;
 
 /// Length in bytes of the `reason` text of [`Event`].
 pub const EVENT_REASON_LEN: usize = 64;
+
+/// Length in bytes of the `reason` text of [`LoggerStatus`]: the same as an event's, so exod
+/// can pass it on whole.
+pub const LOGGER_REASON_LEN: usize = EVENT_REASON_LEN;
 
 /// Length in bytes of the `reason_text` of [`CommandReply`].
 pub const REPLY_REASON_LEN: usize = 96;
@@ -79,6 +86,8 @@ pub const EVENTS_SUFFIX: &str = "events";
 pub const COMMAND_SUFFIX: &str = "command";
 /// Service suffix of the supervisor heartbeat stream.
 pub const HEARTBEAT_SUFFIX: &str = "supervisor-heartbeat";
+/// Service suffix of the logger's status stream.
+pub const LOGGER_STATUS_SUFFIX: &str = "logger-status";
 
 /// Full name of the state service under the default prefix: publish-subscribe of [`StateSample`].
 pub const STATE_SERVICE: &str = "exo/state";
@@ -90,6 +99,9 @@ pub const COMMAND_SERVICE: &str = "exo/command";
 /// Full name of the heartbeat service under the default prefix: publish-subscribe of
 /// [`SupervisorHeartbeat`].
 pub const HEARTBEAT_SERVICE: &str = "exo/supervisor-heartbeat";
+/// Full name of the logger status service under the default prefix: publish-subscribe of
+/// [`LoggerStatus`] (published by exo-logger).
+pub const LOGGER_STATUS_SERVICE: &str = "exo/logger-status";
 
 // Layout pins. If one of these fails you changed a wire layout: bump PROTOCOL_VERSION and the
 // `::vN` type names, then update the numbers here, in tests/layout.rs and in docs/ipc.md.
@@ -104,9 +116,11 @@ const _: () = {
     assert!(size_of::<Command>() == 192);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
+    assert!(size_of::<LoggerStatus>() == 128);
     assert!(align_of::<StateSample>() == 8);
     assert!(align_of::<Event>() == 8);
     assert!(align_of::<Command>() == 8);
     assert!(align_of::<CommandReply>() == 8);
     assert!(align_of::<SupervisorHeartbeat>() == 8);
+    assert!(align_of::<LoggerStatus>() == 8);
 };

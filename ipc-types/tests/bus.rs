@@ -206,6 +206,31 @@ fn heartbeat_round_trip() {
     assert_eq!(newest.last_seen_exod_sequence, 1000);
 }
 
+#[test]
+fn logger_status_reaches_a_late_subscriber_who_knows_a_logger_is_there() {
+    let ns = Namespace::isolated("logger_status");
+    let node = node("logger_status");
+    let (_, loggers) = bus::open_logger_status_subscriber(&node, &ns).unwrap();
+    assert_eq!(loggers, 0, "no logger yet: nothing worth waiting for");
+    let publisher = bus::open_logger_status_publisher(&node, &ns).unwrap();
+    for seq in 1..=3u64 {
+        let mut st = LoggerStatus::new();
+        st.sequence = seq;
+        st.samples_dropped = 10 * seq;
+        st.bytes_free = 4096;
+        st.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+        publisher.send_copy(st).unwrap();
+    }
+    let (late, loggers) = bus::open_logger_status_subscriber(&node, &ns).unwrap();
+    assert_eq!(loggers, 1);
+    publisher.update_connections().unwrap();
+    let got: Vec<LoggerStatus> = std::iter::from_fn(|| late.receive().unwrap().map(|s| *s)).collect();
+    assert_eq!(got.len(), qos::LOGGER_STATUS_HISTORY, "the latest status, at once");
+    let last = got.last().unwrap();
+    assert_eq!((last.sequence, last.samples_dropped, last.is_healthy()), (3, 30, false));
+    assert_eq!(last.reason(), "No space left on device (os error 28)");
+}
+
 /// What exod's loop does with the command server: poll non-blockingly, answer, move on.
 fn serve_once(server: &bus::CommandServer) -> usize {
     let mut served = 0;

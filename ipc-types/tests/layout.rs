@@ -31,11 +31,12 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 2);
+    assert_eq!(PROTOCOL_VERSION, 3);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
     assert_eq!(REPLY_REASON_LEN, 96);
+    assert_eq!(LOGGER_REASON_LEN, 64);
     assert_eq!(MAX_GAINS_PER_COMMAND, 8);
     assert_eq!(NO_JOINT, 0xFF);
     assert_eq!(ALL_JOINTS, 0xFF);
@@ -47,13 +48,15 @@ fn service_names() {
     assert_eq!(EVENTS_SERVICE, "exo/events");
     assert_eq!(COMMAND_SERVICE, "exo/command");
     assert_eq!(HEARTBEAT_SERVICE, "exo/supervisor-heartbeat");
+    assert_eq!(LOGGER_STATUS_SERVICE, "exo/logger-status");
     let ns = bus::Namespace::default();
     assert_eq!(ns.prefix(), DEFAULT_PREFIX);
     assert_eq!(ns.full_name(STATE_SUFFIX), STATE_SERVICE);
     assert_eq!(ns.full_name(EVENTS_SUFFIX), EVENTS_SERVICE);
     assert_eq!(ns.full_name(COMMAND_SUFFIX), COMMAND_SERVICE);
     assert_eq!(ns.full_name(HEARTBEAT_SUFFIX), HEARTBEAT_SERVICE);
-    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, COMMAND_SUFFIX, HEARTBEAT_SUFFIX] {
+    assert_eq!(ns.full_name(LOGGER_STATUS_SUFFIX), LOGGER_STATUS_SERVICE);
+    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, COMMAND_SUFFIX, HEARTBEAT_SUFFIX, LOGGER_STATUS_SUFFIX] {
         assert_eq!(ns.service_name(suffix).unwrap().as_str(), ns.full_name(suffix));
     }
 }
@@ -219,6 +222,28 @@ fn heartbeat_layout() {
     );
 }
 
+#[test]
+fn logger_status_layout() {
+    assert_layout!(
+        LoggerStatus,
+        size = 128,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (health, 4, 1),
+            (reserved0, 5, 3),
+            (sequence, 8, 8),
+            (monotonic_ns, 16, 8),
+            (samples_written, 24, 8),
+            (samples_dropped, 32, 8),
+            (events_dropped, 40, 8),
+            (bytes_free, 48, 8),
+            (files_deleted, 56, 8),
+            (reason, 64, LOGGER_REASON_LEN),
+        ]
+    );
+}
+
 /// The iceoryx2 type name is what makes incompatible peers fail at `open` time.
 #[test]
 fn type_names_are_explicit_and_versioned() {
@@ -231,10 +256,11 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
+            (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -243,7 +269,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v3");
 }
 
 #[test]
@@ -258,6 +285,10 @@ fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     assert!(CommandReply::accept(7).has_current_protocol());
     assert!(CommandReply::reject(7, ReasonCode::Busy, "x").has_current_protocol());
     assert!(SupervisorHeartbeat::new().has_current_protocol());
+    let l = LoggerStatus::new();
+    assert!(l.has_current_protocol() && l.is_healthy());
+    assert_eq!(l.reserved0, [0; 3]);
+    assert_eq!(l, LoggerStatus::default());
 }
 
 /// Wire values are part of the protocol: pin every one.
@@ -283,8 +314,13 @@ fn code_values_are_pinned() {
             (5, "controller_changed"),
             (6, "command_rejected"),
             (7, "daemon_started"),
+            (8, "logger_degraded"),
+            (9, "logger_recovered"),
         ]
     );
+
+    let logger: Vec<(u8, &str)> = LoggerHealth::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(logger, [(1, "healthy"), (2, "degraded")]);
 
     let cmd: Vec<(u16, &str)> = CommandKind::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(
@@ -349,12 +385,13 @@ fn decoders_never_panic_and_round_trip() {
             (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (LoggerHealth::try_from(raw).is_ok(), (1..=2).contains(&raw)),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
@@ -429,6 +466,13 @@ fn typed_accessors_reject_garbage_without_panicking() {
 
     let e = Event::new(EventKind::CommandRejected);
     assert_eq!(e.joint(), None);
+    let mut l = LoggerStatus::new();
+    l.health = 0;
+    assert!(l.health().is_err() && !l.is_healthy(), "a zeroed health is not healthy");
+    l.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+    assert_eq!((l.health(), l.reason()), (Ok(LoggerHealth::Degraded), "No space left on device (os error 28)"));
+    l.reason[0] = 0xFF;
+    assert_eq!(l.reason(), "");
     let mut r = CommandReply::accept(1);
     assert!(r.is_accepted());
     r.reason_code = 1000;
