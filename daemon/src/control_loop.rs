@@ -28,8 +28,9 @@ pub enum RtCommand {
         joint: u8,
         /// The new law, freshly built.
         law: AnyController,
-        /// Which gain changed (for the event), if this is a gain change.
-        gain: Option<(u16, f64, f64)>,
+        /// The gains set, each with its old and new value, for the audit trail (one event
+        /// each); empty for a controller switch.
+        gains: GainChanges,
     },
     /// Start the reference trajectory from where each joint is.
     StartTrajectory,
@@ -43,6 +44,40 @@ pub enum RtCommand {
     ProtectiveStop,
     /// The supervisor's heartbeat stopped while the drive was enabled.
     SupervisorLost,
+}
+
+/// One gain a command set: the raw [`ipc::GainId`], the value before and the value after (SI).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GainChange {
+    /// Raw [`ipc::GainId`].
+    pub id: u16,
+    /// The value before.
+    pub old: f64,
+    /// The value after.
+    pub new: f64,
+}
+
+/// The gains of one set-gains command, in command order: a fixed array, so that a request stays
+/// `Copy` and the control thread never touches the allocator for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GainChanges {
+    len: u8,
+    changes: [GainChange; ipc::MAX_GAINS_PER_COMMAND],
+}
+
+impl GainChanges {
+    /// Adds one change; `Err` (and nothing stored) if [`ipc::MAX_GAINS_PER_COMMAND`] are there.
+    pub fn push(&mut self, change: GainChange) -> Result<(), GainChange> {
+        let slot = self.changes.get_mut(self.len as usize).ok_or(change)?;
+        *slot = change;
+        self.len += 1;
+        Ok(())
+    }
+
+    /// The changes, in command order.
+    pub fn as_slice(&self) -> &[GainChange] {
+        &self.changes[..self.len as usize]
+    }
 }
 
 /// A request on its way to the real-time thread.
@@ -321,7 +356,7 @@ impl<R: Rig> ControlLoop<R> {
                 }
                 ok("disabled")
             }
-            RtCommand::SetLaw { joint, law, gain } => {
+            RtCommand::SetLaw { joint, law, gains } => {
                 let i = joint as usize;
                 if i >= self.joints.len() {
                     return no(ReasonCode::BadJoint, "no such joint");
@@ -331,18 +366,12 @@ impl<R: Rig> ControlLoop<R> {
                 let old = self.joints[i].controller.law().kind();
                 let m = Measurement { torque_applied: self.joints[i].torque, ..m };
                 self.joints[i].controller.switch_to(law, &m, &r);
-                match gain {
-                    Some((id, was, now)) => {
-                        self.event(sink, EventKind::ParameterChanged, joint, id as u32, (was, now), &req.origin)
-                    }
-                    None => self.event(
-                        sink,
-                        EventKind::ControllerChanged,
-                        joint,
-                        0,
-                        (wire(old) as f64, wire(law.kind()) as f64),
-                        &req.origin,
-                    ),
+                if gains.as_slice().is_empty() {
+                    let kinds = (wire(old) as f64, wire(law.kind()) as f64);
+                    self.event(sink, EventKind::ControllerChanged, joint, 0, kinds, &req.origin);
+                }
+                for g in gains.as_slice() {
+                    self.event(sink, EventKind::ParameterChanged, joint, g.id as u32, (g.old, g.new), &req.origin);
                 }
                 ok("applied")
             }

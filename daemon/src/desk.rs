@@ -4,7 +4,7 @@
 //! checker, and the law built off the real-time thread so that applying it is a copy.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::RtCommand;
+use crate::control_loop::{GainChange, GainChanges, RtCommand};
 use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
@@ -225,7 +225,7 @@ impl CommandDesk {
                 };
                 let law = self.joints[j].build(kind, self.period);
                 Decision::Forward(
-                    RtCommand::SetLaw { joint: j as u8, law, gain: None },
+                    RtCommand::SetLaw { joint: j as u8, law, gains: GainChanges::default() },
                     Some((j, self.joints[j].clone(), kind)),
                 )
             }
@@ -238,7 +238,7 @@ impl CommandDesk {
                     return Decision::Reject(ReasonCode::OutOfBounds, "no gains given".into());
                 }
                 let mut next = self.joints[j].clone();
-                let mut changed = None;
+                let mut changes = GainChanges::default();
                 for g in cmd.gains() {
                     let id = match g.id() {
                         Ok(id) => id,
@@ -258,7 +258,8 @@ impl CommandDesk {
                         );
                     }
                     let old = set_gain(&mut next, id, g.value);
-                    changed = Some((id.to_raw(), old, g.value));
+                    // cmd.gains() holds at most MAX_GAINS_PER_COMMAND, as many as fit.
+                    let _ = changes.push(GainChange { id: id.to_raw(), old, new: g.value });
                 }
                 let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
                 if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
@@ -269,7 +270,7 @@ impl CommandDesk {
                 }
                 let kind = self.active[j];
                 let law = next.build(kind, self.period);
-                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind)))
+                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gains: changes }, Some((j, next, kind)))
             }
         }
     }
@@ -304,6 +305,44 @@ mod tests {
         assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 2, NOW), NOW)).is_none());
         // Exactly at the limit (0.25 s) is still in time.
         assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 7, NOW - 250 * MS), NOW)).is_none());
+    }
+
+    /// The audit trail: every gain of a set-gains command reaches the control thread with its
+    /// old and new value, in command order (`set-gains 0 kp1=33 kd1=0.06 kp2=101`).
+    #[test]
+    fn set_gains_forwards_every_gain_with_its_old_and_new_value() {
+        let mut d = desk();
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 1, NOW).with_joint(0);
+        for (id, v) in [(GainId::Kp1, 33.0), (GainId::Kd1, 0.06), (GainId::Kp2, 101.0)] {
+            c.push_gain(id, v).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { joint, gains, .. }, Some(commit)) = d.decide(&c, NOW) else {
+            panic!("set-gains was not forwarded as a law change");
+        };
+        assert_eq!(joint, 0);
+        let got: Vec<(u16, f64, f64)> = gains.as_slice().iter().map(|g| (g.id, g.old, g.new)).collect();
+        assert_eq!(
+            got,
+            [
+                (GainId::Kp1.to_raw(), 32.0, 33.0),
+                (GainId::Kd1.to_raw(), 0.05, 0.06),
+                (GainId::Kp2.to_raw(), 100.0, 101.0)
+            ]
+        );
+        d.commit(commit);
+        // The next change starts from the committed values, and a full command fits whole.
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 2, NOW).with_joint(0);
+        for i in 0..ipc::MAX_GAINS_PER_COMMAND {
+            c.push_gain(GainId::Kp1, 40.0 + i as f64).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&c, NOW) else { panic!("not forwarded") };
+        assert_eq!(gains.as_slice().len(), ipc::MAX_GAINS_PER_COMMAND);
+        assert_eq!((gains.as_slice()[0].old, gains.as_slice()[0].new), (33.0, 40.0));
+        assert_eq!((gains.as_slice()[7].old, gains.as_slice()[7].new), (46.0, 47.0));
+        // A controller switch carries no gains (its event is controller_changed).
+        let sw = cmd(CommandKind::SetController, "exoctl", 3, NOW).with_joint(0).with_controller(ipc::Controller::Pd);
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&sw, NOW) else { panic!("not forwarded") };
+        assert!(gains.as_slice().is_empty());
     }
 
     #[test]

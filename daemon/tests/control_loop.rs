@@ -2,11 +2,13 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use exo_daemon::control_loop::{
+    fault, origin_bytes, ControlLoop, EventSink, GainChange, GainChanges, RtCommand, RtRequest,
+};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{DaemonMode, Event, EventKind, ReasonCode, StateSample};
+use exo_ipc_types::{DaemonMode, Event, EventKind, GainId, ReasonCode, StateSample};
 
 /// Collects events.
 #[derive(Default)]
@@ -104,11 +106,57 @@ fn tracks_and_switches_laws_without_faults() {
         let (mut lp, mut ev) = started(&cfg, rig(&cfg));
         run(&mut lp, &mut ev, 1000);
         let law = cfg.joints[0].build(baseline, dt);
-        assert_eq!(lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gain: None }), &mut ev).reason, ReasonCode::Ok);
+        assert_eq!(
+            lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() }), &mut ev).reason,
+            ReasonCode::Ok
+        );
         let s = run(&mut lp, &mut ev, 3000);
         assert_eq!(s.fault_bits, 0, "switching to {baseline:?} while tracking: faults {:#x}", s.fault_bits);
         assert!(s.joints[0].e1.abs() < 1f64.to_radians(), "{baseline:?}: error {}", s.joints[0].e1.to_degrees());
     }
+}
+
+/// The audit trail: a law change with three gains gives three `parameter_changed` events, each
+/// with its gain, old and new value and the sender's origin, in command order; a controller
+/// switch gives one `controller_changed`.
+#[test]
+fn every_gain_of_a_law_change_is_its_own_event() {
+    let cfg = Config::default_config();
+    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
+    let mut j = cfg.joints[0].clone();
+    (j.pd.kp1, j.pd.kd1, j.pd.kp2) = (33.0, 0.06, 101.0);
+    let law = j.build(ControllerKind::Sosmcc, cfg.control_loop.period_s);
+    let mut gains = GainChanges::default();
+    for (id, old, new) in [(GainId::Kp1, 32.0, 33.0), (GainId::Kd1, 0.05, 0.06), (GainId::Kp2, 100.0, 101.0)] {
+        gains.push(GainChange { id: id.to_raw(), old, new }).unwrap();
+    }
+    let before = ev.0.len();
+    let mut req = request(RtCommand::SetLaw { joint: 0, law, gains });
+    req.origin = origin_bytes("exoctl/root");
+    assert_eq!(lp.apply(&req, &mut ev).reason, ReasonCode::Ok);
+    let got: Vec<(Result<EventKind, _>, Option<u8>, u32, f64, f64, String)> = ev.0[before..]
+        .iter()
+        .map(|e| (e.kind(), e.joint(), e.code, e.old_value, e.new_value, e.origin().to_owned()))
+        .collect();
+    let k = |id: GainId| u32::from(id.to_raw());
+    let who = || "exoctl/root".to_owned();
+    assert_eq!(
+        got,
+        [
+            (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kp1), 32.0, 33.0, who()),
+            (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kd1), 0.05, 0.06, who()),
+            (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kp2), 100.0, 101.0, who()),
+        ]
+    );
+    let seqs: Vec<u64> = ev.0[before..].iter().map(|e| e.sequence).collect();
+    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "one sequence number each: {seqs:?}");
+
+    let law = cfg.joints[0].build(ControllerKind::Pd, cfg.control_loop.period_s);
+    let before = ev.0.len();
+    let sw = request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() });
+    assert_eq!(lp.apply(&sw, &mut ev).reason, ReasonCode::Ok);
+    let kinds: Vec<_> = ev.0[before..].iter().map(|e| e.kind()).collect();
+    assert_eq!(kinds, [Ok(EventKind::ControllerChanged)]);
 }
 
 /// Drive the loop until a fault latches; returns (fault bits, cycles from the injection to the
