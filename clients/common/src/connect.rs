@@ -52,6 +52,16 @@ impl Bus {
     pub fn heartbeat_publisher(&self) -> Result<bus::HeartbeatPublisher, BusError> {
         bus::open_heartbeat_publisher(&self.node, &self.ns)
     }
+
+    /// The publisher of `{ns}/logger-status` (exo-logger).
+    pub fn logger_status_publisher(&self) -> Result<bus::LoggerStatusPublisher, BusError> {
+        bus::open_logger_status_publisher(&self.node, &self.ns)
+    }
+
+    /// A subscriber of `{ns}/logger-status`, and how many loggers publish there now.
+    pub fn logger_status_subscriber(&self) -> Result<(bus::LoggerStatusSubscriber, usize), BusError> {
+        bus::open_logger_status_subscriber(&self.node, &self.ns)
+    }
 }
 
 /// Parses a `--prefix` argument into a [`Namespace`] (for clap's `value_parser`).

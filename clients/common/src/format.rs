@@ -2,8 +2,8 @@
 //! payloads and every computation stay in SI.
 
 use exo_ipc_types::{
-    CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, Percentiles, ReasonCode,
-    StateSample,
+    CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, LoggerHealth, LoggerStatus,
+    Percentiles, ReasonCode, StateSample,
 };
 
 /// Radians → degrees.
@@ -155,6 +155,9 @@ pub fn event_line(e: &Event) -> String {
             None => s.push_str(&format!(" reason {}", e.code)),
         },
         Ok(EventKind::FaultRaised | EventKind::FaultCleared) => s.push_str(&format!(" fault {}", e.code)),
+        Ok(EventKind::LoggerDegraded | EventKind::LoggerRecovered) => {
+            s.push_str(&format!(": {} samples dropped, {} free", e.old_value, bytes(e.new_value)))
+        }
         _ => {}
     }
     let changes =
@@ -175,6 +178,44 @@ pub fn event_line(e: &Event) -> String {
         s.push_str(&format!(" ({reason})"));
     }
     s
+}
+
+/// A byte count for people: `512 B`, `3.2 MiB`, `14.0 GiB`.
+pub fn bytes(n: f64) -> String {
+    const KIB: f64 = 1024.0;
+    if n < KIB {
+        format!("{n} B")
+    } else if n < KIB * KIB * KIB {
+        format!("{:.1} MiB", n / (KIB * KIB))
+    } else {
+        format!("{:.1} GiB", n / (KIB * KIB * KIB))
+    }
+}
+
+/// One line about exo-logger's status, e.g. `logger: healthy (12 000 written, 14.0 GiB free)` or
+/// `logger: DEGRADED: No space left on device (os error 28): 5201 samples and 0 events dropped,
+/// 0 B free`.
+pub fn logger_status_line(l: &LoggerStatus) -> String {
+    let deleted = match l.files_deleted {
+        0 => String::new(),
+        n => format!(", {n} old files deleted by retention"),
+    };
+    if l.is_healthy() {
+        format!(
+            "logger: healthy ({} samples written, {} dropped, {} free{deleted})",
+            l.samples_written,
+            l.samples_dropped,
+            bytes(l.bytes_free as f64)
+        )
+    } else {
+        format!(
+            "logger: DEGRADED: {}: {} samples and {} events dropped, {} free{deleted}",
+            l.reason_lossy(),
+            l.samples_dropped,
+            l.events_dropped,
+            bytes(l.bytes_free as f64)
+        )
+    }
 }
 
 /// `accepted`, or `rejected: <reason>` (the daemon's text, else the reason code's name).
@@ -256,6 +297,30 @@ mod tests {
         let mut e = Event::new(EventKind::ModeChanged);
         e.new_value = f64::NAN;
         assert!(event_line(&e).ends_with("disabled → NaN"), "{}", event_line(&e));
+        let mut e = Event::new(EventKind::LoggerDegraded);
+        e.old_value = 12.0;
+        e.new_value = 3.0 * 1048576.0;
+        e.set_origin("exo-logger");
+        e.set_reason("No space left on device (os error 28)");
+        assert_eq!(
+            event_line(&e),
+            "#0 logger_degraded: 12 samples dropped, 3.0 MiB free by exo-logger (No space left on device (os error 28))"
+        );
+    }
+
+    #[test]
+    fn the_logger_status_says_degraded_with_its_reason_and_counts() {
+        let mut l = LoggerStatus::new();
+        l.samples_written = 1200;
+        l.bytes_free = 14 << 30;
+        assert_eq!(logger_status_line(&l), "logger: healthy (1200 samples written, 0 dropped, 14.0 GiB free)");
+        l.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+        (l.samples_dropped, l.events_dropped, l.bytes_free, l.files_deleted) = (5201, 1, 512, 3);
+        assert_eq!(
+            logger_status_line(&l),
+            "logger: DEGRADED: No space left on device (os error 28): 5201 samples and 1 events dropped, 512 B free, \
+             3 old files deleted by retention"
+        );
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
 //! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat and prints the status line. Ordinary scheduling: it may allocate and block briefly,
+//! heartbeat, turns the logger's status into events and prints the status line. Ordinary scheduling: it may allocate and block briefly,
 //! the control thread never waits for it.
 
+use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
 use crate::desk::{CommandDesk, Commit, Decision};
@@ -81,6 +82,8 @@ pub(super) fn bus_thread(
     let events_pub = bus::open_events_publisher(&node, &ns)?;
     let server = bus::open_command_server(&node, &ns)?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
+    let mut logger = LoggerWatch::open(&node, &ns)?;
+    let mut numbers = EventNumbers::default();
     shared.bus_ready.store(true, Ordering::Release);
     let mut last_heartbeat: Option<Instant> = None;
     let mut supervisor_lost_sent = false;
@@ -123,8 +126,13 @@ pub(super) fn bus_thread(
             let _ = state_pub.send_copy(s);
             status.take(&s, no_rt, start);
         }
-        while let Some(e) = events.pop() {
+        while let Some(mut e) = events.pop() {
             busy = true;
+            numbers.control(&mut e);
+            let _ = events_pub.send_copy(e);
+        }
+        if let Some(mut e) = logger.poll(os::now_ns()) {
+            numbers.own(&mut e);
             let _ = events_pub.send_copy(e);
         }
         while let Some(request) = server.receive()? {

@@ -14,6 +14,7 @@
 
 mod bus_thread;
 mod control_thread;
+mod logger_watch;
 mod rig;
 
 use crate::config::Config;
