@@ -259,6 +259,9 @@ pub enum GapKind {
     /// No sample for more than the discontinuity timeout (exod stopped, hung or restarting);
     /// `lost` is 0, `silent_ms` says how long.
     Discontinuity,
+    /// `lost` samples after `after_sequence` reached the logger but could not be written (disk
+    /// full, I/O error); `next_sequence` is the first written again (`null` if it stopped first).
+    Dropped,
 }
 
 /// A record on [`GAPS_TOPIC`].
@@ -392,7 +395,7 @@ pub fn gap_schema() -> Value {
         "description": "Written by exo-logger where the state stream is not contiguous.",
         "type": "object",
         "properties": {
-            "kind": {"enum": ["gap", "restart", "discontinuity"]},
+            "kind": {"enum": ["gap", "restart", "discontinuity", "dropped"]},
             "after_sequence": {"type": "integer", "description": "last sequence before it, 0 if none"},
             "lost": {"type": "integer", "description": "samples known to be lost"},
             "next_sequence": {"type": ["integer", "null"]},

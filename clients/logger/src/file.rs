@@ -11,11 +11,13 @@
 //! sample (`monotonic_ns`), `log_time` = CLOCK_REALTIME when the logger received it (ns since
 //! the Unix epoch), `sequence` = the low 32 bits of the sample's sequence.
 
+use std::cell::Cell;
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 use exo_client_common::json::{
     self, EventJson, GapJson, StateJson, EVENTS_TOPIC, EVENT_SCHEMA_NAME, GAPS_TOPIC, GAP_SCHEMA_NAME,
@@ -49,10 +51,25 @@ pub enum FileError {
     },
 }
 
-/// A buffered file that knows its position without asking the kernel.
+impl FileError {
+    /// The operating system's (or the MCAP writer's) reason without the path, short enough for
+    /// a status line, e.g. `No space left on device (os error 28)`.
+    pub fn cause(&self) -> String {
+        match self {
+            FileError::Io { source, .. } | FileError::Mcap { source: mcap::McapError::Io(source), .. } => {
+                source.to_string()
+            }
+            FileError::Mcap { source, .. } => source.to_string(),
+        }
+    }
+}
+
+/// A buffered file that knows its position without asking the kernel, and how much of it the
+/// kernel has: everything up to the last successful flush, which always ends on a record.
 struct Sink {
     inner: BufWriter<File>,
     pos: u64,
+    flushed: Rc<Cell<u64>>,
 }
 
 impl Write for Sink {
@@ -63,7 +80,9 @@ impl Write for Sink {
     }
 
     fn flush(&mut self) -> io::Result<()> {
-        self.inner.flush()
+        self.inner.flush()?;
+        self.flushed.set(self.pos);
+        Ok(())
     }
 }
 
@@ -79,6 +98,43 @@ impl Seek for Sink {
     fn stream_position(&mut self) -> io::Result<u64> {
         Ok(self.pos)
     }
+}
+
+/// A record other than a state sample, kept until its chunk is complete: a chunk that fails
+/// to reach the file must not lose an event (the audit trail) or a gap record.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Record {
+    /// An event received at `log_time`.
+    Event {
+        /// The event.
+        event: Event,
+        /// CLOCK_REALTIME at receipt, ns.
+        log_time: u64,
+    },
+    /// A gap, restart, discontinuity or dropped record.
+    Gap {
+        /// The record.
+        gap: GapJson,
+        /// CLOCK_REALTIME when it was made, ns.
+        log_time: u64,
+        /// The exod time it refers to.
+        publish_time: u64,
+    },
+}
+
+/// What is left of a file that could not be written any more: it was cut back to its last
+/// complete chunk (readable, recoverable with `exo-logger recover`), and what was in the chunk
+/// that failed.
+#[derive(Debug)]
+pub struct Abandoned {
+    /// The file.
+    pub path: PathBuf,
+    /// State samples of the failed chunk: lost.
+    pub lost_states: u64,
+    /// Events and gap records of the failed chunk, in order: the caller writes them again.
+    pub records: Vec<Record>,
+    /// The last state sequence in a complete chunk of this file.
+    pub last_flushed_sequence: Option<u64>,
 }
 
 /// What goes into a file's `exo-logger` metadata record besides versions and times.
@@ -103,6 +159,16 @@ pub struct LogFile {
     last_chunk: Instant,
     buf: Vec<u8>,
     state_messages: u64,
+    /// The file's length up to its last complete chunk (shared with the [`Sink`]).
+    flushed: Rc<Cell<u64>>,
+    /// The same file, for fdatasync (the writer owns the other handle).
+    sync_handle: File,
+    /// The chunk being built: state samples in it, its other records (copies), the last state
+    /// sequence in it and in the last complete chunk.
+    open_states: u64,
+    open_records: Vec<Record>,
+    last_sequence: Option<u64>,
+    flushed_sequence: Option<u64>,
 }
 
 fn schema_bytes(v: serde_json::Value) -> Vec<u8> {
@@ -110,13 +176,26 @@ fn schema_bytes(v: serde_json::Value) -> Vec<u8> {
 }
 
 impl LogFile {
-    /// Creates `path` (which must not exist) and writes header, metadata, schemas and
-    /// channels.
+    /// Creates `path` (which must not exist), writes header, metadata, schemas and channels as
+    /// a first chunk and makes the file and its directory entry durable (fsync). If any of it
+    /// fails, the file is removed again.
     pub fn create(path: &Path, meta: &FileMeta) -> Result<LogFile, FileError> {
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|source| FileError::Io { path: path.to_owned(), source })?;
+        Self::start(file, path, meta).inspect_err(|_| {
+            let _ = std::fs::remove_file(path);
+        })
+    }
+
+    fn start(file: File, path: &Path, meta: &FileMeta) -> Result<LogFile, FileError> {
         let io_err = |source| FileError::Io { path: path.to_owned(), source };
         let mcap_err = |source| FileError::Mcap { path: path.to_owned(), source };
-        let file = OpenOptions::new().write(true).create_new(true).open(path).map_err(io_err)?;
-        let sink = Sink { inner: BufWriter::with_capacity(256 * 1024, file), pos: 0 };
+        let sync_handle = file.try_clone().map_err(io_err)?;
+        let flushed = Rc::new(Cell::new(0));
+        let sink = Sink { inner: BufWriter::with_capacity(256 * 1024, file), pos: 0, flushed: Rc::clone(&flushed) };
         let options = WriteOptions::new()
             .compression(Some(Compression::Lz4))
             .chunk_size(Some(CHUNK_SIZE))
@@ -124,7 +203,6 @@ impl LogFile {
             .library(format!("exo-logger/{} {}", env!("CARGO_PKG_VERSION"), mcap::LIBRARY_IDENTIFIER))
             .profile("");
         let mut writer = options.create(sink).map_err(mcap_err)?;
-
         let now_rt = exo_client_common::clock::realtime_ns();
         let mut info = BTreeMap::new();
         info.insert("logger_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned());
@@ -184,9 +262,19 @@ impl LogFile {
             last_chunk: Instant::now(),
             buf: Vec::with_capacity(4096),
             state_messages: 0,
+            flushed,
+            sync_handle,
+            open_states: 0,
+            open_records: Vec::new(),
+            last_sequence: None,
+            flushed_sequence: None,
         };
-        // Schemas and channels are in the first chunk: make them durable at once.
+        // Schemas and channels are in the first chunk: make them, and the file's name in its
+        // directory, durable at once (a power cut must not leave a file nobody can decode).
         f.flush_chunk()?;
+        f.sync()?;
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        File::open(dir).and_then(|d| d.sync_all()).map_err(io_err)?;
         Ok(f)
     }
 
@@ -205,21 +293,25 @@ impl LogFile {
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, &StateJson::from(s)).map_err(|e| self.json_err(e))?;
         self.state_messages += 1;
+        self.open_states += 1;
+        self.last_sequence = Some(s.sequence);
         self.write(self.state_channel, s.sequence as u32, log_time, s.monotonic_ns)
     }
 
-    /// Writes an event received at `log_time`.
-    pub fn write_event(&mut self, e: &Event, log_time: u64) -> Result<(), FileError> {
+    /// Writes an event or a gap record.
+    pub fn write_record(&mut self, r: &Record) -> Result<(), FileError> {
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, &EventJson::from(e)).map_err(|e| self.json_err(e))?;
-        self.write(self.events_channel, e.sequence as u32, log_time, e.monotonic_ns)
-    }
-
-    /// Writes a gap record; `publish_time` is the exod time it refers to.
-    pub fn write_gap(&mut self, g: &GapJson, log_time: u64, publish_time: u64) -> Result<(), FileError> {
-        self.buf.clear();
-        serde_json::to_writer(&mut self.buf, g).map_err(|e| self.json_err(e))?;
-        self.write(self.gaps_channel, g.after_sequence as u32, log_time, publish_time)
+        self.open_records.push(*r);
+        match r {
+            Record::Event { event, log_time } => {
+                serde_json::to_writer(&mut self.buf, &EventJson::from(event)).map_err(|e| self.json_err(e))?;
+                self.write(self.events_channel, event.sequence as u32, *log_time, event.monotonic_ns)
+            }
+            Record::Gap { gap, log_time, publish_time } => {
+                serde_json::to_writer(&mut self.buf, gap).map_err(|e| self.json_err(e))?;
+                self.write(self.gaps_channel, gap.after_sequence as u32, *log_time, *publish_time)
+            }
+        }
     }
 
     fn json_err(&self, e: serde_json::Error) -> FileError {
@@ -231,23 +323,39 @@ impl LogFile {
     pub fn flush_chunk(&mut self) -> Result<(), FileError> {
         self.last_chunk = Instant::now();
         let r = self.writer.flush();
-        r.map_err(|e| self.mcap_err(e))
+        r.map_err(|e| self.mcap_err(e))?;
+        self.open_states = 0;
+        self.open_records.clear();
+        self.flushed_sequence = self.last_sequence;
+        Ok(())
+    }
+
+    /// fdatasync: from now on a power cut cannot lose the complete chunks written so far.
+    /// Returns how long it took.
+    pub fn sync(&mut self) -> Result<Duration, FileError> {
+        let t = Instant::now();
+        self.sync_handle.sync_data().map_err(|source| FileError::Io { path: self.path.clone(), source })?;
+        Ok(t.elapsed())
     }
 
     /// Time since the last [`LogFile::flush_chunk`].
-    pub fn since_last_chunk(&self) -> std::time::Duration {
+    pub fn since_last_chunk(&self) -> Duration {
         self.last_chunk.elapsed()
     }
 
     /// Time since the file was created.
-    pub fn age(&self) -> std::time::Duration {
+    pub fn age(&self) -> Duration {
         self.opened.elapsed()
     }
 
-    /// Bytes of the file as the kernel has them (complete chunks and records: call it after
-    /// [`LogFile::flush_chunk`]).
+    /// Bytes of the file as the kernel has them: up to the last complete chunk.
     pub fn size(&self) -> u64 {
-        std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0)
+        self.flushed.get()
+    }
+
+    /// The last state sequence in a complete chunk of this file.
+    pub fn flushed_sequence(&self) -> Option<u64> {
+        self.flushed_sequence
     }
 
     /// State samples written to this file.
@@ -260,19 +368,51 @@ impl LogFile {
         &self.path
     }
 
-    /// Writes the summary and footer, flushes and fsyncs. Returns the path.
-    pub fn finish(mut self) -> Result<PathBuf, FileError> {
-        let r = self.writer.finish();
-        r.map_err(|e| self.mcap_err(e))?;
-        let path = self.path.clone();
-        let mut sink = self.into_sink();
-        let io_err = |source| FileError::Io { path: path.clone(), source };
-        sink.inner.flush().map_err(io_err)?;
-        sink.inner.get_ref().sync_all().map_err(io_err)?;
-        Ok(path)
+    /// Writes the summary and footer, flushes and fsyncs. Returns the path; if that fails, the
+    /// file is abandoned (see [`LogFile::abandon`]) and returned with the error.
+    pub fn finish(mut self) -> Result<PathBuf, (FileError, Abandoned)> {
+        let last_chunk_end = self.flushed.get();
+        if let Err(e) = self.writer.finish() {
+            let e = self.mcap_err(e);
+            return Err((e, self.abandon()));
+        }
+        let abandoned = self.leftovers();
+        let mut sink = self.writer.into_inner();
+        match sink.inner.flush().and_then(|()| sink.inner.get_ref().sync_all()) {
+            Ok(()) => Ok(abandoned.path),
+            Err(source) => {
+                let (file, _) = sink.inner.into_parts();
+                cut_back(&file, last_chunk_end);
+                Err((FileError::Io { path: abandoned.path.clone(), source }, abandoned))
+            }
+        }
     }
 
-    fn into_sink(self) -> Sink {
-        self.writer.into_inner()
+    /// Gives up on the file after a write error: whatever of the failed chunk reached the
+    /// file is cut off, so that it ends on its last complete chunk (like a file whose writer
+    /// was killed: `verify` reads it, `recover` completes it). Returns what that chunk held.
+    pub fn abandon(mut self) -> Abandoned {
+        let abandoned = self.leftovers();
+        let last_chunk_end = self.flushed.get();
+        let sink = self.writer.into_inner();
+        // The buffer holds the rest of the failed chunk: drop it unwritten.
+        let (file, _) = sink.inner.into_parts();
+        cut_back(&file, last_chunk_end);
+        abandoned
     }
+
+    fn leftovers(&mut self) -> Abandoned {
+        Abandoned {
+            path: self.path.clone(),
+            lost_states: self.open_states,
+            records: std::mem::take(&mut self.open_records),
+            last_flushed_sequence: self.flushed_sequence,
+        }
+    }
+}
+
+/// Truncates `file` to `len` and syncs it (best effort: the disk may be failing).
+fn cut_back(file: &File, len: u64) {
+    let _ = file.set_len(len);
+    let _ = file.sync_data();
 }

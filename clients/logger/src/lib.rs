@@ -11,8 +11,12 @@
 //!   reports samples, time span, gaps and lost samples.
 //! * [`export`]: state samples to CSV.
 
+pub mod durability;
 pub mod export;
 pub mod file;
+pub mod intact;
 pub mod record;
+pub mod recover;
+pub mod retention;
 pub mod tracker;
 pub mod verify;

@@ -1,5 +1,5 @@
 //! `exo-logger`: records exod's state and events to MCAP files (`record`), checks a file
-//! (`verify`) and converts one to CSV (`export`). See the crate documentation of
+//! (`verify`), completes a file cut short (`recover`) and converts one to CSV (`export`). See the crate documentation of
 //! `exo_logger` and docs/clients.md.
 
 use std::io::Write;
@@ -10,8 +10,10 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand};
 use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs};
 use exo_ipc_types::bus::Namespace;
+use exo_logger::durability::SyncPolicy;
 use exo_logger::record::{self, RecordConfig};
-use exo_logger::{export, verify};
+use exo_logger::retention::Retention;
+use exo_logger::{export, recover, verify};
 
 /// Where exod's configuration lives on a rig; recorded in the file metadata if readable.
 const DEFAULT_EXOD_CONFIG: &str = "/etc/exo/exod.toml";
@@ -37,6 +39,16 @@ enum Command {
     Verify {
         /// The MCAP file.
         file: PathBuf,
+    },
+    /// Write a complete, indexed MCAP file with every message a file cut short (SIGKILL, power
+    /// cut, full disk) still holds intact. Exit status 0: written; 1: writing failed; 2: the
+    /// input is not readable as MCAP or the output exists.
+    Recover {
+        /// The damaged or truncated MCAP file.
+        file: PathBuf,
+        /// The output (must not exist; default: FILE with `.recovered.mcap`).
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
     },
     /// Write the state samples of a file as CSV (SI units).
     Export {
@@ -69,6 +81,18 @@ struct RecordArgs {
     /// Close a chunk at least every MS milliseconds: at most that much is lost to a SIGKILL.
     #[arg(long, value_name = "MS", default_value_t = 100, value_parser = clap::value_parser!(u64).range(10..=10_000))]
     chunk_ms: u64,
+    /// fdatasync after every chunk (`chunk`), at the first chunk MS milliseconds after the last
+    /// sync, or only when a file is finished (`off`). A power cut loses at most the chunk
+    /// interval plus this plus one fdatasync.
+    #[arg(long, value_name = "chunk|MS|off", default_value_t = SyncPolicy::DEFAULT)]
+    fsync: SyncPolicy,
+    /// Retention: delete the oldest log files (exo-*.mcap in DIR, never the current one) while
+    /// they take more than N MiB together.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    max_total_mb: Option<u64>,
+    /// Retention: delete the oldest log files while the file system has less than N MiB free.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    min_free_mb: Option<u64>,
 }
 
 /// `exo-logger --out DIR ...` / `exo-logger --dir DIR ...` mean `exo-logger record ...`.
@@ -87,6 +111,7 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Record(a) => record_cmd(a),
         Command::Verify { file } => verify_cmd(&file),
+        Command::Recover { file, out } => recover_cmd(&file, out),
         Command::Export { file, csv } => export_cmd(&file, &csv),
     }
 }
@@ -114,31 +139,82 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
     cfg.rotate_bytes = a.rotate_mb.map(|mb| mb * 1024 * 1024);
     cfg.rotate_after = a.rotate_s.map(Duration::from_secs);
     cfg.chunk_interval = Duration::from_millis(a.chunk_ms);
+    cfg.sync = a.fsync;
+    cfg.retention =
+        Retention { max_total_bytes: a.max_total_mb.map(|m| m << 20), min_free_bytes: a.min_free_mb.map(|m| m << 20) };
     cfg.exod_config = exod_config;
-    match record::run(&cfg, &stop) {
-        Ok(o) => {
-            let s = o.stats;
-            eprintln!(
-                "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} exod restarts, {} discontinuities in {} file(s)",
-                s.samples,
-                o.events,
-                s.gaps,
-                s.lost,
-                s.restarts,
-                s.discontinuities,
-                o.files.len()
+    let o = match record::run(&cfg, &stop) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("exo-logger: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let s = o.stats;
+    eprintln!(
+        "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} dropped, {} exod restarts, {} discontinuities in {} file(s)",
+        s.samples,
+        o.events,
+        s.gaps,
+        s.lost,
+        o.dropped,
+        s.restarts,
+        s.discontinuities,
+        o.files.len()
+    );
+    eprintln!(
+        "exo-logger: fsync {}: {} fdatasyncs, mean {:.2} ms, max {:.2} ms; {} degraded period(s), {} records dropped, {} files deleted by retention",
+        cfg.sync,
+        o.sync.count,
+        o.sync.mean().as_secs_f64() * 1e3,
+        o.sync.max.as_secs_f64() * 1e3,
+        o.degraded_periods,
+        o.records_dropped,
+        o.deleted
+    );
+    for f in &o.files {
+        eprintln!("exo-logger: wrote {}", f.display());
+    }
+    match &o.unfinished {
+        None => ExitCode::SUCCESS,
+        Some(why) => {
+            eprintln!("exo-logger: the recording is incomplete: {why}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn recover_cmd(file: &std::path::Path, out: Option<PathBuf>) -> ExitCode {
+    let out = out.unwrap_or_else(|| recover::default_output(file));
+    match recover::recover(file, &out) {
+        Ok(r) => {
+            let total: u64 = r.messages.values().sum();
+            let per_topic: Vec<String> = r.messages.iter().map(|(t, n)| format!("{t} {n}")).collect();
+            println!(
+                "recovered: {} ({total} messages: {}; {} metadata records)",
+                r.out.display(),
+                per_topic.join(", "),
+                r.metadata
             );
-            for f in &o.files {
-                eprintln!("exo-logger: wrote {}", f.display());
+            match (&r.damage, r.input_complete) {
+                (_, true) => println!("source: complete already (copied)"),
+                (Some(d), false) => println!("source: cut off at the first damage: {d}"),
+                (None, false) => println!("source: no footer (the writer did not finish it)"),
             }
             ExitCode::SUCCESS
         }
-        Err(e @ record::RecordError::Dir { .. }) => {
+        Err(e @ (recover::RecoverError::Read { .. } | recover::RecoverError::NotMcap(_))) => {
             eprintln!("exo-logger: {e}");
             ExitCode::from(2)
         }
+        Err(ref e @ recover::RecoverError::Write { ref source, .. })
+            if source.kind() == std::io::ErrorKind::AlreadyExists =>
+        {
+            eprintln!("exo-logger: {e} (recover never overwrites)");
+            ExitCode::from(2)
+        }
         Err(e) => {
-            eprintln!("exo-logger: recording failed: {e}");
+            eprintln!("exo-logger: recovery failed: {e}");
             ExitCode::from(1)
         }
     }

@@ -3,21 +3,43 @@
 //! One thread: every millisecond it drains the state subscriber (buffer 4096 ≈ 4 s at
 //! 1 kHz, so nothing is lost unless the logger stalls for seconds) and the event subscriber,
 //! writes everything with gap/restart records before the samples they concern, writes a
-//! discontinuity record after 1 s of silence, closes the current chunk every 100 ms and
-//! rotates files by size and age. The subscribers stay open across exod restarts: iceoryx2
-//! connects a restarted exod's publisher to them, and the sequence going back marks the new
-//! session. When `stop` is set (SIGTERM/SIGINT) it drains once more, then finishes the file.
+//! discontinuity record after 1 s of silence, closes the current chunk every 100 ms, fdatasyncs
+//! as the [`SyncPolicy`] says, rotates files by size and age and applies the [`Retention`]. The
+//! subscribers stay open across exod restarts: iceoryx2 connects a restarted exod's publisher
+//! to them, and the sequence going back marks the new session. When `stop` is set
+//! (SIGTERM/SIGINT) it drains once more, then finishes the file.
+//!
+//! **Degraded mode.** A write error (disk full, I/O error) does not end the recording: the file
+//! is cut back to its last complete chunk, and the logger keeps receiving. It counts every state
+//! sample it cannot write, keeps events and gap records in memory (up to
+//! [`RecordConfig::max_pending`]), and every [`RecordConfig::check_interval`] tries a new file
+//! once the file system has [`RESUME_FREE_BYTES`] free. The new file starts with the kept
+//! records and a `dropped` record saying how many samples are missing. Its health goes out on
+//! `exo/logger-status` at once and every second, for exod, the supervisor, `exoctl status` and
+//! exo-monitor.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use exo_client_common::clock::{realtime_ns, utc_compact};
+use exo_client_common::clock::{monotonic_ns, realtime_ns, utc_compact};
 use exo_client_common::connect::{retry, Bus};
-use exo_ipc_types::bus::{qos, Namespace};
+use exo_client_common::json::{GapJson, GapKind};
+use exo_ipc_types::bus::{qos, LoggerStatusPublisher, Namespace, UpdateConnections};
+use exo_ipc_types::{LoggerHealth, LoggerStatus, StateSample};
 
-use crate::file::{FileError, FileMeta, LogFile};
+use crate::durability::{SyncPolicy, SyncStats};
+use crate::file::{Abandoned, FileError, FileMeta, LogFile, Record, CHUNK_SIZE};
+use crate::retention::{self, Retention};
 use crate::tracker::{SequenceTracker, Stats};
+
+/// Free space a degraded logger waits for before it tries a new file: room for a few full
+/// chunks, so that a few freed blocks do not make it flap between writing and dropping.
+pub const RESUME_FREE_BYTES: u64 = 4 * CHUNK_SIZE;
+
+/// How often the status goes out when nothing changes.
+const STATUS_EVERY: Duration = Duration::from_secs(1);
 
 /// How `record` runs.
 #[derive(Debug, Clone)]
@@ -32,6 +54,14 @@ pub struct RecordConfig {
     pub ns: Namespace,
     /// Close a chunk at least this often (bounds what a SIGKILL loses).
     pub chunk_interval: Duration,
+    /// When to fdatasync (bounds, with the chunk interval, what a power cut loses).
+    pub sync: SyncPolicy,
+    /// What retention keeps.
+    pub retention: Retention,
+    /// How often retention and the free space are checked, and a degraded logger retries.
+    pub check_interval: Duration,
+    /// Events and gap records kept in memory while the log cannot be written.
+    pub max_pending: usize,
     /// Silence after which a discontinuity is recorded.
     pub discontinuity_after: Duration,
     /// exod's config (path, text) for the file metadata.
@@ -41,7 +71,8 @@ pub struct RecordConfig {
 }
 
 impl RecordConfig {
-    /// Defaults: no rotation, 100 ms chunks, 1 s discontinuity timeout.
+    /// Defaults: no rotation, no retention, 100 ms chunks, [`SyncPolicy::DEFAULT`], checks every
+    /// second, 10 000 records kept while degraded, 1 s discontinuity timeout.
     pub fn new(dir: PathBuf, ns: Namespace) -> Self {
         RecordConfig {
             dir,
@@ -49,6 +80,10 @@ impl RecordConfig {
             rotate_after: None,
             ns,
             chunk_interval: Duration::from_millis(100),
+            sync: SyncPolicy::DEFAULT,
+            retention: Retention::default(),
+            check_interval: Duration::from_secs(1),
+            max_pending: 10_000,
             discontinuity_after: Duration::from_secs(1),
             exod_config: None,
             verbose: true,
@@ -56,7 +91,7 @@ impl RecordConfig {
     }
 }
 
-/// Why recording stopped with an error.
+/// Why recording could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     /// The output directory cannot be created.
@@ -67,20 +102,32 @@ pub enum RecordError {
         /// Why.
         source: std::io::Error,
     },
-    /// Writing a file failed.
-    #[error(transparent)]
-    File(#[from] FileError),
 }
 
 /// What a recording produced.
 #[derive(Debug, Clone, Default)]
 pub struct Outcome {
-    /// The files written, in order.
+    /// The files written, in order (an abandoned one is cut back to its last complete chunk).
     pub files: Vec<PathBuf>,
     /// Sequence statistics.
     pub stats: Stats,
-    /// Events written.
+    /// Events received.
     pub events: u64,
+    /// State samples written.
+    pub written: u64,
+    /// State samples received but not written.
+    pub dropped: u64,
+    /// Events and gap records not written (more than [`RecordConfig::max_pending`] while
+    /// degraded, or still kept at the stop).
+    pub records_dropped: u64,
+    /// Periods in the degraded mode.
+    pub degraded_periods: u64,
+    /// Files deleted by retention.
+    pub deleted: u64,
+    /// The fdatasyncs while recording.
+    pub sync: SyncStats,
+    /// Set if the recording did not end with a finished file: why.
+    pub unfinished: Option<String>,
 }
 
 fn new_file_path(dir: &Path) -> PathBuf {
@@ -96,65 +143,390 @@ fn new_file_path(dir: &Path) -> PathBuf {
     }
 }
 
+/// The degraded mode: why, since when, the samples dropped in it.
+struct Degraded {
+    reason: String,
+    since: Instant,
+    dropped: u64,
+    last_log: Instant,
+}
+
+/// The recording's state between two loop turns.
+struct Recorder<'a> {
+    cfg: &'a RecordConfig,
+    meta: FileMeta,
+    file: Option<LogFile>,
+    degraded: Option<Degraded>,
+    /// The last state sequence in a complete chunk of the log (0: none yet).
+    logged_through: u64,
+    /// After a degraded period: (after_sequence, samples dropped), written before the next sample.
+    dropped_record: Option<(u64, u64)>,
+    pending: VecDeque<Record>,
+    tracker: SequenceTracker,
+    last_publish_ns: u64,
+    last_sync: Instant,
+    next_check: Instant,
+    status_pub: LoggerStatusPublisher,
+    status: LoggerStatus,
+    next_status: Instant,
+    out: Outcome,
+}
+
+const WHO: &str = "exo-logger";
+
+impl Recorder<'_> {
+    fn say(&self, line: impl AsRef<str>) {
+        if self.cfg.verbose {
+            eprintln!("{WHO}: {}", line.as_ref());
+        }
+    }
+
+    /// A new file (with the next file index after the first).
+    fn open_file(&mut self) -> Result<(), FileError> {
+        let path = new_file_path(&self.cfg.dir);
+        let mut meta = self.meta.clone();
+        meta.file_index += u64::from(self.out.files.len() as u64 > 0 || self.degraded.is_some());
+        let f = LogFile::create(&path, &meta)?;
+        self.meta = meta;
+        self.last_sync = Instant::now();
+        self.file = Some(f);
+        Ok(())
+    }
+
+    fn state(&mut self, sample: &StateSample) {
+        let rx = realtime_ns();
+        if self.file.is_some() {
+            if let Some((after, lost)) = self.dropped_record.take() {
+                let gap = GapJson {
+                    kind: GapKind::Dropped,
+                    after_sequence: after,
+                    lost,
+                    next_sequence: Some(sample.sequence),
+                    silent_ms: None,
+                };
+                self.record(Record::Gap { gap, log_time: rx, publish_time: sample.monotonic_ns });
+            }
+        }
+        if let Some(gap) = self.tracker.observe(sample.sequence, Instant::now()) {
+            self.say(format!("{:?} after sequence {}: {} lost", gap.kind, gap.after_sequence, gap.lost));
+            self.record(Record::Gap { gap, log_time: rx, publish_time: sample.monotonic_ns });
+        }
+        self.last_publish_ns = sample.monotonic_ns;
+        match &mut self.file {
+            Some(f) => match f.write_state(sample, rx) {
+                Ok(()) => self.out.written += 1,
+                Err(e) => self.fail(e),
+            },
+            None => {
+                self.out.dropped += 1;
+                if let Some(d) = &mut self.degraded {
+                    d.dropped += 1;
+                }
+            }
+        }
+    }
+
+    /// Writes an event or gap record, or keeps it while degraded.
+    fn record(&mut self, r: Record) {
+        match &mut self.file {
+            Some(f) => {
+                if let Err(e) = f.write_record(&r) {
+                    self.fail(e);
+                }
+            }
+            None if self.pending.len() < self.cfg.max_pending => self.pending.push_back(r),
+            None => self.out.records_dropped += 1,
+        }
+    }
+
+    fn silence(&mut self) {
+        if let Some(gap) = self.tracker.check_silence(Instant::now(), self.cfg.discontinuity_after) {
+            self.say(format!("no state for {} ms: exod stopped or restarting; waiting", gap.silent_ms.unwrap_or(0)));
+            self.record(Record::Gap { gap, log_time: realtime_ns(), publish_time: self.last_publish_ns });
+        }
+    }
+
+    /// A write to the current file failed: give it up and go degraded.
+    fn fail(&mut self, e: FileError) {
+        if let Some(f) = self.file.take() {
+            let abandoned = f.abandon();
+            self.enter_degraded(&e, Some(abandoned));
+        }
+    }
+
+    fn enter_degraded(&mut self, e: &FileError, abandoned: Option<Abandoned>) {
+        let mut lost = 0;
+        if let Some(a) = abandoned {
+            self.say(format!(
+                "{e}; {} is cut back to its last complete chunk (`exo-logger recover` completes it)",
+                a.path.display()
+            ));
+            lost = a.lost_states;
+            self.out.dropped += lost;
+            self.out.written -= lost.min(self.out.written);
+            self.logged_through = a.last_flushed_sequence.unwrap_or(self.logged_through);
+            for r in a.records.into_iter().rev() {
+                self.pending.push_front(r);
+            }
+            self.out.files.push(a.path);
+        } else {
+            self.say(format!("{e}"));
+        }
+        let reason = e.cause();
+        self.say(format!(
+            "DEGRADED: cannot write the log ({reason}); dropping state samples (counted), keeping events, \
+             retrying every {} ms once {} MiB are free",
+            self.cfg.check_interval.as_millis(),
+            RESUME_FREE_BYTES >> 20
+        ));
+        if self.degraded.is_none() {
+            self.out.degraded_periods += 1;
+        }
+        let now = Instant::now();
+        let d = self.degraded.get_or_insert(Degraded { reason: reason.clone(), since: now, dropped: 0, last_log: now });
+        d.reason = reason;
+        d.dropped += lost;
+        self.publish_status();
+    }
+
+    /// While degraded: a new file once there is room again.
+    fn try_resume(&mut self) {
+        let free = retention::free_bytes(&self.cfg.dir).unwrap_or(0);
+        if free < RESUME_FREE_BYTES {
+            return;
+        }
+        if let Err(e) = self.open_file() {
+            if let Some(d) = &mut self.degraded {
+                d.reason = e.cause();
+                if d.last_log.elapsed() >= Duration::from_secs(30) {
+                    d.last_log = Instant::now();
+                    eprintln!("{WHO}: still DEGRADED: {e}: {} samples dropped so far", d.dropped);
+                }
+            }
+            return;
+        }
+        let path = self.file.as_ref().map(|f| f.path().display().to_string()).unwrap_or_default();
+        let Some(d) = self.degraded.take() else { return };
+        self.say(format!(
+            "writing again to {path} after {:.1} s DEGRADED: {} samples dropped, {} records kept",
+            d.since.elapsed().as_secs_f64(),
+            d.dropped,
+            self.pending.len()
+        ));
+        if d.dropped > 0 {
+            self.dropped_record = Some((self.logged_through, d.dropped));
+        }
+        while let Some(r) = self.pending.pop_front() {
+            self.record(r);
+        }
+        self.publish_status();
+    }
+
+    /// Chunk, sync and rotation, when due.
+    fn chunk_if_due(&mut self) {
+        let Some(f) = &mut self.file else { return };
+        if f.since_last_chunk() < self.cfg.chunk_interval {
+            return;
+        }
+        if let Err(e) = f.flush_chunk() {
+            return self.fail(e);
+        }
+        self.logged_through = f.flushed_sequence().unwrap_or(self.logged_through);
+        if self.cfg.sync.due(self.last_sync.elapsed()) {
+            match f.sync() {
+                Ok(took) => {
+                    self.out.sync.add(took);
+                    self.last_sync = Instant::now();
+                }
+                Err(e) => return self.fail(e),
+            }
+        }
+        let too_big = self.cfg.rotate_bytes.is_some_and(|b| f.size() >= b);
+        let too_old = self.cfg.rotate_after.is_some_and(|d| f.age() >= d);
+        if too_big || too_old {
+            self.rotate();
+        }
+    }
+
+    fn rotate(&mut self) {
+        let Some(f) = self.file.take() else { return };
+        match f.finish() {
+            Ok(done) => {
+                self.say(format!("closed {}", done.display()));
+                self.out.files.push(done);
+            }
+            Err((e, abandoned)) => return self.enter_degraded(&e, Some(abandoned)),
+        }
+        match self.open_file() {
+            Ok(()) => self.say(format!(
+                "now writing {}",
+                self.file.as_ref().map(|f| f.path().display().to_string()).unwrap_or_default()
+            )),
+            Err(e) => self.enter_degraded(&e, None),
+        }
+        self.apply_retention();
+    }
+
+    fn apply_retention(&mut self) {
+        let current = self.file.as_ref().map(|f| f.path().to_owned());
+        let (deleted, errors) = retention::enforce(&self.cfg.dir, current.as_deref(), &self.cfg.retention);
+        for d in &deleted {
+            eprintln!(
+                "{WHO}: retention: deleted {} ({:.1} MiB): {}",
+                d.path.display(),
+                d.size as f64 / 1048576.0,
+                d.why
+            );
+        }
+        for e in &errors {
+            eprintln!("{WHO}: retention: {e}");
+        }
+        self.out.deleted += deleted.len() as u64;
+    }
+
+    /// Every `check_interval`: retention, the free space, and a retry while degraded.
+    fn check_if_due(&mut self) {
+        if Instant::now() < self.next_check {
+            return;
+        }
+        self.next_check = Instant::now() + self.cfg.check_interval;
+        self.apply_retention();
+        if self.degraded.is_some() {
+            self.try_resume();
+        }
+    }
+
+    fn publish_status(&mut self) {
+        let s = &mut self.status;
+        s.sequence += 1;
+        s.monotonic_ns = monotonic_ns();
+        s.samples_written = self.out.written;
+        s.samples_dropped = self.out.dropped;
+        s.events_dropped = self.out.records_dropped;
+        s.files_deleted = self.out.deleted;
+        s.bytes_free = retention::free_bytes(&self.cfg.dir).unwrap_or(0);
+        match &self.degraded {
+            Some(d) => s.set_health(LoggerHealth::Degraded, &d.reason),
+            None => s.set_health(LoggerHealth::Healthy, ""),
+        }
+        let _ = self.status_pub.send_copy(*s);
+        self.next_status = Instant::now() + STATUS_EVERY;
+    }
+
+    fn status_if_due(&mut self) {
+        // Delivers the latest status to a subscriber that just connected (history 1).
+        let _ = self.status_pub.update_connections();
+        if Instant::now() >= self.next_status {
+            self.publish_status();
+        }
+    }
+
+    /// After the last drain: the `dropped` record if samples never resumed, and the file finished.
+    fn finish(mut self) -> Outcome {
+        if let Some((after, lost)) = self.dropped_record.take() {
+            let gap =
+                GapJson { kind: GapKind::Dropped, after_sequence: after, lost, next_sequence: None, silent_ms: None };
+            self.record(Record::Gap { gap, log_time: realtime_ns(), publish_time: self.last_publish_ns });
+        }
+        if let Some(f) = self.file.take() {
+            match f.finish() {
+                Ok(done) => self.out.files.push(done),
+                Err((e, abandoned)) => {
+                    self.out.unfinished = Some(format!("{e}"));
+                    self.out.records_dropped += abandoned.records.len() as u64;
+                    self.out.files.push(abandoned.path);
+                }
+            }
+        }
+        if let Some(d) = &self.degraded {
+            self.out.records_dropped += self.pending.len() as u64;
+            self.out.unfinished = Some(format!(
+                "stopped while DEGRADED ({}): {} samples dropped in the last {:.1} s, {} records never written",
+                d.reason,
+                d.dropped,
+                d.since.elapsed().as_secs_f64(),
+                self.pending.len()
+            ));
+        }
+        self.out.stats = self.tracker.stats();
+        self.publish_status();
+        self.out
+    }
+}
+
 /// Records until `stop` is set. Setup failures of the bus are retried (and logged) until
-/// `stop`; file errors end the recording.
+/// `stop`; write errors put the recorder into the degraded mode (see the module documentation).
 pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError> {
-    let who = "exo-logger";
     std::fs::create_dir_all(&cfg.dir).map_err(|source| RecordError::Dir { path: cfg.dir.clone(), source })?;
     let give_up = || stop.load(Ordering::SeqCst);
     let retry_every = Duration::from_millis(500);
-    let mut outcome = Outcome::default();
 
-    let Some(bus) = retry(who, "create iceoryx2 node", retry_every, &give_up, || Bus::new(who, cfg.ns.clone())) else {
-        return Ok(outcome);
+    let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, cfg.ns.clone())) else {
+        return Ok(Outcome::default());
     };
-    let Some(states) = retry(who, "open state subscriber", retry_every, &give_up, || {
+    let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || {
         bus.state_subscriber(qos::STATE_SUBSCRIBER_MAX_BUFFER)
     }) else {
-        return Ok(outcome);
+        return Ok(Outcome::default());
     };
-    let Some(events) = retry(who, "open events subscriber", retry_every, &give_up, || {
+    let Some(events) = retry(WHO, "open events subscriber", retry_every, &give_up, || {
         bus.events_subscriber(qos::EVENTS_SUBSCRIBER_MAX_BUFFER)
     }) else {
-        return Ok(outcome);
+        return Ok(Outcome::default());
+    };
+    let Some(status_pub) =
+        retry(WHO, "open logger-status publisher", retry_every, &give_up, || bus.logger_status_publisher())
+    else {
+        return Ok(Outcome::default());
     };
 
-    let mut meta = FileMeta { prefix: cfg.ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() };
-    let mut file = LogFile::create(&new_file_path(&cfg.dir), &meta)?;
-    if cfg.verbose {
-        eprintln!(
-            "{who}: recording {}/state and {}/events to {}",
-            cfg.ns.prefix(),
-            cfg.ns.prefix(),
-            file.path().display()
-        );
+    let now = Instant::now();
+    let mut r = Recorder {
+        cfg,
+        meta: FileMeta { prefix: cfg.ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() },
+        file: None,
+        degraded: None,
+        logged_through: 0,
+        dropped_record: None,
+        pending: VecDeque::new(),
+        tracker: SequenceTracker::new(),
+        last_publish_ns: 0,
+        last_sync: now,
+        next_check: now + cfg.check_interval,
+        status_pub,
+        status: LoggerStatus::new(),
+        next_status: now,
+        out: Outcome::default(),
+    };
+    // A restart into a full directory makes room before its first file.
+    r.apply_retention();
+    if let Err(e) = r.open_file() {
+        r.enter_degraded(&e, None);
     }
-    let mut tracker = SequenceTracker::new();
-    let mut last_publish_ns = 0u64;
+    let target = match &r.file {
+        Some(f) => f.path().display().to_string(),
+        None => format!("{} (DEGRADED, retrying)", cfg.dir.display()),
+    };
+    r.say(format!(
+        "recording {}/state and {}/events to {target} (fsync {}, retention {})",
+        cfg.ns.prefix(),
+        cfg.ns.prefix(),
+        cfg.sync,
+        retention_text(&cfg.retention)
+    ));
     let mut last_error_log: Option<Instant> = None;
     let mut log_error = |what: &str, e: String| {
         if last_error_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(10)) {
-            eprintln!("{who}: {what}: {e}");
+            eprintln!("{WHO}: {what}: {e}");
             last_error_log = Some(Instant::now());
         }
     };
 
     loop {
         let stopping = stop.load(Ordering::SeqCst);
-
         loop {
             match states.receive() {
-                Ok(Some(sample)) => {
-                    let rx = realtime_ns();
-                    if let Some(gap) = tracker.observe(sample.sequence, Instant::now()) {
-                        if cfg.verbose {
-                            eprintln!("{who}: {:?} after sequence {}: {} lost", gap.kind, gap.after_sequence, gap.lost);
-                        }
-                        file.write_gap(&gap, rx, sample.monotonic_ns)?;
-                    }
-                    last_publish_ns = sample.monotonic_ns;
-                    file.write_state(&sample, rx)?;
-                }
+                Ok(Some(sample)) => r.state(&sample),
                 Ok(None) => break,
                 Err(e) => {
                     log_error("receiving state", format!("{e:?}"));
@@ -165,8 +537,8 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         loop {
             match events.receive() {
                 Ok(Some(event)) => {
-                    file.write_event(&event, realtime_ns())?;
-                    outcome.events += 1;
+                    r.out.events += 1;
+                    r.record(Record::Event { event: *event, log_time: realtime_ns() });
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -175,34 +547,24 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
                 }
             }
         }
-        if let Some(gap) = tracker.check_silence(Instant::now(), cfg.discontinuity_after) {
-            if cfg.verbose {
-                eprintln!("{who}: no state for {} ms: exod stopped or restarting; waiting", gap.silent_ms.unwrap_or(0));
-            }
-            file.write_gap(&gap, realtime_ns(), last_publish_ns)?;
-        }
-
+        r.silence();
         if stopping {
             break;
         }
-        if file.since_last_chunk() >= cfg.chunk_interval {
-            file.flush_chunk()?;
-            let too_big = cfg.rotate_bytes.is_some_and(|b| file.size() >= b);
-            let too_old = cfg.rotate_after.is_some_and(|d| file.age() >= d);
-            if too_big || too_old {
-                meta.file_index += 1;
-                let next = LogFile::create(&new_file_path(&cfg.dir), &meta)?;
-                let done = std::mem::replace(&mut file, next).finish()?;
-                if cfg.verbose {
-                    eprintln!("{who}: closed {}, now writing {}", done.display(), file.path().display());
-                }
-                outcome.files.push(done);
-            }
-        }
+        r.chunk_if_due();
+        r.check_if_due();
+        r.status_if_due();
         std::thread::sleep(Duration::from_millis(1));
     }
-    let done = file.finish()?;
-    outcome.files.push(done);
-    outcome.stats = tracker.stats();
-    Ok(outcome)
+    Ok(r.finish())
+}
+
+fn retention_text(r: &Retention) -> String {
+    match (r.max_total_bytes, r.min_free_bytes) {
+        (None, None) => "off".to_owned(),
+        (total, free) => {
+            let mb = |b: Option<u64>| b.map_or("-".to_owned(), |b| (b >> 20).to_string());
+            format!("max total {} MiB, min free {} MiB", mb(total), mb(free))
+        }
+    }
 }

@@ -1,9 +1,9 @@
 //! Reading a log back: `exo-logger verify`.
 //!
-//! The file is read front to back (no index needed), chunk CRCs checked, up to the first
-//! record that is incomplete or damaged — so a file whose writer was SIGKILLed yields every
-//! chunk completed before the kill. Whether the file was closed properly is decided by its
-//! footer and summary.
+//! The file is read through [`crate::intact`]: front to back (no index needed), each chunk's
+//! CRC checked before its messages count, up to the first record that is incomplete or damaged
+//! — so a file whose writer was SIGKILLed yields every chunk completed before the kill. Whether
+//! the file was closed properly is decided by its footer and summary.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -11,6 +11,8 @@ use std::path::Path;
 use exo_client_common::json::{GapJson, GapKind, StateJson, EVENTS_TOPIC, GAPS_TOPIC, STATE_TOPIC};
 use mcap::read::Options;
 use mcap::records::Record;
+
+use crate::intact::IntactRecords;
 
 /// Why a file cannot be read at all.
 #[derive(Debug, thiserror::Error)]
@@ -87,57 +89,60 @@ pub fn read_bytes(buf: &[u8]) -> Result<Contents, String> {
         ..Contents::default()
     };
 
-    // Records: metadata and chunk count.
+    // Complete chunk records, for the report (their CRCs are checked below).
     let mut saw_data_end = false;
     match mcap::read::LinearReader::new_with_options(buf, Options::IgnoreEndMagic.into()) {
         Ok(reader) => {
             for record in reader {
                 match record {
-                    Ok(Record::Metadata(m)) => {
-                        c.metadata.insert(m.name, m.metadata);
-                    }
                     Ok(Record::Chunk { .. }) => c.chunks += 1,
-                    Ok(Record::DataEnd(_)) => {
-                        saw_data_end = true;
-                        break;
-                    }
+                    Ok(Record::DataEnd(_)) => break,
                     Ok(_) => {}
-                    Err(e) => {
-                        c.damage = Some(e.to_string());
-                        break;
-                    }
+                    Err(_) => break,
                 }
             }
         }
         Err(e) => return Err(e.to_string()),
     }
 
-    // Messages, CRC-checked, until the first damage.
-    let stream = mcap::MessageStream::new_with_options(buf, Options::IgnoreEndMagic | Options::ValidateChunkCrcs)
-        .map_err(|e| e.to_string())?;
-    for message in stream {
-        let m = match message {
-            Ok(m) => m,
-            Err(e) => {
-                if c.damage.is_none() {
-                    c.damage = Some(e.to_string());
+    // Metadata and messages: only what is intact.
+    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    let mut records = IntactRecords::new(buf);
+    for record in records.by_ref() {
+        match record {
+            Record::Metadata(m) => {
+                c.metadata.insert(m.name, m.metadata);
+            }
+            Record::Channel(ch) => {
+                topics.insert(ch.id, ch.topic);
+            }
+            Record::Message { header, data } => {
+                let topic = topics.get(&header.channel_id).map(String::as_str);
+                match topic {
+                    Some(STATE_TOPIC) => match serde_json::from_slice::<StateJson>(&data) {
+                        Ok(state) => c.states.push(StateRecord {
+                            log_time: header.log_time,
+                            publish_time: header.publish_time,
+                            state,
+                        }),
+                        Err(_) => c.undecodable += 1,
+                    },
+                    Some(GAPS_TOPIC) => match serde_json::from_slice::<GapJson>(&data) {
+                        Ok(g) => c.gaps.push(g),
+                        Err(_) => c.undecodable += 1,
+                    },
+                    Some(EVENTS_TOPIC) => c.events += 1,
+                    _ => c.other_messages += 1,
                 }
+            }
+            Record::DataEnd(_) => {
+                saw_data_end = true;
                 break;
             }
-        };
-        match m.channel.topic.as_str() {
-            STATE_TOPIC => match serde_json::from_slice::<StateJson>(&m.data) {
-                Ok(state) => c.states.push(StateRecord { log_time: m.log_time, publish_time: m.publish_time, state }),
-                Err(_) => c.undecodable += 1,
-            },
-            GAPS_TOPIC => match serde_json::from_slice::<GapJson>(&m.data) {
-                Ok(g) => c.gaps.push(g),
-                Err(_) => c.undecodable += 1,
-            },
-            EVENTS_TOPIC => c.events += 1,
-            _ => c.other_messages += 1,
+            _ => {}
         }
     }
+    c.damage = records.damage.take();
     if !saw_data_end && c.damage.is_none() && !c.complete {
         c.damage = Some("the file ends without a data-end record (the writer did not finish it)".into());
     }
@@ -158,8 +163,10 @@ pub struct Report {
     pub sessions: u64,
     /// Gap records.
     pub gaps: u64,
-    /// Samples lost according to the gap and restart records.
+    /// Samples missing from the log according to the gap, restart and dropped records.
     pub lost: u64,
+    /// Of those, samples the logger received but could not write (dropped records).
+    pub dropped: u64,
     /// Discontinuity records.
     pub discontinuities: u64,
     /// Gaps found by checking the sequences themselves (within each session).
@@ -180,6 +187,7 @@ pub fn report(c: &Contents) -> Report {
             GapKind::Gap => r.gaps += 1,
             GapKind::Restart => {}
             GapKind::Discontinuity => r.discontinuities += 1,
+            GapKind::Dropped => r.dropped += g.lost,
         }
         r.lost += g.lost;
     }
@@ -253,6 +261,9 @@ pub fn render(path: &Path, c: &Contents, r: &Report) -> String {
     line(format!("discontinuities: {}", r.discontinuities));
     line(format!("gaps: {}", r.gaps));
     line(format!("lost samples: {}", r.lost));
+    if r.dropped > 0 {
+        line(format!("  of which dropped by the logger (could not write): {}", r.dropped));
+    }
     line(format!("sequence check: {} gaps, {} samples missing", r.sequence_gaps, r.sequence_lost));
     if c.undecodable > 0 {
         line(format!("undecodable messages: {}", c.undecodable));

@@ -2,6 +2,7 @@
 //! test in its own `Namespace::isolated` prefix and its own directory.
 
 use std::io::{BufRead, BufReader};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -34,6 +35,7 @@ fn test_dir(label: &str) -> PathBuf {
 struct Logger {
     child: Child,
     lines: Receiver<String>,
+    reader: Option<std::thread::JoinHandle<()>>,
     seen: Vec<String>,
 }
 
@@ -50,15 +52,14 @@ impl Logger {
             .expect("spawn exo-logger");
         let stderr = child.stderr.take().unwrap();
         let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
+        let reader = std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 eprintln!("[exo-logger] {line}");
-                if tx.send(line).is_err() {
-                    break;
-                }
+                // The receiver may be gone (a test that ended early): keep reading to EOF.
+                let _ = tx.send(line);
             }
         });
-        let mut logger = Logger { child, lines, seen: Vec::new() };
+        let mut logger = Logger { child, lines, reader: Some(reader), seen: Vec::new() };
         logger.wait_for_line("recording");
         logger
     }
@@ -82,14 +83,20 @@ impl Logger {
         kill(Pid::from_raw(self.child.id() as i32), sig).expect("signal exo-logger");
     }
 
-    /// SIGTERM, then the exit status.
-    fn stop(mut self) -> (std::process::ExitStatus, Vec<String>) {
+    /// SIGTERM, then the exit status and every line it wrote (read to EOF).
+    fn stop(self) -> (std::process::ExitStatus, Vec<String>) {
         self.signal(Signal::SIGTERM);
+        self.wait()
+    }
+
+    /// Waits for the exit; the exit status and every line it wrote (read to EOF).
+    fn wait(mut self) -> (std::process::ExitStatus, Vec<String>) {
         let status = self.child.wait().unwrap();
-        let mut seen = self.seen;
+        if let Some(reader) = self.reader.take() {
+            reader.join().expect("the stderr reader");
+        }
+        let mut seen = std::mem::take(&mut self.seen);
         seen.extend(self.lines.try_iter());
-        // The reader thread may still be flushing the last lines.
-        std::thread::sleep(Duration::from_millis(50));
         (status, seen)
     }
 }
@@ -166,40 +173,149 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `exo-logger verify FILE`: exit status and stdout.
+fn verify_cmd(file: &Path) -> (Option<i32>, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(file).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    eprintln!("{text}");
+    (out.status.code(), text)
+}
+
+/// The number after `prefix` on a line of `text`.
+fn number_after(text: &str, prefix: &str) -> u64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(prefix))
+        .and_then(|n| n.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no {prefix:?} line in {text}"))
+}
+
+/// Waits until `file` holds `n` state samples (what a SIGKILL cannot take away any more).
+fn wait_in_file(file: &Path, n: usize) {
+    let t = Instant::now();
+    loop {
+        let held = verify::read(file).map(|c| c.states.len()).unwrap_or(0);
+        if held >= n {
+            return;
+        }
+        assert!(t.elapsed() < GENEROUS, "{} holds {held} of {n} samples", file.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn has_python_mcap() -> bool {
+    Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success())
+}
+
+/// The reference Python reader on `file`, through its index (`make_reader`, which needs the
+/// summary): per topic, the messages decoded (each one's JSON parsed, its schema checked).
+fn python_counts(file: &Path) -> serde_json::Value {
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+counts = {}
+with open(sys.argv[1], "rb") as f:
+    reader = make_reader(f)
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None, "no summary"
+    assert summary.chunk_indexes, "no chunk index"
+    for schema, channel, message in reader.iter_messages():
+        assert schema.encoding == "jsonschema", schema.encoding
+        assert json.loads(schema.data)["type"] == "object"
+        assert channel.message_encoding == "json"
+        json.loads(message.data)
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    by_id = {c.id: c.topic for c in summary.channels.values()}
+    stats = {by_id[i]: n for i, n in summary.statistics.channel_message_counts.items()}
+    assert stats == counts, (stats, counts)
+    assert summary.statistics.message_count == sum(counts.values())
+print(json.dumps(counts, sort_keys=True))
+"#;
+    let out = Command::new("python3").arg("-c").arg(script).arg(file).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python mcap reader on {}: {}{stdout}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(stdout.trim()).unwrap()
+}
+
+/// A SIGKILL loses only the chunk being built: once the stream pauses, every sample received
+/// is in a closed chunk (the time-based close, `--chunk-ms`) and survives the kill. `verify`
+/// reads the truncated file; `recover` makes it a complete, indexed file with the same
+/// messages, which the reference Python reader decodes whole, every channel.
 #[test]
-fn after_sigkill_verify_reads_back_the_completed_chunks() {
+fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     let ns = Namespace::isolated("logger_kill");
     let dir = test_dir("kill");
     let mut logger = Logger::start(&dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 1500);
-    std::thread::sleep(Duration::from_millis(500));
-    logger.signal(Signal::SIGKILL);
-    logger.child.wait().unwrap();
+    // A pause longer than the discontinuity timeout: a record on exo/gaps too.
+    fake.pause();
+    logger.wait_for_line("exod stopped or restarting");
+    fake.resume();
+    wait_published(&fake, 2500);
+    fake.pause();
     let published = fake.published();
-
     let files = mcap_files(&dir);
     assert_eq!(files.len(), 1);
-    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(&files[0]).output().unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    eprintln!("{text}");
-    assert_eq!(out.status.code(), Some(1), "a truncated file: exit status 1");
-    assert!(text.contains("status: TRUNCATED"), "{text}");
-    let samples: u64 = text
-        .lines()
-        .find_map(|l| l.strip_prefix("samples: "))
-        .and_then(|n| n.trim().parse().ok())
-        .expect("a samples line");
-    assert!(samples >= 100 && samples <= published, "recovered {samples} of {published}");
-    assert!(text.contains("lost samples: 0"), "{text}");
+    wait_in_file(&files[0], published as usize);
+    logger.signal(Signal::SIGKILL);
+    let (status, _) = logger.wait();
+    assert_eq!(status.signal(), Some(9));
 
+    let (code, text) = verify_cmd(&files[0]);
+    assert_eq!(code, Some(1), "a truncated file: exit status 1");
+    assert!(text.contains("status: TRUNCATED"), "{text}");
+    assert_eq!(number_after(&text, "samples: "), published, "every sample of a closed chunk");
+    assert!(text.contains("lost samples: 0") && text.contains("discontinuities: 1"), "{text}");
     let c = verify::read(&files[0]).unwrap();
-    assert!(!c.complete);
-    assert!(c.chunks >= 2, "several complete chunks: {}", c.chunks);
+    assert!(!c.complete && c.chunks >= 2, "{} chunks", c.chunks);
     assert!(c.metadata.contains_key("exo-logger"));
     let seqs: Vec<u64> = c.states.iter().map(|s| s.state.sequence).collect();
-    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "the recovered samples are contiguous");
-    assert_eq!(seqs.len() as u64, samples);
+    assert!(seqs.iter().copied().eq(1..=published), "contiguous from 1");
+    assert!(c.events >= 1 && c.gaps.len() == 1, "{} events, {:?}", c.events, c.gaps);
+
+    let recovered = dir.join("recovered.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
+        .arg("recover")
+        .arg(&files[0])
+        .arg("--out")
+        .arg(&recovered)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(said.contains("source: no footer") || said.contains("cut off"), "{said}");
+    let (code, text) = verify_cmd(&recovered);
+    assert_eq!(code, Some(0), "the recovered file is complete: {text}");
+    let r = verify::read(&recovered).unwrap();
+    assert_eq!(r.states.len(), c.states.len());
+    assert!(r.states.iter().zip(&c.states).all(|(a, b)| a.state == b.state && a.log_time == b.log_time));
+    assert_eq!((r.events, r.gaps.clone()), (c.events, c.gaps.clone()));
+    assert_eq!(r.metadata["exo-logger"], c.metadata["exo-logger"], "the recording's metadata carried over");
+    assert_eq!(r.metadata["exo-logger-recover"]["source_complete"], "false");
+    // Never overwrites.
+    let again = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
+        .arg("recover")
+        .arg(&files[0])
+        .arg("--out")
+        .arg(&recovered)
+        .output()
+        .unwrap();
+    assert_eq!(again.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
+
+    if !has_python_mcap() {
+        println!("SKIPPED the Python check: `python3 -c 'import mcap'` failed (pip install mcap)");
+        return;
+    }
+    let counts = python_counts(&recovered);
+    assert_eq!(counts["exo/state"], published);
+    assert_eq!(counts["exo/events"], c.events);
+    assert_eq!(counts["exo/gaps"], 1);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -364,5 +480,123 @@ fn bad_input_gets_a_message_and_a_non_zero_status() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read --exod-config"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn is_root() -> bool {
+    nix::unistd::geteuid().is_root()
+}
+
+/// Runs a system command; its stdout, or why it failed.
+fn sh(program: &str, args: &[&std::ffi::OsStr]) -> Result<String, String> {
+    let out = Command::new(program).args(args).output().map_err(|e| format!("{program}: {e}"))?;
+    if !out.status.success() {
+        return Err(format!("{program} {args:?}: {}{}", out.status, String::from_utf8_lossy(&out.stderr)));
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// A file system mounted for one test, unmounted (and its loop device freed) on drop.
+struct Mounted(PathBuf);
+
+impl Mounted {
+    /// `mount -t tmpfs -o size=SIZE` on `dir`.
+    fn tmpfs(dir: &Path, size: &str) -> Result<Mounted, String> {
+        std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+        let opts = format!("size={size},mode=0755");
+        sh(
+            "mount",
+            &["-t".as_ref(), "tmpfs".as_ref(), "-o".as_ref(), opts.as_ref(), "tmpfs".as_ref(), dir.as_os_str()],
+        )?;
+        Ok(Mounted(dir.to_owned()))
+    }
+
+    /// The ext4 image `image` on a loop device, mounted on `dir` (its journal replayed, as at a
+    /// boot after a power cut).
+    fn image(image: &Path, dir: &Path) -> Result<Mounted, String> {
+        std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+        sh("mount", &["-o".as_ref(), "loop".as_ref(), image.as_os_str(), dir.as_os_str()])?;
+        Ok(Mounted(dir.to_owned()))
+    }
+}
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        if let Err(e) = sh("umount", &[self.0.as_os_str()]) {
+            eprintln!("cleanup: {e}");
+        }
+    }
+}
+
+/// The skip of a test that needs root (mount), printed and visible in the test output.
+fn skip_unless_root(what: &str) -> bool {
+    if is_root() {
+        return false;
+    }
+    println!("SKIPPED {what}: needs root (mount); CI runs the tests as root");
+    true
+}
+
+/// Case 23, a power cut while recording, simulated: the log is on an ext4 file system in an
+/// image on a loop device; the logger is SIGKILLed and the image copied at once: the copy is
+/// what the disk held at the cut (the page cache, which a SIGKILL keeps but a power cut does
+/// not, has not reached it). Mounted again (journal replay, as at the next boot), the copy
+/// holds every chunk but at most the last one: each chunk was fdatasynced before the next was
+/// written (`--fsync chunk`, the default). With `--fsync off` it holds only the first chunk
+/// (synced at creation) — the kernel writes dirty pages back after ~30 s.
+#[test]
+fn a_power_cut_loses_at_most_the_last_chunk() {
+    if skip_unless_root("case 23 (power cut during logging)") {
+        return;
+    }
+    let dir = test_dir("powercut");
+    let image = dir.join("disk.img");
+    let prepared = std::fs::File::create(&image)
+        .and_then(|f| f.set_len(64 << 20))
+        .map_err(|e| e.to_string())
+        .and_then(|()| sh("mkfs.ext4", &["-q".as_ref(), "-F".as_ref(), image.as_os_str()]));
+    if let Err(e) = prepared {
+        panic!("cannot make the ext4 image: {e}");
+    }
+    let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
+    let log_dir = dir.join("disk/log");
+    let ns = Namespace::isolated("logger_powercut");
+    let mut logger = Logger::start(&log_dir, &ns, &[]);
+    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    wait_published(&fake, 3000);
+    logger.signal(Signal::SIGKILL);
+    let _ = logger.wait();
+    std::fs::copy(&image, dir.join("cut.img")).expect("copy the disk at the cut");
+    fake.pause();
+
+    let files = mcap_files(&log_dir);
+    assert_eq!(files.len(), 1);
+    let live = verify::read(&files[0]).unwrap();
+    drop(disk);
+    let cut_disk = Mounted::image(&dir.join("cut.img"), &dir.join("cut")).expect("mount the copy");
+    let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
+    let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the file after the cut: {e}"));
+    println!(
+        "power cut: the page cache held {} chunks ({} samples), the disk {} chunks ({} samples)",
+        live.chunks,
+        live.states.len(),
+        cut.chunks,
+        cut.states.len()
+    );
+    assert!(live.chunks >= 10, "{} chunks before the cut", live.chunks);
+    assert!(cut.chunks + 1 >= live.chunks, "the disk lost more than the last chunk: {} of {}", cut.chunks, live.chunks);
+    let seqs: Vec<u64> = cut.states.iter().map(|s| s.state.sequence).collect();
+    assert!(!seqs.is_empty() && seqs.iter().copied().eq(1..=seqs.len() as u64), "contiguous from 1");
+    let recovered = dir.join("recovered.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
+        .arg("recover")
+        .arg(&cut_file)
+        .arg("--out")
+        .arg(&recovered)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(verify::read(&recovered).unwrap().states.len(), cut.states.len());
+    drop(cut_disk);
     let _ = std::fs::remove_dir_all(&dir);
 }
