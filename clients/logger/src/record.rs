@@ -258,8 +258,10 @@ impl Recorder<'_> {
         let mut lost = 0;
         if let Some(a) = abandoned {
             self.say(format!(
-                "{e}; {} is cut back to its last complete chunk (`exo-logger recover` completes it)",
-                a.path.display()
+                "cannot write {}: {}; the file is cut back to its last complete chunk (`exo-logger recover` \
+                 completes it)",
+                a.path.display(),
+                e.cause()
             ));
             lost = a.lost_states;
             self.out.dropped += lost;

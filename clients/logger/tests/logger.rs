@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_client_common::json::GapKind;
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::LoggerStatus;
 use exo_logger::verify;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -561,7 +562,7 @@ fn a_power_cut_loses_at_most_the_last_chunk() {
     let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
     let log_dir = dir.join("disk/log");
     let ns = Namespace::isolated("logger_powercut");
-    let mut logger = Logger::start(&log_dir, &ns, &[]);
+    let logger = Logger::start(&log_dir, &ns, &[]);
     let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 3000);
     logger.signal(Signal::SIGKILL);
@@ -598,5 +599,226 @@ fn a_power_cut_loses_at_most_the_last_chunk() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(verify::read(&recovered).unwrap().states.len(), cut.states.len());
     drop(cut_disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The logger's status as a test sees it on `exo/logger-status`.
+struct StatusWatch {
+    _node: bus::BusNode,
+    sub: bus::LoggerStatusSubscriber,
+}
+
+impl StatusWatch {
+    fn new(ns: &Namespace) -> StatusWatch {
+        let node = bus::create_node("status-watch").unwrap();
+        let (sub, _) = bus::open_logger_status_subscriber(&node, ns).unwrap();
+        StatusWatch { _node: node, sub }
+    }
+
+    /// Waits for a status that meets `cond`.
+    fn wait(&self, what: &str, cond: impl Fn(&LoggerStatus) -> bool) -> LoggerStatus {
+        let t = Instant::now();
+        let mut last = None;
+        loop {
+            while let Some(s) = self.sub.receive().unwrap() {
+                if cond(&s) {
+                    return *s;
+                }
+                last = Some(*s);
+            }
+            assert!(t.elapsed() < GENEROUS, "no logger status {what}; the last: {last:?}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// Fills the file system of `dir` with a file `dir/filler` until `leave` bytes are free.
+fn fill(dir: &Path, leave: u64) -> PathBuf {
+    use std::io::Write;
+    let path = dir.join("filler");
+    let mut f = std::fs::File::create(&path).unwrap();
+    let block = vec![0xA5u8; 64 << 10];
+    while exo_logger::retention::free_bytes(dir).unwrap() > leave + block.len() as u64 {
+        f.write_all(&block).unwrap();
+    }
+    f.sync_all().unwrap();
+    path
+}
+
+/// The files the logger says it wrote, in order (its `wrote …` lines).
+fn written_files(lines: &[String]) -> Vec<PathBuf> {
+    lines.iter().filter_map(|l| l.strip_prefix("exo-logger: wrote ")).map(PathBuf::from).collect()
+}
+
+/// The full-disk case: the log's file system fills up. The logger keeps running in the degraded
+/// mode (it does not exit), says so on exo/logger-status with the samples it drops, and writes
+/// again into a new file once there is room; the log then accounts for every sample: written,
+/// or in the `dropped` record between the files.
+#[test]
+fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
+    if skip_unless_root("the full-disk case") {
+        return;
+    }
+    let dir = test_dir("full");
+    let fs = dir.join("fs");
+    let mounted = Mounted::tmpfs(&fs, "8m").expect("mount a tmpfs");
+    let filler = fill(&fs, 600 << 10);
+    let ns = Namespace::isolated("logger_full");
+    let status = StatusWatch::new(&ns);
+    let mut logger = Logger::start(&fs.join("log"), &ns, &[]);
+    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    logger.wait_for_line("DEGRADED");
+    let degraded = status.wait("degraded, dropping", |s| !s.is_healthy() && s.samples_dropped > 500);
+    assert!(degraded.reason().contains("No space left on device"), "{:?}", degraded.reason());
+    assert!(degraded.samples_written > 0 && degraded.bytes_free < 4 << 20, "{degraded:?}");
+    assert!(logger.child.try_wait().unwrap().is_none(), "the logger keeps running on a full disk");
+
+    std::fs::remove_file(&filler).unwrap();
+    logger.wait_for_line("writing again");
+    let back = status.wait("healthy again", |s| s.is_healthy() && s.samples_written > degraded.samples_written);
+    let resumed_at = fake.published();
+    wait_published(&fake, resumed_at + 1000);
+    fake.pause();
+    let published = fake.published();
+    let files = logger.seen.iter().filter(|l| l.contains("exo-logger: writing again")).count();
+    assert_eq!(files, 1, "one degraded period");
+    let (exit, lines) = logger.stop();
+    assert!(exit.success(), "exit status {exit}");
+    let stopped = lines.iter().find(|l| l.contains("stopped:")).expect("the stop line");
+
+    let files = written_files(&lines);
+    assert_eq!(files.len(), 2, "the file cut short and the one after: {files:?}");
+    let (code, text) = verify_cmd(&files[0]);
+    assert_eq!(code, Some(1), "the first file ends on its last complete chunk: {text}");
+    let first = verify::read(&files[0]).unwrap();
+    let second = verify::read(&files[1]).unwrap();
+    assert!(second.complete, "{:?}", second.damage);
+    let dropped: Vec<_> = second.gaps.iter().filter(|g| g.kind == GapKind::Dropped).collect();
+    assert_eq!(dropped.len(), 1, "{:?}", second.gaps);
+    let d = dropped[0];
+    let last_first = first.states.last().unwrap().state.sequence;
+    let first_second = second.states.first().unwrap().state.sequence;
+    assert_eq!((d.after_sequence, d.next_sequence), (last_first, Some(first_second)));
+    assert_eq!(d.lost, first_second - last_first - 1, "the record accounts for the gap between the files");
+    assert!(d.lost >= degraded.samples_dropped && d.lost >= back.samples_dropped, "{d:?} vs {back:?}");
+    assert!(stopped.contains(&format!(" {} dropped", d.lost)), "{stopped}");
+    let all: Vec<u64> = first.states.iter().chain(&second.states).map(|s| s.state.sequence).collect();
+    let written = all.len() as u64;
+    assert_eq!(written + d.lost, published, "written + dropped = published");
+    assert!(all.windows(2).all(|w| w[1] == w[0] + 1 || w[1] == w[0] + d.lost + 1), "contiguous but for the drop");
+    assert_eq!(first.events + second.events, 1, "daemon_started, written once");
+    assert_eq!(verify::report(&second).dropped, d.lost);
+    drop(mounted);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The retention lines: (deleted file, why).
+fn deletions(lines: &[String]) -> Vec<(PathBuf, String)> {
+    lines
+        .iter()
+        .filter_map(|l| l.strip_prefix("exo-logger: retention: deleted "))
+        .map(|rest| {
+            let (path, why) = rest.split_once(" (").expect("deleted PATH (SIZE): WHY");
+            (PathBuf::from(path), why.split_once("): ").map(|(_, w)| w.to_owned()).unwrap_or_default())
+        })
+        .collect()
+}
+
+/// An old log file of `size` bytes (sparse) with its modification time `age` ago.
+fn old_log(dir: &Path, name: &str, size: u64, age: Duration) -> PathBuf {
+    let path = dir.join(name);
+    let f = std::fs::File::create(&path).unwrap();
+    f.set_len(size).unwrap();
+    f.set_modified(std::time::SystemTime::now() - age).unwrap();
+    path
+}
+
+/// `--max-total-mb`: at the start and after every rotation the oldest log files go first,
+/// each deletion is logged and counted in the status, the file being written and files not
+/// named like logs stay, and the finished files never exceed the bound.
+#[test]
+fn retention_deletes_the_oldest_logs_first_and_keeps_the_total() {
+    let dir = test_dir("retain");
+    let oldest = old_log(&dir, "exo-20200101T000000Z.mcap", 700 << 10, Duration::from_secs(3000));
+    let older = old_log(&dir, "exo-20200101T010000Z.mcap", 700 << 10, Duration::from_secs(2000));
+    let notes = old_log(&dir, "notes.txt", 4 << 20, Duration::from_secs(4000));
+    let ns = Namespace::isolated("logger_retain");
+    let status = StatusWatch::new(&ns);
+    let mut logger = Logger::start(&dir, &ns, &["--max-total-mb", "1", "--rotate-s", "1"]);
+    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    // Four rotations, and the status agreeing with the deletions logged so far (it counts them
+    // after logging them, so it catches up).
+    let t = Instant::now();
+    loop {
+        logger.seen.extend(logger.lines.try_iter());
+        let closed = logger.seen.iter().filter(|l| l.contains("exo-logger: closed ")).count();
+        let logged = deletions(&logger.seen).len() as u64;
+        let counted = std::iter::from_fn(|| status.sub.receive().unwrap().map(|s| *s)).last();
+        if closed >= 4 && logged >= 2 && counted.is_some_and(|s| s.files_deleted == logged && s.is_healthy()) {
+            break;
+        }
+        assert!(t.elapsed() < GENEROUS, "{closed} rotations, {logged} deletions, status {counted:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    fake.pause();
+    let (exit, lines) = logger.stop();
+    assert!(exit.success());
+    let deleted = deletions(&lines);
+    assert!(deleted.len() >= 2, "{deleted:?}");
+    assert_eq!(deleted[0].0, oldest, "the oldest first");
+    assert!(deleted[0].1.contains("more than --max-total-mb 1"), "{:?}", deleted[0].1);
+    // Age order throughout: the two old files, then the logger's own in the order it closed them.
+    let closed: Vec<PathBuf> =
+        lines.iter().filter_map(|l| l.strip_prefix("exo-logger: closed ")).map(PathBuf::from).collect();
+    let by_age: Vec<&PathBuf> = [&oldest, &older].into_iter().chain(closed.iter()).collect();
+    let positions: Vec<usize> =
+        deleted.iter().map(|(p, _)| by_age.iter().position(|q| *q == p).expect("a log file")).collect();
+    assert!(positions.windows(2).all(|w| w[0] < w[1]), "oldest first: {deleted:?}");
+    assert!(notes.exists(), "not a log file: kept");
+    let files = written_files(&lines);
+    let current = files.last().unwrap();
+    assert!(current.exists() && deleted.iter().all(|(p, _)| p != current));
+    let kept: u64 =
+        exo_logger::retention::log_files(&dir).unwrap().iter().filter(|e| &e.path != current).map(|e| e.size).sum();
+    assert!(kept <= 1 << 20, "the finished files take {kept} bytes");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--min-free-mb`: on a file system with less free space than the floor, the oldest log files
+/// go until the floor holds, and no more.
+#[test]
+fn retention_keeps_the_free_space_floor() {
+    if skip_unless_root("the free-space retention case") {
+        return;
+    }
+    let dir = test_dir("floor");
+    let fs = dir.join("fs");
+    let mounted = Mounted::tmpfs(&fs, "8m").expect("mount a tmpfs");
+    let mut made = Vec::new();
+    for (i, name) in
+        ["exo-20200101T000000Z.mcap", "exo-20200101T010000Z.mcap", "exo-20200101T020000Z.mcap"].iter().enumerate()
+    {
+        let path = fs.join(name);
+        std::fs::write(&path, vec![0x5Au8; 2 << 20]).unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(std::time::SystemTime::now() - Duration::from_secs(3000 - 100 * i as u64))
+            .unwrap();
+        made.push(path);
+    }
+    let free = exo_logger::retention::free_bytes(&fs).unwrap();
+    assert!(free < 3 << 20, "{free} bytes free");
+    let ns = Namespace::isolated("logger_floor");
+    let logger = Logger::start(&fs, &ns, &["--min-free-mb", "3"]);
+    let (exit, lines) = logger.stop();
+    assert!(exit.success());
+    let deleted = deletions(&lines);
+    assert_eq!(deleted.len(), 1, "one file brings the free space above 3 MiB: {deleted:?}");
+    assert_eq!(deleted[0].0, made[0]);
+    assert!(deleted[0].1.contains("less than --min-free-mb 3"), "{}", deleted[0].1);
+    assert!(made[1].exists() && made[2].exists());
+    drop(mounted);
     let _ = std::fs::remove_dir_all(&dir);
 }
