@@ -619,3 +619,91 @@ fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
     signal(&child, Signal::SIGTERM);
     assert_eq!(child.wait().unwrap().code(), Some(0));
 }
+
+/// The audit trail and the black box's notice through a whole exod: `set-gains 0 kp1=33
+/// kd1=0.06 kp2=101` gives one `parameter_changed` event per gain, each with its old and new
+/// value and the sender's origin; a degraded status on `exo/logger-status` becomes one
+/// `logger_degraded` event (with the logger's reason), a healthy one `logger_recovered`; the
+/// events stay numbered +1 each; the control thread allocated nothing for any of it.
+#[test]
+fn every_gain_and_the_loggers_health_are_events() {
+    use exo_ipc_types::{Event, EventKind, LoggerHealth, LoggerStatus};
+    let (cfg, ns) = config("audit", |t| t);
+    let stats = std::env::temp_dir().join(format!("exod-audit-stats-{}.json", std::process::id()));
+    let mut child = spawn(&["--no-rt", "--stats-json", stats.to_str().unwrap()], &cfg);
+    let node = bus::create_node("exod-test-audit").unwrap();
+    let state = open_state(&node, &ns);
+    assert!(collect_until(&state, &mut Vec::new(), Duration::from_secs(30), |s| !s.is_empty()), "exod never published");
+    let events = bus::open_events_subscriber(&node, &ns, 256).unwrap();
+    let client = bus::open_command_client(&node, &ns).unwrap();
+    let mut seen: Vec<Event> = Vec::new();
+    let mut wait_for = |what: &str, cond: &dyn Fn(&[Event]) -> bool| {
+        let t = Instant::now();
+        while !cond(&seen) {
+            while let Some(e) = events.receive().unwrap() {
+                seen.push(*e);
+            }
+            assert!(t.elapsed() < Duration::from_secs(30), "no {what} in {seen:#?}");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        seen.clone()
+    };
+    let kind = |k: EventKind| move |e: &Event| e.kind() == Ok(k);
+
+    let mut gains = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(1).with_origin("exoctl/tester");
+    for (id, v) in [(GainId::Kp1, 33.0), (GainId::Kd1, 0.06), (GainId::Kp2, 101.0)] {
+        gains.push_gain(id, v).unwrap();
+    }
+    let r = wait_reply(&client, gains);
+    assert!(r.is_accepted(), "{}", r.reason_text());
+    let got =
+        wait_for("3 parameter_changed", &|s| s.iter().filter(|e| kind(EventKind::ParameterChanged)(e)).count() >= 3);
+    let changes: Vec<(u32, f64, f64, String)> = got
+        .iter()
+        .filter(|e| kind(EventKind::ParameterChanged)(e))
+        .map(|e| (e.code, e.old_value, e.new_value, e.origin().to_owned()))
+        .collect();
+    let g = |id: GainId| u32::from(id.to_raw());
+    let who = || "exoctl/tester".to_owned();
+    assert_eq!(
+        changes,
+        [
+            (g(GainId::Kp1), 32.0, 33.0, who()),
+            (g(GainId::Kd1), 0.05, 0.06, who()),
+            (g(GainId::Kp2), 100.0, 101.0, who())
+        ]
+    );
+
+    let logger = bus::open_logger_status_publisher(&node, &ns).unwrap();
+    let mut status = LoggerStatus::new();
+    status.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+    (status.samples_dropped, status.bytes_free) = (17, 4096);
+    logger.send_copy(status).unwrap();
+    let got = wait_for("logger_degraded", &|s| s.iter().any(kind(EventKind::LoggerDegraded)));
+    let d = got.iter().find(|e| kind(EventKind::LoggerDegraded)(e)).unwrap();
+    assert_eq!(
+        (d.reason(), d.origin(), d.old_value, d.new_value),
+        ("No space left on device (os error 28)", "exo-logger", 17.0, 4096.0)
+    );
+    logger.send_copy(status).unwrap();
+    status.set_health(LoggerHealth::Healthy, "");
+    status.samples_dropped = 40;
+    logger.send_copy(status).unwrap();
+    let got = wait_for("logger_recovered", &|s| s.iter().any(kind(EventKind::LoggerRecovered)));
+    assert_eq!(got.iter().filter(|e| kind(EventKind::LoggerDegraded)(e)).count(), 1, "one event per change");
+    assert_eq!(got.iter().find(|e| kind(EventKind::LoggerRecovered)(e)).unwrap().old_value, 40.0);
+    // A stop after the logger's events: the control thread's numbering went on after them.
+    let r = wait_reply(&client, Command::new(CommandKind::Stop).with_request_id(2));
+    assert!(r.is_accepted());
+    let got = wait_for("an event after the logger's", &|s| {
+        s.iter().position(kind(EventKind::LoggerRecovered)).is_some_and(|i| i + 1 < s.len())
+    });
+    let seqs: Vec<u64> = got.iter().map(|e| e.sequence).filter(|&q| q > 0).collect();
+    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "events numbered +1 each: {seqs:?}");
+
+    signal(&child, Signal::SIGTERM);
+    assert_eq!(child.wait().unwrap().code(), Some(0));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
+    assert_eq!(s["allocations_in_loop"].as_u64(), Some(0), "applying the gains allocated: {s}");
+    let _ = std::fs::remove_file(&stats);
+}

@@ -14,16 +14,19 @@
 //! mode enabled, joints tracking; `disable`/`stop` → disabled; `reset_fault` clears
 //! `fault_bits`; `set_controller` switches the joint. Every command, accepted or not, is
 //! recorded.
+//!
+//! [`FakeLogger`] plays exo-logger's status publisher on `exo/logger-status`.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use exo_ipc_types::bus::UpdateConnections;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{
-    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, ReasonCode, StateSample,
-    SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
+    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, LoggerStatus, ReasonCode,
+    StateSample, SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
 };
 
 use crate::clock::monotonic_ns;
@@ -207,6 +210,60 @@ impl FakeDaemon {
 impl Drop for FakeDaemon {
     fn drop(&mut self) {
         self.stop_thread();
+    }
+}
+
+/// A fake exo-logger status publisher: a thread that publishes the status set with
+/// [`FakeLogger::set`] every 10 ms and updates its connections every millisecond (so a late
+/// subscriber gets the latest at once), like exo-logger. Dropping it stops the thread.
+pub struct FakeLogger {
+    status: Arc<Mutex<LoggerStatus>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl FakeLogger {
+    /// Starts publishing `status` in `ns`; returns once the publisher exists.
+    pub fn spawn(ns: &Namespace, status: LoggerStatus) -> FakeLogger {
+        let shared = Arc::new(Mutex::new(status));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready) = std::sync::mpsc::channel();
+        let thread = {
+            let (ns, shared, stop) = (ns.clone(), Arc::clone(&shared), Arc::clone(&stop));
+            std::thread::spawn(move || {
+                let node = bus::create_node("fake-exo-logger").expect("fake logger node");
+                let publisher = bus::open_logger_status_publisher(&node, &ns).expect("fake logger publisher");
+                let _ = ready_tx.send(());
+                let mut n = 0u64;
+                while !stop.load(Ordering::SeqCst) {
+                    if n.is_multiple_of(10) {
+                        let mut s = *lock(&shared);
+                        s.sequence = n / 10 + 1;
+                        s.monotonic_ns = monotonic_ns();
+                        let _ = publisher.send_copy(s);
+                    }
+                    let _ = publisher.update_connections();
+                    n += 1;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            })
+        };
+        let _ = ready.recv();
+        FakeLogger { status: shared, stop, thread: Some(thread) }
+    }
+
+    /// Publishes `status` from now on.
+    pub fn set(&self, status: LoggerStatus) {
+        *lock(&self.status) = status;
+    }
+}
+
+impl Drop for FakeLogger {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 

@@ -2,8 +2,8 @@
 //! payloads and every computation stay in SI.
 
 use exo_ipc_types::{
-    CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, LoggerHealth, LoggerStatus,
-    Percentiles, ReasonCode, StateSample,
+    CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, LoggerStatus, Percentiles,
+    ReasonCode, StateSample,
 };
 
 /// Radians → degrees.
@@ -310,6 +310,7 @@ mod tests {
 
     #[test]
     fn the_logger_status_says_degraded_with_its_reason_and_counts() {
+        use exo_ipc_types::LoggerHealth;
         let mut l = LoggerStatus::new();
         l.samples_written = 1200;
         l.bytes_free = 14 << 30;

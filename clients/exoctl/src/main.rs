@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use exo_client_common::command::CommandSender;
 use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root, Bus};
 use exo_client_common::format::reply_text;
-use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
 use exoctl::args::{check_gains, parse_gain, parse_joint, parse_timeout};
 use exoctl::status;
@@ -156,7 +156,7 @@ fn main() -> ExitCode {
 }
 
 fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
-    let sub = match bus.state_subscriber(4) {
+    let (sub, logger) = match bus.state_subscriber(4).and_then(|s| Ok((s, bus.logger_status_subscriber()?))) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("exoctl: {e}");
@@ -167,10 +167,11 @@ fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
     loop {
         match sub.receive() {
             Ok(Some(sample)) => {
+                let logger = logger_status(logger, timeout.saturating_sub(start.elapsed()));
                 if json {
-                    println!("{}", status::json(&sample));
+                    println!("{}", status::json(&sample, logger.as_ref()));
                 } else {
-                    print!("{}", status::text(&sample));
+                    print!("{}", status::text(&sample, logger.as_ref()));
                 }
                 return ExitCode::SUCCESS;
             }
@@ -187,6 +188,25 @@ fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
                 timeout.as_secs_f64()
             );
             return ExitCode::from(EXIT_NOT_RUNNING);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// exo-logger's latest status: it arrives as soon as the logger updates its connections, so it
+/// is waited for (up to `timeout`) only if a logger publishes on the service.
+fn logger_status(
+    (sub, loggers): (bus::LoggerStatusSubscriber, usize),
+    timeout: Duration,
+) -> Option<exo_ipc_types::LoggerStatus> {
+    if loggers == 0 {
+        return None;
+    }
+    let start = Instant::now();
+    loop {
+        let newest = std::iter::from_fn(|| sub.receive().ok().flatten().map(|s| *s)).last();
+        if newest.is_some() || start.elapsed() >= timeout {
+            return newest;
         }
         std::thread::sleep(Duration::from_millis(1));
     }

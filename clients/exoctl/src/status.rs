@@ -1,12 +1,14 @@
-//! `exoctl status`: one state sample as text or as a JSON object.
+//! `exoctl status`: one state sample, and exo-logger's latest status, as text or as a JSON
+//! object.
 
 use serde::Serialize;
 
 use exo_client_common::format::{
-    controller_name, fault_bit_list, joint_line, joint_mode_name, mode_name, sample_header, timing_text,
+    controller_name, fault_bit_list, joint_line, joint_mode_name, logger_status_line, mode_name, sample_header,
+    timing_text,
 };
 use exo_client_common::json::{Num, TimingJson};
-use exo_ipc_types::StateSample;
+use exo_ipc_types::{LoggerStatus, StateSample};
 
 /// One joint in `status --json` (SI: rad, N·m).
 #[derive(Debug, Serialize)]
@@ -56,10 +58,46 @@ pub struct Status {
     pub timing: TimingJson,
     /// The joints.
     pub joints: Vec<JointStatus>,
+    /// exo-logger's latest status; `null` if no logger publishes one.
+    pub logger: Option<LoggerJson>,
 }
 
-impl From<&StateSample> for Status {
-    fn from(s: &StateSample) -> Status {
+/// exo-logger's status in `status --json`.
+#[derive(Debug, Serialize)]
+pub struct LoggerJson {
+    /// `healthy` or `degraded` (it cannot write and drops what it receives).
+    pub health: String,
+    /// Why it is degraded (empty when healthy).
+    pub reason: String,
+    /// State samples written since it started.
+    pub samples_written: u64,
+    /// State samples it could not write.
+    pub samples_dropped: u64,
+    /// Events (and gap records) it could not write.
+    pub events_dropped: u64,
+    /// Bytes free on its file system.
+    pub bytes_free: u64,
+    /// Old log files its retention deleted.
+    pub files_deleted: u64,
+}
+
+impl From<&LoggerStatus> for LoggerJson {
+    fn from(l: &LoggerStatus) -> LoggerJson {
+        LoggerJson {
+            health: l.health().map(|h| h.name().to_owned()).unwrap_or_else(|e| e.to_string()),
+            reason: l.reason_lossy().into_owned(),
+            samples_written: l.samples_written,
+            samples_dropped: l.samples_dropped,
+            events_dropped: l.events_dropped,
+            bytes_free: l.bytes_free,
+            files_deleted: l.files_deleted,
+        }
+    }
+}
+
+impl Status {
+    /// The status of sample `s`, with the logger's status if there is one.
+    pub fn new(s: &StateSample, logger: Option<&LoggerStatus>) -> Status {
         Status {
             sequence: s.sequence,
             monotonic_ns: s.monotonic_ns,
@@ -87,17 +125,18 @@ impl From<&StateSample> for Status {
                     non_finite: j.is_non_finite(),
                 })
                 .collect(),
+            logger: logger.map(LoggerJson::from),
         }
     }
 }
 
 /// The JSON text of [`Status`].
-pub fn json(s: &StateSample) -> String {
-    serde_json::to_string_pretty(&Status::from(s)).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
+pub fn json(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
+    serde_json::to_string_pretty(&Status::new(s, logger)).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
 }
 
 /// The human-readable text (degrees for angles).
-pub fn text(s: &StateSample) -> String {
+pub fn text(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
     let mut out = sample_header(s);
     out.push('\n');
     out.push_str(&format!("timing: {}\n", timing_text(s)));
@@ -108,6 +147,11 @@ pub fn text(s: &StateSample) -> String {
         out.push_str(&joint_line(i, j));
         out.push('\n');
     }
+    match logger {
+        Some(l) => out.push_str(&logger_status_line(l)),
+        None => out.push_str("logger: no exo-logger publishes its status"),
+    }
+    out.push('\n');
     out
 }
 
@@ -133,7 +177,7 @@ mod tests {
 
     #[test]
     fn json_has_mode_faults_joints_and_timing() {
-        let v: serde_json::Value = serde_json::from_str(&json(&sample())).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&json(&sample(), None)).unwrap();
         assert_eq!(v["mode"], "enabled");
         assert_eq!(v["faults"], serde_json::json!([2]));
         assert_eq!(v["timing"]["overruns"], 3);
@@ -141,14 +185,23 @@ mod tests {
         assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
         assert_eq!(j["torque"], 2.5);
         assert_eq!(j["controller"], "smc");
+        assert!(v["logger"].is_null());
+        let mut l = LoggerStatus::new();
+        l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
+        l.samples_dropped = 42;
+        let v: serde_json::Value = serde_json::from_str(&json(&sample(), Some(&l))).unwrap();
+        assert_eq!(v["logger"]["health"], "degraded");
+        assert_eq!(v["logger"]["samples_dropped"], 42);
+        assert_eq!(v["logger"]["reason"], "No space left on device (os error 28)");
     }
 
     #[test]
     fn text_shows_degrees_and_the_controller() {
-        let t = text(&sample());
+        let t = text(&sample(), None);
         assert!(t.contains("mode enabled") && t.contains("bit 2"), "{t}");
         assert!(t.contains("joint 0: smc"), "{t}");
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");
+        assert!(t.contains("logger: no exo-logger"), "{t}");
     }
 }

@@ -4,7 +4,7 @@
 use std::process::{Command as Process, Output};
 use std::time::Duration;
 
-use exo_client_common::fake::{FakeDaemon, FakeOptions};
+use exo_client_common::fake::{FakeDaemon, FakeLogger, FakeOptions};
 use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::{CommandKind, Controller, DaemonMode, GainId};
 
@@ -153,4 +153,29 @@ fn status_prints_text_or_a_json_object() {
     assert_eq!(v["joints"][0]["controller"], "sosmcc");
     assert!(v["joints"][0]["torque"].is_number() && v["joints"][0]["error"].is_number());
     assert_eq!(v["timing"]["wake_latency_ns"]["p999"], 21_000);
+}
+
+/// `status` shows a degraded logger (text and JSON), and says when no logger publishes.
+#[test]
+fn status_shows_the_loggers_health() {
+    let ns = Namespace::isolated("ctl_logger");
+    let _fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    let out = exoctl(&ns, &["status"]);
+    assert!(text(&out.stdout).contains("logger: no exo-logger publishes its status"), "{}", text(&out.stdout));
+    let mut l = exo_ipc_types::LoggerStatus::new();
+    l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
+    (l.samples_written, l.samples_dropped, l.bytes_free) = (9000, 1234, 4096);
+    let _logger = FakeLogger::spawn(&ns, l);
+    let out = exoctl(&ns, &["--timeout", "30s", "status"]);
+    let shown = text(&out.stdout);
+    assert!(
+        shown.contains("logger: DEGRADED: No space left on device (os error 28): 1234 samples and 0 events dropped"),
+        "{shown}"
+    );
+    let out = exoctl(&ns, &["--timeout", "30s", "status", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("a JSON object");
+    assert_eq!(
+        (v["logger"]["health"].as_str(), v["logger"]["samples_dropped"].as_u64()),
+        (Some("degraded"), Some(1234))
+    );
 }

@@ -4,7 +4,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use exo_client_common::format::event_line;
-use exo_ipc_types::{Command, CommandKind, Controller, Event, StateSample, ALL_JOINTS, MAX_JOINTS};
+use exo_ipc_types::{Command, CommandKind, Controller, Event, LoggerStatus, StateSample, ALL_JOINTS, MAX_JOINTS};
 
 /// Length of the plotted history, s.
 pub const WINDOW_S: f64 = 10.0;
@@ -96,6 +96,8 @@ pub struct App {
     pub gaps: u64,
     /// exod restarts seen.
     pub restarts: u64,
+    /// exo-logger's latest status, if one came.
+    pub logger: Option<LoggerStatus>,
 }
 
 impl App {
@@ -112,6 +114,7 @@ impl App {
             message: None,
             gaps: 0,
             restarts: 0,
+            logger: None,
         }
     }
 
@@ -162,6 +165,11 @@ impl App {
         if n > 0 && self.selected >= n {
             self.selected = n - 1;
         }
+    }
+
+    /// Feeds exo-logger's status.
+    pub fn on_logger_status(&mut self, l: &LoggerStatus) {
+        self.logger = Some(*l);
     }
 
     /// Feeds an event.

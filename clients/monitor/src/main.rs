@@ -63,6 +63,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let bus = Bus::new("exo-monitor", cli.prefix.clone()).context("iceoryx2 node")?;
     let states = bus.state_subscriber(1024).context("state subscriber")?;
     let events = bus.events_subscriber(64).context("events subscriber")?;
+    let (logger, _) = bus.logger_status_subscriber().context("logger-status subscriber")?;
     let mut sender = CommandSender::new(&bus, &origin).context("command client")?;
     let stop = exo_client_common::signals::termination_flag().context("signal handlers")?;
 
@@ -74,6 +75,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let now = Instant::now();
             while let Ok(Some(s)) = states.receive() {
                 app.on_sample(&s, now);
+            }
+            while let Ok(Some(l)) = logger.receive() {
+                app.on_logger_status(&l);
             }
             while let Ok(Some(e)) = events.receive() {
                 app.on_event(&e);

@@ -82,6 +82,12 @@ fn render_header(frame: &mut Frame, area: Rect, app: &App, now: Instant) {
                 .push(Span::styled("  no_rt: NOT REAL-TIME", Style::new().fg(Color::Red).add_modifier(Modifier::BOLD)));
         }
     }
+    if let Some(l) = app.logger.as_ref().filter(|l| !l.is_healthy()) {
+        spans.push(Span::styled(
+            format!("  LOGGER DEGRADED: {} samples dropped ({})", l.samples_dropped, l.reason_lossy()),
+            Style::new().fg(Color::Red).add_modifier(Modifier::BOLD),
+        ));
+    }
     let title = format!(" exo-monitor — {} {}", app.prefix, if app.control { "[control] " } else { "[read-only] " });
     let p = Paragraph::new(Line::from(spans)).block(Block::default().borders(Borders::ALL).title(title));
     frame.render_widget(p, area);

@@ -94,6 +94,24 @@ fn live_view_shows_values_controller_mode_timing_and_plots() {
     assert!(text.chars().any(|c| ('\u{2801}'..='\u{28FF}').contains(&c)), "no plotted points");
 }
 
+/// A degraded logger is shown in the header in red, whatever exod does; a healthy one not.
+#[test]
+fn a_degraded_logger_is_in_the_header() {
+    let now = Instant::now();
+    let mut app = App::new(false, "exo");
+    app.on_sample(&synthetic(1), now);
+    let mut l = exo_ipc_types::LoggerStatus::new();
+    app.on_logger_status(&l);
+    assert!(!screen(&app, now, 200, 30).contains("LOGGER"), "healthy: nothing to say");
+    l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
+    l.samples_dropped = 777;
+    app.on_logger_status(&l);
+    let text = screen(&app, now, 200, 30);
+    assert!(text.contains("LOGGER DEGRADED: 777 samples dropped (No space left on device"), "{text}");
+    let stale = screen(&app, now + Duration::from_secs(5), 200, 30);
+    assert!(stale.contains(NOT_RUNNING) && stale.contains("LOGGER DEGRADED"), "also while exod is away: {stale}");
+}
+
 #[test]
 fn no_data_says_exod_is_not_running_and_stale_data_too() {
     let now = Instant::now();

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use exo_client_common::clock::{monotonic_ns, realtime_ns, utc_rfc3339};
 use exo_client_common::command::{CommandSender, InFlight};
 use exo_client_common::connect::{retry, Bus};
-use exo_client_common::format::{mode_name, reply_text};
+use exo_client_common::format::{logger_status_line, mode_name, reply_text};
 use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::{Command, CommandKind, DaemonMode, StateSample, SupervisorHeartbeat};
 
@@ -241,6 +241,12 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
     else {
         return Ok(());
     };
+    let Some((logger, _)) =
+        retry(who, "open logger-status subscriber", every, &give_up, || bus.logger_status_subscriber())
+    else {
+        return Ok(());
+    };
+    let mut logger_notice: Option<String> = None;
     eprintln!(
         "{who}: watching {} (deadline {} ms, heartbeat every {} ms, config {})",
         ns.full_name("state"),
@@ -373,6 +379,20 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
             }
         }
 
+        // The black box: a notice, not a reason to stop (the log is not a safety function).
+        while let Ok(Some(l)) = logger.receive() {
+            match (&logger_notice, l.is_healthy()) {
+                (None, false) => {
+                    eprintln!("{who}: NOTICE: {}; exod keeps driving without a black box", logger_status_line(&l))
+                }
+                (Some(_), true) => {
+                    eprintln!("{who}: exo-logger records again ({} samples dropped in all)", l.samples_dropped)
+                }
+                _ => {}
+            }
+            logger_notice = (!l.is_healthy()).then(|| format!("logger DEGRADED: {}", l.reason_lossy()));
+        }
+
         // The heartbeat.
         let now = Instant::now();
         if now >= next_hb {
@@ -385,11 +405,14 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
             if next_hb < now {
                 next_hb = now + cfg.heartbeat_period;
             }
-            let status = match watch.latch() {
+            let mut status = match watch.latch() {
                 Some(l) => format!("LATCHED: {l}"),
                 None if watch.exod_alive(now) => "healthy".to_owned(),
                 None => "waiting for exod's state".to_owned(),
             };
+            if let Some(notice) = &logger_notice {
+                status = format!("{status}; {notice}");
+            }
             if status != last_status {
                 notify_status(&status);
                 last_status = status;

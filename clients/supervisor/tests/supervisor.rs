@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver};
 use std::time::{Duration, Instant};
 
-use exo_client_common::fake::{FakeDaemon, FakeOptions};
+use exo_client_common::fake::{FakeDaemon, FakeLogger, FakeOptions};
 use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::{Command, CommandKind, DaemonMode};
 use nix::sys::signal::{kill, Signal};
@@ -132,6 +132,32 @@ fn a_healthy_run_sends_no_command_and_a_healthy_100hz_heartbeat() {
     assert!(last.is_healthy() && last.has_current_protocol());
     assert!(last.last_seen_exod_sequence > 0 && last.last_seen_exod_sequence <= fake.last_sequence());
     assert!(fake.commands().is_empty(), "a healthy supervisor sends nothing: {:?}", fake.commands());
+    assert!(sup.stop().success());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A degraded logger is a notice in the supervisor's log (and its systemd status), never a
+/// reason to stop: the black box is not part of the safety function.
+#[test]
+fn a_degraded_logger_is_a_notice_not_a_stop() {
+    let ns = Namespace::isolated("sup_logger");
+    let dir = test_dir("logger");
+    let fake = FakeDaemon::spawn(&ns, enabled());
+    let mut sup = Supervisor::start(&ns, &write_config(&dir, 2000), &[]);
+    sup.wait_for_line("exod connected");
+    let mut l = exo_ipc_types::LoggerStatus::new();
+    l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
+    l.samples_dropped = 321;
+    let logger = FakeLogger::spawn(&ns, l);
+    let notice = sup.wait_for_line("NOTICE");
+    assert!(notice.contains("logger: DEGRADED: No space left on device (os error 28): 321 samples"), "{notice}");
+    l.set_health(exo_ipc_types::LoggerHealth::Healthy, "");
+    l.samples_dropped = 400;
+    logger.set(l);
+    let back = sup.wait_for_line("exo-logger records again");
+    assert!(back.contains("400 samples dropped in all"), "{back}");
+    wait_healthy(&fake);
+    assert!(fake.commands().is_empty(), "no Stop for a degraded logger: {:?}", fake.commands());
     assert!(sup.stop().success());
     let _ = std::fs::remove_dir_all(&dir);
 }
