@@ -11,7 +11,7 @@
 # that cannot be measured is null with the reason, and the exit status is 0 unless the build of
 # exod/exo-bench itself fails. See bench/README.md for what each figure means.
 #
-# Harnesses (BENCH_ONLY picks some): wake ipc churn scale step simulate logger vcan
+# Harnesses (BENCH_ONLY picks some): wake ipc churn scale step simulate logger logger-fsync vcan
 #
 # Tunables (environment), defaults in brackets:
 #   WAKE_CYCLES [15000 per phase]  WAKE_SWAP [1]  WAKE_STRESS ["--cpu 2 --io 1 --vm 1 --vm-bytes 128M"]
@@ -62,7 +62,7 @@ if [ "${BENCH_NO_BUILD:-0}" != 1 ]; then
         log "build failed (see $OUT/build.log)"
         exit 1
     fi
-    if selected logger; then
+    if selected logger || selected logger-fsync; then
         log "cargo build --release -p exo-logger (optional)"
         (cd "$ROOT" && cargo build --release -p exo-logger --bins) >"$OUT/build-logger.log" 2>&1 ||
             log "exo-logger did not build (see $OUT/build-logger.log); the logger figure will be null"
@@ -96,7 +96,7 @@ harness() {
 }
 
 # Forget the previous figures of the harnesses that run now (the others' stay for the report).
-for h in wake ipc churn scale step simulate logger vcan; do
+for h in wake ipc churn scale step simulate logger logger-fsync vcan; do
     selected "$h" || continue
     case "$h" in
         wake) rm -f "$OUT/wake.json" "$OUT/wake-calibration.json" ;;
@@ -129,6 +129,7 @@ fi
 # 5. exod simulate speed, the logger's ceiling
 selected simulate && harness simulate "$EXOBENCH" simulate
 selected logger && harness logger "$EXOBENCH" logger
+selected logger-fsync && harness logger-fsync "$EXOBENCH" logger-fsync
 # 4. CAN: the raw-socket reference on vcan (natively or in the vcan VM), the bus-load table
 if selected vcan; then
     harness vcan bash "$BENCH_DIR/vcan.sh"

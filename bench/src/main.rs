@@ -53,6 +53,8 @@ enum Command {
     Simulate(cmd::simulate::Args),
     /// The logger's ingest ceiling: a replay publisher at rising rates until the first loss.
     Logger(cmd::logger::Args),
+    /// The cost of the logger's durability policy at 1 kHz: --fsync off, 1000 and chunk.
+    LoggerFsync(cmd::logger::FsyncArgs),
     /// Merge `<out>/*.json` into `<out>/results.json` and print the summary table.
     Report(cmd::report::Args),
 }
@@ -82,6 +84,7 @@ fn main() -> Result<()> {
         Command::Scale(a) => cmd::scale::run(c, &a),
         Command::Simulate(a) => cmd::simulate::run(c, &a),
         Command::Logger(a) => cmd::logger::run(c, &a),
+        Command::LoggerFsync(a) => cmd::logger::run_fsync(c, &a),
         Command::Report(a) => cmd::report::run(c, &a),
     }
 }

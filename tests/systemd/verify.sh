@@ -237,6 +237,8 @@ for name in exo-logger exo-supervisor; do
 done
 X="$SD/exo-logger.service"
 check "exo-logger: LogsDirectory=exo" test "$(unit_value "$X" LogsDirectory)" = exo
+check "exo-logger: ExecStart records into the LogsDirectory with rotation and retention on" \
+    bash -c "v='$(unit_value "$X" ExecStart)'; [[ \"\$v\" == '/usr/local/bin/exo-logger record --dir /var/log/exo '* ]] && for o in --rotate-mb --max-total-mb --min-free-mb; do [[ \" \$v \" == *\" \$o \"[0-9]* ]] || exit 1; done"
 check "exo-logger: TimeoutStopSec >= 15s (time to close the MCAP file)" \
     bash -c "us=\$(systemd-analyze timespan '$(unit_value "$X" TimeoutStopSec)' | sed -n 's/.*μs: *//p'); [ \"\${us:-0}\" -ge 15000000 ]"
 X="$SD/exo-rig-sim.service"

@@ -2,6 +2,12 @@
 //! `StateSample`s on an absolute schedule) at rising rates, one fresh `exo-logger record` per
 //! rate, until the first rate at which a sample is lost (recorded < sent, or a gap the logger
 //! itself reports). `logger_max_rate_hz` is the highest rate without a loss.
+//!
+//! `logger-fsync`: the cost of the durability policy at 1 kHz, the same replay with `--fsync
+//! off`, `1000` and `chunk`, one after the other in the same run: the logger's CPU time, the
+//! fdatasyncs it did (count, mean, max) and the share of the time its loop spent in them, as
+//! ratios to `off`; `logger_power_loss_window_ms` is the chunk interval plus the longest
+//! fdatasync of `chunk` (docs/clients.md, "Power loss").
 
 use super::{find_program, sibling_binary, stop_child, Common};
 use anyhow::{bail, Context, Result};
@@ -46,6 +52,34 @@ struct Step {
     verify_sequence_missing: Option<u64>,
     lost: Option<u64>,
     file: Option<PathBuf>,
+    /// The logger's CPU time (user + system) while the replay ran, s.
+    cpu_s: Option<f64>,
+    /// Its `fsync …` line: fdatasyncs, mean and max duration, ms.
+    fsyncs: Option<u64>,
+    fsync_mean_ms: Option<f64>,
+    fsync_max_ms: Option<f64>,
+    wall_s: f64,
+}
+
+/// CPU time (user + system) of process `pid` so far, s (from /proc, in clock ticks).
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { nix::libc::sysconf(nix::libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| ticks as f64 / hz as f64)
+}
+
+/// `"exo-logger: fsync chunk: 46 fdatasyncs, mean 2.99 ms, max 12.42 ms; …"` → (46, 2.99, 12.42).
+fn fsync_figures(line: &str) -> Option<(u64, f64, f64)> {
+    let (_, rest) = line.split_once(": fsync ")?;
+    let (_, rest) = rest.split_once(": ")?;
+    let mut parts = rest.split(',').map(str::trim);
+    let count = parts.next()?.strip_suffix(" fdatasyncs")?.parse().ok()?;
+    let mean = parts.next()?.strip_prefix("mean ")?.split(' ').next()?.parse().ok()?;
+    let max = parts.next()?.strip_prefix("max ")?.split(' ').next()?.parse().ok()?;
+    Some((count, mean, max))
 }
 
 /// `"…: 123 samples, 0 events, 0 gaps, 0 lost, …"` → the number before `what`.
@@ -68,8 +102,8 @@ fn wait_for_text(path: &Path, needle: &str, timeout: Duration) -> bool {
     false
 }
 
-fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: f64) -> Result<Step> {
-    let rdir = dir.join(format!("rate-{rate}"));
+fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: f64, extra: &[&str]) -> Result<Step> {
+    let rdir = dir.join(format!("rate-{rate}{}", extra.join("")));
     let _ = std::fs::remove_dir_all(&rdir);
     std::fs::create_dir_all(&rdir)?;
     let prefix = bench_prefix(&format!("logger{rate}"));
@@ -82,6 +116,7 @@ fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: 
         .arg(rdir.join("files"))
         .arg("--prefix")
         .arg(&prefix)
+        .args(extra)
         .stdin(Stdio::null())
         .stdout(std::fs::File::create(rdir.join("exo-logger.stdout"))?)
         .stderr(std::fs::File::create(&log)?)
@@ -92,6 +127,7 @@ fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: 
         bail!("exo-logger did not report `recording` within 15 s (see {})", log.display());
     }
     let _ = publisher.update_connections();
+    let cpu0 = cpu_seconds(child.id());
     let mut sample = StateSample::new();
     sample.joint_count = 1;
     let n = (rate as f64 * seconds).round() as u64;
@@ -120,6 +156,7 @@ fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: 
     }
     let wall = t0.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(500));
+    let cpu = cpu_seconds(child.id()).zip(cpu0).map(|(b, a)| b - a);
     stop_child_term(&mut child, Duration::from_secs(20));
     let text = std::fs::read_to_string(&log).unwrap_or_default();
     let stopped = text.lines().find(|l| l.contains("stopped:"));
@@ -135,8 +172,13 @@ fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: 
         logger_gaps: stopped.and_then(|l| number_before(l, "gaps")),
         logger_lost: stopped.and_then(|l| number_before(l, "lost")),
         file: file.clone(),
+        cpu_s: cpu,
+        wall_s: wall,
         ..Step::default()
     };
+    if let Some((n, mean, max)) = text.lines().find_map(fsync_figures) {
+        (step.fsyncs, step.fsync_mean_ms, step.fsync_max_ms) = (Some(n), Some(mean), Some(max));
+    }
     if let Some(f) = &file {
         if let Ok(o) = Command::new(logger).arg("verify").arg(f).stdin(Stdio::null()).output() {
             let v = String::from_utf8_lossy(&o.stdout);
@@ -169,20 +211,25 @@ fn stop_child_term(child: &mut std::process::Child, grace: Duration) {
     let _ = super::wait_timeout(child, grace);
 }
 
+fn find_logger(given: &Option<PathBuf>) -> Option<PathBuf> {
+    given
+        .clone()
+        .or_else(|| {
+            let s = sibling_binary("exo-logger");
+            s.exists().then_some(s).or_else(|| find_program("exo-logger"))
+        })
+        .filter(|p| p.exists())
+}
+
+const NOT_BUILT: &str = "exo-logger is not built (clients/logger, binary exo-logger)";
+
 /// Run and write `<out>/logger.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
     let goal = Some(">= 20000");
     let mut env = Environment::capture(None);
     let mut out = HarnessOutput::new("logger", &env);
-    let logger = a.logger.clone().or_else(|| {
-        let s = sibling_binary("exo-logger");
-        s.exists().then_some(s).or_else(|| find_program("exo-logger"))
-    });
-    let Some(logger) = logger.filter(|p| p.exists()) else {
-        out.metrics.insert(
-            "logger_max_rate_hz".into(),
-            Metric::missing("Hz", goal, "exo-logger is not built (clients/logger, binary exo-logger)"),
-        );
+    let Some(logger) = find_logger(&a.logger) else {
+        out.metrics.insert("logger_max_rate_hz".into(), Metric::missing("Hz", goal, NOT_BUILT));
         out.write(&c.out("logger.json"))?;
         out.print();
         return Ok(());
@@ -196,7 +243,7 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     let mut error = None;
     let mut publisher_limit: Option<u64> = None;
     for &rate in &a.rates {
-        match one_rate(&logger, &node, &dir, rate, a.step_seconds) {
+        match one_rate(&logger, &node, &dir, rate, a.step_seconds, &[]) {
             Ok(s) => {
                 println!(
                     "logger: {rate:>7} Hz: sent {} (achieved {:.0} Hz), recorded {}, lost {}",
@@ -270,9 +317,107 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     Ok(())
 }
 
+/// `exo-bench logger-fsync`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FsyncArgs {
+    /// The logger binary (default: exo-logger next to this binary).
+    #[arg(long, env = "EXO_LOGGER_BIN")]
+    pub logger: Option<PathBuf>,
+    /// The replay rate, Hz (exod's).
+    #[arg(long, env = "FSYNC_RATE", default_value_t = 1000)]
+    pub rate: u64,
+    /// Seconds of replay per policy.
+    #[arg(long, env = "FSYNC_SECONDS", default_value_t = 20.0)]
+    pub seconds: f64,
+}
+
+/// The chunk interval the logger runs with (its default, `--chunk-ms`).
+const CHUNK_MS: f64 = 100.0;
+
+/// Run and write `<out>/logger-fsync.json`.
+pub fn run_fsync(c: &Common, a: &FsyncArgs) -> Result<()> {
+    let mut env = Environment::capture(None);
+    let mut out = HarnessOutput::new("logger-fsync", &env);
+    let keys =
+        [("logger_fsync_cpu_ratio", "ratio"), ("logger_fsync_max_ms", "ms"), ("logger_power_loss_window_ms", "ms")];
+    let Some(logger) = find_logger(&a.logger) else {
+        for (k, unit) in keys {
+            out.metrics.insert(k.into(), Metric::missing(unit, None, NOT_BUILT));
+        }
+        out.write(&c.out("logger-fsync.json"))?;
+        out.print();
+        return Ok(());
+    };
+    let dir = c.scratch("logger-fsync")?;
+    bus::init_logging();
+    let node = bus::create_node("exo-bench-fsync")?;
+    let mut steps = Vec::new();
+    for policy in ["off", "1000", "chunk"] {
+        let s = one_rate(&logger, &node, &dir, a.rate, a.seconds, &["--fsync", policy])?;
+        println!(
+            "logger-fsync: --fsync {policy:>5}: cpu {} s, {} fdatasyncs, mean {} ms, max {} ms, lost {}",
+            s.cpu_s.map_or("?".into(), |v| format!("{v:.2}")),
+            s.fsyncs.map_or("?".into(), |v| v.to_string()),
+            s.fsync_mean_ms.map_or("?".into(), |v| format!("{v:.2}")),
+            s.fsync_max_ms.map_or("?".into(), |v| format!("{v:.2}")),
+            s.lost.map_or("?".into(), |v| v.to_string())
+        );
+        steps.push((policy, s));
+    }
+    env.finish();
+    out.env = serde_json::to_value(&env)?;
+    let cpu = |p: &str| steps.iter().find(|(q, _)| *q == p).and_then(|(_, s)| s.cpu_s);
+    let chunk = &steps[2].1;
+    let ratio = match (cpu("chunk"), cpu("off")) {
+        (Some(c), Some(o)) if o > 0.0 => Metric::value(c / o, "ratio", None),
+        _ => Metric::missing("ratio", None, "the logger's CPU time could not be read from /proc"),
+    };
+    out.metrics.insert("logger_fsync_cpu_ratio".into(), ratio);
+    let max = chunk.fsync_max_ms.filter(|_| chunk.fsyncs.unwrap_or(0) > 0);
+    out.metrics.insert(
+        "logger_fsync_max_ms".into(),
+        max.map_or_else(
+            || Metric::missing("ms", None, "no fdatasync reported with --fsync chunk"),
+            |m| Metric::value(m, "ms", None),
+        ),
+    );
+    out.metrics.insert(
+        "logger_power_loss_window_ms".into(),
+        max.map_or_else(
+            || Metric::missing("ms", None, "no fdatasync reported with --fsync chunk"),
+            |m| Metric::value(CHUNK_MS + m, "ms", None),
+        ),
+    );
+    let blocked: Vec<_> = steps
+        .iter()
+        .map(|(p, s)| {
+            let share = s.fsyncs.zip(s.fsync_mean_ms).map(|(n, m)| n as f64 * m / 1e3 / s.wall_s.max(1e-9));
+            json!({ "policy": p, "share_of_time_in_fdatasync": share })
+        })
+        .collect();
+    out.details = json!({
+        "logger": logger,
+        "rate_hz": a.rate,
+        "seconds": a.seconds,
+        "chunk_ms": CHUNK_MS,
+        "steps": steps.iter().map(|(p, s)| json!({ "policy": p, "step": s })).collect::<Vec<_>>(),
+        "blocked": blocked,
+    });
+    out.write(&c.out("logger-fsync.json"))?;
+    out.print();
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
-    use super::number_before;
+    use super::{fsync_figures, number_before};
+
+    #[test]
+    fn reads_the_fsync_line() {
+        let l = "exo-logger: fsync chunk: 46 fdatasyncs, mean 2.99 ms, max 12.42 ms; 0 degraded period(s), 0 records dropped";
+        assert_eq!(fsync_figures(l), Some((46, 2.99, 12.42)));
+        assert_eq!(fsync_figures("exo-logger: stopped: 1 samples"), None);
+    }
 
     #[test]
     fn reads_the_stopped_line() {

@@ -30,9 +30,13 @@ const KEYS: &[(&str, &str, &str, Option<&str>)] = &[
     ("scale_ratio_6_joints_p50", "scale", "ratio", None),
     ("simulate_speedup", "simulate", "x", None),
     ("logger_max_rate_hz", "logger", "Hz", Some(">= 20000")),
+    ("logger_fsync_cpu_ratio", "logger-fsync", "ratio", None),
+    ("logger_fsync_max_ms", "logger-fsync", "ms", None),
+    ("logger_power_loss_window_ms", "logger-fsync", "ms", None),
 ];
 
-const HARNESSES: &[&str] = &["wake", "wake-calibration", "step", "ipc", "churn", "can", "scale", "simulate", "logger"];
+const HARNESSES: &[&str] =
+    &["wake", "wake-calibration", "step", "ipc", "churn", "can", "scale", "simulate", "logger", "logger-fsync"];
 
 /// Merge, write and print.
 pub fn run(c: &Common, a: &Args) -> Result<()> {

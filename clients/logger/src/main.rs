@@ -297,5 +297,24 @@ mod tests {
         assert!(matches!(cli.command, Command::Record(RecordArgs { rotate_mb: Some(5), .. })));
         assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--rotate-mb", "0"])).is_err());
         assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--prefix", "a//b"])).is_err());
+        assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--fsync", "sometimes"])).is_err());
+        assert!(Cli::try_parse_from(v(&["exo-logger", "record", "--dir", "d", "--max-total-mb", "0"])).is_err());
+    }
+
+    /// The unit's command line is one this binary takes, with retention on and the default
+    /// durability, and docs/clients.md quotes it as it is.
+    #[test]
+    fn the_units_command_line_parses_with_retention_on() {
+        let unit = include_str!("../../../systemd/exo-logger.service");
+        let exec = unit.lines().find_map(|l| l.strip_prefix("ExecStart=")).expect("ExecStart=");
+        let args: Vec<&str> = exec.split_whitespace().collect();
+        assert_eq!(args[0], "/usr/local/bin/exo-logger");
+        let cli = Cli::try_parse_from(&args).unwrap_or_else(|e| panic!("{exec}: {e}"));
+        let Command::Record(a) = cli.command else { panic!("{exec}: not record") };
+        assert!(a.rotate_mb.is_some() && a.max_total_mb.is_some() && a.min_free_mb.is_some(), "{exec}");
+        assert_eq!(a.fsync, SyncPolicy::DEFAULT);
+        let docs = include_str!("../../../docs/clients.md");
+        let quoted = exec.trim_start_matches("/usr/local/bin/");
+        assert!(docs.contains(quoted), "docs/clients.md does not quote the unit's `{quoted}`");
     }
 }

@@ -637,11 +637,15 @@ fn fill(dir: &Path, leave: u64) -> PathBuf {
     use std::io::Write;
     let path = dir.join("filler");
     let mut f = std::fs::File::create(&path).unwrap();
-    let block = vec![0xA5u8; 64 << 10];
-    while exo_logger::retention::free_bytes(dir).unwrap() > leave + block.len() as u64 {
-        f.write_all(&block).unwrap();
+    for size in [64 << 10, 4 << 10] {
+        let block = vec![0xA5u8; size];
+        while exo_logger::retention::free_bytes(dir).unwrap() >= leave + size as u64 {
+            if f.write_all(&block).is_err() {
+                break; // full
+            }
+        }
     }
-    f.sync_all().unwrap();
+    let _ = f.sync_all();
     path
 }
 
@@ -672,6 +676,13 @@ fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
     assert!(degraded.reason().contains("No space left on device"), "{:?}", degraded.reason());
     assert!(degraded.samples_written > 0 && degraded.bytes_free < 4 << 20, "{degraded:?}");
     assert!(logger.child.try_wait().unwrap().is_none(), "the logger keeps running on a full disk");
+    // An event while the log cannot be written: kept, and written once there is room.
+    let client = exo_client_common::connect::Bus::new("full-test", ns.clone()).unwrap();
+    let mut sender = exo_client_common::command::CommandSender::new(&client, "full-test").unwrap();
+    let mut gains = exo_ipc_types::Command::new(exo_ipc_types::CommandKind::SetGains).with_joint(0);
+    gains.push_gain(exo_ipc_types::GainId::K1, 18.0).unwrap();
+    assert!(sender.send_and_wait(gains, GENEROUS).unwrap().is_accepted());
+    status.wait("still degraded after the event", |s| !s.is_healthy() && s.samples_dropped > degraded.samples_dropped);
 
     std::fs::remove_file(&filler).unwrap();
     logger.wait_for_line("writing again");
@@ -706,8 +717,35 @@ fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
     let written = all.len() as u64;
     assert_eq!(written + d.lost, published, "written + dropped = published");
     assert!(all.windows(2).all(|w| w[1] == w[0] + 1 || w[1] == w[0] + d.lost + 1), "contiguous but for the drop");
-    assert_eq!(first.events + second.events, 1, "daemon_started, written once");
+    assert_eq!((first.events, second.events), (1, 1), "daemon_started before, the kept parameter_changed after");
+    assert_eq!(back.events_dropped, 0);
     assert_eq!(verify::report(&second).dropped, d.lost);
+    drop(mounted);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A logger that cannot write from the start (a full file system) still runs, reports it,
+/// and exits 1 when stopped: the recording is incomplete.
+#[test]
+fn a_logger_stopped_while_it_cannot_write_exits_1() {
+    if skip_unless_root("the stopped-while-degraded case") {
+        return;
+    }
+    let dir = test_dir("nospace");
+    let fs = dir.join("fs");
+    let mounted = Mounted::tmpfs(&fs, "1m").expect("mount a tmpfs");
+    std::fs::create_dir_all(fs.join("log")).unwrap();
+    let _filler = fill(&fs, 0);
+    let ns = Namespace::isolated("logger_nospace");
+    let status = StatusWatch::new(&ns);
+    let logger = Logger::start(&fs.join("log"), &ns, &[]);
+    assert!(logger.seen.iter().any(|l| l.contains("DEGRADED")), "{:?}", logger.seen);
+    let s = status.wait("degraded", |s| !s.is_healthy());
+    assert!(s.reason().contains("No space left on device"), "{:?}", s.reason());
+    let (exit, lines) = logger.stop();
+    assert_eq!(exit.code(), Some(1), "{lines:?}");
+    assert!(lines.iter().any(|l| l.contains("the recording is incomplete: stopped while DEGRADED")), "{lines:?}");
+    assert!(mcap_files(&fs.join("log")).is_empty(), "no half-made file is left behind");
     drop(mounted);
     let _ = std::fs::remove_dir_all(&dir);
 }
