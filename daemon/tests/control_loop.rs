@@ -134,7 +134,7 @@ fn every_gain_of_a_law_change_is_its_own_event() {
     let mut req = request(RtCommand::SetLaw { joint: 0, law, gains });
     req.origin = origin_bytes("exoctl/root");
     assert_eq!(lp.apply(&req, &mut ev).reason, ReasonCode::Ok);
-    let got: Vec<(Result<EventKind, _>, Option<u8>, u32, f64, f64, String)> = ev.0[before..]
+    let got: Vec<_> = ev.0[before..]
         .iter()
         .map(|e| (e.kind(), e.joint(), e.code, e.old_value, e.new_value, e.origin().to_owned()))
         .collect();

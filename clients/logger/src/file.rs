@@ -137,6 +137,15 @@ pub struct Abandoned {
     pub last_flushed_sequence: Option<u64>,
 }
 
+/// A file that could not be finished: why, and what is left of it.
+#[derive(Debug)]
+pub struct Unfinished {
+    /// Why.
+    pub error: FileError,
+    /// The file, cut back to its last complete chunk.
+    pub abandoned: Abandoned,
+}
+
 /// What goes into a file's `exo-logger` metadata record besides versions and times.
 #[derive(Debug, Clone, Default)]
 pub struct FileMeta {
@@ -370,11 +379,11 @@ impl LogFile {
 
     /// Writes the summary and footer, flushes and fsyncs. Returns the path; if that fails, the
     /// file is abandoned (see [`LogFile::abandon`]) and returned with the error.
-    pub fn finish(mut self) -> Result<PathBuf, (FileError, Abandoned)> {
+    pub fn finish(mut self) -> Result<PathBuf, Box<Unfinished>> {
         let last_chunk_end = self.flushed.get();
         if let Err(e) = self.writer.finish() {
-            let e = self.mcap_err(e);
-            return Err((e, self.abandon()));
+            let error = self.mcap_err(e);
+            return Err(Box::new(Unfinished { error, abandoned: self.abandon() }));
         }
         let abandoned = self.leftovers();
         let mut sink = self.writer.into_inner();
@@ -383,7 +392,7 @@ impl LogFile {
             Err(source) => {
                 let (file, _) = sink.inner.into_parts();
                 cut_back(&file, last_chunk_end);
-                Err((FileError::Io { path: abandoned.path.clone(), source }, abandoned))
+                Err(Box::new(Unfinished { error: FileError::Io { path: abandoned.path.clone(), source }, abandoned }))
             }
         }
     }

@@ -30,7 +30,7 @@ use exo_ipc_types::bus::{qos, LoggerStatusPublisher, Namespace, UpdateConnection
 use exo_ipc_types::{LoggerHealth, LoggerStatus, StateSample};
 
 use crate::durability::{SyncPolicy, SyncStats};
-use crate::file::{Abandoned, FileError, FileMeta, LogFile, Record, CHUNK_SIZE};
+use crate::file::{Abandoned, FileError, FileMeta, LogFile, Record, Unfinished, CHUNK_SIZE};
 use crate::retention::{self, Retention};
 use crate::tracker::{SequenceTracker, Stats};
 
@@ -357,7 +357,10 @@ impl Recorder<'_> {
                 self.say(format!("closed {}", done.display()));
                 self.out.files.push(done);
             }
-            Err((e, abandoned)) => return self.enter_degraded(&e, Some(abandoned)),
+            Err(u) => {
+                let Unfinished { error, abandoned } = *u;
+                return self.enter_degraded(&error, Some(abandoned));
+            }
         }
         match self.open_file() {
             Ok(()) => self.say(format!(
@@ -433,10 +436,10 @@ impl Recorder<'_> {
         if let Some(f) = self.file.take() {
             match f.finish() {
                 Ok(done) => self.out.files.push(done),
-                Err((e, abandoned)) => {
-                    self.out.unfinished = Some(format!("{e}"));
-                    self.out.records_dropped += abandoned.records.len() as u64;
-                    self.out.files.push(abandoned.path);
+                Err(u) => {
+                    self.out.unfinished = Some(format!("{}", u.error));
+                    self.out.records_dropped += u.abandoned.records.len() as u64;
+                    self.out.files.push(u.abandoned.path);
                 }
             }
         }
