@@ -203,6 +203,11 @@ fn wait_in_file(file: &Path, n: usize) {
     }
 }
 
+/// `exo-logger recover INPUT --out OUT`.
+fn recover_cmd(input: &Path, out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("recover").arg(input).arg("--out").arg(out).output().unwrap()
+}
+
 fn has_python_mcap() -> bool {
     Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success())
 }
@@ -280,13 +285,7 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     assert!(c.events >= 1 && c.gaps.len() == 1, "{} events, {:?}", c.events, c.gaps);
 
     let recovered = dir.join("recovered.mcap");
-    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
-        .arg("recover")
-        .arg(&files[0])
-        .arg("--out")
-        .arg(&recovered)
-        .output()
-        .unwrap();
+    let out = recover_cmd(&files[0], &recovered);
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
     assert!(said.contains("source: no footer") || said.contains("cut off"), "{said}");
@@ -299,13 +298,7 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     assert_eq!(r.metadata["exo-logger"], c.metadata["exo-logger"], "the recording's metadata carried over");
     assert_eq!(r.metadata["exo-logger-recover"]["source_complete"], "false");
     // Never overwrites.
-    let again = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
-        .arg("recover")
-        .arg(&files[0])
-        .arg("--out")
-        .arg(&recovered)
-        .output()
-        .unwrap();
+    let again = recover_cmd(&files[0], &recovered);
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
 
@@ -529,6 +522,18 @@ impl Drop for Mounted {
     }
 }
 
+/// For a root-only test: its directory and a tmpfs of `size` mounted on `<dir>/fs`; `None`
+/// (with a printed SKIPPED line) when not root.
+fn small_tmpfs(what: &str, label: &str, size: &str) -> Option<(PathBuf, PathBuf, Mounted)> {
+    if skip_unless_root(what) {
+        return None;
+    }
+    let dir = test_dir(label);
+    let fs = dir.join("fs");
+    let mounted = Mounted::tmpfs(&fs, size).expect("mount a tmpfs");
+    Some((dir, fs, mounted))
+}
+
 /// The skip of a test that needs root (mount), printed and visible in the test output.
 fn skip_unless_root(what: &str) -> bool {
     if is_root() {
@@ -589,13 +594,7 @@ fn a_power_cut_loses_at_most_the_last_chunk() {
     let seqs: Vec<u64> = cut.states.iter().map(|s| s.state.sequence).collect();
     assert!(!seqs.is_empty() && seqs.iter().copied().eq(1..=seqs.len() as u64), "contiguous from 1");
     let recovered = dir.join("recovered.mcap");
-    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
-        .arg("recover")
-        .arg(&cut_file)
-        .arg("--out")
-        .arg(&recovered)
-        .output()
-        .unwrap();
+    let out = recover_cmd(&cut_file, &recovered);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(verify::read(&recovered).unwrap().states.len(), cut.states.len());
     drop(cut_disk);
@@ -660,12 +659,7 @@ fn written_files(lines: &[String]) -> Vec<PathBuf> {
 /// or in the `dropped` record between the files.
 #[test]
 fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
-    if skip_unless_root("the full-disk case") {
-        return;
-    }
-    let dir = test_dir("full");
-    let fs = dir.join("fs");
-    let mounted = Mounted::tmpfs(&fs, "8m").expect("mount a tmpfs");
+    let Some((dir, fs, mounted)) = small_tmpfs("the full-disk case", "full", "8m") else { return };
     let filler = fill(&fs, 600 << 10);
     let ns = Namespace::isolated("logger_full");
     let status = StatusWatch::new(&ns);
@@ -728,12 +722,7 @@ fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
 /// and exits 1 when stopped: the recording is incomplete.
 #[test]
 fn a_logger_stopped_while_it_cannot_write_exits_1() {
-    if skip_unless_root("the stopped-while-degraded case") {
-        return;
-    }
-    let dir = test_dir("nospace");
-    let fs = dir.join("fs");
-    let mounted = Mounted::tmpfs(&fs, "1m").expect("mount a tmpfs");
+    let Some((dir, fs, mounted)) = small_tmpfs("the stopped-while-degraded case", "nospace", "1m") else { return };
     std::fs::create_dir_all(fs.join("log")).unwrap();
     let _filler = fill(&fs, 0);
     let ns = Namespace::isolated("logger_nospace");
@@ -826,12 +815,7 @@ fn retention_deletes_the_oldest_logs_first_and_keeps_the_total() {
 /// go until the floor holds, and no more.
 #[test]
 fn retention_keeps_the_free_space_floor() {
-    if skip_unless_root("the free-space retention case") {
-        return;
-    }
-    let dir = test_dir("floor");
-    let fs = dir.join("fs");
-    let mounted = Mounted::tmpfs(&fs, "8m").expect("mount a tmpfs");
+    let Some((dir, fs, mounted)) = small_tmpfs("the free-space retention case", "floor", "8m") else { return };
     let mut made = Vec::new();
     for (i, name) in
         ["exo-20200101T000000Z.mcap", "exo-20200101T010000Z.mcap", "exo-20200101T020000Z.mcap"].iter().enumerate()
