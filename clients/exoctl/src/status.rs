@@ -149,7 +149,7 @@ pub fn text(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
     }
     match logger {
         Some(l) => out.push_str(&logger_status_line(l)),
-        None => out.push_str("logger: no exo-logger publishes its status"),
+        None => out.push_str("logger: no status from exo-logger (not running, or not answering)"),
     }
     out.push('\n');
     out
@@ -202,6 +202,6 @@ mod tests {
         assert!(t.contains("joint 0: smc"), "{t}");
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");
-        assert!(t.contains("logger: no exo-logger"), "{t}");
+        assert!(t.contains("logger: no status from exo-logger"), "{t}");
     }
 }

@@ -161,7 +161,11 @@ fn status_shows_the_loggers_health() {
     let ns = Namespace::isolated("ctl_logger");
     let _fake = FakeDaemon::spawn(&ns, FakeOptions::default());
     let out = exoctl(&ns, &["status"]);
-    assert!(text(&out.stdout).contains("logger: no exo-logger publishes its status"), "{}", text(&out.stdout));
+    assert!(
+        text(&out.stdout).contains("logger: no status from exo-logger (not running, or not answering)"),
+        "{}",
+        text(&out.stdout)
+    );
     let mut l = exo_ipc_types::LoggerStatus::new();
     l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
     (l.samples_written, l.samples_dropped, l.bytes_free) = (9000, 1234, 4096);
