@@ -116,7 +116,7 @@ const _: () = {
     assert!(size_of::<Command>() == 192);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
-    assert!(size_of::<LoggerStatus>() == 128);
+    assert!(size_of::<LoggerStatus>() == 136);
     assert!(align_of::<StateSample>() == 8);
     assert!(align_of::<Event>() == 8);
     assert!(align_of::<Command>() == 8);

@@ -37,6 +37,9 @@ pub struct LoggerStatus {
     pub bytes_free: u64,
     /// Log files deleted by retention since the logger started.
     pub files_deleted: u64,
+    /// The last state sequence a completed fdatasync covers: what a power cut can no longer
+    /// take (0: none yet).
+    pub durable_sequence: u64,
     /// Why it is degraded (empty when healthy): NUL-padded UTF-8; use [`LoggerStatus::reason`].
     pub reason: [u8; LOGGER_REASON_LEN],
 }
@@ -58,6 +61,7 @@ impl LoggerStatus {
             events_dropped: 0,
             bytes_free: 0,
             files_deleted: 0,
+            durable_sequence: 0,
             reason: [0; LOGGER_REASON_LEN],
         }
     }

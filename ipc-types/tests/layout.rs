@@ -226,7 +226,7 @@ fn heartbeat_layout() {
 fn logger_status_layout() {
     assert_layout!(
         LoggerStatus,
-        size = 128,
+        size = 136,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -239,7 +239,8 @@ fn logger_status_layout() {
             (events_dropped, 40, 8),
             (bytes_free, 48, 8),
             (files_deleted, 56, 8),
-            (reason, 64, LOGGER_REASON_LEN),
+            (durable_sequence, 64, 8),
+            (reason, 72, LOGGER_REASON_LEN),
         ]
     );
 }

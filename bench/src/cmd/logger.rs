@@ -4,10 +4,10 @@
 //! itself reports). `logger_max_rate_hz` is the highest rate without a loss.
 //!
 //! `logger-fsync`: the cost of the durability policy at 1 kHz, the same replay with `--fsync
-//! off`, `1000` and `chunk`, one after the other in the same run: the logger's CPU time, the
-//! fdatasyncs it did (count, mean, max) and the share of the time its loop spent in them, as
-//! ratios to `off`; `logger_power_loss_window_ms` is the chunk interval plus the longest
-//! fdatasync of `chunk` (docs/clients.md, "Power loss").
+//! off`, `1000` and `chunk`, one after the other in the same run: the logger's CPU time (as a
+//! ratio to `off`), the fdatasyncs its sync thread did (count, mean, max) and the share of the
+//! time that thread spent in them; `logger_power_loss_window_ms` is the chunk interval plus two
+//! of the longest fdatasync of `chunk` (docs/clients.md, "Power loss").
 
 use super::{find_program, sibling_binary, stop_child, Common};
 use anyhow::{bail, Context, Result};
@@ -385,14 +385,14 @@ pub fn run_fsync(c: &Common, a: &FsyncArgs) -> Result<()> {
         "logger_power_loss_window_ms".into(),
         max.map_or_else(
             || Metric::missing("ms", None, "no fdatasync reported with --fsync chunk"),
-            |m| Metric::value(CHUNK_MS + m, "ms", None),
+            |m| Metric::value(CHUNK_MS + 2.0 * m, "ms", None),
         ),
     );
-    let blocked: Vec<_> = steps
+    let syncing: Vec<_> = steps
         .iter()
         .map(|(p, s)| {
             let share = s.fsyncs.zip(s.fsync_mean_ms).map(|(n, m)| n as f64 * m / 1e3 / s.wall_s.max(1e-9));
-            json!({ "policy": p, "share_of_time_in_fdatasync": share })
+            json!({ "policy": p, "share_of_time_the_sync_thread_is_in_fdatasync": share })
         })
         .collect();
     out.details = json!({
@@ -401,7 +401,7 @@ pub fn run_fsync(c: &Common, a: &FsyncArgs) -> Result<()> {
         "seconds": a.seconds,
         "chunk_ms": CHUNK_MS,
         "steps": steps.iter().map(|(p, s)| json!({ "policy": p, "step": s })).collect::<Vec<_>>(),
-        "blocked": blocked,
+        "syncing": syncing,
     });
     out.write(&c.out("logger-fsync.json"))?;
     out.print();

@@ -79,6 +79,8 @@ pub struct LoggerJson {
     pub bytes_free: u64,
     /// Old log files its retention deleted.
     pub files_deleted: u64,
+    /// The last state sequence on the disk (a completed fdatasync covers it).
+    pub durable_sequence: u64,
 }
 
 impl From<&LoggerStatus> for LoggerJson {
@@ -91,6 +93,7 @@ impl From<&LoggerStatus> for LoggerJson {
             events_dropped: l.events_dropped,
             bytes_free: l.bytes_free,
             files_deleted: l.files_deleted,
+            durable_sequence: l.durable_sequence,
         }
     }
 }
@@ -188,8 +191,9 @@ mod tests {
         assert!(v["logger"].is_null());
         let mut l = LoggerStatus::new();
         l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
-        l.samples_dropped = 42;
+        (l.samples_dropped, l.durable_sequence) = (42, 9000);
         let v: serde_json::Value = serde_json::from_str(&json(&sample(), Some(&l))).unwrap();
+        assert_eq!(v["logger"]["durable_sequence"], 9000);
         assert_eq!(v["logger"]["health"], "degraded");
         assert_eq!(v["logger"]["samples_dropped"], 42);
         assert_eq!(v["logger"]["reason"], "No space left on device (os error 28)");

@@ -2,17 +2,25 @@
 //!
 //! A chunk handed to the kernel survives a SIGKILL but not a power cut: until writeback (up to
 //! ~30 s with Linux's defaults) it is only in the page cache. After a chunk is closed, the
-//! logger fdatasyncs the file if the policy says it is due, so a power cut loses at most
+//! logger asks for an fdatasync of the file if the policy says it is due. The fdatasync runs on
+//! a thread of its own ([`Syncer`]): a slow disk (hundreds of ms per fdatasync under load) must
+//! not stall the loop that drains exod's samples. One runs at a time; a chunk closed while one
+//! is under way is covered by the next. So a power cut loses at most
 //!
 //! ```text
-//! chunk interval (--chunk-ms) + sync interval (0 for every-chunk) + the fdatasync's own duration
+//! chunk interval (--chunk-ms) + sync interval (0 for every-chunk) + two fdatasyncs
 //! ```
 //!
 //! of samples (docs/clients.md gives the default's figures).
 
 use std::fmt;
+use std::fs::File;
+use std::path::PathBuf;
 use std::str::FromStr;
-use std::time::Duration;
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 /// When to fdatasync the file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,9 +109,118 @@ impl SyncStats {
     }
 }
 
+/// One fdatasync asked for: the file, and what it covers.
+#[derive(Debug, Clone)]
+pub struct SyncRequest {
+    /// A handle of the file.
+    pub file: Arc<File>,
+    /// The file's path (to tell which file an error concerns).
+    pub path: PathBuf,
+    /// The last state sequence in the file's complete chunks when it was asked for.
+    pub through_sequence: Option<u64>,
+}
+
+/// One fdatasync done.
+#[derive(Debug)]
+pub struct SyncDone {
+    /// The file's path.
+    pub path: PathBuf,
+    /// What it covers (see [`SyncRequest::through_sequence`]).
+    pub through_sequence: Option<u64>,
+    /// How long it took.
+    pub took: Duration,
+    /// Whether it worked.
+    pub result: std::io::Result<()>,
+}
+
+/// fdatasync on a thread of its own, one at a time: [`Syncer::request`] never blocks, and a
+/// request made while one is under way waits (the newest replacing an older one: it covers
+/// more). [`Syncer::poll`] hands back what is done.
+pub struct Syncer {
+    requests: Option<Sender<SyncRequest>>,
+    done: Receiver<SyncDone>,
+    busy: bool,
+    waiting: Option<SyncRequest>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Syncer {
+    /// Starts the thread.
+    pub fn start() -> std::io::Result<Syncer> {
+        let (requests, work) = mpsc::channel::<SyncRequest>();
+        let (report, done) = mpsc::channel();
+        let thread = std::thread::Builder::new().name("exo-logger-sync".into()).spawn(move || {
+            for r in work {
+                let t = Instant::now();
+                let result = r.file.sync_data();
+                let done = SyncDone { path: r.path, through_sequence: r.through_sequence, took: t.elapsed(), result };
+                if report.send(done).is_err() {
+                    break;
+                }
+            }
+        })?;
+        Ok(Syncer { requests: Some(requests), done, busy: false, waiting: None, thread: Some(thread) })
+    }
+
+    /// Asks for an fdatasync.
+    pub fn request(&mut self, r: SyncRequest) {
+        if self.busy {
+            self.waiting = Some(r);
+        } else if let Some(tx) = &self.requests {
+            self.busy = tx.send(r).is_ok();
+        }
+    }
+
+    /// The fdatasyncs finished since the last call (and the next waiting one started).
+    pub fn poll(&mut self) -> Vec<SyncDone> {
+        let done: Vec<SyncDone> = self.done.try_iter().collect();
+        if !done.is_empty() {
+            self.busy = false;
+            if let Some(r) = self.waiting.take() {
+                self.request(r);
+            }
+        }
+        done
+    }
+}
+
+impl Drop for Syncer {
+    fn drop(&mut self) {
+        // Closing the channel ends the thread after the fdatasync under way, if any.
+        self.requests = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_sync_at_a_time_the_newest_waiting_request_next() {
+        let path = std::env::temp_dir().join(format!("exo-syncer-{}", std::process::id()));
+        let file = Arc::new(File::create(&path).unwrap());
+        let req = |seq| SyncRequest { file: Arc::clone(&file), path: path.clone(), through_sequence: Some(seq) };
+        let mut s = Syncer::start().unwrap();
+        s.request(req(1));
+        s.request(req(2));
+        s.request(req(3)); // replaces 2: it covers more
+        let mut covered = Vec::new();
+        let t = Instant::now();
+        while covered.last() != Some(&Some(3)) {
+            for d in s.poll() {
+                assert!(d.result.is_ok());
+                covered.push(d.through_sequence);
+            }
+            assert!(t.elapsed() < Duration::from_secs(60), "{covered:?}");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(covered, [Some(1), Some(3)]);
+        drop(s);
+        let _ = std::fs::remove_file(&path);
+    }
 
     #[test]
     fn policies_parse_and_decide() {

@@ -17,6 +17,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use exo_client_common::json::{
@@ -24,6 +25,8 @@ use exo_client_common::json::{
     STATE_SCHEMA_NAME, STATE_TOPIC,
 };
 use exo_ipc_types::{Event, StateSample};
+
+use crate::durability::SyncRequest;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 
@@ -171,7 +174,7 @@ pub struct LogFile {
     /// The file's length up to its last complete chunk (shared with the [`Sink`]).
     flushed: Rc<Cell<u64>>,
     /// The same file, for fdatasync (the writer owns the other handle).
-    sync_handle: File,
+    sync_handle: Arc<File>,
     /// The chunk being built: state samples in it, its other records (copies), the last state
     /// sequence in it and in the last complete chunk.
     open_states: u64,
@@ -202,7 +205,7 @@ impl LogFile {
     fn start(file: File, path: &Path, meta: &FileMeta) -> Result<LogFile, FileError> {
         let io_err = |source| FileError::Io { path: path.to_owned(), source };
         let mcap_err = |source| FileError::Mcap { path: path.to_owned(), source };
-        let sync_handle = file.try_clone().map_err(io_err)?;
+        let sync_handle = Arc::new(file.try_clone().map_err(io_err)?);
         let flushed = Rc::new(Cell::new(0));
         let sink = Sink { inner: BufWriter::with_capacity(256 * 1024, file), pos: 0, flushed: Rc::clone(&flushed) };
         let options = WriteOptions::new()
@@ -339,12 +342,18 @@ impl LogFile {
         Ok(())
     }
 
-    /// fdatasync: from now on a power cut cannot lose the complete chunks written so far.
-    /// Returns how long it took.
-    pub fn sync(&mut self) -> Result<Duration, FileError> {
-        let t = Instant::now();
-        self.sync_handle.sync_data().map_err(|source| FileError::Io { path: self.path.clone(), source })?;
-        Ok(t.elapsed())
+    /// fdatasync now: from then on a power cut cannot lose the complete chunks written so far.
+    fn sync(&mut self) -> Result<(), FileError> {
+        self.sync_handle.sync_data().map_err(|source| FileError::Io { path: self.path.clone(), source })
+    }
+
+    /// What an fdatasync of the complete chunks so far needs, for a [`Syncer`](crate::durability::Syncer).
+    pub fn sync_request(&self) -> SyncRequest {
+        SyncRequest {
+            file: Arc::clone(&self.sync_handle),
+            path: self.path.clone(),
+            through_sequence: self.flushed_sequence,
+        }
     }
 
     /// Time since the last [`LogFile::flush_chunk`].
@@ -365,6 +374,11 @@ impl LogFile {
     /// The last state sequence in a complete chunk of this file.
     pub fn flushed_sequence(&self) -> Option<u64> {
         self.flushed_sequence
+    }
+
+    /// The last state sequence written to this file.
+    pub fn last_sequence(&self) -> Option<u64> {
+        self.last_sequence
     }
 
     /// State samples written to this file.

@@ -83,7 +83,7 @@ struct RecordArgs {
     chunk_ms: u64,
     /// fdatasync after every chunk (`chunk`), at the first chunk MS milliseconds after the last
     /// sync, or only when a file is finished (`off`). A power cut loses at most the chunk
-    /// interval plus this plus one fdatasync.
+    /// interval plus this plus two fdatasyncs.
     #[arg(long, value_name = "chunk|MS|off", default_value_t = SyncPolicy::DEFAULT)]
     fsync: SyncPolicy,
     /// Retention: delete the oldest log files (exo-*.mcap in DIR, never the current one) while

@@ -29,7 +29,7 @@ use exo_client_common::json::{GapJson, GapKind};
 use exo_ipc_types::bus::{qos, LoggerStatusPublisher, Namespace, UpdateConnections};
 use exo_ipc_types::{LoggerHealth, LoggerStatus, StateSample};
 
-use crate::durability::{SyncPolicy, SyncStats};
+use crate::durability::{SyncPolicy, SyncStats, Syncer};
 use crate::file::{Abandoned, FileError, FileMeta, LogFile, Record, Unfinished, CHUNK_SIZE};
 use crate::retention::{self, Retention};
 use crate::tracker::{SequenceTracker, Stats};
@@ -102,6 +102,9 @@ pub enum RecordError {
         /// Why.
         source: std::io::Error,
     },
+    /// The fdatasync thread cannot be started.
+    #[error("cannot start the fdatasync thread")]
+    Thread,
 }
 
 /// What a recording produced.
@@ -165,6 +168,7 @@ struct Recorder<'a> {
     tracker: SequenceTracker,
     last_publish_ns: u64,
     last_sync: Instant,
+    syncer: Syncer,
     next_check: Instant,
     status_pub: LoggerStatusPublisher,
     status: LoggerStatus,
@@ -335,13 +339,8 @@ impl Recorder<'_> {
         }
         self.logged_through = f.flushed_sequence().unwrap_or(self.logged_through);
         if self.cfg.sync.due(self.last_sync.elapsed()) {
-            match f.sync() {
-                Ok(took) => {
-                    self.out.sync.add(took);
-                    self.last_sync = Instant::now();
-                }
-                Err(e) => return self.fail(e),
-            }
+            self.syncer.request(f.sync_request());
+            self.last_sync = Instant::now();
         }
         let too_big = self.cfg.rotate_bytes.is_some_and(|b| f.size() >= b);
         let too_old = self.cfg.rotate_after.is_some_and(|d| f.age() >= d);
@@ -352,10 +351,12 @@ impl Recorder<'_> {
 
     fn rotate(&mut self) {
         let Some(f) = self.file.take() else { return };
+        let last = f.last_sequence();
         match f.finish() {
             Ok(done) => {
                 self.say(format!("closed {}", done.display()));
                 self.out.files.push(done);
+                self.durable(last);
             }
             Err(u) => {
                 let Unfinished { error, abandoned } = *u;
@@ -387,6 +388,31 @@ impl Recorder<'_> {
             eprintln!("{WHO}: retention: {e}");
         }
         self.out.deleted += deleted.len() as u64;
+    }
+
+    /// The fdatasyncs done: their durations, what is durable now, and an error on the current
+    /// file (one on a file given up already changes nothing).
+    fn syncs_done(&mut self) {
+        for d in self.syncer.poll() {
+            let current = self.file.as_ref().is_some_and(|f| f.path() == d.path);
+            match d.result {
+                Ok(()) => {
+                    self.out.sync.add(d.took);
+                    if current {
+                        self.durable(d.through_sequence);
+                    }
+                }
+                Err(source) if current => self.fail(FileError::Io { path: d.path, source }),
+                Err(_) => {}
+            }
+        }
+    }
+
+    /// Everything up to state sequence `seq` is on the disk.
+    fn durable(&mut self, seq: Option<u64>) {
+        if let Some(seq) = seq {
+            self.status.durable_sequence = seq;
+        }
     }
 
     /// Every `check_interval`: retention, the free space, and a retry while degraded.
@@ -434,8 +460,12 @@ impl Recorder<'_> {
             self.record(Record::Gap { gap, log_time: realtime_ns(), publish_time: self.last_publish_ns });
         }
         if let Some(f) = self.file.take() {
+            let last = f.last_sequence();
             match f.finish() {
-                Ok(done) => self.out.files.push(done),
+                Ok(done) => {
+                    self.out.files.push(done);
+                    self.durable(last);
+                }
                 Err(u) => {
                     self.out.unfinished = Some(format!("{}", u.error));
                     self.out.records_dropped += u.abandoned.records.len() as u64;
@@ -485,6 +515,9 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         return Ok(Outcome::default());
     };
 
+    let Ok(syncer) = Syncer::start() else {
+        return Err(RecordError::Thread);
+    };
     let now = Instant::now();
     let mut r = Recorder {
         cfg,
@@ -497,6 +530,7 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         tracker: SequenceTracker::new(),
         last_publish_ns: 0,
         last_sync: now,
+        syncer,
         next_check: now + cfg.check_interval,
         status_pub,
         status: LoggerStatus::new(),
@@ -557,6 +591,7 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
             break;
         }
         r.chunk_if_due();
+        r.syncs_done();
         r.check_if_due();
         r.status_if_due();
         std::thread::sleep(Duration::from_millis(1));

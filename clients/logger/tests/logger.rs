@@ -547,11 +547,11 @@ fn skip_unless_root(what: &str) -> bool {
 /// image on a loop device; the logger is SIGKILLed and the image copied at once: the copy is
 /// what the disk held at the cut (the page cache, which a SIGKILL keeps but a power cut does
 /// not, has not reached it). Mounted again (journal replay, as at the next boot), the copy
-/// holds every chunk but at most the last one: each chunk was fdatasynced before the next was
-/// written (`--fsync chunk`, the default). With `--fsync off` it holds only the first chunk
-/// (synced at creation) — the kernel writes dirty pages back after ~30 s.
+/// holds every sample the logger had reported durable on `exo/logger-status` before the cut
+/// (a completed fdatasync covers it). With `--fsync off` nothing would be: the kernel writes
+/// dirty pages back after ~30 s.
 #[test]
-fn a_power_cut_loses_at_most_the_last_chunk() {
+fn a_power_cut_keeps_every_sample_reported_durable() {
     if skip_unless_root("case 23 (power cut during logging)") {
         return;
     }
@@ -567,9 +567,11 @@ fn a_power_cut_loses_at_most_the_last_chunk() {
     let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
     let log_dir = dir.join("disk/log");
     let ns = Namespace::isolated("logger_powercut");
+    let status = StatusWatch::new(&ns);
     let logger = Logger::start(&log_dir, &ns, &[]);
     let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 3000);
+    let durable = status.wait("with samples on the disk", |s| s.durable_sequence > 2000).durable_sequence;
     logger.signal(Signal::SIGKILL);
     let _ = logger.wait();
     std::fs::copy(&image, dir.join("cut.img")).expect("copy the disk at the cut");
@@ -583,16 +585,15 @@ fn a_power_cut_loses_at_most_the_last_chunk() {
     let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
     let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the file after the cut: {e}"));
     println!(
-        "power cut: the page cache held {} chunks ({} samples), the disk {} chunks ({} samples)",
+        "power cut: the page cache held {} chunks ({} samples), the disk {} chunks ({} samples); reported durable: {durable}",
         live.chunks,
         live.states.len(),
         cut.chunks,
         cut.states.len()
     );
-    assert!(live.chunks >= 10, "{} chunks before the cut", live.chunks);
-    assert!(cut.chunks + 1 >= live.chunks, "the disk lost more than the last chunk: {} of {}", cut.chunks, live.chunks);
     let seqs: Vec<u64> = cut.states.iter().map(|s| s.state.sequence).collect();
-    assert!(!seqs.is_empty() && seqs.iter().copied().eq(1..=seqs.len() as u64), "contiguous from 1");
+    assert!(seqs.iter().copied().eq(1..=seqs.len() as u64), "contiguous from 1");
+    assert!(seqs.len() as u64 >= durable, "the disk lost samples reported durable: {} < {durable}", seqs.len());
     let recovered = dir.join("recovered.mcap");
     let out = recover_cmd(&cut_file, &recovered);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
