@@ -1,7 +1,7 @@
 //! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
 //! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat, turns the logger's status into events and prints the status line. Ordinary scheduling: it may allocate and block briefly,
-//! the control thread never waits for it.
+//! heartbeat, turns the logger's status into events and prints the status line. Ordinary
+//! scheduling: it may allocate and block briefly, the control thread never waits for it.
 
 use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
