@@ -7,10 +7,10 @@ use crate::config::{Config, JointConfig};
 use exo_control::controller::{AnyController, JointController, Measurement, Output};
 use exo_control::{ControllerKind, RefSample, Reference};
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, JointMode, JointState, ReasonCode, StateSample};
+use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, Fault, JointMode, JointState, ReasonCode, StateSample};
 
 pub use crate::safety::fault;
-use crate::safety::{cause_present, reaction, slew, Limits, Monitor, Reaction};
+use crate::safety::{cause_present, reaction, slew, Limits, Monitor, Reaction, CUT_WHILE_STOPPING};
 
 /// A command as the real-time thread takes it: already validated and, for gains and laws,
 /// already built off the real-time thread, so applying it is a copy.
@@ -37,7 +37,7 @@ pub enum RtCommand {
     StopTrajectory,
     /// Clear latched faults.
     ResetFault,
-    /// Controlled stop: ramp torque to zero, then disable.
+    /// Controlled stop: ramp torque to zero, then disable (also out of a hold or transparency).
     Stop,
     /// Protective stop (the supervisor asked): latch a fault, reaction per docs/safety.md.
     ProtectiveStop,
@@ -77,23 +77,57 @@ struct Joint {
     hold: f64,
     last: Output,
     torque: f64,
+    /// The stop-category-2 hold law (the cascade PD of the joint's configuration file, built
+    /// at start and never retuned over IPC), ready to be switched to without allocating.
+    hold_law: AnyController,
+    /// While the hold law is in charge: the law it replaced, back in charge at reset-fault.
+    resume: Option<AnyController>,
+}
+
+/// What produces the torque this cycle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Drive {
+    /// Zero torque, the drive disabled.
+    Off,
+    /// Each joint's law (mode enabled).
+    Law,
+    /// Stop category 1: the torque ramps from `ramp_from` to zero; `done` of the ramp's cycles
+    /// have been written.
+    Ramp { done: u32 },
+    /// Stop category 2: the hold law at the angle of the detecting cycle, drive enabled.
+    Hold,
+    /// Friction compensation only, drive enabled.
+    Transparent,
+}
+
+impl Drive {
+    /// The reaction in progress, as strong as a new one must be to override it (`None`: the
+    /// law runs, any reaction overrides; `Off`: nothing is driven, nothing is stronger).
+    fn reaction(self) -> Option<Reaction> {
+        match self {
+            Drive::Law => None,
+            Drive::Hold => Some(Reaction::Hold),
+            Drive::Transparent => Some(Reaction::Transparent),
+            Drive::Ramp { .. } => Some(Reaction::Ramp),
+            Drive::Off => Some(Reaction::Cut),
+        }
+    }
 }
 
 /// The control loop's state: the rig, the joints, the mode and the latched faults.
 pub struct ControlLoop<R: Rig> {
     rig: R,
     period: f64,
-    stop_ramp: f64,
+    /// Cycles of a torque ramp (`loop.stop_ramp_s` / period, at least 1).
+    ramp_cycles: u32,
     torque_limits: Vec<f64>,
     joints: Vec<Joint>,
     readings: Vec<JointReading>,
     torques: Vec<f64>,
     mode: DaemonMode,
-    /// Time into the torque ramp of a controlled stop (commanded, or a category-1 fault).
-    ramp: Option<f64>,
+    drive: Drive,
+    /// The torques a ramp starts from.
     ramp_from: Vec<f64>,
-    /// Latched in a soft-limit fault: friction compensation only, drive enabled.
-    transparent: bool,
     limits: Vec<Limits>,
     monitors: Vec<Monitor>,
     fault_bits: u64,
@@ -119,15 +153,14 @@ impl<R: Rig> ControlLoop<R> {
         Self {
             rig,
             period: dt,
-            stop_ramp: config.control_loop.stop_ramp_s,
+            ramp_cycles: ((config.control_loop.stop_ramp_s / dt).round() as u32).max(1),
             torque_limits: config.joints.iter().map(|j| j.torque_limit_nm).collect(),
             joints,
             readings: vec![JointReading::default(); n],
             torques: vec![0.0; n],
             mode: DaemonMode::Disabled,
-            ramp: None,
+            drive: Drive::Off,
             ramp_from: vec![0.0; n],
-            transparent: false,
             limits: config.joints.iter().map(|j| Limits::from_config(&j.limits, j.model.stiffness)).collect(),
             monitors: vec![Monitor::default(); n],
             fault_bits: 0,
@@ -159,6 +192,15 @@ impl<R: Rig> ControlLoop<R> {
         self.fault_bits
     }
 
+    /// The reaction driving the torque now: `None` while the laws run or nothing is driven,
+    /// else the hold, transparency or ramp in progress.
+    pub fn reaction_in_progress(&self) -> Option<Reaction> {
+        match self.drive {
+            Drive::Off | Drive::Law => None,
+            d => d.reaction(),
+        }
+    }
+
     /// RMS tracking error over every enabled cycle so far, degrees.
     pub fn rms_error_deg(&self) -> f64 {
         if self.error_samples == 0 {
@@ -177,6 +219,7 @@ impl<R: Rig> ControlLoop<R> {
         self.cycle as f64 * self.period
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn event(
         &mut self,
         sink: &mut impl EventSink,
@@ -185,6 +228,7 @@ impl<R: Rig> ControlLoop<R> {
         code: u32,
         (old, new): (f64, f64),
         origin: &[u8; ipc::ORIGIN_LEN],
+        reason: &str,
     ) {
         self.event_sequence += 1;
         let mut e = Event::new(kind);
@@ -195,6 +239,7 @@ impl<R: Rig> ControlLoop<R> {
         e.old_value = old;
         e.new_value = new;
         e.origin = *origin;
+        e.set_reason(reason);
         let _ = sink.emit(e);
     }
 
@@ -209,55 +254,85 @@ impl<R: Rig> ControlLoop<R> {
                 0,
                 (old.to_raw() as f64, mode.to_raw() as f64),
                 origin,
+                "",
             );
         }
     }
 
-    /// Latch fault `bit` and react as [`reaction`] says: cut (zero torque and disable now, the
-    /// next write is zero), ramp (controlled stop, then disable) or transparent. A stronger
-    /// reaction overrides a weaker one in progress, never the reverse.
+    /// Latch fault `bit` and react as the fault table says (exo_ipc_types::Fault::reaction):
+    /// cut (zero torque and disable now), ramp, hold or transparent. A stronger reaction
+    /// overrides a weaker one in progress, never the reverse.
     pub fn raise_fault(&mut self, sink: &mut impl EventSink, bit: u32, origin: &[u8; ipc::ORIGIN_LEN]) {
+        self.react(sink, bit, reaction(bit), origin);
+    }
+
+    /// Latch `bit` with the reaction `wanted` (the table's, or a cut where a breach escalates).
+    fn react(&mut self, sink: &mut impl EventSink, bit: u32, wanted: Reaction, origin: &[u8; ipc::ORIGIN_LEN]) {
         let mask = 1u64 << bit;
-        let first = self.fault_bits & mask == 0;
-        self.fault_bits |= mask;
-        if first {
-            self.event(sink, EventKind::FaultRaised, ipc::NO_JOINT, bit, (0.0, 1.0), origin);
+        if self.fault_bits & mask == 0 {
+            self.fault_bits |= mask;
+            let meaning = Fault::from_bit(bit).map_or("unknown fault", Fault::meaning);
+            self.event(sink, EventKind::FaultRaised, ipc::NO_JOINT, bit, (0.0, 1.0), origin, meaning);
         }
-        let was_faulted = self.mode == DaemonMode::Fault;
-        let current = if !was_faulted {
-            None
-        } else if self.transparent {
-            Some(Reaction::Transparent)
-        } else if self.ramp.is_some() {
-            Some(Reaction::Ramp)
-        } else {
-            Some(Reaction::Cut)
-        };
-        let wanted = reaction(bit);
-        if current.is_some_and(|c| c >= wanted) {
-            return;
-        }
-        match wanted {
-            Reaction::Cut => {
-                self.ramp = None;
-                self.transparent = false;
-                self.torques.fill(0.0);
-                let _ = self.rig.write(&self.torques);
-                let _ = self.rig.set_enabled(false);
+        if self.drive.reaction().is_none_or(|current| wanted > current) {
+            let enabled = self.rig.is_enabled();
+            match wanted {
+                Reaction::Cut => self.cut(),
+                _ if !enabled => self.drive = Drive::Off,
+                Reaction::Ramp => self.start_ramp(),
+                Reaction::Hold => self.start_hold(),
+                Reaction::Transparent => self.drive = Drive::Transparent,
             }
-            Reaction::Ramp => {
-                self.transparent = false;
-                if self.ramp.is_none() {
-                    self.ramp = Some(0.0);
-                    self.ramp_from.copy_from_slice(&self.torques);
-                }
-                if !self.rig.is_enabled() {
-                    self.ramp = None;
-                }
-            }
-            Reaction::Transparent => self.transparent = self.rig.is_enabled(),
         }
         self.set_mode(sink, DaemonMode::Fault, origin);
+    }
+
+    /// Stop category 0: zero torque to the rig now and disable.
+    fn cut(&mut self) {
+        self.drive = Drive::Off;
+        self.torques.fill(0.0);
+        self.joints.iter_mut().for_each(|j| j.torque = 0.0);
+        let _ = self.rig.write(&self.torques);
+        let _ = self.rig.set_enabled(false);
+    }
+
+    /// Stop category 1: ramp from the torques last written.
+    fn start_ramp(&mut self) {
+        for (from, j) in self.ramp_from.iter_mut().zip(&self.joints) {
+            *from = j.torque;
+        }
+        self.drive = Drive::Ramp { done: 0 };
+    }
+
+    /// Stop category 2: every joint holds the angle it is at with its hold law, taking over
+    /// bumplessly from the torque its law was giving.
+    fn start_hold(&mut self) {
+        for i in 0..self.joints.len() {
+            let m = self.measurement(i);
+            let j = &mut self.joints[i];
+            j.trajectory_active = false;
+            j.hold = m.q;
+            let r = RefSample { d: [m.q, 0.0, 0.0, 0.0, 0.0] };
+            let m = Measurement { torque_applied: j.torque, ..m };
+            if j.resume.is_none() {
+                j.resume = Some(*j.controller.law());
+            }
+            j.controller.switch_to(j.hold_law, &m, &r);
+        }
+        self.drive = Drive::Hold;
+    }
+
+    /// The hold laws hand back to the laws they replaced (the drive is not driven by them until
+    /// the next enable resets them).
+    fn end_holds(&mut self) {
+        for i in 0..self.joints.len() {
+            let m = self.measurement(i);
+            let r = self.reference(i);
+            let j = &mut self.joints[i];
+            if let Some(law) = j.resume.take() {
+                j.controller.switch_to(law, &m, &r);
+            }
+        }
     }
 
     fn rig_fault(&mut self, sink: &mut impl EventSink, f: RigFault) {
@@ -298,6 +373,9 @@ impl<R: Rig> ControlLoop<R> {
                 if self.mode == DaemonMode::Enabled {
                     return ok("already enabled");
                 }
+                if self.mode == DaemonMode::Stopping {
+                    return no(ReasonCode::WrongMode, "a controlled stop is ramping down: wait for it");
+                }
                 if self.rig.set_enabled(true).is_err() {
                     return no(ReasonCode::Busy, "the rig refused to enable");
                 }
@@ -309,13 +387,12 @@ impl<R: Rig> ControlLoop<R> {
                     let r = RefSample { d: [m.q, 0.0, 0.0, 0.0, 0.0] };
                     j.controller.reset(&Measurement { torque_applied: 0.0, ..m }, &r);
                 }
+                self.drive = Drive::Law;
                 self.set_mode(sink, DaemonMode::Enabled, &req.origin);
                 ok("enabled")
             }
             RtCommand::Disable => {
-                self.torques.fill(0.0);
-                let _ = self.rig.write(&self.torques);
-                let _ = self.rig.set_enabled(false);
+                self.cut();
                 if !faulted {
                     self.set_mode(sink, DaemonMode::Disabled, &req.origin);
                 }
@@ -326,14 +403,21 @@ impl<R: Rig> ControlLoop<R> {
                 if i >= self.joints.len() {
                     return no(ReasonCode::BadJoint, "no such joint");
                 }
-                let m = self.measurement(i);
-                let r = self.reference(i);
-                let old = self.joints[i].controller.law().kind();
-                let m = Measurement { torque_applied: self.joints[i].torque, ..m };
-                self.joints[i].controller.switch_to(law, &m, &r);
+                let old = self.joints[i].resume.unwrap_or(*self.joints[i].controller.law()).kind();
+                let text = if self.joints[i].resume.is_some() {
+                    // The hold law stays in charge; the new law takes over when the hold ends.
+                    self.joints[i].resume = Some(law);
+                    "applied when the stop-category-2 hold ends (reset-fault)"
+                } else {
+                    let m = self.measurement(i);
+                    let r = self.reference(i);
+                    let m = Measurement { torque_applied: self.joints[i].torque, ..m };
+                    self.joints[i].controller.switch_to(law, &m, &r);
+                    "applied"
+                };
                 match gain {
                     Some((id, was, now)) => {
-                        self.event(sink, EventKind::ParameterChanged, joint, id as u32, (was, now), &req.origin)
+                        self.event(sink, EventKind::ParameterChanged, joint, id as u32, (was, now), &req.origin, "")
                     }
                     None => self.event(
                         sink,
@@ -342,9 +426,10 @@ impl<R: Rig> ControlLoop<R> {
                         0,
                         (wire(old) as f64, wire(law.kind()) as f64),
                         &req.origin,
+                        "",
                     ),
                 }
-                ok("applied")
+                ok(text)
             }
             RtCommand::StartTrajectory => {
                 if self.mode != DaemonMode::Enabled {
@@ -385,26 +470,33 @@ impl<R: Rig> ControlLoop<R> {
                 }
                 let bits = self.fault_bits;
                 self.fault_bits = 0;
-                self.ramp = None;
-                self.transparent = false;
-                let _ = self.rig.set_enabled(false);
+                self.end_holds();
                 for bit in 0..64 {
                     if bits & (1 << bit) != 0 {
-                        self.event(sink, EventKind::FaultCleared, ipc::NO_JOINT, bit, (1.0, 0.0), &req.origin);
+                        let meaning = Fault::from_bit(bit).map_or("unknown fault", Fault::meaning);
+                        self.event(sink, EventKind::FaultCleared, ipc::NO_JOINT, bit, (1.0, 0.0), &req.origin, meaning);
                     }
                 }
-                self.set_mode(sink, DaemonMode::Disabled, &req.origin);
-                ok("faults cleared; the drives stay disabled until enable")
+                if matches!(self.drive, Drive::Off) {
+                    let _ = self.rig.set_enabled(false);
+                    self.set_mode(sink, DaemonMode::Disabled, &req.origin);
+                    return ok("faults cleared; the drives stay disabled until enable");
+                }
+                // A hold, transparency or ramp still drives the knee: dropping it now would drop
+                // the leg the hold kept up. It ramps down, then the drives stay disabled.
+                if !matches!(self.drive, Drive::Ramp { .. }) {
+                    self.start_ramp();
+                }
+                self.set_mode(sink, DaemonMode::Stopping, &req.origin);
+                ok("faults cleared; the torque ramps down, then the drives stay disabled until enable")
             }
             RtCommand::Stop => {
-                if self.mode == DaemonMode::Enabled {
-                    self.begin_stop(sink, &req.origin);
-                }
+                self.begin_stop(sink, &req.origin);
                 ok("stopping")
             }
             RtCommand::ProtectiveStop => {
                 self.raise_fault(sink, fault::PROTECTIVE_STOP, &req.origin);
-                ok("protective stop: torque ramped off, fault latched")
+                ok("protective stop: fault latched, the knee held where it is (stop category 2)")
             }
             RtCommand::SupervisorLost => {
                 if self.rig.is_enabled() {
@@ -415,23 +507,28 @@ impl<R: Rig> ControlLoop<R> {
         }
     }
 
-    /// Begin the controlled stop: torque ramps to zero over the configured time, then the rig is
-    /// disabled (stop category 1).
+    /// Begin a controlled stop (stop category 1): the torque ramps to zero over the configured
+    /// time, then the rig is disabled. Out of the laws the mode is `stopping`; out of a hold or
+    /// transparency (a fault) it stays `fault`. A ramp or a disabled drive is left as it is.
     pub fn begin_stop(&mut self, sink: &mut impl EventSink, origin: &[u8; ipc::ORIGIN_LEN]) {
-        if self.mode == DaemonMode::Enabled {
-            self.ramp = Some(0.0);
-            self.ramp_from.copy_from_slice(&self.torques);
-            self.set_mode(sink, DaemonMode::Stopping, origin);
+        match self.drive {
+            Drive::Law => {
+                self.start_ramp();
+                self.set_mode(sink, DaemonMode::Stopping, origin);
+            }
+            Drive::Hold | Drive::Transparent => self.start_ramp(),
+            Drive::Ramp { .. } | Drive::Off => {}
         }
     }
 
-    /// Whether the loop is idle: nothing is driven (no stop ramp in progress).
+    /// Whether the loop is idle: nothing is driven (the drive is off).
     pub fn is_idle(&self) -> bool {
-        self.ramp.is_none() && !self.transparent && matches!(self.mode, DaemonMode::Disabled | DaemonMode::Fault)
+        self.drive == Drive::Off && matches!(self.mode, DaemonMode::Disabled | DaemonMode::Fault)
     }
 
-    /// One control cycle at monotonic time `now_ns`: begin, read, check the sensors, control,
-    /// check the motion, limit, write, and the joints' part of `sample`.
+    /// One control cycle at `now_ns` (the cycle's scheduled start on CLOCK_MONOTONIC): begin,
+    /// read, check every limit that applies to what drives the torque, react, control, limit,
+    /// write, and the joints' part of `sample`.
     pub fn cycle(&mut self, now_ns: u64, sink: &mut impl EventSink, sample: &mut StateSample) {
         self.now_ns = now_ns;
         self.cycle += 1;
@@ -441,67 +538,95 @@ impl<R: Rig> ControlLoop<R> {
         if let Err(f) = self.rig.read(&mut self.readings) {
             self.rig_fault(sink, f);
         }
+        // Limits first, on what the encoders show, so that the reaction shapes this cycle's
+        // torque. The sensor checks run in every mode; the motion checks wherever the drive can
+        // produce torque (following error only where the law tracks a reference), on readings
+        // the sensor checks passed (a reading that lies cuts anyway; the speed or deflection it
+        // implies is no second fault).
         let dt = self.period;
-        let mut breach = None;
+        let mut breached = 0u64;
         for (i, m) in self.monitors.iter_mut().enumerate() {
             let r = &self.readings[i];
-            breach = breach.or(m.check_sensors(&self.limits[i], r.q, r.theta, dt));
+            if let Some(bit) = m.check_sensors(&self.limits[i], r.q, r.theta, dt) {
+                breached |= 1 << bit;
+            }
         }
-        if let Some(elapsed) = self.ramp.as_mut() {
-            *elapsed += dt;
+        if self.drive != Drive::Off && breached == 0 {
+            for i in 0..self.joints.len() {
+                let r = &self.readings[i];
+                let reference = (self.drive == Drive::Law).then(|| self.reference(i)).map(|s| (s.d[0], s.d[1]));
+                breached |= self.monitors[i].check_motion(&self.limits[i], r.q, r.theta, reference);
+            }
         }
-        let ramp = self.ramp.map(|e| (1.0 - e / self.stop_ramp.max(dt)).max(0.0));
+        self.react_to(sink, breached);
         let mut non_finite = false;
         for i in 0..self.joints.len() {
             let m = self.measurement(i);
             let r = self.reference(i);
             let out = self.joints[i].controller.step(&m, &r);
             non_finite |= out.non_finite;
-            if self.mode == DaemonMode::Enabled {
-                breach = breach.or(self.monitors[i].check_motion(&self.limits[i], m.q, m.theta, r.d[0], r.d[1]));
+            self.joints[i].last = out;
+        }
+        if non_finite && matches!(self.drive, Drive::Law | Drive::Hold) {
+            self.raise_fault(sink, fault::NON_FINITE, &origin_bytes("safety"));
+        }
+        let ramp = match &mut self.drive {
+            Drive::Ramp { done } => {
+                *done = (*done + 1).min(self.ramp_cycles);
+                Some(1.0 - f64::from(*done) / f64::from(self.ramp_cycles))
             }
-            let (l, previous) = (&self.limits[i], self.joints[i].torque);
-            let limit = self.torque_limits[i];
-            let torque = match (ramp, self.mode) {
-                (Some(k), _) => self.ramp_from[i] * k,
-                (None, DaemonMode::Enabled) => slew(previous, out.torque.clamp(-limit, limit), l.max_torque_rate, dt),
-                (None, DaemonMode::Fault) if self.transparent => {
+            _ => None,
+        };
+        for i in 0..self.joints.len() {
+            let (l, limit, previous) = (&self.limits[i], self.torque_limits[i], self.joints[i].torque);
+            let torque = match self.drive {
+                Drive::Off => 0.0,
+                Drive::Law | Drive::Hold => {
+                    slew(previous, self.joints[i].last.torque.clamp(-limit, limit), l.max_torque_rate, dt)
+                }
+                Drive::Ramp { .. } => self.ramp_from[i] * ramp.unwrap_or(0.0),
+                Drive::Transparent => {
                     slew(previous, self.monitors[i].transparent_torque(l).clamp(-limit, limit), l.max_torque_rate, dt)
                 }
-                _ => 0.0,
             };
             let j = &mut self.joints[i];
-            j.last = out;
             j.torque = torque;
             self.torques[i] = torque;
             if self.mode == DaemonMode::Enabled && j.trajectory_active {
-                self.squared_error_sum += out.terms.e1 * out.terms.e1;
+                self.squared_error_sum += j.last.terms.e1 * j.last.terms.e1;
                 self.error_samples += 1;
-            }
-        }
-        if non_finite && matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping) {
-            breach = breach.or(Some(fault::NON_FINITE));
-        }
-        if let Some(bit) = breach {
-            // The breach reacts before the torque leaves: a cut writes zero here.
-            self.raise_fault(sink, bit, &origin_bytes("safety"));
-            if self.ramp.is_none() && !self.transparent {
-                self.torques.fill(0.0);
-                self.joints.iter_mut().for_each(|j| j.torque = 0.0);
             }
         }
         if let Err(f) = self.rig.write(&self.torques) {
             self.rig_fault(sink, f);
         }
-        if ramp == Some(0.0) {
+        if ramp == Some(0.0) && matches!(self.drive, Drive::Ramp { .. }) {
             // The ramp has reached zero torque (just written): now disable.
-            self.ramp = None;
+            self.drive = Drive::Off;
             let _ = self.rig.set_enabled(false);
             if self.mode == DaemonMode::Stopping {
                 self.set_mode(sink, DaemonMode::Disabled, &origin_bytes("stop"));
             }
         }
         self.fill(now_ns, sample);
+    }
+
+    /// React to this cycle's breaches: each limit newly breached is latched with its reaction,
+    /// except that during a ramp or in transparent mode a breach of the hard range of motion,
+    /// the speed or the interaction torque escalates to a cut (docs/safety.md).
+    fn react_to(&mut self, sink: &mut impl EventSink, breached: u64) {
+        let new = breached & !self.fault_bits;
+        if new == 0 {
+            return;
+        }
+        let stopping = matches!(self.drive, Drive::Ramp { .. } | Drive::Transparent);
+        let origin = origin_bytes("safety");
+        for bit in 0..64 {
+            if new & (1 << bit) != 0 {
+                let escalate = stopping && CUT_WHILE_STOPPING & (1 << bit) != 0;
+                self.react(sink, bit, if escalate { Reaction::Cut } else { reaction(bit) }, &origin);
+            }
+        }
     }
 
     fn fill(&self, now_ns: u64, s: &mut StateSample) {
@@ -556,6 +681,8 @@ impl Joint {
             hold: 0.0,
             last: Output::default(),
             torque: 0.0,
+            hold_law: j.build(ControllerKind::Pd, dt),
+            resume: None,
         }
     }
 }

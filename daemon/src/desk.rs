@@ -176,100 +176,118 @@ impl CommandDesk {
         self.active[j] = kind;
     }
 
-    fn joint(&self, cmd: &ipc::Command) -> Result<usize, (ReasonCode, String)> {
+    /// The one joint a law command (set-controller, set-gains) addresses: an index that exists.
+    fn law_joint(&self, cmd: &ipc::Command) -> Result<usize, (ReasonCode, String)> {
         let j = cmd.joint as usize;
-        if j < self.joints.len() {
+        if cmd.joint == ipc::ALL_JOINTS {
+            Err((ReasonCode::BadJoint, "this command addresses one joint's law: give its index, not all".into()))
+        } else if j < self.joints.len() {
             Ok(j)
         } else {
             Err((ReasonCode::BadJoint, format!("joint {} does not exist (0..{})", cmd.joint, self.joints.len())))
         }
     }
 
+    /// The joints of a command that acts on every joint at once (enable, disable, the
+    /// trajectory, reset-fault): all of them, or the one joint of a one-joint rig.
+    fn every_joint(&self, cmd: &ipc::Command) -> Result<(), (ReasonCode, String)> {
+        let n = self.joints.len();
+        match cmd.joint {
+            ipc::ALL_JOINTS => Ok(()),
+            j if usize::from(j) >= n => Err((ReasonCode::BadJoint, format!("joint {j} does not exist (0..{n})"))),
+            _ if n == 1 => Ok(()),
+            j => Err((
+                ReasonCode::BadJoint,
+                format!(
+                    "{} acts on all {n} joints together: give all, not joint {j}",
+                    cmd.kind().map_or("this command", |k| k.name())
+                ),
+            )),
+        }
+    }
+
     /// Validate `cmd`, taken at exod's monotonic `now_ns`.
     pub fn decide(&mut self, cmd: &ipc::Command, now_ns: u64) -> Decision {
-        if !cmd.has_current_protocol() {
-            return Decision::Reject(
+        match self.check(cmd, now_ns) {
+            Ok(d) => d,
+            Err((reason, text)) => Decision::Reject(reason, text),
+        }
+    }
+
+    fn check(&mut self, cmd: &ipc::Command, now_ns: u64) -> Result<Decision, (ReasonCode, String)> {
+        let kind = cmd.kind();
+        // Stop and disable only take torque away (stop as a ramp, never a drop): they must work
+        // however late, often, or from whatever build they arrive, as long as they decode.
+        let toward_safety = matches!(kind, Ok(CommandKind::Stop | CommandKind::Disable));
+        if !toward_safety && !cmd.has_current_protocol() {
+            return Err((
                 ReasonCode::ProtocolMismatch,
                 format!("protocol {} (exod speaks {})", cmd.protocol_version, ipc::PROTOCOL_VERSION),
-            );
+            ));
         }
-        let kind = match cmd.kind() {
-            Ok(k) => k,
-            Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
-        };
-        // A stop only takes torque away (a ramp, never a drop): it must work however late or
-        // often it arrives. Everything else that is stale, early or replayed is refused.
-        if kind != CommandKind::Stop {
-            if let Err((reason, text)) = self.freshness.check(cmd, now_ns) {
-                return Decision::Reject(reason, text);
-            }
+        let kind = kind.map_err(|e| (ReasonCode::UnknownCommand, e.to_string()))?;
+        if !toward_safety {
+            self.freshness.check(cmd, now_ns)?;
         }
+        let forward = |c| Ok(Decision::Forward(c, None));
         match kind {
-            CommandKind::Enable => Decision::Forward(RtCommand::Enable, None),
-            CommandKind::Disable => Decision::Forward(RtCommand::Disable, None),
-            CommandKind::StartTrajectory => Decision::Forward(RtCommand::StartTrajectory, None),
-            CommandKind::StopTrajectory => Decision::Forward(RtCommand::StopTrajectory, None),
-            CommandKind::ResetFault => Decision::Forward(RtCommand::ResetFault, None),
-            CommandKind::Stop if cmd.origin() == "exo-supervisor" => Decision::Forward(RtCommand::ProtectiveStop, None),
-            CommandKind::Stop => Decision::Forward(RtCommand::Stop, None),
+            // Stop stops everything whatever its joint field says.
+            CommandKind::Stop if cmd.origin() == "exo-supervisor" => forward(RtCommand::ProtectiveStop),
+            CommandKind::Stop => forward(RtCommand::Stop),
+            CommandKind::Enable => self.every_joint(cmd).and(forward(RtCommand::Enable)),
+            CommandKind::Disable => self.every_joint(cmd).and(forward(RtCommand::Disable)),
+            CommandKind::StartTrajectory => self.every_joint(cmd).and(forward(RtCommand::StartTrajectory)),
+            CommandKind::StopTrajectory => self.every_joint(cmd).and(forward(RtCommand::StopTrajectory)),
+            CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::SetController => {
-                let j = match self.joint(cmd) {
-                    Ok(j) => j,
-                    Err((reason, text)) => return Decision::Reject(reason, text),
-                };
+                let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {
                     Ok(ipc::Controller::Pd) => ControllerKind::Pd,
                     Ok(ipc::Controller::Smc) => ControllerKind::Smc,
                     Ok(ipc::Controller::Sosmcc) => ControllerKind::Sosmcc,
-                    Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
+                    Err(e) => return Err((ReasonCode::UnknownCommand, e.to_string())),
                 };
                 let law = self.joints[j].build(kind, self.period);
-                Decision::Forward(
+                Ok(Decision::Forward(
                     RtCommand::SetLaw { joint: j as u8, law, gain: None },
                     Some((j, self.joints[j].clone(), kind)),
-                )
+                ))
             }
             CommandKind::SetGains => {
-                let j = match self.joint(cmd) {
-                    Ok(j) => j,
-                    Err((reason, text)) => return Decision::Reject(reason, text),
-                };
+                let j = self.law_joint(cmd)?;
                 if cmd.gains().is_empty() {
-                    return Decision::Reject(ReasonCode::OutOfBounds, "no gains given".into());
+                    return Err((ReasonCode::OutOfBounds, "no gains given".into()));
                 }
                 let mut next = self.joints[j].clone();
                 let mut changed = None;
-                for g in cmd.gains() {
-                    let id = match g.id() {
-                        Ok(id) => id,
-                        Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
-                    };
+                for (n, g) in cmd.gains().iter().enumerate() {
+                    let id = g.id().map_err(|e| (ReasonCode::UnknownCommand, e.to_string()))?;
+                    if cmd.gains()[..n].iter().any(|earlier| earlier.id == g.id) {
+                        return Err((ReasonCode::Malformed, format!("{} given twice in one command", id.name())));
+                    }
                     if !g.value.is_finite() {
-                        return Decision::Reject(
+                        return Err((
                             ReasonCode::NotFinite,
                             format!("{} = {} is not a finite number", id.name(), g.value),
-                        );
+                        ));
                     }
                     let (lo, hi) = gain_bounds(id);
                     if g.value < lo || g.value > hi {
-                        return Decision::Reject(
+                        return Err((
                             ReasonCode::OutOfBounds,
                             format!("{} = {} is outside [{lo}, {hi}]", id.name(), g.value),
-                        );
+                        ));
                     }
                     let old = set_gain(&mut next, id, g.value);
                     changed = Some((id.to_raw(), old, g.value));
                 }
                 let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
                 if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
-                    return Decision::Reject(
-                        ReasonCode::GainCheckFailed,
-                        format!("{} fails: {}", c.source, c.requirement),
-                    );
+                    return Err((ReasonCode::GainCheckFailed, format!("{} fails: {}", c.source, c.requirement)));
                 }
                 let kind = self.active[j];
                 let law = next.build(kind, self.period);
-                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind)))
+                Ok(Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind))))
             }
         }
     }
@@ -356,23 +374,97 @@ mod tests {
         let mut d = desk();
         assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 9 << 32 | 2, NOW - 5 * MS), NOW)).is_none());
         let (r, text) =
-            reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 9 << 32 | 1, NOW - 20 * MS), NOW)).unwrap();
+            reason(d.decide(&cmd(CommandKind::StartTrajectory, "exoctl", 9 << 32 | 1, NOW - 20 * MS), NOW)).unwrap();
         assert_eq!(r, ReasonCode::Replayed);
         assert!(text.contains("before the last command"), "{text}");
         // Another sender instance (another pid) with the same origin is ordered on its own, and
         // so is another origin.
-        assert!(reason(d.decide(&cmd(CommandKind::Disable, "exoctl", 8 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
-        assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 9 << 32 | 1, NOW - 20 * MS), NOW)).is_none());
+        let other_pid = cmd(CommandKind::StartTrajectory, "exoctl", 8 << 32 | 1, NOW - 20 * MS);
+        assert!(reason(d.decide(&other_pid, NOW)).is_none());
+        let other_origin = cmd(CommandKind::StartTrajectory, "monitor", 9 << 32 | 1, NOW - 20 * MS);
+        assert!(reason(d.decide(&other_origin, NOW)).is_none());
+    }
+
+    /// Stop and disable only take torque away: no age, replay or protocol version refuses them
+    /// (a stop with a joint field set stops everything all the same). Everything else with
+    /// another protocol version is refused.
+    #[test]
+    fn stop_and_disable_are_never_refused_for_age_replay_or_protocol() {
+        let mut d = desk();
+        for kind in [CommandKind::Stop, CommandKind::Disable] {
+            let old = cmd(kind, "exo-supervisor", 3, NOW - 10_000 * MS);
+            for _ in 0..3 {
+                assert!(reason(d.decide(&old, NOW)).is_none(), "{kind} 10 s old, repeated");
+            }
+            assert!(reason(d.decide(&ipc::Command::new(kind), NOW)).is_none(), "{kind} unstamped");
+            let mut other = cmd(kind, "exoctl", 4, NOW);
+            other.protocol_version = ipc::PROTOCOL_VERSION + 1;
+            assert!(reason(d.decide(&other, NOW)).is_none(), "{kind} from protocol {}", other.protocol_version);
+            let future = cmd(kind, "exoctl", 5, NOW + 10_000 * MS);
+            assert!(reason(d.decide(&future, NOW)).is_none(), "{kind} from the future");
+        }
+        assert!(reason(d.decide(&cmd(CommandKind::Stop, "exoctl", 6, NOW).with_joint(9), NOW)).is_none());
+        let mut enable = cmd(CommandKind::Enable, "exoctl", 7, NOW);
+        enable.protocol_version = 1;
+        assert_eq!(reason(d.decide(&enable, NOW)).unwrap().0, ReasonCode::ProtocolMismatch);
+    }
+
+    /// A joint that does not exist is refused by every command that carries one; the commands
+    /// that act on every joint at once take `all` (or the only joint of a one-joint rig);
+    /// set-controller and set-gains take one existing joint, not `all`.
+    #[test]
+    fn every_command_checks_its_joint() {
+        let mut d = desk();
+        let mut id = 0;
+        let mut send = |d: &mut CommandDesk, kind, joint| {
+            id += 1;
+            let mut c = cmd(kind, "exoctl", id, NOW).with_joint(joint).with_controller(ipc::Controller::Pd);
+            if kind == CommandKind::SetGains {
+                c.push_gain(GainId::Kp1, 30.0).unwrap();
+            }
+            reason(d.decide(&c, NOW))
+        };
+        for kind in [
+            CommandKind::Enable,
+            CommandKind::Disable,
+            CommandKind::StartTrajectory,
+            CommandKind::StopTrajectory,
+            CommandKind::ResetFault,
+        ] {
+            let (r, text) = send(&mut d, kind, 5).expect("joint 5 on a one-joint rig");
+            assert_eq!(r, ReasonCode::BadJoint, "{kind}");
+            assert!(text.contains("joint 5 does not exist"), "{kind}: {text}");
+            assert!(send(&mut d, kind, ipc::ALL_JOINTS).is_none(), "{kind} all");
+            assert!(send(&mut d, kind, 0).is_none(), "{kind} 0: the only joint");
+        }
+        for kind in [CommandKind::SetController, CommandKind::SetGains] {
+            let (r, text) = send(&mut d, kind, ipc::ALL_JOINTS).expect("all");
+            assert_eq!(r, ReasonCode::BadJoint, "{kind}");
+            assert!(text.contains("one joint"), "{kind}: {text}");
+            assert_eq!(send(&mut d, kind, 1).unwrap().0, ReasonCode::BadJoint, "{kind} 1");
+            assert!(send(&mut d, kind, 0).is_none(), "{kind} 0");
+        }
+        // Two joints: a command that acts on both says so instead of pretending to act on one.
+        let mut cfg = Config::default_config();
+        cfg.joints.push(cfg.joints[0].clone());
+        let mut two = CommandDesk::new(&cfg);
+        let (r, text) = send(&mut two, CommandKind::Enable, 1).unwrap();
+        assert_eq!(r, ReasonCode::BadJoint);
+        assert!(text.contains("acts on all 2 joints together"), "{text}");
+        assert!(send(&mut two, CommandKind::Enable, ipc::ALL_JOINTS).is_none());
+        assert!(send(&mut two, CommandKind::SetController, 1).is_none());
     }
 
     #[test]
-    fn stop_is_never_refused_for_its_age_or_as_a_replay() {
+    fn a_gain_given_twice_is_malformed() {
         let mut d = desk();
-        let stop = cmd(CommandKind::Stop, "exo-supervisor", 3, NOW - 10_000 * MS);
-        for _ in 0..3 {
-            assert!(reason(d.decide(&stop, NOW)).is_none());
-        }
-        assert!(reason(d.decide(&ipc::Command::new(CommandKind::Stop), NOW)).is_none());
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 1, NOW).with_joint(0);
+        c.push_gain(GainId::Kp1, 30.0).unwrap();
+        c.push_gain(GainId::Kd1, 0.05).unwrap();
+        c.push_gain(GainId::Kp1, 31.0).unwrap();
+        let (r, text) = reason(d.decide(&c, NOW)).unwrap();
+        assert_eq!(r, ReasonCode::Malformed);
+        assert!(text.contains("kp1 given twice"), "{text}");
     }
 
     #[test]

@@ -4,91 +4,65 @@
 
 use crate::config::LimitsConfig;
 
-/// Fault codes: the bit index in `StateSample::fault_bits` and the `code` of fault events.
+/// Fault codes as bit indices: the one fault table is [`exo_ipc_types::Fault`] (names,
+/// meanings, reactions); these are its values under the names the loop uses.
 pub mod fault {
+    use exo_ipc_types::Fault;
+
     /// Too many consecutive overruns of the control period.
-    pub const OVERRUN: u32 = 0;
-    /// A non-finite value appeared in a control step.
-    pub const NON_FINITE: u32 = 1;
+    pub const OVERRUN: u32 = Fault::Overrun.bit_index();
+    /// A non-finite value appeared in a reading or a control step.
+    pub const NON_FINITE: u32 = Fault::NonFinite.bit_index();
     /// The rig reported a sensor timeout (a PDO missing too often).
-    pub const SENSOR_TIMEOUT: u32 = 2;
+    pub const SENSOR_TIMEOUT: u32 = Fault::SensorTimeout.bit_index();
     /// The rig reported a drive fault (statusword fault bit, EMCY).
-    pub const DRIVE: u32 = 3;
+    pub const DRIVE: u32 = Fault::DriveFault.bit_index();
     /// A node's heartbeat stopped.
-    pub const HEARTBEAT: u32 = 4;
+    pub const HEARTBEAT: u32 = Fault::HeartbeatTimeout.bit_index();
     /// The bus reported an error (bus-off, error passive, controller problem).
-    pub const BUS: u32 = 5;
+    pub const BUS: u32 = Fault::BusError.bit_index();
     /// Sending or receiving on the bus failed (ENOBUFS, ENETDOWN, ...).
-    pub const IO: u32 = 6;
+    pub const IO: u32 = Fault::BusIo.bit_index();
     /// A protective stop was commanded (the supervisor).
-    pub const PROTECTIVE_STOP: u32 = 7;
+    pub const PROTECTIVE_STOP: u32 = Fault::ProtectiveStop.bit_index();
     /// The supervisor's heartbeat stopped while the drive was enabled.
-    pub const SUPERVISOR_LOST: u32 = 8;
+    pub const SUPERVISOR_LOST: u32 = Fault::SupervisorLost.bit_index();
     /// The joint reached its soft range-of-motion limit.
-    pub const ROM_SOFT: u32 = 9;
+    pub const ROM_SOFT: u32 = Fault::RomSoft.bit_index();
     /// The joint crossed its hard range-of-motion limit.
-    pub const ROM_HARD: u32 = 10;
+    pub const ROM_HARD: u32 = Fault::RomHard.bit_index();
     /// The joint moved faster than allowed.
-    pub const VELOCITY: u32 = 11;
+    pub const VELOCITY: u32 = Fault::OverSpeed.bit_index();
     /// The interaction torque K·(θ − q) exceeded its limit.
-    pub const INTERACTION: u32 = 12;
+    pub const INTERACTION: u32 = Fault::InteractionTorque.bit_index();
     /// The tracking error exceeded its speed-scaled limit.
-    pub const FOLLOWING: u32 = 13;
+    pub const FOLLOWING: u32 = Fault::FollowingError.bit_index();
     /// Motor and joint encoders disagree by more than the spring can deflect.
-    pub const PLAUSIBILITY: u32 = 14;
+    pub const PLAUSIBILITY: u32 = Fault::EncoderDisagreement.bit_index();
     /// An encoder jumped (implied speed above anything physical).
-    pub const ENCODER_JUMP: u32 = 15;
+    pub const ENCODER_JUMP: u32 = Fault::EncoderJump.bit_index();
     /// The joint encoder froze while the motor moved.
-    pub const ENCODER_FROZEN: u32 = 16;
+    pub const ENCODER_FROZEN: u32 = Fault::EncoderFrozen.bit_index();
     /// Number of fault codes.
-    pub const COUNT: u32 = 17;
+    pub const COUNT: u32 = Fault::ALL.len() as u32;
 
-    /// Name of a fault code, for people.
+    /// Name of a fault code, for people (the table's name, `unknown` for anything else).
     pub fn name(bit: u32) -> &'static str {
-        match bit {
-            OVERRUN => "overrun",
-            NON_FINITE => "non-finite value",
-            SENSOR_TIMEOUT => "sensor timeout",
-            DRIVE => "drive fault",
-            HEARTBEAT => "heartbeat timeout",
-            BUS => "bus error",
-            IO => "bus I/O error",
-            PROTECTIVE_STOP => "protective stop",
-            SUPERVISOR_LOST => "supervisor lost",
-            ROM_SOFT => "soft ROM limit",
-            ROM_HARD => "hard ROM limit",
-            VELOCITY => "over-speed",
-            INTERACTION => "interaction torque",
-            FOLLOWING => "following error",
-            PLAUSIBILITY => "encoder disagreement",
-            ENCODER_JUMP => "encoder jump",
-            ENCODER_FROZEN => "encoder frozen",
-            _ => "unknown",
-        }
+        Fault::from_bit(bit).map_or("unknown", Fault::name)
     }
 }
 
-/// How the loop reacts to a fault (IEC 60204-1 stop categories, plus transparency).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Reaction {
-    /// Friction compensation only, drive stays enabled: the person can move the knee back out
-    /// of the soft limit without fighting the motor.
-    Transparent,
-    /// Stop category 1: ramp the torque to zero, then disable.
-    Ramp,
-    /// Stop category 0: zero torque and disable at once.
-    Cut,
-}
+pub use exo_ipc_types::Reaction;
 
-/// The reaction each fault gets (docs/safety.md gives the reasons).
+/// The reaction each fault gets (the table in exo-ipc-types; docs/safety.md gives the reasons).
+/// An unknown code is cut.
 pub fn reaction(bit: u32) -> Reaction {
-    use fault::*;
-    match bit {
-        ROM_SOFT => Reaction::Transparent,
-        PROTECTIVE_STOP | SUPERVISOR_LOST | INTERACTION | FOLLOWING => Reaction::Ramp,
-        _ => Reaction::Cut,
-    }
+    exo_ipc_types::Fault::from_bit(bit).map_or(Reaction::Cut, |f| f.reaction())
 }
+
+/// The limits whose breach during a ramp or in transparent mode escalates to a cut: with the
+/// torque prescribed (a ramp) or nearly none (transparent), nothing gentler is left to try.
+pub const CUT_WHILE_STOPPING: u64 = 1 << fault::ROM_HARD | 1 << fault::VELOCITY | 1 << fault::INTERACTION;
 
 /// A joint's limits in SI, from its `[joint.limits]` (given in degrees at the edge).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -186,25 +160,21 @@ impl Monitor {
         None
     }
 
-    /// Motion checks while the joint is driven: hard and soft range of motion, speed,
-    /// interaction torque, speed-scaled following error.
-    pub fn check_motion(&self, l: &Limits, q: f64, theta: f64, q_r: f64, dq_r: f64) -> Option<u32> {
-        if q < l.rom_hard.0 || q > l.rom_hard.1 {
-            return Some(fault::ROM_HARD);
+    /// Motion checks, every cycle in which the drive can produce torque: hard and soft range
+    /// of motion, speed, interaction torque, and, given a reference `(q_r, q̇_r)` the knee is
+    /// meant to follow, the speed-scaled following error. Returns the mask of every breached
+    /// limit (fault bits).
+    pub fn check_motion(&self, l: &Limits, q: f64, theta: f64, reference: Option<(f64, f64)>) -> u64 {
+        let mut breached = 0u64;
+        let mut flag = |bit: u32, breach: bool| breached |= u64::from(breach) << bit;
+        flag(fault::ROM_HARD, q < l.rom_hard.0 || q > l.rom_hard.1);
+        flag(fault::VELOCITY, self.velocity.abs() > l.max_velocity);
+        flag(fault::INTERACTION, (l.stiffness * (theta - q)).abs() > l.max_interaction_torque);
+        if let Some((q_r, dq_r)) = reference {
+            flag(fault::FOLLOWING, (q_r - q).abs() > l.following_floor + l.following_per_speed * dq_r.abs());
         }
-        if self.velocity.abs() > l.max_velocity {
-            return Some(fault::VELOCITY);
-        }
-        if (l.stiffness * (theta - q)).abs() > l.max_interaction_torque {
-            return Some(fault::INTERACTION);
-        }
-        if (q_r - q).abs() > l.following_floor + l.following_per_speed * dq_r.abs() {
-            return Some(fault::FOLLOWING);
-        }
-        if q < l.rom_soft.0 || q > l.rom_soft.1 {
-            return Some(fault::ROM_SOFT);
-        }
-        None
+        flag(fault::ROM_SOFT, q < l.rom_soft.0 || q > l.rom_soft.1);
+        breached
     }
 
     /// Torque for transparent mode: the cable's Coulomb friction in the direction the motor
@@ -280,19 +250,21 @@ mod tests {
         assert_eq!(Monitor::default().check_sensors(&l, f64::NAN, 0.0, 1e-3), Some(fault::NON_FINITE));
     }
 
-    /// Motion checks in their order of severity.
+    /// Each motion check fires on its own breach; following error only with a reference.
     #[test]
     fn motion_checks() {
         let l = limits();
         let m = Monitor::default();
-        assert_eq!(m.check_motion(&l, 0.5, 0.52, 0.5, 0.1), None);
-        assert_eq!(m.check_motion(&l, 2.0, 2.0, 2.0, 0.0), Some(fault::ROM_HARD));
-        assert_eq!(m.check_motion(&l, 1.8, 1.8, 1.8, 0.0), Some(fault::ROM_SOFT));
-        assert_eq!(m.check_motion(&l, 0.5, 0.7, 0.5, 0.0), Some(fault::INTERACTION));
-        assert_eq!(m.check_motion(&l, 0.5, 0.5, 0.6, 0.0), Some(fault::FOLLOWING));
-        assert_eq!(m.check_motion(&l, 0.5, 0.5, 0.6, 1.0), None, "the limit grows with speed");
+        let bit = |b: u32| 1u64 << b;
+        assert_eq!(m.check_motion(&l, 0.5, 0.52, Some((0.5, 0.1))), 0);
+        assert_eq!(m.check_motion(&l, 2.0, 2.0, Some((2.0, 0.0))), bit(fault::ROM_HARD) | bit(fault::ROM_SOFT));
+        assert_eq!(m.check_motion(&l, 1.8, 1.8, Some((1.8, 0.0))), bit(fault::ROM_SOFT));
+        assert_eq!(m.check_motion(&l, 0.5, 0.7, Some((0.5, 0.0))), bit(fault::INTERACTION));
+        assert_eq!(m.check_motion(&l, 0.5, 0.5, Some((0.6, 0.0))), bit(fault::FOLLOWING));
+        assert_eq!(m.check_motion(&l, 0.5, 0.5, None), 0, "no reference, no following error");
+        assert_eq!(m.check_motion(&l, 0.5, 0.5, Some((0.6, 1.0))), 0, "the limit grows with speed");
         let fast = Monitor { velocity: 4.0, ..Monitor::default() };
-        assert_eq!(fast.check_motion(&l, 0.5, 0.5, 0.5, 0.0), Some(fault::VELOCITY));
+        assert_eq!(fast.check_motion(&l, 0.5, 0.5, None), bit(fault::VELOCITY));
     }
 
     /// The slew limit bounds the torque step; the reactions are graded.
@@ -302,9 +274,10 @@ mod tests {
         assert_eq!(slew(0.0, -10.0, 500.0, 1e-3), -0.5);
         assert_eq!(slew(1.0, 1.2, 500.0, 1e-3), 1.2);
         assert_eq!(reaction(fault::ROM_SOFT), Reaction::Transparent);
-        assert_eq!(reaction(fault::FOLLOWING), Reaction::Ramp);
+        assert_eq!(reaction(fault::FOLLOWING), Reaction::Hold);
+        assert_eq!(reaction(fault::INTERACTION), Reaction::Ramp);
         assert_eq!(reaction(fault::PLAUSIBILITY), Reaction::Cut);
-        assert!(Reaction::Cut > Reaction::Ramp && Reaction::Ramp > Reaction::Transparent);
+        assert_eq!(reaction(99), Reaction::Cut, "an unknown code is cut");
         for b in 0..fault::COUNT {
             assert_ne!(fault::name(b), "unknown");
         }

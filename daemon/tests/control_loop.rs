@@ -6,7 +6,7 @@ use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCo
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{DaemonMode, Event, EventKind, ReasonCode, StateSample};
+use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, Fault, Reaction, ReasonCode, StateSample};
 
 /// Collects events.
 #[derive(Default)]
@@ -26,6 +26,10 @@ struct Injecting {
     inner: SimRig,
     /// Called on the readings after the real read.
     corrupt: Option<Corruption>,
+    /// Added to joint 0's (q, θ) readings: the encoders show the knee somewhere else.
+    offset: [f64; 2],
+    /// The cable broke: the drive says enabled and takes its targets, nothing reaches the knee.
+    torque_lost: bool,
     fail_read: Option<RigFault>,
     cycle: u64,
     written: Vec<f64>,
@@ -44,6 +48,8 @@ impl Rig for Injecting {
         if let Some(f) = self.corrupt.as_mut() {
             f(self.cycle, &mut r[0]);
         }
+        r[0].q += self.offset[0];
+        r[0].theta += self.offset[1];
         match self.fail_read {
             Some(f) => Err(f),
             None => Ok(()),
@@ -51,6 +57,9 @@ impl Rig for Injecting {
     }
     fn write(&mut self, t: &[f64]) -> Result<(), RigFault> {
         self.written.push(t[0]);
+        if self.torque_lost {
+            return self.inner.write(&vec![0.0; t.len()]);
+        }
         self.inner.write(t)
     }
     fn set_enabled(&mut self, e: bool) -> Result<(), RigFault> {
@@ -65,9 +74,22 @@ impl Rig for Injecting {
 }
 
 fn rig(cfg: &Config) -> Injecting {
-    let plant = Plant::new(cfg.plant, LoadParams::default(), 0.0);
+    rig_at(cfg, 0.0, LoadParams::default())
+}
+
+/// The simulated knee at rest at `q0_deg` (the spring holding the shank and `load` there).
+fn rig_at(cfg: &Config, q0_deg: f64, load: LoadParams) -> Injecting {
+    let plant = Plant::new(cfg.plant, load, q0_deg.to_radians());
     let inner = SimRig::new(vec![plant], cfg.control_loop.period_s, cfg.plant.actuation_delay_periods as usize);
-    Injecting { inner, corrupt: None, fail_read: None, cycle: 0, written: Vec::new() }
+    Injecting {
+        inner,
+        corrupt: None,
+        offset: [0.0; 2],
+        torque_lost: false,
+        fail_read: None,
+        cycle: 0,
+        written: Vec::new(),
+    }
 }
 
 fn request(command: RtCommand) -> RtRequest {
@@ -196,59 +218,6 @@ fn encoder_jump_and_freeze_are_faults() {
     assert_eq!(*lp.rig().written.last().unwrap(), 0.0);
 }
 
-/// Case 4: the soft range-of-motion limit makes the joint transparent (drive stays enabled,
-/// friction compensation only); the hard limit cuts the torque.
-#[test]
-fn rom_limits_soft_transparent_hard_cut() {
-    let mut cfg = Config::default_config();
-    // A narrow range so the paper's 0..40° trajectory reaches it.
-    cfg.joints[0].limits.rom_soft_deg = [-5.0, 10.0];
-    cfg.joints[0].limits.rom_hard_deg = [-10.0, 12.0];
-    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
-    let (bits, _) = until_fault(&mut lp, &mut ev, 10_000);
-    assert_eq!(bits, 1 << fault::ROM_SOFT);
-    assert!(lp.rig().is_enabled(), "transparent: the drive stays enabled");
-    let s = run(&mut lp, &mut ev, 50);
-    assert!(s.joints[0].torque_command.abs() <= cfg.joints[0].limits.friction_compensation_nm + 1e-9);
-    // Hard limit: force the reading past it.
-    let (mut lp, mut ev) = injected(&cfg, 600, |_, r| {
-        r.q = 15f64.to_radians();
-        r.theta = r.q;
-    });
-    run(&mut lp, &mut ev, 550);
-    let (bits, _) = until_fault(&mut lp, &mut ev, 200);
-    assert!(bits & (1 << fault::ROM_HARD | 1 << fault::ENCODER_JUMP) != 0, "bits {bits:#x}");
-    assert!(!lp.rig().is_enabled());
-    assert_eq!(*lp.rig().written.last().unwrap(), 0.0);
-}
-
-/// Case 7: a following error above its speed-scaled limit is a controlled stop (ramp, then
-/// disable), latched; reset-fault clears it once the cause is gone, and the drive stays off
-/// until an explicit enable.
-#[test]
-fn following_error_ramps_down_then_reset_needs_enable() {
-    let mut cfg = Config::default_config();
-    cfg.joints[0].limits.following_error_floor_deg = 0.5;
-    cfg.joints[0].limits.following_error_per_speed_s = 0.0;
-    // A drive too weak for the shank above ~28° (gravity 4.3 N·m·sin q): the knee sags behind.
-    cfg.joints[0].torque_limit_nm = 2.0;
-    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
-    let (bits, _) = until_fault(&mut lp, &mut ev, 10_000);
-    assert_ne!(bits & (1 << fault::FOLLOWING), 0, "bits {bits:#x}");
-    let torque_at_fault = lp.torques()[0];
-    let s = run(&mut lp, &mut ev, 1);
-    assert!(s.joints[0].torque_command.abs() <= torque_at_fault.abs() + 1e-9, "ramping down, not cut");
-    run(&mut lp, &mut ev, (cfg.control_loop.stop_ramp_s / cfg.control_loop.period_s) as u64 + 5);
-    assert!(!lp.rig().is_enabled(), "disabled after the ramp");
-    assert_eq!(lp.torques()[0], 0.0);
-    run(&mut lp, &mut ev, 5);
-    assert_eq!(lp.apply(&request(RtCommand::ResetFault), &mut ev).reason, ReasonCode::Ok);
-    let s = run(&mut lp, &mut ev, 10);
-    assert_eq!(s.mode(), Ok(DaemonMode::Disabled), "reset does not enable");
-    assert!(!lp.rig().is_enabled());
-    assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
-}
-
 /// Case 8 (the daemon's side): a rig fault (here a heartbeat timeout) cuts the torque in the
 /// cycle it is reported and latches; enabling is refused until reset.
 #[test]
@@ -261,4 +230,435 @@ fn rig_fault_cuts_and_blocks_enable() {
     assert_eq!((bits, k), (1 << fault::HEARTBEAT, 0), "same cycle");
     assert_eq!(*lp.rig().written.last().unwrap(), 0.0);
     assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::FaultActive);
+}
+
+/// One cycle as the drive saw it.
+#[derive(Clone, Copy, Debug)]
+struct Row {
+    /// The torque the cycle wrote last (the one the drive acts on).
+    torque: f64,
+    bits: u64,
+    mode: DaemonMode,
+    enabled: bool,
+    /// The joint angle the encoders showed, rad.
+    q: f64,
+    reaction: Option<Reaction>,
+}
+
+fn step(lp: &mut ControlLoop<Injecting>, ev: &mut Events) -> Row {
+    let mut s = StateSample::new();
+    lp.cycle(0, ev, &mut s);
+    Row {
+        torque: *lp.rig().written.last().unwrap(),
+        bits: lp.fault_bits(),
+        mode: lp.mode(),
+        enabled: lp.rig().is_enabled(),
+        q: s.joints[0].q,
+        reaction: lp.reaction_in_progress(),
+    }
+}
+
+/// Steps until `done(row)` (at most `max` cycles); returns every row, the last one the first
+/// where `done` held.
+fn until(lp: &mut ControlLoop<Injecting>, ev: &mut Events, max: usize, done: impl Fn(&Row) -> bool) -> Vec<Row> {
+    let mut rows = Vec::new();
+    for _ in 0..max {
+        let r = step(lp, ev);
+        rows.push(r);
+        if done(&r) {
+            return rows;
+        }
+    }
+    panic!("not within {max} cycles; last {:?}", rows.last());
+}
+
+const POSTURE_DEG: f64 = 30.0;
+
+/// Enabled and holding the knee at rest at `POSTURE_DEG` with `load`, settled, fault-free.
+fn posed(cfg: &Config, load: LoadParams) -> (ControlLoop<Injecting>, Events) {
+    let mut lp = ControlLoop::new(rig_at(cfg, POSTURE_DEG, load), cfg);
+    let mut ev = Events::default();
+    run(&mut lp, &mut ev, 5);
+    assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
+    let s = run(&mut lp, &mut ev, 300);
+    assert_eq!(s.fault_bits, 0, "holding the posture");
+    assert!((s.joints[0].q.to_degrees() - POSTURE_DEG).abs() < 0.5, "q {}", s.joints[0].q.to_degrees());
+    assert!(lp.torques()[0] > 1.0, "the drive holds the shank up: {}", lp.torques()[0]);
+    (lp, ev)
+}
+
+/// What drives the knee when a limit is breached.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Driving {
+    /// The law (enabled, holding).
+    Law,
+    /// The operator's controlled stop (mode stopping).
+    Stopping,
+    /// A category-1 fault's ramp (supervisor lost).
+    FaultRamp,
+    /// A category-2 hold (protective stop).
+    Hold,
+    /// Transparent mode (soft range of motion).
+    Transparent,
+}
+
+/// A limit, and how the encoders are made to show its breach.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Limit {
+    /// The knee driven slowly (100°/s, q and θ together: no jump, no deflection) past the
+    /// hard range of motion.
+    HardRom,
+    /// The knee at 150°/s (0.15° per cycle, far below an encoder jump).
+    OverSpeed,
+    /// The motor 1.5° per cycle ahead of the joint: the spring torque passes 12 N·m.
+    Interaction,
+}
+
+impl Limit {
+    /// Moves the encoders' view one cycle further toward the breach.
+    fn creep(self, offset: &mut [f64; 2]) {
+        let (dq, dtheta) = match self {
+            Limit::HardRom => (0.1, 0.1),
+            Limit::OverSpeed => (0.15, 0.15),
+            Limit::Interaction => (0.0, 1.5),
+        };
+        offset[0] += f64::to_radians(dq);
+        offset[1] += f64::to_radians(dtheta);
+    }
+
+    fn bit(self) -> u32 {
+        match self {
+            Limit::HardRom => fault::ROM_HARD,
+            Limit::OverSpeed => fault::VELOCITY,
+            Limit::Interaction => fault::INTERACTION,
+        }
+    }
+}
+
+/// Enter `driving` from the posture; returns the fault bits it latched.
+fn enter(lp: &mut ControlLoop<Injecting>, ev: &mut Events, driving: Driving) -> u64 {
+    let want = match driving {
+        Driving::Law => None,
+        Driving::Stopping => {
+            lp.apply(&request(RtCommand::Stop), ev);
+            assert_eq!(lp.mode(), DaemonMode::Stopping);
+            Some(Reaction::Ramp)
+        }
+        Driving::FaultRamp => {
+            lp.apply(&request(RtCommand::SupervisorLost), ev);
+            Some(Reaction::Ramp)
+        }
+        Driving::Hold => {
+            lp.apply(&request(RtCommand::ProtectiveStop), ev);
+            Some(Reaction::Hold)
+        }
+        Driving::Transparent => {
+            // The encoders show the knee creeping at 100°/s into the soft limit above the
+            // posture; then it stays where they say.
+            while lp.fault_bits() == 0 {
+                Limit::HardRom.creep(&mut lp.rig_mut().offset);
+                step(lp, ev);
+                assert!(lp.rig().offset[0] < 1f64.to_radians(), "the soft limit never tripped");
+            }
+            Some(Reaction::Transparent)
+        }
+    };
+    if driving == Driving::Transparent {
+        assert_eq!(lp.fault_bits(), 1 << fault::ROM_SOFT);
+    } else {
+        run(lp, ev, 3);
+    }
+    assert_eq!(lp.reaction_in_progress(), want, "{driving:?}");
+    assert!(lp.rig().is_enabled(), "{driving:?}: the drive can produce torque");
+    lp.fault_bits()
+}
+
+/// Architecture invariant (limits): the hard range of motion, the speed and the interaction
+/// torque are checked every cycle in every mode in which the drive can produce torque — the
+/// law, the operator's stop ramp, a category-1 fault's ramp, a category-2 hold, transparent
+/// mode — and react in the cycle whose reading first shows the breach: a cut writes zero
+/// torque and disables the drive in that cycle; an interaction breach under the law or the
+/// hold starts the category-1 ramp in that cycle; during a ramp or in transparent mode every
+/// one of them escalates to a cut.
+#[test]
+fn every_motion_limit_is_checked_in_every_mode_that_drives_the_knee() {
+    use Driving::*;
+    use Limit::*;
+    for driving in [Law, Stopping, FaultRamp, Hold, Transparent] {
+        for limit in [HardRom, OverSpeed, Interaction] {
+            let case = format!("{limit:?} while {driving:?}");
+            let mut cfg = Config::default_config();
+            let l = &mut cfg.joints[0].limits;
+            // The hard limit 0.3° above the posture (3 cycles of the creep: too soon for any law
+            // to move the knee); outside transparency the soft band is closed there, so the hard
+            // limit is the first one the creep meets.
+            let (soft, hard) = match (driving, limit) {
+                (Transparent, HardRom) => (0.2, 0.5),
+                (Transparent, _) => (0.2, 20.0),
+                (_, HardRom) => (0.3, 0.3),
+                _ => (l.rom_soft_deg[1] - POSTURE_DEG, l.rom_hard_deg[1] - POSTURE_DEG),
+            };
+            (l.rom_soft_deg[1], l.rom_hard_deg[1]) = (POSTURE_DEG + soft, POSTURE_DEG + hard);
+            let (mut lp, mut ev) = posed(&cfg, LoadParams::default());
+            let before = enter(&mut lp, &mut ev, driving);
+            let mut rows = vec![step(&mut lp, &mut ev)];
+            while rows.last().unwrap().bits == before {
+                assert!(rows.len() < 20, "{case}: no fault after {} cycles of the breach", rows.len());
+                limit.creep(&mut lp.rig_mut().offset);
+                rows.push(step(&mut lp, &mut ev));
+            }
+            let (prev, hit) = (rows[rows.len() - 2], rows[rows.len() - 1]);
+            let new = hit.bits & !before;
+            assert_eq!(new & !(1 << fault::ROM_SOFT), 1 << limit.bit(), "{case}: latched {new:#x}");
+            assert!(prev.enabled && prev.bits == before, "{case}: driving until the breach");
+            if limit == HardRom {
+                let hard = POSTURE_DEG.to_radians() + hard.to_radians();
+                assert!(prev.q <= hard && hit.q > hard, "{case}: reacts in the cycle whose reading crosses the limit");
+            }
+            if limit == OverSpeed {
+                assert_eq!(rows.len(), 2, "{case}: the first cycle at 150°/s");
+            }
+            let escalates = matches!(driving, Stopping | FaultRamp | Transparent);
+            let wanted = if limit == Interaction && !escalates { Reaction::Ramp } else { Reaction::Cut };
+            assert_eq!(hit.mode, DaemonMode::Fault, "{case}");
+            match wanted {
+                Reaction::Cut => {
+                    assert_eq!(hit.torque, 0.0, "{case}: zero torque in the detecting cycle");
+                    assert!(!hit.enabled, "{case}: disabled in the detecting cycle");
+                    assert_eq!(hit.reaction, None, "{case}");
+                }
+                _ => {
+                    assert_eq!(hit.reaction, Some(Reaction::Ramp), "{case}");
+                    assert!(hit.enabled && hit.torque != 0.0, "{case}: a ramp, not a cut");
+                    assert!(hit.torque.abs() < prev.torque.abs(), "{case}: the ramp starts in the detecting cycle");
+                }
+            }
+            eprintln!("{case}: {wanted:?} in the cycle the reading shows it ({} cycles of the creep)", rows.len() - 1);
+        }
+    }
+}
+
+/// The cycles of a ramp: `loop.stop_ramp_s` / period.
+fn ramp_cycles(cfg: &Config) -> usize {
+    (cfg.control_loop.stop_ramp_s / cfg.control_loop.period_s).round() as usize
+}
+
+/// `rows[0]` is the cycle that started a stop-category-1 ramp from `from` N·m: a real ramp,
+/// not a cut: non-zero torque falling linearly and strictly in magnitude over `stop_ramp_s`
+/// (the drive enabled all along), then zero and the drive disabled in the ramp's last cycle,
+/// and nothing after.
+fn assert_ramp(cfg: &Config, from: f64, rows: &[Row], case: &str) {
+    let n = ramp_cycles(cfg);
+    assert!(from.abs() > 0.5, "{case}: the knee was driven before ({from} N·m)");
+    assert!(rows.len() > n + 10, "{case}: {} rows for a ramp of {n}", rows.len());
+    let mut previous = from;
+    for (k, r) in rows[..n - 1].iter().enumerate() {
+        let expected = from * (1.0 - (k + 1) as f64 / n as f64);
+        assert!((r.torque - expected).abs() < 1e-9, "{case}: cycle {k} of the ramp: {} N·m, not {expected}", r.torque);
+        assert!(r.torque != 0.0 && r.torque.abs() < previous.abs(), "{case}: cycle {k}: not falling");
+        assert!(r.enabled && r.reaction == Some(Reaction::Ramp), "{case}: cycle {k}: {r:?}");
+        previous = r.torque;
+    }
+    let end = rows[n - 1];
+    assert_eq!(end.torque, 0.0, "{case}: zero at the end of the ramp");
+    assert!(!end.enabled && end.reaction.is_none(), "{case}: disabled at the end of the ramp: {end:?}");
+    assert!(rows[n..].iter().all(|r| r.torque == 0.0 && !r.enabled), "{case}: off after the ramp");
+}
+
+/// A category-1 fault (interaction torque, supervisor lost) ramps the torque down over
+/// `stop_ramp_s` from the cycle that detects it, then disables; it latches, enable is refused
+/// until reset-fault, and after reset the drive stays disabled until an explicit enable.
+#[test]
+fn interaction_and_supervisor_lost_ramp_down_then_disable() {
+    let cfg = Config::default_config();
+    let n = ramp_cycles(&cfg);
+    for case in ["interaction", "supervisor lost"] {
+        let (mut lp, mut ev) = posed(&cfg, LoadParams::default());
+        let mut before = lp.torques()[0];
+        let first = if case == "interaction" {
+            // The motor encoder creeps ahead of the joint by 0.05° per cycle until K·(θ − q)
+            // passes 12 N·m; then it stays (no disagreement cut afterwards).
+            let mut row = step(&mut lp, &mut ev);
+            while row.bits == 0 {
+                before = row.torque;
+                lp.rig_mut().offset[1] += 0.05f64.to_radians();
+                row = step(&mut lp, &mut ev);
+            }
+            assert_eq!(row.bits, 1 << fault::INTERACTION, "{case}");
+            row
+        } else {
+            lp.apply(&request(RtCommand::SupervisorLost), &mut ev);
+            let row = step(&mut lp, &mut ev);
+            assert_eq!(row.bits, 1 << fault::SUPERVISOR_LOST, "{case}");
+            row
+        };
+        let mut rows = vec![first];
+        rows.extend((0..n + 50).map(|_| step(&mut lp, &mut ev)));
+        assert_ramp(&cfg, before, &rows, case);
+        assert!(
+            rows.iter().all(|r| r.bits == first.bits && r.mode == DaemonMode::Fault),
+            "{case}: latched, nothing else"
+        );
+        assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::FaultActive, "{case}");
+        lp.rig_mut().offset = [0.0; 2];
+        run(&mut lp, &mut ev, 5);
+        assert_eq!(lp.apply(&request(RtCommand::ResetFault), &mut ev).reason, ReasonCode::Ok, "{case}");
+        let s = run(&mut lp, &mut ev, 10);
+        assert_eq!((s.mode(), s.fault_bits), (Ok(DaemonMode::Disabled), 0), "{case}: reset does not enable");
+        assert!(!lp.rig().is_enabled());
+        assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok, "{case}");
+        let raised = ev.0.iter().find(|e| e.kind() == Ok(EventKind::FaultRaised)).unwrap();
+        let f = Fault::from_bit(raised.code).unwrap();
+        assert_eq!(raised.reason(), f.meaning(), "{case}: the event says what the fault table says");
+    }
+}
+
+/// Case 7: a following error above its speed-scaled limit is a category-2 stop: the knee is
+/// held where it is with the hold law (the configuration's PD), the drive stays enabled and the
+/// shank is not dropped, for as long as it takes; the fault latches. reset-fault (once the cause
+/// is gone) ramps the hold down, then the drive stays disabled until an explicit enable.
+#[test]
+fn following_error_holds_then_reset_ramps_down_and_needs_enable() {
+    let mut cfg = Config::default_config();
+    cfg.joints[0].limits.following_error_floor_deg = 0.5;
+    cfg.joints[0].limits.following_error_per_speed_s = 0.0;
+    // A drive too weak for the shank above ~28° (gravity 4.3 N·m·sin q): the knee sags behind.
+    cfg.joints[0].torque_limit_nm = 2.0;
+    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
+    let rows = until(&mut lp, &mut ev, 20_000, |r| r.bits != 0);
+    let hit = *rows.last().unwrap();
+    assert_eq!(hit.bits, 1 << fault::FOLLOWING);
+    assert_eq!((hit.mode, hit.reaction), (DaemonMode::Fault, Some(Reaction::Hold)));
+    assert!(hit.enabled && hit.torque != 0.0, "held, not cut: {hit:?}");
+    let hold = (0..3 * ramp_cycles(&cfg)).map(|_| step(&mut lp, &mut ev)).collect::<Vec<_>>();
+    let worst = hold.iter().map(|r| (r.q - hit.q).abs()).fold(0.0, f64::max);
+    for r in &hold {
+        assert!(r.enabled && r.reaction == Some(Reaction::Hold) && r.bits == hit.bits, "{r:?}");
+    }
+    // The weak drive saturates and the cable's friction takes part of the load: the torque
+    // dithers, the knee does not move.
+    let mean = hold.iter().map(|r| r.torque).sum::<f64>() / hold.len() as f64;
+    assert!(mean > 1.0, "holding the shank up: mean {mean:.2} N·m");
+    assert!(
+        worst < 1f64.to_radians(),
+        "the hold keeps the knee within 1° of {:.2}°: moved {:.2}°",
+        hit.q.to_degrees(),
+        worst.to_degrees()
+    );
+    let s = run(&mut lp, &mut ev, 1);
+    assert_eq!(s.joints[0].controller(), Ok(Controller::Pd), "the hold law runs");
+    assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::FaultActive);
+
+    let held = lp.torques()[0];
+    assert_eq!(lp.apply(&request(RtCommand::ResetFault), &mut ev).reason, ReasonCode::Ok);
+    assert_eq!(lp.mode(), DaemonMode::Stopping, "the reset ramps the hold down instead of dropping the leg");
+    let rows: Vec<Row> = (0..ramp_cycles(&cfg) + 20).map(|_| step(&mut lp, &mut ev)).collect();
+    assert_ramp(&cfg, held, &rows, "reset out of the hold");
+    assert!(rows.iter().all(|r| r.bits == 0));
+    assert_eq!(lp.mode(), DaemonMode::Disabled, "reset does not enable");
+    let s = run(&mut lp, &mut ev, 1);
+    assert_eq!(s.joints[0].controller(), Ok(Controller::Sosmcc), "the configured law is back");
+    assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
+}
+
+/// Track the paper's trajectory to its top (40°) with the 1 kg ankle load.
+fn loaded_at_40(cfg: &Config) -> (ControlLoop<Injecting>, Events) {
+    let load = LoadParams { mass: 1.0, distance: 0.4 };
+    let (mut lp, mut ev) = started(cfg, rig_at(cfg, 0.0, load));
+    let s = run(&mut lp, &mut ev, (std::f64::consts::PI / 0.5 / cfg.control_loop.period_s) as u64);
+    assert_eq!(s.fault_bits, 0);
+    assert!((s.joints[0].q.to_degrees() - 40.0).abs() < 1.0, "q {}", s.joints[0].q.to_degrees());
+    (lp, ev)
+}
+
+/// Why the protective stop is category 2: a loaded shank at 40° stays where it is under the
+/// hold (3 ramp times later within 1°, the drive enabled, no other fault), where the same
+/// shank under a category-1 ramp (supervisor lost, at the same moment) comes down to the
+/// gravity-neutral hang (below 5°).
+#[test]
+fn a_protective_stop_holds_a_loaded_shank_where_a_ramp_lowers_it() {
+    let cfg = Config::default_config();
+    let n = ramp_cycles(&cfg);
+    let (mut lp, mut ev) = loaded_at_40(&cfg);
+    let q0 = run(&mut lp, &mut ev, 1).joints[0].q;
+    lp.apply(&request(RtCommand::ProtectiveStop), &mut ev);
+    let rows: Vec<Row> = (0..3 * n).map(|_| step(&mut lp, &mut ev)).collect();
+    let worst = rows.iter().map(|r| (r.q - q0).abs()).fold(0.0, f64::max);
+    assert!(rows
+        .iter()
+        .all(|r| r.enabled && r.bits == 1 << fault::PROTECTIVE_STOP && r.reaction == Some(Reaction::Hold)));
+    assert!(worst < 1f64.to_radians(), "held within {:.2}° of {:.1}°", worst.to_degrees(), q0.to_degrees());
+    eprintln!(
+        "protective stop at {:.1}°: held within {:.3}° for {} cycles",
+        q0.to_degrees(),
+        worst.to_degrees(),
+        3 * n
+    );
+
+    let (mut lp, mut ev) = loaded_at_40(&cfg);
+    lp.apply(&request(RtCommand::SupervisorLost), &mut ev);
+    let rows: Vec<Row> = (0..3 * n).map(|_| step(&mut lp, &mut ev)).collect();
+    let end = rows[n].q.to_degrees();
+    assert!(end < 5.0, "the ramp lowered the shank to {end:.1}°");
+    eprintln!("supervisor lost at 40°: the ramp lowered the shank to {end:.1}° in {n} cycles");
+}
+
+/// The controlled stop (`stop_ramp_s`, exod.toml) lowers a loaded shank, it does not drop it:
+/// from the trajectory's top (40°) with the 1 kg load, the knee comes down with every limit
+/// live (the ramp is checked like any mode that drives the knee) and trips none: speed below
+/// `max_velocity_deg_s` with room to spare, never past the soft range of motion; then the drive
+/// is disabled, mode disabled.
+#[test]
+fn a_controlled_stop_lowers_a_loaded_shank() {
+    let cfg = Config::default_config();
+    let (mut lp, mut ev) = loaded_at_40(&cfg);
+    let mut prev = run(&mut lp, &mut ev, 1).joints[0].q;
+    lp.apply(&request(RtCommand::Stop), &mut ev);
+    let (mut peak, mut lowest) = (0.0f64, prev);
+    for _ in 0..3 * ramp_cycles(&cfg) {
+        let r = step(&mut lp, &mut ev);
+        peak = peak.max(((r.q - prev) / cfg.control_loop.period_s).abs());
+        lowest = lowest.min(r.q);
+        prev = r.q;
+        assert_eq!(r.bits, 0, "a fault while lowering: {r:?}");
+    }
+    let (peak, lowest) = (peak.to_degrees(), lowest.to_degrees());
+    eprintln!("controlled stop from 40° with the load: peak {peak:.1}°/s, lowest {lowest:.2}°");
+    let l = &cfg.joints[0].limits;
+    assert!(peak < 0.5 * l.max_velocity_deg_s, "peak speed {peak:.1}°/s");
+    assert!(lowest > l.rom_soft_deg[0], "swung to {lowest:.2}°");
+    assert_eq!(lp.mode(), DaemonMode::Disabled);
+    assert!(!lp.rig().is_enabled());
+}
+
+/// Case 4: the soft range-of-motion limit makes the joint transparent (drive stays enabled,
+/// friction compensation only). The hard limit, met by the law driving the knee slowly along
+/// the trajectory (≤ 10°/s, no encoder jump, no over-speed), cuts the torque in the cycle whose
+/// reading first lies past it. (Past it during a ramp, a hold or in transparent mode:
+/// `every_motion_limit_is_checked_in_every_mode_that_drives_the_knee`.)
+#[test]
+fn rom_limits_soft_transparent_hard_cut() {
+    let mut cfg = Config::default_config();
+    // A narrow range so the paper's 0..40° trajectory reaches it.
+    cfg.joints[0].limits.rom_soft_deg = [-5.0, 10.0];
+    cfg.joints[0].limits.rom_hard_deg = [-10.0, 12.0];
+    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
+    let (bits, _) = until_fault(&mut lp, &mut ev, 10_000);
+    assert_eq!(bits, 1 << fault::ROM_SOFT);
+    assert!(lp.rig().is_enabled(), "transparent: the drive stays enabled");
+    assert_eq!(lp.reaction_in_progress(), Some(Reaction::Transparent));
+    let s = run(&mut lp, &mut ev, 50);
+    assert!(s.joints[0].torque_command.abs() <= cfg.joints[0].limits.friction_compensation_nm + 1e-9);
+
+    // The soft band closed at the hard limit, so that the law meets the hard one first.
+    cfg.joints[0].limits.rom_soft_deg = [-5.0, 12.0];
+    let hard = 12f64.to_radians();
+    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
+    let rows = until(&mut lp, &mut ev, 10_000, |r| r.bits != 0);
+    let (prev, hit) = (rows[rows.len() - 2], rows[rows.len() - 1]);
+    assert_eq!(hit.bits & !(1 << fault::ROM_SOFT), 1 << fault::ROM_HARD, "the hard ROM, no jump, no over-speed");
+    assert!(prev.q <= hard && hit.q > hard, "the cycle whose reading crosses {}°", hard.to_degrees());
+    assert!(prev.enabled && prev.torque != 0.0, "the law drove the knee there");
+    assert_eq!(hit.torque, 0.0, "zero torque in the detecting cycle");
+    assert!(!hit.enabled && hit.mode == DaemonMode::Fault);
 }

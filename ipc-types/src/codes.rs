@@ -269,5 +269,50 @@ wire_enum! {
         /// The command repeats one already answered (same origin and request id) or was issued
         /// before the last one accepted from the same sender.
         Replayed = 11 => "replayed",
+        /// The command contradicts itself (e.g. the same gain twice in one `set_gains`).
+        Malformed = 14 => "malformed",
+    }
+}
+
+wire_enum! {
+    /// A fault exod latches: the value is the bit index in [`crate::StateSample::fault_bits`]
+    /// and the `code` of [`EventKind::FaultRaised`] / [`EventKind::FaultCleared`] events. What
+    /// each one means and how exod reacts to it is [`Fault::meaning`] and [`Fault::reaction`]
+    /// (docs/safety.md gives the reasons).
+    pub enum Fault: u8 {
+        /// Too many consecutive overruns of the control period.
+        Overrun = 0 => "overrun",
+        /// A non-finite value in an encoder reading or a control step.
+        NonFinite = 1 => "non_finite",
+        /// The rig reported a sensor timeout (a PDO missing too often).
+        SensorTimeout = 2 => "sensor_timeout",
+        /// The rig reported a drive fault (statusword fault bit, EMCY, left Operation enabled).
+        DriveFault = 3 => "drive_fault",
+        /// A node's heartbeat stopped.
+        HeartbeatTimeout = 4 => "heartbeat_timeout",
+        /// The bus reported an error (bus-off, error passive, overflow, a foreign producer).
+        BusError = 5 => "bus_error",
+        /// Sending or receiving on the bus failed (ENOBUFS, ENETDOWN, ...).
+        BusIo = 6 => "bus_io",
+        /// exo-supervisor commanded a protective stop.
+        ProtectiveStop = 7 => "protective_stop",
+        /// The supervisor's heartbeat stopped while the drive was enabled.
+        SupervisorLost = 8 => "supervisor_lost",
+        /// The joint is outside its soft range of motion.
+        RomSoft = 9 => "rom_soft",
+        /// The joint is outside its hard range of motion.
+        RomHard = 10 => "rom_hard",
+        /// The joint moved faster than allowed.
+        OverSpeed = 11 => "over_speed",
+        /// The interaction torque K·(θ − q) exceeded its limit.
+        InteractionTorque = 12 => "interaction_torque",
+        /// The tracking error exceeded its speed-scaled limit.
+        FollowingError = 13 => "following_error",
+        /// Motor and joint encoders disagree by more than the spring can deflect.
+        EncoderDisagreement = 14 => "encoder_disagreement",
+        /// An encoder jumped (implied speed above anything physical).
+        EncoderJump = 15 => "encoder_jump",
+        /// The joint encoder froze while the motor moved.
+        EncoderFrozen = 16 => "encoder_frozen",
     }
 }

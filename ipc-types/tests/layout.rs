@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 2);
+    assert_eq!(PROTOCOL_VERSION, 3);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -231,10 +231,10 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -243,7 +243,7 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
 }
 
 #[test]
@@ -336,6 +336,32 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (14, "malformed"),
+        ]
+    );
+
+    let faults: Vec<(u8, &str, Option<u8>)> =
+        Fault::ALL.iter().map(|f| (f.to_raw(), f.name(), f.reaction().stop_category())).collect();
+    assert_eq!(
+        faults,
+        [
+            (0, "overrun", Some(0)),
+            (1, "non_finite", Some(0)),
+            (2, "sensor_timeout", Some(0)),
+            (3, "drive_fault", Some(0)),
+            (4, "heartbeat_timeout", Some(0)),
+            (5, "bus_error", Some(0)),
+            (6, "bus_io", Some(0)),
+            (7, "protective_stop", Some(2)),
+            (8, "supervisor_lost", Some(1)),
+            (9, "rom_soft", None),
+            (10, "rom_hard", Some(0)),
+            (11, "over_speed", Some(0)),
+            (12, "interaction_torque", Some(1)),
+            (13, "following_error", Some(2)),
+            (14, "encoder_disagreement", Some(0)),
+            (15, "encoder_jump", Some(0)),
+            (16, "encoder_frozen", Some(0)),
         ]
     );
 }
@@ -349,6 +375,7 @@ fn decoders_never_panic_and_round_trip() {
             (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (Fault::try_from(raw).is_ok(), raw <= 16),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
@@ -357,7 +384,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

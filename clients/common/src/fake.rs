@@ -7,8 +7,9 @@
 //! to 1, a `daemon_started` event), alter samples with a mutator, and inspect the commands and
 //! heartbeats it received.
 //!
-//! Command semantics (a small model of exod's): protocol mismatch, unknown kind or
-//! controller, and a joint that does not exist are rejected; `set_gains` with a non-finite
+//! Command semantics (a small model of exod's): protocol mismatch (except for `stop` and
+//! `disable`), unknown kind or controller, a joint that does not exist, and `all` for
+//! `set_controller`/`set_gains` are rejected; `set_gains` with a non-finite
 //! value is rejected with `not_finite`, with no gains with `out_of_bounds`; `enable` while the
 //! mode is `fault` is rejected with `fault_active`; everything else is accepted. `enable` →
 //! mode enabled, joints tracking; `disable`/`stop` → disabled; `reset_fault` clears
@@ -324,13 +325,18 @@ impl Model {
         let id = cmd.request_id;
         let origin = cmd.origin_lossy().into_owned();
         let reject = |code: ReasonCode, text: &str| CommandReply::reject(id, code, text);
-        if !cmd.has_current_protocol() {
+        let toward_safety = matches!(cmd.kind(), Ok(CommandKind::Stop | CommandKind::Disable));
+        if !toward_safety && !cmd.has_current_protocol() {
             return reject(ReasonCode::ProtocolMismatch, "protocol version differs");
         }
         let kind = match cmd.kind() {
             Ok(k) => k,
             Err(e) => return reject(ReasonCode::UnknownCommand, &e.to_string()),
         };
+        let one_law = matches!(kind, CommandKind::SetController | CommandKind::SetGains);
+        if one_law && cmd.joint == ALL_JOINTS {
+            return reject(ReasonCode::BadJoint, "one joint's law: give its index, not all");
+        }
         let Some(joints) = self.joints_addressed(cmd.joint) else {
             return reject(ReasonCode::BadJoint, &format!("no joint {}", cmd.joint));
         };

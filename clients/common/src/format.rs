@@ -2,8 +2,8 @@
 //! payloads and every computation stay in SI.
 
 use exo_ipc_types::{
-    CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, Percentiles, ReasonCode,
-    StateSample,
+    CommandReply, Controller, DaemonMode, Event, EventKind, Fault, GainId, JointMode, JointState, Percentiles,
+    ReasonCode, StateSample,
 };
 
 /// Radians → degrees.
@@ -41,13 +41,18 @@ pub fn fault_bit_list(bits: u64) -> Vec<u32> {
     (0..64).filter(|b| bits & (1u64 << b) != 0).collect()
 }
 
-/// `none`, or e.g. `0x5 (bits 0, 2)`.
+/// The fault table's name of fault bit `bit` (`interaction_torque`), or `unknown(N)`.
+pub fn fault_name(bit: u32) -> String {
+    Fault::from_bit(bit).map(|f| f.name().to_owned()).unwrap_or_else(|| format!("unknown({bit})"))
+}
+
+/// `none`, or e.g. `0x1004 (sensor_timeout, interaction_torque)`.
 pub fn fault_text(bits: u64) -> String {
     if bits == 0 {
         return "none".into();
     }
-    let list: Vec<String> = fault_bit_list(bits).iter().map(u32::to_string).collect();
-    format!("{bits:#x} (bit{} {})", if list.len() == 1 { "" } else { "s" }, list.join(", "))
+    let names: Vec<String> = fault_bit_list(bits).into_iter().map(fault_name).collect();
+    format!("{bits:#x} ({})", names.join(", "))
 }
 
 /// A duration in ns as `850 ns`, `12.3 µs`, `1.25 ms` or `2.000 s`.
@@ -154,7 +159,7 @@ pub fn event_line(e: &Event) -> String {
             Some(r) => s.push_str(&format!(" {}", r.name())),
             None => s.push_str(&format!(" reason {}", e.code)),
         },
-        Ok(EventKind::FaultRaised | EventKind::FaultCleared) => s.push_str(&format!(" fault {}", e.code)),
+        Ok(EventKind::FaultRaised | EventKind::FaultCleared) => s.push_str(&format!(" {}", fault_name(e.code))),
         _ => {}
     }
     let changes =
@@ -207,8 +212,9 @@ mod tests {
     #[test]
     fn faults_and_durations_read_well() {
         assert_eq!(fault_text(0), "none");
-        assert_eq!(fault_text(1 << 3), "0x8 (bit 3)");
-        assert_eq!(fault_text(0b101), "0x5 (bits 0, 2)");
+        assert_eq!(fault_text(1 << 3), "0x8 (drive_fault)");
+        assert_eq!(fault_text(0b101), "0x5 (overrun, sensor_timeout)");
+        assert_eq!(fault_text(1 << 12 | 1 << 40), "0x10000001000 (interaction_torque, unknown(40))");
         assert_eq!(fmt_ns(850), "850 ns");
         assert_eq!(fmt_ns(12_340), "12.3 µs");
         assert_eq!(fmt_ns(1_250_000), "1.25 ms");
@@ -253,6 +259,14 @@ mod tests {
         let mut e = Event::new(EventKind::CommandRejected);
         e.code = 3;
         assert_eq!(event_line(&e), "#0 command_rejected not_finite");
+        let mut e = Event::new(EventKind::FaultRaised);
+        e.code = Fault::InteractionTorque.bit_index();
+        e.set_origin("safety");
+        e.set_reason(Fault::InteractionTorque.meaning());
+        assert_eq!(
+            event_line(&e),
+            format!("#0 fault_raised interaction_torque by safety ({})", Fault::InteractionTorque.meaning())
+        );
         let mut e = Event::new(EventKind::ModeChanged);
         e.new_value = f64::NAN;
         assert!(event_line(&e).ends_with("disabled → NaN"), "{}", event_line(&e));

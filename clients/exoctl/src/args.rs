@@ -16,6 +16,15 @@ pub fn parse_joint(s: &str) -> Result<u8, String> {
     }
 }
 
+/// A joint index `0..MAX_JOINTS`, not `all`: for the commands that address one joint's law
+/// (set-controller, set-gains), as exod requires.
+pub fn parse_one_joint(s: &str) -> Result<u8, String> {
+    if s.eq_ignore_ascii_case("all") {
+        return Err("this command addresses one joint's law: give its index, not 'all'".into());
+    }
+    parse_joint(s)
+}
+
 /// `NAME=VALUE` with `NAME` a [`GainId`] name (case-insensitive, `-` = `_`) and `VALUE` a
 /// finite number (`f64` syntax). NaN, infinities and overflowing literals are rejected.
 pub fn parse_gain(s: &str) -> Result<(GainId, f64), String> {
@@ -77,6 +86,9 @@ mod tests {
         assert!(parse_joint("6").is_err());
         assert!(parse_joint("-1").is_err());
         assert!(parse_joint("knee").is_err());
+        assert_eq!(parse_one_joint("3"), Ok(3));
+        assert!(parse_one_joint("all").unwrap_err().contains("one joint"));
+        assert!(parse_one_joint("6").is_err());
     }
 
     #[test]

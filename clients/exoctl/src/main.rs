@@ -10,7 +10,7 @@ use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root
 use exo_client_common::format::reply_text;
 use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
-use exoctl::args::{check_gains, parse_gain, parse_joint, parse_timeout};
+use exoctl::args::{check_gains, parse_gain, parse_joint, parse_one_joint, parse_timeout};
 use exoctl::status;
 
 const EXIT_REJECTED: u8 = 1;
@@ -60,8 +60,8 @@ enum Cmd {
     Stop,
     /// Switch a joint's control law.
     SetController {
-        /// Joint index or `all`.
-        #[arg(value_parser = parse_joint)]
+        /// Joint index (each joint has its own law).
+        #[arg(value_parser = parse_one_joint)]
         joint: u8,
         /// pd, smc or sosmcc.
         #[arg(value_parser = parse_controller)]
@@ -69,8 +69,8 @@ enum Cmd {
     },
     /// Set gains (all-or-nothing; exod checks them again), e.g. `set-gains 0 k1=18 k2=24`.
     SetGains {
-        /// Joint index or `all`.
-        #[arg(value_parser = parse_joint)]
+        /// Joint index (each joint has its own gains, checked against its own model).
+        #[arg(value_parser = parse_one_joint)]
         joint: u8,
         /// NAME=VALUE pairs; names: k1 k2 k3 surface_z surface_omega_p observer_bandwidth1
         /// observer_bandwidth2 kp1 kd1 kp2 kd2 ks. Values SI, finite.
@@ -234,9 +234,13 @@ mod tests {
         assert_eq!(cmd.gains().len(), 2);
         assert_eq!((cmd.gains()[1].id(), cmd.gains()[1].value), (Ok(GainId::K2), 24.5));
 
-        let c = parse(&["set-controller", "all", "SOSMCC"]).unwrap();
+        let c = parse(&["set-controller", "1", "SOSMCC"]).unwrap();
         let cmd = build(&c.command).unwrap().unwrap();
-        assert_eq!((cmd.joint, cmd.controller()), (ALL_JOINTS, Ok(Controller::Sosmcc)));
+        assert_eq!((cmd.joint, cmd.controller()), (1, Ok(Controller::Sosmcc)));
+        // exod refuses `all` for a law command; so does exoctl, before sending.
+        assert!(parse(&["set-controller", "all", "pd"]).is_err());
+        assert!(parse(&["set-gains", "all", "k1=18"]).is_err());
+        assert_eq!(build(&parse(&["enable"]).unwrap().command).unwrap().unwrap().joint, ALL_JOINTS);
 
         let c = parse(&["--timeout", "250ms", "enable", "--joint", "1"]).unwrap();
         assert_eq!(c.timeout, Duration::from_millis(250));

@@ -3,7 +3,7 @@
 use serde::Serialize;
 
 use exo_client_common::format::{
-    controller_name, fault_bit_list, joint_line, joint_mode_name, mode_name, sample_header, timing_text,
+    controller_name, fault_bit_list, fault_name, joint_line, joint_mode_name, mode_name, sample_header, timing_text,
 };
 use exo_client_common::json::{Num, TimingJson};
 use exo_ipc_types::StateSample;
@@ -35,6 +35,15 @@ pub struct JointStatus {
     pub non_finite: bool,
 }
 
+/// One latched fault in `status --json`: its bit and the fault table's name.
+#[derive(Debug, Serialize)]
+pub struct FaultStatus {
+    /// Bit index in `fault_bits` (the fault code).
+    pub bit: u32,
+    /// `interaction_torque`, ... (exo_ipc_types::Fault), `unknown(N)` for a bit it lacks.
+    pub name: String,
+}
+
 /// The `status --json` object.
 #[derive(Debug, Serialize)]
 pub struct Status {
@@ -50,8 +59,8 @@ pub struct Status {
     pub no_rt: bool,
     /// Raw fault word.
     pub fault_bits: u64,
-    /// Indices of the set fault bits.
-    pub faults: Vec<u32>,
+    /// The latched faults, by bit.
+    pub faults: Vec<FaultStatus>,
     /// Loop timing.
     pub timing: TimingJson,
     /// The joints.
@@ -67,7 +76,10 @@ impl From<&StateSample> for Status {
             mode: mode_name(s.mode),
             no_rt: s.is_no_rt(),
             fault_bits: s.fault_bits,
-            faults: fault_bit_list(s.fault_bits),
+            faults: fault_bit_list(s.fault_bits)
+                .into_iter()
+                .map(|bit| FaultStatus { bit, name: fault_name(bit) })
+                .collect(),
             timing: (&s.timing).into(),
             joints: s
                 .joints()
@@ -135,7 +147,7 @@ mod tests {
     fn json_has_mode_faults_joints_and_timing() {
         let v: serde_json::Value = serde_json::from_str(&json(&sample())).unwrap();
         assert_eq!(v["mode"], "enabled");
-        assert_eq!(v["faults"], serde_json::json!([2]));
+        assert_eq!(v["faults"], serde_json::json!([{"bit": 2, "name": "sensor_timeout"}]));
         assert_eq!(v["timing"]["overruns"], 3);
         let j = &v["joints"][0];
         assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
@@ -146,7 +158,7 @@ mod tests {
     #[test]
     fn text_shows_degrees_and_the_controller() {
         let t = text(&sample());
-        assert!(t.contains("mode enabled") && t.contains("bit 2"), "{t}");
+        assert!(t.contains("mode enabled") && t.contains("faults 0x4 (sensor_timeout)"), "{t}");
         assert!(t.contains("joint 0: smc"), "{t}");
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");

@@ -37,6 +37,12 @@ fn non_finite_or_garbage_gains_are_rejected_locally_with_status_2_before_sending
     assert!(text(&out.stderr).contains("twice"));
     let out = exoctl(&ns, &["set-controller", "9", "pd"]);
     assert_eq!(out.status.code(), Some(2));
+    // exod refuses `all` for one joint's law (daemon/src/desk.rs): exoctl agrees, locally.
+    for args in [&["set-gains", "all", "k1=18"][..], &["set-controller", "all", "pd"]] {
+        let out = exoctl(&ns, args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        assert!(text(&out.stderr).contains("one joint's law"), "{args:?}: {}", text(&out.stderr));
+    }
     // Give a stray request time to arrive: there must be none.
     std::thread::sleep(Duration::from_millis(200));
     assert!(fake.commands().is_empty(), "nothing was sent: {:?}", fake.commands());
@@ -132,12 +138,13 @@ fn status_prints_text_or_a_json_object() {
         s.joints[0].q = 30f64.to_radians();
         s.joints[0].q_r[0] = 31f64.to_radians();
         s.joints[0].e1 = 1f64.to_radians();
-        s.fault_bits = 1 << 4;
+        s.fault_bits = 1 << 4 | 1 << 12;
     });
     let out = exoctl(&ns, &["status"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let t = text(&out.stdout);
-    assert!(t.contains("mode disabled") && t.contains("bit 4") && t.contains("NO REAL-TIME"), "{t}");
+    assert!(t.contains("mode disabled") && t.contains("NO REAL-TIME"), "{t}");
+    assert!(t.contains("faults 0x1010 (heartbeat_timeout, interaction_torque)"), "{t}");
     assert!(t.contains("joint 0: sosmcc disabled, q 30.000°, q_r 31.000°, error 1.000°"), "{t}");
     assert!(t.contains("joint 1: sosmcc"), "{t}");
     assert!(t.contains("wake latency p50 8.0 µs"), "{t}");
@@ -146,7 +153,10 @@ fn status_prints_text_or_a_json_object() {
     assert_eq!(out.status.code(), Some(0));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("a JSON object");
     assert_eq!(v["mode"], "disabled");
-    assert_eq!(v["faults"], serde_json::json!([4]));
+    assert_eq!(
+        v["faults"],
+        serde_json::json!([{"bit": 4, "name": "heartbeat_timeout"}, {"bit": 12, "name": "interaction_torque"}])
+    );
     assert_eq!(v["no_rt"], true);
     assert_eq!(v["joints"].as_array().unwrap().len(), 2);
     assert!((v["joints"][0]["q"].as_f64().unwrap() - 30f64.to_radians()).abs() < 1e-12);

@@ -7,7 +7,7 @@ use exo_client_common::command::CommandSender;
 use exo_client_common::connect::Bus;
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_ipc_types::bus::Namespace;
-use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, JointMode, StateSample};
+use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, Fault, JointMode, StateSample};
 use exo_monitor::app::{Action, App, Key};
 use exo_monitor::ui::{render, NOT_RUNNING};
 use ratatui::backend::TestBackend;
@@ -92,6 +92,24 @@ fn live_view_shows_values_controller_mode_timing_and_plots() {
     assert!(!text.contains(NOT_RUNNING));
     // The plots are drawn (braille dots), not empty boxes.
     assert!(text.chars().any(|c| ('\u{2801}'..='\u{28FF}').contains(&c)), "no plotted points");
+}
+
+/// Faults are shown by the fault table's names, in the header and in the event list.
+#[test]
+fn faults_are_named_from_the_fault_table() {
+    let now = Instant::now();
+    let mut app = App::new(false, "exo");
+    let mut s = synthetic(1);
+    s.set_mode(DaemonMode::Fault);
+    s.fault_bits = Fault::InteractionTorque.mask() | Fault::SupervisorLost.mask();
+    app.on_sample(&s, now);
+    let mut e = Event::new(EventKind::FaultRaised);
+    e.sequence = 4;
+    e.code = Fault::InteractionTorque.bit_index();
+    app.on_event(&e);
+    let text = screen(&app, now, 140, 42);
+    assert!(text.contains("faults 0x1100 (supervisor_lost, interaction_torque)"), "{text}");
+    assert!(text.contains("fault_raised interaction_torque"), "{text}");
 }
 
 #[test]

@@ -116,7 +116,14 @@ impl Watch {
         }
         self.silent = true;
         let mode = self.prev.as_ref().map(|p| DaemonMode::from_raw(p.mode));
-        let torque_possible = !matches!(mode, Some(Ok(DaemonMode::Disabled | DaemonMode::Fault)));
+        // In `fault` exod may still drive the knee (a stop-category-2 hold, transparency, a
+        // fault's ramp): the torque it last commanded says so.
+        let driving = self.prev.as_ref().is_some_and(|p| p.joints().iter().any(|j| j.torque_command != 0.0));
+        let torque_possible = match mode {
+            Some(Ok(DaemonMode::Disabled)) => false,
+            Some(Ok(DaemonMode::Fault)) => driving,
+            _ => true,
+        };
         if torque_possible && self.latch.is_none() {
             self.latch = Some(format!(
                 "state deadline missed: no sample from exod for {} ms (deadline {} ms) with mode {}",
@@ -475,6 +482,20 @@ mod tests {
         let f = w.on_tick(t0 + Duration::from_millis(200)).unwrap();
         assert!(matches!(f, Finding::DeadlineMissed { torque_possible: true, .. }));
         assert!(w.latch().unwrap().contains("deadline missed"), "{:?}", w.latch());
+
+        // A fault that still drives the knee (exod's stop-category-2 hold) may have torque on.
+        for (torque, possible) in [(0.0, false), (2.5, true)] {
+            let mut w = Watch::new(env(), Duration::from_millis(50), None);
+            let mut s = sample(1, 0.3, DaemonMode::Fault);
+            s.joints[0].torque_command = torque;
+            w.on_sample(&s, t0);
+            let f = w.on_tick(t0 + Duration::from_millis(80)).unwrap();
+            assert!(
+                matches!(f, Finding::DeadlineMissed { torque_possible, .. } if torque_possible == possible),
+                "{torque}"
+            );
+            assert_eq!(w.latch().is_some(), possible);
+        }
     }
 
     #[test]

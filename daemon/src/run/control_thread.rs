@@ -65,7 +65,9 @@ pub(super) fn control_thread<R: Rig>(
             stopping = true;
             lp.begin_stop(&mut sink, &origin_bytes("shutdown"));
         }
-        lp.cycle(wake, &mut sink, &mut sample);
+        // The sample's time is the cycle's scheduled start, not the wake-up: consumers (the
+        // supervisor, the logger) divide by it, and a late wake is already in the timing stats.
+        lp.cycle(deadline, &mut sink, &mut sample);
         let cycles = shared.rt_cycles.fetch_add(1, Ordering::Relaxed) + 1;
         if cycles == WARMUP_CYCLES {
             // The one getrusage of the loop's life, at the end of warm-up: the baseline.
