@@ -10,6 +10,8 @@ use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use std::path::PathBuf;
 use std::process::{Child, Command as Process, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 fn exod() -> Process {
@@ -92,6 +94,7 @@ fn state_stream_commands_and_sigterm() {
     let (mut first, mut last, mut gaps, mut count) = (None, 0u64, 0u64, 0u64);
     let mut commands_done = false;
     let mut last_sample = None;
+    let mut times = Vec::new();
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(4) {
         while let Some(s) = sub.receive().unwrap() {
@@ -103,6 +106,7 @@ fn state_stream_commands_and_sigterm() {
             last = s.sequence;
             count += 1;
             last_sample = Some(*s);
+            times.push((s.sequence, s.monotonic_ns, s.timing.overruns));
         }
         if !commands_done && count > 500 {
             commands_done = true;
@@ -137,11 +141,24 @@ fn state_stream_commands_and_sigterm() {
                     .with_request_id(5),
             );
             assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint));
+            // Every command checks its joint; a law command wants one joint; no gain twice.
+            let r = wait_reply(&client, Command::new(CommandKind::Enable).with_joint(5).with_request_id(6));
+            assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "enable --joint 5: {}", r.reason_text());
+            let mut all = Command::new(CommandKind::SetGains).with_joint(exo_ipc_types::ALL_JOINTS).with_request_id(7);
+            all.push_gain(GainId::Kp1, 30.0).unwrap();
+            let r = wait_reply(&client, all);
+            assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "set-gains all: {}", r.reason_text());
+            let mut twice = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(8);
+            twice.push_gain(GainId::Kp1, 30.0).unwrap();
+            twice.push_gain(GainId::Kp1, 31.0).unwrap();
+            let r = wait_reply(&client, twice);
+            assert_eq!(r.reason_code(), Ok(ReasonCode::Malformed), "{}", r.reason_text());
         }
         std::thread::sleep(Duration::from_millis(2));
     }
     assert!(commands_done, "exod published fewer than 500 samples in 4 s");
     assert!(count >= 2900 && gaps == 0, "received {count} samples with {gaps} gaps");
+    assert_sample_time_is_the_scheduled_start(&times);
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(0), "exit after SIGTERM");
@@ -152,6 +169,21 @@ fn state_stream_commands_and_sigterm() {
     assert_eq!(s.mode(), Ok(DaemonMode::Disabled), "fault bits {:#x}", s.fault_bits);
     assert_eq!(s.joints()[0].torque_command, 0.0, "torque in the last sample");
     assert!(s.no_rt != 0, "--no-rt is marked in the state");
+}
+
+/// `StateSample::monotonic_ns` is the cycle's scheduled start: a whole number of periods after
+/// the first sample's, and from one sample to the next exactly one period plus the periods the
+/// loop counted as missed at the end of the earlier cycle (its `overruns` minus the one before).
+/// A wake-up time (main before protocol 3) is late by a varying latency and fails both.
+fn assert_sample_time_is_the_scheduled_start(times: &[(u64, u64, u64)]) {
+    let period = (exo_daemon::config::Config::default_config().control_loop.period_s * 1e9).round() as u64;
+    let (_, t0, _) = times[0];
+    for w in times.windows(3) {
+        let [(_, _, o_a), (seq_b, t_b, o_b), (seq_c, t_c, _)] = [w[0], w[1], w[2]];
+        assert_eq!((t_b - t0) % period, 0, "sample {seq_b}: {} ns after the first is not whole periods", t_b - t0);
+        assert!(seq_c == seq_b + 1, "contiguous samples");
+        assert_eq!(t_c - t_b, period * (1 + o_b - o_a), "samples {seq_b} -> {seq_c}: {} ns apart", t_c - t_b);
+    }
 }
 
 /// Without real-time privileges and without --no-rt, exod refuses to start and names the limit.
@@ -262,51 +294,109 @@ fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
     eprintln!("cleanup reported by exod: {}", text.contains("dead iceoryx2 node"));
 }
 
-/// exod stops on its own when the supervisor's heartbeat stops while the drive is enabled: a
-/// latched supervisor-lost fault (controlled stop), with no supervisor process involved.
+/// The cycles of the stop-category-1 ramp in the shipped config (`loop.stop_ramp_s` / period).
+fn ramp_cycles() -> usize {
+    let c = exo_daemon::config::Config::default_config();
+    (c.control_loop.stop_ramp_s / c.control_loop.period_s).round() as usize
+}
+
+/// Case 19: exod stops on its own when the supervisor's heartbeat stops while the drive is
+/// enabled, with no supervisor process involved. The reaction: the supervisor-lost fault alone,
+/// latched no earlier than `ipc.supervisor_timeout_s` after the last beat, and the cycle that
+/// latches it already ramps (the heartbeat timeout, then the next cycle); a real ramp over
+/// `loop.stop_ramp_s` (non-zero, strictly falling), then zero torque, mode fault. Restart:
+/// enable is refused while it is latched, reset-fault clears it (drives still disabled), and
+/// with the supervisor beating again enable runs the knee again.
 #[test]
-fn supervisor_heartbeat_loss_stops_the_drive() {
+fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_enable() {
     let (cfg, ns) = config("hb", |t| t);
-    let mut child = spawn(&["--no-rt"], &cfg);
+    let timeout_ns = (exo_daemon::config::Config::default_config().ipc.supervisor_timeout_s * 1e9) as u64;
+    let mut child = Running(spawn(&["--no-rt"], &cfg));
     let node = bus::create_node("exod-test-hb").unwrap();
-    let start = Instant::now();
-    let sub = loop {
-        match bus::open_state_subscriber(&node, &ns, 4096) {
-            Ok(s) => break s,
-            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
-            Err(e) => panic!("{e}"),
-        }
-    };
+    let sub = open_state(&node, &ns);
+    let client = bus::open_command_client(&node, &ns).unwrap();
     let hb = bus::open_heartbeat_publisher(&node, &ns).unwrap();
+    let mut seen = Vec::new();
     let mut beat = exo_ipc_types::SupervisorHeartbeat::new();
     beat.healthy = 1;
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_millis(1500) {
+    // Beats at 100 Hz as exo-supervisor sends them, stamped and echoing exod's latest sample.
+    let mut send_beat = |seen: &[StateSample]| {
         beat.sequence += 1;
+        beat.monotonic_ns = now_ns();
+        beat.last_seen_exod_sequence = seen.last().map_or(0, |s| s.sequence);
         hb.send_copy(beat).unwrap();
+        beat.monotonic_ns
+    };
+    let mut last_beat = 0;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(1500) || seen.len() < 300 {
+        collect_until(&sub, &mut seen, Duration::ZERO, |_| true);
+        last_beat = send_beat(&seen);
+        std::thread::sleep(Duration::from_millis(10));
+        assert!(t0.elapsed() < Duration::from_secs(20), "exod publishes nothing");
+    }
+    collect_until(&sub, &mut seen, Duration::ZERO, |_| true);
+    let before = *seen.last().unwrap();
+    assert_eq!((before.fault_bits, before.mode()), (0, Ok(DaemonMode::Enabled)), "no fault while the supervisor beats");
+    assert!(before.joints()[0].torque_command != 0.0, "the knee is driven");
+
+    // The supervisor dies: no beat after `last_beat`.
+    let from = seen.len();
+    let n = ramp_cycles();
+    let lost = 1 << fault::SUPERVISOR_LOST;
+    let done = |s: &[StateSample]| {
+        s[from..].iter().position(|x| x.fault_bits != 0).is_some_and(|at| s.len() > from + at + n + 20)
+    };
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(30), done), "no supervisor-lost ramp");
+    let at = from + seen[from..].iter().position(|s| s.fault_bits != 0).unwrap();
+    let (prev, hit) = (seen[at - 1], seen[at]);
+    assert_eq!(hit.fault_bits, lost, "the supervisor-lost fault alone");
+    assert_eq!(hit.mode(), Ok(DaemonMode::Fault));
+    let reaction_ns = hit.monotonic_ns - last_beat;
+    assert!(reaction_ns >= timeout_ns, "latched {reaction_ns} ns after the last beat, before the timeout");
+    assert_eq!(gaps(&seen[at - 1..at + n + 1]), 0, "every cycle of the ramp seen");
+    let from_torque = prev.joints()[0].torque_command;
+    assert!(from_torque != 0.0);
+    for (k, s) in seen[at..at + n - 1].iter().enumerate() {
+        let t = s.joints()[0].torque_command;
+        let expected = from_torque * (1.0 - (k + 1) as f64 / n as f64);
+        assert!((t - expected).abs() < 1e-9, "ramp cycle {k}: {t} N·m, not {expected}");
+        assert!(t != 0.0 && s.fault_bits == lost, "ramp cycle {k}");
+    }
+    for s in &seen[at + n - 1..] {
+        assert_eq!((s.joints()[0].torque_command, s.fault_bits), (0.0, lost), "after the ramp, cycle {}", s.cycle);
+    }
+    eprintln!(
+        "supervisor lost: latched {:.1} ms after the last beat (timeout {:.0} ms), ramp {n} cycles from {from_torque:.3} N·m",
+        reaction_ns as f64 / 1e6,
+        timeout_ns as f64 / 1e6
+    );
+
+    // Restart: enable refused while latched; reset, then (the supervisor back) enable.
+    let mut id = 0;
+    let mut send = |kind| {
+        id += 1;
+        wait_reply(&client, Command::new(kind).with_origin("exod-test").with_request_id(id))
+    };
+    let r = send(CommandKind::Enable);
+    assert_eq!(r.reason_code(), Ok(ReasonCode::FaultActive), "{}", r.reason_text());
+    let r = send(CommandKind::ResetFault);
+    assert!(r.is_accepted(), "reset-fault: {}", r.reason_text());
+    let n0 = seen.len();
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > n0 + 50));
+    let s = *seen.last().unwrap();
+    assert_eq!((s.mode(), s.fault_bits, s.joints()[0].torque_command), (Ok(DaemonMode::Disabled), 0, 0.0));
+    for _ in 0..5 {
+        send_beat(&seen);
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut last = None;
-    while let Some(s) = sub.receive().unwrap() {
-        last = Some(*s);
-    }
-    assert_eq!(last.map(|s| s.fault_bits), Some(0), "no fault while the supervisor beats");
-    // The supervisor dies.
-    let t1 = Instant::now();
-    let mut faulted = None;
-    while t1.elapsed() < Duration::from_secs(3) && faulted.is_none() {
-        while let Some(s) = sub.receive().unwrap() {
-            if s.fault_bits != 0 {
-                faulted = Some(*s);
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let s = faulted.expect("exod latched a fault after the heartbeat stopped");
-    assert_eq!(s.fault_bits, 1 << exo_daemon::safety::fault::SUPERVISOR_LOST);
-    assert_eq!(s.mode(), Ok(DaemonMode::Fault));
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let r = send(CommandKind::Enable);
+    assert!(r.is_accepted(), "enable with the supervisor back: {}", r.reason_text());
+    let n0 = seen.len();
+    assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > n0 + 20));
+    assert_eq!(seen.last().unwrap().mode(), Ok(DaemonMode::Enabled));
+    signal(&child, Signal::SIGTERM);
+    assert_eq!(child.wait().unwrap().code(), Some(0));
 }
 
 /// Real-time scheduling when the test can have it (root), so that the machine's other load does
@@ -491,22 +581,47 @@ fn a_stalled_process_counts_every_missed_period_and_cuts_the_torque() {
     assert_eq!(child.wait().unwrap().code(), Some(0));
 }
 
-/// Case 17: exod (ordinary scheduling) under `stress-ng --cpu 2` for 4 s. No timing is asserted,
-/// only consistency: the overrun and cycle counts in the last published sample equal the ones
-/// in `--stats-json`; every boundary either ran a cycle or was counted as missed; every sample
-/// showing 10 or more consecutive overruns also shows the latched overrun fault and zero torque;
-/// and a latched overrun fault was preceded by such a run (when the stream has no gap).
+/// Loads every CPU of the machine from this process (one spinning thread per CPU, as
+/// `stress-ng --cpu N` would) until dropped.
+struct CpuHogs(Arc<AtomicBool>, Vec<std::thread::JoinHandle<()>>);
+
+impl CpuHogs {
+    fn start() -> CpuHogs {
+        let stop = Arc::new(AtomicBool::new(false));
+        let n = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let hogs = (0..n)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut x = 1u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                    }
+                })
+            })
+            .collect();
+        CpuHogs(stop, hogs)
+    }
+}
+
+impl Drop for CpuHogs {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+        for h in self.1.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Case 17: exod (ordinary scheduling) with every CPU loaded by spinning threads for 4 s, and
+/// in the middle of it a 40 ms stall (SIGSTOP) that always makes a run of missed periods past
+/// the limit, so the cut is exercised in every run (the load alone may or may not reach it).
+/// No timing is asserted, only consistency: the overrun and cycle counts in the last published
+/// sample equal the ones in `--stats-json`; every boundary either ran a cycle or was counted as
+/// missed; the overrun fault latched, and every sample showing 10 or more consecutive overruns
+/// also shows the latched overrun fault and zero torque.
 #[test]
 fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
-    let has_stress = Process::new("stress-ng").arg("--version").output().is_ok_and(|o| o.status.success());
-    if !has_stress {
-        eprintln!(
-            "\n!!!!!!!! stress-ng is NOT installed: fault-injection case 17 (CPU stress) was NOT RUN.\n\
-             !!!!!!!! apt-get install stress-ng; EXO_REQUIRE_STRESS=1 turns this into a failure.\n"
-        );
-        assert_ne!(std::env::var("EXO_REQUIRE_STRESS").as_deref(), Ok("1"), "EXO_REQUIRE_STRESS=1: stress-ng missing");
-        return;
-    }
     let (cfg, ns) = config("stress", overrun_stop_at(10));
     let stats = std::env::temp_dir().join(format!("exod-stress-{}.json", std::process::id()));
     let duration_s = 5u64;
@@ -516,24 +631,30 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
     let sub = open_state(&node, &ns);
     let mut seen = Vec::new();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| !s.is_empty()));
-    let mut stress = Process::new("stress-ng")
-        .args(["--cpu", "2", "--timeout", "4s", "--quiet"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("stress-ng starts");
+    let mut hogs = Some(CpuHogs::start());
+    let t0 = Instant::now();
+    let mut stalled = false;
     let status = loop {
         while let Some(s) = sub.receive().unwrap() {
             seen.push(*s);
+        }
+        if !stalled && t0.elapsed() > Duration::from_secs(2) {
+            signal(&child, Signal::SIGSTOP);
+            std::thread::sleep(Duration::from_millis(40));
+            signal(&child, Signal::SIGCONT);
+            stalled = true;
+        }
+        if t0.elapsed() > Duration::from_secs(4) {
+            hogs = None;
         }
         if let Some(st) = child.try_wait().unwrap() {
             break st;
         }
         std::thread::sleep(Duration::from_millis(2));
     };
-    let _ = stress.kill();
-    let _ = stress.wait();
-    std::thread::sleep(Duration::from_millis(100));
+    drop(hogs);
+    assert!(stalled, "exod ended before the stall");
+    // Whatever exod published before it exited is in the subscriber's queue.
     while let Some(s) = sub.receive().unwrap() {
         seen.push(*s);
     }
@@ -552,21 +673,18 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
     );
     let limit = 10;
     let max_run = seen.iter().map(|s| s.timing.consecutive_overruns).max().unwrap();
-    for s in seen.iter().filter(|s| s.timing.consecutive_overruns >= limit) {
+    assert!(max_run >= 35, "a 40 ms stall is ~40 missed periods in a row, the longest run was {max_run}");
+    let over: Vec<_> = seen.iter().filter(|s| s.timing.consecutive_overruns >= limit).collect();
+    assert!(!over.is_empty(), "a sample shows the run past the limit");
+    for s in over {
         assert!(s.fault_bits & OVERRUN != 0, "cycle {}: {limit}+ in a row without the fault", s.cycle);
         assert_eq!(s.joints()[0].torque_command, 0.0, "cycle {}: torque after the cut", s.cycle);
     }
-    let tripped = fault_bits & OVERRUN != 0;
-    if max_run >= limit {
-        assert!(tripped);
-    }
-    let gap_count = gaps(&seen);
-    if tripped && gap_count == 0 {
-        assert!(max_run >= limit, "overrun fault without {limit} in a row in the stream");
-    }
+    assert!(fault_bits & OVERRUN != 0, "the overrun stop latched");
     eprintln!(
-        "stress-ng --cpu 2: {cycles} cycles, {overruns} missed periods, longest run {max_run}, overrun stop: {tripped}, \
-         stream gaps {gap_count}, exod lost_samples {}",
+        "every CPU loaded + a 40 ms stall: {cycles} cycles, {overruns} missed periods, longest run {max_run}, \
+         stream gaps {}, exod lost_samples {}",
+        gaps(&seen),
         st["lost_samples"]
     );
 }
@@ -574,7 +692,8 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
 /// Case 6: a stale command stream. Commands stamped 1 s in the past or 1 s in the future are
 /// rejected as stale (a stale enable does not enable), a replay of an answered request and a
 /// command issued before the last accepted one from the same sender as replayed; a fresh one is
-/// accepted, and an old `stop` still works. The loop runs on: no fault, no sequence gap.
+/// accepted, and an old `stop` still works, as does a 10 s old `disable` of protocol 2. The
+/// loop runs on: no fault, no sequence gap.
 #[test]
 fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
     let (cfg, ns) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
@@ -607,6 +726,10 @@ fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
     assert_eq!(r.reason_code(), Ok(ReasonCode::Replayed), "{}", r.reason_text());
     let r = wait_reply(&client, cmd(CommandKind::Stop, 5, now_ns() - 10_000_000_000));
     assert!(r.is_accepted(), "an old stop still stops: {}", r.reason_text());
+    let mut old_disable = cmd(CommandKind::Disable, 6, now_ns() - 10_000_000_000);
+    old_disable.protocol_version = 2;
+    let r = wait_reply(&client, old_disable);
+    assert!(r.is_accepted(), "an old disable of protocol 2 still disables: {}", r.reason_text());
 
     let n = seen.len();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(5), |s| s.len() > n + 300));
