@@ -10,8 +10,6 @@ trap 'echo "run-all: $((SECONDS - started)) s (exit $?)"' EXIT
 export EXO_PROFILE=ci
 
 need_apt=()
-# The CPU-stress overrun test (safety case 17) loads the machine with stress-ng.
-command -v stress-ng >/dev/null 2>&1 || need_apt+=(stress-ng)
 # libfuzzer-sys (the fuzz targets) compiles libFuzzer's C++.
 command -v c++ >/dev/null 2>&1 || need_apt+=(g++)
 if [ ${#need_apt[@]} -gt 0 ] && [ "$(id -u)" = 0 ]; then
@@ -26,9 +24,11 @@ cargo fmt --all --check
 echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --profile "$EXO_PROFILE" -- -D warnings
 echo "== cargo test"
-EXO_REQUIRE_STRESS=1 cargo test --workspace --profile "$EXO_PROFILE"
+cargo test --workspace --profile "$EXO_PROFILE"
 echo "== systemd units"
 bash tests/systemd/verify.sh
+echo "== skipped checks are counted as skipped"
+bash tests/skip-accounting.sh
 echo "== vcan loopback suite"
 bash tests/vcan/run.sh
 echo "== fuzz (${FUZZ_SECONDS:-10} s per target)"

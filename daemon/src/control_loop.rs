@@ -67,6 +67,15 @@ pub struct RtReply {
     pub text: &'static str,
 }
 
+/// Time constant of the torque average a ramp starts from, s. A chattering law (SMC, at the
+/// torque limit) or a limit-cycling one (PD) has no meaningful instantaneous torque: a ramp from
+/// one of its peaks holds that peak for seconds, winds the spring and swings the shank past its
+/// range. Over 20 ms SMC's chatter still averages ±1.5 N·m off the holding torque (the shank
+/// swung to -15°); over 100 ms it is within the gravity torque's own change at the reference's
+/// speed, and every law's stop from anywhere on the trajectory lowers the knee
+/// (daemon/tests/control_loop.rs::a_controlled_stop_lowers_the_knee_under_every_law).
+pub const RAMP_START_SMOOTHING_S: f64 = 0.1;
+
 /// One joint's runtime state.
 #[derive(Clone, Copy, Debug)]
 struct Joint {
@@ -77,6 +86,8 @@ struct Joint {
     hold: f64,
     last: Output,
     torque: f64,
+    /// The written torque low-passed over [`RAMP_START_SMOOTHING_S`]: where a ramp starts.
+    smoothed_torque: f64,
     /// The stop-category-2 hold law (the cascade PD of the joint's configuration file, built
     /// at start and never retuned over IPC), ready to be switched to without allocating.
     hold_law: AnyController,
@@ -120,6 +131,8 @@ pub struct ControlLoop<R: Rig> {
     period: f64,
     /// Cycles of a torque ramp (`loop.stop_ramp_s` / period, at least 1).
     ramp_cycles: u32,
+    /// Per-cycle factor of the torque's low-pass (time constant [`RAMP_START_SMOOTHING_S`]).
+    smoothing: f64,
     torque_limits: Vec<f64>,
     joints: Vec<Joint>,
     readings: Vec<JointReading>,
@@ -154,6 +167,7 @@ impl<R: Rig> ControlLoop<R> {
             rig,
             period: dt,
             ramp_cycles: ((config.control_loop.stop_ramp_s / dt).round() as u32).max(1),
+            smoothing: (-dt / RAMP_START_SMOOTHING_S).exp(),
             torque_limits: config.joints.iter().map(|j| j.torque_limit_nm).collect(),
             joints,
             readings: vec![JointReading::default(); n],
@@ -291,15 +305,15 @@ impl<R: Rig> ControlLoop<R> {
     fn cut(&mut self) {
         self.drive = Drive::Off;
         self.torques.fill(0.0);
-        self.joints.iter_mut().for_each(|j| j.torque = 0.0);
+        self.joints.iter_mut().for_each(|j| (j.torque, j.smoothed_torque) = (0.0, 0.0));
         let _ = self.rig.write(&self.torques);
         let _ = self.rig.set_enabled(false);
     }
 
-    /// Stop category 1: ramp from the torques last written.
+    /// Stop category 1: ramp from the torque the drive has been applying (its 20 ms average).
     fn start_ramp(&mut self) {
         for (from, j) in self.ramp_from.iter_mut().zip(&self.joints) {
-            *from = j.torque;
+            *from = j.smoothed_torque;
         }
         self.drive = Drive::Ramp { done: 0 };
     }
@@ -591,6 +605,7 @@ impl<R: Rig> ControlLoop<R> {
             };
             let j = &mut self.joints[i];
             j.torque = torque;
+            j.smoothed_torque = self.smoothing * j.smoothed_torque + (1.0 - self.smoothing) * torque;
             self.torques[i] = torque;
             if self.mode == DaemonMode::Enabled && j.trajectory_active {
                 self.squared_error_sum += j.last.terms.e1 * j.last.terms.e1;
@@ -681,6 +696,7 @@ impl Joint {
             hold: 0.0,
             last: Output::default(),
             torque: 0.0,
+            smoothed_torque: 0.0,
             hold_law: j.build(ControllerKind::Pd, dt),
             resume: None,
         }

@@ -429,8 +429,8 @@ fn every_motion_limit_is_checked_in_every_mode_that_drives_the_knee() {
                 }
                 _ => {
                     assert_eq!(hit.reaction, Some(Reaction::Ramp), "{case}");
+                    // The ramp's shape and its start: interaction_and_supervisor_lost_ramp_down_then_disable.
                     assert!(hit.enabled && hit.torque != 0.0, "{case}: a ramp, not a cut");
-                    assert!(hit.torque.abs() < prev.torque.abs(), "{case}: the ramp starts in the detecting cycle");
                 }
             }
             eprintln!("{case}: {wanted:?} in the cycle the reading shows it ({} cycles of the creep)", rows.len() - 1);
@@ -443,21 +443,24 @@ fn ramp_cycles(cfg: &Config) -> usize {
     (cfg.control_loop.stop_ramp_s / cfg.control_loop.period_s).round() as usize
 }
 
-/// `rows[0]` is the cycle that started a stop-category-1 ramp from `from` N·m: a real ramp,
-/// not a cut: non-zero torque falling linearly and strictly in magnitude over `stop_ramp_s`
-/// (the drive enabled all along), then zero and the drive disabled in the ramp's last cycle,
-/// and nothing after.
-fn assert_ramp(cfg: &Config, from: f64, rows: &[Row], case: &str) {
+/// `rows[0]` is the cycle that started a stop-category-1 ramp, `before` the torque written in
+/// the cycle before: a real ramp, not a cut: from the torque the drive was applying (its 100 ms
+/// average, within 1 N·m of `before` here), non-zero and falling linearly and strictly over
+/// `stop_ramp_s` with the drive enabled all along, then zero and the drive disabled in the ramp's
+/// last cycle, and nothing after.
+fn assert_ramp(cfg: &Config, before: f64, rows: &[Row], case: &str) {
     let n = ramp_cycles(cfg);
-    assert!(from.abs() > 0.5, "{case}: the knee was driven before ({from} N·m)");
+    assert!(before.abs() > 0.5, "{case}: the knee was driven before ({before} N·m)");
     assert!(rows.len() > n + 10, "{case}: {} rows for a ramp of {n}", rows.len());
-    let mut previous = from;
+    let first = rows[0].torque;
+    assert!((first - before).abs() < 1.0 && first != 0.0, "{case}: the ramp starts at {first} N·m after {before}");
+    let mut previous = f64::INFINITY;
     for (k, r) in rows[..n - 1].iter().enumerate() {
-        let expected = from * (1.0 - (k + 1) as f64 / n as f64);
+        let expected = first * (n - 1 - k) as f64 / (n - 1) as f64;
         assert!((r.torque - expected).abs() < 1e-9, "{case}: cycle {k} of the ramp: {} N·m, not {expected}", r.torque);
-        assert!(r.torque != 0.0 && r.torque.abs() < previous.abs(), "{case}: cycle {k}: not falling");
+        assert!(r.torque != 0.0 && r.torque.abs() < previous, "{case}: cycle {k}: not falling");
         assert!(r.enabled && r.reaction == Some(Reaction::Ramp), "{case}: cycle {k}: {r:?}");
-        previous = r.torque;
+        previous = r.torque.abs();
     }
     let end = rows[n - 1];
     assert_eq!(end.torque, 0.0, "{case}: zero at the end of the ramp");
@@ -603,32 +606,42 @@ fn a_protective_stop_holds_a_loaded_shank_where_a_ramp_lowers_it() {
     eprintln!("supervisor lost at 40°: the ramp lowered the shank to {end:.1}° in {n} cycles");
 }
 
-/// The controlled stop (`stop_ramp_s`, exod.toml) lowers a loaded shank, it does not drop it:
-/// from the trajectory's top (40°) with the 1 kg load, the knee comes down with every limit
-/// live (the ramp is checked like any mode that drives the knee) and trips none: speed below
-/// `max_velocity_deg_s` with room to spare, never past the soft range of motion; then the drive
-/// is disabled, mode disabled.
+/// The controlled stop (`stop_ramp_s`, exod.toml) lowers the knee, it does not drop it: under
+/// each law, with and without the 1 kg load, stopped at every second of the trajectory, the knee
+/// comes down with every limit live (a ramp is checked like any mode that drives the knee) and
+/// trips none: speed below half of `max_velocity_deg_s`, never past the soft range of motion;
+/// then the drive is disabled, mode disabled.
 #[test]
-fn a_controlled_stop_lowers_a_loaded_shank() {
+fn a_controlled_stop_lowers_the_knee_under_every_law() {
     let cfg = Config::default_config();
-    let (mut lp, mut ev) = loaded_at_40(&cfg);
-    let mut prev = run(&mut lp, &mut ev, 1).joints[0].q;
-    lp.apply(&request(RtCommand::Stop), &mut ev);
-    let (mut peak, mut lowest) = (0.0f64, prev);
-    for _ in 0..3 * ramp_cycles(&cfg) {
-        let r = step(&mut lp, &mut ev);
-        peak = peak.max(((r.q - prev) / cfg.control_loop.period_s).abs());
-        lowest = lowest.min(r.q);
-        prev = r.q;
-        assert_eq!(r.bits, 0, "a fault while lowering: {r:?}");
-    }
-    let (peak, lowest) = (peak.to_degrees(), lowest.to_degrees());
-    eprintln!("controlled stop from 40° with the load: peak {peak:.1}°/s, lowest {lowest:.2}°");
     let l = &cfg.joints[0].limits;
-    assert!(peak < 0.5 * l.max_velocity_deg_s, "peak speed {peak:.1}°/s");
-    assert!(lowest > l.rom_soft_deg[0], "swung to {lowest:.2}°");
-    assert_eq!(lp.mode(), DaemonMode::Disabled);
-    assert!(!lp.rig().is_enabled());
+    for kind in [ControllerKind::Sosmcc, ControllerKind::Pd, ControllerKind::Smc] {
+        for load in [LoadParams::default(), LoadParams { mass: 1.0, distance: 0.4 }] {
+            let (mut peak, mut lowest) = (0.0f64, f64::INFINITY);
+            for stop_s in 1..=13 {
+                let case = format!("{kind:?}, load {} kg, stop at {stop_s} s", load.mass);
+                let (mut lp, mut ev) = started(&cfg, rig_at(&cfg, 0.0, load));
+                let law = cfg.joints[0].build(kind, cfg.control_loop.period_s);
+                lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gain: None }), &mut ev);
+                let mut prev = run(&mut lp, &mut ev, stop_s * 1000).joints[0].q;
+                assert_eq!(lp.fault_bits(), 0, "{case}: before the stop");
+                lp.apply(&request(RtCommand::Stop), &mut ev);
+                for _ in 0..ramp_cycles(&cfg) + 500 {
+                    let r = step(&mut lp, &mut ev);
+                    assert_eq!(r.bits, 0, "{case}: a fault while lowering: {r:?}");
+                    peak = peak.max(((r.q - prev) / cfg.control_loop.period_s).abs());
+                    lowest = lowest.min(r.q);
+                    prev = r.q;
+                }
+                assert_eq!(lp.mode(), DaemonMode::Disabled, "{case}");
+                assert!(!lp.rig().is_enabled(), "{case}");
+            }
+            let (peak, lowest) = (peak.to_degrees(), lowest.to_degrees());
+            eprintln!("controlled stop, {kind:?}, load {} kg: peak {peak:.1}°/s, lowest {lowest:.2}°", load.mass);
+            assert!(peak < 0.5 * l.max_velocity_deg_s, "{kind:?}: peak speed {peak:.1}°/s");
+            assert!(lowest > l.rom_soft_deg[0], "{kind:?}: swung to {lowest:.2}°");
+        }
+    }
 }
 
 /// Case 4: the soft range-of-motion limit makes the joint transparent (drive stays enabled,

@@ -213,27 +213,22 @@ fn refuses_without_privileges() {
     assert!(err.contains("RLIMIT_RTPRIO") && err.contains("--no-rt"), "{err}");
 }
 
-/// The control thread allocates nothing after warm-up; with real-time privileges (memory
-/// locked) it also takes no page faults. Reported by `--stats-json`.
+/// The control thread allocates nothing after warm-up and, its memory locked, takes no page
+/// fault. Reported by `--stats-json`. The page faults are only meaningful with mlockall, so
+/// this needs real-time privileges (root, as tests/run-all.sh runs): without them it fails
+/// rather than pass half-checked.
 #[test]
 fn control_thread_allocates_nothing() {
+    assert!(is_root(), "needs root (SCHED_FIFO, mlockall) to check the page faults: run as root, as CI does");
     let (cfg, _) = config("alloc", |t| t);
     let stats = std::env::temp_dir().join(format!("exod-stats-{}.json", std::process::id()));
-    let rt = is_root();
-    let mut args = vec!["--duration", "2", "--stats-json", stats.to_str().unwrap()];
-    if !rt {
-        args.push("--no-rt");
-    }
+    let args = ["--duration", "2", "--stats-json", stats.to_str().unwrap()];
     let out = exod().arg("run").args(&args).arg("--config").arg(&cfg).output().expect("exod runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
     assert!(s["cycles"].as_u64().unwrap() > 1000, "{s}");
     assert_eq!(s["allocations_in_loop"].as_u64(), Some(0), "{s}");
-    if rt {
-        assert_eq!(s["minor_faults_in_loop"].as_u64(), Some(0), "{s}");
-    } else {
-        eprintln!("not root: page faults are not checked without mlockall");
-    }
+    assert_eq!(s["minor_faults_in_loop"].as_u64(), Some(0), "{s}");
     for k in ["wake_latency_ns", "compute_ns"] {
         for p in ["p50", "p99", "p999", "max"] {
             assert!(s[k][p].as_u64().is_some(), "{k}.{p} in {s}");
@@ -355,11 +350,13 @@ fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_en
     let reaction_ns = hit.monotonic_ns - last_beat;
     assert!(reaction_ns >= timeout_ns, "latched {reaction_ns} ns after the last beat, before the timeout");
     assert_eq!(gaps(&seen[at - 1..at + n + 1]), 0, "every cycle of the ramp seen");
-    let from_torque = prev.joints()[0].torque_command;
-    assert!(from_torque != 0.0);
+    // The ramp starts from the torque the drive was applying (its 100 ms average) and falls
+    // linearly to zero over the ramp's cycles.
+    let from_torque = hit.joints()[0].torque_command;
+    assert!(from_torque != 0.0 && (from_torque - prev.joints()[0].torque_command).abs() < 1.0);
     for (k, s) in seen[at..at + n - 1].iter().enumerate() {
         let t = s.joints()[0].torque_command;
-        let expected = from_torque * (1.0 - (k + 1) as f64 / n as f64);
+        let expected = from_torque * (n - 1 - k) as f64 / (n - 1) as f64;
         assert!((t - expected).abs() < 1e-9, "ramp cycle {k}: {t} N·m, not {expected}");
         assert!(t != 0.0 && s.fault_bits == lost, "ramp cycle {k}");
     }

@@ -71,13 +71,17 @@ fn wait_line(rx: &mpsc::Receiver<String>, needle: &str) {
     }
 }
 
-/// Not a test of its own: with [`VICTIM_PREFIX_ENV`] set, this is the subscriber process that
-/// [`slow_and_killed_subscribers_cost_exod_and_the_logger_nothing`] starts (this test binary
-/// again) and SIGKILLs. It keeps taking samples and always holds as many as it may borrow, so it
-/// dies holding shared-memory slots. Without the variable it returns at once.
+/// Not a test of its own (ignored: libtest lists it as skipped, never as passed): the subscriber
+/// process that [`slow_and_killed_subscribers_cost_exod_and_the_logger_nothing`] starts (this
+/// test binary again, `--ignored --exact subscriber_process`, [`VICTIM_PREFIX_ENV`] set) and
+/// SIGKILLs. It keeps taking samples and always holds as many as it may borrow, so it dies
+/// holding shared-memory slots.
 #[test]
+#[ignore = "the SIGKILLed subscriber of case 18, started by slow_and_killed_subscribers_cost_exod_and_the_logger_nothing"]
 fn subscriber_process() {
-    let Ok(prefix) = std::env::var(VICTIM_PREFIX_ENV) else { return };
+    let prefix = std::env::var(VICTIM_PREFIX_ENV).expect(
+        "run by slow_and_killed_subscribers_cost_exod_and_the_logger_nothing, which sets EXO_TEST_VICTIM_PREFIX",
+    );
     let ns = Namespace::new(prefix).unwrap();
     let node = bus::create_node("exod-test-victim").unwrap();
     let sub = bus::open_state_subscriber(&node, &ns, 64).unwrap();
@@ -171,7 +175,7 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
     }
 
     let mut victim = Process::new(std::env::current_exe().unwrap())
-        .args(["--exact", "subscriber_process", "--nocapture", "--test-threads", "1"])
+        .args(["--ignored", "--exact", "subscriber_process", "--nocapture", "--test-threads", "1"])
         .env(VICTIM_PREFIX_ENV, &prefix)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -188,7 +192,8 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
 
     let status = exod.0.wait().unwrap();
     assert!(status.success(), "exod exit status {status}");
-    std::thread::sleep(Duration::from_millis(500));
+    // The logger drains its subscriber once more when it stops: every sample exod published
+    // before it exited is in that queue.
     kill(&rec.0, nix::sys::signal::Signal::SIGTERM);
     let rec_status = rec.0.wait().unwrap();
     assert!(rec_status.success(), "exo-logger exit status {rec_status}");

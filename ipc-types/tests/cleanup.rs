@@ -76,12 +76,15 @@ impl Drop for KillOnDrop {
     }
 }
 
-/// The child: behaves like exod (node, publishers, server), then waits to be killed.
+/// Not a test of its own (ignored: libtest lists it as skipped, never as passed): the child
+/// that [`sigkilled_daemon_is_cleaned_up`] starts (this test binary again, `--ignored --exact
+/// cleanup_child_entry`, [`CHILD_ENV`] set). It behaves like exod (node, publishers, server),
+/// then waits to be killed.
 #[test]
+#[ignore = "the SIGKILLed child of sigkilled_daemon_is_cleaned_up, started by it"]
 fn cleanup_child_entry() {
-    let Ok(prefix) = std::env::var(CHILD_ENV) else {
-        return; // running as a normal test: nothing to do
-    };
+    let prefix = std::env::var(CHILD_ENV)
+        .expect("run by sigkilled_daemon_is_cleaned_up, which sets EXO_IPC_CLEANUP_CHILD_PREFIX");
     let config = isolated_config(&prefix);
     let ns = Namespace::new("exo").unwrap();
     let node = bus::create_node_with_config("exod", &config).unwrap();
@@ -101,9 +104,6 @@ fn cleanup_child_entry() {
 
 #[test]
 fn sigkilled_daemon_is_cleaned_up() {
-    if std::env::var(CHILD_ENV).is_ok() {
-        return;
-    }
     let prefix = format!("exot{}_", std::process::id());
     let _housekeeping = RemoveGlobalMgmt(&prefix);
     let config = isolated_config(&prefix);
@@ -111,7 +111,7 @@ fn sigkilled_daemon_is_cleaned_up() {
 
     let mut child = KillOnDrop(
         Process::new(std::env::current_exe().unwrap())
-            .args(["--exact", "cleanup_child_entry", "--nocapture", "--test-threads=1"])
+            .args(["--ignored", "--exact", "cleanup_child_entry", "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, &prefix)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())

@@ -21,8 +21,10 @@
 #   5. content checks of the units (Type=notify, WatchdogSec=, LimitRTPRIO=, ... AF_CAN only in
 #      exod and exo-rig-sim), the networkd files (every Section.Key must be known to this
 #      machine's systemd-networkd) and the sysusers/tmpfiles results.
-# Prints PASS/FAIL per check and, as the very last line, `systemd: N passed, M failed`.
-# Exit status 0 only if M == 0 and N > 0.
+# Prints PASS/FAIL/SKIP per check (a SKIP with its reason) and, as the very last line,
+# `systemd: N passed, M failed, K skipped`. Exit status 0 only if M == 0 and N > 0; a skipped
+# check is never counted as passed. EXO_NETWORKD overrides the systemd-networkd binary whose
+# keys the networkd files are checked against (tests/skip-accounting.sh points it nowhere).
 set -uo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -33,11 +35,14 @@ MAX_EXPOSURE="3.0"
 
 PASSED=0
 FAILED=0
+SKIPPED=0
 WORK="$(mktemp -d /tmp/exo-systemd-verify.XXXXXX)"
 trap 'rm -rf "$WORK"' EXIT
 OUT="$WORK/last.out"
 
 pass() { PASSED=$((PASSED + 1)); printf 'PASS  %s\n' "$1"; }
+# skip NAME REASON: the check could not run here.
+skip() { SKIPPED=$((SKIPPED + 1)); printf 'SKIP  %s: %s\n' "$1" "$2"; }
 fail() {
     FAILED=$((FAILED + 1)); printf 'FAIL  %s\n' "$1"
     [ $# -ge 2 ] && [ -s "$2" ] && sed 's/^/      | /' "$2" | head -40
@@ -257,7 +262,7 @@ check "drop-in exod-vcan0-sim.conf pulls in and orders after exo-rig-sim.service
 
 # ---------------------------------------------------------------------------------------------
 say "systemd-networkd files"
-NETWORKD=/lib/systemd/systemd-networkd
+NETWORKD="${EXO_NETWORKD:-/lib/systemd/systemd-networkd}"
 if [ -x "$NETWORKD" ]; then
     strings "$NETWORKD" 2>/dev/null | grep -E '^[A-Z][A-Za-z]*\.[A-Z][A-Za-z0-9]*$' | sort -u >"$WORK/networkd.keys"
     for f in "$SD"/*.network "$SD"/*.netdev; do
@@ -267,7 +272,7 @@ if [ -x "$NETWORKD" ]; then
             bash -c "missing=\$(grep -vxFf '$WORK/networkd.keys' '$WORK/keys'); [ -z \"\$missing\" ] || { echo \"unknown: \$missing\"; exit 1; }"
     done
 else
-    echo "SKIP  $NETWORKD not installed: networkd keys not checked"
+    skip "networkd files: every Section.Key is known to systemd-networkd" "$NETWORKD not installed"
 fi
 X="$SD/80-can0.network"
 check "80-can0.network: Name=can0, BitRate=1M, RestartSec= parses" \
@@ -302,5 +307,5 @@ check "second --uninstall is a no-op" bash -c "'$INSTALL' --uninstall --root '$S
 
 # ---------------------------------------------------------------------------------------------
 echo
-echo "systemd: $PASSED passed, $FAILED failed"
+echo "systemd: $PASSED passed, $FAILED failed, $SKIPPED skipped"
 [ "$FAILED" -eq 0 ] && [ "$PASSED" -gt 0 ]

@@ -16,11 +16,15 @@
 #      into tests/vcan/work/tools), boots it under QEMU (TCG) with virtme-ng sharing the host
 #      filesystem read-only and tests/vcan/work/out writable, and runs the suite inside (this
 #      script with --inside).
-#   5. prints every case's result and, as the very last line, `vcan: N passed, M failed`.
-#      Exit status is 0 only if M == 0 and N > 0.
+#   5. prints every case's result and, as the very last line,
+#      `vcan: N passed, M failed, K skipped`. Exit status is 0 only if M == 0 and N > 0.
 #
 # Cases are tests/vcan/cases/*.sh, run in lexical order, each with a per-case timeout.
-# Exit 0 = pass, anything else = fail. Every case gets these environment variables:
+# Exit 0 = pass, 77 = skipped (the case prints `SKIP: <reason>` first: `vcan_skip` in
+# helpers/lib.sh; counted as skipped, never as passed), anything else = fail.
+# `run.sh --summarize OUT_DIR EXPECTED` prints the report of a finished run's OUT_DIR (the same
+# code the run ends with; tests/skip-accounting.sh checks it). Every case gets these
+# environment variables:
 #   VCAN_IF          the vcan interface, up (vcan0)
 #   EXO_BIN_DIR      target/$EXO_PROFILE of the workspace (binaries built by the prebuild step)
 #   EXO_PROFILE      the cargo profile of those binaries (default ci: the test suite's build,
@@ -62,11 +66,21 @@ export EXO_PROFILE="${EXO_PROFILE:-ci}"
 APT_PACKAGES=(qemu-system-x86 kmod iproute2 can-utils busybox-static python3-venv util-linux coreutils)
 
 log() { printf '[vcan %s] %s\n' "$(date +%H:%M:%S)" "$*" >&2; }
+# A case's exit status when it did not run its check (automake's convention).
+SKIP_RC=77
+# status_of RC: PASS, SKIP or FAIL for a case's exit status.
+status_of() {
+    case "$1" in
+        0) echo PASS ;;
+        "$SKIP_RC") echo SKIP ;;
+        *) echo FAIL ;;
+    esac
+}
 # On the host, a fatal error still ends with the summary line (as one failure).
 HOST_MODE=0
 die() {
     log "ERROR: $*"
-    [ "$HOST_MODE" = 1 ] && echo "vcan: 0 passed, 1 failed"
+    [ "$HOST_MODE" = 1 ] && echo "vcan: 0 passed, 1 failed, 0 skipped"
     exit 2
 }
 now() { date +%s.%N; }
@@ -119,11 +133,7 @@ inside_main() {
         rc=$?
         dur="$(elapsed "$t0")"
         [ "$rc" -eq 124 ] && echo "vcan harness: case timed out after ${VCAN_CASE_TIMEOUT}s" >>"$out/$name.log"
-        if [ "$rc" -eq 0 ]; then
-            printf '%s\tPASS\t%s\t%s\n' "$name" "$rc" "$dur" >>"$out/results.tsv"
-        else
-            printf '%s\tFAIL\t%s\t%s\n' "$name" "$rc" "$dur" >>"$out/results.tsv"
-        fi
+        printf '%s\t%s\t%s\t%s\n' "$name" "$(status_of "$rc")" "$rc" "$dur" >>"$out/results.tsv"
         echo "inside: $name rc=$rc ${dur}s" >>"$ilog"
         # A case must not leave the interface down for the next one.
         ip link set up "$VCAN_IF" >>"$ilog" 2>&1 || true
@@ -452,47 +462,63 @@ host_main() {
     fi
     log "suite ($mode): $(elapsed "$step")s"
 
-    # ---- report ----------------------------------------------------------------------------
-    local passed=0 failed=0 name status rc dur
-    if [ "$extra_fail" = 1 ]; then
-        printf 'FAIL  %-40s (see %s)\n' "prebuild" "$OUT/prebuild.log"
-        failed=$((failed + 1))
-    fi
     local expected=0
     for c in "$VCAN_DIR"/cases/*.sh; do
         [ -e "$c" ] && case_selected "$(basename "$c" .sh)" && expected=$((expected + 1))
     done
-    if [ ! -s "$OUT/inside.rc" ]; then
-        printf 'FAIL  %-40s (the suite did not complete; see %s)\n' "harness ($mode)" "$OUT/vng.log $OUT/inside.log"
-        [ -f "$OUT/vng.log" ] && tail -n 40 "$OUT/vng.log" >&2
-        [ -f "$OUT/inside.log" ] && tail -n 20 "$OUT/inside.log" >&2
+    log "total: $(elapsed "$t_all")s (mode $mode, logs in $OUT)"
+    report "$OUT" "$expected" "$mode" "$extra_fail"
+}
+
+# report OUT EXPECTED MODE PREBUILD_FAILED: every case's result from OUT/results.tsv, the
+# harness's own failures, and the last line `vcan: N passed, M failed, K skipped`; returns 0
+# only if M == 0 and N > 0.
+report() {
+    local out="$1" expected="$2" mode="$3" extra_fail="$4"
+    local passed=0 failed=0 skipped=0 name status rc dur
+    if [ "$extra_fail" = 1 ]; then
+        printf 'FAIL  %-40s (see %s)\n' "prebuild" "$out/prebuild.log"
         failed=$((failed + 1))
-    elif [ "$(cat "$OUT/inside.rc")" != 0 ]; then
-        printf 'FAIL  %-40s (inside rc=%s; see %s)\n' "harness ($mode)" "$(cat "$OUT/inside.rc")" "$OUT/inside.log"
-        tail -n 20 "$OUT/inside.log" >&2
+    fi
+    if [ ! -s "$out/inside.rc" ]; then
+        printf 'FAIL  %-40s (the suite did not complete; see %s)\n' "harness ($mode)" "$out/vng.log $out/inside.log"
+        [ -f "$out/vng.log" ] && tail -n 40 "$out/vng.log" >&2
+        [ -f "$out/inside.log" ] && tail -n 20 "$out/inside.log" >&2
+        failed=$((failed + 1))
+    elif [ "$(cat "$out/inside.rc")" != 0 ]; then
+        printf 'FAIL  %-40s (inside rc=%s; see %s)\n' "harness ($mode)" "$(cat "$out/inside.rc")" "$out/inside.log"
+        tail -n 20 "$out/inside.log" >&2
         failed=$((failed + 1))
     fi
     local seen=0
-    if [ -f "$OUT/results.tsv" ]; then
+    if [ -f "$out/results.tsv" ]; then
         while IFS=$'\t' read -r name status rc dur; do
             [ -n "$name" ] || continue
             seen=$((seen + 1))
-            if [ "$status" = PASS ]; then
-                passed=$((passed + 1))
-                printf 'PASS  %-40s %7ss\n' "$name" "$dur"
-            else
-                failed=$((failed + 1))
-                printf 'FAIL  %-40s %7ss  rc=%s  log: %s\n' "$name" "$dur" "$rc" "$OUT/$name.log"
-                tail -n 15 "$OUT/$name.log" | sed 's/^/      | /'
-            fi
-        done <"$OUT/results.tsv"
+            # Classified by the exit status itself (the status column is for people).
+            case "$(status_of "$rc")" in
+                PASS)
+                    passed=$((passed + 1))
+                    printf 'PASS  %-40s %7ss\n' "$name" "$dur"
+                    ;;
+                SKIP)
+                    skipped=$((skipped + 1))
+                    printf 'SKIP  %-40s %7ss  %s\n' "$name" "$dur" \
+                        "$(grep -m1 '^SKIP' "$out/$name.log" 2>/dev/null || echo "SKIP: (no reason printed)")"
+                    ;;
+                *)
+                    failed=$((failed + 1))
+                    printf 'FAIL  %-40s %7ss  rc=%s  log: %s\n' "$name" "$dur" "$rc" "$out/$name.log"
+                    tail -n 15 "$out/$name.log" 2>/dev/null | sed 's/^/      | /'
+                    ;;
+            esac
+        done <"$out/results.tsv"
     fi
-    if [ "$seen" -lt "$expected" ] && [ -s "$OUT/inside.rc" ] && [ "$(cat "$OUT/inside.rc")" = 0 ]; then
+    if [ "$seen" -lt "$expected" ] && [ -s "$out/inside.rc" ] && [ "$(cat "$out/inside.rc")" = 0 ]; then
         printf 'FAIL  %-40s (%d of %d cases reported)\n' "harness" "$seen" "$expected"
         failed=$((failed + 1))
     fi
-    log "total: $(elapsed "$t_all")s (mode $mode, logs in $OUT)"
-    echo "vcan: $passed passed, $failed failed"
+    echo "vcan: $passed passed, $failed failed, $skipped skipped"
     [ "$failed" -eq 0 ] && [ "$passed" -gt 0 ]
 }
 
@@ -506,6 +532,11 @@ ensure_kernel_noinstall() {
     [ -f "$VMLINUZ" ] || die "--no-install but kernel $KVER is not extracted"
 }
 
+if [ "${1:-}" = "--summarize" ]; then
+    [ -d "${2:-}" ] || die "--summarize needs a finished run's out dir"
+    report "$2" "${3:-0}" summarize 0
+    exit $?
+fi
 if [ "${1:-}" = "--inside" ]; then
     [ -n "${2:-}" ] || die "--inside needs the out dir"
     inside_main "$2"

@@ -2,7 +2,6 @@
 //! its own `Namespace::isolated` prefix.
 
 use std::process::{Command as Process, Output};
-use std::time::Duration;
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_ipc_types::bus::Namespace;
@@ -43,9 +42,12 @@ fn non_finite_or_garbage_gains_are_rejected_locally_with_status_2_before_sending
         assert_eq!(out.status.code(), Some(2), "{args:?}");
         assert!(text(&out.stderr).contains("one joint's law"), "{args:?}: {}", text(&out.stderr));
     }
-    // Give a stray request time to arrive: there must be none.
-    std::thread::sleep(Duration::from_millis(200));
-    assert!(fake.commands().is_empty(), "nothing was sent: {:?}", fake.commands());
+    // A stray request of one of the refused invocations would have reached the server before
+    // this one (each exoctl sent, if at all, before it exited): the fake must have this alone.
+    let out = exoctl(&ns, &["stop"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let kinds: Vec<_> = fake.commands().iter().map(|c| c.kind()).collect();
+    assert_eq!(kinds, [Ok(CommandKind::Stop)], "nothing but the stop was sent");
 }
 
 #[test]

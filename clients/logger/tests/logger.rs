@@ -34,6 +34,8 @@ fn test_dir(label: &str) -> PathBuf {
 struct Logger {
     child: Child,
     lines: Receiver<String>,
+    /// The thread reading the child's stderr: it ends at EOF, when the child has exited.
+    reader: std::thread::JoinHandle<()>,
     seen: Vec<String>,
 }
 
@@ -50,15 +52,13 @@ impl Logger {
             .expect("spawn exo-logger");
         let stderr = child.stderr.take().unwrap();
         let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
+        let reader = std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 eprintln!("[exo-logger] {line}");
-                if tx.send(line).is_err() {
-                    break;
-                }
+                let _ = tx.send(line);
             }
         });
-        let mut logger = Logger { child, lines, seen: Vec::new() };
+        let mut logger = Logger { child, lines, reader, seen: Vec::new() };
         logger.wait_for_line("recording");
         logger
     }
@@ -82,14 +82,14 @@ impl Logger {
         kill(Pid::from_raw(self.child.id() as i32), sig).expect("signal exo-logger");
     }
 
-    /// SIGTERM, then the exit status.
+    /// SIGTERM, then the exit status and every line the logger printed: the reader is joined
+    /// (it reads to EOF, which comes when the logger has exited), so no last line is missed.
     fn stop(mut self) -> (std::process::ExitStatus, Vec<String>) {
         self.signal(Signal::SIGTERM);
         let status = self.child.wait().unwrap();
+        self.reader.join().expect("the stderr reader");
         let mut seen = self.seen;
         seen.extend(self.lines.try_iter());
-        // The reader thread may still be flushing the last lines.
-        std::thread::sleep(Duration::from_millis(50));
         (status, seen)
     }
 }
@@ -141,7 +141,6 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     done.store(true, Ordering::SeqCst);
     let churn_cycles = churn.join().unwrap();
     assert!(churn_cycles > 10, "the other subscriber came and went {churn_cycles} times");
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success(), "exo-logger exit status {status}");
 
@@ -173,7 +172,12 @@ fn after_sigkill_verify_reads_back_the_completed_chunks() {
     let mut logger = Logger::start(&dir, &ns, &[]);
     let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
     wait_published(&fake, 1500);
-    std::thread::sleep(Duration::from_millis(500));
+    // Killed once it has completed two chunks (as a reader of the growing file sees them).
+    let start = Instant::now();
+    while !mcap_files(&dir).first().and_then(|f| verify::read(f).ok()).is_some_and(|c| c.chunks >= 2) {
+        assert!(start.elapsed() < GENEROUS, "exo-logger never completed two chunks");
+        std::thread::sleep(Duration::from_millis(20));
+    }
     logger.signal(Signal::SIGKILL);
     logger.child.wait().unwrap();
     let published = fake.published();
@@ -213,7 +217,6 @@ fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
     logger.wait_for_line("exod stopped or restarting");
     fake.restart();
     wait_published(&fake, 1000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, lines) = logger.stop();
     assert!(status.success());
     assert!(
@@ -242,7 +245,6 @@ fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
     let logger = Logger::start(&dir, &ns, &["--rotate-s", "1"]);
     let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
     wait_published(&fake, 3000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success());
     let files = mcap_files(&dir);
@@ -266,7 +268,6 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let fake =
         FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
     wait_published(&fake, 1000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success());
     let file = mcap_files(&dir).remove(0);
@@ -304,11 +305,12 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     assert!(q.is_finite() && q.abs() < 1.0, "q in rad: {q}");
 
     // The reference Python reader, without any of our code.
+    // Never skipped: tests/run-all.sh installs the package.
     let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
-    if !has_mcap {
-        println!("SKIPPED the Python check: `python3 -c 'import mcap'` failed (pip install mcap lz4)");
-        return;
-    }
+    assert!(
+        has_mcap,
+        "the Python check needs `python3 -c 'import mcap'` (pip install mcap lz4, as tests/run-all.sh does)"
+    );
     let script = r#"
 import json, sys
 from mcap.reader import make_reader

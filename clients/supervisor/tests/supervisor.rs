@@ -123,9 +123,8 @@ fn a_healthy_run_sends_no_command_and_a_healthy_100hz_heartbeat() {
     let mut sup = Supervisor::start(&ns, &write_config(&dir, 2000), &[]);
     sup.wait_for_line("exod connected");
     wait_healthy(&fake);
-    std::thread::sleep(Duration::from_millis(500));
+    assert!(fake.wait_until(GENEROUS, |d| d.heartbeats().len() >= 10), "{} heartbeats", fake.heartbeats().len());
     let hbs = fake.heartbeats();
-    assert!(hbs.len() >= 10, "{} heartbeats", hbs.len());
     assert!(hbs.windows(2).all(|w| w[1].sequence > w[0].sequence), "heartbeat sequence increases");
     assert!(hbs.windows(2).all(|w| w[1].monotonic_ns > w[0].monotonic_ns));
     let last = hbs.last().unwrap();

@@ -80,12 +80,20 @@ fn non_finite_measurement_gives_zero_torque() {
     for law in laws() {
         let mut c = JointController::new(law, 15.0, DT, 0.2);
         c.reset(&Measurement::default(), &r.sample(0.0));
-        let out = c.step(&Measurement { q: f64::NAN, theta: 0.0, torque_applied: 0.0 }, &r.sample(0.001));
-        assert!(out.torque.is_finite(), "{:?}", law.kind());
-        let out = c.step(&Measurement { q: 0.0, theta: f64::INFINITY, torque_applied: 0.0 }, &r.sample(0.002));
-        assert!(out.torque.is_finite(), "{:?}", law.kind());
-        let out = c.step(&Measurement::default(), &r.sample(0.003));
-        assert!(out.torque.is_finite() && !out.non_finite, "{:?}", law.kind());
+        for (k, m) in [
+            Measurement { q: f64::NAN, theta: 0.0, torque_applied: 0.0 },
+            Measurement { q: 0.0, theta: f64::INFINITY, torque_applied: 0.0 },
+            Measurement { q: 0.0, theta: 0.0, torque_applied: f64::NEG_INFINITY },
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let out = c.step(&m, &r.sample(0.001 * (k + 1) as f64));
+            assert_eq!(out.torque, 0.0, "{:?}, {m:?}: zero torque", law.kind());
+            assert!(out.non_finite, "{:?}, {m:?}: flagged", law.kind());
+        }
+        let out = c.step(&Measurement::default(), &r.sample(0.004));
+        assert!(out.torque.is_finite() && !out.non_finite, "{:?}: normal operation again", law.kind());
     }
 }
 

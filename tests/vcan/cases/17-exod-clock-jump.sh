@@ -8,11 +8,12 @@
 # and the recording's sequences are contiguous. Runs in the guest: the VM is the one place where
 # changing the wall clock harms nobody.
 source "$VCAN_HELPERS/lib.sh"
+# Natively this would step the host's clock: skipped (exit 77, counted as skipped by run.sh).
+[ "${VCAN_MODE:-native}" = vm ] || [ "${EXO_ALLOW_CLOCK_STEP:-0}" = 1 ] ||
+    vcan_skip "steps the wall clock; only in the VM (or with EXO_ALLOW_CLOCK_STEP=1)"
 EXOD="$EXO_BIN_DIR/exod" EXOCTL="$EXO_BIN_DIR/exoctl" LOGGER="$EXO_BIN_DIR/exo-logger"
 SUPERVISOR="$EXO_BIN_DIR/exo-supervisor"
 for b in "$EXOD" "$EXOCTL" "$LOGGER" "$SUPERVISOR"; do [ -x "$b" ] || vcan_fail "no $b (prebuild skipped?)"; done
-[ "${VCAN_MODE:-native}" = vm ] || [ "${EXO_ALLOW_CLOCK_STEP:-0}" = 1 ] ||
-    { echo "SKIP: steps the wall clock; only in the VM (or with EXO_ALLOW_CLOCK_STEP=1)"; exit 0; }
 PREFIX=exoclock
 if [ "${VCAN_MODE:-native}" = vm ]; then TIMEOUT=20s; else TIMEOUT=2s; fi
 cfg="$VCAN_OUT/exod.toml"

@@ -53,3 +53,10 @@ vcan_fail() {
     echo "FAIL: $*" >&2
     exit 1
 }
+
+# vcan_skip REASON: the case cannot run its check here. Prints `SKIP: REASON` and exits 77,
+# which run.sh counts as skipped (never as passed).
+vcan_skip() {
+    echo "SKIP: $*"
+    exit 77
+}
