@@ -124,7 +124,8 @@ const DEG: f64 = 180.0 / core::f64::consts::PI;
 /// simulated knee of `config.plant` in `spec.scenario`. It is the daemon's own control loop
 /// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled and
 /// started at t = 0, one cycle per period, as fast as the CPU goes. A run that trips the safety
-/// monitor carries the fault in its summary, and the knee's motion after it (torque cut).
+/// monitor carries the fault in its summary, and the knee's motion after it (under the fault's
+/// reaction: a cut, a ramp or a hold).
 pub fn run(config: &Config, joint: &JointConfig, spec: &RunSpec) -> Run {
     let dt = config.control_loop.control_dt();
     let exp = &config.experiments;

@@ -644,6 +644,19 @@ fn a_controlled_stop_lowers_the_knee_under_every_law() {
     }
 }
 
+/// Why `stop_ramp_s` is 2 s: a 0.5 s ramp from the trajectory's top drops the loaded shank
+/// faster than `max_velocity_deg_s` before the ramp is over (the over-speed cut follows).
+#[test]
+fn a_half_second_ramp_drops_the_loaded_shank() {
+    let mut cfg = Config::default_config();
+    cfg.control_loop.stop_ramp_s = 0.5;
+    let (mut lp, mut ev) = loaded_at_40(&cfg);
+    lp.apply(&request(RtCommand::Stop), &mut ev);
+    let rows = until(&mut lp, &mut ev, ramp_cycles(&cfg), |r| r.bits != 0);
+    assert_eq!(rows.last().unwrap().bits, 1 << fault::VELOCITY, "over-speed during the 0.5 s ramp");
+    eprintln!("0.5 s ramp from 40° with the load: over-speed in ramp cycle {} of {}", rows.len(), ramp_cycles(&cfg));
+}
+
 /// Case 4: the soft range-of-motion limit makes the joint transparent (drive stays enabled,
 /// friction compensation only). The hard limit, met by the law driving the knee slowly along
 /// the trajectory (≤ 10°/s, no encoder jump, no over-speed), cuts the torque in the cycle whose
