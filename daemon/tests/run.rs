@@ -223,7 +223,7 @@ fn control_thread_allocates_nothing() {
     let (cfg, _) = config("alloc", |t| t);
     let stats = std::env::temp_dir().join(format!("exod-stats-{}.json", std::process::id()));
     let args = ["--duration", "2", "--stats-json", stats.to_str().unwrap()];
-    let out = exod().arg("run").args(&args).arg("--config").arg(&cfg).output().expect("exod runs");
+    let out = exod().arg("run").args(args).arg("--config").arg(&cfg).output().expect("exod runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&stats).unwrap()).unwrap();
     assert!(s["cycles"].as_u64().unwrap() > 1000, "{s}");

@@ -174,7 +174,9 @@ fn after_sigkill_verify_reads_back_the_completed_chunks() {
     wait_published(&fake, 1500);
     // Killed once it has completed two chunks (as a reader of the growing file sees them).
     let start = Instant::now();
-    while !mcap_files(&dir).first().and_then(|f| verify::read(f).ok()).is_some_and(|c| c.chunks >= 2) {
+    let two_chunks =
+        |dir: &Path| mcap_files(dir).first().and_then(|f| verify::read(f).ok()).is_some_and(|c| c.chunks >= 2);
+    while !two_chunks(&dir) {
         assert!(start.elapsed() < GENEROUS, "exo-logger never completed two chunks");
         std::thread::sleep(Duration::from_millis(20));
     }
