@@ -310,7 +310,8 @@ impl<R: Rig> ControlLoop<R> {
         let _ = self.rig.set_enabled(false);
     }
 
-    /// Stop category 1: ramp from the torque the drive has been applying (its 20 ms average).
+    /// Stop category 1: ramp from the torque the drive has been applying (its average over
+    /// [`RAMP_START_SMOOTHING_S`]).
     fn start_ramp(&mut self) {
         for (from, j) in self.ramp_from.iter_mut().zip(&self.joints) {
             *from = j.smoothed_torque;
