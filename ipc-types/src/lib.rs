@@ -27,17 +27,19 @@ pub mod bus;
 mod codes;
 mod command;
 mod event;
+mod fault;
 mod heartbeat;
 mod logger;
 mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, LoggerHealth, ReasonCode, UnknownName,
+    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, UnknownName,
     UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
+pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};

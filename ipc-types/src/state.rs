@@ -193,11 +193,13 @@ pub struct StateSample {
     pub reserved0: u8,
     /// Publication counter, +1 per published sample; a gap means the subscriber lost samples.
     pub sequence: u64,
-    /// CLOCK_MONOTONIC timestamp of the cycle (its scheduled start), ns.
+    /// CLOCK_MONOTONIC time of the cycle's scheduled start (its deadline, a whole number of
+    /// periods after the loop's start), ns: not when the thread happened to wake, so the
+    /// difference of two samples is the number of periods between them times the period.
     pub monotonic_ns: u64,
     /// Control cycle index this sample belongs to.
     pub cycle: u64,
-    /// Bit set of active faults (0 = healthy). Bit assignments are owned by exod.
+    /// Bit set of latched faults (0 = healthy): bit i is [`crate::Fault`] i.
     pub fault_bits: u64,
     /// Loop timing statistics.
     pub timing: LoopTiming,

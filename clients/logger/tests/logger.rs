@@ -149,7 +149,6 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     done.store(true, Ordering::SeqCst);
     let churn_cycles = churn.join().unwrap();
     assert!(churn_cycles > 10, "the other subscriber came and went {churn_cycles} times");
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success(), "exo-logger exit status {status}");
 
@@ -208,13 +207,19 @@ fn recover_cmd(input: &Path, out: &Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("recover").arg(input).arg("--out").arg(out).output().unwrap()
 }
 
-fn has_python_mcap() -> bool {
-    Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success())
+/// The Python checks are never skipped: tests/run-all.sh installs the package.
+fn assert_python_mcap() {
+    let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
+    assert!(
+        has_mcap,
+        "the Python check needs `python3 -c 'import mcap'` (pip install mcap lz4, as tests/run-all.sh does)"
+    );
 }
 
 /// The reference Python reader on `file`, through its index (`make_reader`, which needs the
 /// summary): per topic, the messages decoded (each one's JSON parsed, its schema checked).
 fn python_counts(file: &Path) -> serde_json::Value {
+    assert_python_mcap();
     let script = r#"
 import json, sys
 from mcap.reader import make_reader
@@ -302,10 +307,6 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
 
-    if !has_python_mcap() {
-        println!("SKIPPED the Python check: `python3 -c 'import mcap'` failed (pip install mcap)");
-        return;
-    }
     let counts = python_counts(&recovered);
     assert_eq!(counts["exo/state"], published);
     assert_eq!(counts["exo/events"], c.events);
@@ -323,7 +324,6 @@ fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
     logger.wait_for_line("exod stopped or restarting");
     fake.restart();
     wait_published(&fake, 1000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, lines) = logger.stop();
     assert!(status.success());
     assert!(
@@ -352,7 +352,6 @@ fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
     let logger = Logger::start(&dir, &ns, &["--rotate-s", "1"]);
     let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
     wait_published(&fake, 3000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success());
     let files = mcap_files(&dir);
@@ -376,7 +375,6 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let fake =
         FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
     wait_published(&fake, 1000);
-    std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
     assert!(status.success());
     let file = mcap_files(&dir).remove(0);
@@ -414,11 +412,7 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     assert!(q.is_finite() && q.abs() < 1.0, "q in rad: {q}");
 
     // The reference Python reader, without any of our code.
-    let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
-    if !has_mcap {
-        println!("SKIPPED the Python check: `python3 -c 'import mcap'` failed (pip install mcap lz4)");
-        return;
-    }
+    assert_python_mcap();
     let script = r#"
 import json, sys
 from mcap.reader import make_reader
@@ -522,25 +516,22 @@ impl Drop for Mounted {
     }
 }
 
-/// For a root-only test: its directory and a tmpfs of `size` mounted on `<dir>/fs`; `None`
-/// (with a printed SKIPPED line) when not root.
-fn small_tmpfs(what: &str, label: &str, size: &str) -> Option<(PathBuf, PathBuf, Mounted)> {
-    if skip_unless_root(what) {
-        return None;
-    }
+// The tests that mount a file system need root. They are `#[ignore]`d, so that a plain `cargo
+// test` lists them as ignored (skipped, with the reason), never as passed; tests/run-all.sh runs
+// them as root with `cargo test -p exo-logger --test logger -- --ignored`.
+
+/// A root-only test run without root fails, saying why.
+fn need_root() {
+    assert!(is_root(), "needs root (it mounts a file system): run as root, as tests/run-all.sh does in CI");
+}
+
+/// For a root-only test: its directory and a tmpfs of `size` mounted on `<dir>/fs`.
+fn small_tmpfs(label: &str, size: &str) -> (PathBuf, PathBuf, Mounted) {
+    need_root();
     let dir = test_dir(label);
     let fs = dir.join("fs");
     let mounted = Mounted::tmpfs(&fs, size).expect("mount a tmpfs");
-    Some((dir, fs, mounted))
-}
-
-/// The skip of a test that needs root (mount), printed and visible in the test output.
-fn skip_unless_root(what: &str) -> bool {
-    if is_root() {
-        return false;
-    }
-    println!("SKIPPED {what}: needs root (mount); CI runs the tests as root");
-    true
+    (dir, fs, mounted)
 }
 
 /// Case 23, a power cut while recording, simulated: the log is on an ext4 file system in an
@@ -551,10 +542,9 @@ fn skip_unless_root(what: &str) -> bool {
 /// (a completed fdatasync covers it). With `--fsync off` nothing would be: the kernel writes
 /// dirty pages back after ~30 s.
 #[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
 fn a_power_cut_keeps_every_sample_reported_durable() {
-    if skip_unless_root("case 23 (power cut during logging)") {
-        return;
-    }
+    need_root();
     let dir = test_dir("powercut");
     let image = dir.join("disk.img");
     let prepared = std::fs::File::create(&image)
@@ -659,8 +649,9 @@ fn written_files(lines: &[String]) -> Vec<PathBuf> {
 /// again into a new file once there is room; the log then accounts for every sample: written,
 /// or in the `dropped` record between the files.
 #[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
 fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
-    let Some((dir, fs, mounted)) = small_tmpfs("the full-disk case", "full", "8m") else { return };
+    let (dir, fs, mounted) = small_tmpfs("full", "8m");
     let filler = fill(&fs, 600 << 10);
     let ns = Namespace::isolated("logger_full");
     let status = StatusWatch::new(&ns);
@@ -722,8 +713,9 @@ fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
 /// A logger that cannot write from the start (a full file system) still runs, reports it,
 /// and exits 1 when stopped: the recording is incomplete.
 #[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
 fn a_logger_stopped_while_it_cannot_write_exits_1() {
-    let Some((dir, fs, mounted)) = small_tmpfs("the stopped-while-degraded case", "nospace", "1m") else { return };
+    let (dir, fs, mounted) = small_tmpfs("nospace", "1m");
     std::fs::create_dir_all(fs.join("log")).unwrap();
     let _filler = fill(&fs, 0);
     let ns = Namespace::isolated("logger_nospace");
@@ -815,8 +807,9 @@ fn retention_deletes_the_oldest_logs_first_and_keeps_the_total() {
 /// `--min-free-mb`: on a file system with less free space than the floor, the oldest log files
 /// go until the floor holds, and no more.
 #[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
 fn retention_keeps_the_free_space_floor() {
-    let Some((dir, fs, mounted)) = small_tmpfs("the free-space retention case", "floor", "8m") else { return };
+    let (dir, fs, mounted) = small_tmpfs("floor", "8m");
     let mut made = Vec::new();
     for (i, name) in
         ["exo-20200101T000000Z.mcap", "exo-20200101T010000Z.mcap", "exo-20200101T020000Z.mcap"].iter().enumerate()
