@@ -22,15 +22,17 @@ impl LoggerWatch {
         Ok(LoggerWatch { sub, degraded: false })
     }
 
-    /// Drains the statuses received; the event for a change of health, if there was one (the
-    /// caller numbers and publishes it). A receive error is treated as "nothing new": the
-    /// logger's status must never disturb the bus thread.
+    /// Reads the statuses received up to the next change of health; its event, if there was
+    /// one (the caller numbers and publishes it, and polls again next loop: a degraded period
+    /// shorter than one loop still gives both events). A receive error is treated as "nothing
+    /// new": the logger's status must never disturb the bus thread.
     pub(super) fn poll(&mut self, now_ns: u64) -> Option<Event> {
-        let mut event = None;
         while let Ok(Some(status)) = self.sub.receive() {
-            event = transition(&mut self.degraded, &status, now_ns).or(event);
+            if let Some(e) = transition(&mut self.degraded, &status, now_ns) {
+                return Some(e);
+            }
         }
-        event
+        None
     }
 }
 
@@ -119,6 +121,20 @@ mod tests {
         garbage = status(LoggerHealth::Healthy, 0);
         garbage.health = 0;
         assert!(transition(&mut degraded, &garbage, 7).is_some(), "an unknown health is not healthy");
+    }
+
+    /// A degraded status and a healthy one read in the same loop: both events, in order.
+    #[test]
+    fn a_short_degraded_period_still_gives_both_events() {
+        let ns = Namespace::isolated("logger_watch");
+        let node = bus::create_node("logger-watch-test").unwrap();
+        let mut watch = LoggerWatch::open(&node, &ns).unwrap();
+        let logger = bus::open_logger_status_publisher(&node, &ns).unwrap();
+        for s in [status(LoggerHealth::Degraded, 3), status(LoggerHealth::Healthy, 40)] {
+            logger.send_copy(s).unwrap();
+        }
+        let events: Vec<_> = std::iter::from_fn(|| watch.poll(1)).map(|e| (e.kind(), e.old_value)).collect();
+        assert_eq!(events, [(Ok(EventKind::LoggerDegraded), 3.0), (Ok(EventKind::LoggerRecovered), 40.0)]);
     }
 
     #[test]
