@@ -216,8 +216,10 @@ fn assert_python_mcap() {
     );
 }
 
-/// The reference Python reader on `file`, through its index (`make_reader`, which needs the
-/// summary): per topic, the messages decoded (each one's JSON parsed, its schema checked).
+/// The reference Python reader on `file`, without any of our code, through its index
+/// (`make_reader`, which needs the summary): per topic, the messages decoded (each one's JSON
+/// parsed, its schema checked, a state's publish_time its `monotonic_ns`, the recording's
+/// metadata there), and under `state_joints` the joint counts the state messages hold.
 fn python_counts(file: &Path) -> serde_json::Value {
     assert_python_mcap();
     let script = r#"
@@ -229,16 +231,23 @@ with open(sys.argv[1], "rb") as f:
     summary = reader.get_summary()
     assert summary is not None and summary.statistics is not None, "no summary"
     assert summary.chunk_indexes, "no chunk index"
+    meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert "start_time_utc" in meta["exo-logger"], meta
+    joints = set()
     for schema, channel, message in reader.iter_messages():
         assert schema.encoding == "jsonschema", schema.encoding
         assert json.loads(schema.data)["type"] == "object"
         assert channel.message_encoding == "json"
-        json.loads(message.data)
+        obj = json.loads(message.data)
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        if channel.topic == "exo/state":
+            joints.add(len(obj["joints"]))
+            assert message.publish_time == obj["monotonic_ns"]
     by_id = {c.id: c.topic for c in summary.channels.values()}
     stats = {by_id[i]: n for i, n in summary.statistics.channel_message_counts.items()}
     assert stats == counts, (stats, counts)
     assert summary.statistics.message_count == sum(counts.values())
+    counts["state_joints"] = sorted(joints)
 print(json.dumps(counts, sort_keys=True))
 "#;
     let out = Command::new("python3").arg("-c").arg(script).arg(file).output().unwrap();
@@ -311,6 +320,7 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     assert_eq!(counts["exo/state"], published);
     assert_eq!(counts["exo/events"], c.events);
     assert_eq!(counts["exo/gaps"], 1);
+    assert_eq!(counts["state_joints"], serde_json::json!([2]));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -411,35 +421,10 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let q: f64 = rows[10][q_col].parse().unwrap();
     assert!(q.is_finite() && q.abs() < 1.0, "q in rad: {q}");
 
-    // The reference Python reader, without any of our code.
-    assert_python_mcap();
-    let script = r#"
-import json, sys
-from mcap.reader import make_reader
-counts = {}
-with open(sys.argv[1], "rb") as f:
-    reader = make_reader(f)
-    summary = reader.get_summary()
-    assert summary is not None and summary.statistics is not None
-    meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert "start_time_utc" in meta["exo-logger"], meta
-    for schema, channel, message in reader.iter_messages():
-        assert schema.encoding == "jsonschema", schema.encoding
-        assert json.loads(schema.data)["type"] == "object"
-        assert channel.message_encoding == "json"
-        obj = json.loads(message.data)
-        counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        if channel.topic == "exo/state":
-            assert len(obj["joints"]) == 2
-            assert message.publish_time == obj["monotonic_ns"]
-print(json.dumps(counts, sort_keys=True))
-"#;
-    let out = Command::new("python3").arg("-c").arg(script).arg(&file).output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "python mcap reader failed: {}{stdout}", String::from_utf8_lossy(&out.stderr));
-    let counts: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let counts = python_counts(&file);
     assert_eq!(counts["exo/state"], 1000);
     assert!(counts["exo/events"].as_u64().unwrap() >= 1);
+    assert_eq!(counts["state_joints"], serde_json::json!([2]), "only the meaningful joints");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
