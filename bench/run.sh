@@ -74,7 +74,7 @@ if [ "${BENCH_NO_BUILD:-0}" != 1 ]; then
     fi
     if selected step; then
         log "cargo bench -p exo-bench --bench control_step --no-run"
-        (cd "$ROOT" && cargo bench -p exo-bench --bench control_step --no-run) >"$OUT/build-bench.log" 2>&1 ||
+        (cd "$ROOT" && cargo bench -p exo-bench --bench control_step --bench ring --no-run) >"$OUT/build-bench.log" 2>&1 ||
             log "the divan bench did not build (see $OUT/build-bench.log)"
     fi
 fi
@@ -125,6 +125,11 @@ if selected step; then
         >"$OUT/divan.txt" 2>"$OUT/divan.err" || log "the divan bench failed (see $OUT/divan.err)"
     cat "$OUT/divan.txt"
     harness step "$EXOBENCH" step
+    # the control→bus ring (rtrb) in units of one StateSample copy, same run
+    log "step: cargo bench -p exo-bench --bench ring"
+    (cd "$ROOT" && DIVAN_SAMPLE_COUNT="${STEP_SAMPLES:-500}" cargo bench -q -p exo-bench --bench ring) \
+        >"$OUT/divan-ring.txt" 2>"$OUT/divan-ring.err" || log "the ring bench failed (see $OUT/divan-ring.err)"
+    cat "$OUT/divan-ring.txt"
 fi
 # 5. exod simulate speed, the logger's ceiling
 selected simulate && harness simulate "$EXOBENCH" simulate

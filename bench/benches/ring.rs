@@ -34,16 +34,6 @@ mod ring {
         });
     }
 
-    #[divan::bench]
-    fn old_push_pop(bencher: Bencher) {
-        let (mut tx, mut rx) = exo_daemon::rt::spsc::channel::<StateSample>(CAPACITY);
-        let sample = StateSample::default();
-        bencher.bench_local(|| {
-            let _ = tx.push(black_box(sample));
-            black_box(rx.pop())
-        });
-    }
-
     /// Samples per measured iteration of the two-thread run.
     const BATCH: usize = 1024;
 
@@ -57,34 +47,6 @@ mod ring {
                 let mut n = 0u64;
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                     if let Ok(s) = rx.pop() {
-                        n = n.wrapping_add(black_box(s).sequence);
-                    }
-                }
-                n
-            })
-        };
-        let sample = StateSample::default();
-        bencher.counter(divan::counter::ItemsCount::new(BATCH)).bench_local(|| {
-            for _ in 0..BATCH {
-                while tx.push(black_box(sample)).is_err() {
-                    std::hint::spin_loop();
-                }
-            }
-        });
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        black_box(consumer.join().unwrap());
-    }
-
-    #[divan::bench(sample_count = 100)]
-    fn old_across_threads(bencher: Bencher) {
-        let (mut tx, mut rx) = exo_daemon::rt::spsc::channel::<StateSample>(CAPACITY);
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let consumer = {
-            let stop = stop.clone();
-            std::thread::spawn(move || {
-                let mut n = 0u64;
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    if let Some(s) = rx.pop() {
                         n = n.wrapping_add(black_box(s).sequence);
                     }
                 }

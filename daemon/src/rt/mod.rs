@@ -5,4 +5,3 @@ pub mod alloc_count;
 pub mod deadline;
 pub mod histogram;
 pub mod os;
-pub mod spsc;

@@ -7,10 +7,10 @@ use super::Shared;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
-use crate::rt::spsc::{Consumer, Producer};
 use anyhow::Result;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
+use rtrb::{Consumer, Producer};
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -116,14 +116,14 @@ pub(super) fn bus_thread(
                     requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
             }
         }
-        while let Some(mut s) = states.pop() {
+        while let Ok(mut s) = states.pop() {
             busy = true;
             latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
             s.timing.minor_faults_in_loop = faults_seen;
             let _ = state_pub.send_copy(s);
             status.take(&s, no_rt, start);
         }
-        while let Some(e) = events.pop() {
+        while let Ok(e) = events.pop() {
             busy = true;
             let _ = events_pub.send_copy(e);
         }
@@ -151,7 +151,7 @@ pub(super) fn bus_thread(
                 }
             }
         }
-        while let Some(r) = replies.pop() {
+        while let Ok(r) = replies.pop() {
             busy = true;
             if let Some((request, commit)) = pending.remove(&r.id) {
                 let client_id = request.request_id;

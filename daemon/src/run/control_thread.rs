@@ -8,9 +8,9 @@ use crate::rt::alloc_count::thread_allocations;
 use crate::rt::deadline::Deadlines;
 use crate::rt::histogram::{Histogram, Summary};
 use crate::rt::os;
-use crate::rt::spsc::{Consumer, Producer};
 use exo_drivers::Rig;
 use exo_ipc_types::{Event, Percentiles, StateSample};
+use rtrb::{Consumer, Producer};
 use std::sync::atomic::Ordering;
 
 struct RingSink<'a>(&'a mut Producer<Event>);
@@ -56,7 +56,7 @@ pub(super) fn control_thread<R: Rig>(
         let wake = os::now_ns();
         let late = wake.saturating_sub(deadline);
         let mut sink = RingSink(&mut events);
-        while let Some(req) = requests.pop() {
+        while let Ok(req) = requests.pop() {
             let reply = lp.apply(&req, &mut sink);
             let _ = replies.push(reply);
         }

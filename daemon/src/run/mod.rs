@@ -10,7 +10,8 @@
 //! - the **main thread**: signals, sd_notify (READY, WATCHDOG, STOPPING), joins, writes the
 //!   stats file.
 //!
-//! They talk only through the wait-free rings of [`crate::rt::spsc`] and a few atomics.
+//! They talk only through wait-free single-producer single-consumer rings (`rtrb`: cache-padded
+//! head and tail, no allocation after creation, push and pop never block) and a few atomics.
 
 mod bus_thread;
 mod control_thread;
@@ -21,10 +22,10 @@ use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtReque
 use crate::desk::CommandDesk;
 use crate::rt::histogram::Summary;
 use crate::rt::os;
-use crate::rt::spsc;
 use anyhow::{bail, Context, Result};
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Event, StateSample};
+use rtrb::RingBuffer;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -127,10 +128,10 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     }
 
     let shared = Arc::new(Shared::default());
-    let (state_tx, state_rx) = spsc::channel::<StateSample>(4096);
-    let (event_tx, event_rx) = spsc::channel::<Event>(256);
-    let (mut req_tx, req_rx) = spsc::channel::<RtRequest>(64);
-    let (reply_tx, reply_rx) = spsc::channel::<RtReply>(64);
+    let (state_tx, state_rx) = RingBuffer::<StateSample>::new(4096);
+    let (event_tx, event_rx) = RingBuffer::<Event>::new(256);
+    let (mut req_tx, req_rx) = RingBuffer::<RtRequest>::new(64);
+    let (reply_tx, reply_rx) = RingBuffer::<RtReply>::new(64);
     if cfg.rig.auto_start {
         for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
             let _ = req_tx.push(RtRequest { id: 0, command, origin: origin_bytes("auto_start") });
