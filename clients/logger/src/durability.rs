@@ -147,12 +147,17 @@ pub struct Syncer {
 impl Syncer {
     /// Starts the thread.
     pub fn start() -> std::io::Result<Syncer> {
+        Self::start_with(File::sync_data)
+    }
+
+    /// Starts the thread with `sync` as the fdatasync (a test's slow disk).
+    fn start_with(sync: fn(&File) -> std::io::Result<()>) -> std::io::Result<Syncer> {
         let (requests, work) = mpsc::channel::<SyncRequest>();
         let (report, done) = mpsc::channel();
         let thread = std::thread::Builder::new().name("exo-logger-sync".into()).spawn(move || {
             for r in work {
                 let t = Instant::now();
-                let result = r.file.sync_data();
+                let result = sync(&r.file);
                 let done = SyncDone { path: r.path, through_sequence: r.through_sequence, took: t.elapsed(), result };
                 if report.send(done).is_err() {
                     break;
@@ -198,18 +203,19 @@ impl Drop for Syncer {
 mod tests {
     use super::*;
 
-    #[test]
-    fn one_sync_at_a_time_the_newest_waiting_request_next() {
-        let path = std::env::temp_dir().join(format!("exo-syncer-{}", std::process::id()));
+    /// A file to sync, and a request for it covering `seq`.
+    fn scratch(label: &str) -> (PathBuf, impl Fn(u64) -> SyncRequest) {
+        let path = std::env::temp_dir().join(format!("exo-syncer-{label}-{}", std::process::id()));
         let file = Arc::new(File::create(&path).unwrap());
-        let req = |seq| SyncRequest { file: Arc::clone(&file), path: path.clone(), through_sequence: Some(seq) };
-        let mut s = Syncer::start().unwrap();
-        s.request(req(1));
-        s.request(req(2));
-        s.request(req(3)); // replaces 2: it covers more
+        let p = path.clone();
+        (path, move |seq| SyncRequest { file: Arc::clone(&file), path: p.clone(), through_sequence: Some(seq) })
+    }
+
+    /// Polls until the sync covering `last` is done; what the syncs covered, in order.
+    fn covered_through(s: &mut Syncer, last: u64) -> Vec<Option<u64>> {
         let mut covered = Vec::new();
         let t = Instant::now();
-        while covered.last() != Some(&Some(3)) {
+        while covered.last() != Some(&Some(last)) {
             for d in s.poll() {
                 assert!(d.result.is_ok());
                 covered.push(d.through_sequence);
@@ -217,7 +223,50 @@ mod tests {
             assert!(t.elapsed() < Duration::from_secs(60), "{covered:?}");
             std::thread::sleep(Duration::from_millis(1));
         }
-        assert_eq!(covered, [Some(1), Some(3)]);
+        covered
+    }
+
+    #[test]
+    fn one_sync_at_a_time_the_newest_waiting_request_next() {
+        let (path, req) = scratch("order");
+        let mut s = Syncer::start().unwrap();
+        s.request(req(1));
+        s.request(req(2));
+        s.request(req(3)); // replaces 2: it covers more
+        assert_eq!(covered_through(&mut s, 3), [Some(1), Some(3)]);
+        drop(s);
+        let _ = std::fs::remove_file(&path);
+    }
+
+    /// The disk of [`asking_never_waits_for_the_disk`]: an fdatasync waits while it is held.
+    static HUNG_DISK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn hung_disk_sync(f: &File) -> std::io::Result<()> {
+        let _waited = HUNG_DISK.lock().unwrap_or_else(|e| e.into_inner());
+        f.sync_data()
+    }
+
+    /// The recording loop asks for syncs and polls for them; neither waits while an fdatasync
+    /// hangs on the disk (the loop must keep draining exod's samples).
+    #[test]
+    fn asking_never_waits_for_the_disk() {
+        let (path, req) = scratch("hung");
+        let disk = HUNG_DISK.lock().unwrap();
+        let (answered, answer) = mpsc::channel();
+        let recorder = std::thread::spawn(move || {
+            let mut s = Syncer::start_with(hung_disk_sync).unwrap();
+            for seq in 1..=3 {
+                s.request(req(seq));
+            }
+            answered.send(s.poll().len()).unwrap();
+            s
+        });
+        // Generous: only turns a loop stuck behind the disk into a failure.
+        let done = answer.recv_timeout(Duration::from_secs(60)).expect("the loop waited for a hung fdatasync");
+        assert_eq!(done, 0, "nothing can be done while the disk hangs");
+        drop(disk);
+        let mut s = recorder.join().unwrap();
+        assert_eq!(covered_through(&mut s, 3), [Some(1), Some(3)]);
         drop(s);
         let _ = std::fs::remove_file(&path);
     }

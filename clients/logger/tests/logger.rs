@@ -519,6 +519,31 @@ fn small_tmpfs(label: &str, size: &str) -> (PathBuf, PathBuf, Mounted) {
     (dir, fs, mounted)
 }
 
+/// For a power-cut test: its directory, and an empty ext4 image in it mounted on `<dir>/disk`
+/// through a loop device.
+fn ext4_disk(label: &str) -> (PathBuf, PathBuf, Mounted) {
+    need_root();
+    let dir = test_dir(label);
+    let image = dir.join("disk.img");
+    let prepared = std::fs::File::create(&image)
+        .and_then(|f| f.set_len(64 << 20))
+        .map_err(|e| e.to_string())
+        .and_then(|()| sh("mkfs.ext4", &["-q".as_ref(), "-F".as_ref(), image.as_os_str()]));
+    if let Err(e) = prepared {
+        panic!("cannot make the ext4 image: {e}");
+    }
+    let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
+    (dir, image, disk)
+}
+
+/// The power cut: a copy of `image` as the disk holds it now (what the page cache has not
+/// written back is not in it), `<dir>/cut.img`.
+fn power_cut(image: &Path, dir: &Path) -> PathBuf {
+    let cut = dir.join("cut.img");
+    std::fs::copy(image, &cut).expect("copy the disk at the cut");
+    cut
+}
+
 /// Case 23, a power cut while recording, simulated: the log is on an ext4 file system in an
 /// image on a loop device; the logger is SIGKILLed and the image copied at once: the copy is
 /// what the disk held at the cut (the page cache, which a SIGKILL keeps but a power cut does
@@ -529,17 +554,7 @@ fn small_tmpfs(label: &str, size: &str) -> (PathBuf, PathBuf, Mounted) {
 #[test]
 #[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
 fn a_power_cut_keeps_every_sample_reported_durable() {
-    need_root();
-    let dir = test_dir("powercut");
-    let image = dir.join("disk.img");
-    let prepared = std::fs::File::create(&image)
-        .and_then(|f| f.set_len(64 << 20))
-        .map_err(|e| e.to_string())
-        .and_then(|()| sh("mkfs.ext4", &["-q".as_ref(), "-F".as_ref(), image.as_os_str()]));
-    if let Err(e) = prepared {
-        panic!("cannot make the ext4 image: {e}");
-    }
-    let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
+    let (dir, image, disk) = ext4_disk("powercut");
     let log_dir = dir.join("disk/log");
     let ns = Namespace::isolated("logger_powercut");
     let status = StatusWatch::new(&ns);
@@ -549,14 +564,14 @@ fn a_power_cut_keeps_every_sample_reported_durable() {
     let durable = status.wait("with samples on the disk", |s| s.durable_sequence > 2000).durable_sequence;
     logger.signal(Signal::SIGKILL);
     let _ = logger.wait();
-    std::fs::copy(&image, dir.join("cut.img")).expect("copy the disk at the cut");
+    let cut_image = power_cut(&image, &dir);
     fake.pause();
 
     let files = mcap_files(&log_dir);
     assert_eq!(files.len(), 1);
     let live = verify::read(&files[0]).unwrap();
     drop(disk);
-    let cut_disk = Mounted::image(&dir.join("cut.img"), &dir.join("cut")).expect("mount the copy");
+    let cut_disk = Mounted::image(&cut_image, &dir.join("cut")).expect("mount the copy");
     let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
     let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the file after the cut: {e}"));
     println!(
@@ -573,6 +588,36 @@ fn a_power_cut_keeps_every_sample_reported_durable() {
     let out = recover_cmd(&cut_file, &recovered);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(verify::read(&recovered).unwrap().states.len(), cut.states.len());
+    drop(cut_disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Even with `--fsync off`, a new file is on the disk as soon as the logger says it records:
+/// its name in the directory, the header, the metadata, the schemas and channels (a power cut
+/// must not leave a file nobody can decode, or none at all). The cut comes right after the
+/// `recording` line, long before ext4's 5 s journal commit or the kernel's writeback.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn a_new_file_is_on_the_disk_at_once() {
+    let (dir, image, disk) = ext4_disk("newfile");
+    let log_dir = dir.join("disk/log");
+    let ns = Namespace::isolated("logger_newfile");
+    let logger = Logger::start(&log_dir, &ns, &["--fsync", "off"]);
+    let cut_image = power_cut(&image, &dir);
+    let (_, lines) = logger.stop();
+    let files = written_files(&lines);
+    assert_eq!(files.len(), 1, "{lines:?}");
+    drop(disk);
+    let cut_disk = Mounted::image(&cut_image, &dir.join("cut")).expect("mount the copy");
+    let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
+    assert!(cut_file.exists(), "the file's directory entry was not on the disk at the cut");
+    let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the new file after the cut: {e}"));
+    assert!(cut.chunks >= 1 && cut.metadata.contains_key("exo-logger"), "{} chunks, {:?}", cut.chunks, cut.metadata);
+    let recovered = dir.join("recovered.mcap");
+    let out = recover_cmd(&cut_file, &recovered);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (code, text) = verify_cmd(&recovered);
+    assert_eq!(code, Some(0), "the recovered file is complete: {text}");
     drop(cut_disk);
     let _ = std::fs::remove_dir_all(&dir);
 }
