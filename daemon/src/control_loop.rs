@@ -486,6 +486,7 @@ impl<R: Rig> ControlLoop<R> {
                         j.trajectory = Reference::paper_knee().starting_at(q);
                         j.trajectory_start = t;
                         j.trajectory_active = true;
+                        self.event(sink, EventKind::TrajectoryChanged, i as u8, 0, (0.0, 1.0), &req.origin, "");
                     }
                 }
                 ok("trajectory started")
@@ -495,7 +496,9 @@ impl<R: Rig> ControlLoop<R> {
                     let r = self.reference(i);
                     let j = &mut self.joints[i];
                     j.hold = r.d[0];
-                    j.trajectory_active = false;
+                    if std::mem::replace(&mut j.trajectory_active, false) {
+                        self.event(sink, EventKind::TrajectoryChanged, i as u8, 0, (1.0, 0.0), &req.origin, "holding");
+                    }
                 }
                 ok("holding")
             }

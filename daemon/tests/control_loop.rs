@@ -181,6 +181,32 @@ fn every_gain_of_a_law_change_is_its_own_event() {
     assert_eq!(kinds, [Ok(EventKind::ControllerChanged)]);
 }
 
+/// The audit trail: starting and stopping the reference trajectory (it moves the knee) is one
+/// `trajectory_changed` event per joint that changed, with the sender; a start while it runs
+/// and a stop while it holds change nothing and say nothing.
+#[test]
+fn starting_and_stopping_the_trajectory_are_events() {
+    let cfg = Config::default_config();
+    let (mut lp, mut ev) = started(&cfg, rig(&cfg));
+    let trajectory = |ev: &Events| -> Vec<(Option<u8>, f64, f64, String)> {
+        ev.0.iter()
+            .filter(|e| e.kind() == Ok(EventKind::TrajectoryChanged))
+            .map(|e| (e.joint(), e.old_value, e.new_value, e.origin().to_owned()))
+            .collect()
+    };
+    let started_by_test = (Some(0), 0.0, 1.0, "test".to_owned());
+    assert_eq!(trajectory(&ev), [started_by_test.clone()]);
+    run(&mut lp, &mut ev, 100);
+    assert_eq!(lp.apply(&request(RtCommand::StartTrajectory), &mut ev).reason, ReasonCode::Ok);
+    assert_eq!(trajectory(&ev).len(), 1, "already running: no event");
+    let mut stop = request(RtCommand::StopTrajectory);
+    stop.origin = origin_bytes("exo-monitor/operator");
+    for _ in 0..2 {
+        assert_eq!(lp.apply(&stop, &mut ev).reason, ReasonCode::Ok);
+    }
+    assert_eq!(trajectory(&ev), [started_by_test, (Some(0), 1.0, 0.0, "exo-monitor/operator".to_owned())]);
+}
+
 /// Drive the loop until a fault latches; returns (fault bits, cycles from the injection to the
 /// first zero-torque write (None if the torque never reached zero), the reaction's events).
 fn until_fault(lp: &mut ControlLoop<Injecting>, ev: &mut Events, max: u64) -> (u64, u64) {

@@ -192,6 +192,9 @@ wire_enum! {
         /// exo-logger records again. `old_value` = the samples it dropped in all (since it
         /// started), `new_value` = bytes free on its file system.
         LoggerRecovered = 9 => "logger_recovered",
+        /// A joint's reference trajectory started (`old_value` 0, `new_value` 1) or stopped, the
+        /// joint holding where the reference was (1 → 0): one event per joint that changed.
+        TrajectoryChanged = 10 => "trajectory_changed",
     }
 }
 

@@ -317,6 +317,7 @@ fn code_values_are_pinned() {
             (7, "daemon_started"),
             (8, "logger_degraded"),
             (9, "logger_recovered"),
+            (10, "trajectory_changed"),
         ]
     );
 
@@ -419,7 +420,7 @@ fn decoders_never_panic_and_round_trip() {
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 14);

@@ -138,6 +138,8 @@ fn event_value(kind: Result<EventKind, exo_ipc_types::UnknownValue>, joint: Opti
         (Ok(EventKind::ModeChanged), None, Some(r)) => mode_name(r),
         (Ok(EventKind::ModeChanged), Some(_), Some(r)) => joint_mode_name(r),
         (Ok(EventKind::ControllerChanged), _, Some(r)) => controller_name(r),
+        (Ok(EventKind::TrajectoryChanged), _, Some(0)) => "off".to_owned(),
+        (Ok(EventKind::TrajectoryChanged), _, Some(1)) => "on".to_owned(),
         _ => format!("{v}"),
     }
 }
@@ -165,8 +167,13 @@ pub fn event_line(e: &Event) -> String {
         }
         _ => {}
     }
-    let changes =
-        matches!(kind, Ok(EventKind::ModeChanged | EventKind::ParameterChanged | EventKind::ControllerChanged));
+    let changes = matches!(
+        kind,
+        Ok(EventKind::ModeChanged
+            | EventKind::ParameterChanged
+            | EventKind::ControllerChanged
+            | EventKind::TrajectoryChanged)
+    );
     if changes {
         s.push_str(&format!(
             ": {} → {}",
@@ -311,6 +318,10 @@ mod tests {
         let mut e = Event::new(EventKind::ModeChanged);
         e.new_value = f64::NAN;
         assert!(event_line(&e).ends_with("disabled → NaN"), "{}", event_line(&e));
+        let mut e = Event::new(EventKind::TrajectoryChanged);
+        (e.joint, e.new_value) = (0, 1.0);
+        e.set_origin("exoctl/root");
+        assert_eq!(event_line(&e), "#0 trajectory_changed joint 0: off → on by exoctl/root");
         let mut e = Event::new(EventKind::LoggerDegraded);
         e.old_value = 12.0;
         e.new_value = 3.0 * 1048576.0;

@@ -374,7 +374,7 @@ pub fn event_schema() -> Value {
             "protocol_version": {"type": "integer"},
             "sequence": {"type": "integer"},
             "monotonic_ns": {"type": "integer"},
-            "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | logger_degraded | logger_recovered | unknown(N)"},
+            "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | logger_degraded | logger_recovered | trajectory_changed | unknown(N)"},
             "joint": {"type": ["integer", "null"]},
             "code": {"type": "integer", "description": "fault code, GainId, ReasonCode, ... by kind"},
             "old_value": {"$ref": "#/$defs/num"},
