@@ -195,7 +195,7 @@ fn starting_and_stopping_the_trajectory_are_events() {
             .collect()
     };
     let started_by_test = (Some(0), 0.0, 1.0, "test".to_owned());
-    assert_eq!(trajectory(&ev), [started_by_test.clone()]);
+    assert_eq!(trajectory(&ev), std::slice::from_ref(&started_by_test));
     run(&mut lp, &mut ev, 100);
     assert_eq!(lp.apply(&request(RtCommand::StartTrajectory), &mut ev).reason, ReasonCode::Ok);
     assert_eq!(trajectory(&ev).len(), 1, "already running: no event");
