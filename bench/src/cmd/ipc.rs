@@ -1,6 +1,8 @@
 //! `exo/state` publish→receive latency: iceoryx2 (through `exo_ipc_types::bus`, exod's own
-//! QoS, `send_copy` as exod's bus thread does) against a Unix datagram socket carrying the
-//! same 1008 payload bytes.
+//! QoS) against a Unix datagram socket carrying the same 1008 payload bytes. iceoryx2 twice:
+//! loaned in place (`loan_uninit`, the payload written once into shared memory, `send`: what
+//! exod's bus thread does) and `send_copy` (iceoryx2's copying call), so that the cost of the
+//! copy itself is measured against the rest of iceoryx2's publish path.
 //!
 //! Same placement for both: the publisher is this process's main thread (pinned to one CPU,
 //! SCHED_FIFO 10 as root), the receiver is a child process (`exo-bench ipc-sub`, pinned to the
@@ -58,7 +60,7 @@ pub struct SubArgs {
     /// Path of the Unix datagram socket to bind.
     #[arg(long)]
     pub uds: PathBuf,
-    /// Blocks to expect (even blocks iceoryx2, odd blocks the socket).
+    /// Blocks to expect (block k: transport k % 3, iceoryx2 send_copy, the socket, iceoryx2 loan).
     #[arg(long)]
     pub blocks: usize,
     /// Samples per block.
@@ -80,6 +82,9 @@ pub struct SubArgs {
 
 const IOX: usize = 0;
 const UDS: usize = 1;
+const IOX_LOAN: usize = 2;
+/// Transports, alternating block by block; the first block of each is warm-up.
+const TRANSPORTS: usize = 3;
 const PAYLOAD: usize = size_of::<StateSample>();
 
 fn bytes_of(s: &StateSample) -> &[u8] {
@@ -113,17 +118,17 @@ pub fn sub(a: &SubArgs) -> Result<()> {
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "ready")?;
     stdout.flush()?;
-    let mut lat: [Vec<u64>; 2] = [Vec::new(), Vec::new()];
-    let mut lost = [0usize; 2];
-    let mut stale = [0usize; 2];
+    let mut lat: [Vec<u64>; TRANSPORTS] = Default::default();
+    let mut lost = [0usize; TRANSPORTS];
+    let mut stale = [0usize; TRANSPORTS];
     let mut buf = [0u8; PAYLOAD + 64];
     for k in 0..a.blocks {
-        let t = k % 2;
-        let warm = k < 2;
+        let t = k % TRANSPORTS;
+        let warm = k < TRANSPORTS;
         let mut got = 0usize;
         let mut last = Instant::now();
         while got < a.block {
-            let seen = if t == IOX {
+            let seen = if t != UDS {
                 match subscriber.receive() {
                     Ok(Some(s)) => {
                         let now = monotonic_ns();
@@ -163,7 +168,13 @@ pub fn sub(a: &SubArgs) -> Result<()> {
         writeln!(stdout, "done {k} {got}")?;
         stdout.flush()?;
     }
-    let json = json!({ "iceoryx2_ns": lat[IOX], "uds_ns": lat[UDS], "lost": lost, "stale": stale });
+    let json = json!({
+        "iceoryx2_ns": lat[IOX],
+        "iceoryx2_loan_ns": lat[IOX_LOAN],
+        "uds_ns": lat[UDS],
+        "lost": lost,
+        "stale": stale,
+    });
     std::fs::write(&a.out, serde_json::to_string(&json)?)?;
     Ok(())
 }
@@ -197,7 +208,7 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
     let dir = c.scratch("ipc")?;
     let block = a.block.max(1);
     let per_transport = a.samples.div_ceil(block).max(1);
-    let blocks = 2 + 2 * per_transport;
+    let blocks = TRANSPORTS * (1 + per_transport);
     let prefix = exo_bench::exod::bench_prefix("ipc");
     let uds_path = std::env::temp_dir().join(format!("exo-bench-ipc-{}.sock", std::process::id()));
     let lat_path = dir.join("latencies.json");
@@ -247,17 +258,21 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
     let gap = Duration::from_micros(a.gap_us);
     let mut sample = StateSample::new();
     sample.joint_count = 1;
-    let mut send_errors = [0u64; 2];
-    let mut send_ns: [Vec<u64>; 2] = [Vec::new(), Vec::new()];
+    let mut send_errors = [0u64; TRANSPORTS];
+    let mut send_ns: [Vec<u64>; TRANSPORTS] = Default::default();
     for k in 0..blocks {
-        let t = k % 2;
+        let t = k % TRANSPORTS;
         for i in 0..block {
             sample.sequence = (k * block + i) as u64 + 1;
             sample.cycle = k as u64;
             let t0 = monotonic_ns();
             sample.monotonic_ns = t0;
-            let ok = if t == IOX { publisher.send_copy(sample).is_ok() } else { sock.send(bytes_of(&sample)).is_ok() };
-            if k >= 2 {
+            let ok = match t {
+                IOX => publisher.send_copy(sample).is_ok(),
+                IOX_LOAN => publisher.loan_uninit().is_ok_and(|s| s.write_payload(sample).send().is_ok()),
+                _ => sock.send(bytes_of(&sample)).is_ok(),
+            };
+            if k >= TRANSPORTS {
                 send_ns[t].push(monotonic_ns() - t0);
             }
             if !ok {
@@ -283,13 +298,14 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
     let take = |k: &str| -> Vec<u64> {
         v[k].as_array().map(|a| a.iter().filter_map(|x| x.as_u64()).collect()).unwrap_or_default()
     };
-    let (mut iox, mut uds) = (take("iceoryx2_ns"), take("uds_ns"));
-    let (n_iox, n_uds) = (iox.len(), uds.len());
+    let (mut iox, mut loan, mut uds) = (take("iceoryx2_ns"), take("iceoryx2_loan_ns"), take("uds_ns"));
+    let (n_iox, n_loan, n_uds) = (iox.len(), loan.len(), uds.len());
     let p_iox = percentiles(&mut iox);
+    let p_loan = percentiles(&mut loan);
     let p_uds = percentiles(&mut uds);
     println!(
-        "ipc: iceoryx2 p50 {} ns p99 {} ns ({n_iox} samples) | unix datagram p50 {} ns p99 {} ns ({n_uds} samples)",
-        p_iox.p50, p_iox.p99, p_uds.p50, p_uds.p99
+        "ipc: iceoryx2 loan p50 {} ns p99 {} ns ({n_loan} samples) | iceoryx2 send_copy p50 {} ns p99 {} ns ({n_iox}) | unix datagram p50 {} ns p99 {} ns ({n_uds})",
+        p_loan.p50, p_loan.p99, p_iox.p50, p_iox.p99, p_uds.p50, p_uds.p99
     );
     let some = |n: usize, x: u64| (n > 0).then_some(x as f64);
     let details = json!({
@@ -302,18 +318,22 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
         "receiver_scheduling": "SCHED_OTHER (busy-polling)",
         "subscriber_buffer": 1024,
         "placement": "publisher: main thread of exo-bench ipc; receiver: child process exo-bench ipc-sub, busy-polling",
+        "iceoryx2_loan_ns": p_loan,
         "iceoryx2_ns": p_iox,
         "uds_ns": p_uds,
-        "received": { "iceoryx2": n_iox, "uds": n_uds },
+        "received": { "iceoryx2_loan": n_loan, "iceoryx2": n_iox, "uds": n_uds },
         "lost": v["lost"],
         "stale": v["stale"],
-        "send_errors": { "iceoryx2": send_errors[IOX], "uds": send_errors[UDS] },
+        "send_errors": { "iceoryx2_loan": send_errors[IOX_LOAN], "iceoryx2": send_errors[IOX], "uds": send_errors[UDS] },
         "publisher_send_call_ns": {
+            "iceoryx2_loan_write_send": percentiles(&mut send_ns[IOX_LOAN]),
             "iceoryx2_send_copy": percentiles(&mut send_ns[IOX]),
             "uds_send": percentiles(&mut send_ns[UDS]),
         },
-        "ratio_p50": ratio(some(n_iox, p_iox.p50), some(n_uds, p_uds.p50)).map(round3),
-        "ratio_p99": ratio(some(n_iox, p_iox.p99), some(n_uds, p_uds.p99)).map(round3),
+        "ratio_p50": ratio(some(n_loan, p_loan.p50), some(n_uds, p_uds.p50)).map(round3),
+        "ratio_p99": ratio(some(n_loan, p_loan.p99), some(n_uds, p_uds.p99)).map(round3),
+        "send_copy_ratio_p50": ratio(some(n_iox, p_iox.p50), some(n_uds, p_uds.p50)).map(round3),
+        "loan_over_send_copy_p50": ratio(some(n_loan, p_loan.p50), some(n_iox, p_iox.p50)).map(round3),
     });
-    Ok((details, some(n_iox, p_iox.p50), some(n_uds, p_uds.p50)))
+    Ok((details, some(n_loan, p_loan.p50), some(n_uds, p_uds.p50)))
 }

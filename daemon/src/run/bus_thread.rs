@@ -116,12 +116,21 @@ pub(super) fn bus_thread(
                     requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
             }
         }
-        while let Ok(mut s) = states.pop() {
-            busy = true;
-            latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
-            s.timing.minor_faults_in_loop = faults_seen;
-            let _ = state_pub.send_copy(s);
-            status.take(&s, no_rt, start);
+        // Published in place: each sample is copied once, from its ring slot straight into
+        // the loaned shared-memory sample (bench: `exo-bench ipc`, loan vs send_copy).
+        if let Ok(chunk) = states.read_chunk(states.slots()) {
+            busy = busy || !chunk.is_empty();
+            let (first, second) = chunk.as_slices();
+            for s in first.iter().chain(second) {
+                latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
+                if let Ok(loan) = state_pub.loan_uninit() {
+                    let mut sample = loan.write_payload(*s);
+                    sample.payload_mut().timing.minor_faults_in_loop = faults_seen;
+                    let _ = sample.send();
+                }
+                status.take(s, no_rt, start);
+            }
+            chunk.commit_all();
         }
         while let Ok(e) = events.pop() {
             busy = true;
