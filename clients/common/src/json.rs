@@ -259,6 +259,9 @@ pub enum GapKind {
     /// No sample for more than the discontinuity timeout (exod stopped, hung or restarting);
     /// `lost` is 0, `silent_ms` says how long.
     Discontinuity,
+    /// `lost` samples after `after_sequence` reached the logger but could not be written (disk
+    /// full, I/O error); `next_sequence` is the first written again (`null` if it stopped first).
+    Dropped,
 }
 
 /// A record on [`GAPS_TOPIC`].
@@ -371,7 +374,7 @@ pub fn event_schema() -> Value {
             "protocol_version": {"type": "integer"},
             "sequence": {"type": "integer"},
             "monotonic_ns": {"type": "integer"},
-            "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | unknown(N)"},
+            "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | logger_degraded | logger_recovered | trajectory_changed | unknown(N)"},
             "joint": {"type": ["integer", "null"]},
             "code": {"type": "integer", "description": "fault code, GainId, ReasonCode, ... by kind"},
             "old_value": {"$ref": "#/$defs/num"},
@@ -392,7 +395,7 @@ pub fn gap_schema() -> Value {
         "description": "Written by exo-logger where the state stream is not contiguous.",
         "type": "object",
         "properties": {
-            "kind": {"enum": ["gap", "restart", "discontinuity"]},
+            "kind": {"enum": ["gap", "restart", "discontinuity", "dropped"]},
             "after_sequence": {"type": "integer", "description": "last sequence before it, 0 if none"},
             "lost": {"type": "integer", "description": "samples known to be lost"},
             "next_sequence": {"type": ["integer", "null"]},

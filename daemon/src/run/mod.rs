@@ -15,6 +15,7 @@
 
 mod bus_thread;
 mod control_thread;
+mod logger_watch;
 mod rig;
 
 use crate::config::Config;
