@@ -269,5 +269,49 @@ wire_enum! {
         /// The command repeats one already answered (same origin and request id) or was issued
         /// before the last one accepted from the same sender.
         Replayed = 11 => "replayed",
+        /// `ipc.require_supervisor` is set and no fresh, healthy supervisor heartbeat that has
+        /// seen recent state is there: motion (`enable`, `start_trajectory`) is refused.
+        SupervisorMissing = 12 => "supervisor_missing",
+    }
+}
+
+wire_enum! {
+    /// What exod knows of the supervisor's heartbeat ([`crate::StateSample::supervisor`]).
+    /// Zero (a zeroed sample) means [`SupervisorStatus::Absent`]. Only
+    /// [`SupervisorStatus::Fresh`] lets exod enable when the supervisor is required; the rest
+    /// say why not, and [`SupervisorStatus::state_name`] folds them into `fresh`, `stale` or
+    /// `absent`.
+    pub enum SupervisorStatus: u8 {
+        /// No heartbeat since exod started.
+        Absent = 0 => "absent",
+        /// The newest heartbeat is healthy, of this protocol, stamped (its `monotonic_ns`, the
+        /// same host's CLOCK_MONOTONIC) within `ipc.supervisor_timeout_s`, and has seen exod
+        /// state of this session within that time.
+        Fresh = 1 => "fresh",
+        /// The newest valid heartbeat is older than `ipc.supervisor_timeout_s`.
+        Old = 2 => "old",
+        /// The supervisor says it is not healthy (latched, or exod's state not arriving).
+        Unhealthy = 3 => "unhealthy",
+        /// Its `last_seen_exod_sequence` is not recent: older than `ipc.supervisor_timeout_s`
+        /// of exod's cycles, or ahead of exod (it watched another exod session).
+        Lagging = 4 => "lagging",
+        /// Another protocol version, or stamped in exod's future.
+        Invalid = 5 => "invalid",
+    }
+}
+
+impl SupervisorStatus {
+    /// `fresh`, `absent`, or `stale` for every other status.
+    pub const fn state_name(self) -> &'static str {
+        match self {
+            SupervisorStatus::Fresh => "fresh",
+            SupervisorStatus::Absent => "absent",
+            _ => "stale",
+        }
+    }
+
+    /// Whether motion may be enabled under this status.
+    pub const fn is_fresh(self) -> bool {
+        matches!(self, SupervisorStatus::Fresh)
     }
 }

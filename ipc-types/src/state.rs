@@ -2,13 +2,13 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::codes::{Controller, DaemonMode, JointMode, UnknownValue};
+use crate::codes::{Controller, DaemonMode, JointMode, SupervisorStatus, UnknownValue};
 use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v2")]
+#[type_name("exo::Percentiles::v3")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -23,7 +23,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v2")]
+#[type_name("exo::LoopTiming::v3")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -64,7 +64,7 @@ pub const JOINT_FLAG_NON_FINITE: u8 = 1 << 1;
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v2")]
+#[type_name("exo::JointState::v3")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -178,7 +178,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v2")]
+#[type_name("exo::StateSample::v3")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -189,8 +189,9 @@ pub struct StateSample {
     /// 1 if the daemon runs WITHOUT real-time privileges (no SCHED_FIFO / mlockall), so its
     /// timing is best effort; 0 on a properly configured real-time host.
     pub no_rt: u8,
-    /// Always zero.
-    pub reserved0: u8,
+    /// Raw [`SupervisorStatus`]: what exod knows of the supervisor's heartbeat when it
+    /// published this sample; read with [`StateSample::supervisor`].
+    pub supervisor: u8,
     /// Publication counter, +1 per published sample; a gap means the subscriber lost samples.
     pub sequence: u64,
     /// CLOCK_MONOTONIC timestamp of the cycle (its scheduled start), ns.
@@ -203,11 +204,15 @@ pub struct StateSample {
     pub timing: LoopTiming,
     /// Per-joint state; entries at and after `joint_count` are zero.
     pub joints: [JointState; MAX_JOINTS],
+    /// Age of the newest supervisor heartbeat when this sample was published: exod's
+    /// CLOCK_MONOTONIC minus the heartbeat's `monotonic_ns`, ns (0 while
+    /// [`SupervisorStatus::Absent`]).
+    pub supervisor_age_ns: u64,
 }
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v2";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v3";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {
@@ -216,13 +221,14 @@ impl StateSample {
             joint_count: 0,
             mode: 0,
             no_rt: 0,
-            reserved0: 0,
+            supervisor: 0,
             sequence: 0,
             monotonic_ns: 0,
             cycle: 0,
             fault_bits: 0,
             timing: LoopTiming::ZERO,
             joints: [JointState::ZERO; MAX_JOINTS],
+            supervisor_age_ns: 0,
         }
     }
 
@@ -239,6 +245,16 @@ impl StateSample {
     /// Stores the daemon mode.
     pub fn set_mode(&mut self, mode: DaemonMode) {
         self.mode = mode.to_raw();
+    }
+
+    /// What exod knew of the supervisor.
+    pub const fn supervisor(&self) -> Result<SupervisorStatus, UnknownValue> {
+        SupervisorStatus::from_raw(self.supervisor)
+    }
+
+    /// Stores what exod knows of the supervisor.
+    pub fn set_supervisor(&mut self, status: SupervisorStatus) {
+        self.supervisor = status.to_raw();
     }
 
     /// Whether the daemon runs without real-time privileges.

@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 2);
+    assert_eq!(PROTOCOL_VERSION, 3);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -126,20 +126,21 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1008,
+        size = 1016,
         align = 8,
         [
             (protocol_version, 0, 4),
             (joint_count, 4, 1),
             (mode, 5, 1),
             (no_rt, 6, 1),
-            (reserved0, 7, 1),
+            (supervisor, 7, 1),
             (sequence, 8, 8),
             (monotonic_ns, 16, 8),
             (cycle, 24, 8),
             (fault_bits, 32, 8),
             (timing, 40, 104),
             (joints, 144, 144 * MAX_JOINTS),
+            (supervisor_age_ns, 1008, 8),
         ]
     );
 }
@@ -231,10 +232,10 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -243,14 +244,14 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
 }
 
 #[test]
 fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     let s = StateSample::new();
     assert!(s.has_current_protocol());
-    assert_eq!(s.reserved0, 0);
+    assert_eq!(s.supervisor(), Ok(SupervisorStatus::Absent));
     assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
     assert_eq!(s, StateSample::default());
     assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
@@ -336,6 +337,21 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (12, "supervisor_missing"),
+        ]
+    );
+
+    let sup: Vec<(u8, &str, &str)> =
+        SupervisorStatus::ALL.iter().map(|v| (v.to_raw(), v.name(), v.state_name())).collect();
+    assert_eq!(
+        sup,
+        [
+            (0, "absent", "absent"),
+            (1, "fresh", "fresh"),
+            (2, "old", "stale"),
+            (3, "unhealthy", "stale"),
+            (4, "lagging", "stale"),
+            (5, "invalid", "stale"),
         ]
     );
 }
@@ -349,6 +365,7 @@ fn decoders_never_panic_and_round_trip() {
             (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (SupervisorStatus::try_from(raw).is_ok(), SupervisorStatus::ALL.iter().any(|v| v.to_raw() == raw)),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
@@ -357,7 +374,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 12);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });
