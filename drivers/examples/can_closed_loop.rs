@@ -271,13 +271,14 @@ fn main() -> Result<()> {
         }
         k += 1;
     }
-    rig.shutdown();
+    let shutdown = rig.shutdown();
     let st = *rig.stats();
     let js = rig.joint_status(0);
     let period_us = cli.period * 1e6;
     let jitter: Vec<f64> = sync_intervals.iter().map(|&d| (d as f64 / 1000.0 - period_us).abs()).collect();
     let max_jitter = jitter.iter().cloned().fold(0.0, f64::max);
     report["cycles"] = json!(cli.cycles);
+    report["shutdown"] = json!(shutdown);
     report["enabled_at_cycle"] = json!(first_enabled_at);
     report["overruns"] = json!(overruns);
     report["faults"] = json!(faults);

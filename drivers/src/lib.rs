@@ -7,4 +7,4 @@ pub mod plant;
 pub mod rig;
 pub mod sim;
 
-pub use rig::{JointReading, Rig, RigFault};
+pub use rig::{JointReading, Rig, RigFault, ShutdownReport};

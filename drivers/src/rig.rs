@@ -70,6 +70,26 @@ pub enum RigFault {
     },
 }
 
+/// How [`Rig::shutdown`] went: the drives it saw confirm that their power stage is off.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ShutdownReport {
+    /// Drives of the rig.
+    pub drives: usize,
+    /// Drives whose state (statusword) confirmed Disable voltage: Switch on disabled, or Fault.
+    pub confirmed: usize,
+    /// Cycles (on the CAN rig: SYNC periods, each with one Disable voltage) it ran.
+    pub cycles: u32,
+    /// From the first Disable voltage to the confirmation of all drives (or to the timeout), ns.
+    pub wait_ns: u64,
+}
+
+impl ShutdownReport {
+    /// Whether every drive confirmed.
+    pub const fn all_confirmed(&self) -> bool {
+        self.confirmed == self.drives
+    }
+}
+
 /// A rig: one or more joints whose encoders are read and whose motors take a torque.
 pub trait Rig {
     /// Number of joints this rig drives.
@@ -94,4 +114,15 @@ pub trait Rig {
     /// Ask the drives to clear a latched fault (CAN: rising edge of controlword bit 7).
     /// Never called automatically.
     fn reset_fault(&mut self) -> Result<(), RigFault>;
+
+    /// The end, after the last cycle and off the real-time loop (it may block, bounded): leave
+    /// every drive disabled and confirmed so, then stop the rig's communication. The CAN rig
+    /// cycles Disable voltage until every statusword shows it (at most `shutdown_timeout_s`),
+    /// then sends NMT Enter pre-operational. This default disables and checks
+    /// [`Rig::is_enabled`].
+    fn shutdown(&mut self) -> ShutdownReport {
+        let _ = self.set_enabled(false);
+        let drives = self.joints();
+        ShutdownReport { drives, confirmed: if self.is_enabled() { 0 } else { drives }, ..ShutdownReport::default() }
+    }
 }

@@ -1,8 +1,9 @@
 //! exo-rig-sim: the rehab rig's CAN side on a SocketCAN interface (vcan0 in the tests): per
 //! joint a CiA 402 drive and a CiA 406 joint encoder with the flexible-joint knee behind them
 //! (`exo_drivers::can::emu`). It answers NMT and SDO, runs the CiA 402 state machine, sends
-//! heartbeats and the TPDOs on SYNC, applies the torque of RPDO1 in Operation enabled, and
-//! faults itself when exod's heartbeat stops (heartbeat consumer 0x1016).
+//! heartbeats and the TPDOs on SYNC, applies the torque of RPDO1 in Operation enabled (within
+//! its max torque 0x6072), and stops itself as its abort connection option 0x6007 says when
+//! exod's heartbeat stops (heartbeat consumer 0x1016).
 //!
 //! ```sh
 //! exo-rig-sim --interface vcan0 --mode lockstep --inject emcy:at=4 --record bus.log
@@ -107,6 +108,9 @@ struct Cli {
     /// From power-on or NMT reset to boot-up, s.
     #[arg(long, default_value_t = 0.005)]
     boot_delay: f64,
+    /// How long the drive's quick-stop and fault-reaction ramps last (0x605A, 0x605E), s.
+    #[arg(long, default_value_t = 0.05)]
+    stop_ramp: f64,
     /// SYNCs from a target torque to its taking effect (default: the `[plant]`'s
     /// actuation_delay_periods).
     #[arg(long)]
@@ -206,6 +210,7 @@ fn build(cli: &Cli) -> Result<(String, RigEmulator)> {
         actuation_delay_periods: cli.actuation_delay.unwrap_or(plant.actuation_delay_periods).max(1),
         boot_delay_s: cli.boot_delay,
         default_heartbeat_ms: cli.heartbeat_ms,
+        stop_ramp_s: cli.stop_ramp,
         injections,
     };
     let emu = RigEmulator::new(joints, opts).map_err(anyhow::Error::msg)?;

@@ -5,7 +5,10 @@
 //!    boot-up (`boot_timeout_s`). exod's heartbeat runs from the start.
 //! 2. Each drive, by expedited SDO (`sdo_timeout_s`, `sdo_retries`; an abort is final):
 //!    controlword 0x6040 = 0 (Disable voltage) and target torque 0x6071 = 0; read the rated
-//!    torque 0x6076 and compare it with the config; mode of operation 0x6060 = 10 (cyclic
+//!    torque 0x6076 and compare it with the config; the drive's own limits, each written and
+//!    read back: max torque 0x6072 (‰ of rated torque, from `max_torque_nm`), abort connection
+//!    option 0x6007 (what a lost master makes it do), quick stop option 0x605A, fault reaction
+//!    option 0x605E; mode of operation 0x6060 = 10 (cyclic
 //!    synchronous torque) and wait until 0x6061 shows 10; RPDO1, TPDO1 and TPDO2 by the
 //!    disable–map–enable sequence ([`pdo::configure`]); heartbeat producer 0x1017; heartbeat
 //!    consumer 0x1016:1 = exod's node id and `drive_heartbeat_consumer_timeout_s`.
@@ -26,7 +29,7 @@ use super::socket::SocketCanBus;
 use crate::canopen::error_frame::decode_error_frame;
 use crate::canopen::nmt::{encode_command, NmtCommand, NmtState, NmtTarget};
 use crate::canopen::pdo::{self, PdoConfig};
-use crate::canopen::sdo::{SdoClient, SdoData, SdoDone, SdoError, SdoOp, SdoWrite};
+use crate::canopen::sdo::{SdoClient, SdoData, SdoDone, SdoError, SdoOp, SdoSize, SdoWrite};
 use crate::canopen::units::UnitsError;
 use crate::canopen::{classify, CobKind, NodeId};
 
@@ -101,6 +104,18 @@ pub enum BringUpError {
         configured: u32,
         /// From the drive.
         drive: u32,
+    },
+    /// A drive did not keep a value bring-up wrote: reading it back gave another.
+    #[error("node {node}: {step}: wrote {wrote:#x}, read back {read:#x}")]
+    ReadBack {
+        /// The drive.
+        node: u8,
+        /// The bring-up step.
+        step: &'static str,
+        /// What was written.
+        wrote: u32,
+        /// What the drive reported.
+        read: u32,
     },
     /// The joint encoder's value cannot be converted (above its configured resolution).
     #[error("node {node}: joint encoder value: {error}")]
@@ -185,6 +200,18 @@ impl<B: CanBus> BringUp<'_, B> {
                     configured: jc.rated_torque_mnm,
                     drive: rated,
                 });
+            }
+            let max_torque = jc.max_torque_per_mille().ok_or_else(|| CanConfigError {
+                key: format!("joint[{i}].max_torque_nm"),
+                reason: "does not convert to 1..=65535 ‰ of the rated torque".into(),
+            })?;
+            for (w, step) in [
+                (SdoWrite::u16(0x6072, 0, max_torque), "max torque 0x6072"),
+                (SdoWrite::i16(0x6007, 0, jc.abort_connection_option.code()), "abort connection option 0x6007"),
+                (SdoWrite::i16(0x605A, 0, jc.quick_stop_option.code()), "quick stop option 0x605A"),
+                (SdoWrite::i16(0x605E, 0, jc.fault_reaction_option.code()), "fault reaction option 0x605E"),
+            ] {
+                self.write_and_read_back(drive, w, step)?;
             }
             self.write(drive, SdoWrite::i8(0x6060, 0, MODE_CST), "mode of operation 0x6060 = 10")?;
             self.confirm_mode(drive)?;
@@ -350,6 +377,23 @@ impl<B: CanBus> BringUp<'_, B> {
 
     fn write(&mut self, node: NodeId, w: SdoWrite, step: &'static str) -> Result<(), BringUpError> {
         self.transfer(node, SdoOp::Download(w), step).map(|_| ())
+    }
+
+    /// Writes `w`, reads it back and insists on the same value (a drive may clamp or ignore a
+    /// value it does not support).
+    fn write_and_read_back(&mut self, node: NodeId, w: SdoWrite, step: &'static str) -> Result<(), BringUpError> {
+        self.write(node, w, step)?;
+        let mask = match w.size {
+            SdoSize::One => 0xFF,
+            SdoSize::Two => 0xFFFF,
+            SdoSize::Four => u32::MAX,
+        };
+        let read = self.read(node, w.index, w.subindex, step)?.as_u32() & mask;
+        let wrote = w.value & mask;
+        if read != wrote {
+            return Err(BringUpError::ReadBack { node: node.get(), step, wrote, read });
+        }
+        Ok(())
     }
 
     fn read(&mut self, node: NodeId, index: u16, subindex: u8, step: &'static str) -> Result<SdoData, BringUpError> {

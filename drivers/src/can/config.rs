@@ -80,7 +80,110 @@ pub struct CanJointConfig {
     /// at bring-up, i.e. it assumes the spring is relaxed then (the shank hanging at rest).
     #[serde(default)]
     pub motor_offset_increments: Option<i32>,
+    /// The drive's own torque limit, joint side, N·m (`max_torque_nm`): written to 0x6072 (‰
+    /// of rated torque, rounded down) and read back at bring-up, so the drive limits the torque
+    /// whatever it is commanded. exod fills in the joint's `torque_limit_nm` when absent (and
+    /// refuses a larger value); the CAN rig alone writes 1000 ‰ (the rated torque).
+    #[serde(default)]
+    pub max_torque_nm: Option<f64>,
+    /// What the drive does when it loses exod (its heartbeat consumer 0x1016 trips): 0x6007
+    /// (`abort_connection_option`: "quick_stop" (default), "disable_voltage" or "fault").
+    #[serde(default)]
+    pub abort_connection_option: AbortConnectionOption,
+    /// How the drive's quick stop ends: 0x605A (`quick_stop_option`: "quick_stop_ramp"
+    /// (default: torque ramped off on the quick-stop ramp, then Switch on disabled),
+    /// "slow_down_ramp", "disable" (at once), or "quick_stop_ramp_stay" / "slow_down_ramp_stay"
+    /// (stay in Quick stop active)).
+    #[serde(default)]
+    pub quick_stop_option: QuickStopOption,
+    /// How the drive reacts to its own faults: 0x605E (`fault_reaction_option`: "disable"
+    /// (default: the power stage off at once, stop category 0), "slow_down_ramp" or
+    /// "quick_stop_ramp").
+    #[serde(default)]
+    pub fault_reaction_option: FaultReactionOption,
 }
+
+/// 0x6007 abort connection option code (CiA 402): the drive's reaction to a lost master. "No
+/// action" (0) is not offered: the drive would go on following its last target.
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum AbortConnectionOption {
+    /// 1: fault signal (the drive goes to Fault, and needs a fault reset).
+    Fault,
+    /// 2: Disable voltage command (the power stage off at once).
+    DisableVoltage,
+    /// 3: Quick stop command (the drive stops as 0x605A says).
+    #[default]
+    QuickStop,
+}
+
+impl AbortConnectionOption {
+    /// The value of 0x6007.
+    pub const fn code(self) -> i16 {
+        match self {
+            Self::Fault => 1,
+            Self::DisableVoltage => 2,
+            Self::QuickStop => 3,
+        }
+    }
+}
+
+/// 0x605A quick stop option code (CiA 402), the options that make sense in torque mode.
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum QuickStopOption {
+    /// 0: disable the drive function at once (the power stage off).
+    Disable,
+    /// 1: slow down on the slow-down ramp, then Switch on disabled.
+    SlowDownRamp,
+    /// 2: slow down on the quick-stop ramp, then Switch on disabled.
+    #[default]
+    QuickStopRamp,
+    /// 5: slow down on the slow-down ramp and stay in Quick stop active.
+    SlowDownRampStay,
+    /// 6: slow down on the quick-stop ramp and stay in Quick stop active.
+    QuickStopRampStay,
+}
+
+impl QuickStopOption {
+    /// The value of 0x605A.
+    pub const fn code(self) -> i16 {
+        match self {
+            Self::Disable => 0,
+            Self::SlowDownRamp => 1,
+            Self::QuickStopRamp => 2,
+            Self::SlowDownRampStay => 5,
+            Self::QuickStopRampStay => 6,
+        }
+    }
+}
+
+/// 0x605E fault reaction option code (CiA 402).
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultReactionOption {
+    /// 0: disable the drive function (the power stage off at once).
+    #[default]
+    Disable,
+    /// 1: slow down on the slow-down ramp.
+    SlowDownRamp,
+    /// 2: slow down on the quick-stop ramp.
+    QuickStopRamp,
+}
+
+impl FaultReactionOption {
+    /// The value of 0x605E.
+    pub const fn code(self) -> i16 {
+        match self {
+            Self::Disable => 0,
+            Self::SlowDownRamp => 1,
+            Self::QuickStopRamp => 2,
+        }
+    }
+}
+
+/// 0x6072 when no `max_torque_nm` is given to the CAN rig alone: the rated torque.
+pub const DEFAULT_MAX_TORQUE_PER_MILLE: u16 = 1000;
 
 impl CanJointConfig {
     /// The codec's scaling parameters for this joint.
@@ -104,6 +207,15 @@ impl CanJointConfig {
     /// The validated scaling.
     pub fn scaling(&self) -> Result<Scaling, UnitsError> {
         Scaling::new(self.scaling_params())
+    }
+
+    /// The value bring-up writes to the drive's max torque 0x6072, ‰ of rated torque (`None`
+    /// if `max_torque_nm` does not convert to 1..=65535 ‰, which validation rejects).
+    pub fn max_torque_per_mille(&self) -> Option<u16> {
+        match self.max_torque_nm {
+            None => Some(DEFAULT_MAX_TORQUE_PER_MILLE),
+            Some(nm) => self.scaling().ok()?.max_torque_per_mille(nm),
+        }
     }
 }
 
@@ -138,6 +250,9 @@ fn d_boot() -> f64 {
     5.0
 }
 fn d_reset() -> f64 {
+    0.5
+}
+fn d_shutdown() -> f64 {
     0.5
 }
 fn d_bitrate() -> u32 {
@@ -288,6 +403,11 @@ pub struct CanRigConfig {
     /// How bring-up resets the nodes (`nmt_reset`: "communication" (default), "node", "none").
     #[serde(default)]
     pub nmt_reset: NmtReset,
+    /// At the end ([`CanRig::shutdown`](super::CanRig::shutdown)), how long the rig keeps
+    /// cycling Disable voltage until every drive's statusword confirms it, before it sends NMT
+    /// Enter pre-operational anyway, s (`shutdown_timeout_s`, default 0.5).
+    #[serde(default = "d_shutdown")]
+    pub shutdown_timeout_s: f64,
     /// Bit rate of the bus, bit/s (`bitrate_bps`, default 1 000 000; classic CAN, 10 000 to
     /// 1 000 000). Only for the bus-load check: the interface's bit rate is set by the system
     /// (systemd-networkd), not by exod.
@@ -365,6 +485,7 @@ impl CanRigConfig {
             ("sdo_timeout_s", self.sdo_timeout_s),
             ("boot_timeout_s", self.boot_timeout_s),
             ("fault_reset_timeout_s", self.fault_reset_timeout_s),
+            ("shutdown_timeout_s", self.shutdown_timeout_s),
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
@@ -452,6 +573,14 @@ impl CanRigConfig {
                 ),
                 UnitsError::EncoderOutOfRange { .. } => err(k("encoder_counts_per_rev"), e.to_string()),
             })?;
+            if let Some(nm) = j.max_torque_nm {
+                if !(nm.is_finite() && nm > 0.0 && j.max_torque_per_mille().is_some()) {
+                    return Err(err(
+                        k("max_torque_nm"),
+                        format!("{nm} N·m must be positive and convert to 1..=65535 ‰ of the rated torque"),
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -526,6 +655,7 @@ sdo_retries = 2
 boot_timeout_s = 5.0
 fault_reset_timeout_s = 0.5
 nmt_reset = "communication"
+shutdown_timeout_s = 0.5
 bitrate_bps = 1000000
 max_bus_load = 0.5
 
@@ -541,6 +671,9 @@ encoder_counts_per_rev = 131072
 encoder_zero_offset = 0
 encoder_inverted = false
 velocity_unit = "increments_per_second"
+abort_connection_option = "quick_stop"
+quick_stop_option = "quick_stop_ramp"
+fault_reaction_option = "disable"
 "#;
 
 #[cfg(test)]
@@ -621,6 +754,11 @@ mod tests {
             (|c| c.joints[0].motor_increments_per_rev = 0, "joint[0].motor_increments_per_rev"),
             (|c| c.joints[0].encoder_counts_per_rev = 0, "joint[0].encoder_counts_per_rev"),
             (|c| c.joints[0].encoder_zero_offset = 131072, "joint[0].encoder_zero_offset"),
+            (|c| c.joints[0].max_torque_nm = Some(0.0), "joint[0].max_torque_nm"),
+            (|c| c.joints[0].max_torque_nm = Some(f64::NAN), "joint[0].max_torque_nm"),
+            (|c| c.joints[0].max_torque_nm = Some(1e-4), "joint[0].max_torque_nm"),
+            (|c| c.joints[0].max_torque_nm = Some(1e6), "joint[0].max_torque_nm"),
+            (|c| c.shutdown_timeout_s = 0.0, "shutdown_timeout_s"),
         ];
         for (f, key) in cases {
             let mut c = example();

@@ -58,11 +58,13 @@ use super::config::{ns, CanRigConfig};
 use crate::canopen::cia402::{DriveState, Sequencer, Statusword, Target, CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION};
 use crate::canopen::emcy::decode_emcy;
 use crate::canopen::error_frame::{decode_error_frame, ErrorClass};
-use crate::canopen::nmt::{decode_heartbeat, encode_heartbeat, encode_sync, NmtState};
+use crate::canopen::nmt::{
+    decode_heartbeat, encode_command, encode_heartbeat, encode_sync, NmtCommand, NmtState, NmtTarget,
+};
 use crate::canopen::pdo::{DriveRpdo1, DriveTpdo1, DriveTpdo2, EncoderTpdo1};
 use crate::canopen::units::Scaling;
 use crate::canopen::{classify, CobKind, NodeId};
-use crate::rig::{JointReading, Rig, RigFault};
+use crate::rig::{JointReading, Rig, RigFault, ShutdownReport};
 
 pub(crate) const DRIVE_T1: u8 = 1;
 pub(crate) const DRIVE_T2: u8 = 2;
@@ -192,6 +194,7 @@ pub(crate) struct Timing {
     pub(crate) master_hb_ns: u64,
     pub(crate) hb_timeout_ns: u64,
     pub(crate) reset_timeout_ns: u64,
+    pub(crate) shutdown_timeout_ns: u64,
     pub(crate) missing_limit: u32,
 }
 
@@ -274,6 +277,7 @@ impl<B: CanBus> CanRig<B> {
                 master_hb_ns: ns(config.master_heartbeat_period_s),
                 hb_timeout_ns: ns(config.heartbeat_timeout_s),
                 reset_timeout_ns: ns(config.fault_reset_timeout_s),
+                shutdown_timeout_ns: ns(config.shutdown_timeout_s),
                 missing_limit: config.missing_pdo_limit,
             },
             master,
@@ -348,10 +352,9 @@ impl<B: CanBus> CanRig<B> {
         self.bus_off
     }
 
-    /// Ends operation: Disable voltage with zero torque to every drive, now, whatever was
-    /// already sent this cycle. The nodes stay Operational; the drives' heartbeat consumers
-    /// fault them once exod's heartbeat stops.
-    pub fn shutdown(&mut self) {
+    /// Disable voltage with zero torque to every drive, now, whatever was already sent this
+    /// cycle.
+    fn send_disable_voltage_now(&mut self) {
         self.target_enabled = false;
         for j in &mut self.joints {
             let frame = DriveRpdo1 { controlword: CW_DISABLE_VOLTAGE, target_torque: 0 };
@@ -360,6 +363,29 @@ impl<B: CanBus> CanRig<B> {
                 self.stats.rpdos_sent += 1;
             }
         }
+    }
+
+    /// NMT Enter pre-operational to every node: no more PDOs, SDO still answered.
+    fn send_pre_operational(&mut self) {
+        for k in 0..self.nodes.len() {
+            let f = encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(self.nodes[k].node));
+            let _ = self.bus.send(&f);
+        }
+    }
+
+    /// Whether every drive's statusword of this cycle shows its power stage off (Switch on
+    /// disabled, or Fault).
+    fn drives_confirm_disabled(&self) -> usize {
+        self.joints
+            .iter()
+            .filter(|j| {
+                j.got & DRIVE_T1 != 0
+                    && matches!(
+                        DriveState::from_statusword(j.statusword),
+                        DriveState::SwitchOnDisabled | DriveState::Fault
+                    )
+            })
+            .count()
     }
 
     fn status(&self) -> Result<(), RigFault> {
@@ -760,6 +786,44 @@ impl<B: CanBus> Rig for CanRig<B> {
                 .all(|j| j.have_status && DriveState::from_statusword(j.statusword) == DriveState::OperationEnabled)
     }
 
+    /// Whole cycles as the loop runs them (SYNC, TPDOs, one RPDO1 with Disable voltage and
+    /// zero torque, exod's heartbeat) until every drive's statusword shows Switch on disabled or
+    /// Fault, or `shutdown_timeout_s` has passed; then NMT Enter pre-operational to every node.
+    /// The socket closes when the rig is dropped. Nothing here can enable: the target is
+    /// Disabled.
+    fn shutdown(&mut self) -> ShutdownReport {
+        let drives = self.joints.len();
+        if !self.running {
+            return ShutdownReport { drives, ..ShutdownReport::default() };
+        }
+        self.target_enabled = false;
+        let start = self.bus.now_ns();
+        let deadline = start.saturating_add(self.t.shutdown_timeout_ns);
+        let mut readings = vec![JointReading::default(); drives];
+        let mut confirmed;
+        let mut cycles = 0;
+        loop {
+            let cycle_start = self.bus.now_ns();
+            let _ = self.begin_cycle();
+            let _ = self.read(&mut readings);
+            if !self.rpdo_sent {
+                self.send_rpdos(None);
+            }
+            cycles += 1;
+            // A statusword of the first cycle shows the state before its Disable voltage.
+            confirmed = if cycles > 1 { self.drives_confirm_disabled() } else { 0 };
+            let now = self.bus.now_ns();
+            if confirmed == drives || now >= deadline {
+                break;
+            }
+            let _ = self.bus.wait(cycle_start.saturating_add(self.t.period_ns).min(deadline));
+        }
+        let wait_ns = self.bus.now_ns().saturating_sub(start);
+        self.send_pre_operational();
+        self.running = false;
+        ShutdownReport { drives, confirmed, cycles, wait_ns }
+    }
+
     fn reset_fault(&mut self) -> Result<(), RigFault> {
         let now = self.bus.now_ns();
         self.latched = None;
@@ -783,5 +847,18 @@ impl<B: CanBus> Rig for CanRig<B> {
             }
         }
         self.status()
+    }
+}
+
+/// A rig dropped while running (its owner panicked, or never called [`Rig::shutdown`]): the
+/// last frames it can still send leave the drives disabled and the nodes pre-operational. No
+/// wait for a confirmation here.
+impl<B: CanBus> Drop for CanRig<B> {
+    fn drop(&mut self) {
+        if self.running {
+            self.send_disable_voltage_now();
+            self.send_pre_operational();
+            self.running = false;
+        }
     }
 }

@@ -146,6 +146,17 @@ fn bring_up_sends_the_contract_frame_by_frame_and_enables_nothing() {
         encode_download(n1, &SdoWrite::u16(0x6040, 0, 0)),
         encode_download(n1, &SdoWrite::i16(0x6071, 0, 0)),
         encode_upload(n1, 0x6076, 0),
+        // the drive's own limits, each read back: max torque (the rated torque without
+        // max_torque_nm), quick stop on a lost master, quick-stop ramp then Switch on disabled,
+        // the power stage off at once on a fault
+        encode_download(n1, &SdoWrite::u16(0x6072, 0, 1000)),
+        encode_upload(n1, 0x6072, 0),
+        encode_download(n1, &SdoWrite::i16(0x6007, 0, 3)),
+        encode_upload(n1, 0x6007, 0),
+        encode_download(n1, &SdoWrite::i16(0x605A, 0, 2)),
+        encode_upload(n1, 0x605A, 0),
+        encode_download(n1, &SdoWrite::i16(0x605E, 0, 0)),
+        encode_upload(n1, 0x605E, 0),
         encode_download(n1, &SdoWrite::i8(0x6060, 0, 10)),
         encode_upload(n1, 0x6061, 0),
     ];
@@ -449,20 +460,46 @@ fn a_failed_send_latches_and_nothing_queued_goes_out_later() {
     assert!(is_safe(&after[0]), "{after:?}");
 }
 
-#[test]
-fn the_drive_stops_itself_when_exods_heartbeat_stops() {
-    let mut rig = up(&[]);
+/// The loop hangs for 0.5 s (> the 0.25 s consumer time) while driving: the drive reacts on
+/// its own, as bring-up's 0x6007 told it; exod's next cycle latches the EMCY.
+fn hang_while_driving(cfg: &CanRigConfig) -> TestRig {
+    let mut rig = up_with(cfg, emulator(cfg, &[], 0.0));
     enable(&mut rig);
     for _ in 0..10 {
         step(&mut rig, 0.3);
     }
-    // the loop hangs for 0.5 s (> the 0.25 s consumer time)
     let now = rig.bus().now_ns();
     rig.bus_mut().advance_to(now + 500 * P_NS);
-    assert_eq!(rig.bus().peer.drive_state(0), Some(DriveState::Fault));
     assert_eq!(rig.bus().peer.applied_per_mille(0), Some(0));
     let s = step(&mut rig, 0.3);
     assert!(matches!(s.begin.or(s.read), Err(RigFault::DriveFault { joint: 0, code: 0x8130 })), "{s:?}");
+    rig
+}
+
+#[test]
+fn the_drive_quick_stops_itself_when_exods_heartbeat_stops() {
+    let rig = hang_while_driving(&cfg());
+    assert_eq!(rig.bus().peer.drive_state(0), Some(DriveState::SwitchOnDisabled), "quick stop, then disabled");
+    let j = &rig.bus().peer.summary().joints[0];
+    assert_eq!((j.quick_stops, j.faults), (1, 0), "0x6007 = 3: a quick stop, not a fault");
+    let events = rig.bus().peer.events().join("\n");
+    assert!(events.contains("Operation enabled -> Quick stop active"), "{events}");
+}
+
+#[test]
+fn the_abort_connection_option_is_configurable() {
+    use crate::can::config::AbortConnectionOption;
+    for (option, faults, quick_stops, state) in [
+        (AbortConnectionOption::Fault, 1, 0, DriveState::Fault),
+        (AbortConnectionOption::DisableVoltage, 0, 0, DriveState::SwitchOnDisabled),
+    ] {
+        let mut c = cfg();
+        c.joints[0].abort_connection_option = option;
+        let rig = hang_while_driving(&c);
+        assert_eq!(rig.bus().peer.drive_state(0), Some(state), "{option:?}");
+        let j = &rig.bus().peer.summary().joints[0];
+        assert_eq!((j.faults, j.quick_stops), (faults, quick_stops), "{option:?}");
+    }
 }
 
 #[test]
@@ -689,12 +726,12 @@ fn sdo_timeouts_are_retried_then_reported() {
     };
     let e = CanRig::bring_up_on(MemBus::new(peer), &c, PERIOD).unwrap_err();
     let BringUpError::Sdo { node: 1, step, error: SdoError::Timeout { .. } } = &e else { panic!("{e}") };
-    assert!(step.contains("0x6060"), "{e}");
+    assert!(step.contains("0x6072"), "{e}");
     assert!(e.to_string().contains("timeout"), "{e}");
     // sdo_retries = 2: three requests, each followed by an abort (0x05040000) on timeout
     let n1 = NodeId::new(1).unwrap();
-    let req = encode_download(n1, &SdoWrite::i8(0x6060, 0, 10));
-    let abort = crate::canopen::sdo::encode_abort(n1, 0x6060, 0, crate::canopen::sdo::ABORT_TIMEOUT);
+    let req = encode_download(n1, &SdoWrite::u16(0x6072, 0, 1000));
+    let abort = crate::canopen::sdo::encode_abort(n1, 0x6072, 0, crate::canopen::sdo::ABORT_TIMEOUT);
     let r = requests.borrow();
     assert_eq!(r[3..], [req, abort, req, abort, req, abort], "{r:#x?}");
 }
@@ -1002,4 +1039,162 @@ fn a_frame_with_one_of_exods_cob_ids_is_a_bus_conflict_and_only_safe_frames_foll
         assert!(step(&mut rig, 0.5).begin.is_ok());
     }
     assert_eq!(rig.stats().foreign_frames, 0);
+}
+
+/// The drive's max torque 0x6072 from `max_torque_nm` (joint side, ‰ of the rated torque, rounded
+/// down): the emulated drive applies no more than that, whatever the RPDO1 asks for.
+#[test]
+fn the_drive_holds_its_max_torque_when_commanded_more() {
+    let mut c = cfg();
+    // 1 N·m at the joint = 1/30 N·m at the motor = 133.3 ‰ of 0.25 N·m
+    c.joints[0].max_torque_nm = Some(1.0);
+    assert_eq!(c.joints[0].max_torque_per_mille(), Some(133));
+    let mut rig = up_with(&c, emulator(&c, &[], 0.0));
+    let n1 = NodeId::new(1).unwrap();
+    let sent: Vec<CanFrame> = rig.bus().sent_by_master().map(|l| l.frame).collect();
+    assert!(sent.contains(&encode_download(n1, &SdoWrite::u16(0x6072, 0, 133))));
+    enable(&mut rig);
+    let t = rig.bus().now_ns();
+    for _ in 0..20 {
+        step(&mut rig, 5.0);
+    }
+    let asked = rpdos_after(&rig, t).iter().map(|r| r.target_torque).max().unwrap();
+    assert_eq!(asked, 667, "5 N·m asked");
+    assert_eq!(rig.bus().peer.applied_per_mille(0), Some(133));
+    assert_eq!(rig.bus().peer.summary().joints[0].max_abs_torque_per_mille, 133);
+    let reported = rig.joint_status(0).unwrap().torque_actual;
+    assert!((reported - 133.0 * 0.25e-3 * 30.0).abs() < 1e-9, "torque actual {reported} N·m");
+}
+
+/// A drive that does not keep a value bring-up wrote (it clamps it, or ignores the object) is
+/// refused at bring-up, with what was written and what came back.
+#[test]
+fn a_limit_the_drive_does_not_keep_is_a_bring_up_error() {
+    #[derive(Debug)]
+    struct Clamps(RigEmulator);
+    impl crate::can::bus::MemPeer for Clamps {
+        fn on_frame(&mut self, now: u64, frame: &CanFrame, out: &mut Vec<CanFrame>) {
+            let mut mine = vec![];
+            self.0.on_frame(now, frame, &mut mine);
+            for mut f in mine {
+                // the upload response of 0x605A says 6 (stay in Quick stop active)
+                if f.id == 0x581 && f.data[0] & 0xE0 == 0x40 && f.data[1..4] == [0x5A, 0x60, 0] {
+                    f.data[4] = 6;
+                }
+                out.push(f);
+            }
+        }
+        fn tick(&mut self, now: u64, out: &mut Vec<CanFrame>) {
+            self.0.tick(now, out);
+        }
+    }
+    let c = cfg();
+    let e = CanRig::bring_up_on(MemBus::new(Clamps(emulator(&c, &[], 0.0))), &c, PERIOD).unwrap_err();
+    assert!(matches!(e, BringUpError::ReadBack { node: 1, wrote: 2, read: 6, .. }), "{e}");
+    assert!(e.to_string().contains("0x605A") && e.to_string().contains("read back 0x6"), "{e}");
+}
+
+fn master_frames_after(rig: &TestRig, t_ns: u64) -> Vec<CanFrame> {
+    rig.bus().sent_by_master().filter(|l| l.t_ns >= t_ns).map(|l| l.frame).collect()
+}
+
+/// The end: cycles of SYNC and Disable voltage until the statusword shows Switch on disabled,
+/// then NMT Enter pre-operational to both nodes, and nothing after it.
+#[test]
+fn shutdown_disables_every_drive_confirms_it_then_stops_the_nodes() {
+    let mut rig = up(&[]);
+    enable(&mut rig);
+    for _ in 0..10 {
+        step(&mut rig, 0.5);
+    }
+    assert_eq!(rig.bus().peer.drive_state(0), Some(DriveState::OperationEnabled));
+    let t = rig.bus().now_ns();
+    let report = rig.shutdown();
+    // the first cycle's statusword predates its Disable voltage, the second confirms it
+    assert_eq!((report.drives, report.confirmed, report.cycles), (1, 1, 2), "{report:?}");
+    assert!(report.wait_ns <= 2 * P_NS, "{report:?}");
+    let frames = master_frames_after(&rig, t);
+    let disable = DriveRpdo1 { controlword: 0, target_torque: 0 }.encode(NodeId::new(1).unwrap());
+    let ids: Vec<u32> = frames.iter().map(|f| f.id).filter(|&id| id != 0x77F).collect();
+    assert_eq!(ids, [0x080, 0x201, 0x080, 0x201, 0x000, 0x000], "one RPDO1 per SYNC: {frames:#x?}");
+    assert!(frames.iter().filter(|f| f.id == 0x201).all(|f| *f == disable));
+    let n = frames.len();
+    let (n1, n2) = (NodeId::new(1).unwrap(), NodeId::new(2).unwrap());
+    assert_eq!(
+        frames[n - 2..],
+        [
+            encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(n1)),
+            encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(n2)),
+        ],
+        "{frames:#x?}"
+    );
+    assert!(rpdos_after(&rig, t).iter().all(|r| *r == DriveRpdo1 { controlword: 0, target_torque: 0 }));
+    assert_eq!(rig.bus().peer.drive_state(0), Some(DriveState::SwitchOnDisabled));
+    // once shut down, the rig sends nothing more
+    let sent = rig.bus().sent_by_master().count();
+    let now = rig.bus().now_ns();
+    rig.bus_mut().advance_to(now + 100 * P_NS);
+    assert_eq!(rig.bus().sent_by_master().count(), sent);
+    let events = rig.bus().peer.events().join("\n");
+    assert!(events.contains("NMT EnterPreOperational"), "{events}");
+}
+
+/// A drive that never confirms (silent): shutdown gives up after shutdown_timeout_s and still
+/// stops the nodes.
+#[test]
+fn shutdown_gives_up_after_its_timeout_and_still_stops_the_nodes() {
+    let mut rig = up(&["silent:node=1:at=0.02"]);
+    enable(&mut rig);
+    for _ in 0..30 {
+        step(&mut rig, 0.0);
+    }
+    let t = rig.bus().now_ns();
+    let report = rig.shutdown();
+    assert_eq!((report.drives, report.confirmed), (1, 0), "{report:?}");
+    assert!(report.wait_ns >= 500 * P_NS && report.wait_ns < 520 * P_NS, "{report:?}");
+    let frames = master_frames_after(&rig, t);
+    let nmt = encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(NodeId::new(1).unwrap()));
+    assert!(frames.contains(&nmt), "{frames:#x?}");
+}
+
+/// Dropped while running (the owner panicked, or never shut it down): Disable voltage and NMT
+/// Enter pre-operational still go out.
+#[test]
+fn a_running_rig_dropped_sends_disable_voltage_and_pre_operational() {
+    let c = cfg();
+    let peer = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
+    #[derive(Debug)]
+    struct Tap(RigEmulator, std::rc::Rc<std::cell::RefCell<Vec<CanFrame>>>);
+    impl crate::can::bus::MemPeer for Tap {
+        fn on_frame(&mut self, now: u64, frame: &CanFrame, out: &mut Vec<CanFrame>) {
+            self.1.borrow_mut().push(*frame);
+            self.0.on_frame(now, frame, out);
+        }
+        fn tick(&mut self, now: u64, out: &mut Vec<CanFrame>) {
+            self.0.tick(now, out);
+        }
+    }
+    let mut rig = CanRig::bring_up_on(MemBus::new(Tap(emulator(&c, &[], 0.0), peer.clone())), &c, PERIOD).unwrap();
+    rig.set_enabled(true).unwrap();
+    for _ in 0..10 {
+        let start = rig.bus().now_ns();
+        let _ = rig.begin_cycle();
+        let _ = rig.read(&mut [JointReading::default()]);
+        let _ = rig.write(&[0.5]);
+        rig.bus_mut().advance_to(start + P_NS);
+    }
+    let before = peer.borrow().len();
+    drop(rig);
+    let seen = peer.borrow();
+    let (n1, n2) = (NodeId::new(1).unwrap(), NodeId::new(2).unwrap());
+    assert_eq!(
+        seen[before..],
+        [
+            DriveRpdo1 { controlword: 0, target_torque: 0 }.encode(n1),
+            encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(n1)),
+            encode_command(NmtCommand::EnterPreOperational, NmtTarget::Node(n2)),
+        ],
+        "{:#x?}",
+        &seen[before..]
+    );
 }

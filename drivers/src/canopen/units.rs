@@ -232,6 +232,14 @@ impl Scaling {
         self.per_mille_from_motor_torque(self.motor_torque_from_joint(joint_nm))
     }
 
+    /// The drive's max torque 0x6072 (UNSIGNED16, ‰ of rated torque) for a joint-side limit,
+    /// N·m: its magnitude referred to the motor, rounded down so that the drive limits at or
+    /// below it. `None` if that is below 1 ‰ or above 65535 ‰.
+    pub fn max_torque_per_mille(&self, joint_nm: f64) -> Option<u16> {
+        let pm = (self.motor_torque_from_joint(joint_nm).abs() / self.nm_per_per_mille).floor();
+        (pm.is_finite() && (1.0..=f64::from(u16::MAX)).contains(&pm)).then_some(pm as u16)
+    }
+
     /// Joint angle q, rad in (-π, π], from the joint encoder's single-turn value.
     pub fn q_from_encoder(&self, counts: u32) -> Result<f64, UnitsError> {
         let cpr = self.p.encoder_counts_per_rev;

@@ -19,7 +19,14 @@
 //!   Operation enabled (leaving it drops every queued target).
 //! - Heartbeat producer 0x1017 (power-on value configurable, 0 by default), and the drive's
 //!   heartbeat consumer 0x1016:1: armed by the first heartbeat of the watched node; when it
-//!   stops for the consumer time, the drive sends EMCY 0x8130 and faults (torque off).
+//!   stops for the consumer time, the drive sends EMCY 0x8130 and reacts as its abort
+//!   connection option 0x6007 says (power-on 1: fault; 2: Disable voltage; 3: quick stop).
+//! - The drive's own limits: the applied torque is clamped to ±max torque 0x6072 (‰ of rated
+//!   torque; power-on 32767, no limit); a quick stop (controlword, or 0x6007 = 3) ends as the
+//!   quick stop option 0x605A says (0: Switch on disabled at once; 1..=4: after
+//!   [`EmuOptions::stop_ramp_s`]; 5..=8: stays in Quick stop active), and a fault reaction lasts
+//!   0 (0x605E = 0, power-on) or `stop_ramp_s` (a ramp). The torque itself drops to zero at
+//!   once in either: the emulator models the states and their timing, not the deceleration.
 //! - The plant: in lockstep it advances exactly one period per SYNC (deterministic); in real
 //!   time it follows the clock given to [`RigEmulator::tick`].
 //! - Fault injection ([`inject`]).
@@ -72,6 +79,9 @@ pub struct EmuOptions {
     pub boot_delay_s: f64,
     /// Power-on value of every node's heartbeat producer time 0x1017, ms (0: none).
     pub default_heartbeat_ms: u16,
+    /// How long the drive's quick-stop and fault-reaction ramps last (0x605A 1..=4, 0x605E
+    /// 1..=2), s.
+    pub stop_ramp_s: f64,
     /// Timed faults.
     pub injections: Vec<Injection>,
 }
@@ -84,6 +94,7 @@ impl Default for EmuOptions {
             actuation_delay_periods: 1,
             boot_delay_s: 0.005,
             default_heartbeat_ms: 0,
+            stop_ramp_s: 0.05,
             injections: Vec::new(),
         }
     }
@@ -172,6 +183,10 @@ struct JointEmu {
     frozen: Option<u32>,
     /// `slip-encoder`: added to q in the joint encoder's reading, rad.
     slip: f64,
+    /// Quick stop active ends in Switch on disabled at this time (0x605A 0..=4).
+    quick_stop_until: Option<u64>,
+    /// Fault reaction active ends in Fault at this time.
+    fault_reaction_until: Option<u64>,
     summary: JointSummary,
 }
 
@@ -188,6 +203,8 @@ pub struct JointSummary {
     pub enable_entries: u32,
     /// Times the drive faulted.
     pub faults: u32,
+    /// Times the drive entered Quick stop active.
+    pub quick_stops: u32,
     /// Fault resets the drive performed.
     pub fault_resets: u32,
     /// Largest |applied torque|, ‰.
@@ -310,6 +327,10 @@ fn drive_od(node: NodeId, rated_mnm: u32, default_hb: u16) -> Od {
     od.add(0x6064, 0, SdoSize::Four, Access::Ro, true, 0);
     od.add(0x606C, 0, SdoSize::Four, Access::Ro, true, 0);
     od.add(0x6071, 0, SdoSize::Two, Access::Rw, true, 0);
+    od.add(0x6072, 0, SdoSize::Two, Access::Rw, false, 32767);
+    od.add(0x6007, 0, SdoSize::Two, Access::Rw, false, 1);
+    od.add(0x605A, 0, SdoSize::Two, Access::Rw, false, 2);
+    od.add(0x605E, 0, SdoSize::Two, Access::Rw, false, 0);
     od.add(0x6076, 0, SdoSize::Four, Access::Ro, false, rated_mnm);
     od.add(0x6077, 0, SdoSize::Two, Access::Ro, true, 0);
     od
@@ -333,6 +354,9 @@ impl RigEmulator {
     pub fn new(joints: Vec<EmuJointSpec>, opts: EmuOptions) -> Result<Self, String> {
         if !(opts.period_s.is_finite() && opts.period_s > 0.0 && opts.period_s <= 1.0) {
             return Err(format!("period {} s must be in (0, 1]", opts.period_s));
+        }
+        if !(opts.stop_ramp_s.is_finite() && (0.0..=10.0).contains(&opts.stop_ramp_s)) {
+            return Err(format!("stop ramp {} s must be in [0, 10]", opts.stop_ramp_s));
         }
         let mut nodes = Vec::new();
         let mut js = Vec::new();
@@ -372,6 +396,8 @@ impl RigEmulator {
                 consumer: Consumer::default(),
                 frozen: None,
                 slip: 0.0,
+                quick_stop_until: None,
+                fault_reaction_until: None,
                 summary: JointSummary::default(),
             });
         }
@@ -645,10 +671,61 @@ impl RigEmulator {
             jt.queue.clear();
             jt.applied_pm = 0;
         }
+        // When the stop this state begins ends (0x605A, 0x605E): at once, after the ramp, never.
+        let ramp = self.now + (self.opts.stop_ramp_s * 1e9) as u64;
+        let option = |index| self.node_od(node).map_or(0, |od| od.get(index, 0) as u16 as i16);
+        let (quick_stop_option, fault_reaction_option) = (option(0x605A), option(0x605E));
+        let (quick_stop_until, fault_reaction_until) = match s {
+            DriveState::QuickStopActive => {
+                self.joints[j].summary.quick_stops += 1;
+                let until = match quick_stop_option {
+                    0 => Some(self.now),
+                    1..=4 => Some(ramp),
+                    _ => None,
+                };
+                (until, None)
+            }
+            DriveState::FaultReactionActive => (None, Some(if fault_reaction_option == 0 { self.now } else { ramp })),
+            _ => (None, None),
+        };
+        self.joints[j].quick_stop_until = quick_stop_until;
+        self.joints[j].fault_reaction_until = fault_reaction_until;
         if let Some(od) = self.node_od_mut(node) {
             od.set(0x6041, 0, u32::from(statusword_of(s)));
         }
         self.log(format!("node {node}: {} -> {}", state_name(old), state_name(s)));
+    }
+
+    /// The end of a quick stop or a fault reaction whose time has come.
+    fn end_stops(&mut self, j: usize) {
+        let now = self.now;
+        let jt = &self.joints[j];
+        if jt.state == DriveState::QuickStopActive && jt.quick_stop_until.is_some_and(|t| now >= t) {
+            self.set_state(j, DriveState::SwitchOnDisabled);
+        } else if jt.state == DriveState::FaultReactionActive && jt.fault_reaction_until.is_some_and(|t| now >= t) {
+            self.set_state(j, DriveState::Fault);
+        }
+    }
+
+    /// The heartbeat consumer tripped: EMCY 0x8130, then what 0x6007 asks for.
+    fn connection_lost(&mut self, j: usize, out: &mut Vec<CanFrame>) {
+        use DriveState::*;
+        let node = self.drive_node(j);
+        let option = self.node_od(node).map_or(1, |od| od.get(0x6007, 0) as u16 as i16);
+        let st = self.joints[j].state;
+        if option == 1 && !st.is_fault() {
+            self.fault(j, 0x8130, true, out);
+            return;
+        }
+        self.send_emcy(node, 0x8130, 0x11, out);
+        self.log(format!("node {node}: abort connection option 0x6007 = {option}"));
+        match (option, st) {
+            (_, Fault | FaultReactionActive) => {}
+            (2, _) => self.set_state(j, SwitchOnDisabled),
+            (3, OperationEnabled) => self.set_state(j, QuickStopActive),
+            (3, ReadyToSwitchOn | SwitchedOn) => self.set_state(j, SwitchOnDisabled),
+            _ => {}
+        }
     }
 
     fn fault(&mut self, j: usize, code: u16, emcy: bool, out: &mut Vec<CanFrame>) {
@@ -758,9 +835,7 @@ impl RigEmulator {
         self.syncs += 1;
         self.process_injections(out);
         for j in 0..self.joints.len() {
-            if self.joints[j].state == DriveState::FaultReactionActive {
-                self.set_state(j, DriveState::Fault);
-            }
+            self.end_stops(j);
             if self.opts.lockstep {
                 self.advance_plant(j, self.opts.period_s);
             }
@@ -804,10 +879,11 @@ impl RigEmulator {
         let delay = self.opts.actuation_delay_periods.max(1) as usize;
         for j in 0..self.joints.len() {
             let node = self.drive_node(j);
-            let (target, mode) =
-                self.node_od(node).map_or((0, 0), |od| (od.get(0x6071, 0) as u16 as i16, od.get(0x6061, 0)));
+            let (target, mode, max) = self.node_od(node).map_or((0, 0, 0), |od| {
+                (od.get(0x6071, 0) as u16 as i16, od.get(0x6061, 0), od.get(0x6072, 0).min(32767) as i16)
+            });
             let jt = &mut self.joints[j];
-            let pm = if jt.state == DriveState::OperationEnabled && mode == 10 { target } else { 0 };
+            let pm = if jt.state == DriveState::OperationEnabled && mode == 10 { target.clamp(-max, max) } else { 0 };
             jt.queue.push_back(pm);
             while jt.queue.len() >= delay {
                 jt.applied_pm = jt.queue.pop_front().unwrap_or(0);
@@ -1083,15 +1159,9 @@ impl RigEmulator {
                 self.joints[j].consumer.tripped = true;
                 let node = self.drive_node(j);
                 self.log(format!("node {node}: heartbeat of node {} lost (consumer {} ms)", c.node, c.time_ms));
-                if self.joints[j].state.is_fault() {
-                    self.send_emcy(node, 0x8130, 0x11, out);
-                } else {
-                    self.fault(j, 0x8130, true, out);
-                }
+                self.connection_lost(j, out);
             }
-            if self.joints[j].state == DriveState::FaultReactionActive {
-                self.set_state(j, DriveState::Fault);
-            }
+            self.end_stops(j);
         }
         self.catch_up_real_time();
         self.process_injections(out);
