@@ -13,10 +13,14 @@ use exo_control::surface::SurfaceGains;
 use exo_control::ControllerKind;
 use exo_drivers::plant::{LoadParams, PlantParams};
 use serde::Deserialize;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The default configuration, embedded so that `exod` runs with no file at all.
 pub const DEFAULT_CONFIG: &str = include_str!("../../config/exod.toml");
+
+/// The CAN rig's template (what `systemd/install.sh --can can0` installs): refused until its
+/// placeholders are filled in.
+pub const CAN_TEMPLATE: &str = include_str!("../../config/exod-can.toml");
 
 /// The whole configuration.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -40,6 +44,20 @@ pub struct Config {
     /// heartbeat settings here and leaves the rest to the supervisor.
     #[serde(default)]
     pub supervisor: Option<toml::Table>,
+    /// Where exod keeps files.
+    #[serde(default)]
+    pub paths: PathsConfig,
+}
+
+/// Directories exod uses (`[paths]`).
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PathsConfig {
+    /// What must outlive the process: the marker that tells the next start whether this one
+    /// ended cleanly. Absent: `$STATE_DIRECTORY` (systemd's `StateDirectory=`), else
+    /// `$XDG_STATE_HOME/exo`, else `$HOME/.local/state/exo`.
+    #[serde(default)]
+    pub state_dir: Option<PathBuf>,
 }
 
 /// Timing and scheduling of the control loop.
@@ -100,14 +118,25 @@ pub struct RigConfig {
 pub struct IpcConfig {
     /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/command, ...).
     pub prefix: String,
-    /// Once a supervisor heartbeat has been seen, its absence for this long while the drive is
-    /// enabled is a fault (controlled stop), s.
+    /// A supervisor heartbeat older than this (by its own `monotonic_ns`), or whose
+    /// `last_seen_exod_sequence` lags exod by more than this many seconds of cycles, is not
+    /// fresh; losing freshness while the drive is driven is a fault (controlled stop), s.
     pub supervisor_timeout_s: f64,
+    /// Motion (`enable`, `start_trajectory`) needs a fresh, healthy supervisor heartbeat, and its
+    /// loss is watched from every enable (default true). False only on the simulated rig: then a
+    /// supervisor is watched once a fresh heartbeat is seen while the drive is driven.
+    #[serde(default = "default_require_supervisor")]
+    pub require_supervisor: bool,
     /// A command issued (its `issued_ns`, the sender's CLOCK_MONOTONIC) longer ago than this when
     /// exod's bus thread takes it is rejected as stale, s (default 0.25). A command that waited
     /// that long was decided on a state of the knee that no longer holds.
     #[serde(default = "default_command_max_age_s")]
     pub command_max_age_s: f64,
+}
+
+/// The default of [`IpcConfig::require_supervisor`]: a knee is never moved unsupervised.
+pub const fn default_require_supervisor() -> bool {
+    true
 }
 
 /// The default of [`IpcConfig::command_max_age_s`]: 250 ms, far above a healthy round trip
@@ -336,6 +365,14 @@ pub enum ConfigError {
         /// toml's message, which names the key and shows the line.
         message: String,
     },
+    /// A template whose rig-specific values are still placeholders (`"FILL IN: ..."`).
+    #[error("{file}: not filled in for this rig yet: {} (each placeholder says what it needs)", keys.join(", "))]
+    Unfilled {
+        /// The file.
+        file: String,
+        /// The dotted keys still holding a placeholder.
+        keys: Vec<String>,
+    },
     /// A value outside what exod accepts.
     #[error("{file}: key `{key}`: {problem}")]
     Invalid {
@@ -363,10 +400,38 @@ impl Config {
 
     /// Parse and validate TOML `text` that came from `file`.
     pub fn parse(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let c: Config =
+        if text.contains(PLACEHOLDER) {
+            let keys = toml::from_str::<toml::Table>(text).map(|t| placeholders(&t)).unwrap_or_default();
+            if !keys.is_empty() {
+                return Err(ConfigError::Unfilled { file: file.into(), keys });
+            }
+        }
+        let mut c: Config =
             toml::from_str(text).map_err(|e| ConfigError::Parse { file: file.into(), message: e.to_string() })?;
+        c.fill_in_drive_limits(file)?;
         c.validate(file)?;
         Ok(c)
+    }
+
+    /// The drives' own torque limit (0x6072) is the joint's `torque_limit_nm` unless
+    /// `[[rig.can.joint]] max_torque_nm` sets a lower one.
+    fn fill_in_drive_limits(&mut self, file: &str) -> Result<(), ConfigError> {
+        let Some(can) = &mut self.rig.can else { return Ok(()) };
+        for (i, (cj, j)) in can.joints.iter_mut().zip(&self.joints).enumerate() {
+            let limit = j.torque_limit_nm;
+            match cj.max_torque_nm {
+                Some(m) if m > limit => {
+                    return Err(ConfigError::Invalid {
+                        file: file.into(),
+                        key: format!("rig.can.joint[{i}].max_torque_nm"),
+                        problem: format!("{m} N·m is above joint[{i}].torque_limit_nm = {limit} N·m"),
+                    })
+                }
+                None if limit.is_finite() && limit > 0.0 => cj.max_torque_nm = Some(limit),
+                _ => {}
+            }
+        }
+        Ok(())
     }
 
     fn validate(&self, file: &str) -> Result<(), ConfigError> {
@@ -416,6 +481,18 @@ impl Config {
             }
             (RigKind::Sim, _) => {}
         }
+        if !self.ipc.require_supervisor && self.rig.kind != RigKind::Sim {
+            return Err(bad(
+                "ipc.require_supervisor",
+                "may be false only on the simulated rig (rig.kind = \"sim\"): a person's knee moves only under a fresh supervisor heartbeat",
+            ));
+        }
+        if self.rig.auto_start && self.ipc.require_supervisor {
+            return Err(bad(
+                "rig.auto_start",
+                "needs ipc.require_supervisor = false: the enable at start-up cannot wait for a supervisor",
+            ));
+        }
         if !(self.ipc.supervisor_timeout_s.is_finite() && (0.01..=10.0).contains(&self.ipc.supervisor_timeout_s)) {
             return Err(bad("ipc.supervisor_timeout_s", "must be between 0.01 and 10 s"));
         }
@@ -453,6 +530,33 @@ impl Config {
         }
         Ok(())
     }
+}
+
+/// How a template (config/exod-can.toml) marks a value the rig must supply: a string starting
+/// with this, where a number, a bool or an array belongs.
+pub const PLACEHOLDER: &str = "FILL IN";
+
+/// The dotted keys of `table` whose value is a placeholder string, sorted.
+fn placeholders(table: &toml::Table) -> Vec<String> {
+    fn walk(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
+        match v {
+            toml::Value::String(s) if s.starts_with(PLACEHOLDER) => out.push(prefix.to_string()),
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    walk(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                }
+            }
+            toml::Value::Array(a) => {
+                for (i, v) in a.iter().enumerate() {
+                    walk(&format!("{prefix}[{i}]"), v, out);
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", &toml::Value::Table(table.clone()), &mut out);
+    out
 }
 
 fn positive(key: &str, v: f64) -> Result<(), (String, String)> {
@@ -646,6 +750,87 @@ mod tests {
             let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
             assert!(e.contains("ipc.command_max_age_s"), "{bad_value}: {e}");
         }
+    }
+
+    /// The supervisor gates motion unless the config says otherwise, which only the simulated
+    /// rig may; the shipped (simulated) config says so, so that `exod run` works alone.
+    #[test]
+    fn require_supervisor_defaults_true_and_may_be_false_only_on_the_sim_rig() {
+        assert!(!Config::default_config().ipc.require_supervisor, "the shipped sim config");
+        let text = DEFAULT_CONFIG
+            .replace("require_supervisor = false\n", "")
+            .replace("auto_start = true", "auto_start = false");
+        assert!(Config::parse(&text, "x.toml").unwrap().ipc.require_supervisor, "the default");
+        let text = DEFAULT_CONFIG.replace("require_supervisor = false\n", "");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("rig.auto_start") && e.contains("require_supervisor"), "{e}");
+        let can = filled_can_template().replace("[ipc]\n", "[ipc]\nrequire_supervisor = false\n");
+        let e = Config::parse(&can, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("ipc.require_supervisor") && e.contains("simulated rig"), "{e}");
+    }
+
+    /// config/exod-can.toml as a rig engineer fills it in (the values of exo-rig-sim's knee).
+    fn filled_can_template() -> String {
+        let mut text = CAN_TEMPLATE.to_string();
+        for (key, value) in [
+            ("drive_node", "1"),
+            ("encoder_node", "2"),
+            ("motor_increments_per_rev", "4096"),
+            ("gear_ratio", "30.0"),
+            ("pulley_ratio", "1.0"),
+            ("motor_inverted", "false"),
+            ("rated_torque_mnm", "250"),
+            ("encoder_counts_per_rev", "131072"),
+            ("encoder_zero_offset", "1000"),
+            ("encoder_inverted", "false"),
+            ("torque_limit_nm", "15.0"),
+            ("rom_soft_deg", "[-5.0, 95.0]"),
+            ("rom_hard_deg", "[-10.0, 100.0]"),
+            ("max_deflection_deg", "10.0"),
+            ("motor_inertia", "2.2e-3"),
+            ("stiffness", "114.59"),
+            ("link_inertia", "0.1088"),
+        ] {
+            let start = text.find(&format!("\n{key} = \"{PLACEHOLDER}")).unwrap_or_else(|| panic!("{key}")) + 1;
+            let end = start + text[start..].find('\n').unwrap();
+            text.replace_range(start..end, &format!("{key} = {value}"));
+        }
+        text
+    }
+
+    /// The CAN template refuses to load while a placeholder is left, naming every one; filled
+    /// in, it is a valid CAN config that never starts motion by itself, and the tables it
+    /// shares with config/exod.toml are the same.
+    #[test]
+    fn the_can_template_names_every_value_to_fill_in_and_then_validates() {
+        let e = Config::parse(CAN_TEMPLATE, "exod-can.toml").unwrap_err();
+        let ConfigError::Unfilled { keys, .. } = &e else { panic!("{e}") };
+        assert_eq!(keys.len(), 17, "{keys:?}");
+        for key in ["rig.can.joint[0].drive_node", "rig.can.joint[0].rated_torque_mnm", "joint[0].torque_limit_nm"] {
+            assert!(keys.iter().any(|k| k == key), "{key} in {keys:?}");
+        }
+        assert!(e.to_string().contains("exod-can.toml: not filled in"), "{e}");
+        let c = Config::parse(&filled_can_template(), "exod-can.toml").unwrap();
+        assert_eq!(c.rig.kind, RigKind::Can);
+        assert!(!c.rig.auto_start && c.ipc.require_supervisor);
+        let can = c.rig.can.as_ref().unwrap();
+        assert_eq!(can.interface, "can0");
+        assert_eq!(can.joints[0].max_torque_nm, Some(15.0), "0x6072 from torque_limit_nm");
+        let sim = Config::default_config();
+        let (a, b) = (&c.joints[0], &sim.joints[0]);
+        assert_eq!((a.pd, a.smc, a.sosmcc), (b.pd, b.smc, b.sosmcc), "the gains are config/exod.toml's");
+        assert_eq!((c.plant, c.experiments, c.control_loop), (sim.plant, sim.experiments, sim.control_loop));
+    }
+
+    /// The drive's own torque limit is the joint's unless set lower, never higher.
+    #[test]
+    fn the_drive_torque_limit_comes_from_torque_limit_nm_and_never_exceeds_it() {
+        let text = filled_can_template().replace("velocity_unit = ", "max_torque_nm = 5.0\nvelocity_unit = ");
+        let c = Config::parse(&text, "x.toml").unwrap();
+        assert_eq!(c.rig.can.unwrap().joints[0].max_torque_nm, Some(5.0));
+        let text = filled_can_template().replace("velocity_unit = ", "max_torque_nm = 16.0\nvelocity_unit = ");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("rig.can.joint[0].max_torque_nm") && e.contains("torque_limit_nm = 15"), "{e}");
     }
 
     /// A positive but extreme observer bandwidth is rejected: the scaled gains would vanish or

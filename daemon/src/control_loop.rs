@@ -41,8 +41,10 @@ pub enum RtCommand {
     Stop,
     /// Protective stop (the supervisor asked): latch a fault, reaction per docs/safety.md.
     ProtectiveStop,
-    /// The supervisor's heartbeat stopped while the drive was enabled.
+    /// The supervisor's heartbeat stopped being fresh while the drive was driven.
     SupervisorLost,
+    /// The previous exod ended uncleanly: latch [`fault::UNCLEAN_RESTART`].
+    UncleanRestart,
 }
 
 /// A request on its way to the real-time thread.
@@ -252,7 +254,10 @@ impl<R: Rig> ControlLoop<R> {
                     self.ramp_from.copy_from_slice(&self.torques);
                 }
                 if !self.rig.is_enabled() {
+                    // Nothing to ramp (a CAN drive still on its way to Operation enabled):
+                    // make sure it does not get there.
                     self.ramp = None;
+                    let _ = self.rig.set_enabled(false);
                 }
             }
             Reaction::Transparent => self.transparent = self.rig.is_enabled(),
@@ -407,10 +412,14 @@ impl<R: Rig> ControlLoop<R> {
                 ok("protective stop: torque ramped off, fault latched")
             }
             RtCommand::SupervisorLost => {
-                if self.rig.is_enabled() {
+                if self.rig.is_enabled() || matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping) {
                     self.raise_fault(sink, fault::SUPERVISOR_LOST, &req.origin);
                 }
                 ok("supervisor lost")
+            }
+            RtCommand::UncleanRestart => {
+                self.raise_fault(sink, fault::UNCLEAN_RESTART, &req.origin);
+                ok("latched: the previous run ended uncleanly")
             }
         }
     }

@@ -44,10 +44,11 @@ fn set_gain(j: &mut JointConfig, id: GainId, value: f64) -> f64 {
     std::mem::replace(slot, value)
 }
 
-/// A command stamped this far in the future of exod's CLOCK_MONOTONIC is rejected. Sender and
-/// exod read the same clock on the same host, so a correct sender is never ahead at all; the
-/// margin only absorbs nothing-but-rounding, and a stamp beyond it is a bug or a forgery.
-const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+/// A command (or a supervisor heartbeat) stamped this far in the future of exod's
+/// CLOCK_MONOTONIC is rejected. Sender and exod read the same clock on the same host, so a
+/// correct sender is never ahead at all; the margin only absorbs nothing-but-rounding, and a
+/// stamp beyond it is a bug or a forgery.
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
 /// Senders remembered at once (each for at most `command_max_age_s`): bounds the bus thread's
 /// memory whatever the clients do.
 const MAX_SENDERS: usize = 1024;

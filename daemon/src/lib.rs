@@ -9,4 +9,5 @@ pub mod rt;
 pub mod run;
 pub mod safety;
 pub mod simulate;
+pub mod supervision;
 pub mod tune;

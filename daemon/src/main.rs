@@ -2,14 +2,54 @@
 //!
 //! `exod simulate` reproduces the paper's experiments offline; `exod check-gains` runs the
 //! gain checker; `exod tune` runs the equal-effort gain search.
+//!
+//! Exit status: 0 done, 1 an error, 2 bad arguments, 3 `check-gains` found a condition that
+//! fails, 78 (EX_CONFIG) a configuration error (the file, a key, a value, the CAN config, the
+//! state directory, a drive that does not match or keep its configuration): systemd does not
+//! restart exod for it (`RestartPreventExitStatus=78`). Errors are one line of text; a
+//! backtrace only with `RUST_LIB_BACKTRACE=1` (exod.service's `RUST_BACKTRACE=1` is for panics).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
-use exo_daemon::config::Config;
+use exo_daemon::config::{Config, ConfigError};
+use exo_daemon::run::marker::StateDirError;
 use exo_daemon::simulate::{self, controller_name, RunSpec, Scenario};
+use exo_drivers::can::BringUpError;
 use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// sysexits.h EX_CONFIG.
+const EX_CONFIG: u8 = 78;
+/// Bad arguments (as clap uses).
+const EX_USAGE: u8 = 2;
+
+/// A command line clap cannot check: bad arguments, exit status 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Usage(String);
+
+/// The exit status for `e`: 78 if anything in its chain is a configuration error.
+fn exit_status(e: &anyhow::Error) -> u8 {
+    let config = e.chain().any(|c| {
+        c.is::<ConfigError>()
+            || c.is::<StateDirError>()
+            || matches!(
+                c.downcast_ref::<BringUpError>(),
+                Some(
+                    BringUpError::Config(_) | BringUpError::RatedTorqueMismatch { .. } | BringUpError::ReadBack { .. }
+                )
+            )
+    });
+    if config {
+        EX_CONFIG
+    } else if e.is::<Usage>() {
+        EX_USAGE
+    } else {
+        1
+    }
+}
 
 // Every thread counts its heap allocations: the control thread publishes that it makes none.
 #[global_allocator]
@@ -143,17 +183,30 @@ fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-fn main() -> Result<()> {
+fn main() -> ExitCode {
     // Die quietly on a closed pipe (`exod simulate | head`) like any Unix tool, not with a panic.
     // SAFETY: setting a signal disposition to the default before any thread exists.
     let _ =
         unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGPIPE, nix::sys::signal::SigHandler::SigDfl) };
-    let cli = Cli::parse();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if std::env::var("RUST_LIB_BACKTRACE").as_deref() == Ok("1") {
+                eprintln!("exod: {e:?}");
+            } else {
+                eprintln!("exod: {e:#}");
+            }
+            ExitCode::from(exit_status(&e))
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run { config, duration, stats_json, no_rt } => {
             if let Some(d) = duration {
                 if !(d.is_finite() && d > 0.0) {
-                    bail!("--duration must be a positive number of seconds, got {d}");
+                    return Err(Usage(format!("--duration must be a positive number of seconds, got {d}")).into());
                 }
             }
             let config = load_config(&config)?;
@@ -180,10 +233,10 @@ fn main() -> Result<()> {
         }
         Command::Simulate { scenario, controller, duration, mismatch, config, out, paper_baselines } => {
             if !(duration.is_finite() && duration > 0.0 && duration <= 3600.0) {
-                bail!("--duration must be in (0, 3600] s, got {duration}");
+                return Err(Usage(format!("--duration must be in (0, 3600] s, got {duration}")).into());
             }
             if !(mismatch.is_finite() && mismatch > -0.9 && mismatch < 10.0) {
-                bail!("--mismatch must be in (-0.9, 10), got {mismatch}");
+                return Err(Usage(format!("--mismatch must be in (-0.9, 10), got {mismatch}")).into());
             }
             let cfg = load_config(&config)?;
             let joint = &cfg.joints[0];

@@ -40,8 +40,11 @@ pub mod fault {
     pub const ENCODER_JUMP: u32 = 15;
     /// The joint encoder froze while the motor moved.
     pub const ENCODER_FROZEN: u32 = 16;
+    /// The previous exod did not end cleanly (a crash, the watchdog's kill, SIGKILL): latched at
+    /// start, so that the first enable needs an operator's reset.
+    pub const UNCLEAN_RESTART: u32 = 17;
     /// Number of fault codes.
-    pub const COUNT: u32 = 17;
+    pub const COUNT: u32 = 18;
 
     /// Name of a fault code, for people.
     pub fn name(bit: u32) -> &'static str {
@@ -63,6 +66,7 @@ pub mod fault {
             PLAUSIBILITY => "encoder disagreement",
             ENCODER_JUMP => "encoder jump",
             ENCODER_FROZEN => "encoder frozen",
+            UNCLEAN_RESTART => "unclean restart",
             _ => "unknown",
         }
     }

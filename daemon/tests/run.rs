@@ -27,10 +27,12 @@ const LOAD_TOLERANT_OVERRUN_LIMIT: &str = "overrun_limit = 1000000";
 /// with the load-tolerant overrun limit.
 fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Namespace) {
     let prefix = format!("exotest_{}_{label}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
+    let state_dir = format!("state_dir = {:?}\n", dir.join("state").display().to_string());
     let text = exo_daemon::config::DEFAULT_CONFIG
         .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
-        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT);
-    let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
+        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT)
+        .replace("[paths]\n", &format!("[paths]\n{state_dir}"));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("exod.toml");
     std::fs::write(&path, edit(text)).unwrap();
@@ -211,8 +213,8 @@ fn control_thread_allocates_nothing() {
 }
 
 /// A SIGKILLed exod leaves iceoryx2 resources behind; the next one still opens its services
-/// (dead nodes are removed), starts with the torque off (auto_start off, as on hardware) and
-/// publishes again.
+/// (dead nodes are removed), starts with the torque off (auto_start off, as on hardware) and the
+/// unclean end latched, and publishes again.
 #[test]
 fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
     let (cfg, ns) = config("sigkill", |t| t.replace("auto_start = true", "auto_start = false"));
@@ -251,7 +253,8 @@ fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
         .spawn()
         .unwrap();
     let s = wait_for_state(&ns);
-    assert_eq!(s.mode(), Ok(DaemonMode::Disabled), "a restarted exod starts torque-off");
+    assert_eq!(s.mode(), Ok(DaemonMode::Fault), "a restarted exod starts torque-off, latched");
+    assert_eq!(s.fault_bits, 1 << fault::UNCLEAN_RESTART, "the SIGKILL is latched");
     assert_eq!(s.joints()[0].torque_command, 0.0);
     let out = second.wait_with_output().unwrap();
     assert!(out.status.success());
@@ -281,12 +284,18 @@ fn supervisor_heartbeat_loss_stops_the_drive() {
     let mut beat = exo_ipc_types::SupervisorHeartbeat::new();
     beat.healthy = 1;
     let t0 = Instant::now();
+    let mut last: Option<StateSample> = None;
     while t0.elapsed() < Duration::from_millis(1500) {
+        while let Some(s) = sub.receive().unwrap() {
+            last = Some(*s);
+        }
+        // As exo-supervisor stamps it: now, and the latest exod state it saw.
         beat.sequence += 1;
+        beat.monotonic_ns = now_ns();
+        beat.last_seen_exod_sequence = last.map_or(0, |s| s.sequence);
         hb.send_copy(beat).unwrap();
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut last = None;
     while let Some(s) = sub.receive().unwrap() {
         last = Some(*s);
     }

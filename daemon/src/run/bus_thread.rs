@@ -1,6 +1,7 @@
 //! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
 //! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat and prints the status line. Ordinary scheduling: it may allocate and block briefly,
+//! heartbeat ([`SupervisorWatch`]: the status each sample carries, the gate on motion, the stop
+//! when it is lost) and prints the status line. Ordinary scheduling: it may allocate and block briefly,
 //! the control thread never waits for it.
 
 use super::Shared;
@@ -8,6 +9,7 @@ use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
 use crate::rt::spsc::{Consumer, Producer};
+use crate::supervision::SupervisorWatch;
 use anyhow::Result;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
@@ -67,7 +69,7 @@ impl Status {
 #[allow(clippy::too_many_arguments)]
 pub(super) fn bus_thread(
     ns: Namespace,
-    supervisor_timeout: Duration,
+    mut watch: SupervisorWatch,
     mut desk: CommandDesk,
     no_rt: bool,
     shared: &Shared,
@@ -82,9 +84,7 @@ pub(super) fn bus_thread(
     let server = bus::open_command_server(&node, &ns)?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
     shared.bus_ready.store(true, Ordering::Release);
-    let mut last_heartbeat: Option<Instant> = None;
-    let mut supervisor_lost_sent = false;
-    let mut latest_mode = DaemonMode::Disabled;
+    let mut exod_sequence = 0u64;
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
     let _ = events_pub.send_copy(started);
@@ -95,6 +95,7 @@ pub(super) fn bus_thread(
     let mut faults_seen = 0u64;
     let mut last_fault_read = Instant::now();
     loop {
+        shared.bus_rounds.fetch_add(1, Ordering::Release);
         let mut busy = false;
         if shared.warm.load(Ordering::Acquire) && last_fault_read.elapsed() > Duration::from_millis(200) {
             last_fault_read = Instant::now();
@@ -103,22 +104,23 @@ pub(super) fn bus_thread(
             }
         }
         while let Some(hb) = heartbeat.receive()? {
-            if hb.healthy != 0 {
-                last_heartbeat = Some(Instant::now());
-                supervisor_lost_sent = false;
-            }
-        }
-        if let Some(t) = last_heartbeat {
-            let driving = matches!(latest_mode, DaemonMode::Enabled | DaemonMode::Stopping);
-            if driving && !supervisor_lost_sent && t.elapsed() > supervisor_timeout {
-                let origin = origin_bytes("exod-bus");
-                supervisor_lost_sent =
-                    requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
-            }
+            watch.on_heartbeat(&hb, os::now_ns(), exod_sequence);
         }
         while let Some(mut s) = states.pop() {
             busy = true;
-            latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
+            exod_sequence = s.sequence;
+            let now = os::now_ns();
+            let driving = matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_))
+                || s.joints().iter().any(|j| j.torque_command != 0.0);
+            if watch.loss_due(driving, now) {
+                let origin = origin_bytes("exod-bus");
+                if requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_err() {
+                    watch.loss_not_delivered();
+                }
+            }
+            shared.supervision_holds.store(watch.holds(driving, now), Ordering::Release);
+            s.set_supervisor(watch.status(now));
+            s.supervisor_age_ns = watch.age_ns(now);
             s.timing.minor_faults_in_loop = faults_seen;
             let _ = state_pub.send_copy(s);
             status.take(&s, no_rt, start);
@@ -130,7 +132,15 @@ pub(super) fn bus_thread(
         while let Some(request) = server.receive()? {
             busy = true;
             let cmd: ipc::Command = *request;
-            match desk.decide(&cmd, os::now_ns()) {
+            let now = os::now_ns();
+            let decision = match desk.decide(&cmd, now) {
+                Decision::Forward(command, commit) => match watch.refusal(&command, now) {
+                    Some(text) => Decision::Reject(ReasonCode::SupervisorMissing, text),
+                    None => Decision::Forward(command, commit),
+                },
+                refused => refused,
+            };
+            match decision {
                 Decision::Reject(reason, text) => {
                     let _ = request.send_copy(CommandReply::reject(cmd.request_id, reason, &text));
                 }

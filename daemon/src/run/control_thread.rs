@@ -92,6 +92,7 @@ pub(super) fn control_thread<R: Rig>(
             wake_hist.record(late);
             compute_hist.record(end - wake);
         }
+        shared.consecutive_overruns.store(deadlines.consecutive(), Ordering::Release);
         let t = &mut sample.timing;
         t.cycles = cycles;
         t.overruns = deadlines.overruns();
@@ -112,6 +113,9 @@ pub(super) fn control_thread<R: Rig>(
     }
     let allocations = thread_allocations() - alloc_base;
     let minor_faults = os::thread_minor_faults().saturating_sub(shared.fault_base.load(Ordering::Acquire));
+    // The loop is over (its figures are taken): every exit that gets here leaves the drives
+    // disabled, confirmed by their statusword, and the nodes stopped.
+    let shutdown = lp.rig_mut().shutdown();
     RunStats {
         cycles: shared.rt_cycles.load(Ordering::Relaxed),
         overruns: deadlines.overruns(),
@@ -123,5 +127,6 @@ pub(super) fn control_thread<R: Rig>(
         lost_samples: shared.lost_samples.load(Ordering::Relaxed),
         no_rt,
         fault_bits: lp.fault_bits(),
+        shutdown,
     }
 }

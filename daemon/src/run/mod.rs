@@ -7,13 +7,20 @@
 //! - the **bus thread** (ordinary scheduling): owns the iceoryx2 node and ports, publishes what
 //!   the control thread handed over, validates commands and builds new laws, answers requests,
 //!   prints the status line;
-//! - the **main thread**: signals, sd_notify (READY, WATCHDOG, STOPPING), joins, writes the
-//!   stats file.
+//! - the **main thread**: signals, sd_notify (READY, WATCHDOG, STOPPING), the other threads'
+//!   liveness, joins, writes the stats file.
 //!
 //! They talk only through the wait-free rings of [`crate::rt::spsc`] and a few atomics.
+//!
+//! `WATCHDOG=1` goes to systemd only while the control thread advances within its overrun budget
+//! (`consecutive_overruns < loop.overrun_limit`), the bus thread advances (it serves commands and
+//! watches the supervisor), and the supervision the config asks for holds (torque off, or a fresh
+//! supervisor). A bus thread that ends (an error, a panic) stops the drives: the control thread
+//! ramps down and disables them, and exod exits with an error.
 
 mod bus_thread;
 mod control_thread;
+pub mod marker;
 mod rig;
 
 use crate::config::Config;
@@ -22,6 +29,8 @@ use crate::desk::CommandDesk;
 use crate::rt::histogram::Summary;
 use crate::rt::os;
 use crate::rt::spsc;
+use crate::safety::fault;
+use crate::supervision::SupervisorWatch;
 use anyhow::{bail, Context, Result};
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Event, StateSample};
@@ -61,6 +70,37 @@ struct Shared {
     lost_samples: AtomicU64,
     bus_ready: AtomicBool,
     fault_base: AtomicU64,
+    /// Rounds of the bus thread's loop.
+    bus_rounds: AtomicU64,
+    /// The current run of missed periods (the control thread's accounting).
+    consecutive_overruns: AtomicU64,
+    /// The supervision the config asks for holds (the bus thread's verdict).
+    supervision_holds: AtomicBool,
+}
+
+/// The other threads' progress, as the main thread samples it before a watchdog ping.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct Progress {
+    rt_cycles: u64,
+    bus_rounds: u64,
+}
+
+impl Progress {
+    fn of(shared: &Shared) -> Self {
+        Progress {
+            rt_cycles: shared.rt_cycles.load(Ordering::Acquire),
+            bus_rounds: shared.bus_rounds.load(Ordering::Acquire),
+        }
+    }
+}
+
+/// Whether exod may tell systemd it is alive: since the last check both threads advanced, the
+/// loop keeps within its overrun budget and the supervision holds.
+fn alive(before: Progress, now: Progress, consecutive_overruns: u64, overrun_limit: u32, supervision: bool) -> bool {
+    now.rt_cycles > before.rt_cycles
+        && now.bus_rounds > before.bus_rounds
+        && consecutive_overruns < u64::from(overrun_limit)
+        && supervision
 }
 
 /// What the control thread reports at exit.
@@ -86,6 +126,8 @@ pub struct RunStats {
     pub no_rt: bool,
     /// Latched fault bits at exit.
     pub fault_bits: u64,
+    /// How the rig's shutdown went (the drives disabled and confirmed).
+    pub shutdown: exo_drivers::ShutdownReport,
 }
 
 static SIGNALLED: AtomicBool = AtomicBool::new(false);
@@ -116,6 +158,16 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         eprintln!("exod: --no-rt: ordinary scheduling, no memory locking; timing figures are not real-time");
     }
     install_signal_handlers()?;
+    let state_dir = marker::state_dir(&cfg.paths, |k| std::env::var(k).ok())?;
+    let (run_marker, previous) = marker::RunMarker::start(&state_dir, &cfg.ipc.prefix)?;
+    if let Some(previous) = &previous {
+        eprintln!(
+            "exod: the previous exod on prefix {:?} did not end cleanly ({previous}; a crash, the watchdog or \
+             SIGKILL): starting with fault \"{}\" latched, reset-fault before enable",
+            cfg.ipc.prefix,
+            fault::name(fault::UNCLEAN_RESTART)
+        );
+    }
     bus::init_logging();
     let ns = Namespace::new(cfg.ipc.prefix.clone())?;
     let cleaned = bus::cleanup_dead_nodes(bus::Config::global_config())?;
@@ -131,6 +183,9 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let (event_tx, event_rx) = spsc::channel::<Event>(256);
     let (mut req_tx, req_rx) = spsc::channel::<RtRequest>(64);
     let (reply_tx, reply_rx) = spsc::channel::<RtReply>(64);
+    if previous.is_some() {
+        let _ = req_tx.push(RtRequest { id: 0, command: RtCommand::UncleanRestart, origin: origin_bytes("restart") });
+    }
     if cfg.rig.auto_start {
         for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
             let _ = req_tx.push(RtRequest { id: 0, command, origin: origin_bytes("auto_start") });
@@ -138,12 +193,13 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     }
     let desk = CommandDesk::new(cfg);
 
-    let supervisor_timeout = Duration::from_secs_f64(cfg.ipc.supervisor_timeout_s);
+    let watch = SupervisorWatch::new(cfg.ipc.require_supervisor, cfg.ipc.supervisor_timeout_s, lc.period_s);
+    shared.supervision_holds.store(true, Ordering::Release);
     let bus = {
         let shared = shared.clone();
         let no_rt = opts.no_rt;
         std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
-            bus_thread::bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
+            bus_thread::bus_thread(ns, watch, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
         })?
     };
     while !shared.bus_ready.load(Ordering::Acquire) {
@@ -199,19 +255,33 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
 
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
     let watchdog = sd_notify::watchdog_enabled();
-    let mut last_cycles = 0;
-    let mut last_ping = Instant::now();
+    let mut before = Progress::of(&shared);
+    let mut last_check = Instant::now();
+    let mut bus_ended = false;
     while !rt.is_finished() {
         if SIGNALLED.load(Ordering::Relaxed) && !shared.stop.swap(true, Ordering::Relaxed) {
             let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
         }
+        if !bus_ended && bus.is_finished() {
+            // Nobody serves commands or watches the supervisor any more: stop the drives.
+            bus_ended = true;
+            eprintln!("exod: the IPC thread ended: stopping the drives");
+            shared.stop.store(true, Ordering::Relaxed);
+        }
         if let Some(interval) = watchdog {
-            // Fed only while the control thread makes progress.
-            let cycles = shared.rt_cycles.load(Ordering::Relaxed);
-            if cycles > last_cycles && last_ping.elapsed() >= interval / 4 {
-                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
-                last_ping = Instant::now();
-                last_cycles = cycles;
+            if last_check.elapsed() >= interval / 4 {
+                let now = Progress::of(&shared);
+                let ok = alive(
+                    before,
+                    now,
+                    shared.consecutive_overruns.load(Ordering::Acquire),
+                    overrun_limit,
+                    shared.supervision_holds.load(Ordering::Acquire),
+                );
+                if ok {
+                    let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                }
+                (before, last_check) = (now, Instant::now());
             }
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -219,5 +289,39 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let stats = rt.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?.map_err(anyhow::Error::msg)?;
     shared.rt_done.store(true, Ordering::Release);
     bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
+    let sd = stats.shutdown;
+    if sd.all_confirmed() {
+        println!(
+            "exod: {} of {} drive(s) confirmed disabled after {:.1} ms",
+            sd.confirmed,
+            sd.drives,
+            sd.wait_ns as f64 / 1e6
+        );
+    } else {
+        eprintln!(
+            "exod: WARNING: only {} of {} drive(s) confirmed Disable voltage within {:.1} ms",
+            sd.confirmed,
+            sd.drives,
+            sd.wait_ns as f64 / 1e6
+        );
+    }
+    run_marker.clean().with_context(|| "cannot remove the run marker (the next start will be latched)")?;
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_watchdog_is_fed_only_when_every_thread_advances_within_budget_and_supervised() {
+        let before = Progress { rt_cycles: 100, bus_rounds: 50 };
+        let now = Progress { rt_cycles: 350, bus_rounds: 900 };
+        assert!(alive(before, now, 0, 10, true));
+        assert!(alive(before, now, 9, 10, true));
+        assert!(!alive(before, now, 10, 10, true), "the overrun budget is spent");
+        assert!(!alive(before, Progress { rt_cycles: 100, ..now }, 0, 10, true), "the control thread stands");
+        assert!(!alive(before, Progress { bus_rounds: 50, ..now }, 0, 10, true), "the bus thread stands");
+        assert!(!alive(before, now, 0, 10, false), "driven without the supervisor required");
+    }
 }

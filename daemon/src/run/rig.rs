@@ -45,6 +45,9 @@ impl Rig for AnyRig {
     fn reset_fault(&mut self) -> Result<(), exo_drivers::RigFault> {
         delegate!(self, r => r.reset_fault())
     }
+    fn shutdown(&mut self) -> exo_drivers::ShutdownReport {
+        delegate!(self, r => r.shutdown())
+    }
 }
 
 /// Build the rig the config names. The CAN rig is brought up here, off the control thread
