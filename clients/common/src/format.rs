@@ -3,7 +3,7 @@
 
 use exo_ipc_types::{
     CommandReply, Controller, DaemonMode, Event, EventKind, GainId, JointMode, JointState, Percentiles, ReasonCode,
-    StateSample,
+    StateSample, SupervisorStatus,
 };
 
 /// Radians → degrees.
@@ -78,6 +78,17 @@ pub fn sample_header(s: &StateSample) -> String {
         s.sequence,
         s.cycle
     )
+}
+
+/// What exod knew of the supervisor in `s`: `fresh (heartbeat 8 ms old)`, `stale: unhealthy
+/// (heartbeat 3 ms old)`, `absent (no heartbeat)`.
+pub fn supervisor_text(s: &StateSample) -> String {
+    match s.supervisor() {
+        Ok(SupervisorStatus::Absent) => "absent (no heartbeat)".into(),
+        Ok(st) if st.is_fresh() => format!("fresh (heartbeat {} old)", fmt_ns(s.supervisor_age_ns)),
+        Ok(st) => format!("stale: {} (heartbeat {} old)", st.name(), fmt_ns(s.supervisor_age_ns)),
+        Err(_) => format!("unknown({})", s.supervisor),
+    }
 }
 
 /// One line of loop timing.

@@ -3,10 +3,11 @@
 use serde::Serialize;
 
 use exo_client_common::format::{
-    controller_name, fault_bit_list, joint_line, joint_mode_name, mode_name, sample_header, timing_text,
+    controller_name, fault_bit_list, joint_line, joint_mode_name, mode_name, sample_header, supervisor_text,
+    timing_text,
 };
 use exo_client_common::json::{Num, TimingJson};
-use exo_ipc_types::StateSample;
+use exo_ipc_types::{StateSample, SupervisorStatus};
 
 /// One joint in `status --json` (SI: rad, N·m).
 #[derive(Debug, Serialize)]
@@ -35,6 +36,32 @@ pub struct JointStatus {
     pub non_finite: bool,
 }
 
+/// What exod knew of the supervisor, in `status --json`.
+#[derive(Debug, Serialize)]
+pub struct SupervisorJson {
+    /// `fresh`, `stale` or `absent`.
+    pub state: String,
+    /// Why: `fresh`, `absent`, `old`, `unhealthy`, `lagging`, `invalid`.
+    pub status: String,
+    /// Age of the newest heartbeat (exod's clock minus its stamp), ms; null while absent.
+    pub age_ms: Option<f64>,
+}
+
+impl From<&StateSample> for SupervisorJson {
+    fn from(s: &StateSample) -> Self {
+        match s.supervisor() {
+            Ok(st) => SupervisorJson {
+                state: st.state_name().into(),
+                status: st.name().into(),
+                age_ms: (st != SupervisorStatus::Absent).then(|| s.supervisor_age_ns as f64 / 1e6),
+            },
+            Err(_) => {
+                SupervisorJson { state: "stale".into(), status: format!("unknown({})", s.supervisor), age_ms: None }
+            }
+        }
+    }
+}
+
 /// The `status --json` object.
 #[derive(Debug, Serialize)]
 pub struct Status {
@@ -52,6 +79,8 @@ pub struct Status {
     pub fault_bits: u64,
     /// Indices of the set fault bits.
     pub faults: Vec<u32>,
+    /// The supervisor as exod saw it.
+    pub supervisor: SupervisorJson,
     /// Loop timing.
     pub timing: TimingJson,
     /// The joints.
@@ -68,6 +97,7 @@ impl From<&StateSample> for Status {
             no_rt: s.is_no_rt(),
             fault_bits: s.fault_bits,
             faults: fault_bit_list(s.fault_bits),
+            supervisor: s.into(),
             timing: (&s.timing).into(),
             joints: s
                 .joints()
@@ -100,6 +130,7 @@ pub fn json(s: &StateSample) -> String {
 pub fn text(s: &StateSample) -> String {
     let mut out = sample_header(s);
     out.push('\n');
+    out.push_str(&format!("supervisor: {}\n", supervisor_text(s)));
     out.push_str(&format!("timing: {}\n", timing_text(s)));
     if s.joints().is_empty() {
         out.push_str("no joints\n");
@@ -128,6 +159,8 @@ mod tests {
         s.joints[0].e1 = 0.01;
         s.joints[0].torque_command = 2.5;
         s.joints[0].set_controller(Controller::Smc);
+        s.set_supervisor(SupervisorStatus::Fresh);
+        s.supervisor_age_ns = 8_500_000;
         s
     }
 
@@ -141,6 +174,14 @@ mod tests {
         assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
         assert_eq!(j["torque"], 2.5);
         assert_eq!(j["controller"], "smc");
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "fresh", "status": "fresh", "age_ms": 8.5}));
+        let mut s = sample();
+        s.set_supervisor(SupervisorStatus::Lagging);
+        let v: serde_json::Value = serde_json::from_str(&json(&s)).unwrap();
+        assert_eq!((&v["supervisor"]["state"], &v["supervisor"]["status"]), (&"stale".into(), &"lagging".into()));
+        s.set_supervisor(SupervisorStatus::Absent);
+        let v: serde_json::Value = serde_json::from_str(&json(&s)).unwrap();
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "absent", "status": "absent", "age_ms": null}));
     }
 
     #[test]
@@ -150,5 +191,6 @@ mod tests {
         assert!(t.contains("joint 0: smc"), "{t}");
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");
+        assert!(t.contains("supervisor: fresh (heartbeat 8.50 ms old)"), "{t}");
     }
 }

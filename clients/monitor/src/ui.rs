@@ -2,8 +2,8 @@
 
 use std::time::{Duration, Instant};
 
-use exo_client_common::format::{controller_label, fault_text, fmt_ns, joint_mode_name, mode_name};
-use exo_ipc_types::DaemonMode;
+use exo_client_common::format::{controller_label, fault_text, fmt_ns, joint_mode_name, mode_name, supervisor_text};
+use exo_ipc_types::{DaemonMode, SupervisorStatus};
 use ratatui::layout::{Alignment, Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::symbols::Marker;
@@ -77,6 +77,12 @@ fn render_header(frame: &mut Frame, area: Rect, app: &App, now: Instant) {
         let fault_style =
             if s.fault_bits == 0 { Style::new() } else { Style::new().fg(Color::Red).add_modifier(Modifier::BOLD) };
         spans.push(Span::styled(faults, fault_style));
+        spans.push(Span::raw("  supervisor "));
+        let supervisor_style = match s.supervisor() {
+            Ok(SupervisorStatus::Fresh | SupervisorStatus::Absent) => Style::new(),
+            _ => Style::new().fg(Color::Red).add_modifier(Modifier::BOLD),
+        };
+        spans.push(Span::styled(supervisor_text(s), supervisor_style));
         if s.is_no_rt() {
             spans
                 .push(Span::styled("  no_rt: NOT REAL-TIME", Style::new().fg(Color::Red).add_modifier(Modifier::BOLD)));

@@ -7,7 +7,7 @@ use exo_client_common::command::CommandSender;
 use exo_client_common::connect::Bus;
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_ipc_types::bus::Namespace;
-use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, JointMode, StateSample};
+use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, JointMode, StateSample, SupervisorStatus};
 use exo_monitor::app::{Action, App, Key};
 use exo_monitor::ui::{render, NOT_RUNNING};
 use ratatui::backend::TestBackend;
@@ -37,6 +37,8 @@ fn synthetic(seq: u64) -> StateSample {
     s.timing.wake_latency_ns.p999 = 21_000;
     s.timing.wake_latency_ns.max = 42_000;
     s.timing.compute_ns.p999 = 7_500;
+    s.set_supervisor(SupervisorStatus::Lagging);
+    s.supervisor_age_ns = 4_000_000;
     let t = seq as f64 * 1e-3;
     for (i, j) in s.joints_mut().iter_mut().enumerate() {
         j.q_r[0] = (20.0 + 10.0 * (0.5 * t).sin() + 15.0 * i as f64).to_radians();
@@ -78,6 +80,7 @@ fn live_view_shows_values_controller_mode_timing_and_plots() {
         "wake latency p99.9 21.0 µs",
         "max 42.0 µs",
         "overruns 2",
+        "supervisor stale: lagging (heartbeat 4.00 ms old)",
         "q and q_r [deg]",
         "error e1 [deg]",
         "torque [N·m]",

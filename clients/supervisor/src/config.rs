@@ -10,7 +10,8 @@
 //! deadline_ms = 50            # state deadline
 //! heartbeat_period_ms = 10    # 100 Hz
 //! stop_retry_ms = 200         # re-send Stop while latched
-//! latch_file = "/var/lib/exo-supervisor/latch"   # optional: latch survives restarts
+//! latch_file = "/var/lib/exo-supervisor/latch"   # the latch survives restarts (default:
+//!                                               # $STATE_DIRECTORY/latch under systemd)
 //!
 //! [supervisor.envelope]       # every joint (rad, rad/s, N·m, N·m/rad)
 //! q_min = -0.1745
@@ -256,9 +257,27 @@ pub fn parse(text: &str, path: &str) -> Result<SupervisorConfig, ConfigError> {
     })
 }
 
+/// Where the latch is kept when neither `--latch-file` nor `latch_file` names a file: in systemd's
+/// `StateDirectory=` (`$STATE_DIRECTORY`, its first entry: /var/lib/exo-supervisor), so that a
+/// supervisor systemd restarts after a crash starts latched; nowhere outside systemd.
+pub fn default_latch_file(state_directory: Option<&std::ffi::OsStr>) -> Option<PathBuf> {
+    let dirs = state_directory?.to_str()?;
+    let first = dirs.split(':').next().filter(|d| !d.is_empty())?;
+    Some(Path::new(first).join("latch"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn under_systemd_the_latch_defaults_into_the_state_directory() {
+        let dir = |s: &str| default_latch_file(Some(std::ffi::OsStr::new(s)));
+        assert_eq!(dir("/var/lib/exo-supervisor"), Some(PathBuf::from("/var/lib/exo-supervisor/latch")));
+        assert_eq!(dir("/a:/b"), Some(PathBuf::from("/a/latch")));
+        assert_eq!(dir(""), None);
+        assert_eq!(default_latch_file(None), None);
+    }
 
     #[test]
     fn the_embedded_default_is_valid_and_used_without_a_file() {

@@ -51,11 +51,16 @@ enum Cmd {
     },
 }
 
+/// The configuration, its latch file defaulting into systemd's state directory.
 fn load(path: Option<&std::path::Path>) -> Result<config::SupervisorConfig, ExitCode> {
-    config::load(path).map_err(|e| {
+    let mut c = config::load(path).map_err(|e| {
         eprintln!("exo-supervisor: invalid configuration: {e}");
         ExitCode::from(2)
-    })
+    })?;
+    if c.latch_file.is_none() {
+        c.latch_file = config::default_latch_file(std::env::var_os("STATE_DIRECTORY").as_deref());
+    }
+    Ok(c)
 }
 
 fn main() -> ExitCode {

@@ -50,11 +50,16 @@ struct Supervisor {
 
 impl Supervisor {
     fn start(ns: &Namespace, config: &Path, extra: &[&str]) -> Supervisor {
+        Self::start_with_env(ns, config, extra, &[])
+    }
+
+    fn start_with_env(ns: &Namespace, config: &Path, extra: &[&str], env: &[(&str, &Path)]) -> Supervisor {
         let mut child = Process::new(env!("CARGO_BIN_EXE_exo-supervisor"))
             .args(["run", "--config"])
             .arg(config)
             .args(["--prefix", ns.prefix()])
             .args(extra)
+            .envs(env.iter().copied())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -218,6 +223,41 @@ fn a_restarted_supervisor_keeps_its_latch_and_never_resets_anything() {
     wait_healthy(&fake);
     no_reset_fault(&fake);
     assert!(third.stop().success());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Under systemd (`StateDirectory=exo-supervisor` sets `$STATE_DIRECTORY`) the latch is kept
+/// there without any `latch_file`: a supervisor that crashed (SIGKILL) after latching comes back
+/// latched.
+#[test]
+fn under_systemd_a_crashed_supervisor_comes_back_latched() {
+    let ns = Namespace::isolated("sup_statedir");
+    let dir = test_dir("statedir");
+    let config = write_config(&dir, 2000);
+    let state = dir.join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    let env = [("STATE_DIRECTORY", state.as_path())];
+    let fake = FakeDaemon::spawn(&ns, enabled());
+    let mut first = Supervisor::start_with_env(&ns, &config, &[], &env);
+    wait_healthy(&fake);
+    fake.set_mutator(|s| s.joints[0].torque_command = 40.0);
+    first.wait_for_line("LATCHED");
+    let t0 = Instant::now();
+    while !state.join("latch").exists() {
+        assert!(t0.elapsed() < GENEROUS, "the latch is written to $STATE_DIRECTORY");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    first.child.kill().unwrap(); // SIGKILL: no orderly end
+    first.child.wait().unwrap();
+    fake.clear_mutator();
+
+    let n = fake.heartbeats().len();
+    let mut second = Supervisor::start_with_env(&ns, &config, &[], &env);
+    second.wait_for_line("starting LATCHED");
+    assert!(fake.wait_until(GENEROUS, |d| d.heartbeats().len() >= n + 30));
+    assert!(fake.heartbeats()[n..].iter().all(|h| !h.is_healthy()), "the restarted supervisor is still latched");
+    no_reset_fault(&fake);
+    assert!(second.stop().success());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
