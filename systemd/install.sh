@@ -23,8 +23,10 @@
 #   systemd/dropins/exod-*.conf     -> /etc/systemd/system/exod.service.d/10-can.conf
 #   systemd/exo.sysusers            -> /usr/lib/sysusers.d/exo.conf   (+ systemd-sysusers)
 #   systemd/exo.tmpfiles            -> /usr/lib/tmpfiles.d/exo.conf   (+ systemd-tmpfiles --create)
-#   config/exod.toml                -> /etc/exo/exod.toml (root:exo 0640), never overwritten:
-#                                      a different existing file gets exod.toml.new beside it
+#   config/exod-can.toml (can0)     -> /etc/exo/exod.toml (root:exo 0640), never overwritten:
+#   config/exod.toml (vcan0)           a different existing file gets exod.toml.new beside it.
+#                                      The CAN template refuses to start (exod exits 78, naming
+#                                      each key) until the rig's values are filled in.
 #   systemd/80-*.network/.netdev    -> /etc/systemd/network/          (only with --can)
 #   docs/deploy.md                  -> /usr/local/share/doc/exo/deploy.md
 # CARGO_TARGET_DIR is honoured when looking for the binaries.
@@ -258,21 +260,24 @@ do_install() {
     fi
     networkd_changed=$((CHANGED - networkd_changed))
 
-    # 6. configuration: never overwrite the rig's own.
+    # 6. configuration: never overwrite the rig's own. The hardware rig gets the CAN template
+    # (refused until filled in), never the simulated knee with auto_start.
     mkdir -p "$CONF_DIR"
     chmod 0750 "$CONF_DIR"
     [ "$IS_ROOT_USER" -eq 1 ] && chown "0:$gid" "$CONF_DIR"
-    local conf="$CONF_DIR/exod.toml"
-    if [ ! -f "$REPO/config/exod.toml" ]; then
-        warn "config/exod.toml not found in the repository: ${conf#"$ROOT"} not installed"
+    local conf="$CONF_DIR/exod.toml" src=config/exod.toml
+    [ "$iface" = can0 ] && src=config/exod-can.toml
+    if [ ! -f "$REPO/$src" ]; then
+        warn "$src not found in the repository: ${conf#"$ROOT"} not installed"
     elif [ ! -e "$conf" ]; then
-        put "$REPO/config/exod.toml" "$conf" 0640 "0:$gid"
-    elif cmp -s "$REPO/config/exod.toml" "$conf"; then
+        put "$REPO/$src" "$conf" 0640 "0:$gid"
+        [ "$iface" = can0 ] && log "fill in the rig's values in ${conf#"$ROOT"} (every \"FILL IN\"): exod refuses to start until then"
+    elif cmp -s "$REPO/$src" "$conf"; then
         log "unchanged  ${conf#"$ROOT"}"
-        [ -e "$conf.new" ] && cmp -s "$REPO/config/exod.toml" "$conf.new" && remove_file "$conf.new"
+        [ -e "$conf.new" ] && cmp -s "$REPO/$src" "$conf.new" && remove_file "$conf.new"
     else
-        put "$REPO/config/exod.toml" "$conf.new" 0640 "0:$gid"
-        warn "${conf#"$ROOT"} differs from config/exod.toml: kept it, the new one is ${conf#"$ROOT"}.new"
+        put "$REPO/$src" "$conf.new" 0640 "0:$gid"
+        warn "${conf#"$ROOT"} differs from $src: kept it, the new one is ${conf#"$ROOT"}.new"
     fi
 
     # 7. documentation.

@@ -144,8 +144,13 @@ for u in exod exo-logger exo-supervisor; do
         has_line "$SD/$u.service" "ExecStartPre=+/usr/bin/systemd-tmpfiles --create /usr/lib/tmpfiles.d/exo.conf"
 done
 check "/etc/exo is 0750 root:exo" test "$(stat -c '%a %u %g' "$CAN_ROOT/etc/exo" 2>/dev/null)" = "750 0 $EXO_GID"
-check "/etc/exo/exod.toml is config/exod.toml, 0640 root:exo" \
-    bash -c "cmp '$REPO/config/exod.toml' '$CAN_ROOT/etc/exo/exod.toml' && test \"\$(stat -c '%a %u %g' '$CAN_ROOT/etc/exo/exod.toml')\" = '640 0 $EXO_GID'"
+check "/etc/exo/exod.toml is the CAN template config/exod-can.toml, 0640 root:exo" \
+    bash -c "cmp '$REPO/config/exod-can.toml' '$CAN_ROOT/etc/exo/exod.toml' && test \"\$(stat -c '%a %u %g' '$CAN_ROOT/etc/exo/exod.toml')\" = '640 0 $EXO_GID'"
+check "  ... the CAN rig without auto_start, with values still to fill in (exod refuses it, exit 78)" \
+    bash -c "grep -qx 'kind = \"can\"' '$CAN_ROOT/etc/exo/exod.toml' && grep -qx 'auto_start = false' '$CAN_ROOT/etc/exo/exod.toml' && ! grep -q '^auto_start = true' '$CAN_ROOT/etc/exo/exod.toml' && grep -q '= \"FILL IN' '$CAN_ROOT/etc/exo/exod.toml'"
+check "exod.service: StateDirectory=exo (the run marker)" test "$(unit_value "$SD/exod.service" StateDirectory)" = exo
+check "exo-supervisor.service: StateDirectory=exo-supervisor (the latch survives a restart)" \
+    test "$(unit_value "$SD/exo-supervisor.service" StateDirectory)" = exo-supervisor
 
 check "second install changes nothing (idempotent)" run_install --root "$CAN_ROOT"
 cp "$OUT" "$WORK/install2.out"
@@ -155,7 +160,7 @@ echo "# edited on the rig" >>"$CAN_ROOT/etc/exo/exod.toml"
 cp "$CAN_ROOT/etc/exo/exod.toml" "$WORK/edited.toml"
 check "install with an edited /etc/exo/exod.toml succeeds" run_install --root "$CAN_ROOT"
 check "  ... keeps the edited exod.toml" cmp "$WORK/edited.toml" "$CAN_ROOT/etc/exo/exod.toml"
-check "  ... and puts the new one beside it as exod.toml.new" cmp "$REPO/config/exod.toml" "$CAN_ROOT/etc/exo/exod.toml.new"
+check "  ... and puts the new one beside it as exod.toml.new" cmp "$REPO/config/exod-can.toml" "$CAN_ROOT/etc/exo/exod.toml.new"
 
 check "offline 'systemctl enable exo.target' works ([Install] WantedBy=multi-user.target)" \
     bash -c "systemctl --root='$CAN_ROOT' enable exo.target && test -L '$CAN_ROOT/etc/systemd/system/multi-user.target.wants/exo.target' && systemctl --root='$CAN_ROOT' disable exo.target"
@@ -281,6 +286,7 @@ say "install.sh --root --can vcan0 (simulation rig), switching, --uninstall"
 check "install.sh --root --no-build --can vcan0 succeeds" run_install --root "$SIM_ROOT" --can vcan0
 check "vcan0 drop-in installed as exod.service.d/10-can.conf" \
     cmp "$SD/dropins/exod-vcan0-sim.conf" "$SIM_ROOT/etc/systemd/system/exod.service.d/10-can.conf"
+check "the simulation rig gets config/exod.toml" cmp "$REPO/config/exod.toml" "$SIM_ROOT/etc/exo/exod.toml"
 check "80-vcan0.netdev and 80-vcan0.network installed" \
     bash -c "cmp '$SD/80-vcan0.netdev' '$SIM_ROOT/etc/systemd/network/80-vcan0.netdev' && cmp '$SD/80-vcan0.network' '$SIM_ROOT/etc/systemd/network/80-vcan0.network'"
 for u in exod.service exo-rig-sim.service; do
@@ -292,6 +298,8 @@ check "install without --can keeps the vcan0 binding (0 changed)" \
     bash -c "CARGO_TARGET_DIR='$STUB_TARGET' '$INSTALL' --no-build --root '$SIM_ROOT' | grep -q 'done: 0 changed'"
 check "install --can can0 switches the binding" run_install --root "$SIM_ROOT" --can can0
 check "  ... to the can0 drop-in" cmp "$SD/dropins/exod-can0.conf" "$SIM_ROOT/etc/systemd/system/exod.service.d/10-can.conf"
+check "  ... keeps the simulation config and puts the CAN template beside it as exod.toml.new" \
+    bash -c "cmp '$REPO/config/exod.toml' '$SIM_ROOT/etc/exo/exod.toml' && cmp '$REPO/config/exod-can.toml' '$SIM_ROOT/etc/exo/exod.toml.new'"
 check "  ... installs 80-can0.network and removes the vcan0 networkd files" \
     bash -c "cmp '$SD/80-can0.network' '$SIM_ROOT/etc/systemd/network/80-can0.network' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.netdev' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.network'"
 check "install.sh --uninstall --root succeeds" "$INSTALL" --uninstall --root "$SIM_ROOT"
