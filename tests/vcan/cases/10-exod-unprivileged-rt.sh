@@ -8,7 +8,7 @@ exod="$EXO_BIN_DIR/exod"
 [ -x "$exod" ] || vcan_fail "no $exod (prebuild skipped?)"
 cfg="$VCAN_OUT/exod.toml"
 sed -e 's/^overrun_limit = .*/overrun_limit = 1000000/' -e 's/^prefix = .*/prefix = "exounpriv"/' \
-  "$EXO_ROOT/config/exod.toml" >"$cfg"
+  -e "s|^\\[paths\\]\$|[paths]\nstate_dir = \"$VCAN_OUT/state\"|" "$EXO_ROOT/config/exod.toml" >"$cfg"
 chmod 644 "$cfg"
 chmod 777 "$VCAN_OUT"
 as_nobody=(setpriv --reuid=65534 --regid=65534 --clear-groups --inh-caps=-all --bounding-set=-all --)

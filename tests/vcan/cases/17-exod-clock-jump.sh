@@ -23,7 +23,7 @@ cfg="$VCAN_OUT/exod.toml"
 # 3.6 million missed periods at once, -2 h a sleep of two hours (no cycles). In the guest the
 # supervisor's state deadline and the heartbeat and command timeouts are stretched for TCG.
 sed -e "s/^prefix = .*/prefix = \"$PREFIX\"/" -e 's/^overrun_limit = .*/overrun_limit = 1000000/' \
-    "$EXO_ROOT/config/exod.toml" >"$cfg"
+    -e "s|^\\[paths\\]\$|[paths]\nstate_dir = \"$VCAN_OUT/state\"|" "$EXO_ROOT/config/exod.toml" >"$cfg"
 if [ "${VCAN_MODE:-native}" = vm ]; then
     sed -i -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 2.0/' \
         -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' "$cfg"

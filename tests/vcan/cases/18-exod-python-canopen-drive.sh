@@ -11,25 +11,12 @@ source "$(dirname "$0")/exod-common.bash"
 if [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.05; else CAN_PERIOD=0.005; fi
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
-rm -f "$VCAN_OUT/py.ready"
-"$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
-    --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" >"$VCAN_OUT/py.out" 2>&1 &
-py=$!
-rec=""
-trap 'for p in $EXOD_PID $LOGGER_PID $py $rec; do kill -TERM "$p" 2>/dev/null; done' EXIT
-vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
-before="$(vcan_rx_count "$VCAN_IF")"
-candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
-rec=$!
-vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
+py_start
 exod_start "$cfg"
 exoctl_ enable || vcan_fail "enable refused"
 exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
 exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
 exod_track_cycles 1200
 exod_stop
-kill -TERM "$rec" "$py"
-wait "$py"
-echo "--- canopen_drive.py:"
-tail -n 3 "$VCAN_OUT/py.out"
+py_stop
 exod_check python-drive "$VCAN_OUT" "$CAN_PERIOD"

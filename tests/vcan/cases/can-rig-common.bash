@@ -22,6 +22,7 @@ if [ "${VCAN_MODE:-native}" = vm ]; then
     CAN_CONSUMER=1.0
     CAN_SDO_TIMEOUT=2.0
     CAN_BOOT=20.0
+    CAN_SHUTDOWN=5.0
 else
     CAN_PERIOD="${CAN_PERIOD:-0.001}"
     CAN_DEADLINE=0.8
@@ -31,6 +32,7 @@ else
     CAN_CONSUMER=0.3
     CAN_SDO_TIMEOUT=0.5
     CAN_BOOT=5.0
+    CAN_SHUTDOWN=0.5
 fi
 CAN_DT=0.001
 # Real-time priorities when we can have them (root in the guest): less jitter, same logic.
@@ -60,6 +62,7 @@ sdo_retries = 2
 boot_timeout_s = $CAN_BOOT
 fault_reset_timeout_s = $CAN_HB_TIMEOUT
 nmt_reset = "communication"
+shutdown_timeout_s = $CAN_SHUTDOWN
 
 [[rig.can.joint]]
 drive_node = 1

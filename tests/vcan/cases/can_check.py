@@ -105,8 +105,14 @@ def expected_bring_up(hb_ms, consumer_ms):
     cons = f"{consumer_ms & 0xFF:02X}{consumer_ms >> 8:02X}7F00"
     return [
         "000#8201", "000#8202",
-        # drive: Disable voltage, target torque 0, rated torque?, mode 10, mode display?
+        # drive: Disable voltage, target torque 0, rated torque?
         "601#2B40600000000000", "601#2B71600000000000", "601#4076600000000000",
+        # the drive's own limits, each read back: max torque 1000 per mille (the rated torque, no
+        # max_torque_nm here), abort connection option 3 (quick stop), quick stop option 2
+        # (quick-stop ramp, then Switch on disabled), fault reaction option 0 (disable at once)
+        "601#2B726000E8030000", "601#4072600000000000", "601#2B07600003000000", "601#4007600000000000",
+        "601#2B5A600002000000", "601#405A600000000000", "601#2B5E600000000000", "601#405E600000000000",
+        # mode 10, mode display?
         "601#2F6060000A000000", "601#4061600000000000",
         # RPDO1 0x201: controlword 0x6040, target torque 0x6071; event-driven (255)
         "601#2300140101020080", "601#2F001402FF000000", "601#2F00160000000000",
@@ -132,10 +138,15 @@ def expected_bring_up(hb_ms, consumer_ms):
     ]
 
 
+SHUTDOWN_NMT = ["000#8001", "000#8002"]  # Enter pre-operational, after the last Disable voltage
+
+
 def cmd_bring_up(d, hb_ms, consumer_ms):
     frames = parse(f"{d}/bus.log")
     want = expected_bring_up(int(hb_ms), int(consumer_ms))
     master = [f for f in frames if f.id in (0x000, 0x601, 0x602)]
+    check([f.text for f in master[-2:]] == SHUTDOWN_NMT, f"the run ends without {SHUTDOWN_NMT}: {master[-2:]}")
+    master = master[:-2]
     got = [f.text for f in master[: len(want)]]
     for i, (g, w) in enumerate(zip(got, want)):
         if not check(g == w, f"bring-up frame {i}: got {g}, want {w}"):

@@ -2,9 +2,16 @@
 (node 2) made of PyPI `canopen` LocalNodes (their SDO servers and NMT slaves, heartbeats by
 python-can's cyclic send), with a flexible-joint knee behind them. Nothing here comes from the
 Rust side: the object dictionaries, the PDO mapping rules, the CiA 402 state machine and the
-plant are written from the wire contract (docs/can.md) alone.
+plant are written from the wire contract (docs/can.md) and CiA 402 alone.
 
-    canopen_drive.py --if vcan0 --ready FILE --summary FILE [--dt 0.001]
+The drive's own limits (CiA 402): the applied torque is clamped to +-0x6072 (per mille of the
+rated torque, power-on 32767); its heartbeat consumer (0x1016:1) trips when the watched node's
+heartbeat stops for the consumer time: EMCY 0x8130, then the abort connection option 0x6007
+(1 fault, power-on; 2 Disable voltage; 3 quick stop); a quick stop ends as 0x605A says (0 at
+once, 1..4 after --stop-ramp in Switch on disabled, 5..8 stays), a fault reaction lasts 0
+(0x605E = 0) or --stop-ramp. The torque drops to zero at once in every one of them.
+
+    canopen_drive.py --if vcan0 --ready FILE --summary FILE [--dt 0.001] [--stop-ramp 0.05]
 
 Runs until SIGTERM. In lockstep: the knee advances --dt per SYNC.
 """
@@ -20,7 +27,7 @@ import time
 # joint side, as config/exod.toml's [plant] (no cable friction, no backlash)
 J, B, K, M, G = 2.2e-3, 0.2, 114.59, 0.1088, 2.0 * 0.22 * 9.80665
 
-STATUS = {"sod": 0x0250, "rtso": 0x0231, "so": 0x0233, "oe": 0x0237, "qsa": 0x0217, "fault": 0x0218}
+STATUS = {"sod": 0x0250, "rtso": 0x0231, "so": 0x0233, "oe": 0x0237, "qsa": 0x0217, "fra": 0x021F, "fault": 0x0218}
 
 
 def build_od(canopen, node_id, drive, rated):
@@ -64,6 +71,10 @@ def build_od(canopen, node_id, drive, rated):
         plain("Position actual value", 0x6064, odm.INTEGER32, "ro", 0)
         plain("Velocity actual value", 0x606C, odm.INTEGER32, "ro", 0)
         plain("Target torque", 0x6071, odm.INTEGER16, "rw", 0)
+        plain("Max torque", 0x6072, odm.UNSIGNED16, "rw", 32767)
+        plain("Abort connection option code", 0x6007, odm.INTEGER16, "rw", 1)
+        plain("Quick stop option code", 0x605A, odm.INTEGER16, "rw", 2)
+        plain("Fault reaction option code", 0x605E, odm.INTEGER16, "rw", 0)
         plain("Motor rated torque", 0x6076, odm.UNSIGNED32, "ro", rated)
         plain("Torque actual value", 0x6077, odm.INTEGER16, "ro", 0)
     else:
@@ -99,7 +110,12 @@ class Rig:
         self.n_syncs = 0
         self.rpdos = 0
         self.enable_entries = 0
+        self.quick_stops = 0
+        self.faults = 0
         self.max_torque = 0
+        self.stop_until = None  # when a quick stop or a fault reaction ends
+        self.consumer = None  # (watched node, time s), armed by its first heartbeat
+        self.last_hb = None
         self.events = []
         self.n = a.gear * a.pulley
         self.update_objects()
@@ -163,6 +179,12 @@ class Rig:
             if node is self.drive and index == 0x6040:
                 with self.lock:
                     self.controlword(value)
+            if node is self.drive and index == 0x1016 and subindex == 1:
+                with self.lock:
+                    watched, ms = value >> 16 & 0x7F, value & 0xFFFF
+                    self.consumer, self.last_hb = ((watched, ms / 1000.0) if ms else None), None
+                    if ms:
+                        self.net.subscribe(0x700 + watched, self.on_watched_heartbeat)
         return on_write
 
     # ---- NMT ---------------------------------------------------------------------------------
@@ -173,6 +195,9 @@ class Rig:
                 if cmd == 0x81:
                     with self.lock:
                         self.set_state("sod")
+                if node is self.drive:
+                    with self.lock:
+                        self.consumer, self.last_hb = None, None
                 self.boot(node)
             elif target in (0, node.id):
                 self.log(f"node {node.id}: NMT {cmd:#x} -> {node.nmt.state}")
@@ -187,6 +212,44 @@ class Rig:
                 self.applied = 0
             self.state = s
             self.put(self.drive, 0x6041, STATUS[s])
+            option = lambda index: self.get(self.drive, index, signed=True)  # noqa: E731
+            if s == "qsa":
+                self.quick_stops += 1
+                qs = option(0x605A)
+                self.stop_until = time.monotonic() + (0 if qs == 0 else self.a.stop_ramp) if qs <= 4 else None
+            elif s == "fra":
+                self.faults += 1
+                self.stop_until = time.monotonic() + (0 if option(0x605E) == 0 else self.a.stop_ramp)
+            else:
+                self.stop_until = None
+
+    def tick(self):
+        """Time passes: the end of a quick stop or a fault reaction, the heartbeat consumer."""
+        with self.lock:
+            now = time.monotonic()
+            if self.stop_until is not None and now >= self.stop_until:
+                self.set_state("sod" if self.state == "qsa" else "fault")
+            if self.consumer and self.last_hb is not None and now - self.last_hb > self.consumer[1]:
+                self.log(f"drive: heartbeat of node {self.consumer[0]} lost (consumer {self.consumer[1]} s)")
+                self.last_hb = None  # tripped: re-armed by the next heartbeat
+                self.net.send_message(0x080 + self.drive.id, (0x8130).to_bytes(2, "little") + bytes([0x11, 0, 0, 0, 0, 0]))
+                option = self.get(self.drive, 0x6007, signed=True)
+                self.log(f"drive: abort connection option 0x6007 = {option}")
+                if self.state in ("fault", "fra"):
+                    pass
+                elif option == 1:
+                    self.set_state("fra")
+                elif option == 2:
+                    self.set_state("sod")
+                elif option == 3 and self.state == "oe":
+                    self.set_state("qsa")
+                elif option == 3 and self.state in ("rtso", "so"):
+                    self.set_state("sod")
+
+    def on_watched_heartbeat(self, can_id, data, timestamp):
+        with self.lock:
+            if self.consumer and can_id == 0x700 + self.consumer[0]:
+                self.last_hb = time.monotonic()
 
     def controlword(self, cw):
         edge = cw & 0x80 and not self.prev_cw & 0x80
@@ -195,6 +258,8 @@ class Rig:
         if s == "fault":
             if edge:
                 self.set_state("sod")
+            return
+        if s == "fra":
             return
         if cw & 0x80:
             return
@@ -283,7 +348,8 @@ class Rig:
                     out += self.tpdos(node)
             mode = self.get(self.drive, 0x6061, signed=True)
             target = self.get(self.drive, 0x6071, signed=True)
-            self.applied = target if self.state == "oe" and mode == 10 else 0
+            limit = min(self.get(self.drive, 0x6072), 32767)
+            self.applied = max(-limit, min(limit, target)) if self.state == "oe" and mode == 10 else 0
             self.max_torque = max(self.max_torque, abs(self.applied))
         for cob, payload in out:
             self.net.send_message(cob, payload)
@@ -302,6 +368,7 @@ def main():
     ap.add_argument("--encoder-counts", type=int, default=131072)
     ap.add_argument("--encoder-offset", type=int, default=1000)
     ap.add_argument("--motor-offset", type=int, default=-777)
+    ap.add_argument("--stop-ramp", type=float, default=0.05)
     a = ap.parse_args()
 
     t0 = time.monotonic()
@@ -317,14 +384,16 @@ def main():
         print(f"canopen {canopen.__version__}: drive node 1, encoder node 2 on {a.ifname} ({time.monotonic() - t0:.1f} s)", flush=True)
         if a.ready:
             open(a.ready, "w").close()
-        while not stop.wait(0.2):
-            pass
+        while not stop.wait(0.005):
+            rig.tick()
     finally:
         for node in (rig.drive, rig.encoder) if "rig" in dir() else ():
             node.nmt.stop_heartbeat()
         net.disconnect()
     summary = {"syncs": rig.n_syncs, "rpdos": rig.rpdos, "enable_entries": rig.enable_entries,
+               "quick_stops": rig.quick_stops, "faults": rig.faults,
                "max_abs_torque_per_mille": rig.max_torque, "final_state": rig.state,
+               "nmt_states": {n.id: n.nmt.state for n in (rig.drive, rig.encoder)},
                "q_deg": math.degrees(rig.x[0]), "events": rig.events}
     print(json.dumps({k: v for k, v in summary.items() if k != "events"}), flush=True)
     if a.summary:

@@ -1,13 +1,15 @@
 # shellcheck shell=bash
-# Shared by the cases that run exod itself on the CAN rig (11-13): exod ↔ vcan0 ↔ exo-rig-sim,
-# with exo-logger recording and exoctl giving the operator's commands.
+# Shared by the cases that run exod itself on the CAN rig (11-13, 18-20): exod ↔ vcan0 ↔
+# exo-rig-sim (or the Python drive), with exo-supervisor watching (a CAN rig moves only under a
+# fresh supervisor heartbeat), exo-logger recording and exoctl giving the operator's commands.
 # `source "$(dirname "$0")/exod-common.bash"`. Not a case itself.
 source "$(dirname "${BASH_SOURCE[0]}")/can-rig-common.bash"
 
 EXOD="$EXO_BIN_DIR/exod"
 EXOCTL="$EXO_BIN_DIR/exoctl"
 LOGGER="$EXO_BIN_DIR/exo-logger"
-for b in "$EXOD" "$EXOCTL" "$LOGGER"; do [ -x "$b" ] || vcan_fail "no $b (prebuild skipped?)"; done
+SUPERVISOR="$EXO_BIN_DIR/exo-supervisor"
+for b in "$EXOD" "$EXOCTL" "$LOGGER" "$SUPERVISOR"; do [ -x "$b" ] || vcan_fail "no $b (prebuild skipped?)"; done
 EXOD_PREFIX=exocan
 # exoctl waits this long for a reply: exod's bus thread answers within a cycle natively, but a
 # TCG guest stalls for hundreds of ms.
@@ -18,16 +20,21 @@ if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT
 # CAN_PERIOD (10 ms) while the law steps 1 ms per cycle (loop.control_dt_s), as the lockstep
 # emulator's knee does per SYNC; overruns are counted but do not stop the run (TCG stalls for
 # tens of ms: the consecutive-overrun stop has its own tests), and commands may be older when
-# exod takes them.
+# exod takes them; the supervisor's state deadline and exod's heartbeat timeout are stretched the
+# same way (a TCG stall of either process must not look like a dead one). The supervisor is
+# required (the default on a CAN rig), exod's run marker goes to the case's directory.
 exod_write_config() {
     local cfg="$1"
     can_write_config "$VCAN_OUT/rig.toml"
     awk '/^\[rig\]/ { skip = 1; next } /^\[/ { skip = 0 } !skip' "$EXO_ROOT/config/exod.toml" |
         sed -e "s/^period_s = .*/period_s = $CAN_PERIOD\ncontrol_dt_s = $CAN_DT/" \
-            -e "s/^prefix = .*/prefix = \"$EXOD_PREFIX\"/" >"$cfg"
+            -e "s/^prefix = .*/prefix = \"$EXOD_PREFIX\"/" -e '/^require_supervisor = /d' \
+            -e "s|^\\[paths\\]\$|[paths]\nstate_dir = \"$VCAN_OUT/state\"|" >"$cfg"
     if [ "${VCAN_MODE:-native}" = vm ]; then
         sed -i -e 's/^overrun_limit = .*/overrun_limit = 1000000/' \
-            -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' "$cfg"
+            -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' \
+            -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 5.0/' "$cfg"
+        printf '\n[supervisor]\ndeadline_ms = 5000\n' >>"$cfg"
     fi
     # Motion on hardware needs an explicit enable: auto_start is false on a CAN rig.
     sed -e 's/^kind = "can"$/kind = "can"\nauto_start = false/' "$VCAN_OUT/rig.toml" >>"$cfg"
@@ -47,9 +54,10 @@ exod_wait_mode() {
 }
 exod_mode_is() { [ "$(exod_field 's["mode"]')" = "$1" ]; }
 
-LOGGER_PID="" EXOD_PID=""
+LOGGER_PID="" EXOD_PID="" SUP_PID=""
 # exod_start CFG: exo-logger recording into $VCAN_OUT/log, then exod (real-time: root in the
-# guest) with --stats-json; waits until exod publishes (the CAN bring-up done).
+# guest) with --stats-json and exo-supervisor; waits until exod publishes (the CAN bring-up
+# done) and reports the supervisor fresh.
 exod_start() {
     local cfg="$1"
     mkdir -p "$VCAN_OUT/log"
@@ -67,30 +75,72 @@ exod_start() {
         fi
         sleep 0.5
     done
+    "$SUPERVISOR" run --config "$cfg" --prefix "$EXOD_PREFIX" >"$VCAN_OUT/supervisor.out" 2>&1 &
+    SUP_PID=$!
+    vcan_wait_for 60 exod_supervisor_is fresh ||
+        { tail -n 5 "$VCAN_OUT/supervisor.out"; vcan_fail "exod never saw a fresh supervisor"; }
 }
+exod_supervisor_is() { [ "$(exod_field 's["supervisor"]["state"]')" = "$1" ]; }
 
-# exod_stop: SIGTERM exod (controlled stop), then the logger; exports the recording to
-# $VCAN_OUT/state.csv.
-exod_stop() {
-    local rc
-    kill -TERM "$EXOD_PID" 2>/dev/null
+# exod_signal SIG: SIG to exod, waits for its exit; its status in EXOD_RC, its last words shown.
+exod_signal() {
+    kill "-$1" "$EXOD_PID" 2>/dev/null
     wait "$EXOD_PID"
-    rc=$?
+    EXOD_RC=$?
     EXOD_PID=""
-    echo "--- exod (rc=$rc):"
+    echo "--- exod (SIG$1, rc=$EXOD_RC):"
     tail -n 4 "$VCAN_OUT/exod.out"
     tail -n 5 "$VCAN_OUT/exod.err"
+}
+
+# exod_stop: SIGTERM exod (controlled stop), then the supervisor and the logger; exports the
+# recording to $VCAN_OUT/state.csv.
+exod_stop() {
+    exod_signal TERM
+    kill -TERM "$SUP_PID" 2>/dev/null
+    wait "$SUP_PID"
+    SUP_PID=""
     kill -TERM "$LOGGER_PID" 2>/dev/null
     wait "$LOGGER_PID"
     LOGGER_PID=""
-    [ "$rc" -eq 0 ] || vcan_fail "exod exited with $rc"
+    [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC"
     local file
     file="$(ls "$VCAN_OUT"/log/*.mcap | head -n 1)"
     [ -n "$file" ] || vcan_fail "exo-logger wrote no file"
     "$LOGGER" verify "$file" | tail -n 6
     "$LOGGER" export "$file" --csv "$VCAN_OUT/state.csv" || vcan_fail "exporting $file"
 }
-trap 'for p in $EXOD_PID $LOGGER_PID $SIM_PID; do kill -TERM "$p" 2>/dev/null; done' EXIT
+# exod_rest_stop: the supervisor and the logger, after exod ended some other way.
+exod_rest_stop() {
+    for p in $SUP_PID $LOGGER_PID; do kill -TERM "$p" 2>/dev/null; wait "$p"; done
+    SUP_PID="" LOGGER_PID=""
+}
+
+PY_PID="" REC_PID=""
+# py_start ARGS...: the independent Python drive and encoder (canopen_drive.py) with candump
+# recording every frame into $VCAN_OUT/bus.log; waits until both are listening.
+py_start() {
+    rm -f "$VCAN_OUT/py.ready"
+    "$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
+        --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" "$@" >"$VCAN_OUT/py.out" 2>&1 &
+    PY_PID=$!
+    vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
+    local before; before="$(vcan_rx_count "$VCAN_IF")"
+    candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
+    REC_PID=$!
+    vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
+}
+
+# py_stop: the Python drive (it writes py.json) and the recorder.
+py_stop() {
+    kill -TERM "$REC_PID" "$PY_PID" 2>/dev/null
+    wait "$PY_PID"
+    wait "$REC_PID"
+    PY_PID="" REC_PID=""
+    echo "--- canopen_drive.py:"
+    tail -n 3 "$VCAN_OUT/py.out"
+}
+trap 'for p in $EXOD_PID $SUP_PID $LOGGER_PID $SIM_PID $PY_PID $REC_PID; do kill -TERM "$p" 2>/dev/null; done' EXIT
 
 # exod_track_cycles N: waits until exod has run N cycles since now (scaled: VM cycles are
 # slow), polling its state.

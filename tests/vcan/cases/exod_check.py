@@ -4,6 +4,9 @@
     exod_check.py faults      DIR PERIOD_S FAULT_CODE...
     exod_check.py sigstop     DIR PERIOD_S STOPPED_NS CONSUMER_S WATCHDOG_S
     exod_check.py python-drive DIR PERIOD_S
+    exod_check.py clean-exit  DIR sim|python SIGNAL_NS
+    exod_check.py drive-limit DIR sim|python LIMIT_PER_MILLE
+    exod_check.py lost-master DIR sim|python KILL_NS
 
 DIR holds bus.log (every frame on the bus, candump -L, recorded by exo-rig-sim), state.csv
 (exod's state samples as exo-logger recorded and exported them), stats.json (exod's
@@ -62,9 +65,11 @@ def rpdo_per_cycle(frames):
 
 
 def capture_checks(d, frames, period_s, stats):
-    """One SYNC per cycle at the configured period, exactly one RPDO1 after each."""
+    """One SYNC per cycle at the configured period (the loop's and the shutdown's), exactly one
+    RPDO1 after each."""
     syncs = [f.t for f in frames if f.id == SYNC]
-    check(len(syncs) == stats["cycles"], f"{len(syncs)} SYNCs on the bus for {stats['cycles']} cycles of exod")
+    cycles = stats["cycles"] + stats["shutdown"]["cycles"]
+    check(len(syncs) == cycles, f"{len(syncs)} SYNCs on the bus for {cycles} cycles of exod (its shutdown's included)")
     between = per_sync(frames)[:-1]
     one = sum(1 for ids in between if ids.count(RPDO1) == 1)
     check(one == len(between), f"{len(between) - one} of {len(between)} SYNC periods without exactly one RPDO1")
@@ -219,9 +224,112 @@ def cmd_python_drive(d, period_s):
     finish()
 
 
+EXOD_IDS = (0x000, SYNC, RPDO1, 0x77F)
+PRE_OPERATIONAL = ["000#8001", "000#8002"]
+
+
+def drive_summary(d, backend):
+    """(final state, faults, quick stops, largest applied torque in per mille) of the drive, from
+    exo-rig-sim's sim.json or canopen_drive.py's py.json."""
+    if backend == "sim":
+        j = load(f"{d}/sim.json")["joints"][0]
+        return j["state"], j["faults"], j["quick_stops"], j["max_abs_torque_per_mille"]
+    p = load(f"{d}/py.json")
+    names = {"sod": "Switch on disabled", "oe": "Operation enabled", "qsa": "Quick stop active", "fault": "Fault"}
+    return names.get(p["final_state"], p["final_state"]), p["faults"], p["quick_stops"], p["max_abs_torque_per_mille"]
+
+
+def switch_on_disabled(sw):
+    return sw is not None and sw & 0x4F == 0x40
+
+
+def cmd_clean_exit(d, backend, signal_ns):
+    """After SIGNAL_NS (SIGTERM or SIGINT): the drive was driven before it; exod's last frames are
+    NMT Enter pre-operational to the drive and the encoder; the RPDO1s right before them are
+    Disable voltage with zero torque, and the drive's statusword showed Switch on disabled after
+    the first of them; both nodes then report pre-operational; the drive ends disabled, not
+    faulted; exod counted its shutdown cycles and every drive confirmed."""
+    t_sig = int(signal_ns)
+    stats = load(f"{d}/stats.json")
+    frames = loop_frames(d)
+    before = [f for f in frames if f.t < t_sig]
+    check(any(driving(rpdo(f)) for f in before if f.id == RPDO1), "exod was not driving the knee before the signal")
+    check(any(operation_enabled(statusword(f)) for f in before), "the drive was not in Operation enabled before the signal")
+    ours = [f for f in frames if f.id in EXOD_IDS]
+    last = [f.text for f in ours[-2:]]
+    check(last == PRE_OPERATIONAL, f"exod's last frames are {last}, not NMT Enter pre-operational {PRE_OPERATIONAL}")
+    t_nmt = ours[-2].t if len(ours) >= 2 else 0
+    rpdos = [f for f in ours if f.id == RPDO1]
+    tail = []
+    for f in reversed(rpdos):
+        if rpdo(f) != (0, 0):
+            break
+        tail.insert(0, f)
+    check(bool(tail) and tail[0].t >= t_sig, "no Disable voltage with zero torque after the signal, before the NMT")
+    t_disable = tail[0].t if tail else t_nmt
+    confirm = [f for f in frames if t_disable < f.t < t_nmt and switch_on_disabled(statusword(f))]
+    check(bool(confirm), "no statusword showing Switch on disabled between the first Disable voltage and the NMT")
+    later = [f for f in frames if f.t > t_nmt]
+    check(not any(f.id in EXOD_IDS for f in later), "exod sent frames after its NMT Enter pre-operational")
+    for node in (1, 2):
+        hb = [f for f in later if f.id == 0x700 + node]
+        check(bool(hb) and all(f.data == b"\x7f" for f in hb), f"node {node} does not report pre-operational after the NMT: {hb[:2]}")
+    check(not any(f.id in (0x181, 0x281, 0x182) for f in later), "TPDOs after the NMT Enter pre-operational")
+    state, faults, _, _ = drive_summary(d, backend)
+    check(state == "Switch on disabled" and faults == 0, f"the drive ended {state!r} with {faults} fault(s)")
+    sd = stats["shutdown"]
+    check(sd["confirmed"] == sd["drives"] == 1, f"exod's shutdown report {sd}")
+    ramp = [rpdo(f)[1] for f in rpdos if t_sig <= f.t < t_disable]
+    measured(backend=backend, shutdown=sd, rpdo1_after_signal=len(ramp) + len(tail), disable_voltage_rpdo1=len(tail),
+             first_switch_on_disabled_ms_after_disable=round((confirm[0].t - t_disable) / 1e6, 2) if confirm else None,
+             nmt_ms_after_signal=round((t_nmt - t_sig) / 1e6, 1), final_state=state)
+    finish()
+
+
+def cmd_drive_limit(d, backend, limit_pm):
+    """Bring-up wrote 0x6072 = LIMIT (and read it back), exod commanded more along the
+    trajectory, and the drive never applied nor reported more than LIMIT."""
+    limit = int(limit_pm)
+    frames = parse(f"{d}/bus.log")
+    write = f"601#2B726000{limit & 0xFF:02X}{limit >> 8:02X}0000"
+    check(any(f.text == write for f in frames), f"bring-up did not write 0x6072 = {limit} ({write})")
+    check(any(f.text.startswith("601#40726000") for f in frames), "bring-up did not read 0x6072 back")
+    asked = max((abs(rpdo(f)[1]) for f in frames if rpdo(f)), default=0)
+    check(asked > limit, f"exod never commanded more than the drive's limit ({asked} <= {limit} per mille)")
+    actual = [int.from_bytes(f.data[4:6], "little", signed=True) for f in frames if f.id == 0x281 and len(f.data) == 6]
+    worst = max((abs(t) for t in actual), default=0)
+    check(worst == limit, f"the drive's torque actual peaked at {worst} per mille, the limit is {limit}")
+    state, faults, _, applied = drive_summary(d, backend)
+    check(applied <= limit, f"the drive applied {applied} per mille, the limit is {limit}")
+    measured(backend=backend, limit_per_mille=limit, largest_commanded_per_mille=asked, largest_actual_per_mille=worst,
+             largest_applied_per_mille=applied, final_state=state)
+    finish()
+
+
+def cmd_lost_master(d, backend, kill_ns):
+    """exod SIGKILLed at KILL_NS while the drive was in Operation enabled: the drive's heartbeat
+    consumer sends EMCY 0x8130 and, as 0x6007 = 3 says, the drive quick-stops and (0x605A = 2)
+    ends in Switch on disabled, not in Fault; the SDO read of 0x6041 after it shows 0x0250."""
+    t_kill = int(kill_ns)
+    frames = parse(f"{d}/bus.log")
+    check(any(operation_enabled(statusword(f)) for f in frames if f.t < t_kill), "the drive was not in Operation enabled before the kill")
+    check("601#2B07600003000000" in [f.text for f in frames], "bring-up did not write 0x6007 = 3 (quick stop)")
+    emcy = [f for f in frames if f.t > t_kill and f.id == 0x081 and f.data[:2] == b"\x30\x81"]
+    check(bool(emcy), "no EMCY 0x8130 from the drive after the kill")
+    sw = [f.text for f in frames if f.id == 0x581 and f.text.startswith("581#4B416000")]
+    check(sw[-1:] == ["581#4B41600050020000"], f"0x6041 after the quick stop: {sw[-1:]} (want 0x0250, Switch on disabled)")
+    state, faults, quick_stops, _ = drive_summary(d, backend)
+    check(quick_stops == 1 and faults == 0 and state == "Switch on disabled",
+          f"the drive: {quick_stops} quick stop(s), {faults} fault(s), ends {state!r}")
+    measured(backend=backend, kill_to_emcy_ms=round((emcy[0].t - t_kill) / 1e6, 1) if emcy else None,
+             quick_stops=quick_stops, faults=faults, final_state=state)
+    finish()
+
+
 def main():
     cmds = {"closed-loop": cmd_closed_loop, "faults": cmd_faults, "sigstop": cmd_sigstop,
-            "python-drive": cmd_python_drive}
+            "python-drive": cmd_python_drive, "clean-exit": cmd_clean_exit, "drive-limit": cmd_drive_limit,
+            "lost-master": cmd_lost_master}
     run_commands(cmds, __doc__)
 
 
