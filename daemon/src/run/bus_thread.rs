@@ -113,6 +113,13 @@ pub(super) fn bus_thread(
             let driving = matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_))
                 || s.joints().iter().any(|j| j.torque_command != 0.0);
             if watch.loss_due(driving, now) {
+                eprintln!(
+                    "exod: the supervisor is not fresh while the drive is driven ({}, newest heartbeat {:.0} ms old): \
+                     stopping (fault {})",
+                    watch.status(now).name(),
+                    watch.age_ns(now) as f64 / 1e6,
+                    fault::name(fault::SUPERVISOR_LOST)
+                );
                 let origin = origin_bytes("exod-bus");
                 if requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_err() {
                     watch.loss_not_delivered();

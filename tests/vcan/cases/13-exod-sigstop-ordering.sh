@@ -15,9 +15,7 @@ watchdog_s="$(sed -n 's/^WatchdogSec=\([0-9.]*\)s$/\1/p' "$EXO_ROOT/systemd/exod
 [ -n "$watchdog_s" ] || vcan_fail "no WatchdogSec=<N>s in systemd/exod.service"
 can_start_sim --mode lockstep --plant-config "$cfg"
 exod_start "$cfg"
-exoctl_ enable || vcan_fail "enable refused"
-exod_wait_mode enabled 30 || vcan_fail "exod did not reach enabled"
-exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+exod_drive
 exod_track_cycles 300
 stopped_ns="$(date +%s%N)"
 kill -STOP "$EXOD_PID"

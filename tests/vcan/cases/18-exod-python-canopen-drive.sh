@@ -13,9 +13,7 @@ cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
 py_start
 exod_start "$cfg"
-exoctl_ enable || vcan_fail "enable refused"
-exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
-exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+exod_drive
 exod_track_cycles 1200
 exod_stop
 py_stop

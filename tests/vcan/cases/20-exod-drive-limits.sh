@@ -9,46 +9,38 @@
 #   The drive's consumer trips (EMCY 0x8130) and, as 0x6007 says, it quick-stops: Quick stop
 #   active, then (0x605A = 2) Switch on disabled, no Fault; an SDO read of 0x6041 shows 0x0250.
 source "$(dirname "$0")/exod-common.bash"
-BASE="$VCAN_OUT"
 LIMIT_NM=0.2
 LIMIT_PM=26
 for backend in sim python; do
     for run in limit lost; do
-        VCAN_OUT="$BASE/$backend-$run"
-        mkdir -p "$VCAN_OUT"
-        echo "=== $backend, $run"
-        if [ "$backend" = python ] && [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.05; fi
-        cfg="$VCAN_OUT/exod.toml"
-        exod_write_config "$cfg"
+        exod_run_prepare "$backend" "$backend-$run"
         sed -i "s/^encoder_zero_offset = \(.*\)/encoder_zero_offset = \1\nmax_torque_nm = $LIMIT_NM/" "$cfg"
         grep -q "^max_torque_nm = $LIMIT_NM" "$cfg" || vcan_fail "no max_torque_nm in $cfg"
-        if [ "$backend" = sim ]; then can_start_sim --mode lockstep --plant-config "$cfg"; else py_start; fi
+        backend_start "$backend"
         exod_start "$cfg"
-        exoctl_ enable || vcan_fail "enable refused"
-        exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
         if [ "$run" = limit ]; then
-            exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+            exod_drive
             exod_track_cycles 1500
             exod_signal TERM
             [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC"
             exod_rest_stop
-        else
-            exod_track_cycles 300
-            kill_ns="$(date +%s%N)"
-            exod_signal KILL
-            exod_rest_stop
-            # The consumer trips after its time; the quick stop ends after the drive's ramp.
-            vcan_wait_for 30 grep -q "^([0-9.]*) $VCAN_IF 081#3081" "$VCAN_OUT/bus.log" ||
-                vcan_fail "no EMCY 0x8130 from the drive after exod was killed"
-            vcan_sleep 0.5
-            cansend "$VCAN_IF" 601#4041600000000000
-            vcan_wait_for 10 grep -q "581#4B416000" "$VCAN_OUT/bus.log" || vcan_fail "no answer to the SDO read of 0x6041"
-        fi
-        if [ "$backend" = sim ]; then can_stop_sim; else py_stop; fi
-        if [ "$run" = limit ]; then
+            backend_stop "$backend"
             exod_check drive-limit "$VCAN_OUT" "$backend" "$LIMIT_PM"
-        else
-            exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns"
+            continue
         fi
+        exoctl_ enable || vcan_fail "enable refused"
+        exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
+        exod_track_cycles 300
+        kill_ns="$(date +%s%N)"
+        exod_signal KILL
+        exod_rest_stop
+        # The consumer trips after its time; the quick stop ends after the drive's ramp.
+        vcan_wait_for 30 grep -q "^([0-9.]*) $VCAN_IF 081#3081" "$VCAN_OUT/bus.log" ||
+            vcan_fail "no EMCY 0x8130 from the drive after exod was killed"
+        vcan_sleep 0.5
+        cansend "$VCAN_IF" 601#4041600000000000
+        vcan_wait_for 10 grep -q "581#4B416000" "$VCAN_OUT/bus.log" || vcan_fail "no answer to the SDO read of 0x6041"
+        backend_stop "$backend"
+        exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns"
     done
 done

@@ -49,6 +49,10 @@ def parse(path):
                 can_id |= EFF_FLAG
             payload = bytes.fromhex(data) if data and data != "R" else b""
             frames.append(Frame(t, can_id, payload, parts[2]))
+    # vcan hands frames to the receivers through per-CPU backlogs: a recorder may read two
+    # frames sent from different CPUs in the opposite order. The kernel timestamps are the bus
+    # order (a stable sort keeps the file's order where they tie).
+    frames.sort(key=lambda f: f.t)
     return frames
 
 

@@ -11,6 +11,10 @@ LOGGER="$EXO_BIN_DIR/exo-logger"
 SUPERVISOR="$EXO_BIN_DIR/exo-supervisor"
 for b in "$EXOD" "$EXOCTL" "$LOGGER" "$SUPERVISOR"; do [ -x "$b" ] || vcan_fail "no $b (prebuild skipped?)"; done
 EXOD_PREFIX=exocan
+# Under TCG on a busy host the guest stalls for seconds at a time (exod + exo-rig-sim +
+# exo-supervisor + exo-logger on 2 vCPUs): node heartbeats and the drive's consumer of exod's
+# get 5 s and 3 s there (case 13 sets its own consumer time).
+if [ "${VCAN_MODE:-native}" = vm ]; then CAN_HB_TIMEOUT=5.0 CAN_CONSUMER=3.0; fi
 # exoctl waits this long for a reply: exod's bus thread answers within a cycle natively, but a
 # TCG guest stalls for hundreds of ms.
 if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT=2s; fi
@@ -42,6 +46,13 @@ exod_write_config() {
 
 # exoctl_ ARGS...: exoctl for this exod.
 exoctl_() { "$EXOCTL" --prefix "$EXOD_PREFIX" --timeout "$EXOCTL_TIMEOUT" "$@"; }
+
+# exod_drive: the operator enables (waiting until exod is enabled) and starts the trajectory.
+exod_drive() {
+    exoctl_ enable || vcan_fail "enable refused"
+    exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
+    exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+}
 
 # exod_field EXPR: a field of `exoctl status --json` (Python expression on `s`), on stdout.
 exod_field() {
@@ -139,6 +150,25 @@ py_stop() {
     PY_PID="" REC_PID=""
     echo "--- canopen_drive.py:"
     tail -n 3 "$VCAN_OUT/py.out"
+}
+# One case, several runs against the two drives: exod_run_prepare BACKEND NAME gives the run its
+# own directory $VCAN_OUT = $VCAN_BASE/NAME (config, captures, exod's state directory) and the
+# loop period for BACKEND (sim: exo-rig-sim, python: canopen_drive.py, slower under TCG), and
+# writes exod's config to $cfg; backend_start / backend_stop BACKEND start and stop that drive.
+VCAN_BASE="$VCAN_OUT"
+exod_run_prepare() {
+    VCAN_OUT="$VCAN_BASE/$2"
+    mkdir -p "$VCAN_OUT"
+    echo "=== $2"
+    if [ "$1" = python ] && [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.05; fi
+    cfg="$VCAN_OUT/exod.toml"
+    exod_write_config "$cfg"
+}
+backend_start() {
+    if [ "$1" = sim ]; then can_start_sim --mode lockstep --plant-config "$cfg"; else py_start; fi
+}
+backend_stop() {
+    if [ "$1" = sim ]; then can_stop_sim; else py_stop; fi
 }
 trap 'for p in $EXOD_PID $SUP_PID $LOGGER_PID $SIM_PID $PY_PID $REC_PID; do kill -TERM "$p" 2>/dev/null; done' EXIT
 
