@@ -66,10 +66,17 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
         sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].is_trajectory_active())
             .expect("tracking");
         // The supervisor dies.
+        let silent_at = common::now_ns();
         beater.set(Beat::Silent);
         let x = sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST))
             .unwrap_or_else(|| panic!("round {round}: no supervisor-lost fault"));
         assert_eq!(x.supervisor(), Ok(SupervisorStatus::Old), "round {round}");
+        eprintln!(
+            "round {round}: supervisor-lost latched in the sample stamped {:.1} ms after the heartbeat stopped \
+             (ipc.supervisor_timeout_s = 200 ms; heartbeat age then {:.1} ms)",
+            x.monotonic_ns.saturating_sub(silent_at) as f64 / 1e6,
+            x.supervisor_age_ns as f64 / 1e6
+        );
         accepted(&client, CommandKind::ResetFault, next());
         sample_where(&states, WAIT, |x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
         refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);

@@ -19,7 +19,7 @@ for backend in sim python; do
         [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC after SIG$sig"
         exod_rest_stop
         # Past the drive's heartbeat-consumer time: it has noticed that exod is gone.
-        sleep "$(awk -v c="$CAN_CONSUMER" 'BEGIN { print 3 * c }')"
+        sleep "$(awk -v c="$CAN_CONSUMER" 'BEGIN { print 1.5 * c }')"
         backend_stop "$backend"
         exod_check clean-exit "$VCAN_OUT" "$backend" "$signal_ns"
     done

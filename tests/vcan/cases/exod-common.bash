@@ -13,8 +13,9 @@ for b in "$EXOD" "$EXOCTL" "$LOGGER" "$SUPERVISOR"; do [ -x "$b" ] || vcan_fail 
 EXOD_PREFIX=exocan
 # Under TCG on a busy host the guest stalls for seconds at a time (exod + exo-rig-sim +
 # exo-supervisor + exo-logger on 2 vCPUs): node heartbeats and the drive's consumer of exod's
-# get 5 s and 3 s there (case 13 sets its own consumer time).
-if [ "${VCAN_MODE:-native}" = vm ]; then CAN_HB_TIMEOUT=5.0 CAN_CONSUMER=3.0; fi
+# get 5 s and 10 s there: the loop starts seconds after the bring-up when the host is loaded
+# (case 13 sets its own consumer time).
+if [ "${VCAN_MODE:-native}" = vm ]; then CAN_HB_TIMEOUT=5.0 CAN_CONSUMER=10.0; fi
 # exoctl waits this long for a reply: exod's bus thread answers within a cycle natively, but a
 # TCG guest stalls for hundreds of ms.
 if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT=2s; fi
