@@ -295,3 +295,32 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
         back - t_off
     );
 }
+
+/// A `Key=Ns` line of systemd/exod.service, in seconds.
+fn unit_seconds(key: &str) -> f64 {
+    let unit = include_str!("../../systemd/exod.service");
+    let line = unit.lines().find(|l| l.starts_with(&format!("{key}="))).unwrap_or_else(|| panic!("no {key}="));
+    line[key.len() + 1..].strip_suffix('s').and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{line}: not Ns"))
+}
+
+/// exod.service's timers fit what the shipped configuration makes exod do. The watchdog: exod
+/// stops pinging while it drives without the required supervisor, i.e. for the supervisor
+/// timeout and then the stop ramp of the supervisor-lost fault, and checks every
+/// `WatchdogSec / 4`, so one more check on each side: that must end inside `WatchdogSec`, or
+/// systemd kills the controlled stop half-way. The stop: SIGTERM's ramp and the CAN rig's
+/// shutdown (Disable voltage until confirmed) inside `TimeoutStopSec`, with a second to spare.
+#[test]
+fn the_unit_lets_a_supervisor_lost_stop_and_a_shutdown_finish() {
+    let c = exo_daemon::config::Config::default_config();
+    let (ramp, timeout) = (c.control_loop.stop_ramp_s, c.ipc.supervisor_timeout_s);
+    let watchdog = unit_seconds("WatchdogSec");
+    let silent = timeout + ramp + 2.0 * watchdog / 4.0;
+    assert!(silent < watchdog, "{timeout} s + {ramp} s + two checks = {silent} s without a ping, WatchdogSec={watchdog}s");
+    let shutdown: f64 = exo_daemon::config::CAN_TEMPLATE
+        .lines()
+        .find_map(|l| l.strip_prefix("shutdown_timeout_s = "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("shutdown_timeout_s in config/exod-can.toml");
+    let stop = unit_seconds("TimeoutStopSec");
+    assert!(ramp + shutdown + 1.0 <= stop, "{ramp} s ramp + {shutdown} s shutdown, TimeoutStopSec={stop}s");
+}
