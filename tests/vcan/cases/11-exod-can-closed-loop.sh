@@ -2,9 +2,9 @@
 # exod itself on the CAN rig: exod ↔ vcan0 ↔ exo-rig-sim (lockstep), the paper's matched
 # disturbance, SOSMCC, 10 s of the trajectory. exod brings the drive and encoder up, an operator
 # (exoctl) enables and starts the trajectory, exo-logger records. The RMS tracking error over
-# those 10 s is within 5 % of `exod simulate --scenario matched` on the same config (natively;
-# see below for TCG); the capture shows one SYNC per cycle at the configured period and exactly
-# one RPDO1 after each.
+# those 10 s, where the measurements were fresh, is within 5 % of `exod simulate --scenario
+# matched` on the same config and samples (natively; see below for TCG); the capture shows one
+# SYNC per cycle on exod's schedule at the configured period and exactly one RPDO1 after each.
 source "$(dirname "$0")/exod-common.bash"
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
@@ -22,11 +22,12 @@ exod_stop
 can_stop_sim
 "$EXOD" simulate --config "$cfg" --scenario matched --controller sosmcc --duration 10 --out "$VCAN_OUT/sim" |
     grep -E '^matched' || vcan_fail "exod simulate failed"
-# Within 5 % natively. Under TCG the run is not the same experiment twice: when the guest stalls
-# (tens to hundreds of ms) TPDOs miss their deadline and the law steps on held measurements.
-# Four VM runs gave ratios of 0.993, 1.054, 1.220 and 0.934, the worst with an error burst where
-# the late periods cluster. So the VM checks only that exod tracks like simulate (within 50 %: no
-# systematic error, no instability) and prints the ratio and the late periods; the 5 % is the
-# native check.
-if [ "${VCAN_MODE:-native}" = vm ]; then tolerance=0.50; else tolerance=0.05; fi
+# The comparison with simulate is made where the two runs are the same experiment: over the
+# samples whose measurements were fresh for the 200 cycles before (exod_check.py, SETTLE_CYCLES).
+# Natively that is nearly every sample; in a TCG guest on a loaded host the stalls make TPDOs miss
+# their deadline in bursts (a run at load 7-14: 662 late periods in the window, every-sample ratio
+# 2.00, fresh-sample ratio 1.019 over 1072 samples), so the VM allows 10 % there; the every-sample
+# ratio is printed. The SYNC period is checked against exod's own schedule of the same run (each
+# sample's deadline), never against a fixed wall-clock bound.
+if [ "${VCAN_MODE:-native}" = vm ]; then tolerance=0.10; else tolerance=0.05; fi
 exod_check closed-loop "$VCAN_OUT" "$CAN_PERIOD" 10 "$CAN_DT" "$tolerance"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # exod on the CAN rig, faults injected by exo-rig-sim while exod drives the knee along its
 # trajectory (simulated seconds, lockstep): a drive fault (statusword fault bit) at 2 s, the
-# joint encoder's PDOs gone for 60 ms (beyond rig.can.missing_pdo_limit) at 7 s, the joint
+# joint encoder's PDOs gone for 40 cycles beyond rig.can.missing_pdo_limit (at least 60 ms) at 7 s, the joint
 # encoder slipping 15° on its shaft at 12 s (an encoder disagreement the spring cannot explain;
 # it stays, so reset is refused). After the first two the operator resets, enables and restarts
 # the trajectory. For each: the fault is latched (the expected code, in order), the RPDO1 exod
@@ -10,9 +10,11 @@
 source "$(dirname "$0")/exod-common.bash"
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
+# The PDOs stay away 40 cycles longer than exod's missing_pdo_limit (one per simulated ms).
+drop_s="$(awk -v m="$CAN_MISSING" -v dt="$CAN_DT" 'BEGIN { s = (m + 40) * dt; printf "%.3f", (s > 0.06 ? s : 0.06) }')"
 can_start_sim --mode lockstep --plant-config "$cfg" \
     --inject drive-fault:node=1:at=2.0 \
-    --inject drop-pdo:node=2:at=7.0:for=0.06 \
+    --inject "drop-pdo:node=2:at=7.0:for=$drop_s" \
     --inject slip-encoder:node=2:at=12.0:deg=15
 exod_start "$cfg"
 

@@ -30,6 +30,12 @@ if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT
 # required (the default on a CAN rig), exod's run marker goes to the case's directory.
 exod_write_config() {
     local cfg="$1"
+    if [ "${VCAN_MODE:-native}" = vm ]; then
+        # A sensor timeout after 1 s without a PDO in time (at least 20 cycles): a TCG guest on a
+        # loaded host stalls exo-rig-sim (or the Python drive) for hundreds of ms, which must not
+        # look like a dead encoder; case 12 drops the PDOs for longer than this.
+        CAN_MISSING="$(awk -v p="$CAN_PERIOD" 'BEGIN { m = int(1.0 / p + 0.999); print (m > 20 ? m : 20) }')"
+    fi
     can_write_config "$VCAN_OUT/rig.toml"
     awk '/^\[rig\]/ { skip = 1; next } /^\[/ { skip = 0 } !skip' "$EXO_ROOT/config/exod.toml" |
         sed -e "s/^period_s = .*/period_s = $CAN_PERIOD\ncontrol_dt_s = $CAN_DT/" \
@@ -129,6 +135,11 @@ exod_rest_stop() {
 }
 
 PY_PID="" REC_PID=""
+# The wall-clock period with the Python drive in the VM: Python under TCG on a loaded host (load
+# 7-14 on 2 cores) answers a SYNC 20-110 ms later, so at 50 ms nearly every cycle missed the
+# TPDOs' deadline and the sensor timeout stopped the run before the trajectory started (the
+# control step stays 1 ms).
+PY_VM_PERIOD=0.1
 # py_start ARGS...: the independent Python drive and encoder (canopen_drive.py) with candump
 # recording every frame into $VCAN_OUT/bus.log; waits until both are listening.
 py_start() {
@@ -161,7 +172,7 @@ exod_run_prepare() {
     VCAN_OUT="$VCAN_BASE/$2"
     mkdir -p "$VCAN_OUT"
     echo "=== $2"
-    if [ "$1" = python ] && [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.05; fi
+    if [ "$1" = python ] && [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD="$PY_VM_PERIOD"; fi
     cfg="$VCAN_OUT/exod.toml"
     exod_write_config "$cfg"
 }
