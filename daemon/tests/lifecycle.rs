@@ -315,7 +315,10 @@ fn the_unit_lets_a_supervisor_lost_stop_and_a_shutdown_finish() {
     let (ramp, timeout) = (c.control_loop.stop_ramp_s, c.ipc.supervisor_timeout_s);
     let watchdog = unit_seconds("WatchdogSec");
     let silent = timeout + ramp + 2.0 * watchdog / 4.0;
-    assert!(silent < watchdog, "{timeout} s + {ramp} s + two checks = {silent} s without a ping, WatchdogSec={watchdog}s");
+    assert!(
+        silent < watchdog,
+        "{timeout} s + {ramp} s + two checks = {silent} s without a ping, WatchdogSec={watchdog}s"
+    );
     let shutdown: f64 = exo_daemon::config::CAN_TEMPLATE
         .lines()
         .find_map(|l| l.strip_prefix("shutdown_timeout_s = "))

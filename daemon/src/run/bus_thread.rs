@@ -8,11 +8,11 @@ use super::Shared;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
-use crate::rt::spsc::{Consumer, Producer};
 use crate::supervision::SupervisorWatch;
 use anyhow::Result;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
+use rtrb::{Consumer, Producer};
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -106,7 +106,7 @@ pub(super) fn bus_thread(
         while let Some(hb) = heartbeat.receive()? {
             watch.on_heartbeat(&hb, os::now_ns(), exod_sequence);
         }
-        while let Some(mut s) = states.pop() {
+        while let Ok(mut s) = states.pop() {
             busy = true;
             exod_sequence = s.sequence;
             let now = os::now_ns();
@@ -132,7 +132,7 @@ pub(super) fn bus_thread(
             let _ = state_pub.send_copy(s);
             status.take(&s, no_rt, start);
         }
-        while let Some(e) = events.pop() {
+        while let Ok(e) = events.pop() {
             busy = true;
             let _ = events_pub.send_copy(e);
         }
@@ -168,7 +168,7 @@ pub(super) fn bus_thread(
                 }
             }
         }
-        while let Some(r) = replies.pop() {
+        while let Ok(r) = replies.pop() {
             busy = true;
             if let Some((request, commit)) = pending.remove(&r.id) {
                 let client_id = request.request_id;

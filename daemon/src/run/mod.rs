@@ -10,7 +10,8 @@
 //! - the **main thread**: signals, sd_notify (READY, WATCHDOG, STOPPING), the other threads'
 //!   liveness, joins, writes the stats file.
 //!
-//! They talk only through the wait-free rings of [`crate::rt::spsc`] and a few atomics.
+//! They talk only through wait-free single-producer single-consumer rings (`rtrb`: cache-padded
+//! head and tail, no allocation after creation, push and pop never block) and a few atomics.
 //!
 //! `WATCHDOG=1` goes to systemd only while the control thread advances within its overrun budget
 //! (`consecutive_overruns < loop.overrun_limit`), the bus thread advances (it serves commands and
@@ -28,12 +29,12 @@ use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtReque
 use crate::desk::CommandDesk;
 use crate::rt::histogram::Summary;
 use crate::rt::os;
-use crate::rt::spsc;
 use crate::safety::fault;
 use crate::supervision::SupervisorWatch;
 use anyhow::{bail, Context, Result};
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Event, StateSample};
+use rtrb::RingBuffer;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -179,10 +180,10 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     }
 
     let shared = Arc::new(Shared::default());
-    let (state_tx, state_rx) = spsc::channel::<StateSample>(4096);
-    let (event_tx, event_rx) = spsc::channel::<Event>(256);
-    let (mut req_tx, req_rx) = spsc::channel::<RtRequest>(64);
-    let (reply_tx, reply_rx) = spsc::channel::<RtReply>(64);
+    let (state_tx, state_rx) = RingBuffer::<StateSample>::new(4096);
+    let (event_tx, event_rx) = RingBuffer::<Event>::new(256);
+    let (mut req_tx, req_rx) = RingBuffer::<RtRequest>::new(64);
+    let (reply_tx, reply_rx) = RingBuffer::<RtReply>::new(64);
     if previous.is_some() {
         let _ = req_tx.push(RtRequest { id: 0, command: RtCommand::UncleanRestart, origin: origin_bytes("restart") });
     }
