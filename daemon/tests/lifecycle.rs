@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{accepted, open_state, refused, sample_where, setup, supervised, Beat, Beater, Running};
+use common::{accepted, now_ns, open_state, refused, sample_where, setup, supervised, Beat, Beater, Running};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus;
 use exo_ipc_types::{CommandKind, DaemonMode, ReasonCode};
@@ -140,9 +140,10 @@ fn after_an_unclean_end_the_next_start_is_latched_after_a_clean_one_it_is_not() 
     assert!(!marker.exists(), "--duration is a clean end");
 }
 
-/// What exod sends to systemd's notify socket, with the time it arrived.
+/// What exod sends to systemd's notify socket, with the CLOCK_MONOTONIC time it arrived (exod's
+/// clock: the state samples' times compare with it).
 struct Notifications {
-    seen: Arc<Mutex<Vec<(Instant, String)>>>,
+    seen: Arc<Mutex<Vec<(u64, String)>>>,
     stop: Arc<AtomicBool>,
     reader: Option<std::thread::JoinHandle<()>>,
 }
@@ -160,7 +161,7 @@ impl Notifications {
                 while !stop.load(Ordering::Relaxed) {
                     if let Ok(n) = socket.recv(&mut buf) {
                         let text = String::from_utf8_lossy(&buf[..n]).into_owned();
-                        seen.lock().unwrap().extend(text.lines().map(|l| (Instant::now(), l.to_string())));
+                        seen.lock().unwrap().extend(text.lines().map(|l| (now_ns(), l.to_string())));
                     }
                 }
             })
@@ -168,16 +169,16 @@ impl Notifications {
         Notifications { seen, stop, reader: Some(reader) }
     }
 
-    /// Times of `what` between `from` and `to`.
-    fn times(&self, what: &str, from: Instant, to: Instant) -> Vec<Instant> {
+    /// Times of `what` between `from` and `to` (ns).
+    fn times(&self, what: &str, from: u64, to: u64) -> Vec<u64> {
         self.seen.lock().unwrap().iter().filter(|(t, l)| l == what && *t >= from && *t <= to).map(|(t, _)| *t).collect()
     }
 
     /// Waits until `what` arrives after `after`; returns when.
-    fn wait_for(&self, what: &str, after: Instant) -> Option<Instant> {
+    fn wait_for(&self, what: &str, after: u64) -> Option<u64> {
         let t0 = Instant::now();
         while t0.elapsed() < WAIT {
-            if let Some(t) = self.times(what, after, Instant::now()).first() {
+            if let Some(t) = self.times(what, after, now_ns()).first() {
                 return Some(*t);
             }
             std::thread::sleep(Duration::from_millis(5));
@@ -186,7 +187,7 @@ impl Notifications {
     }
 
     /// Joins the reader: everything sent until now is in.
-    fn close(mut self) -> Vec<(Instant, String)> {
+    fn close(mut self) -> Vec<(u64, String)> {
         self.stop.store(true, Ordering::Relaxed);
         self.reader.take().unwrap().join().unwrap();
         std::mem::take(&mut *self.seen.lock().unwrap())
@@ -204,8 +205,9 @@ fn thread_named(pid: i32, name: &str) -> i32 {
     panic!("no thread {name} in {pid}");
 }
 
-/// Stops one thread of a child process (ptrace: the others run on), for `how_long`.
-fn freeze_thread(tid: i32, how_long: Duration) {
+/// Stops one thread of a child process (ptrace: the others run on), for `how_long`; returns
+/// when it was stopped and when it ran again (ns).
+fn freeze_thread(tid: i32, how_long: Duration) -> (u64, u64) {
     use nix::libc;
     // SAFETY: plain ptrace requests on a thread of our own child; the arguments are ints.
     unsafe {
@@ -218,8 +220,11 @@ fn freeze_thread(tid: i32, how_long: Duration) {
         assert_eq!(libc::ptrace(libc::PTRACE_INTERRUPT, tid, 0, 0), 0, "PTRACE_INTERRUPT");
         let mut status = 0;
         assert_eq!(libc::waitpid(tid, &mut status, libc::__WALL), tid, "waitpid {tid}");
+        let stopped = now_ns();
         std::thread::sleep(how_long);
+        let resumed = now_ns();
         assert_eq!(libc::ptrace(libc::PTRACE_DETACH, tid, 0, 0), 0, "PTRACE_DETACH");
+        (stopped, resumed)
     }
 }
 
@@ -227,14 +232,19 @@ fn freeze_thread(tid: i32, how_long: Duration) {
 /// and watches the supervisor), while the control thread stands, and while the knee is driven
 /// with the required supervisor gone (here: the 3 s ramp of the supervisor-lost stop); it comes
 /// back when they run again and when the torque is off. READY=1 first, STOPPING=1 at SIGTERM.
+/// The ramp's window is taken from exod's own samples (their times are its CLOCK_MONOTONIC), not
+/// from when this test got to see them.
 #[test]
 fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
-    let s = setup("watchdog", |t| supervised(t).replace("stop_ramp_s = 0.5", "stop_ramp_s = 3.0"));
+    let s = setup("watchdog", |t| {
+        assert!(t.contains("stop_ramp_s = 2.0"), "the shipped ramp");
+        supervised(t).replace("stop_ramp_s = 2.0", "stop_ramp_s = 3.0")
+    });
     let socket = s.config.parent().unwrap().join("notify.sock");
     let notes = Notifications::bind(&socket);
     let mut p = common::exod_run(&[], &s.config);
     p.env("NOTIFY_SOCKET", &socket).env("WATCHDOG_USEC", "200000");
-    let t_start = Instant::now();
+    let t_start = now_ns();
     let exod = Running::spawn(p);
     let node = bus::create_node("exod-test-watchdog").unwrap();
     let states = open_state(&node, &s.ns);
@@ -242,17 +252,16 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
     notes.wait_for("WATCHDOG=1", ready).expect("WATCHDOG=1 after READY=1");
     // A ping the main thread decided before a freeze may still arrive; two checks later
     // (2 × 50 ms) none may.
-    let settle = Duration::from_millis(300);
+    let settle = 300_000_000;
+    let ms = |ns: u64| ns as f64 / 1e6;
     let mut gaps = Vec::new();
     for name in ["exod-bus", "exod-rt"] {
         let tid = thread_named(exod.pid(), name);
-        let t0 = Instant::now();
-        freeze_thread(tid, Duration::from_millis(1500));
-        let t1 = Instant::now();
+        let (t0, t1) = freeze_thread(tid, Duration::from_millis(1500));
         let during = notes.times("WATCHDOG=1", t0 + settle, t1);
         assert!(during.is_empty(), "{name} frozen, yet {} WATCHDOG=1", during.len());
         let back = notes.wait_for("WATCHDOG=1", t1).unwrap_or_else(|| panic!("no WATCHDOG=1 after {name} ran again"));
-        gaps.push((name, back - t0));
+        gaps.push((name, ms(back - t0)));
     }
 
     let client = bus::open_command_client(&node, &s.ns).unwrap();
@@ -263,24 +272,18 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
     accepted(&client, CommandKind::StartTrajectory, 2);
     sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].torque_command.abs() > 0.5)
         .expect("the knee driven along the trajectory");
-    let t_enabled = Instant::now();
-    notes.wait_for("WATCHDOG=1", t_enabled).expect("fed while driven under a fresh supervisor");
+    notes.wait_for("WATCHDOG=1", now_ns()).expect("fed while driven under a fresh supervisor");
     beater.set(Beat::Silent);
-    sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST)).expect("supervisor lost");
-    let t_lost = Instant::now();
+    let lost = sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST)).expect("supervisor lost");
     let ramped =
         sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Fault) && x.joints()[0].torque_command == 0.0)
             .expect("the ramp ends");
-    let t_off = Instant::now();
-    assert!(
-        t_off - t_lost > Duration::from_secs(2),
-        "a 3 s ramp, over after {:?} (cycle {})",
-        t_off - t_lost,
-        ramped.cycle
-    );
-    let during = notes.times("WATCHDOG=1", t_lost + settle, t_off - settle);
+    // 3 s of exod's schedule, however late this test saw it.
+    let ramp_ns = ramped.monotonic_ns - lost.monotonic_ns;
+    assert!(ramp_ns >= 2_900_000_000, "a 3 s ramp, over after {:.0} ms (cycle {})", ms(ramp_ns), ramped.cycle);
+    let during = notes.times("WATCHDOG=1", lost.monotonic_ns + settle, ramped.monotonic_ns - settle);
     assert!(during.is_empty(), "driven without the required supervisor, yet {} WATCHDOG=1", during.len());
-    let back = notes.wait_for("WATCHDOG=1", t_off).expect("fed again once the torque is off");
+    let back = notes.wait_for("WATCHDOG=1", ramped.monotonic_ns).expect("fed again once the torque is off");
     drop(beater);
 
     exod.signal(Signal::SIGTERM);
@@ -289,10 +292,9 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
     let all = notes.close();
     assert!(all.iter().any(|(_, l)| l == "STOPPING=1"), "{all:?}");
     eprintln!(
-        "WATCHDOG=1 back {:?} after the threads were frozen for 1.5 s; silent while ramping without the supervisor; \
-         back {:?} after the torque was off",
-        gaps,
-        back - t_off
+        "WATCHDOG=1 back {gaps:?} ms after the threads were frozen for 1.5 s; silent while ramping without the \
+         supervisor; back {:.0} ms after the torque was off",
+        ms(back.saturating_sub(ramped.monotonic_ns))
     );
 }
 

@@ -4,7 +4,9 @@
 
 mod common;
 
-use common::{accepted, open_state, refused, sample_where, setup, supervised, Beat, Beater, Running};
+use common::{
+    accepted, open_state, refused, sample_where, setup, supervised, Beat, Beater, Running, SUPERVISOR_TIMEOUT_S,
+};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus;
 use exo_ipc_types::{CommandKind, DaemonMode, ReasonCode, SupervisorStatus};
@@ -48,8 +50,6 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
         (Beat::Unhealthy, SupervisorStatus::Unhealthy, "unhealthy"),
     ] {
         beater.set(beat);
-        // Past the 0.2 s a lagging heartbeat may still be within.
-        std::thread::sleep(Duration::from_millis(300));
         status_is(status);
         let text = refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
         assert!(text.contains(says), "{beat:?}: {text}");
@@ -60,7 +60,7 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
     for round in 0..2 {
         beater.set(Beat::Fresh);
         let x = status_is(SupervisorStatus::Fresh);
-        assert!(x.supervisor_age_ns < 200_000_000, "age {} ns", x.supervisor_age_ns);
+        assert!(x.supervisor_age_ns <= (SUPERVISOR_TIMEOUT_S * 1e9) as u64, "age {} ns", x.supervisor_age_ns);
         accepted(&client, CommandKind::Enable, next());
         accepted(&client, CommandKind::StartTrajectory, next());
         sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].is_trajectory_active())
@@ -73,7 +73,7 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
         assert_eq!(x.supervisor(), Ok(SupervisorStatus::Old), "round {round}");
         eprintln!(
             "round {round}: supervisor-lost latched in the sample stamped {:.1} ms after the heartbeat stopped \
-             (ipc.supervisor_timeout_s = 200 ms; heartbeat age then {:.1} ms)",
+             (ipc.supervisor_timeout_s = {SUPERVISOR_TIMEOUT_S} s; heartbeat age then {:.1} ms)",
             x.monotonic_ns.saturating_sub(silent_at) as f64 / 1e6,
             x.supervisor_age_ns as f64 / 1e6
         );

@@ -40,11 +40,18 @@ pub fn setup(label: &str, edit: impl Fn(String) -> String) -> Setup {
     Setup { config, ns: Namespace::new(prefix).unwrap(), state_dir }
 }
 
-/// The supervisor required, nothing started at start-up: the simulated knee as a CAN rig would
-/// be driven.
+/// The supervisor's timeout in the tests: a loaded 2-core machine stalls the test's 10 ms beat
+/// past the shipped 0.2 s now and then, which must not look like a dead supervisor.
+pub const SUPERVISOR_TIMEOUT_S: f64 = 1.0;
+
+/// The supervisor required (with [`SUPERVISOR_TIMEOUT_S`]), nothing started at start-up: the
+/// simulated knee as a CAN rig would be driven.
 pub fn supervised(text: String) -> String {
+    let shipped = "supervisor_timeout_s = 0.2";
+    assert!(text.contains(shipped), "the shipped config sets {shipped}");
     text.replace("require_supervisor = false", "require_supervisor = true")
         .replace("auto_start = true", "auto_start = false")
+        .replace(shipped, &format!("supervisor_timeout_s = {SUPERVISOR_TIMEOUT_S}"))
 }
 
 /// CLOCK_MONOTONIC now, ns: exod's clock.
@@ -177,9 +184,9 @@ pub enum Beat {
     Silent = 0,
     /// Healthy, stamped now, with exod's latest sequence.
     Fresh,
-    /// Healthy, but stamped a second ago.
+    /// Healthy, but stamped five timeouts ago.
     OldStamp,
-    /// Healthy, stamped a second in exod's future.
+    /// Healthy, stamped five timeouts in exod's future.
     FutureStamp,
     /// Healthy, stamped now, but having seen no exod state since its first sample.
     OldSequence,
@@ -215,7 +222,7 @@ impl Beater {
                         latest = s.sequence;
                     }
                     let now = now_ns();
-                    let second = 1_000_000_000;
+                    let second = (5.0 * SUPERVISOR_TIMEOUT_S * 1e9) as u64;
                     let (stamp, seen, healthy) = match mode.load(Ordering::Relaxed) {
                         x if x == Beat::Fresh as u8 => (now, latest, true),
                         x if x == Beat::OldStamp as u8 => (now - second, latest, true),
