@@ -26,9 +26,11 @@ cfg="$VCAN_OUT/exod.toml"
 sed -e "s/^prefix = .*/prefix = \"$PREFIX\"/" -e 's/^overrun_limit = .*/overrun_limit = 1000000/' \
     -e "s|^\\[paths\\]\$|[paths]\nstate_dir = \"$VCAN_OUT/state\"|" "$EXO_ROOT/config/exod.toml" >"$cfg"
 if [ "${VCAN_MODE:-native}" = vm ]; then
-    sed -i -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 2.0/' \
+    # As in exod-common.bash (VM_SUPERVISOR_S): a guest on a loaded host runs at ~10 % of real
+    # time, a heartbeat was seen 6.9 s old there.
+    sed -i -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 20.0/' \
         -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' "$cfg"
-    deadline_ms=5000
+    deadline_ms=20000
 else
     deadline_ms=500
 fi
@@ -53,7 +55,11 @@ LOGGER_PID=$!
 EXOD_PID=$!
 vcan_wait_for 60 bash -c '"$0" --prefix "$1" --timeout "$2" status >/dev/null 2>&1' "$EXOCTL" "$PREFIX" "$TIMEOUT" ||
     { tail -n 20 "$VCAN_OUT/exod.err"; vcan_fail "exod did not come up"; }
-"$SUPERVISOR" run --config "$cfg" --prefix "$PREFIX" >"$VCAN_OUT/supervisor.out" 2>&1 &
+# SCHED_FIFO below exod when we can have it (root in the guest): a starved supervisor is not
+# what this case is about.
+RT=()
+if command -v chrt >/dev/null 2>&1 && chrt -f 10 true 2>/dev/null; then RT=(chrt -f 50); fi
+"${RT[@]}" "$SUPERVISOR" run --config "$cfg" --prefix "$PREFIX" >"$VCAN_OUT/supervisor.out" 2>&1 &
 SUP_PID=$!
 
 # cycles_advance N: waits until exod has run N more cycles, checking all along that it is
@@ -89,8 +95,9 @@ step() {
 
 cycles_advance 500
 echo "before the steps: cycle $CYCLE, missed periods $OVERRUNS, wall clock $(date -Is)"
-# Long enough for the supervisor's heartbeat to have been seen (exod's supervisor-lost needs one).
-sleep 1
+# The supervisor watching before the steps (exod's supervisor-lost is armed by a fresh heartbeat).
+supervisor_fresh() { [ "$(field 's["supervisor"]["state"]')" = fresh ]; }
+vcan_wait_for 60 supervisor_fresh || vcan_fail "exod never saw a fresh supervisor"
 step '+1 hour'
 step '-2 hours'
 restore_clock

@@ -16,6 +16,10 @@ EXOD_PREFIX=exocan
 # get 5 s and 10 s there: the loop starts seconds after the bring-up when the host is loaded
 # (case 13 sets its own consumer time).
 if [ "${VCAN_MODE:-native}" = vm ]; then CAN_HB_TIMEOUT=5.0 CAN_CONSUMER=10.0; fi
+# The supervisor's heartbeat timeout and its own deadline for exod's state in the VM, s: at host
+# load 10-13 the guest ran ~10 % of real time and a heartbeat was 6.9 s old when exod looked (its
+# loop's worst wake-up 3.0 s). The supervisor runs at SCHED_FIFO there too (RT, below exod).
+VM_SUPERVISOR_S=20
 # exoctl waits this long for a reply: exod's bus thread answers within a cycle natively, but a
 # TCG guest stalls for hundreds of ms.
 if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT=2s; fi
@@ -44,8 +48,8 @@ exod_write_config() {
     if [ "${VCAN_MODE:-native}" = vm ]; then
         sed -i -e 's/^overrun_limit = .*/overrun_limit = 1000000/' \
             -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' \
-            -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 5.0/' "$cfg"
-        printf '\n[supervisor]\ndeadline_ms = 5000\n' >>"$cfg"
+            -e "s/^supervisor_timeout_s = .*/supervisor_timeout_s = $VM_SUPERVISOR_S/" "$cfg"
+        printf '\n[supervisor]\ndeadline_ms = %d\n' "$((VM_SUPERVISOR_S * 1000))" >>"$cfg"
     fi
     # Motion on hardware needs an explicit enable: auto_start is false on a CAN rig.
     sed -e 's/^kind = "can"$/kind = "can"\nauto_start = false/' "$VCAN_OUT/rig.toml" >>"$cfg"
@@ -93,7 +97,7 @@ exod_start() {
         fi
         sleep 0.5
     done
-    "$SUPERVISOR" run --config "$cfg" --prefix "$EXOD_PREFIX" >"$VCAN_OUT/supervisor.out" 2>&1 &
+    "${RT[@]}" "$SUPERVISOR" run --config "$cfg" --prefix "$EXOD_PREFIX" >"$VCAN_OUT/supervisor.out" 2>&1 &
     SUP_PID=$!
     vcan_wait_for 60 exod_supervisor_is fresh ||
         { tail -n 5 "$VCAN_OUT/supervisor.out"; vcan_fail "exod never saw a fresh supervisor"; }
