@@ -28,9 +28,9 @@ sed -e "s/^prefix = .*/prefix = \"$PREFIX\"/" -e 's/^overrun_limit = .*/overrun_
 if [ "${VCAN_MODE:-native}" = vm ]; then
     # As in exod-common.bash (VM_SUPERVISOR_S): a guest on a loaded host runs at ~10 % of real
     # time, a heartbeat was seen 6.9 s old there.
-    sed -i -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 20.0/' \
+    sed -i -e 's/^supervisor_timeout_s = .*/supervisor_timeout_s = 10.0/' \
         -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' "$cfg"
-    deadline_ms=20000
+    deadline_ms=10000
 else
     deadline_ms=500
 fi

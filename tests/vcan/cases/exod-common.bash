@@ -16,10 +16,10 @@ EXOD_PREFIX=exocan
 # get 5 s and 10 s there: the loop starts seconds after the bring-up when the host is loaded
 # (case 13 sets its own consumer time).
 if [ "${VCAN_MODE:-native}" = vm ]; then CAN_HB_TIMEOUT=5.0 CAN_CONSUMER=10.0; fi
-# The supervisor's heartbeat timeout and its own deadline for exod's state in the VM, s: at host
+# The supervisor's heartbeat timeout (exod allows at most 10 s) and its own deadline for exod's state in the VM, s: at host
 # load 10-13 the guest ran ~10 % of real time and a heartbeat was 6.9 s old when exod looked (its
 # loop's worst wake-up 3.0 s). The supervisor runs at SCHED_FIFO there too (RT, below exod).
-VM_SUPERVISOR_S=20
+VM_SUPERVISOR_S=10
 # exoctl waits this long for a reply: exod's bus thread answers within a cycle natively, but a
 # TCG guest stalls for hundreds of ms.
 if [ "${VCAN_MODE:-native}" = vm ]; then EXOCTL_TIMEOUT=20s; else EXOCTL_TIMEOUT=2s; fi
