@@ -3,6 +3,9 @@
 //! the fault-injection cases that need a whole process: a stalled process (SIGSTOP, case 21's
 //! monotonic jump), CPU stress (case 17), a stale command stream (case 6).
 
+mod common;
+
+use common::{is_root, now_ns, send};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Command, CommandKind, CommandReply, Controller, DaemonMode, GainId, ReasonCode, StateSample};
@@ -39,29 +42,6 @@ fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Namespace) 
     let path = dir.join("exod.toml");
     std::fs::write(&path, edit(text)).unwrap();
     (path, Namespace::new(prefix).unwrap())
-}
-
-fn is_root() -> bool {
-    nix::unistd::geteuid().is_root()
-}
-
-/// CLOCK_MONOTONIC now, ns: the clock exod checks a command's `issued_ns` against.
-fn now_ns() -> u64 {
-    exo_daemon::rt::os::now_ns()
-}
-
-/// Sends `cmd` (stamped now unless the caller stamped it) and waits for the reply.
-fn wait_reply(client: &bus::CommandClient, cmd: Command) -> CommandReply {
-    let cmd = if cmd.issued_ns == 0 { cmd.with_issued_ns(now_ns()) } else { cmd };
-    let pending = client.send_copy(cmd).expect("send command");
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_secs(5) {
-        if let Some(r) = pending.receive().expect("receive reply") {
-            return *r;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    panic!("no reply within 5 s");
 }
 
 fn spawn(args: &[&str], cfg: &PathBuf) -> Child {
@@ -112,7 +92,7 @@ fn state_stream_commands_and_sigterm() {
         }
         if !commands_done && count > 500 {
             commands_done = true;
-            let r = wait_reply(
+            let r = send(
                 &client,
                 Command::new(CommandKind::SetController)
                     .with_joint(0)
@@ -122,20 +102,20 @@ fn state_stream_commands_and_sigterm() {
             assert!(r.is_accepted(), "set-controller: {}", r.reason_text());
             let mut nan = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(2);
             nan.push_gain(GainId::K1, f64::NAN).unwrap();
-            let r = wait_reply(&client, nan);
+            let r = send(&client, nan);
             assert!(!r.is_accepted());
             assert_eq!(r.reason_code(), Ok(ReasonCode::NotFinite));
             assert!(r.reason_text().contains("k1"), "{}", r.reason_text());
             let mut big = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(3);
             big.push_gain(GainId::K3, 1e9).unwrap();
-            let r = wait_reply(&client, big);
+            let r = send(&client, big);
             assert_eq!(r.reason_code(), Ok(ReasonCode::OutOfBounds), "{}", r.reason_text());
             let mut unsafe_k1 = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(4);
             unsafe_k1.push_gain(GainId::K1, 1.0).unwrap();
-            let r = wait_reply(&client, unsafe_k1);
+            let r = send(&client, unsafe_k1);
             assert_eq!(r.reason_code(), Ok(ReasonCode::GainCheckFailed), "{}", r.reason_text());
             assert!(r.reason_text().contains("eq. 25"), "{}", r.reason_text());
-            let r = wait_reply(
+            let r = send(
                 &client,
                 Command::new(CommandKind::SetController)
                     .with_joint(5)
@@ -144,16 +124,16 @@ fn state_stream_commands_and_sigterm() {
             );
             assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint));
             // Every command checks its joint; a law command wants one joint; no gain twice.
-            let r = wait_reply(&client, Command::new(CommandKind::Enable).with_joint(5).with_request_id(6));
+            let r = send(&client, Command::new(CommandKind::Enable).with_joint(5).with_request_id(6));
             assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "enable --joint 5: {}", r.reason_text());
             let mut all = Command::new(CommandKind::SetGains).with_joint(exo_ipc_types::ALL_JOINTS).with_request_id(7);
             all.push_gain(GainId::Kp1, 30.0).unwrap();
-            let r = wait_reply(&client, all);
+            let r = send(&client, all);
             assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "set-gains all: {}", r.reason_text());
             let mut twice = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(8);
             twice.push_gain(GainId::Kp1, 30.0).unwrap();
             twice.push_gain(GainId::Kp1, 31.0).unwrap();
-            let r = wait_reply(&client, twice);
+            let r = send(&client, twice);
             assert_eq!(r.reason_code(), Ok(ReasonCode::Malformed), "{}", r.reason_text());
         }
         std::thread::sleep(Duration::from_millis(2));
@@ -399,13 +379,13 @@ fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_en
 
     // Restart: enable refused while latched; reset, then (the supervisor back) enable.
     let mut id = 0;
-    let mut send = |kind| {
+    let mut command = |kind| {
         id += 1;
-        wait_reply(&client, Command::new(kind).with_origin("exod-test").with_request_id(id))
+        send(&client, Command::new(kind).with_origin("exod-test").with_request_id(id))
     };
-    let r = send(CommandKind::Enable);
+    let r = command(CommandKind::Enable);
     assert_eq!(r.reason_code(), Ok(ReasonCode::FaultActive), "{}", r.reason_text());
-    let r = send(CommandKind::ResetFault);
+    let r = command(CommandKind::ResetFault);
     assert!(r.is_accepted(), "reset-fault: {}", r.reason_text());
     let n0 = seen.len();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > n0 + 50));
@@ -415,7 +395,7 @@ fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_en
         send_beat(&seen);
         std::thread::sleep(Duration::from_millis(10));
     }
-    let r = send(CommandKind::Enable);
+    let r = command(CommandKind::Enable);
     assert!(r.is_accepted(), "enable with the supervisor back: {}", r.reason_text());
     let n0 = seen.len();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > n0 + 20));
@@ -529,7 +509,7 @@ fn clean_and_enabled(
         eprintln!("exod not clean before the injection (fault bits {:#x}): reset and enable", last.fault_bits);
         for kind in [CommandKind::ResetFault, CommandKind::Enable] {
             *next_id += 1;
-            let r = wait_reply(client, Command::new(kind).with_origin("exod-test").with_request_id(*next_id));
+            let r = send(client, Command::new(kind).with_origin("exod-test").with_request_id(*next_id));
             eprintln!("{kind}: {} {}", r.is_accepted(), r.reason_text());
         }
     }
@@ -733,27 +713,27 @@ fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
         Command::new(kind).with_origin("exod-test").with_request_id(sender | n).with_issued_ns(issued)
     };
 
-    let r = wait_reply(&client, cmd(CommandKind::Enable, 1, now_ns() - 1_000_000_000));
+    let r = send(&client, cmd(CommandKind::Enable, 1, now_ns() - 1_000_000_000));
     assert!(!r.is_accepted());
     assert_eq!(r.reason_code(), Ok(ReasonCode::Stale), "{}", r.reason_text());
     assert!(r.reason_text().contains("ms ago") && r.reason_text().contains("command_max_age_s"), "{}", r.reason_text());
-    let r = wait_reply(&client, cmd(CommandKind::Enable, 2, now_ns() + 1_000_000_000));
+    let r = send(&client, cmd(CommandKind::Enable, 2, now_ns() + 1_000_000_000));
     assert_eq!(r.reason_code(), Ok(ReasonCode::Stale), "{}", r.reason_text());
     assert!(r.reason_text().contains("future"), "{}", r.reason_text());
 
     let fresh = cmd(CommandKind::SetController, 3, now_ns()).with_joint(0).with_controller(Controller::Pd);
-    let r = wait_reply(&client, fresh);
+    let r = send(&client, fresh);
     assert!(r.is_accepted(), "fresh: {}", r.reason_text());
-    let r = wait_reply(&client, fresh);
+    let r = send(&client, fresh);
     assert_eq!(r.reason_code(), Ok(ReasonCode::Replayed), "{}", r.reason_text());
     let older = cmd(CommandKind::Enable, 4, fresh.issued_ns - 1_000_000);
-    let r = wait_reply(&client, older);
+    let r = send(&client, older);
     assert_eq!(r.reason_code(), Ok(ReasonCode::Replayed), "{}", r.reason_text());
-    let r = wait_reply(&client, cmd(CommandKind::Stop, 5, now_ns() - 10_000_000_000));
+    let r = send(&client, cmd(CommandKind::Stop, 5, now_ns() - 10_000_000_000));
     assert!(r.is_accepted(), "an old stop still stops: {}", r.reason_text());
     let mut old_disable = cmd(CommandKind::Disable, 6, now_ns() - 10_000_000_000);
     old_disable.protocol_version = 2;
-    let r = wait_reply(&client, old_disable);
+    let r = send(&client, old_disable);
     assert!(r.is_accepted(), "an old disable of protocol 2 still disables: {}", r.reason_text());
 
     let n = seen.len();

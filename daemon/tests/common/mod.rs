@@ -148,9 +148,10 @@ pub fn sample_where(
     None
 }
 
-/// Sends a command stamped now and waits for exod's reply: the one place a test sends commands.
-pub fn wait_reply(client: &bus::CommandClient, kind: CommandKind, id: u64) -> CommandReply {
-    let cmd = Command::new(kind).with_origin("exod-test").with_request_id(id).with_issued_ns(now_ns());
+/// Sends `cmd` (stamped now unless the caller stamped it) and waits for exod's reply: the one
+/// place a test sends commands.
+pub fn send(client: &bus::CommandClient, cmd: Command) -> CommandReply {
+    let cmd = if cmd.issued_ns == 0 { cmd.with_issued_ns(now_ns()) } else { cmd };
     let pending = client.send_copy(cmd).expect("send command");
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(5) {
@@ -159,7 +160,12 @@ pub fn wait_reply(client: &bus::CommandClient, kind: CommandKind, id: u64) -> Co
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    panic!("no reply to {kind} within 5 s");
+    panic!("no reply to {:?} within 5 s", cmd.kind());
+}
+
+/// Sends `kind` from "exod-test" with request id `id` and waits for the reply.
+pub fn wait_reply(client: &bus::CommandClient, kind: CommandKind, id: u64) -> CommandReply {
+    send(client, Command::new(kind).with_origin("exod-test").with_request_id(id))
 }
 
 /// `kind` is accepted.
