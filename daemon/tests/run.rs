@@ -8,7 +8,7 @@ mod common;
 use common::{is_root, now_ns, send};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{Command, CommandKind, CommandReply, Controller, DaemonMode, GainId, ReasonCode, StateSample};
+use exo_ipc_types::{Command, CommandKind, Controller, DaemonMode, GainId, ReasonCode, StateSample};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use std::path::PathBuf;
