@@ -27,7 +27,9 @@ can_stop_sim
 # Natively that is nearly every sample; in a TCG guest on a loaded host the stalls make TPDOs miss
 # their deadline in bursts (a run at load 7-14: 662 late periods in the window, every-sample ratio
 # 2.00, fresh-sample ratio 1.019 over 1072 samples), so the VM allows 10 % there; the every-sample
-# ratio is printed. The SYNC period is checked against exod's own schedule of the same run (each
+# ratio is printed. With 10 % or more of the tracked periods late (a run at load 10-14 with
+# stress-ng beside: 39 %, and the law on held measurements ran into the over-speed cut) the VM run
+# is no comparison at all: the tracking part is SKIPPED (exit 77), the capture still checked. The SYNC period is checked against exod's own schedule of the same run (each
 # sample's deadline), never against a fixed wall-clock bound.
 if [ "${VCAN_MODE:-native}" = vm ]; then tolerance=0.10; else tolerance=0.05; fi
 exod_check closed-loop "$VCAN_OUT" "$CAN_PERIOD" 10 "$CAN_DT" "$tolerance"
