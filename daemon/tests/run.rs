@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{is_root, now_ns, send};
+use common::{is_root, now_ns, open_state, send};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{Command, CommandKind, Controller, DaemonMode, GainId, ReasonCode, StateSample};
@@ -444,17 +444,6 @@ impl Drop for Running {
 
 fn signal(child: &Child, sig: Signal) {
     kill(Pid::from_raw(child.id() as i32), sig).expect("signal exod");
-}
-
-fn open_state(node: &bus::BusNode, ns: &Namespace) -> bus::StateSubscriber {
-    let start = Instant::now();
-    loop {
-        match bus::open_state_subscriber(node, ns, 4096) {
-            Ok(s) => return s,
-            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
-            Err(e) => panic!("exod's state service never appeared: {e}"),
-        }
-    }
 }
 
 /// Drains `sub` into `seen` until `done(seen)` holds or `timeout` passes; returns whether it held.
