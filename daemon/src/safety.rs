@@ -43,6 +43,9 @@ pub mod fault {
     pub const ENCODER_JUMP: u32 = Fault::EncoderJump.bit_index();
     /// The joint encoder froze while the motor moved.
     pub const ENCODER_FROZEN: u32 = Fault::EncoderFrozen.bit_index();
+    /// The previous exod did not end cleanly (a crash, the watchdog's kill, SIGKILL): latched at
+    /// start, so that the first enable needs an operator's reset.
+    pub const UNCLEAN_RESTART: u32 = Fault::UncleanRestart.bit_index();
     /// Number of fault codes.
     pub const COUNT: u32 = Fault::ALL.len() as u32;
 

@@ -87,6 +87,7 @@ impl Fault {
             Fault::EncoderDisagreement => "|θ − q| beyond what the spring can deflect",
             Fault::EncoderJump => "an encoder moved more than max_encoder_step_deg in 1 cycle",
             Fault::EncoderFrozen => "the joint encoder froze while the motor moved",
+            Fault::UncleanRestart => "the previous exod ended uncleanly (crash, kill, watchdog)",
         }
     }
 
@@ -107,7 +108,8 @@ impl Fault {
             | Fault::OverSpeed
             | Fault::EncoderDisagreement
             | Fault::EncoderJump
-            | Fault::EncoderFrozen => Reaction::Cut,
+            | Fault::EncoderFrozen
+            | Fault::UncleanRestart => Reaction::Cut,
         }
     }
 }
@@ -124,7 +126,7 @@ mod tests {
             assert_eq!(Fault::from_bit(f.bit_index()), Some(*f));
             assert!(f.meaning().len() <= EVENT_REASON_LEN, "{f}: {} bytes", f.meaning().len());
         }
-        assert_eq!(Fault::from_bit(17), None);
+        assert_eq!(Fault::from_bit(18), None);
         assert_eq!(Fault::from_bit(300), None);
         let got: Vec<_> = Fault::in_bits(Fault::RomHard.mask() | 1 << 40 | 1).collect();
         assert_eq!(got, [Ok(Fault::Overrun), Ok(Fault::RomHard), Err(40)]);

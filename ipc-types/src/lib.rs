@@ -34,8 +34,8 @@ mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, UnknownName,
-    UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode,
+    SupervisorStatus, UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
@@ -112,7 +112,7 @@ const _: () = {
     assert!(size_of::<Percentiles>() == 32);
     assert!(size_of::<LoopTiming>() == 104);
     assert!(size_of::<JointState>() == 144);
-    assert!(size_of::<StateSample>() == 1008);
+    assert!(size_of::<StateSample>() == 1016);
     assert!(size_of::<Event>() == 144);
     assert!(size_of::<GainSetting>() == 16);
     assert!(size_of::<Command>() == 192);

@@ -2,7 +2,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::codes::{Controller, DaemonMode, JointMode, UnknownValue};
+use crate::codes::{Controller, DaemonMode, JointMode, SupervisorStatus, UnknownValue};
 use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 
 /// Four order statistics of a latency distribution, in nanoseconds.
@@ -189,8 +189,9 @@ pub struct StateSample {
     /// 1 if the daemon runs WITHOUT real-time privileges (no SCHED_FIFO / mlockall), so its
     /// timing is best effort; 0 on a properly configured real-time host.
     pub no_rt: u8,
-    /// Always zero.
-    pub reserved0: u8,
+    /// Raw [`SupervisorStatus`]: what exod knows of the supervisor's heartbeat when it
+    /// published this sample; read with [`StateSample::supervisor`].
+    pub supervisor: u8,
     /// Publication counter, +1 per published sample; a gap means the subscriber lost samples.
     pub sequence: u64,
     /// CLOCK_MONOTONIC time of the cycle's scheduled start (its deadline, a whole number of
@@ -205,6 +206,10 @@ pub struct StateSample {
     pub timing: LoopTiming,
     /// Per-joint state; entries at and after `joint_count` are zero.
     pub joints: [JointState; MAX_JOINTS],
+    /// Age of the newest supervisor heartbeat when this sample was published: exod's
+    /// CLOCK_MONOTONIC minus the heartbeat's `monotonic_ns`, ns (0 while
+    /// [`SupervisorStatus::Absent`]).
+    pub supervisor_age_ns: u64,
 }
 
 impl StateSample {
@@ -218,13 +223,14 @@ impl StateSample {
             joint_count: 0,
             mode: 0,
             no_rt: 0,
-            reserved0: 0,
+            supervisor: 0,
             sequence: 0,
             monotonic_ns: 0,
             cycle: 0,
             fault_bits: 0,
             timing: LoopTiming::ZERO,
             joints: [JointState::ZERO; MAX_JOINTS],
+            supervisor_age_ns: 0,
         }
     }
 
@@ -241,6 +247,16 @@ impl StateSample {
     /// Stores the daemon mode.
     pub fn set_mode(&mut self, mode: DaemonMode) {
         self.mode = mode.to_raw();
+    }
+
+    /// What exod knew of the supervisor.
+    pub const fn supervisor(&self) -> Result<SupervisorStatus, UnknownValue> {
+        SupervisorStatus::from_raw(self.supervisor)
+    }
+
+    /// Stores what exod knows of the supervisor.
+    pub fn set_supervisor(&mut self, status: SupervisorStatus) {
+        self.supervisor = status.to_raw();
     }
 
     /// Whether the daemon runs without real-time privileges.

@@ -129,20 +129,21 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1008,
+        size = 1016,
         align = 8,
         [
             (protocol_version, 0, 4),
             (joint_count, 4, 1),
             (mode, 5, 1),
             (no_rt, 6, 1),
-            (reserved0, 7, 1),
+            (supervisor, 7, 1),
             (sequence, 8, 8),
             (monotonic_ns, 16, 8),
             (cycle, 24, 8),
             (fault_bits, 32, 8),
             (timing, 40, 104),
             (joints, 144, 144 * MAX_JOINTS),
+            (supervisor_age_ns, 1008, 8),
         ]
     );
 }
@@ -278,7 +279,7 @@ fn type_names_are_explicit_and_versioned() {
 fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     let s = StateSample::new();
     assert!(s.has_current_protocol());
-    assert_eq!(s.reserved0, 0);
+    assert_eq!(s.supervisor(), Ok(SupervisorStatus::Absent));
     assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
     assert_eq!(s, StateSample::default());
     assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
@@ -374,7 +375,22 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (12, "supervisor_missing"),
             (14, "malformed"),
+        ]
+    );
+
+    let sup: Vec<(u8, &str, &str)> =
+        SupervisorStatus::ALL.iter().map(|v| (v.to_raw(), v.name(), v.state_name())).collect();
+    assert_eq!(
+        sup,
+        [
+            (0, "absent", "absent"),
+            (1, "fresh", "fresh"),
+            (2, "old", "stale"),
+            (3, "unhealthy", "stale"),
+            (4, "lagging", "stale"),
+            (5, "invalid", "stale"),
         ]
     );
 
@@ -400,6 +416,7 @@ fn code_values_are_pinned() {
             (14, "encoder_disagreement", Some(0)),
             (15, "encoder_jump", Some(0)),
             (16, "encoder_frozen", Some(0)),
+            (17, "unclean_restart", Some(0)),
         ]
     );
 }
@@ -414,7 +431,8 @@ fn decoders_never_panic_and_round_trip() {
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (LoggerHealth::try_from(raw).is_ok(), (1..=2).contains(&raw)),
-            (Fault::try_from(raw).is_ok(), raw <= 16),
+            (SupervisorStatus::try_from(raw).is_ok(), SupervisorStatus::ALL.iter().any(|v| v.to_raw() == raw)),
+            (Fault::try_from(raw).is_ok(), raw <= 17),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
@@ -423,7 +441,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 14);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 12 || raw == 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

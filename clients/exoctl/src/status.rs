@@ -5,10 +5,10 @@ use serde::Serialize;
 
 use exo_client_common::format::{
     controller_name, fault_bit_list, fault_name, joint_line, joint_mode_name, logger_status_line, mode_name,
-    sample_header, timing_text,
+    sample_header, supervisor_text, timing_text,
 };
 use exo_client_common::json::{Num, TimingJson};
-use exo_ipc_types::{LoggerStatus, StateSample};
+use exo_ipc_types::{LoggerStatus, StateSample, SupervisorStatus};
 
 /// One joint in `status --json` (SI: rad, N·m).
 #[derive(Debug, Serialize)]
@@ -37,6 +37,32 @@ pub struct JointStatus {
     pub non_finite: bool,
 }
 
+/// What exod knew of the supervisor, in `status --json`.
+#[derive(Debug, Serialize)]
+pub struct SupervisorJson {
+    /// `fresh`, `stale` or `absent`.
+    pub state: String,
+    /// Why: `fresh`, `absent`, `old`, `unhealthy`, `lagging`, `invalid`.
+    pub status: String,
+    /// Age of the newest heartbeat (exod's clock minus its stamp), ms; null while absent.
+    pub age_ms: Option<f64>,
+}
+
+impl From<&StateSample> for SupervisorJson {
+    fn from(s: &StateSample) -> Self {
+        match s.supervisor() {
+            Ok(st) => SupervisorJson {
+                state: st.state_name().into(),
+                status: st.name().into(),
+                age_ms: (st != SupervisorStatus::Absent).then(|| s.supervisor_age_ns as f64 / 1e6),
+            },
+            Err(_) => {
+                SupervisorJson { state: "stale".into(), status: format!("unknown({})", s.supervisor), age_ms: None }
+            }
+        }
+    }
+}
+
 /// One latched fault in `status --json`: its bit and the fault table's name.
 #[derive(Debug, Serialize)]
 pub struct FaultStatus {
@@ -63,6 +89,8 @@ pub struct Status {
     pub fault_bits: u64,
     /// The latched faults, by bit.
     pub faults: Vec<FaultStatus>,
+    /// The supervisor as exod saw it.
+    pub supervisor: SupervisorJson,
     /// Loop timing.
     pub timing: TimingJson,
     /// The joints.
@@ -121,6 +149,7 @@ impl Status {
                 .into_iter()
                 .map(|bit| FaultStatus { bit, name: fault_name(bit) })
                 .collect(),
+            supervisor: s.into(),
             timing: (&s.timing).into(),
             joints: s
                 .joints()
@@ -154,6 +183,7 @@ pub fn json(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
 pub fn text(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
     let mut out = sample_header(s);
     out.push('\n');
+    out.push_str(&format!("supervisor: {}\n", supervisor_text(s)));
     out.push_str(&format!("timing: {}\n", timing_text(s)));
     if s.joints().is_empty() {
         out.push_str("no joints\n");
@@ -187,6 +217,8 @@ mod tests {
         s.joints[0].e1 = 0.01;
         s.joints[0].torque_command = 2.5;
         s.joints[0].set_controller(Controller::Smc);
+        s.set_supervisor(SupervisorStatus::Fresh);
+        s.supervisor_age_ns = 8_500_000;
         s
     }
 
@@ -209,6 +241,14 @@ mod tests {
         assert_eq!(v["logger"]["health"], "degraded");
         assert_eq!(v["logger"]["samples_dropped"], 42);
         assert_eq!(v["logger"]["reason"], "No space left on device (os error 28)");
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "fresh", "status": "fresh", "age_ms": 8.5}));
+        let mut s = sample();
+        s.set_supervisor(SupervisorStatus::Lagging);
+        let v: serde_json::Value = serde_json::from_str(&json(&s, None)).unwrap();
+        assert_eq!((&v["supervisor"]["state"], &v["supervisor"]["status"]), (&"stale".into(), &"lagging".into()));
+        s.set_supervisor(SupervisorStatus::Absent);
+        let v: serde_json::Value = serde_json::from_str(&json(&s, None)).unwrap();
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "absent", "status": "absent", "age_ms": null}));
     }
 
     #[test]
@@ -219,5 +259,6 @@ mod tests {
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");
         assert!(t.contains("logger: no status from exo-logger"), "{t}");
+        assert!(t.contains("supervisor: fresh (heartbeat 8.50 ms old)"), "{t}");
     }
 }

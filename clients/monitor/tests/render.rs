@@ -7,7 +7,9 @@ use exo_client_common::command::CommandSender;
 use exo_client_common::connect::Bus;
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_ipc_types::bus::Namespace;
-use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, Fault, JointMode, StateSample};
+use exo_ipc_types::{
+    CommandKind, Controller, DaemonMode, Event, EventKind, Fault, JointMode, StateSample, SupervisorStatus,
+};
 use exo_monitor::app::{Action, App, Key};
 use exo_monitor::ui::{render, NOT_RUNNING};
 use ratatui::backend::TestBackend;
@@ -37,6 +39,8 @@ fn synthetic(seq: u64) -> StateSample {
     s.timing.wake_latency_ns.p999 = 21_000;
     s.timing.wake_latency_ns.max = 42_000;
     s.timing.compute_ns.p999 = 7_500;
+    s.set_supervisor(SupervisorStatus::Lagging);
+    s.supervisor_age_ns = 4_000_000;
     let t = seq as f64 * 1e-3;
     for (i, j) in s.joints_mut().iter_mut().enumerate() {
         j.q_r[0] = (20.0 + 10.0 * (0.5 * t).sin() + 15.0 * i as f64).to_radians();
@@ -78,6 +82,7 @@ fn live_view_shows_values_controller_mode_timing_and_plots() {
         "wake latency p99.9 21.0 µs",
         "max 42.0 µs",
         "overruns 2",
+        "supervisor stale: lagging (heartbeat 4.00 ms old)",
         "q and q_r [deg]",
         "error e1 [deg]",
         "torque [N·m]",
@@ -106,7 +111,8 @@ fn a_degraded_logger_is_in_the_header() {
     l.set_health(exo_ipc_types::LoggerHealth::Degraded, "No space left on device (os error 28)");
     l.samples_dropped = 777;
     app.on_logger_status(&l);
-    let text = screen(&app, now, 200, 30);
+    // Wide enough for the whole header: mode, controller, joint, faults, supervisor, no_rt, logger.
+    let text = screen(&app, now, 300, 30);
     assert!(text.contains("LOGGER DEGRADED: 777 samples dropped (No space left on device"), "{text}");
     let stale = screen(&app, now + Duration::from_secs(5), 200, 30);
     assert!(stale.contains(NOT_RUNNING) && stale.contains("LOGGER DEGRADED"), "also while exod is away: {stale}");
