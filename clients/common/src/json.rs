@@ -3,14 +3,21 @@
 //! The MCAP log stores every message as one JSON object (message encoding `json`) with a
 //! JSON schema (schema encoding `jsonschema`) embedded in the file, so any MCAP reader —
 //! Foxglove, the `mcap` CLI, the Python `mcap` package plus `json.loads` — can decode it
-//! without exo's code. Values are SI (rad, rad/s, N·m, ns). Non-finite numbers, which plain
-//! JSON cannot hold, are written as the strings `"NaN"`, `"inf"` and `"-inf"` ([`Num`]).
-//! Enumerated codes are written as their names (`"enabled"`, `"sosmcc"`), unknown raw values
-//! as `"unknown(N)"`.
+//! without exo's code. The schemas are generated from these types (schemars), in the subset
+//! of JSON Schema that Foxglove's loader takes ([`foxglove_schema_errors`]): every property
+//! has one `type`, nothing is `null`, no `$ref`, no `oneOf`. So a value that can be missing is
+//! left out of the message instead: an event's `joint` when it concerns none, a gap's
+//! `next_sequence` and `silent_ms` when they do not apply, and a non-finite number (NaN, ±∞:
+//! plain JSON cannot hold it, a plot shows a hole there), which reads back as NaN ([`Num`]).
+//! Values are SI (rad, rad/s, N·m, ns). Enumerated codes are written as their names
+//! (`"enabled"`, `"sosmcc"`), unknown raw values as `"unknown(N)"`.
 
+use schemars::gen::SchemaSettings;
+use schemars::schema::{InstanceType, Schema, SchemaObject};
+use schemars::JsonSchema;
 use serde::de::{self, Visitor};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use exo_ipc_types::{Event, JointState, LoopTiming, Percentiles, StateSample};
 
@@ -31,9 +38,37 @@ pub const EVENT_SCHEMA_NAME: &str = "exo.Event";
 pub const GAP_SCHEMA_NAME: &str = "exo.Gap";
 
 /// An `f64` that survives JSON: finite values as numbers, NaN/±∞ as `"NaN"`, `"inf"`,
-/// `"-inf"` (`null` is read as NaN).
+/// `"-inf"` (`null` is read as NaN). In the log's messages a non-finite `Num` is left out
+/// (`#[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]`): its
+/// schema is a plain `number`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Num(pub f64);
+
+impl Num {
+    /// What a missing value reads back as: NaN.
+    pub fn missing() -> Num {
+        Num(f64::NAN)
+    }
+
+    /// NaN or ±∞: left out of a log message.
+    pub fn is_non_finite(&self) -> bool {
+        !self.0.is_finite()
+    }
+}
+
+impl JsonSchema for Num {
+    fn schema_name() -> String {
+        "Num".to_owned()
+    }
+
+    fn is_referenceable() -> bool {
+        false
+    }
+
+    fn json_schema(_: &mut schemars::gen::SchemaGenerator) -> Schema {
+        SchemaObject { instance_type: Some(InstanceType::Number.into()), ..Default::default() }.into()
+    }
+}
 
 impl From<f64> for Num {
     fn from(v: f64) -> Self {
@@ -90,7 +125,7 @@ impl<'de> Deserialize<'de> for Num {
 }
 
 /// [`Percentiles`] in JSON (ns).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[allow(missing_docs)]
 pub struct PercentilesJson {
     pub p50: u64,
@@ -106,13 +141,15 @@ impl From<&Percentiles> for PercentilesJson {
 }
 
 /// [`LoopTiming`] in JSON.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[allow(missing_docs)]
 pub struct TimingJson {
     pub cycles: u64,
     pub overruns: u64,
     pub consecutive_overruns: u64,
+    /// Wake-up latency of the control thread, ns.
     pub wake_latency_ns: PercentilesJson,
+    /// Compute time of a cycle, ns.
     pub compute_ns: PercentilesJson,
     pub allocations_in_loop: u64,
     pub minor_faults_in_loop: u64,
@@ -132,42 +169,91 @@ impl From<&LoopTiming> for TimingJson {
     }
 }
 
-/// [`JointState`] in JSON (SI; field meanings as in exo-ipc-types).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[allow(missing_docs)]
+/// [`JointState`] in JSON (SI; field meanings as in exo-ipc-types). A non-finite number is
+/// left out (see [`Num`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct JointJson {
+    /// Joint angle q, rad.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub q: Num,
+    /// Motor angle θ referred to the joint, rad.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub theta: Num,
+    /// Spring deflection θ − q, rad: the interaction torque is K·(θ − q).
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub deflection: Num,
+    /// Observer estimate x̂2 of q̇, rad/s.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub x2_hat: Num,
+    /// Observer estimate x̂4 of θ̇ − q̇, rad/s.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub x4_hat: Num,
+    /// Estimate ẑ0 of the unmatched disturbance d1, rad/s².
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub z0_hat: Num,
+    /// Estimate ẑ1 of ḋ1, rad/s³.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub z1_hat: Num,
+    /// Estimate η̂0 of the matched disturbance d2, rad/s².
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub eta0_hat: Num,
-    /// `[q_r, q̇_r, q̈_r, q_r⁽³⁾, q_r⁽⁴⁾]`.
-    pub q_r: [Num; 5],
+    /// Reference q_r, rad.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub q_r: Num,
+    /// Its first derivative, rad/s.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub q_r_d1: Num,
+    /// Its second derivative, rad/s².
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub q_r_d2: Num,
+    /// Its third derivative, rad/s³.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub q_r_d3: Num,
+    /// Its fourth derivative, rad/s⁴.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
+    pub q_r_d4: Num,
+    /// Tracking error e1 = q_r − q, rad.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub e1: Num,
+    /// Sliding variable s.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub s: Num,
+    /// Super-twisting output u_m.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub u_m: Num,
+    /// Super-twisting integral state z_m.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub z_m: Num,
+    /// Motor torque command (after limits), N·m referred to the joint.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub torque_command: Num,
+    /// `pd`, `smc`, `sosmcc` or `unknown(N)`.
     pub controller: String,
+    /// `disabled`, `tracking`, `holding`, `fault` or `unknown(N)`.
     pub mode: String,
+    /// A reference trajectory is running.
     pub trajectory_active: bool,
-    /// `JOINT_FLAG_*` bits.
+    /// `JOINT_FLAG_*` bits: bit 0 saturated, bit 1 non-finite.
     pub flags: u8,
 }
 
 impl From<&JointState> for JointJson {
     fn from(j: &JointState) -> Self {
+        let [q_r, q_r_d1, q_r_d2, q_r_d3, q_r_d4] = j.q_r.map(Num);
         JointJson {
             q: j.q.into(),
             theta: j.theta.into(),
+            deflection: (j.theta - j.q).into(),
             x2_hat: j.x2_hat.into(),
             x4_hat: j.x4_hat.into(),
             z0_hat: j.z0_hat.into(),
             z1_hat: j.z1_hat.into(),
             eta0_hat: j.eta0_hat.into(),
-            q_r: j.q_r.map(Num),
+            q_r,
+            q_r_d1,
+            q_r_d2,
+            q_r_d3,
+            q_r_d4,
             e1: j.e1.into(),
             s: j.s.into(),
             u_m: j.u_m.into(),
@@ -181,19 +267,26 @@ impl From<&JointState> for JointJson {
     }
 }
 
-/// [`StateSample`] in JSON; `joints` holds only the meaningful joints.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[allow(missing_docs)]
+/// One exod control cycle ([`StateSample`]); `joints` holds only the meaningful joints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct StateJson {
+    /// exo_ipc_types::PROTOCOL_VERSION of the sample.
     pub protocol_version: u32,
+    /// +1 per published sample; restarts at 1 with exod.
     pub sequence: u64,
-    /// exod's CLOCK_MONOTONIC time of the cycle, ns.
+    /// exod's CLOCK_MONOTONIC time of the cycle's scheduled start, ns.
     pub monotonic_ns: u64,
+    /// Control cycle count.
     pub cycle: u64,
+    /// `disabled`, `enabled`, `stopping`, `fault` or `unknown(N)`.
     pub mode: String,
+    /// exod runs without real-time privileges.
     pub no_rt: bool,
+    /// The latched faults, one bit per exo_ipc_types::Fault code.
     pub fault_bits: u64,
+    /// Loop timing.
     pub timing: TimingJson,
+    /// The joints.
     pub joints: Vec<JointJson>,
 }
 
@@ -213,20 +306,31 @@ impl From<&StateSample> for StateJson {
     }
 }
 
-/// [`Event`] in JSON.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[allow(missing_docs)]
+/// Something that happened in exod ([`Event`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct EventJson {
+    /// exo_ipc_types::PROTOCOL_VERSION of the event.
     pub protocol_version: u32,
+    /// +1 per event.
     pub sequence: u64,
+    /// exod's CLOCK_MONOTONIC time, ns.
     pub monotonic_ns: u64,
+    /// `mode_changed`, `fault_raised`, `fault_cleared`, `parameter_changed`, ... (exo_ipc_types::EventKind), `unknown(N)`.
     pub kind: String,
-    /// `null` for events that concern no joint.
+    /// The joint it concerns; absent for events that concern no joint.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub joint: Option<u8>,
+    /// Fault code, GainId, ReasonCode, ... by kind.
     pub code: u32,
+    /// The value before (by kind); absent if not finite.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub old_value: Num,
+    /// The value after (by kind); absent if not finite.
+    #[serde(default = "Num::missing", skip_serializing_if = "Num::is_non_finite")]
     pub new_value: Num,
+    /// Who caused it.
     pub origin: String,
+    /// Why.
     pub reason: String,
 }
 
@@ -247,7 +351,7 @@ impl From<&Event> for EventJson {
     }
 }
 
-/// What a [`GapJson`] record marks.
+/// What a [`GapJson`] record marks: `gap`, `restart`, `discontinuity` or `dropped`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GapKind {
@@ -260,12 +364,39 @@ pub enum GapKind {
     /// `lost` is 0, `silent_ms` says how long.
     Discontinuity,
     /// `lost` samples after `after_sequence` reached the logger but could not be written (disk
-    /// full, I/O error); `next_sequence` is the first written again (`null` if it stopped first).
+    /// full, I/O error); `next_sequence` is the first written again (absent if it stopped first).
     Dropped,
 }
 
-/// A record on [`GAPS_TOPIC`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+impl GapKind {
+    /// Every kind.
+    pub const ALL: [GapKind; 4] = [GapKind::Gap, GapKind::Restart, GapKind::Discontinuity, GapKind::Dropped];
+}
+
+/// A string with the kinds' names as its `enum` (a derived schema would be a `oneOf` of
+/// strings, which Foxglove rejects).
+impl JsonSchema for GapKind {
+    fn schema_name() -> String {
+        "GapKind".to_owned()
+    }
+
+    fn is_referenceable() -> bool {
+        false
+    }
+
+    fn json_schema(_: &mut schemars::gen::SchemaGenerator) -> Schema {
+        let names = GapKind::ALL.iter().filter_map(|k| serde_json::to_value(k).ok()).collect();
+        SchemaObject {
+            instance_type: Some(InstanceType::String.into()),
+            enum_values: Some(names),
+            ..Default::default()
+        }
+        .into()
+    }
+}
+
+/// Written by exo-logger on `exo/gaps` where the state stream is not contiguous.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 pub struct GapJson {
     /// What happened.
     pub kind: GapKind,
@@ -273,136 +404,96 @@ pub struct GapJson {
     pub after_sequence: u64,
     /// Samples known to be lost.
     pub lost: u64,
-    /// The first sequence received after it (`null` for a discontinuity, which is written
+    /// The first sequence received after it (absent for a discontinuity, which is written
     /// before samples resume).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub next_sequence: Option<u64>,
     /// For a discontinuity: ms since the last sample when it was detected.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub silent_ms: Option<u64>,
 }
 
-fn num_schema() -> Value {
-    json!({"oneOf": [{"type": "number"}, {"enum": ["NaN", "inf", "-inf"]}]})
+/// The JSON schema of `T`, titled `title`: generated from the type, every subschema inline, no
+/// `null` for an `Option` (it is left out instead), so that Foxglove's loader takes it.
+fn schema_of<T: JsonSchema>(title: &str) -> Value {
+    let settings = SchemaSettings::draft07().with(|s| {
+        s.inline_subschemas = true;
+        s.option_nullable = false;
+        s.option_add_null_type = false;
+    });
+    let mut root = settings.into_generator().into_root_schema_for::<T>();
+    root.schema.metadata().title = Some(title.to_owned());
+    serde_json::to_value(root).unwrap_or_default()
 }
 
-fn percentiles_schema() -> Value {
-    json!({
-        "type": "object",
-        "description": "order statistics of a latency distribution, ns",
-        "properties": {
-            "p50": {"type": "integer"}, "p99": {"type": "integer"},
-            "p999": {"type": "integer"}, "max": {"type": "integer"}
-        },
-        "required": ["p50", "p99", "p999", "max"]
-    })
-}
-
-/// The JSON schema of [`StateJson`] (draft 2020-12).
+/// The JSON schema of [`StateJson`].
 pub fn state_schema() -> Value {
-    let num = json!({"$ref": "#/$defs/num"});
-    json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": STATE_SCHEMA_NAME,
-        "description": "One exod control cycle (exo_ipc_types::StateSample v1). SI units: rad, rad/s, N·m, ns. Non-finite numbers are the strings NaN, inf, -inf.",
-        "type": "object",
-        "$defs": {"num": num_schema(), "percentiles": percentiles_schema()},
-        "properties": {
-            "protocol_version": {"type": "integer"},
-            "sequence": {"type": "integer", "description": "+1 per published sample; restarts at 1 with exod"},
-            "monotonic_ns": {"type": "integer", "description": "exod CLOCK_MONOTONIC at the cycle's scheduled start"},
-            "cycle": {"type": "integer"},
-            "mode": {"type": "string", "description": "disabled | enabled | stopping | fault | unknown(N)"},
-            "no_rt": {"type": "boolean", "description": "exod runs without real-time privileges"},
-            "fault_bits": {"type": "integer", "description": "active faults, bit assignments owned by exod"},
-            "timing": {
-                "type": "object",
-                "properties": {
-                    "cycles": {"type": "integer"},
-                    "overruns": {"type": "integer"},
-                    "consecutive_overruns": {"type": "integer"},
-                    "wake_latency_ns": {"$ref": "#/$defs/percentiles"},
-                    "compute_ns": {"$ref": "#/$defs/percentiles"},
-                    "allocations_in_loop": {"type": "integer"},
-                    "minor_faults_in_loop": {"type": "integer"}
-                },
-                "required": ["cycles", "overruns", "consecutive_overruns", "wake_latency_ns", "compute_ns",
-                             "allocations_in_loop", "minor_faults_in_loop"]
-            },
-            "joints": {
-                "type": "array",
-                "maxItems": exo_ipc_types::MAX_JOINTS,
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "q": {"$ref": "#/$defs/num", "description": "joint angle, rad"},
-                        "theta": {"$ref": "#/$defs/num", "description": "motor angle referred to the joint, rad"},
-                        "x2_hat": {"$ref": "#/$defs/num", "description": "estimate of dq/dt, rad/s"},
-                        "x4_hat": {"$ref": "#/$defs/num", "description": "estimate of d(theta-q)/dt, rad/s"},
-                        "z0_hat": {"$ref": "#/$defs/num", "description": "unmatched disturbance estimate, rad/s^2"},
-                        "z1_hat": {"$ref": "#/$defs/num", "description": "its derivative estimate, rad/s^3"},
-                        "eta0_hat": {"$ref": "#/$defs/num", "description": "matched disturbance estimate, rad/s^2"},
-                        "q_r": {"type": "array", "items": num, "minItems": 5, "maxItems": 5,
-                                "description": "reference and its first four derivatives"},
-                        "e1": {"$ref": "#/$defs/num", "description": "tracking error q_r - q, rad"},
-                        "s": {"$ref": "#/$defs/num", "description": "sliding variable"},
-                        "u_m": {"$ref": "#/$defs/num", "description": "super-twisting output"},
-                        "z_m": {"$ref": "#/$defs/num", "description": "super-twisting integral state"},
-                        "torque_command": {"$ref": "#/$defs/num", "description": "motor torque command, N·m"},
-                        "controller": {"type": "string", "description": "pd | smc | sosmcc | unknown(N)"},
-                        "mode": {"type": "string", "description": "disabled | tracking | holding | fault | unknown(N)"},
-                        "trajectory_active": {"type": "boolean"},
-                        "flags": {"type": "integer", "description": "bit 0 saturated, bit 1 non-finite"}
-                    },
-                    "required": ["q", "theta", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat", "q_r", "e1", "s",
-                                 "u_m", "z_m", "torque_command", "controller", "mode", "trajectory_active", "flags"]
-                }
-            }
-        },
-        "required": ["protocol_version", "sequence", "monotonic_ns", "cycle", "mode", "no_rt", "fault_bits",
-                     "timing", "joints"]
-    })
+    schema_of::<StateJson>(STATE_SCHEMA_NAME)
 }
 
 /// The JSON schema of [`EventJson`].
 pub fn event_schema() -> Value {
-    json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": EVENT_SCHEMA_NAME,
-        "description": "Something that happened in exod (exo_ipc_types::Event v1).",
-        "type": "object",
-        "$defs": {"num": num_schema()},
-        "properties": {
-            "protocol_version": {"type": "integer"},
-            "sequence": {"type": "integer"},
-            "monotonic_ns": {"type": "integer"},
-            "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | logger_degraded | logger_recovered | trajectory_changed | unknown(N)"},
-            "joint": {"type": ["integer", "null"]},
-            "code": {"type": "integer", "description": "fault code, GainId, ReasonCode, ... by kind"},
-            "old_value": {"$ref": "#/$defs/num"},
-            "new_value": {"$ref": "#/$defs/num"},
-            "origin": {"type": "string"},
-            "reason": {"type": "string"}
-        },
-        "required": ["protocol_version", "sequence", "monotonic_ns", "kind", "joint", "code", "old_value",
-                     "new_value", "origin", "reason"]
-    })
+    schema_of::<EventJson>(EVENT_SCHEMA_NAME)
 }
 
 /// The JSON schema of [`GapJson`].
 pub fn gap_schema() -> Value {
-    json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": GAP_SCHEMA_NAME,
-        "description": "Written by exo-logger where the state stream is not contiguous.",
-        "type": "object",
-        "properties": {
-            "kind": {"enum": ["gap", "restart", "discontinuity", "dropped"]},
-            "after_sequence": {"type": "integer", "description": "last sequence before it, 0 if none"},
-            "lost": {"type": "integer", "description": "samples known to be lost"},
-            "next_sequence": {"type": ["integer", "null"]},
-            "silent_ms": {"type": ["integer", "null"]}
-        },
-        "required": ["kind", "after_sequence", "lost", "next_sequence", "silent_ms"]
-    })
+    schema_of::<GapJson>(GAP_SCHEMA_NAME)
+}
+
+/// What Foxglove's JSON-Schema loader (`parseJsonSchema` of its open-source `mcap-support`)
+/// would reject in `schema`, one line per problem (empty: it loads). Its rules: the root and
+/// every nested object is `"type": "object"` with `properties`; each property has a `type` of
+/// `boolean`, `string` (no `contentEncoding` but `base64`), `number`, `integer`, `object` or
+/// `array`, or is a `oneOf` whose alternatives are all numeric `const`s; an array's `items` is
+/// one schema of those types but `array`. So `$ref`, a `type` array, `null`, `enum` without
+/// `type` and `oneOf` of strings are all rejected.
+pub fn foxglove_schema_errors(schema: &Value) -> Vec<String> {
+    let mut errors = Vec::new();
+    foxglove_object(schema, "", &mut errors);
+    errors
+}
+
+fn foxglove_object(schema: &Value, path: &str, errors: &mut Vec<String>) {
+    let at = if path.is_empty() { "the root" } else { path };
+    if schema.get("type").and_then(Value::as_str) != Some("object") {
+        return errors.push(format!("{at}: expected \"type\": \"object\", got {}", type_text(schema)));
+    }
+    let Some(properties) = schema.get("properties").and_then(Value::as_object) else {
+        return errors.push(format!("{at}: an object without \"properties\""));
+    };
+    for (name, field) in properties {
+        let field_path = if path.is_empty() { name.clone() } else { format!("{path}.{name}") };
+        if let Some(alternatives) = field.get("oneOf").and_then(Value::as_array) {
+            if !alternatives.iter().all(|a| a.get("const").is_some_and(Value::is_number)) {
+                errors.push(format!("{field_path}: oneOf alternatives must have number values"));
+            }
+            continue;
+        }
+        match field.get("type").and_then(Value::as_str) {
+            Some("boolean" | "number" | "integer") => {}
+            Some("string") => {
+                if field.get("contentEncoding").is_some_and(|e| e != "base64") {
+                    errors.push(format!("{field_path}: unsupported contentEncoding"));
+                }
+            }
+            Some("object") => foxglove_object(field, &field_path, errors),
+            Some("array") => {
+                let items = field.get("items").unwrap_or(&Value::Null);
+                match items.get("type").and_then(Value::as_str) {
+                    Some("boolean" | "number" | "integer") => {}
+                    Some("string") if items.get("contentEncoding").is_none() => {}
+                    Some("object") => foxglove_object(items, &field_path, errors),
+                    _ => errors.push(format!("{field_path}: unsupported type {} for array item", type_text(items))),
+                }
+            }
+            _ => errors.push(format!("{field_path}: unsupported type {}", type_text(field))),
+        }
+    }
+}
+
+fn type_text(schema: &Value) -> String {
+    schema.get("type").map_or_else(|| "undefined".to_owned(), Value::to_string)
 }
 
 #[cfg(test)]
@@ -426,56 +517,120 @@ mod tests {
     }
 
     #[test]
-    fn state_json_has_only_the_meaningful_joints_and_names() {
+    fn state_json_has_only_the_meaningful_joints_and_names_and_leaves_non_finite_numbers_out() {
         let mut s = StateSample::new();
         s.sequence = 42;
         s.joint_count = 2;
         s.set_mode(DaemonMode::Enabled);
         s.joints[0].q = 0.5;
+        s.joints[0].theta = 0.75;
+        s.joints[0].q_r = [1.0, 2.0, 3.0, 4.0, 5.0];
         s.joints[0].set_controller(Controller::Sosmcc);
         s.joints[1].torque_command = f64::NAN;
+        s.joints[1].s = f64::NEG_INFINITY;
         let j = StateJson::from(&s);
         assert_eq!(j.joints.len(), 2);
         assert_eq!(j.mode, "enabled");
         assert_eq!(j.joints[0].controller, "sosmcc");
-        let text = serde_json::to_string(&j).unwrap();
-        assert!(text.contains(r#""torque_command":"NaN""#), "{text}");
-        let back: StateJson = serde_json::from_str(&text).unwrap();
+        assert_eq!(j.joints[0].deflection, Num(0.25));
+        let v = serde_json::to_value(&j).unwrap();
+        let j0 = &v["joints"][0];
+        let q_r: Vec<f64> = ["q_r", "q_r_d1", "q_r_d2", "q_r_d3", "q_r_d4"].map(|k| j0[k].as_f64().unwrap()).into();
+        assert_eq!(q_r, [1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert!(j0.get("torque_command").is_some());
+        let j1 = v["joints"][1].as_object().unwrap();
+        assert!(!j1.contains_key("torque_command") && !j1.contains_key("s"), "{j1:?}");
+        let back: StateJson = serde_json::from_value(v).unwrap();
         assert_eq!(back.sequence, 42);
         assert_eq!(back.joints[0].q, Num(0.5));
+        assert!(back.joints[1].torque_command.0.is_nan() && back.joints[1].s.0.is_nan());
     }
 
     #[test]
-    fn event_json_maps_no_joint_to_null() {
+    fn event_json_leaves_out_the_joint_of_an_event_that_concerns_none() {
         let mut e = Event::new(EventKind::DaemonStarted);
         e.set_origin("exod");
+        e.old_value = f64::NAN;
         let text = serde_json::to_string(&EventJson::from(&e)).unwrap();
-        assert!(text.contains(r#""joint":null"#) && text.contains(r#""kind":"daemon_started""#), "{text}");
+        assert!(
+            !text.contains(r#""joint""#) && !text.contains("old_value") && text.contains(r#""kind":"daemon_started""#),
+            "{text}"
+        );
+        let back: EventJson = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.joint, None);
+        // Files written before the schemas were Foxglove's subset still read.
+        let old = text.replace('}', r#","joint":null,"old_value":"NaN"}"#);
+        let back: EventJson = serde_json::from_str(&old).unwrap();
+        assert!(back.joint.is_none() && back.old_value.0.is_nan());
     }
 
     #[test]
-    fn schemas_are_objects_listing_every_serialized_field() {
-        let s = StateSample::new();
-        let value = serde_json::to_value(StateJson::from(&s)).unwrap();
-        let schema = state_schema();
-        for key in value.as_object().unwrap().keys() {
-            assert!(schema["properties"].get(key).is_some(), "schema lacks {key}");
+    fn every_schema_loads_in_foxglove_and_lists_every_field() {
+        let mut s = StateSample::new();
+        s.joint_count = 1;
+        let gap =
+            GapJson { kind: GapKind::Gap, after_sequence: 1, lost: 2, next_sequence: Some(4), silent_ms: Some(5) };
+        let mut e = Event::new(EventKind::FaultRaised);
+        e.joint = 0;
+        let cases = [
+            (state_schema(), STATE_SCHEMA_NAME, serde_json::to_value(StateJson::from(&s)).unwrap()),
+            (event_schema(), EVENT_SCHEMA_NAME, serde_json::to_value(EventJson::from(&e)).unwrap()),
+            (gap_schema(), GAP_SCHEMA_NAME, serde_json::to_value(gap).unwrap()),
+        ];
+        for (schema, name, value) in cases {
+            assert_eq!(foxglove_schema_errors(&schema), Vec::<String>::new(), "{name}");
+            assert_eq!(schema["title"], name);
+            for key in value.as_object().unwrap().keys() {
+                assert!(schema["properties"].get(key).is_some(), "{name} lacks {key}");
+            }
         }
-        let gap = serde_json::to_value(GapJson {
-            kind: GapKind::Gap,
-            after_sequence: 1,
-            lost: 2,
-            next_sequence: Some(4),
-            silent_ms: None,
-        })
-        .unwrap();
-        assert_eq!(gap["kind"], "gap");
-        for key in gap.as_object().unwrap().keys() {
-            assert!(gap_schema()["properties"].get(key).is_some(), "gap schema lacks {key}");
+        let joint = &state_schema()["properties"]["joints"]["items"]["properties"];
+        assert_eq!(joint.as_object().unwrap().len(), 22, "every JointJson field: {joint}");
+    }
+
+    #[test]
+    fn the_gap_kinds_are_the_enum_of_a_string() {
+        let kind = &gap_schema()["properties"]["kind"];
+        assert_eq!(kind["type"], "string");
+        // Exhaustive: a new kind must be added to ALL (and so to the schema).
+        for k in GapKind::ALL {
+            let i = match k {
+                GapKind::Gap => 0,
+                GapKind::Restart => 1,
+                GapKind::Discontinuity => 2,
+                GapKind::Dropped => 3,
+            };
+            assert_eq!(kind["enum"][i], serde_json::to_value(k).unwrap());
         }
-        let ev = serde_json::to_value(EventJson::from(&Event::new(EventKind::FaultRaised))).unwrap();
-        for key in ev.as_object().unwrap().keys() {
-            assert!(event_schema()["properties"].get(key).is_some(), "event schema lacks {key}");
+    }
+
+    /// The rules reject what Foxglove's loader rejects: each construct of the hand-written
+    /// schemas that it refused, put into a schema that loads.
+    #[test]
+    fn the_foxglove_rules_reject_what_the_loader_rejects() {
+        let fine = serde_json::json!({"type": "object", "properties": {"a": {"type": "number"}}});
+        assert!(foxglove_schema_errors(&fine).is_empty());
+        let bad = [
+            serde_json::json!({"type": ["integer", "null"]}),
+            serde_json::json!({"type": "null"}),
+            serde_json::json!({"$ref": "#/$defs/num"}),
+            serde_json::json!({"enum": ["gap", "restart"]}),
+            serde_json::json!({"oneOf": [{"type": "number"}, {"enum": ["NaN"]}]}),
+            serde_json::json!({"type": "array", "items": {"$ref": "#/$defs/num"}}),
+            serde_json::json!({"type": "array", "items": {"type": "array", "items": {"type": "number"}}}),
+            serde_json::json!({"type": "object"}),
+            serde_json::json!({"type": "string", "contentEncoding": "base16"}),
+        ];
+        for b in bad {
+            let mut schema = fine.clone();
+            schema["properties"]["nested"] = serde_json::json!({"type": "object", "properties": {"x": b.clone()}});
+            let errors = foxglove_schema_errors(&schema);
+            assert!(errors.len() == 1 && errors[0].starts_with("nested.x"), "{b}: {errors:?}");
         }
+        assert!(!foxglove_schema_errors(&serde_json::json!({"type": "array"})).is_empty(), "a root that is no object");
+        let numeric = serde_json::json!({"oneOf": [{"title": "A", "const": 1}, {"title": "B", "const": 2}]});
+        let mut schema = fine.clone();
+        schema["properties"]["e"] = numeric;
+        assert!(foxglove_schema_errors(&schema).is_empty(), "numeric oneOf constants load");
     }
 }

@@ -39,7 +39,7 @@ pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
                     for v in [
                         js.q.0,
                         js.theta.0,
-                        js.q_r[0].0,
+                        js.q_r.0,
                         js.e1.0,
                         js.torque_command.0,
                         js.s.0,
