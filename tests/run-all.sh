@@ -16,8 +16,8 @@ if [ ${#need_apt[@]} -gt 0 ] && [ "$(id -u)" = 0 ]; then
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
 fi
 rustup component list --installed 2>/dev/null | grep -q '^clippy' || rustup component add clippy rustfmt
-# The logger's files are checked with an MCAP reader that is not ours.
-python3 -c 'import mcap' 2>/dev/null || python3 -m pip install --quiet mcap || python3 -m pip install --quiet --break-system-packages mcap
+# The logger's files are checked with an MCAP reader and a JSON-Schema validator that are not ours.
+python3 -c 'import mcap, jsonschema' 2>/dev/null || python3 -m pip install --quiet mcap jsonschema || python3 -m pip install --quiet --break-system-packages mcap jsonschema
 
 echo "== cargo fmt --check"
 cargo fmt --all --check

@@ -558,7 +558,7 @@ mod tests {
         );
         let back: EventJson = serde_json::from_str(&text).unwrap();
         assert_eq!(back.joint, None);
-        // Files written before the schemas were Foxglove's subset still read.
+        // The older form of a missing value reads too.
         let old = text.replace('}', r#","joint":null,"old_value":"NaN"}"#);
         let back: EventJson = serde_json::from_str(&old).unwrap();
         assert!(back.joint.is_none() && back.old_value.0.is_nan());

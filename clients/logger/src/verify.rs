@@ -59,6 +59,8 @@ pub struct Contents {
     pub other_messages: u64,
     /// State messages whose JSON did not decode.
     pub undecodable: u64,
+    /// The schemas embedded in the file, by name (JSON; `null` if one is not JSON).
+    pub schemas: BTreeMap<String, serde_json::Value>,
     /// Metadata records by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Complete chunks read.
@@ -112,6 +114,9 @@ pub fn read_bytes(buf: &[u8]) -> Result<Contents, String> {
         match record {
             Record::Metadata(m) => {
                 c.metadata.insert(m.name, m.metadata);
+            }
+            Record::Schema { header, data } => {
+                c.schemas.insert(header.name, serde_json::from_slice(&data).unwrap_or_default());
             }
             Record::Channel(ch) => {
                 topics.insert(ch.id, ch.topic);

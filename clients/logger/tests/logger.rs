@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
-use exo_client_common::json::GapKind;
+use exo_client_common::json::{self, GapKind};
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::LoggerStatus;
 use exo_logger::verify;
@@ -209,48 +209,80 @@ fn recover_cmd(input: &Path, out: &Path) -> std::process::Output {
 
 /// The Python checks are never skipped: tests/run-all.sh installs the package.
 fn assert_python_mcap() {
-    let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
+    let has_mcap = Command::new("python3").args(["-c", "import mcap, jsonschema"]).status().is_ok_and(|s| s.success());
     assert!(
         has_mcap,
-        "the Python check needs `python3 -c 'import mcap'` (pip install mcap lz4, as tests/run-all.sh does)"
+        "the Python check needs `python3 -c 'import mcap, jsonschema'` (pip install mcap jsonschema, as tests/run-all.sh does)"
     );
 }
 
-/// The reference Python reader on `file`, without any of our code, through its index
-/// (`make_reader`, which needs the summary): per topic, the messages decoded (each one's JSON
-/// parsed, its schema checked, a state's publish_time its `monotonic_ns`, the recording's
-/// metadata there), and under `state_joints` the joint counts the state messages hold.
-fn python_counts(file: &Path) -> serde_json::Value {
+/// How the reference Python reader reads a file.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum PyRead {
+    /// `make_reader`, through the summary and its index (a finished or recovered file).
+    Indexed,
+    /// `NonSeekingReader`, record by record, to the end of the file (any file, also one whose
+    /// logger was killed: it ends after its last complete chunk).
+    Linear,
+}
+
+/// The reference Python reader on `file`, without any of our code: per topic, the messages
+/// decoded (each one's JSON parsed and validated against the JSON schema embedded in the file
+/// by the reference validator, `jsonschema`; a state's publish_time its `monotonic_ns`), under
+/// `state_joints` the joint counts the state messages hold, under `schemas` the schemas used.
+/// Indexed, it also checks the summary's statistics and the recording's metadata; linear, it
+/// says under `ended` whether the file ended with its footer or at a cut (EOF).
+fn python_counts(file: &Path, how: PyRead) -> serde_json::Value {
     assert_python_mcap();
     let script = r#"
 import json, sys
-from mcap.reader import make_reader
-counts = {}
+import jsonschema
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+counts, joints, validators = {}, set(), {}
+
+def check(schema, channel, message):
+    assert schema.encoding == "jsonschema", schema.encoding
+    assert channel.message_encoding == "json"
+    if schema.id not in validators:
+        s = json.loads(schema.data)
+        assert s["type"] == "object" and s["title"] == schema.name, s
+        jsonschema.Draft7Validator.check_schema(s)
+        validators[schema.id] = jsonschema.Draft7Validator(s)
+    obj = json.loads(message.data)
+    validators[schema.id].validate(obj)
+    counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    if channel.topic == "exo/state":
+        joints.add(len(obj["joints"]))
+        assert message.publish_time == obj["monotonic_ns"]
+
 with open(sys.argv[1], "rb") as f:
-    reader = make_reader(f)
-    summary = reader.get_summary()
-    assert summary is not None and summary.statistics is not None, "no summary"
-    assert summary.chunk_indexes, "no chunk index"
-    meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert "start_time_utc" in meta["exo-logger"], meta
-    joints = set()
-    for schema, channel, message in reader.iter_messages():
-        assert schema.encoding == "jsonschema", schema.encoding
-        assert json.loads(schema.data)["type"] == "object"
-        assert channel.message_encoding == "json"
-        obj = json.loads(message.data)
-        counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        if channel.topic == "exo/state":
-            joints.add(len(obj["joints"]))
-            assert message.publish_time == obj["monotonic_ns"]
-    by_id = {c.id: c.topic for c in summary.channels.values()}
-    stats = {by_id[i]: n for i, n in summary.statistics.channel_message_counts.items()}
-    assert stats == counts, (stats, counts)
-    assert summary.statistics.message_count == sum(counts.values())
-    counts["state_joints"] = sorted(joints)
+    if sys.argv[2] == "indexed":
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None, "no summary"
+        assert summary.chunk_indexes, "no chunk index"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert "start_time_utc" in meta["exo-logger"], meta
+        for schema, channel, message in reader.iter_messages():
+            check(schema, channel, message)
+        by_id = {c.id: c.topic for c in summary.channels.values()}
+        stats = {by_id[i]: n for i, n in summary.statistics.channel_message_counts.items()}
+        assert stats == counts, (stats, counts)
+        assert summary.statistics.message_count == sum(counts.values())
+    else:
+        try:
+            for schema, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                check(schema, channel, message)
+            counts["ended"] = "footer"
+        except EndOfFile:
+            counts["ended"] = "eof"
+counts["state_joints"] = sorted(joints)
+counts["schemas"] = sorted(v.schema["title"] for v in validators.values())
 print(json.dumps(counts, sort_keys=True))
 "#;
-    let out = Command::new("python3").arg("-c").arg(script).arg(file).output().unwrap();
+    let mode = if how == PyRead::Indexed { "indexed" } else { "linear" };
+    let out = Command::new("python3").arg("-c").arg(script).arg(file).arg(mode).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -259,6 +291,39 @@ print(json.dumps(counts, sort_keys=True))
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_str(stdout.trim()).unwrap()
+}
+
+/// The Python snippet of docs/clients.md, as written there, run where `file` has the name it
+/// opens: its output lines, `sequence q` per state message.
+fn doc_snippet(file: &Path) -> Vec<(u64, f64)> {
+    assert_python_mcap();
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/clients.md")).unwrap();
+    let (_, rest) = doc.split_once("python3 - <<'EOF'\n").expect("the Python snippet in docs/clients.md");
+    let (code, _) = rest.split_once("\nEOF\n").expect("the end of the Python snippet");
+    let opens = code.split('"').find(|s| s.ends_with(".mcap")).expect("the file the snippet opens");
+    let dir = test_dir("snippet");
+    std::os::unix::fs::symlink(file, dir.join(opens)).unwrap();
+    let out = Command::new("python3").arg("-c").arg(code).current_dir(&dir).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "the snippet of docs/clients.md: {}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+    stdout
+        .lines()
+        .map(|l| {
+            let (seq, q) = l.split_once(' ').unwrap_or_else(|| panic!("not `sequence q`: {l:?}"));
+            (seq.parse().unwrap(), q.parse().unwrap())
+        })
+        .collect()
+}
+
+/// Every schema embedded in `c` loads in Foxglove: the three, by name, none rejected by the
+/// rules of its JSON-Schema loader.
+fn assert_foxglove_loads(c: &verify::Contents) {
+    let names: Vec<&str> = c.schemas.keys().map(String::as_str).collect();
+    assert_eq!(names, ["exo.Event", "exo.Gap", "exo.StateSample"]);
+    for (name, schema) in &c.schemas {
+        assert_eq!(json::foxglove_schema_errors(schema), Vec::<String>::new(), "{name}");
+    }
 }
 
 /// A SIGKILL loses only the chunk being built: once the stream pauses, every sample received
@@ -297,6 +362,24 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     let seqs: Vec<u64> = c.states.iter().map(|s| s.state.sequence).collect();
     assert!(seqs.iter().copied().eq(1..=published), "contiguous from 1");
     assert!(c.events >= 1 && c.gaps.len() == 1, "{} events, {:?}", c.events, c.gaps);
+    assert_foxglove_loads(&c);
+    // The reference reader, linearly: every message of every channel of the killed file.
+    let counts = python_counts(&files[0], PyRead::Linear);
+    assert_eq!((counts["exo/state"].as_u64(), counts["exo/gaps"].as_u64()), (Some(published), Some(1)));
+    assert_eq!(counts["exo/events"], c.events);
+    assert_eq!(counts["ended"], "eof");
+    assert_eq!(counts["schemas"], serde_json::json!(["exo.Event", "exo.Gap", "exo.StateSample"]));
+    // ... while make_reader, which needs the summary, cannot read it (docs/clients.md).
+    let probe = "import sys\nfrom mcap.reader import make_reader\ntry:\n    \
+                 sum(1 for _ in make_reader(open(sys.argv[1], 'rb')).iter_messages())\nexcept Exception as e:\n    \
+                 print(type(e).__name__)";
+    let out = Command::new("python3").args(["-c", probe]).arg(&files[0]).output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stdout).trim().is_empty(), "make_reader read a file without summary");
+    let printed = doc_snippet(&files[0]);
+    assert!(printed.iter().map(|p| p.0).eq(1..=published), "the snippet prints every sample of the killed file");
+    // serde_json parses floats to within an ulp (no float_roundtrip feature).
+    let same = |a: f64, b: f64| (a - b).abs() <= 1e-15 * a.abs().max(b.abs());
+    assert!(printed.iter().zip(&c.states).all(|(p, s)| same(p.1, s.state.joints[0].q.0)), "and its q");
 
     let recovered = dir.join("recovered.mcap");
     let out = recover_cmd(&files[0], &recovered);
@@ -311,12 +394,13 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     assert_eq!((r.events, r.gaps.clone()), (c.events, c.gaps.clone()));
     assert_eq!(r.metadata["exo-logger"], c.metadata["exo-logger"], "the recording's metadata carried over");
     assert_eq!(r.metadata["exo-logger-recover"]["source_complete"], "false");
+    assert_foxglove_loads(&r);
     // Never overwrites.
     let again = recover_cmd(&files[0], &recovered);
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
 
-    let counts = python_counts(&recovered);
+    let counts = python_counts(&recovered, PyRead::Indexed);
     assert_eq!(counts["exo/state"], published);
     assert_eq!(counts["exo/events"], c.events);
     assert_eq!(counts["exo/gaps"], 1);
@@ -421,10 +505,16 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let q: f64 = rows[10][q_col].parse().unwrap();
     assert!(q.is_finite() && q.abs() < 1.0, "q in rad: {q}");
 
-    let counts = python_counts(&file);
+    let counts = python_counts(&file, PyRead::Indexed);
     assert_eq!(counts["exo/state"], 1000);
     assert!(counts["exo/events"].as_u64().unwrap() >= 1);
     assert_eq!(counts["state_joints"], serde_json::json!([2]), "only the meaningful joints");
+    assert_eq!(counts["schemas"].as_array().map(Vec::len), Some(2), "state and events (no gap)");
+    let linear = python_counts(&file, PyRead::Linear);
+    assert_eq!((&linear["exo/state"], &linear["ended"]), (&counts["exo/state"], &serde_json::json!("footer")));
+    assert_foxglove_loads(&verify::read(&file).unwrap());
+    let printed = doc_snippet(&file);
+    assert!(printed.iter().map(|p| p.0).eq(1..=1000), "the snippet prints every sample of a finished file");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
