@@ -3,7 +3,8 @@
 //! One row per sample: `t_s` (seconds since the file's first sample, from exod's monotonic
 //! time), `seq`, `monotonic_ns`, `mode`, `fault_bits`, then per joint `jN_q, jN_theta, jN_q_r,
 //! jN_e1, jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat, jN_tracking`
-//! (SI: rad, rad/s, N·m; `NaN`/`inf` as such; `tracking` is 1 while the joint follows its
+//! (SI: rad, rad/s, N·m; `NaN` where the value was not finite, which the log leaves out of its
+//! message; `tracking` is 1 while the joint follows its
 //! trajectory, the samples an experiment is scored on). Columns for the largest joint count in
 //! the file; a sample with fewer joints leaves its extra cells empty.
 
@@ -61,4 +62,30 @@ pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
     }
     out.flush()?;
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::verify::StateRecord;
+    use exo_client_common::json::StateJson;
+    use exo_ipc_types::StateSample;
+
+    #[test]
+    fn a_value_that_was_not_finite_is_nan_in_its_cell() {
+        let mut s = StateSample::new();
+        s.joint_count = 1;
+        s.joints[0].theta = f64::INFINITY;
+        s.joints[0].q = 0.5;
+        let text = serde_json::to_vec(&StateJson::from(&s)).unwrap();
+        let state: StateJson = serde_json::from_slice(&text).unwrap();
+        let c = Contents { states: vec![StateRecord { log_time: 0, publish_time: 0, state }], ..Contents::default() };
+        let mut out = Vec::new();
+        assert_eq!(write_csv(&c, &mut out).unwrap(), 1);
+        let csv = String::from_utf8(out).unwrap();
+        let mut lines = csv.lines().map(|l| l.split(',').collect::<Vec<_>>());
+        let (header, row) = (lines.next().unwrap(), lines.next().unwrap());
+        let cell = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+        assert_eq!((cell("j0_q"), cell("j0_theta")), ("0.5", "NaN"));
+    }
 }
