@@ -4,38 +4,10 @@
 use serde::Serialize;
 
 use exo_client_common::format::{
-    controller_name, fault_bit_list, fault_name, joint_line, joint_mode_name, logger_status_line, mode_name,
-    sample_header, timing_text,
+    fault_bit_list, fault_name, joint_line, logger_status_line, sample_header, timing_text,
 };
-use exo_client_common::json::{Num, TimingJson};
+use exo_client_common::json::StateJson;
 use exo_ipc_types::{LoggerStatus, StateSample};
-
-/// One joint in `status --json` (SI: rad, N·m).
-#[derive(Debug, Serialize)]
-pub struct JointStatus {
-    /// Joint index.
-    pub index: usize,
-    /// `pd`, `smc`, `sosmcc`.
-    pub controller: String,
-    /// `disabled`, `tracking`, `holding`, `fault`.
-    pub mode: String,
-    /// Whether a trajectory runs.
-    pub trajectory_active: bool,
-    /// Joint angle q, rad.
-    pub q: Num,
-    /// Reference q_r, rad.
-    pub q_r: Num,
-    /// Tracking error e1 = q_r − q, rad.
-    pub error: Num,
-    /// Torque command, N·m.
-    pub torque: Num,
-    /// Motor angle θ, rad.
-    pub theta: Num,
-    /// The torque was limited this cycle.
-    pub saturated: bool,
-    /// The law produced a non-finite value this cycle.
-    pub non_finite: bool,
-}
 
 /// One latched fault in `status --json`: its bit and the fault table's name.
 #[derive(Debug, Serialize)]
@@ -46,27 +18,15 @@ pub struct FaultStatus {
     pub name: String,
 }
 
-/// The `status --json` object.
+/// The `status --json` object: the sample as the log has it ([`StateJson`]: the same field
+/// names, SI, a non-finite number left out), the latched faults by name, and the logger.
 #[derive(Debug, Serialize)]
 pub struct Status {
-    /// Sample sequence.
-    pub sequence: u64,
-    /// exod's CLOCK_MONOTONIC time, ns.
-    pub monotonic_ns: u64,
-    /// Control cycle.
-    pub cycle: u64,
-    /// `disabled`, `enabled`, `stopping`, `fault`.
-    pub mode: String,
-    /// exod runs without real-time privileges.
-    pub no_rt: bool,
-    /// Raw fault word.
-    pub fault_bits: u64,
+    /// The sample.
+    #[serde(flatten)]
+    pub sample: StateJson,
     /// The latched faults, by bit.
     pub faults: Vec<FaultStatus>,
-    /// Loop timing.
-    pub timing: TimingJson,
-    /// The joints.
-    pub joints: Vec<JointStatus>,
     /// exo-logger's latest status; `null` if no logger publishes one.
     pub logger: Option<LoggerJson>,
 }
@@ -111,34 +71,10 @@ impl Status {
     /// The status of sample `s`, with the logger's status if there is one.
     pub fn new(s: &StateSample, logger: Option<&LoggerStatus>) -> Status {
         Status {
-            sequence: s.sequence,
-            monotonic_ns: s.monotonic_ns,
-            cycle: s.cycle,
-            mode: mode_name(s.mode),
-            no_rt: s.is_no_rt(),
-            fault_bits: s.fault_bits,
+            sample: StateJson::from(s),
             faults: fault_bit_list(s.fault_bits)
                 .into_iter()
                 .map(|bit| FaultStatus { bit, name: fault_name(bit) })
-                .collect(),
-            timing: (&s.timing).into(),
-            joints: s
-                .joints()
-                .iter()
-                .enumerate()
-                .map(|(index, j)| JointStatus {
-                    index,
-                    controller: controller_name(j.controller),
-                    mode: joint_mode_name(j.mode),
-                    trajectory_active: j.is_trajectory_active(),
-                    q: j.q.into(),
-                    q_r: j.q_r[0].into(),
-                    error: j.e1.into(),
-                    torque: j.torque_command.into(),
-                    theta: j.theta.into(),
-                    saturated: j.is_saturated(),
-                    non_finite: j.is_non_finite(),
-                })
                 .collect(),
             logger: logger.map(LoggerJson::from),
         }
@@ -197,8 +133,16 @@ mod tests {
         assert_eq!(v["faults"], serde_json::json!([{"bit": 2, "name": "sensor_timeout"}]));
         assert_eq!(v["timing"]["overruns"], 3);
         let j = &v["joints"][0];
-        assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
-        assert_eq!(j["torque"], 2.5);
+        assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["e1"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
+        assert_eq!(j["torque_command"], 2.5);
+        // One JSON view of a sample: the log's.
+        let mut logged = serde_json::to_value(StateJson::from(&sample())).unwrap();
+        let logged = logged.as_object_mut().unwrap();
+        for (k, value) in logged.iter() {
+            assert_eq!(&v[k], value, "{k} as in the log");
+        }
+        let extra: Vec<&String> = v.as_object().unwrap().keys().filter(|k| !logged.contains_key(*k)).collect();
+        assert_eq!(extra, ["faults", "logger"]);
         assert_eq!(j["controller"], "smc");
         assert!(v["logger"].is_null());
         let mut l = LoggerStatus::new();

@@ -163,7 +163,7 @@ fn status_prints_text_or_a_json_object() {
     assert_eq!(v["joints"].as_array().unwrap().len(), 2);
     assert!((v["joints"][0]["q"].as_f64().unwrap() - 30f64.to_radians()).abs() < 1e-12);
     assert_eq!(v["joints"][0]["controller"], "sosmcc");
-    assert!(v["joints"][0]["torque"].is_number() && v["joints"][0]["error"].is_number());
+    assert!(v["joints"][0]["torque_command"].is_number() && v["joints"][0]["e1"].is_number());
     assert_eq!(v["timing"]["wake_latency_ns"]["p999"], 21_000);
 }
 
