@@ -30,6 +30,9 @@ for fault in "drive fault" "sensor timeout"; do
     echo "fault: $(exod_field 's["faults"]')"
     vcan_wait_for 30 exoctl_ reset-fault || vcan_fail "reset-fault refused after $fault"
     exod_wait_mode disabled 30 || vcan_fail "not disabled after the reset"
+    # The supervisor may have latched on the fault too (the knee's reading jumps when the PDOs
+    # come back): the operator brings it back before enabling again.
+    exod_supervisor_back "$cfg"
     drive
 done
 exod_wait_mode fault 120 || vcan_fail "no fault raised (expected: encoder disagreement)"

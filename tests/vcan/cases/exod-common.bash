@@ -104,6 +104,20 @@ exod_start() {
 }
 exod_supervisor_is() { [ "$(exod_field 's["supervisor"]["state"]')" = "$1" ]; }
 
+# exod_supervisor_back CFG: what the operator does after a fault the supervisor latched on too.
+# Without a latch file its latch lives in the process, which stops (ending its heartbeat): a new
+# exo-supervisor is started, and motion waits until exod sees it fresh. A supervisor still
+# running is left alone.
+exod_supervisor_back() {
+    kill -0 "$SUP_PID" 2>/dev/null && return 0
+    wait "$SUP_PID" 2>/dev/null
+    echo "exo-supervisor ended ($(tail -n 1 "$VCAN_OUT/supervisor.out")): starting a new one"
+    "${RT[@]}" "$SUPERVISOR" run --config "$1" --prefix "$EXOD_PREFIX" >>"$VCAN_OUT/supervisor.out" 2>&1 &
+    SUP_PID=$!
+    vcan_wait_for 60 exod_supervisor_is fresh ||
+        { tail -n 5 "$VCAN_OUT/supervisor.out"; vcan_fail "exod never saw the new supervisor fresh"; }
+}
+
 # exod_signal SIG: SIG to exod, waits for its exit; its status in EXOD_RC, its last words shown.
 exod_signal() {
     kill "-$1" "$EXOD_PID" 2>/dev/null

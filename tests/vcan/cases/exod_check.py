@@ -318,6 +318,8 @@ def cmd_clean_exit(d, backend, signal_ns):
     before = [f for f in frames if f.t < t_sig]
     check(any(driving(rpdo(f)) for f in before if f.id == RPDO1), "exod was not driving the knee before the signal")
     check(any(operation_enabled(statusword(f)) for f in before), "the drive was not in Operation enabled before the signal")
+    # exod's last two frames are the two NMT commands: nothing of exod's (SYNC, RPDO1, heartbeat)
+    # follows them on the bus.
     ours = [f for f in frames if f.id in EXOD_IDS]
     last = [f.text for f in ours[-2:]]
     check(last == PRE_OPERATIONAL, f"exod's last frames are {last}, not NMT Enter pre-operational {PRE_OPERATIONAL}")
@@ -331,9 +333,9 @@ def cmd_clean_exit(d, backend, signal_ns):
     check(bool(tail) and tail[0].t >= t_sig, "no Disable voltage with zero torque after the signal, before the NMT")
     t_disable = tail[0].t if tail else t_nmt
     confirm = [f for f in frames if t_disable < f.t < t_nmt and switch_on_disabled(statusword(f))]
+    # What the nodes said after exod's last NMT command (to the drive, then the encoder).
+    later = [f for f in frames if f.t > ours[-1].t] if ours else []
     check(bool(confirm), "no statusword showing Switch on disabled between the first Disable voltage and the NMT")
-    later = [f for f in frames if f.t > t_nmt]
-    check(not any(f.id in EXOD_IDS for f in later), "exod sent frames after its NMT Enter pre-operational")
     for node in (1, 2):
         hb = [f for f in later if f.id == 0x700 + node]
         check(bool(hb) and all(f.data == b"\x7f" for f in hb), f"node {node} does not report pre-operational after the NMT: {hb[:2]}")
