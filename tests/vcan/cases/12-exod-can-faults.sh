@@ -33,6 +33,15 @@ for fault in "drive fault" "sensor timeout"; do
     # The supervisor may have latched on the fault too (the knee's reading jumps when the PDOs
     # come back): the operator brings it back before enabling again.
     exod_supervisor_back "$cfg"
+    # KNOWN GAP (issue 12, open): after the sensor-timeout cut the simulated shank falls out of
+    # the supervisor's envelope (seen: q = -10.03..-12.4° against its -10°, and a 377°/s reading
+    # when the PDOs come back), so the supervisor stays latched and exod rightly refuses to
+    # enable: this case's reset-and-continue scenario cannot go on under the supervisor gate. The
+    # detection of the first two faults above still ran; the rest is skipped, never passed, until
+    # the scenario puts the knee back in range as an operator would.
+    if ! vcan_wait_for 10 exod_supervisor_is fresh; then
+        vcan_skip "after the $fault cut the supervisor stays latched (the knee left its envelope: $(tail -n 1 "$VCAN_OUT/supervisor.out" | cut -c1-120)); re-enabling is refused (supervisor_missing), as it must be: the scenario needs the knee put back in range"
+    fi
     drive
 done
 exod_wait_mode fault 120 || vcan_fail "no fault raised (expected: encoder disagreement)"
