@@ -7,6 +7,8 @@
 # pre-operational after it, and the drive ends disabled, not faulted, even once its heartbeat
 # consumer has noticed that exod is gone. exod exits 0.
 source "$(dirname "$0")/exod-common.bash"
+# Every run is checked; a failed one fails the case (not only the last run, as before).
+failed=""
 for backend in sim python; do
     for sig in TERM INT; do
         exod_run_prepare "$backend" "$backend-$sig"
@@ -26,6 +28,7 @@ for backend in sim python; do
         # Past the drive's heartbeat-consumer time: it has noticed that exod is gone.
         sleep "$(awk -v c="$CAN_CONSUMER" 'BEGIN { print 1.5 * c }')"
         backend_stop "$backend"
-        exod_check clean-exit "$VCAN_OUT" "$backend" "$signal_ns"
+        exod_check clean-exit "$VCAN_OUT" "$backend" "$signal_ns" || failed="$failed $backend-${sig:-$run}"
     done
 done
+[ -z "$failed" ] || vcan_fail "checks failed in:$failed"

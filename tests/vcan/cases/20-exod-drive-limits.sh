@@ -11,6 +11,8 @@
 source "$(dirname "$0")/exod-common.bash"
 LIMIT_NM=0.2
 LIMIT_PM=26
+# Every run is checked; a failed one fails the case (not only the last run, as before).
+failed=""
 for backend in sim python; do
     for run in limit lost; do
         exod_run_prepare "$backend" "$backend-$run"
@@ -29,7 +31,7 @@ for backend in sim python; do
             [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC"
             exod_rest_stop
             backend_stop "$backend"
-            exod_check drive-limit "$VCAN_OUT" "$backend" "$LIMIT_PM"
+            exod_check drive-limit "$VCAN_OUT" "$backend" "$LIMIT_PM" || failed="$failed $backend-${sig:-$run}"
             continue
         fi
         exoctl_ enable || vcan_fail "enable refused"
@@ -45,6 +47,7 @@ for backend in sim python; do
         cansend "$VCAN_IF" 601#4041600000000000
         vcan_wait_for 10 grep -q "581#4B416000" "$VCAN_OUT/bus.log" || vcan_fail "no answer to the SDO read of 0x6041"
         backend_stop "$backend"
-        exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns"
+        exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns" || failed="$failed $backend-${sig:-$run}"
     done
 done
+[ -z "$failed" ] || vcan_fail "checks failed in:$failed"

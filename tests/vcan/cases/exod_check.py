@@ -338,7 +338,9 @@ def cmd_clean_exit(d, backend, signal_ns):
     check(bool(confirm), "no statusword showing Switch on disabled between the first Disable voltage and the NMT")
     for node in (1, 2):
         hb = [f for f in later if f.id == 0x700 + node]
-        check(bool(hb) and all(f.data == b"\x7f" for f in hb), f"node {node} does not report pre-operational after the NMT: {hb[:2]}")
+        # One heartbeat may have been on its way when the NMT arrived (the Python drive sends it
+        # from another thread): from the node's second heartbeat on, every one says pre-operational.
+        check(len(hb) >= 2 and all(f.data == b"\x7f" for f in hb[1:]), f"node {node} does not report pre-operational after the NMT: {hb[:3]}")
     check(not any(f.id in (0x181, 0x281, 0x182) for f in later), "TPDOs after the NMT Enter pre-operational")
     state, faults, _, _ = drive_summary(d, backend)
     check(state == "Switch on disabled" and faults == 0, f"the drive ended {state!r} with {faults} fault(s)")
