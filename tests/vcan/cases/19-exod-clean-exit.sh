@@ -12,11 +12,8 @@ failed=""
 for backend in sim python; do
     for sig in TERM INT; do
         exod_run_prepare "$backend" "$backend-$sig"
-        # What follows the ramp is this case's subject (the ramp is case 12's and the daemon
-        # tests'): a 0.2 s ramp, 200 law steps, instead of the shipped 2 s, which at the VM's
-        # 100 ms periods for the Python drive takes 200 s of wall time per run.
-        sed -i 's/^stop_ramp_s = .*/stop_ramp_s = 0.2/' "$cfg"
-        grep -q '^stop_ramp_s = 0.2$' "$cfg" || vcan_fail "no stop_ramp_s in $cfg to shorten"
+        # What follows the ramp is this case's subject (the ramp is case 12's and the daemon tests').
+        exod_short_stop_ramp "$cfg"
         backend_start "$backend"
         exod_start "$cfg"
         exod_drive

@@ -18,10 +18,8 @@ for backend in sim python; do
         exod_run_prepare "$backend" "$backend-$run"
         sed -i "s/^encoder_zero_offset = \(.*\)/encoder_zero_offset = \1\nmax_torque_nm = $LIMIT_NM/" "$cfg"
         grep -q "^max_torque_nm = $LIMIT_NM" "$cfg" || vcan_fail "no max_torque_nm in $cfg"
-        # The stop at the end is not this case's subject: a 0.2 s ramp instead of the shipped 2 s
-        # (2000 law steps, 200 s of wall time at the VM's 100 ms periods for the Python drive).
-        sed -i 's/^stop_ramp_s = .*/stop_ramp_s = 0.2/' "$cfg"
-        grep -q '^stop_ramp_s = 0.2$' "$cfg" || vcan_fail "no stop_ramp_s in $cfg to shorten"
+        # The stop at the end is not this case's subject.
+        exod_short_stop_ramp "$cfg"
         backend_start "$backend"
         exod_start "$cfg"
         if [ "$run" = limit ]; then

@@ -194,6 +194,13 @@ exod_run_prepare() {
     cfg="$VCAN_OUT/exod.toml"
     exod_write_config "$cfg"
 }
+# exod_short_stop_ramp CFG: a 0.2 s stop ramp (200 law steps) instead of the shipped 2 s, for
+# cases whose subject is not the ramp: at the VM's 100 ms periods for the Python drive the
+# shipped ramp takes 200 s of wall time per run.
+exod_short_stop_ramp() {
+    sed -i 's/^stop_ramp_s = .*/stop_ramp_s = 0.2/' "$1"
+    grep -q '^stop_ramp_s = 0.2$' "$1" || vcan_fail "no stop_ramp_s in $1 to shorten"
+}
 backend_start() {
     if [ "$1" = sim ]; then can_start_sim --mode lockstep --plant-config "$cfg"; else py_start; fi
 }
