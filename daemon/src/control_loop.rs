@@ -721,7 +721,8 @@ impl<R: Rig> ControlLoop<R> {
                 mode: mode.to_raw(),
                 trajectory_active: u8::from(j.trajectory_active),
                 flags: (u8::from(j.last.saturated) * ipc::JOINT_FLAG_SATURATED)
-                    | (u8::from(j.last.non_finite) * ipc::JOINT_FLAG_NON_FINITE),
+                    | (u8::from(j.last.non_finite) * ipc::JOINT_FLAG_NON_FINITE)
+                    | (u8::from(!r.fresh) * ipc::JOINT_FLAG_HELD),
                 reserved: [0; 4],
             };
         }

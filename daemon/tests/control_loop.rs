@@ -762,3 +762,24 @@ fn rom_limits_soft_transparent_hard_cut() {
     assert_eq!(hit.torque, 0.0, "zero torque in the detecting cycle");
     assert!(!hit.enabled && hit.mode == DaemonMode::Fault);
 }
+
+/// A reading the rig held from an earlier cycle (on CAN: a TPDO that missed the receive
+/// deadline) is marked held in that cycle's sample and only there: the stream says which
+/// cycles the law stepped on a measurement that was not new (what the vcan closed-loop
+/// comparison leaves out).
+#[test]
+fn a_held_reading_is_flagged_in_its_cycle_only() {
+    let cfg = Config::default_config();
+    let mut r = rig(&cfg);
+    r.corrupt = Some(Box::new(|cycle, reading: &mut JointReading| reading.fresh = cycle != 20));
+    let (mut lp, mut ev) = started(&cfg, r);
+    let mut s = StateSample::new();
+    let mut held = Vec::new();
+    for _ in 0..40 {
+        lp.cycle(0, &mut ev, &mut s);
+        if s.joints[0].is_held() {
+            held.push(lp.rig_mut().cycle);
+        }
+    }
+    assert_eq!(held, [20]);
+}

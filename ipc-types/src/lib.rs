@@ -42,7 +42,9 @@ pub use event::Event;
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
-pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
+pub use state::{
+    JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED,
+};
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
 /// top-level payload and encoded in every iceoryx2 type name (`...::v3`).

@@ -59,6 +59,9 @@ pub const JOINT_FLAG_SATURATED: u8 = 1 << 0;
 /// Bit in [`JointState::flags`]: the raw control law produced a non-finite value this cycle
 /// (the torque was replaced by zero and the controller restarted).
 pub const JOINT_FLAG_NON_FINITE: u8 = 1 << 1;
+/// Bit in [`JointState::flags`]: the reading this cycle's law stepped on was held, not measured
+/// in this cycle (on CAN: the drive's or the encoder's TPDO missed the cycle's receive deadline).
+pub const JOINT_FLAG_HELD: u8 = 1 << 2;
 
 /// State of one joint in one cycle. All `f64` are SI (rad, rad/s, N·m, ...); terms a controller
 /// does not have are 0.
@@ -166,6 +169,11 @@ impl JointState {
     /// Whether the control law produced a non-finite value this cycle.
     pub const fn is_non_finite(&self) -> bool {
         self.flags & JOINT_FLAG_NON_FINITE != 0
+    }
+
+    /// Whether the reading this cycle's law stepped on was held from an earlier cycle.
+    pub const fn is_held(&self) -> bool {
+        self.flags & JOINT_FLAG_HELD != 0
     }
 }
 

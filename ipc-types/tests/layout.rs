@@ -495,6 +495,11 @@ fn typed_accessors_reject_garbage_without_panicking() {
     assert!(j.is_trajectory_active());
     assert!(j.is_saturated());
     assert!(!j.is_non_finite());
+    assert!(!j.is_held());
+    // The flag bits are wire codes: one bit each, pinned.
+    assert_eq!((JOINT_FLAG_SATURATED, JOINT_FLAG_NON_FINITE, JOINT_FLAG_HELD), (1, 2, 4));
+    j.flags = JOINT_FLAG_HELD;
+    assert!(j.is_held() && !j.is_saturated());
 
     let mut c = Command::new(CommandKind::SetGains);
     c.gain_count = 255; // corrupt

@@ -233,7 +233,8 @@ pub struct JointJson {
     pub mode: String,
     /// A reference trajectory is running.
     pub trajectory_active: bool,
-    /// `JOINT_FLAG_*` bits: bit 0 saturated, bit 1 non-finite.
+    /// `JOINT_FLAG_*` bits: bit 0 saturated, bit 1 non-finite, bit 2 held (the law stepped on a
+    /// reading not measured in this cycle).
     pub flags: u8,
 }
 

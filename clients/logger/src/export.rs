@@ -2,19 +2,22 @@
 //!
 //! One row per sample: `t_s` (seconds since the file's first sample, from exod's monotonic
 //! time), `seq`, `monotonic_ns`, `mode`, `fault_bits`, then per joint `jN_q, jN_theta, jN_q_r,
-//! jN_e1, jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat, jN_tracking`
-//! (SI: rad, rad/s, N·m; `NaN` where the value was not finite, which the log leaves out of its
-//! message; `tracking` is 1 while the joint follows its
-//! trajectory, the samples an experiment is scored on). Columns for the largest joint count in
+//! jN_e1, jN_torque, jN_s, jN_x2_hat, jN_x4_hat, jN_z0_hat, jN_z1_hat, jN_eta0_hat, jN_tracking,
+//! jN_held` (SI: rad, rad/s, N·m; `NaN` where the value was not finite, which the log leaves out
+//! of its message; `tracking` is 1 while the joint follows its trajectory, the samples an
+//! experiment is scored on; `held` is 1 where the law stepped on a reading held from an earlier
+//! cycle, a TPDO that missed its deadline on CAN). Columns for the largest joint count in
 //! the file; a sample with fewer joints leaves its extra cells empty.
 
 use std::io::{self, Write};
 
+use exo_ipc_types::JOINT_FLAG_HELD;
+
 use crate::verify::Contents;
 
 /// The per-joint column names, after the `jN_` prefix.
-pub const JOINT_COLUMNS: [&str; 12] =
-    ["q", "theta", "q_r", "e1", "torque", "s", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat", "tracking"];
+pub const JOINT_COLUMNS: [&str; 13] =
+    ["q", "theta", "q_r", "e1", "torque", "s", "x2_hat", "x4_hat", "z0_hat", "z1_hat", "eta0_hat", "tracking", "held"];
 
 /// Writes the CSV of `c`'s state samples to `out`; returns the number of rows.
 pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
@@ -53,6 +56,7 @@ pub fn write_csv(c: &Contents, out: &mut dyn Write) -> io::Result<u64> {
                         line.push_str(&format!(",{v}"));
                     }
                     line.push_str(if js.trajectory_active { ",1" } else { ",0" });
+                    line.push_str(if js.flags & JOINT_FLAG_HELD != 0 { ",1" } else { ",0" });
                 }
                 None => line.push_str(&",".repeat(JOINT_COLUMNS.len())),
             }
@@ -72,11 +76,12 @@ mod tests {
     use exo_ipc_types::StateSample;
 
     #[test]
-    fn a_value_that_was_not_finite_is_nan_in_its_cell() {
+    fn a_value_that_was_not_finite_is_nan_and_a_held_reading_is_1_in_its_cell() {
         let mut s = StateSample::new();
         s.joint_count = 1;
         s.joints[0].theta = f64::INFINITY;
         s.joints[0].q = 0.5;
+        s.joints[0].flags = JOINT_FLAG_HELD;
         let text = serde_json::to_vec(&StateJson::from(&s)).unwrap();
         let state: StateJson = serde_json::from_slice(&text).unwrap();
         let c = Contents { states: vec![StateRecord { log_time: 0, publish_time: 0, state }], ..Contents::default() };
@@ -86,6 +91,6 @@ mod tests {
         let mut lines = csv.lines().map(|l| l.split(',').collect::<Vec<_>>());
         let (header, row) = (lines.next().unwrap(), lines.next().unwrap());
         let cell = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
-        assert_eq!((cell("j0_q"), cell("j0_theta")), ("0.5", "NaN"));
+        assert_eq!((cell("j0_q"), cell("j0_theta"), cell("j0_held")), ("0.5", "NaN", "1"));
     }
 }

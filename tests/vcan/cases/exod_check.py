@@ -99,8 +99,8 @@ def capture_checks(d, frames, period_s, stats, rows):
     return iv, median_us, f"{one}/{len(between)}", spread
 
 
-# Cycles after a late period (an RPDO1 sent before the cycle's TPDOs were in: the law stepped on
-# a held measurement) until the run is the same experiment as `exod simulate` again: the error a
+# Cycles after a late period (the law stepped on a held measurement: exod flagged the reading
+# held, or its RPDO1 went out before the cycle's TPDOs were in) until the run is the same experiment as `exod simulate` again: the error a
 # burst of held measurements causes takes the law more than 120 cycles to work off (a TCG run:
 # 1.21 times simulate's error 120 cycles after, 1.02 from 150 on).
 SETTLE_CYCLES = 200
@@ -133,7 +133,13 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     iv, median_us, one, spread = capture_checks(d, frames, period_s, stats, rows)
     torques = [t for _, t in rpdo_per_cycle(frames).values()]
     late = [c for c, ids in enumerate(per_sync(frames), start=1) if RPDO1 in ids and not rpdo_after_tpdos(ids)]
-    late_set, window_cycles = set(late), set(seqs)
+    # The capture shows an RPDO1 sent before the TPDOs; exod itself knows every cycle whose law
+    # stepped on a held reading (j0_held: its TPDOs missed the receive deadline), including those
+    # whose TPDOs landed between that deadline and the RPDO1 (a TCG stall there), which the
+    # capture's order calls in time (a run with 41 such late periods and 358 overruns compared
+    # at 1.48 on the capture's count alone).
+    held = {int(r["seq"]) for r in rows if r.get("j0_held") == "1"}
+    late_set, window_cycles = set(late) | held, set(seqs)
     late_share = len(late_set & window_cycles) / max(1, len(window))
     fault_bits = sorted({int(r["fault_bits"]) for r in rows} - {0})
     skipped = os.environ.get("VCAN_MODE") == "vm" and late_share >= MAX_LATE_SHARE_VM
@@ -170,7 +176,8 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
              ratio_all=round(rms_all / sim_all, 4) if sim_all else None, fresh_samples=len(fresh),
              rms_error_fresh_deg=round(rms_fresh, 5), simulate_rms_error_fresh_deg=round(sim_fresh, 5),
              ratio=round(ratio, 4), tolerance=tol, samples=len(window), late_share=round(late_share, 3),
-             late_periods_in_window=len(late_set & window_cycles), fault_bits=fault_bits,
+             late_periods_in_window=len(late_set & window_cycles), held_in_window=len(held & window_cycles),
+             late_rpdo1_in_window=len(set(late) & window_cycles), fault_bits=fault_bits,
              max_abs_error_deg=round(max(abs(e) for e in can_e), 4), sync_interval=iv, sync_median_us=median_us,
              sync_schedule_spread_ns=spread, one_rpdo1_per_sync=one, cycles=stats["cycles"],
              overruns=stats["overruns"], max_abs_torque_per_mille=max(abs(t) for t in torques) if torques else None)
