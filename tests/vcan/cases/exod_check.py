@@ -348,7 +348,13 @@ def cmd_clean_exit(d, backend, signal_ns):
         # One heartbeat may have been on its way when the NMT arrived (the Python drive sends it
         # from another thread): from the node's second heartbeat on, every one says pre-operational.
         check(len(hb) >= 2 and all(f.data == b"\x7f" for f in hb[1:]), f"node {node} does not report pre-operational after the NMT: {hb[:3]}")
-    check(not any(f.id in (0x181, 0x281, 0x182) for f in later), "TPDOs after the NMT Enter pre-operational")
+    # A node that says pre-operational sends no PDO. (Its answer to exod's last SYNC may still
+    # follow exod's NMT on the bus: exod sends the NMT once the drive's statusword confirms, and
+    # a stalled node's remaining TPDOs of that SYNC can come after it.)
+    for node, tpdos in ((1, (0x181, 0x281)), (2, (0x182,))):
+        pre_op = next((f.t for f in later if f.id == 0x700 + node and f.data == b"\x7f"), None)
+        after = [f for f in later if pre_op is not None and f.t > pre_op and f.id in tpdos]
+        check(not after, f"node {node} sent TPDOs after it reported pre-operational: {after[:3]}")
     state, faults, _, _ = drive_summary(d, backend)
     check(state == "Switch on disabled" and faults == 0, f"the drive ended {state!r} with {faults} fault(s)")
     sd = stats["shutdown"]
