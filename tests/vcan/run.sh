@@ -509,6 +509,11 @@ report() {
                 *)
                     failed=$((failed + 1))
                     printf 'FAIL  %-40s %7ss  rc=%s  log: %s\n' "$name" "$dur" "$rc" "$out/$name.log"
+                    # Every failed check (with the `=== run` line it belongs to), then the tail:
+                    # CI shows only this report, and a case of several runs scrolls its first
+                    # failure out of any tail.
+                    grep -E '^(=== |FAIL)' "$out/$name.log" 2>/dev/null | grep -B1 '^FAIL' | grep -v '^--$' |
+                        sed 's/^/      ! /'
                     tail -n 15 "$out/$name.log" 2>/dev/null | sed 's/^/      | /'
                     ;;
             esac
