@@ -75,6 +75,28 @@ mod tests {
     use exo_client_common::json::StateJson;
     use exo_ipc_types::StateSample;
 
+    /// docs/clients.md names the export's columns, in order, as the code writes them.
+    #[test]
+    fn the_documented_columns_are_the_exported_ones() {
+        let doc = include_str!("../../../docs/clients.md");
+        let (_, rest) = doc.split_once("**export** writes one CSV row per state sample:").unwrap();
+        let (paragraph, _) = rest.split_once("(SI").unwrap();
+        let names: Vec<String> = paragraph
+            .split('`')
+            .skip(1)
+            .step_by(2)
+            .flat_map(|code| code.split(',').map(|n| n.trim().to_string()).collect::<Vec<_>>())
+            .collect();
+        let mut out = Vec::new();
+        let mut s = StateSample::new();
+        s.joint_count = 1;
+        let state = serde_json::from_slice(&serde_json::to_vec(&StateJson::from(&s)).unwrap()).unwrap();
+        let c = Contents { states: vec![StateRecord { log_time: 0, publish_time: 0, state }], ..Contents::default() };
+        write_csv(&c, &mut out).unwrap();
+        let header = String::from_utf8(out).unwrap().lines().next().unwrap().replace("j0_", "jN_");
+        assert_eq!(names.join(","), header);
+    }
+
     #[test]
     fn a_value_that_was_not_finite_is_nan_and_a_held_reading_is_1_in_its_cell() {
         let mut s = StateSample::new();
