@@ -70,6 +70,11 @@ pub struct LoopConfig {
     pub priority: u8,
     /// CPU the control thread is pinned to (clamped to the CPUs that exist).
     pub cpu: usize,
+    /// CPUs every other thread of exod (main, bus) is pinned to, so that none of them runs on
+    /// the control CPU: their wake-ups, page-table changes and cache traffic would delay it.
+    /// Absent: every online CPU but `cpu` (on a one-CPU machine, that one).
+    #[serde(default)]
+    pub housekeeping_cpus: Option<HousekeepingCpus>,
     /// This many overruns in a row trigger a protective stop.
     pub overrun_limit: u32,
     /// Time over which a controlled stop ramps the torque to zero, s.
@@ -80,6 +85,35 @@ pub struct LoopConfig {
     /// On hardware it must be absent: the knee moves in wall-clock time.
     #[serde(default)]
     pub control_dt_s: Option<f64>,
+}
+
+/// `loop.housekeeping_cpus`: a list of CPU numbers (bounded, so that the array stays `Copy`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HousekeepingCpus {
+    cpus: [u16; Self::MAX],
+    len: usize,
+}
+
+impl HousekeepingCpus {
+    /// At most this many CPUs are listed.
+    pub const MAX: usize = 16;
+
+    /// The CPUs, as listed.
+    pub fn as_slice(&self) -> &[u16] {
+        &self.cpus[..self.len]
+    }
+}
+
+impl<'de> Deserialize<'de> for HousekeepingCpus {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let list = Vec::<u16>::deserialize(d)?;
+        if list.len() > Self::MAX {
+            return Err(serde::de::Error::custom(format!("at most {} CPUs", Self::MAX)));
+        }
+        let mut cpus = [0; Self::MAX];
+        cpus[..list.len()].copy_from_slice(&list);
+        Ok(HousekeepingCpus { cpus, len: list.len() })
+    }
 }
 
 impl LoopConfig {
@@ -453,6 +487,17 @@ impl Config {
         }
         if !(l.stop_ramp_s.is_finite() && (0.0..=10.0).contains(&l.stop_ramp_s)) {
             return Err(bad("loop.stop_ramp_s", "must be between 0 and 10 s"));
+        }
+        if let Some(h) = &l.housekeeping_cpus {
+            if h.as_slice().is_empty() {
+                return Err(bad("loop.housekeeping_cpus", "must name at least one CPU (or be absent)"));
+            }
+            if h.as_slice().contains(&(l.cpu as u16)) {
+                return Err(bad(
+                    "loop.housekeeping_cpus",
+                    "must not contain loop.cpu: the control thread's CPU is kept for it alone",
+                ));
+            }
         }
         if let Some(dt) = l.control_dt_s {
             if !(dt.is_finite() && 1e-4 <= dt && dt <= p) {
@@ -843,6 +888,26 @@ mod tests {
             let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
             assert!(e.contains("observer_unmatched.bandwidth"), "{e}");
         }
+    }
+
+    /// The housekeeping CPUs leave the control CPU alone, name at least one CPU and at most
+    /// [`HousekeepingCpus::MAX`]; absent is allowed (every CPU but the control CPU).
+    #[test]
+    fn housekeeping_cpus_never_include_the_control_cpu() {
+        let with =
+            |list: &str| DEFAULT_CONFIG.replace("housekeeping_cpus = [0]", &format!("housekeeping_cpus = {list}"));
+        let c = Config::parse(&with("[0, 2]"), "x.toml").unwrap();
+        assert_eq!(c.control_loop.housekeeping_cpus.unwrap().as_slice(), &[0, 2]);
+        for (list, problem) in [("[0, 1]", "must not contain loop.cpu"), ("[]", "at least one CPU"), ("[-1]", "")] {
+            let e = Config::parse(&with(list), "x.toml").unwrap_err().to_string();
+            assert!(e.contains("housekeeping_cpus") && e.contains(problem), "{list}: {e}");
+        }
+        let many =
+            format!("[{}]", (2..2 + HousekeepingCpus::MAX + 1).map(|c| c.to_string()).collect::<Vec<_>>().join(", "));
+        let e = Config::parse(&with(&many), "x.toml").unwrap_err().to_string();
+        assert!(e.contains("at most 16 CPUs"), "{e}");
+        let absent = DEFAULT_CONFIG.replace("housekeeping_cpus = [0]\n", "");
+        assert_eq!(Config::parse(&absent, "x.toml").unwrap().control_loop.housekeeping_cpus, None);
     }
 
     /// A control step apart from the period is only for the lockstep CAN emulator, and never

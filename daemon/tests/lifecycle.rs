@@ -329,3 +329,36 @@ fn the_unit_lets_a_supervisor_lost_stop_and_a_shutdown_finish() {
     let stop = unit_seconds("TimeoutStopSec");
     assert!(ramp + shutdown + 1.0 <= stop, "{ramp} s ramp + {shutdown} s shutdown, TimeoutStopSec={stop}s");
 }
+
+/// exod.service's `CPUAffinity=` holds every CPU the shipped configurations place exod's threads
+/// on (exod narrows its threads to them, it never widens beyond the unit), and the control CPU is
+/// none of the others'.
+#[test]
+fn the_units_cpus_hold_the_configured_placement() {
+    let unit = include_str!("../../systemd/exod.service");
+    let affinity: Vec<usize> = unit
+        .lines()
+        .find_map(|l| l.strip_prefix("CPUAffinity="))
+        .expect("CPUAffinity= in exod.service")
+        .split_whitespace()
+        .map(|c| c.parse().expect("CPUAffinity= lists CPU numbers"))
+        .collect();
+    for (name, text) in
+        [("exod.toml", exo_daemon::config::DEFAULT_CONFIG), ("exod-can.toml", exo_daemon::config::CAN_TEMPLATE)]
+    {
+        let t: toml::Table = toml::from_str(text).unwrap();
+        let lp = &t["loop"];
+        let control = lp["cpu"].as_integer().unwrap() as usize;
+        let housekeeping: Vec<usize> = lp["housekeeping_cpus"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{name}: loop.housekeeping_cpus"))
+            .iter()
+            .map(|c| c.as_integer().unwrap() as usize)
+            .collect();
+        assert!(affinity.contains(&control), "{name}: loop.cpu {control} outside CPUAffinity={affinity:?}");
+        for c in &housekeeping {
+            assert!(affinity.contains(c), "{name}: housekeeping CPU {c} outside CPUAffinity={affinity:?}");
+        }
+        assert!(!housekeeping.contains(&control), "{name}: the control CPU is shared");
+    }
+}

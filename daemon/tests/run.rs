@@ -222,6 +222,45 @@ fn control_thread_allocates_nothing() {
     let _ = std::fs::remove_file(&stats);
 }
 
+/// The control thread runs alone on `loop.cpu`; every other thread (main, bus, whatever a library
+/// starts) on `loop.housekeeping_cpus`, as the shipped config sets them (1 and 0). Read from each
+/// thread's `Cpus_allowed_list` once the loop publishes, i.e. after the control thread pinned
+/// itself. Placement is applied with real-time scheduling only, so this needs root, as CI has.
+#[test]
+fn every_thread_runs_on_its_configured_cpus() {
+    assert!(is_root(), "needs root (exod places its threads only with real-time scheduling): run as root, as CI does");
+    let online = nix::unistd::sysconf(nix::unistd::SysconfVar::_NPROCESSORS_ONLN).unwrap().unwrap();
+    assert!(online >= 2, "needs 2 CPUs to keep one for the control thread ({online} online)");
+    let (cfg, ns) = config("affinity", |t| t);
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains("\ncpu = 1\n") && text.contains("\nhousekeeping_cpus = [0]\n"), "the shipped placement");
+    let mut child = Running(spawn(&[], &cfg));
+    let node = bus::create_node("exod-test").unwrap();
+    let sub = open_state(&node, &ns);
+    assert!(common::sample_where(&sub, Duration::from_secs(20), |_| true).is_some(), "exod published no state");
+    let task = format!("/proc/{}/task", child.id());
+    let mut threads: Vec<(String, String)> = std::fs::read_dir(&task)
+        .unwrap()
+        .map(|e| {
+            let dir = e.unwrap().path();
+            let comm = std::fs::read_to_string(dir.join("comm")).unwrap().trim().to_owned();
+            let status = std::fs::read_to_string(dir.join("status")).unwrap();
+            let cpus = status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim().to_owned();
+            (comm, cpus)
+        })
+        .collect();
+    threads.sort();
+    signal(&child, Signal::SIGTERM);
+    let _ = child.wait();
+    for name in ["exod", "exod-bus", "exod-rt"] {
+        assert!(threads.iter().any(|(c, _)| c == name), "no thread {name} in {threads:?}");
+    }
+    for (comm, cpus) in &threads {
+        let want = if comm == "exod-rt" { "1" } else { "0" };
+        assert_eq!(cpus, want, "thread {comm}: Cpus_allowed_list {cpus}, configured {want}; all: {threads:?}");
+    }
+}
+
 /// A SIGKILLed exod leaves iceoryx2 resources behind; the next one still opens its services
 /// (dead nodes are removed), starts with the torque off (auto_start off, as on hardware) and the
 /// unclean end latched, and publishes again.

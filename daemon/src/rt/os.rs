@@ -113,12 +113,53 @@ pub fn set_fifo(priority: u8) -> Result<(), String> {
     .map_err(|e| format!("cannot set SCHED_FIFO priority {priority}: {e:?}"))
 }
 
-/// Pin the calling thread to `cpu` (keeps its caches warm and other work off it).
-pub fn pin_to_cpu(cpu: usize) -> Result<(), String> {
+/// Pin the calling thread to `cpus` (threads it creates afterwards inherit them).
+pub fn pin_to_cpus(cpus: &[usize]) -> Result<(), String> {
     let mut set = nix::sched::CpuSet::new();
-    set.set(cpu).map_err(|e| format!("cpu {cpu}: {e}"))?;
+    for &cpu in cpus {
+        set.set(cpu).map_err(|e| format!("cpu {cpu}: {e}"))?;
+    }
     nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
-        .map_err(|e| format!("cannot pin to cpu {cpu}: {e}"))
+        .map_err(|e| format!("cannot pin to cpu(s) {cpus:?}: {e}"))
+}
+
+/// Where exod's threads run: the control thread alone on its CPU, every other thread on the
+/// housekeeping CPUs.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Placement {
+    /// The control thread's CPU.
+    pub control: usize,
+    /// Every other thread's CPUs.
+    pub housekeeping: Vec<usize>,
+}
+
+impl Placement {
+    /// From `loop.cpu` (clamped to the `online` CPUs) and `loop.housekeeping_cpus` (absent: every
+    /// online CPU but the control CPU). With one CPU, everything shares it. Err if none of the
+    /// listed housekeeping CPUs is online, or the clamped control CPU is one of them.
+    pub fn new(cpu: usize, housekeeping: Option<&[u16]>, online: usize) -> Result<Placement, String> {
+        let control = cpu.min(online.max(1) - 1);
+        let housekeeping: Vec<usize> = match housekeeping {
+            _ if online <= 1 => vec![control],
+            Some(list) => {
+                let existing: Vec<usize> = list.iter().map(|&c| usize::from(c)).filter(|&c| c < online).collect();
+                if existing.is_empty() {
+                    return Err(format!(
+                        "none of loop.housekeeping_cpus {list:?} exists on this machine ({online} online CPU(s))"
+                    ));
+                }
+                if existing.contains(&control) {
+                    return Err(format!(
+                        "loop.housekeeping_cpus {list:?} contains CPU {control}, the control thread's (loop.cpu = \
+                         {cpu} on {online} online CPU(s))"
+                    ));
+                }
+                existing
+            }
+            None => (0..online).filter(|&c| c != control).collect(),
+        };
+        Ok(Placement { control, housekeeping })
+    }
 }
 
 /// Touch `bytes` of stack so that its pages are mapped (and, after mlockall, locked) before the
@@ -138,7 +179,30 @@ pub fn prefault_stack(bytes: usize) {
     std::hint::black_box(touch(bytes / CHUNK));
 }
 
-/// CPUs this process may run on (the control thread's CPU is clamped to them).
-pub fn number_of_cpus() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
+/// Online CPUs (not this process's affinity: a unit's `CPUAffinity=` must not renumber the CPUs
+/// of exod.toml).
+pub fn online_cpus() -> usize {
+    nix::unistd::sysconf(nix::unistd::SysconfVar::_NPROCESSORS_ONLN).ok().flatten().map_or(1, |n| n.max(1) as usize)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Placement;
+
+    #[test]
+    fn the_control_cpu_is_kept_for_the_control_thread_alone() {
+        let p = |cpu, h: Option<&[u16]>, online| Placement::new(cpu, h, online);
+        let ok = |control, housekeeping: &[usize]| Ok(Placement { control, housekeeping: housekeeping.to_vec() });
+        assert_eq!(p(1, None, 2), ok(1, &[0]));
+        assert_eq!(p(1, None, 4), ok(1, &[0, 2, 3]));
+        assert_eq!(p(3, None, 2), ok(1, &[0]), "the control CPU is clamped to the online ones");
+        assert_eq!(p(1, None, 1), ok(0, &[0]), "one CPU: shared");
+        assert_eq!(p(1, Some(&[0]), 1), ok(0, &[0]), "one CPU: shared");
+        assert_eq!(p(1, Some(&[0]), 4), ok(1, &[0]));
+        assert_eq!(p(2, Some(&[0, 1, 7]), 4), ok(2, &[0, 1]), "CPUs that are not online are left out");
+        let e = p(1, Some(&[5, 6]), 2).unwrap_err();
+        assert!(e.contains("none of loop.housekeeping_cpus"), "{e}");
+        let e = p(3, Some(&[1]), 2).unwrap_err();
+        assert!(e.contains("contains CPU 1"), "{e}");
+    }
 }

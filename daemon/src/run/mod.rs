@@ -151,7 +151,12 @@ fn install_signal_handlers() -> Result<()> {
 pub fn run(opts: RunOptions) -> Result<RunStats> {
     let cfg = &opts.config;
     let lc = cfg.control_loop;
+    let placement = os::Placement::new(lc.cpu, lc.housekeeping_cpus.as_ref().map(|h| h.as_slice()), os::online_cpus())
+        .map_err(anyhow::Error::msg)?;
     if !opts.no_rt {
+        // First, before any thread exists: every thread this one creates inherits the
+        // housekeeping CPUs, and only the control thread moves to its own.
+        os::pin_to_cpus(&placement.housekeeping).map_err(anyhow::Error::msg)?;
         if let Err(missing) = os::check_rt_privileges(lc.priority, LOCK_BYTES) {
             bail!("{missing}");
         }
@@ -229,14 +234,14 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let lp = ControlLoop::new(rig, cfg);
     let period_ns = (lc.period_s * 1e9).round() as u64;
     let stop_after_ns = opts.duration.map(|d| (d * 1e9) as u64);
-    let (priority, cpu, no_rt) = (lc.priority, lc.cpu.min(os::number_of_cpus() - 1), opts.no_rt);
+    let (priority, cpu, no_rt) = (lc.priority, placement.control, opts.no_rt);
     let overrun_limit = lc.overrun_limit;
     let rt = {
         let shared = shared.clone();
         std::thread::Builder::new().name("exod-rt".into()).spawn(move || -> Result<RunStats, String> {
             if !no_rt {
                 os::set_fifo(priority)?;
-                os::pin_to_cpu(cpu)?;
+                os::pin_to_cpus(&[cpu])?;
             }
             let stats = control_thread::control_thread(
                 lp,
