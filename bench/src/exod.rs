@@ -12,6 +12,8 @@ use std::process::{Child, Command, Stdio};
 pub struct ConfigEdit {
     /// `[loop] cpu`.
     pub cpu: Option<usize>,
+    /// `[loop] housekeeping_cpus` (exod's other threads; must leave out `cpu`).
+    pub housekeeping_cpus: Option<Vec<usize>>,
     /// `[loop] priority`.
     pub priority: Option<u8>,
     /// `[ipc] prefix` (a benchmark never shares the production `exo/...` services).
@@ -33,6 +35,10 @@ pub fn edited_config(base: &str, edit: &ConfigEdit) -> Result<String> {
         let lp = t.get_mut("loop").and_then(|v| v.as_table_mut()).context("no [loop] table")?;
         if let Some(cpu) = edit.cpu {
             lp.insert("cpu".into(), toml::Value::Integer(cpu as i64));
+        }
+        if let Some(cpus) = &edit.housekeeping_cpus {
+            let list = cpus.iter().map(|&c| toml::Value::Integer(c as i64)).collect();
+            lp.insert("housekeeping_cpus".into(), toml::Value::Array(list));
         }
         if let Some(p) = edit.priority {
             lp.insert("priority".into(), toml::Value::Integer(i64::from(p)));
@@ -216,6 +222,7 @@ mod tests {
         let base = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/exod.toml")).unwrap();
         let edit = ConfigEdit {
             cpu: Some(0),
+            housekeeping_cpus: Some(vec![1]),
             priority: Some(80),
             prefix: Some("exobench/t".into()),
             joints: Some(6),

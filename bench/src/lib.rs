@@ -11,6 +11,7 @@ pub mod cyclictest;
 pub mod divan_output;
 pub mod env;
 pub mod exod;
+pub mod interrupts;
 pub mod metric;
 pub mod stats;
 pub mod trace;

@@ -13,6 +13,7 @@ use anyhow::{bail, Context, Result};
 use exo_bench::cyclictest::{exod_quantised_us, parse_verbose, skip_equivalent};
 use exo_bench::env::Environment;
 use exo_bench::exod::{bench_prefix, write_config, ConfigEdit, ExodRun, ExodStats};
+use exo_bench::interrupts::Ipis;
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{geomean, ratio, round3, Percentiles};
 use serde::Serialize;
@@ -38,10 +39,6 @@ pub struct Args {
     /// SCHED_FIFO priority of both (default: exod's configured `[loop] priority`).
     #[arg(long, env = "WAKE_PRIORITY")]
     pub priority: Option<u8>,
-    /// Experiment: move exod's threads other than `exod-rt` (main, bus) off the control CPU once
-    /// exod runs (what `CPUAffinity=` plus an explicit pin of the control thread would do).
-    #[arg(long, env = "WAKE_PIN_HELPERS", default_value_t = false, action = clap::ArgAction::Set, value_parser = clap::builder::BoolishValueParser::new())]
-    pub pin_helpers: bool,
     /// Calibration (A/A): run a second cyclictest where exod would run, to see how far from
     /// 1.0 the same ratio lands between two identical programs on this machine (written to
     /// `<out>/wake-calibration.json`; the exod comparison is not run).
@@ -58,8 +55,9 @@ pub struct Args {
 #[derive(Serialize)]
 struct Phase {
     exod_cpu: usize,
-    helpers_pinned: Option<Vec<String>>,
     cyclictest_cpu: usize,
+    /// IPIs per CPU over the phase (from the subject's start to cyclictest's end).
+    ipis: Ipis,
     exod: ExodStats,
     /// cyclictest's cycles as exod would have had them (no catch-up bursts), exod resolution.
     cyclictest_ns: Percentiles,
@@ -113,6 +111,8 @@ fn phase(
     let cfg = dir.join(format!("phase{n}.toml"));
     let edit = ConfigEdit {
         cpu: Some(exod_cpu),
+        // exod's other threads where cyclictest runs, as on a rig (one CPU kept for the loop).
+        housekeeping_cpus: Some(vec![ct_cpu]),
         priority: Some(priority),
         prefix: Some(bench_prefix(&format!("wake{n}"))),
         ..Default::default()
@@ -149,27 +149,24 @@ fn phase(
     };
 
     let result = (|| -> Result<Phase> {
-        let (subject, helpers_pinned) = if a.calibrate {
-            (
-                Subject::Cyclictest(spawn_cyclictest(
-                    a,
-                    &dir,
-                    &format!("phase{n}.subject"),
-                    cyclictest,
-                    priority,
-                    exod_cpu,
-                )?),
-                None,
-            )
+        let ipis_start = Ipis::now();
+        let subject = if a.calibrate {
+            Subject::Cyclictest(spawn_cyclictest(
+                a,
+                &dir,
+                &format!("phase{n}.subject"),
+                cyclictest,
+                priority,
+                exod_cpu,
+            )?)
         } else {
-            let child = exod.spawn()?;
-            let pinned = if a.pin_helpers { Some(pin_helpers(child.id(), ct_cpu)) } else { None };
-            (Subject::Exod(child), pinned)
+            Subject::Exod(exod.spawn()?)
         };
         let (mut ct, ct_out) =
             spawn_cyclictest(a, &dir, &format!("phase{n}.cyclictest"), cyclictest, priority, ct_cpu)?;
         let timeout = Duration::from_secs_f64(seconds * 3.0 + 30.0);
         let ct_status = wait_timeout(&mut ct, timeout)?;
+        let ipis = Ipis::now().since(&ipis_start);
         let stats = match subject {
             Subject::Exod(child) => exod.finish(child)?,
             Subject::Cyclictest((mut child, out)) => {
@@ -192,8 +189,8 @@ fn phase(
         let q_all = exod_quantised_us(&all);
         Ok(Phase {
             exod_cpu,
-            helpers_pinned,
             cyclictest_cpu: ct_cpu,
+            ipis,
             ratio: ratios(&stats.wake_latency_ns, &q_kept),
             ratio_all_cycles: ratios(&stats.wake_latency_ns, &q_all),
             exod: stats,
@@ -252,39 +249,6 @@ fn read_cyclictest(path: &std::path::Path) -> Result<Vec<u64>> {
     Ok(all)
 }
 
-/// Once exod's control thread exists, pin every other thread of `pid` to `cpu`; returns what
-/// was done, per thread.
-fn pin_helpers(pid: u32, cpu: usize) -> Vec<String> {
-    use nix::sched::{sched_setaffinity, CpuSet};
-    let dir = format!("/proc/{pid}/task");
-    let t = std::time::Instant::now();
-    let comm = |tid: &str| std::fs::read_to_string(format!("{dir}/{tid}/comm")).unwrap_or_default().trim().to_owned();
-    let tids = loop {
-        let tids: Vec<String> = std::fs::read_dir(&dir)
-            .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
-            .unwrap_or_default();
-        if tids.iter().any(|t| comm(t) == "exod-rt") || t.elapsed() > Duration::from_secs(3) {
-            break tids;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    };
-    let mut set = CpuSet::new();
-    if set.set(cpu).is_err() {
-        return vec![format!("cannot build a CPU set for CPU {cpu}")];
-    }
-    tids.iter()
-        .filter(|t| comm(t) != "exod-rt")
-        .map(|tid| {
-            let name = comm(tid);
-            match tid.parse::<i32>().map(|n| sched_setaffinity(nix::unistd::Pid::from_raw(n), &set)) {
-                Ok(Ok(())) => format!("{name} ({tid}) -> CPU {cpu}"),
-                Ok(Err(e)) => format!("{name} ({tid}): {e}"),
-                Err(e) => format!("{tid}: {e}"),
-            }
-        })
-        .collect()
-}
-
 /// Run the comparison and write `<out>/wake.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
     let goal_p999 = Some("<= 1.10");
@@ -340,7 +304,7 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
         match phase(c, a, n + 1, e, ct, priority, &cyclictest, stress.as_deref()) {
             Ok(p) => {
                 println!(
-                    "wake:   {} p50/p99/p99.9/max {}/{}/{}/{} µs | cyclictest {}/{}/{}/{} µs (all cycles p99.9 {}) | ratio p99.9 {} max {}",
+                    "wake:   {} p50/p99/p99.9/max {}/{}/{}/{} µs | cyclictest {}/{}/{}/{} µs (all cycles p99.9 {}) | ratio p99.9 {} max {} | IPIs per CPU {}",
                     if a.calibrate { "cyclictest B" } else { "exod" },
                     us(p.exod.wake_latency_ns.p50),
                     us(p.exod.wake_latency_ns.p99),
@@ -353,6 +317,7 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
                     us(p.cyclictest_all_cycles_ns.p999),
                     p.ratio.p999.map_or("-".into(), |r| format!("{r:.3}")),
                     p.ratio.max.map_or("-".into(), |r| format!("{r:.3}")),
+                    p.ipis.one_line(),
                 );
                 phases.push(p);
             }
@@ -397,7 +362,6 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
         "cycles_per_phase": a.cycles,
         "priority": priority,
         "calibration_a_a": a.calibrate,
-        "exod_helper_threads_pinned_off_the_control_cpu": a.pin_helpers,
         "stress_ng": stress_line,
         "resolution": "cyclictest's per-cycle latencies (1 µs) replayed at their centres into exod's log-linear histogram (≤ 12.5 % buckets, upper bound reported); max exact (µs / ns)",
         "counting": "cyclictest keeps its deadline grid, so one stall of k periods gives k late cycles; exod skips to the next period boundary (one late cycle). The ratio uses cyclictest's cycles as exod would have had them (cyclictest_ns); ratio_all_cycles uses all of them",
