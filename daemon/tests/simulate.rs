@@ -117,3 +117,49 @@ fn bad_arguments_are_rejected() {
     assert!(!out.status.success() && err.contains("loop.period_s") && err.contains("bad.toml"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `exod simulate`'s figures are pinned to the last printed digit (daemon/tests/simulate-pinned.txt:
+/// the summary lines of `exod simulate --duration 10`), so that making it faster cannot change
+/// what it computes. A change to the plant, the law or the scenarios changes them on purpose:
+/// then replace the file with the lines this test prints.
+#[test]
+fn simulate_results_are_pinned() {
+    let dir = std::env::temp_dir().join(format!("exo-sim-pinned-{}", std::process::id()));
+    let out = exod().args(["simulate", "--duration", "10", "--out"]).arg(&dir).output().expect("exod runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+    let lines: String = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains(" rms "))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let pinned = include_str!("simulate-pinned.txt");
+    assert!(
+        lines == pinned,
+        "exod simulate --duration 10 now prints\n{lines}\nwhere simulate-pinned.txt has\n{pinned}"
+    );
+}
+
+/// Spreading the runs over threads changes nothing: the same runs on 1 and on 2 threads give
+/// the same summaries and the same samples, bit for bit (the order of the results whatever
+/// thread ran them: `simulate::tests::results_keep_the_jobs_order`).
+#[test]
+fn runs_do_not_depend_on_the_threads_they_ran_on() {
+    use exo_daemon::simulate::run_all;
+    let cfg = Config::default_config();
+    let jobs: Vec<_> = Scenario::ALL
+        .iter()
+        .flat_map(|&scenario| [ControllerKind::Pd, ControllerKind::Smc, ControllerKind::Sosmcc].map(|k| (scenario, k)))
+        .enumerate()
+        .map(|(i, (scenario, kind))| {
+            (format!("{i}"), cfg.joints[0].clone(), RunSpec { scenario, kind, duration: 0.5, mismatch: 0.0 })
+        })
+        .collect();
+    let key = |runs: &[exo_daemon::simulate::Run]| -> Vec<String> {
+        runs.iter().map(|r| format!("{}|{:?}", serde_json::to_string(&r.summary).unwrap(), r.samples)).collect()
+    };
+    let one = key(&run_all(&cfg, &jobs, 1));
+    assert_eq!(one.len(), jobs.len());
+    assert!(one == key(&run_all(&cfg, &jobs, 2)), "the runs differ on 2 threads");
+}
