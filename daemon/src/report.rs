@@ -15,30 +15,37 @@ pub fn stem(s: &RunSummary) -> String {
 
 /// Append `x` with `decimals` fractional digits (≤ 9) to `out`. Float formatting through
 /// `core::fmt` is most of the cost of 30 000-row CSVs; fixed point through integers is ~5×
-/// cheaper and exact to the printed digit.
-fn push_fixed(out: &mut String, x: f64, decimals: u32) {
-    let scale = 10u64.pow(decimals) as f64;
-    let scaled = (x * scale).round();
+/// cheaper and exact to the printed digit, and its digits go straight into `out` (no
+/// allocation, no `core::fmt`: 16 fields × 30 000 rows × 20 runs).
+fn push_fixed(out: &mut Vec<u8>, x: f64, decimals: u32) {
+    let p = 10u64.pow(decimals);
+    let scaled = (x * p as f64).round();
     if !scaled.is_finite() || scaled.abs() >= 9.0e18 {
         let _ = write!(out, "{x:e}");
         return;
     }
     let v = scaled as i64;
     if v < 0 {
-        out.push('-');
+        out.push(b'-');
     }
     let v = v.unsigned_abs();
-    let p = 10u64.pow(decimals);
-    let _ = write!(out, "{}", v / p);
+    push_digits(out, v / p, 1);
     if decimals > 0 {
-        let frac = v % p;
-        let digits = frac.to_string();
-        out.push('.');
-        for _ in digits.len()..decimals as usize {
-            out.push('0');
-        }
-        out.push_str(&digits);
+        out.push(b'.');
+        push_digits(out, v % p, decimals as usize);
     }
+}
+
+/// Append the decimal digits of `n`, zero-padded to `width`.
+fn push_digits(out: &mut Vec<u8>, mut n: u64, width: usize) {
+    let mut buf = [b'0'; 20];
+    let mut start = buf.len();
+    while n > 0 || buf.len() - start < width {
+        start -= 1;
+        buf[start] = b'0' + (n % 10) as u8;
+        n /= 10;
+    }
+    out.extend_from_slice(&buf[start..]);
 }
 
 /// Write `run`'s samples as CSV (SI units, angles also in degrees for spreadsheets).
@@ -48,7 +55,7 @@ pub fn write_csv(path: &Path, run: &Run) -> std::io::Result<()> {
         w,
         "t_s,q_r_deg,q_deg,theta_deg,e_deg,tau_nm,s,u_m,z_m,x2_hat,x4_hat,z0_hat,z1_hat,eta0_hat,d1_true,d2_true"
     )?;
-    let mut line = String::with_capacity(256);
+    let mut line = Vec::with_capacity(256);
     for s in &run.samples {
         let t = &s.terms;
         line.clear();
@@ -72,12 +79,12 @@ pub fn write_csv(path: &Path, run: &Run) -> std::io::Result<()> {
         ];
         for (i, (v, d)) in fields.into_iter().enumerate() {
             if i > 0 {
-                line.push(',');
+                line.push(b',');
             }
             push_fixed(&mut line, v, d);
         }
-        line.push('\n');
-        w.write_all(line.as_bytes())?;
+        line.push(b'\n');
+        w.write_all(&line)?;
     }
     w.flush()
 }
@@ -364,4 +371,41 @@ pub fn write_outputs(
         let _ = writeln!(md, "### {} — {}\n\n![{st}]({st}.svg)\n", r.summary.scenario, r.summary.controller);
     }
     std::fs::write(dir.join("report.md"), md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::push_fixed;
+
+    /// The digits are those of the rounded fixed-point integer, as `core::fmt` prints it.
+    #[test]
+    fn fixed_point_prints_the_rounded_integer_digits() {
+        let reference = |x: f64, d: u32| {
+            let p = 10u64.pow(d);
+            let v = (x * p as f64).round() as i64;
+            let sign = if v < 0 { "-" } else { "" };
+            let (int, frac) = (v.unsigned_abs() / p, v.unsigned_abs() % p);
+            if d == 0 {
+                format!("{sign}{int}")
+            } else {
+                format!("{sign}{int}.{frac:0w$}", w = d as usize)
+            }
+        };
+        let mut x = -1234.56789f64;
+        let mut values = vec![0.0, -0.0, 0.5, -0.5, 1e-9, -4e-6, 0.0005, 9.9999995, 123456789.0, -1.0];
+        while x < 1234.0 {
+            values.push(x);
+            x += 0.37123;
+        }
+        for &x in &values {
+            for d in 0..=9 {
+                let mut s = Vec::new();
+                push_fixed(&mut s, x, d);
+                assert_eq!(String::from_utf8(s).unwrap(), reference(x, d), "{x} with {d} decimals");
+            }
+        }
+        let mut s = Vec::new();
+        push_fixed(&mut s, f64::NAN, 3);
+        assert_eq!(s, b"NaN");
+    }
 }

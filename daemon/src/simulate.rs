@@ -269,24 +269,72 @@ pub fn paper_variants(joint: &JointConfig) -> Vec<(&'static str, ControllerKind,
 
 /// Run every job, spread over `threads` threads, keeping the jobs' order.
 pub fn run_all(config: &Config, jobs: &[(String, JointConfig, RunSpec)], threads: usize) -> Vec<Run> {
-    let threads = threads.clamp(1, jobs.len().max(1));
-    let per = jobs.len().div_ceil(threads).max(1);
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = jobs
-            .chunks(per)
-            .map(|chunk| {
-                scope.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|(label, joint, spec)| {
-                            let mut r = run(config, joint, spec);
-                            r.summary.controller = label.clone();
-                            r
-                        })
-                        .collect::<Vec<_>>()
+    in_parallel(jobs, threads, |(label, joint, spec)| {
+        let mut r = run(config, joint, spec);
+        r.summary.controller = label.clone();
+        r
+    })
+}
+
+/// `f` of every job on `threads` threads, in the jobs' order. Each thread takes the next job
+/// not yet taken: an SOSMCC run costs many PD runs, and fixed shares would leave one core idle
+/// while the other finishes the observers' runs.
+fn in_parallel<J: Sync, T: Send>(jobs: &[J], threads: usize, f: impl Fn(&J) -> T + Sync) -> Vec<T> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let mut done: Vec<(usize, T)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads.clamp(1, jobs.len().max(1)))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut mine = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { return mine };
+                        mine.push((i, f(job)));
+                    }
                 })
             })
             .collect();
         handles.into_iter().flat_map(|h| h.join().expect("a simulation thread panicked")).collect()
-    })
+    });
+    done.sort_by_key(|(i, _)| *i);
+    done.into_iter().map(|(_, r)| r).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::in_parallel;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::time::{Duration, Instant};
+
+    /// Results come back in the jobs' order whichever thread computed them: job 0 waits until
+    /// another thread has taken job 1, and job 1 until jobs 2..6 are done, so the thread with
+    /// job 1 finishes last and the other computes everything else.
+    #[test]
+    fn results_keep_the_jobs_order() {
+        let (started1, others) = (AtomicBool::new(false), AtomicUsize::new(0));
+        let wait = |cond: &dyn Fn() -> bool| {
+            let t = Instant::now();
+            while !cond() {
+                assert!(t.elapsed() < Duration::from_secs(60), "the other thread never came");
+                std::thread::yield_now();
+            }
+        };
+        let jobs: Vec<usize> = (0..6).collect();
+        let out = in_parallel(&jobs, 2, |&j| {
+            match j {
+                0 => wait(&|| started1.load(Ordering::SeqCst)),
+                1 => {
+                    started1.store(true, Ordering::SeqCst);
+                    wait(&|| others.load(Ordering::SeqCst) == 4);
+                }
+                _ => {
+                    others.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+            j * 10
+        });
+        assert_eq!(out, vec![0, 10, 20, 30, 40, 50]);
+        assert_eq!(in_parallel(&jobs, 1, |&j| j * 10), out);
+    }
 }
