@@ -24,18 +24,29 @@ pub struct Args {
 const MAIN_RUNS: f64 = 12.0;
 const RUN_SECONDS: f64 = 30.0;
 
+/// CPU time (user + sys) of this process's waited-for children so far, s.
+fn children_cpu_s() -> f64 {
+    use nix::sys::resource::{getrusage, UsageWho};
+    getrusage(UsageWho::RUSAGE_CHILDREN).map_or(0.0, |u| {
+        let s = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+        s(u.user_time()) + s(u.system_time())
+    })
+}
+
 /// Run and write `<out>/simulate.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
     let mut env = Environment::capture(None);
     let mut out = HarnessOutput::new("simulate", &env);
     let dir = c.scratch("simulate")?;
     let mut walls = Vec::new();
+    let mut cpus = Vec::new();
     let mut csvs = Vec::new();
     let mut errors = Vec::new();
     for i in 0..a.repeats.max(1) {
         let sim_out = dir.join(format!("run{}", i + 1));
         let _ = std::fs::remove_dir_all(&sim_out);
-        let res = (|| -> Result<(f64, usize)> {
+        let res = (|| -> Result<(f64, f64, usize)> {
+            let cpu0 = children_cpu_s();
             let t = Instant::now();
             let status = Command::new(&c.exod)
                 .args(["simulate", "--scenario", "all", "--controller", "all", "--out"])
@@ -46,6 +57,7 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
                 .status()
                 .with_context(|| format!("cannot start {}", c.exod.display()))?;
             let wall = t.elapsed().as_secs_f64();
+            let cpu = children_cpu_s() - cpu0;
             if !status.success() {
                 bail!("exod simulate exited with {status}");
             }
@@ -53,12 +65,13 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
                 .filter_map(|e| e.ok())
                 .filter(|e| e.path().extension().is_some_and(|x| x == "csv"))
                 .count();
-            Ok((wall, n))
+            Ok((wall, cpu, n))
         })();
         match res {
-            Ok((w, n)) => {
-                println!("simulate: run {}: {w:.3} s wall, {n} runs written", i + 1);
+            Ok((w, cpu, n)) => {
+                println!("simulate: run {}: {w:.3} s wall, {cpu:.3} s CPU (user + sys), {n} runs written", i + 1);
                 walls.push(w);
+                cpus.push(cpu);
                 csvs.push(n);
             }
             Err(e) => {
@@ -77,11 +90,17 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     let speedup = wall.map(|w| round3(MAIN_RUNS * RUN_SECONDS / w));
     let all_runs = csvs.last().copied().unwrap_or(0) as f64;
     let why = if errors.is_empty() { "exod simulate did not run".to_owned() } else { errors.join("; ") };
-    out.metrics.insert("simulate_speedup".into(), Metric::maybe(speedup, "x", None, &why));
+    out.metrics.insert(
+        "simulate_speedup".into(),
+        Metric::maybe(speedup, "x", None, &why),
+    );
     out.details = json!({
         "command": format!("{} simulate --scenario all --controller all --out DIR", c.exod.display()),
         "wall_s": walls,
         "median_wall_s": wall,
+        "cpu_s": cpus,
+        "median_cpu_s": median(&cpus),
+        "cpu_note": "user + sys of exod over all its threads: what the run costs whatever else loads the machine (the wall time on a shared 2-core VM is mostly the others' load)",
         "formula": "12 runs x 30 s / median wall time",
         "runs_written": all_runs,
         "all_runs_speedup": wall.map(|w| round3(all_runs * RUN_SECONDS / w)),
