@@ -6,10 +6,13 @@
 #                                         other harnesses' last figures from bench/out)
 #
 # Installs rt-tests (cyclictest) and stress-ng with apt if missing, builds exod, exo-bench,
-# exo-can-echo (and exo-logger if it builds) in release, runs the harnesses, writes
-# bench/out/results.json and prints the summary table. It never fails on a number: a figure
+# exo-can-echo (and exo-logger if it builds) with cargo profile ci (BENCH_PROFILE), runs the
+# harnesses, writes bench/out/results.json and prints the summary table. It never fails on a number: a figure
 # that cannot be measured is null with the reason, and the exit status is 0 unless the build of
-# exod/exo-bench itself fails. See bench/README.md for what each figure means.
+# exod/exo-bench itself fails. See bench/README.md for what each figure means. The summary
+# (`exo-bench report`) prints every figure beside its goal and writes bench/out/summary.md;
+# BENCH_PUBLISH=1 also copies results.json to bench/results.json and regenerates the generated
+# part of bench/RESULTS.md from it (bench/tests/results_md.rs checks that the two agree).
 #
 # Harnesses (BENCH_ONLY picks some): wake ipc churn scale step simulate logger logger-fsync vcan
 #
@@ -22,6 +25,7 @@
 #   BENCH_CALIBRATE [1: also run the wake comparison as cyclictest vs cyclictest, its noise floor]
 #   BENCH_VCAN [auto: native if vcan works here, else the vcan VM of tests/vcan; 0 = skip]
 #   VCAN_COUNT [3000]  BENCH_NO_INSTALL [0]  BENCH_NO_BUILD [0]  BENCH_OUT [bench/out]
+#   BENCH_PROFILE [ci: the test suite's build, release without LTO; release = what ships]  BENCH_PUBLISH [0]
 set -uo pipefail
 
 BENCH_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -54,27 +58,28 @@ fi
 # ---- build ---------------------------------------------------------------------------------
 TARGET="$(cd "$ROOT" && cargo metadata --format-version 1 --no-deps 2>/dev/null |
     python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])' 2>/dev/null || echo "$ROOT/target")"
-BIN="$TARGET/release"
+PROFILE="${BENCH_PROFILE:-ci}"
+BIN="$TARGET/$PROFILE"
 if [ "${BENCH_NO_BUILD:-0}" != 1 ]; then
-    log "cargo build --release -p exo-daemon -p exo-bench --bins"
-    if ! (cd "$ROOT" && cargo build --release -p exo-daemon -p exo-bench --bins) >"$OUT/build.log" 2>&1; then
+    log "cargo build --profile $PROFILE -p exo-daemon -p exo-bench --bins"
+    if ! (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-daemon -p exo-bench --bins) >"$OUT/build.log" 2>&1; then
         tail -n 30 "$OUT/build.log" >&2
         log "build failed (see $OUT/build.log)"
         exit 1
     fi
     if selected logger || selected logger-fsync; then
-        log "cargo build --release -p exo-logger (optional)"
-        (cd "$ROOT" && cargo build --release -p exo-logger --bins) >"$OUT/build-logger.log" 2>&1 ||
+        log "cargo build --profile $PROFILE -p exo-logger (optional)"
+        (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-logger --bins) >"$OUT/build-logger.log" 2>&1 ||
             log "exo-logger did not build (see $OUT/build-logger.log); the logger figure will be null"
     fi
     if selected vcan; then
-        log "cargo build --release -p exo-drivers --bins (exo-rig-sim, optional)"
-        (cd "$ROOT" && cargo build --release -p exo-drivers --bins) >"$OUT/build-drivers.log" 2>&1 ||
+        log "cargo build --profile $PROFILE -p exo-drivers --bins (exo-rig-sim, optional)"
+        (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-drivers --bins) >"$OUT/build-drivers.log" 2>&1 ||
             log "exo-rig-sim did not build (see $OUT/build-drivers.log); exod's CAN figure will be null"
     fi
     if selected step; then
         log "cargo bench -p exo-bench --bench control_step --no-run"
-        (cd "$ROOT" && cargo bench -p exo-bench --bench control_step --bench ring --no-run) >"$OUT/build-bench.log" 2>&1 ||
+        (cd "$ROOT" && cargo bench --profile "$PROFILE" -p exo-bench --bench control_step --bench ring --no-run) >"$OUT/build-bench.log" 2>&1 ||
             log "the divan bench did not build (see $OUT/build-bench.log)"
     fi
 fi
@@ -121,13 +126,13 @@ selected scale && harness scale "$EXOBENCH" scale
 # 2. the control step in isolation (divan), then set beside the in-loop figures
 if selected step; then
     log "step: cargo bench -p exo-bench --bench control_step"
-    (cd "$ROOT" && DIVAN_SAMPLE_COUNT="${STEP_SAMPLES:-500}" cargo bench -q -p exo-bench --bench control_step) \
+    (cd "$ROOT" && DIVAN_SAMPLE_COUNT="${STEP_SAMPLES:-500}" cargo bench --profile "$PROFILE" -q -p exo-bench --bench control_step) \
         >"$OUT/divan.txt" 2>"$OUT/divan.err" || log "the divan bench failed (see $OUT/divan.err)"
     cat "$OUT/divan.txt"
     harness step "$EXOBENCH" step
     # the control→bus ring (rtrb) in units of one StateSample copy, same run
     log "step: cargo bench -p exo-bench --bench ring"
-    (cd "$ROOT" && DIVAN_SAMPLE_COUNT="${STEP_SAMPLES:-500}" cargo bench -q -p exo-bench --bench ring) \
+    (cd "$ROOT" && DIVAN_SAMPLE_COUNT="${STEP_SAMPLES:-500}" cargo bench --profile "$PROFILE" -q -p exo-bench --bench ring) \
         >"$OUT/divan-ring.txt" 2>"$OUT/divan-ring.err" || log "the ring bench failed (see $OUT/divan-ring.err)"
     cat "$OUT/divan-ring.txt"
 fi
@@ -143,6 +148,6 @@ if selected vcan; then
     harness can "$EXOBENCH" can
 fi
 
-"$EXOBENCH" report
+"$EXOBENCH" report --command "$BENCH_COMMAND"
 log "total $((SECONDS - T_ALL)) s; results in $OUT/results.json"
 exit 0

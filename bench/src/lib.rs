@@ -14,4 +14,5 @@ pub mod exod;
 pub mod interrupts;
 pub mod metric;
 pub mod stats;
+pub mod summary;
 pub mod trace;

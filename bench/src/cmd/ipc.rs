@@ -1,8 +1,8 @@
 //! `exo/state` publish→receive latency: iceoryx2 (through `exo_ipc_types::bus`, exod's own
-//! QoS) against a Unix datagram socket carrying the same 1008 payload bytes. iceoryx2 twice:
-//! loaned in place (`loan_uninit`, the payload written once into shared memory, `send`: what
-//! exod's bus thread does) and `send_copy` (iceoryx2's copying call), so that the cost of the
-//! copy itself is measured against the rest of iceoryx2's publish path.
+//! QoS) against a Unix datagram socket carrying the same payload (a whole `StateSample`).
+//! iceoryx2 twice: loaned in place (`loan_uninit`, the payload written once into shared
+//! memory, `send`: what exod's bus thread does) and `send_copy` (iceoryx2's copying call), so
+//! that the cost of the copy itself is measured against the rest of iceoryx2's publish path.
 //!
 //! Same placement for both: the publisher is this process's main thread (pinned to one CPU,
 //! SCHED_FIFO 10 as root), the receiver is a child process (`exo-bench ipc-sub`, pinned to the

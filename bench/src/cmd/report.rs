@@ -5,6 +5,7 @@ use super::Common;
 use anyhow::Result;
 use exo_bench::env::Environment;
 use exo_bench::metric::{format_value, HarnessOutput, Metric};
+use exo_bench::summary::{self, KEYS};
 use serde_json::{json, Map, Value};
 
 /// `exo-bench report`.
@@ -13,27 +14,11 @@ pub struct Args {
     /// The command line to record as having produced the results.
     #[arg(long, env = "BENCH_COMMAND", default_value = "bench/run.sh")]
     pub command: String,
+    /// Also publish this run: copy `results.json` to `bench/results.json` and regenerate the
+    /// generated part of `bench/RESULTS.md` from it.
+    #[arg(long, env = "BENCH_PUBLISH", default_value_t = false, action = clap::ArgAction::Set, value_parser = clap::builder::BoolishValueParser::new())]
+    pub publish: bool,
 }
-
-/// (key, harness file, unit, goal): the figures `results.json` always has.
-const KEYS: &[(&str, &str, &str, Option<&str>)] = &[
-    ("wake_latency_ratio_p999", "wake", "ratio", Some("<= 1.10")),
-    ("wake_latency_ratio_max", "wake", "ratio", Some("<= 1.25")),
-    ("wake_latency_ratio_p99", "wake", "ratio", None),
-    ("wake_calibration_ratio_p999", "wake-calibration", "ratio", None),
-    ("wake_calibration_ratio_max", "wake-calibration", "ratio", None),
-    ("control_step_median_ns", "step", "ns", Some("<= 1000")),
-    ("inloop_compute_p999_over_step_median", "step", "ratio", Some("<= 2")),
-    ("ipc_ratio_vs_uds", "ipc", "ratio", Some("<= 0.2")),
-    ("subscriber_churn_ratio_p999", "churn", "ratio", Some("<= 1.05")),
-    ("vcan_turnaround_ratio", "can", "ratio", None),
-    ("scale_ratio_6_joints_p50", "scale", "ratio", None),
-    ("simulate_speedup", "simulate", "x", None),
-    ("logger_max_rate_hz", "logger", "Hz", Some(">= 20000")),
-    ("logger_fsync_cpu_ratio", "logger-fsync", "ratio", None),
-    ("logger_fsync_max_ms", "logger-fsync", "ms", None),
-    ("logger_power_loss_window_ms", "logger-fsync", "ms", None),
-];
 
 const HARNESSES: &[&str] =
     &["wake", "wake-calibration", "step", "ipc", "churn", "can", "scale", "simulate", "logger", "logger-fsync"];
@@ -65,13 +50,15 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     let mut metrics = Map::new();
     let mut rows = Vec::new();
     for &(key, h, unit, goal) in KEYS {
-        let m = outputs.get(h).and_then(|o| o.metrics.get(key).cloned()).unwrap_or_else(|| {
+        let mut m = outputs.get(h).and_then(|o| o.metrics.get(key).cloned()).unwrap_or_else(|| {
             Metric::missing(
                 unit,
                 goal,
                 &format!("the `{h}` harness did not run or wrote no figure (see bench/out/{h}.log)"),
             )
         });
+        // One list of goals, whatever a harness wrote.
+        m.goal = goal.map(str::to_owned);
         results.insert(key.into(), m.value.map_or(Value::Null, |v| json!(v)));
         if m.value.is_none() {
             results.insert(format!("{key}_reason"), json!(m.reason));
@@ -82,7 +69,10 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     results.insert("metrics".into(), Value::Object(metrics));
     results.insert("harnesses".into(), Value::Object(harness_files));
     let path = c.out("results.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&Value::Object(results))? + "\n")?;
+    let results = Value::Object(results);
+    let json = serde_json::to_string_pretty(&results)? + "\n";
+    std::fs::write(&path, &json)?;
+    std::fs::write(c.out("summary.md"), summary::generated(&results))?;
 
     println!();
     println!("exo bench summary ({}; {})", env.timestamp_utc, env.one_line());
@@ -103,7 +93,18 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
         };
         println!("{key:<38} {measured:>12} {:>10}  {note}", m.goal.as_deref().unwrap_or("-"));
     }
-    println!("\nwritten: {}", path.display());
+    println!("\nwritten: {} and {}", path.display(), c.out("summary.md").display());
+    if a.publish {
+        let bench = crate::workspace_root().join("bench");
+        let md_path = bench.join("RESULTS.md");
+        let md = std::fs::read_to_string(&md_path)?;
+        let Some(md) = summary::replace_generated(&md, &results) else {
+            anyhow::bail!("{} has no generated part ({} … {})", md_path.display(), summary::BEGIN, summary::END);
+        };
+        std::fs::write(bench.join("results.json"), &json)?;
+        std::fs::write(&md_path, md)?;
+        println!("published: {} and the generated part of {}", bench.join("results.json").display(), md_path.display());
+    }
     Ok(())
 }
 

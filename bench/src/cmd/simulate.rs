@@ -92,7 +92,7 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     let why = if errors.is_empty() { "exod simulate did not run".to_owned() } else { errors.join("; ") };
     out.metrics.insert(
         "simulate_speedup".into(),
-        Metric::maybe(speedup, "x", None, &why),
+        Metric::maybe(speedup, "x", exo_bench::summary::goal("simulate_speedup"), &why),
     );
     out.details = json!({
         "command": format!("{} simulate --scenario all --controller all --out DIR", c.exod.display()),
