@@ -8,33 +8,43 @@
 # lost:  exod holds the knee, then is SIGKILLed: no Disable voltage, no NMT, its heartbeat stops.
 #   The drive's consumer trips (EMCY 0x8130) and, as 0x6007 says, it quick-stops: Quick stop
 #   active, then (0x605A = 2) Switch on disabled, no Fault; an SDO read of 0x6041 shows 0x0250.
+#   A run whose exod no longer holds the knee when the kill is due (a protective stop out of the
+#   VM's stalls) is run again, up to EXOD_ATTEMPTS times (exod_abandon_run).
 source "$(dirname "$0")/exod-common.bash"
 LIMIT_NM=0.2
 LIMIT_PM=26
+# start_run: a run's config (the drive's limit, a short stop ramp: the stop at the end is not
+# this case's subject), the backend and exod.
+start_run() {
+    exod_run_prepare "$backend" "$backend-$run"
+    sed -i "s/^encoder_zero_offset = \(.*\)/encoder_zero_offset = \1\nmax_torque_nm = $LIMIT_NM/" "$cfg"
+    grep -q "^max_torque_nm = $LIMIT_NM" "$cfg" || vcan_fail "no max_torque_nm in $cfg"
+    exod_short_stop_ramp "$cfg"
+    backend_start "$backend"
+    exod_start "$cfg"
+}
 # Every run is checked; a failed one fails the case (not only the last run, as before).
 failed=""
 for backend in sim python; do
     for run in limit lost; do
-        exod_run_prepare "$backend" "$backend-$run"
-        sed -i "s/^encoder_zero_offset = \(.*\)/encoder_zero_offset = \1\nmax_torque_nm = $LIMIT_NM/" "$cfg"
-        grep -q "^max_torque_nm = $LIMIT_NM" "$cfg" || vcan_fail "no max_torque_nm in $cfg"
-        # The stop at the end is not this case's subject.
-        exod_short_stop_ramp "$cfg"
-        backend_start "$backend"
-        exod_start "$cfg"
         if [ "$run" = limit ]; then
+            start_run
             exod_drive
             exod_track_cycles 1500
             exod_signal TERM
             [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC"
             exod_rest_stop
             backend_stop "$backend"
-            exod_check drive-limit "$VCAN_OUT" "$backend" "$LIMIT_PM" || failed="$failed $backend-${sig:-$run}"
+            exod_check drive-limit "$VCAN_OUT" "$backend" "$LIMIT_PM" || failed="$failed $backend-$run"
             continue
         fi
-        exoctl_ enable || vcan_fail "enable refused"
-        exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
-        exod_track_cycles 300
+        for attempt in $(seq "$EXOD_ATTEMPTS"); do
+            start_run
+            exoctl_ enable || vcan_fail "enable refused"
+            exod_wait_mode enabled 60 || vcan_fail "exod did not reach enabled"
+            exod_track_cycles 300
+            if exod_mode_is enabled || ! exod_abandon_run "$backend" "$attempt"; then break; fi
+        done
         kill_ns="$(date +%s%N)"
         exod_signal KILL
         exod_rest_stop
@@ -45,7 +55,7 @@ for backend in sim python; do
         cansend "$VCAN_IF" 601#4041600000000000
         vcan_wait_for 10 grep -q "581#4B416000" "$VCAN_OUT/bus.log" || vcan_fail "no answer to the SDO read of 0x6041"
         backend_stop "$backend"
-        exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns" || failed="$failed $backend-${sig:-$run}"
+        exod_check lost-master "$VCAN_OUT" "$backend" "$kill_ns" || failed="$failed $backend-$run"
     done
 done
 [ -z "$failed" ] || vcan_fail "checks failed in:$failed"

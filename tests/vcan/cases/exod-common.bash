@@ -201,6 +201,22 @@ exod_short_stop_ramp() {
     sed -i 's/^stop_ramp_s = .*/stop_ramp_s = 0.2/' "$1"
     grep -q '^stop_ramp_s = 0.2$' "$1" || vcan_fail "no stop_ramp_s in $1 to shorten"
 }
+# exod_abandon_run BACKEND ATTEMPT: for cases whose subject is what follows a signal to a driving
+# exod. Under TCG on a loaded host a stall of 100 ms and more can end the run in a protective stop
+# before the signal (seen: over_speed after 111 overruns in 580 cycles, the law stepping on held
+# readings); such a run tests nothing of what follows the signal. It is set aside (its directory
+# kept as .attemptN, the reason printed) and the caller runs it again, up to EXOD_ATTEMPTS
+# times; the last attempt goes on to the signal whatever its state, so its checks fail.
+EXOD_ATTEMPTS=3
+exod_abandon_run() {
+    echo "attempt $2: exod is $(exod_field 's["mode"]') before the signal (faults $(exod_field 's["faults"]'), overruns $(exod_field 's["timing"]["overruns"]')): no test of what follows the signal"
+    [ "$2" -lt "$EXOD_ATTEMPTS" ] || return 1
+    exod_signal TERM
+    exod_rest_stop
+    backend_stop "$1"
+    rm -rf "$VCAN_OUT.attempt$2"
+    mv "$VCAN_OUT" "$VCAN_OUT.attempt$2"
+}
 backend_start() {
     if [ "$1" = sim ]; then can_start_sim --mode lockstep --plant-config "$cfg"; else py_start; fi
 }
