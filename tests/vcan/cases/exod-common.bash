@@ -118,6 +118,32 @@ exod_supervisor_back() {
         { tail -n 5 "$VCAN_OUT/supervisor.out"; vcan_fail "exod never saw the new supervisor fresh"; }
 }
 
+# exod_knee_at_rest SECS: the operator's wait after a cut, before the supervisor is brought back:
+# the unpowered knee swings on its spring until friction stops it (in lockstep, at the VM's SYNC
+# period, that is many wall seconds), and a supervisor started while it swings latches again on
+# the swing. At rest: q and θ within 0.05° of the previous read for ten reads in a row while
+# exod's cycles advance (each read is one `exoctl status`, tens of simulated ms apart).
+exod_knee_at_rest() {
+    KNEE_LAST="" KNEE_STILL=0
+    vcan_wait_for "$1" exod_knee_still
+}
+exod_knee_still() {
+    local now
+    now="$(exod_field '"%d %.3f %.3f" % (s["sequence"], s["joints"][0].get("q", 1e9) * 57.29578, s["joints"][0].get("theta", 1e9) * 57.29578)')" ||
+        return 1
+    if [ -n "$KNEE_LAST" ] && awk -v a="$KNEE_LAST" -v b="$now" 'BEGIN {
+        split(a, x, " "); split(b, y, " ")
+        dq = x[2] - y[2]; dt = x[3] - y[3]
+        exit !(y[1] > x[1] && dq * dq < 0.0025 && dt * dt < 0.0025)
+    }'; then
+        KNEE_STILL=$((KNEE_STILL + 1))
+    else
+        KNEE_STILL=0
+    fi
+    KNEE_LAST="$now"
+    [ "$KNEE_STILL" -ge 10 ]
+}
+
 # exod_signal SIG: SIG to exod, waits for its exit; its status in EXOD_RC, its last words shown.
 exod_signal() {
     kill "-$1" "$EXOD_PID" 2>/dev/null
