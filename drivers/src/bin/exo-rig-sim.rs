@@ -123,7 +123,8 @@ struct Cli {
     /// probability, deterministic per seed), `delay-pdo:at=1[:node=N][:pdo=P][:for=D]:by=0.0008`
     /// (TPDOs sent that many wall seconds after their SYNC), `slip-encoder:at=8[:deg=15][:for=D]`
     /// (the joint encoder reads off by that many degrees: it slipped on its shaft).
-    /// Times are simulated seconds (SYNCs × period in lockstep).
+    /// Times are simulated seconds (SYNCs × period in lockstep), from power-on or, with
+    /// `enable=N`, from the first drive's N-th entry into Operation enabled.
     #[arg(long = "inject", value_name = "SPEC")]
     injections: Vec<String>,
     /// Write every frame seen on the interface (error frames included) here, candump -L format.

@@ -384,6 +384,30 @@ fn statusword_fault_bit_is_a_drive_fault_and_reset_needs_reset_fault_and_enable(
     enable(&mut rig);
 }
 
+/// `enable=N` counts an injection's `at` from the N-th enable, not from power-on: the drive
+/// fault comes 50 ms into the second drive however long the first one and the pause took.
+#[test]
+fn an_injection_after_the_second_enable_waits_for_it() {
+    let mut rig = up(&["drive-fault:node=1:enable=2:at=0.05"]);
+    enable(&mut rig);
+    for _ in 0..300 {
+        assert!(step(&mut rig, 0.3).read.is_ok(), "a fault in the first drive");
+    }
+    rig.set_enabled(false).unwrap();
+    for _ in 0..200 {
+        assert!(step(&mut rig, 0.0).read.is_ok(), "a fault between the drives");
+    }
+    enable(&mut rig);
+    let mut cycles = 0;
+    while step(&mut rig, 0.3).read.is_ok() {
+        cycles += 1;
+        assert!(cycles < 200, "no fault in the second drive");
+    }
+    // 50 simulated ms at the 1 ms period, give or take the enable's own cycles.
+    assert!((45..=55).contains(&cycles), "the fault came {cycles} cycles into the second drive");
+    assert_eq!(rig.latched_fault(), Some(RigFault::DriveFault { joint: 0, code: 0 }));
+}
+
 #[test]
 fn a_lost_node_heartbeat_is_a_heartbeat_timeout() {
     let (mut rig, fault, _) = fault_case(&["stop-heartbeat:node=2:at=0.1:for=1.0"], 0.1);

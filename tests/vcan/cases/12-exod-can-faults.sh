@@ -1,23 +1,24 @@
 #!/usr/bin/env bash
 # exod on the CAN rig, faults injected by exo-rig-sim while exod drives the knee along its
-# trajectory (simulated seconds, lockstep): a drive fault (statusword fault bit) at 2 s, the
-# joint encoder's PDOs gone for 40 cycles beyond rig.can.missing_pdo_limit (at least 60 ms) at 9 s,
-# the joint encoder slipping 15° on its shaft at 16 s (an encoder disagreement the spring cannot
-# explain; it stays, so reset is refused). After the first two the operator resets, waits until
-# the unpowered knee hangs still (about 1 simulated second), brings the supervisor back if it
-# latched, enables and restarts the trajectory: 7 s between faults leave room for that. For
-# each: the fault is latched (the expected code, in order), the RPDO1 exod sends in the
-# detecting cycle (the first frame after it saw the cause) commands zero torque or a disable
-# while the one before drove the knee, and every RPDO1 until the reset is safe.
+# trajectory, each 2 simulated seconds into a drive (lockstep; counted from the drive's enable,
+# so the operator's pace does not matter): a drive fault (statusword fault bit) in the first, the
+# joint encoder's PDOs gone for 40 cycles beyond rig.can.missing_pdo_limit (at least 60 ms) in
+# the second, the joint encoder slipping 15° on its shaft in the third (an encoder disagreement
+# the spring cannot explain; it stays, so reset is refused). After the first two the operator
+# resets, waits until the unpowered knee hangs still, brings the supervisor back if it latched,
+# enables and restarts the trajectory. For each: the fault is latched (the expected code, in
+# order), the RPDO1 exod sends in the detecting cycle (the first frame after it saw the cause)
+# commands zero torque or a disable while the one before drove the knee, and every RPDO1 until
+# the reset is safe.
 source "$(dirname "$0")/exod-common.bash"
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
 # The PDOs stay away 40 cycles longer than exod's missing_pdo_limit (one per simulated ms).
 drop_s="$(awk -v m="$CAN_MISSING" -v dt="$CAN_DT" 'BEGIN { s = (m + 40) * dt; printf "%.3f", (s > 0.06 ? s : 0.06) }')"
 can_start_sim --mode lockstep --plant-config "$cfg" \
-    --inject drive-fault:node=1:at=2.0 \
-    --inject "drop-pdo:node=2:at=9.0:for=$drop_s" \
-    --inject slip-encoder:node=2:at=16.0:deg=15
+    --inject drive-fault:node=1:enable=1:at=2.0 \
+    --inject "drop-pdo:node=2:enable=2:at=2.0:for=$drop_s" \
+    --inject slip-encoder:node=2:enable=3:at=2.0:deg=15
 exod_start "$cfg"
 
 # drive: enable, wait for enabled, start the trajectory.

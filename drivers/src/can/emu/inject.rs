@@ -1,6 +1,8 @@
 //! Timed fault injection for the emulated rig: `KIND[:key=value]...`, e.g.
 //! `drop-pdo:node=2:at=2.0:for=0.05`. Times are simulated seconds (`at`, `for`): in lockstep
-//! they advance by one period per SYNC, in real-time mode with the wall clock.
+//! they advance by one period per SYNC, in real-time mode with the wall clock. `at` counts from
+//! power-on, or with `enable=N` (any kind) from the first drive's N-th entry into Operation
+//! enabled: a fault "2 s into the N-th drive" whatever time the operator took before it.
 //!
 //! | kind | keys | effect |
 //! | --- | --- | --- |
@@ -62,8 +64,10 @@ pub struct Injection {
     pub node: Option<u8>,
     /// Which PDO (`drop-pdo` only).
     pub pdo: Option<u8>,
-    /// Start, simulated s.
+    /// Start, simulated s (from power-on, or from the N-th enable with `after_enable`).
     pub at: f64,
+    /// `enable=N`: `at` counts from the first drive's N-th entry into Operation enabled.
+    pub after_enable: Option<u32>,
     /// Length, simulated s (`None`: to the end).
     pub duration: Option<f64>,
     /// EMCY / fault error code.
@@ -122,6 +126,7 @@ impl Injection {
             node: None,
             pdo: None,
             at: 0.0,
+            after_enable: None,
             duration: None,
             code: 0x2310,
             emcy: false,
@@ -152,6 +157,13 @@ impl Injection {
             match k {
                 "at" => inj.at = num(v)?,
                 "for" => inj.duration = Some(num(v)?),
+                "enable" => {
+                    let n = int(v)?;
+                    if n == 0 {
+                        return Err(format!("{spec:?}: enable={v} must be 1 or more (the N-th enable)"));
+                    }
+                    inj.after_enable = Some(n);
+                }
                 "node" => {
                     let n = int(v)?;
                     if !(1..=127).contains(&n) {
@@ -217,6 +229,9 @@ mod tests {
         let i = Injection::parse("drop-pdo:node=2:at=2.0:for=0.05").unwrap();
         assert_eq!((i.kind, i.node, i.at, i.duration), (InjectKind::DropPdo, Some(2), 2.0, Some(0.05)));
         assert!(i.active(2.0) && i.active(2.049) && !i.active(2.05) && !i.active(1.9));
+        let i = Injection::parse("drive-fault:enable=2:at=1.5").unwrap();
+        assert_eq!((i.after_enable, i.at), (Some(2), 1.5));
+        assert!(Injection::parse("drive-fault:enable=0:at=1").is_err());
         let i = Injection::parse("freeze-encoder:at=3").unwrap();
         assert!(i.active(1e9) && i.concerns(5));
         let i = Injection::parse("drive-fault:at=4:code=0x4310:emcy=1").unwrap();

@@ -260,6 +260,9 @@ pub struct RigEmulator {
     ended: Vec<bool>,
     /// Per injection: the state of its loss generator (`lossy`).
     rng: Vec<u64>,
+    /// Per injection with `enable=N`: its `at`, counted from that enable (its own `at` stays
+    /// out of reach until then).
+    after_enable: Vec<Option<(u32, f64)>>,
     /// TPDOs held back by `delay-pdo`: (due, producing node, frame), in order of sending.
     delayed: Vec<(u64, u8, CanFrame)>,
     summary: EmuSummary,
@@ -419,10 +422,17 @@ impl RigEmulator {
             fired: vec![false; k],
             ended: vec![false; k],
             rng: Vec::new(),
+            after_enable: Vec::new(),
             delayed: Vec::new(),
             summary: EmuSummary::default(),
         };
         emu.rng = emu.opts.injections.iter().map(|i| i.seed).collect();
+        emu.after_enable = emu.opts.injections.iter().map(|i| i.after_enable.map(|n| (n, i.at))).collect();
+        for (inj, a) in emu.opts.injections.iter_mut().zip(&emu.after_enable) {
+            if a.is_some() {
+                inj.at = f64::INFINITY;
+            }
+        }
         for i in 0..emu.joints.len() {
             emu.update_joint_objects(i);
         }
@@ -660,10 +670,21 @@ impl RigEmulator {
         self.joints[j].state = s;
         if s == DriveState::OperationEnabled {
             self.joints[j].summary.enable_entries += 1;
-            if self.joints[j].summary.enable_entries == 1 {
+            let entries = self.joints[j].summary.enable_entries;
+            if entries == 1 {
                 // The experiment's disturbance profile counts from the first enable, as in
                 // `exod simulate` where enable and t = 0 coincide.
                 self.joints[j].plant.start_disturbances_now();
+            }
+            if j == 0 {
+                let t = self.sim_time();
+                for (inj, a) in self.opts.injections.iter_mut().zip(&self.after_enable) {
+                    if let Some((n, at)) = *a {
+                        if n == entries {
+                            inj.at = t + at;
+                        }
+                    }
+                }
             }
         }
         if s != DriveState::OperationEnabled {
