@@ -604,7 +604,7 @@ impl<R: Rig> ControlLoop<R> {
         let mut breached = 0u64;
         for (i, m) in self.monitors.iter_mut().enumerate() {
             let r = &self.readings[i];
-            if let Some(bit) = m.check_sensors(&self.limits[i], r.q, r.theta, dt) {
+            if let Some(bit) = m.check_sensors(&self.limits[i], r.q, r.theta, r.fresh, dt) {
                 breached |= 1 << bit;
             }
         }

@@ -123,7 +123,10 @@ impl Limits {
 /// What one joint's monitor remembers between cycles.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Monitor {
+    /// The last measured (fresh) (q, θ).
     prev: Option<(f64, f64)>,
+    /// Held readings since it.
+    held_for: u32,
     frozen_for: u32,
     theta_at_freeze: f64,
     /// Joint speed from the encoder, rad/s.
@@ -135,24 +138,39 @@ pub struct Monitor {
 impl Monitor {
     /// Sensor checks, every cycle whatever the mode: plausibility through the spring, jumps,
     /// a frozen joint encoder. Returns the fault code of the first breach.
-    pub fn check_sensors(&mut self, l: &Limits, q: f64, theta: f64, dt: f64) -> Option<u32> {
+    ///
+    /// A held reading (`fresh` false: a PDO missed its deadline and the rig repeats the last
+    /// value) says nothing new about speed, jumps or a frozen encoder; how long readings stay
+    /// held is the rig's sensor timeout. The next fresh reading is compared with the last fresh
+    /// one over the cycles between them: a knee that moved 0.15° across four held cycles moved
+    /// at a fifth of the speed a one-cycle difference would say (a false over-speed stop on a
+    /// loaded bus).
+    pub fn check_sensors(&mut self, l: &Limits, q: f64, theta: f64, fresh: bool, dt: f64) -> Option<u32> {
         if !(q.is_finite() && theta.is_finite()) {
             return Some(fault::NON_FINITE);
         }
+        let plausible = (theta - q).abs() <= l.max_deflection;
+        if !fresh && self.prev.is_some() {
+            self.held_for = self.held_for.saturating_add(1);
+            return (!plausible).then_some(fault::PLAUSIBILITY);
+        }
         let Some((pq, pt)) = self.prev.replace((q, theta)) else {
             self.theta_at_freeze = theta;
-            return ((theta - q).abs() > l.max_deflection).then_some(fault::PLAUSIBILITY);
+            return (!plausible).then_some(fault::PLAUSIBILITY);
         };
-        self.velocity = (q - pq) / dt;
-        self.motor_velocity = (theta - pt) / dt;
-        if (q - pq).abs() > l.max_step || (theta - pt).abs() > l.max_step {
+        let cycles = 1 + std::mem::take(&mut self.held_for);
+        let span = f64::from(cycles) * dt;
+        self.velocity = (q - pq) / span;
+        self.motor_velocity = (theta - pt) / span;
+        let max_step = l.max_step * f64::from(cycles);
+        if (q - pq).abs() > max_step || (theta - pt).abs() > max_step {
             return Some(fault::ENCODER_JUMP);
         }
-        if (theta - q).abs() > l.max_deflection {
+        if !plausible {
             return Some(fault::PLAUSIBILITY);
         }
         if q == pq {
-            self.frozen_for += 1;
+            self.frozen_for = self.frozen_for.saturating_add(cycles);
             if self.frozen_for >= l.freeze_cycles && (theta - self.theta_at_freeze).abs() > l.freeze_motion {
                 return Some(fault::ENCODER_FROZEN);
             }
@@ -230,27 +248,53 @@ mod tests {
         }
     }
 
+    /// Held readings are no measurement: the fresh reading after them is compared with the
+    /// last fresh one over the cycles between (seen on vcan: q held 4 cycles, then 0.15° on,
+    /// read as 154°/s against a 120°/s limit, a false over-speed stop). A real jump or a real
+    /// speed is still caught across them.
+    #[test]
+    fn speed_and_jumps_are_measured_across_held_readings() {
+        let (l, dt) = (limits(), 1e-3);
+        let mut m = Monitor::default();
+        assert_eq!(m.check_sensors(&l, 0.1, 0.11, true, dt), None);
+        for _ in 0..4 {
+            assert_eq!(m.check_sensors(&l, 0.1, 0.11, false, dt), None);
+        }
+        // 4 mrad in 5 cycles: 0.8 rad/s, not the 4 rad/s one cycle would say (limit 3).
+        assert_eq!(m.check_sensors(&l, 0.104, 0.114, true, dt), None);
+        assert!((m.velocity - 0.8).abs() < 1e-9, "{}", m.velocity);
+        assert_eq!(m.check_motion(&l, 0.104, 0.114, None) & (1 << fault::VELOCITY), 0);
+        // The same move between two fresh readings is over the limit.
+        assert_eq!(m.check_sensors(&l, 0.108, 0.118, true, dt), None);
+        assert_ne!(m.check_motion(&l, 0.108, 0.118, None) & (1 << fault::VELOCITY), 0);
+        // A step beyond five cycles' worth (0.15 rad) across held readings is a jump.
+        for _ in 0..4 {
+            assert_eq!(m.check_sensors(&l, 0.108, 0.118, false, dt), None);
+        }
+        assert_eq!(m.check_sensors(&l, 0.27, 0.28, true, dt), Some(fault::ENCODER_JUMP));
+    }
+
     /// Each sensor check fires on its own breach and not on a normal reading.
     #[test]
     fn sensor_checks() {
         let l = limits();
         let mut m = Monitor::default();
-        assert_eq!(m.check_sensors(&l, 0.1, 0.11, 1e-3), None);
-        assert_eq!(m.check_sensors(&l, 0.1001, 0.1102, 1e-3), None);
-        assert_eq!(m.check_sensors(&l, 0.2, 0.21, 1e-3), Some(fault::ENCODER_JUMP));
+        assert_eq!(m.check_sensors(&l, 0.1, 0.11, true, 1e-3), None);
+        assert_eq!(m.check_sensors(&l, 0.1001, 0.1102, true, 1e-3), None);
+        assert_eq!(m.check_sensors(&l, 0.2, 0.21, true, 1e-3), Some(fault::ENCODER_JUMP));
         let mut m = Monitor::default();
-        assert_eq!(m.check_sensors(&l, 0.1, 0.35, 1e-3), Some(fault::PLAUSIBILITY));
+        assert_eq!(m.check_sensors(&l, 0.1, 0.35, true, 1e-3), Some(fault::PLAUSIBILITY));
         let mut m = Monitor::default();
         let mut got = None;
         for k in 0..100 {
-            got = got.or(m.check_sensors(&l, 0.1, 0.1 + k as f64 * 1e-3, 1e-3));
+            got = got.or(m.check_sensors(&l, 0.1, 0.1 + k as f64 * 1e-3, true, 1e-3));
         }
         assert_eq!(got, Some(fault::ENCODER_FROZEN), "joint encoder stuck while the motor turns");
         let mut m = Monitor::default();
         for _ in 0..100 {
-            assert_eq!(m.check_sensors(&l, 0.1, 0.11, 1e-3), None, "both still: holding, not frozen");
+            assert_eq!(m.check_sensors(&l, 0.1, 0.11, true, 1e-3), None, "both still: holding, not frozen");
         }
-        assert_eq!(Monitor::default().check_sensors(&l, f64::NAN, 0.0, 1e-3), Some(fault::NON_FINITE));
+        assert_eq!(Monitor::default().check_sensors(&l, f64::NAN, 0.0, true, 1e-3), Some(fault::NON_FINITE));
     }
 
     /// Each motion check fires on its own breach; following error only with a reference.
