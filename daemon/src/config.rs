@@ -3,7 +3,8 @@
 //! binary and shipped as `config/exod.toml`.
 
 use exo_control::controller::AnyController;
-use exo_control::model::NominalModel;
+use exo_control::gains::{check_pd, check_smc, check_sosmcc, CheckBounds, CheckPlant, GainReport};
+use exo_control::model::{ActuatorModel, NominalModel};
 use exo_control::observer::{Exponents, ObserverGains};
 use exo_control::pd::{CascadePd, PdGains};
 use exo_control::smc::{ConventionalSmc, SmcGains};
@@ -11,7 +12,7 @@ use exo_control::sosmcc::{Sosmcc, SosmccGains};
 use exo_control::super_twisting::SuperTwistingGains;
 use exo_control::surface::SurfaceGains;
 use exo_control::ControllerKind;
-use exo_drivers::plant::{LoadParams, PlantParams};
+use exo_drivers::plant::{Disturbance, LoadParams, PlantParams, SpasticityParams};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -116,16 +117,62 @@ pub const fn default_command_max_age_s() -> f64 {
     0.25
 }
 
-/// The paper's experiment scenarios as the simulated rig reproduces them.
+/// The offline experiments (`exod simulate`): the paper's scenarios and the ones that test its
+/// claims, as the simulated rig reproduces them.
 #[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// The load at the end of the shank in the "load" scenario.
     pub load: LoadParams,
-    /// Amplitude of the link-side (unmatched) disturbance w1, N·m, with the paper's profile.
-    pub unmatched_amplitude_nm: f64,
-    /// Amplitude of the matched disturbance at the control input, N·m (paper: 0.066).
+    /// The unmatched (link-side) disturbance: a patient's velocity-dependent resistance.
+    pub spasticity: SpasticityParams,
+    /// Amplitude of the matched disturbance at the control input, N·m, with the paper's profile.
     pub matched_amplitude_nm: f64,
+    /// Initial offsets from the reference of the convergence scenarios, deg.
+    pub initial_offsets_deg: [f64; 2],
+    /// Duration of one gait cycle of the gait-like trajectory, s.
+    pub gait_cycle_s: f64,
+    /// Model mismatch of the robustness runs: J, K, B of the plant × (1 ± this).
+    pub mismatch: f64,
+    /// Standard deviation of both encoders' noise in the noisy-encoder runs, counts.
+    pub noisy_encoder_counts: f64,
+    /// The saturation scenario: a push on the shank larger than the law's torque limit there.
+    pub saturation: SaturationConfig,
+    /// Simulated seconds per run.
+    pub duration_s: f64,
+}
+
+/// The scenario in which the drive's limit really acts: a patient pushing against the knee
+/// harder than the law may answer.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SaturationConfig {
+    /// The push on the shank, N·m (link side).
+    pub push_nm: f64,
+    /// When it starts, s.
+    pub start_s: f64,
+    /// How long it lasts, s.
+    pub duration_s: f64,
+    /// The law's torque limit in this scenario, N·m.
+    pub torque_limit_nm: f64,
+}
+
+impl ExperimentConfig {
+    /// The unmatched disturbance of the "unmatched" scenario.
+    pub fn unmatched(&self) -> Disturbance {
+        self.spasticity.disturbance()
+    }
+
+    /// The matched disturbance of the "matched" scenario.
+    pub fn matched(&self) -> Disturbance {
+        Disturbance::PaperProfile { amplitude: self.matched_amplitude_nm }
+    }
+
+    /// The push of the saturation scenario.
+    pub fn push(&self) -> Disturbance {
+        let s = &self.saturation;
+        Disturbance::Pulse { amplitude: s.push_nm, start: s.start_s, duration: s.duration_s }
+    }
 }
 
 /// Which law is active on a joint.
@@ -138,6 +185,9 @@ pub enum ControllerName {
     Smc,
     /// SOSMCC.
     Sosmcc,
+    /// Boundary-layer SMC.
+    #[serde(rename = "smc_bl")]
+    SmcBl,
 }
 
 impl From<ControllerKind> for ControllerName {
@@ -145,6 +195,7 @@ impl From<ControllerKind> for ControllerName {
         match c {
             ControllerKind::Pd => ControllerName::Pd,
             ControllerKind::Smc => ControllerName::Smc,
+            ControllerKind::SmcBl => ControllerName::SmcBl,
             ControllerKind::Sosmcc => ControllerName::Sosmcc,
         }
     }
@@ -155,6 +206,7 @@ impl From<ControllerName> for ControllerKind {
         match c {
             ControllerName::Pd => ControllerKind::Pd,
             ControllerName::Smc => ControllerKind::Smc,
+            ControllerName::SmcBl => ControllerKind::SmcBl,
             ControllerName::Sosmcc => ControllerKind::Sosmcc,
         }
     }
@@ -175,14 +227,30 @@ pub struct JointConfig {
     pub transfer_tau_s: f64,
     /// What the controller believes about the plant.
     pub model: ModelConfig,
+    /// What the controller believes about the drive.
+    pub actuator: ActuatorConfig,
     /// The safety limits the daemon enforces every cycle (docs/safety.md).
     pub limits: LimitsConfig,
     /// Cascade PD gains.
     pub pd: PdConfig,
     /// Conventional SMC gains.
     pub smc: SmcConfig,
+    /// Boundary-layer SMC gains.
+    pub smc_bl: SmcConfig,
     /// SOSMCC gains.
     pub sosmcc: SosmccConfig,
+}
+
+/// The drive between the torque request and the torque that acts, as the controller models it.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorConfig {
+    /// Control periods from writing a torque to the period the drive holds it.
+    pub delay_periods: u32,
+    /// The drive's torque resolution at the joint, N·m.
+    pub torque_quantum_nm: f64,
+    /// Time constant of the drive's current loop, s.
+    pub torque_lag_s: f64,
 }
 
 /// A joint's safety limits, in degrees at this edge (SI inside).
@@ -235,6 +303,8 @@ pub struct ModelConfig {
     pub stiffness: f64,
     /// M, kg·m² (without any load: the controller does not know the load).
     pub link_inertia: f64,
+    /// B, N·m·s/rad: not in any law, only in the gain checker's nominal loop.
+    pub motor_damping: f64,
 }
 
 /// Cascade PD gains (SI).
@@ -265,6 +335,9 @@ pub struct SmcConfig {
     pub omega_p: f64,
     /// Reaching gain k_s.
     pub k_s: f64,
+    /// Boundary layer φ in units of s (0 or absent: the conventional sign(s)).
+    #[serde(default)]
+    pub boundary_layer: f64,
     /// Velocity filter cut-off, rad/s.
     pub velocity_cutoff: f64,
 }
@@ -315,6 +388,21 @@ pub struct SosmccConfig {
     pub observer_unmatched: ObserverConfig,
     /// Matched observer (eq. 9).
     pub observer_matched: ObserverConfig,
+    /// The bounds the super-twisting conditions are checked with, measured on the scenarios.
+    pub design: DesignBounds,
+    /// Gain of the linear surface feedback u_m = −k_lin·s that replaces the super-twisting
+    /// term in the "observers only" ablation of `exod simulate`, 1/s.
+    pub ablation_k_lin: f64,
+}
+
+/// φ_max and the |s| bound of eqs. 24 and 29, as `exod check-gains --measure` found them.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DesignBounds {
+    /// φ_max of eq. 24, rad/s⁵.
+    pub phi_max: f64,
+    /// The largest |s| of the operating region (eq. 29), rad/s³.
+    pub s_max: f64,
 }
 
 /// A configuration error: where and what.
@@ -438,18 +526,41 @@ impl Config {
         for (k, v) in [
             ("experiments.load.mass", e.load.mass),
             ("experiments.load.distance", e.load.distance),
-            ("experiments.unmatched_amplitude_nm", e.unmatched_amplitude_nm),
+            ("experiments.spasticity.peak_nm", e.spasticity.peak_nm),
             ("experiments.matched_amplitude_nm", e.matched_amplitude_nm),
+            ("experiments.noisy_encoder_counts", e.noisy_encoder_counts),
+            ("experiments.saturation.push_nm", e.saturation.push_nm.abs()),
+            ("experiments.saturation.start_s", e.saturation.start_s),
+            ("experiments.saturation.duration_s", e.saturation.duration_s),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(k, "must be a finite number >= 0"));
             }
         }
+        for (k, v) in [
+            ("experiments.spasticity.velocity_scale_rad_s", e.spasticity.velocity_scale_rad_s),
+            ("experiments.gait_cycle_s", e.gait_cycle_s),
+            ("experiments.saturation.torque_limit_nm", e.saturation.torque_limit_nm),
+            ("experiments.duration_s", e.duration_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(k, "must be a finite number > 0"));
+            }
+        }
+        if !(e.mismatch.is_finite() && (0.0..0.9).contains(&e.mismatch)) {
+            return Err(bad("experiments.mismatch", "must be in [0, 0.9)"));
+        }
+        if !e.initial_offsets_deg.iter().all(|o| o.is_finite() && (0.0..=30.0).contains(o)) {
+            return Err(bad("experiments.initial_offsets_deg", "must be in [0, 30] deg"));
+        }
+        if e.duration_s > 3600.0 {
+            return Err(bad("experiments.duration_s", "must be at most 3600 s"));
+        }
         if self.joints.is_empty() || self.joints.len() > 6 {
             return Err(bad("joint", "there must be 1 to 6 [[joint]] tables"));
         }
         for (i, j) in self.joints.iter().enumerate() {
-            j.validate(i).map_err(|(k, m)| bad(&format!("joint[{i}].{k}"), &m))?;
+            j.validate(self.control_loop.control_dt()).map_err(|(k, m)| bad(&format!("joint[{i}].{k}"), &m))?;
         }
         Ok(())
     }
@@ -472,7 +583,9 @@ fn non_negative(key: &str, v: f64) -> Result<(), (String, String)> {
 }
 
 impl JointConfig {
-    fn validate(&self, _index: usize) -> Result<(), (String, String)> {
+    /// Every value of this joint, its limits and all four laws' gains (bounds and stability), as
+    /// exod accepts them: `Err((key, problem))`, the key relative to the joint.
+    pub fn validate(&self, dt: f64) -> Result<(), (String, String)> {
         positive("torque_limit_nm", self.torque_limit_nm)?;
         non_negative("transfer_tau_s", self.transfer_tau_s)?;
         let l = &self.limits;
@@ -509,21 +622,35 @@ impl JointConfig {
         positive("model.motor_inertia", self.model.motor_inertia)?;
         positive("model.stiffness", self.model.stiffness)?;
         positive("model.link_inertia", self.model.link_inertia)?;
-        let pd = &self.pd;
-        for (k, v) in [("pd.kp1", pd.kp1), ("pd.kd1", pd.kd1), ("pd.kp2", pd.kp2), ("pd.kd2", pd.kd2)] {
-            non_negative(k, v)?;
+        non_negative("model.motor_damping", self.model.motor_damping)?;
+        let a = &self.actuator;
+        if a.delay_periods > ActuatorModel::MAX_DELAY_PERIODS {
+            return Err((
+                "actuator.delay_periods".into(),
+                format!("must be at most {} (got {})", ActuatorModel::MAX_DELAY_PERIODS, a.delay_periods),
+            ));
         }
-        positive("pd.derivative_cutoff", pd.derivative_cutoff)?;
-        positive("smc.z", self.smc.z)?;
-        positive("smc.omega_p", self.smc.omega_p)?;
-        non_negative("smc.k_s", self.smc.k_s)?;
-        positive("smc.velocity_cutoff", self.smc.velocity_cutoff)?;
+        non_negative("actuator.torque_quantum_nm", a.torque_quantum_nm)?;
+        if !(a.torque_lag_s.is_finite() && (0.0..=0.1).contains(&a.torque_lag_s)) {
+            return Err(("actuator.torque_lag_s".into(), format!("must be in [0, 0.1] s (got {})", a.torque_lag_s)));
+        }
+        positive("pd.derivative_cutoff", self.pd.derivative_cutoff)?;
+        for (name, c) in [("smc", &self.smc), ("smc_bl", &self.smc_bl)] {
+            positive(&format!("{name}.z"), c.z)?;
+            positive(&format!("{name}.omega_p"), c.omega_p)?;
+            positive(&format!("{name}.velocity_cutoff"), c.velocity_cutoff)?;
+            non_negative(&format!("{name}.boundary_layer"), c.boundary_layer)?;
+        }
+        if self.smc.boundary_layer != 0.0 {
+            return Err(("smc.boundary_layer".into(), "the conventional SMC has none (use [joint.smc_bl])".into()));
+        }
+        if self.smc_bl.boundary_layer <= 0.0 {
+            return Err(("smc_bl.boundary_layer".into(), "must be > 0 (0 is the conventional SMC)".into()));
+        }
         let s = &self.sosmcc;
         positive("sosmcc.z", s.z)?;
         positive("sosmcc.omega_p", s.omega_p)?;
-        positive("sosmcc.k1", s.k1)?;
-        positive("sosmcc.k2", s.k2)?;
-        positive("sosmcc.k3", s.k3)?;
+        positive("sosmcc.ablation_k_lin", s.ablation_k_lin)?;
         for (name, o) in
             [("sosmcc.observer_unmatched", &s.observer_unmatched), ("sosmcc.observer_matched", &s.observer_matched)]
         {
@@ -551,7 +678,71 @@ impl JointConfig {
                 ));
             }
         }
+        for kind in ControllerKind::ALL {
+            if let Err(text) = self.check(kind, dt) {
+                return Err((config_section(kind).into(), text));
+            }
+        }
         Ok(())
+    }
+
+    /// The gain checker's report on this joint's gains for `kind` at period `dt` (exo-control's
+    /// bounds and stability conditions; SOSMCC with the configured design bounds).
+    pub fn report(&self, kind: ControllerKind, dt: f64) -> Result<GainReport, String> {
+        let plant = self.check_plant(dt);
+        Ok(match kind {
+            ControllerKind::Pd => check_pd(&self.pd_gains(), &plant),
+            ControllerKind::Smc => check_smc(&self.smc_gains(), &plant),
+            ControllerKind::SmcBl => check_smc(&self.smc_bl_gains(), &plant),
+            ControllerKind::Sosmcc => {
+                let d = &self.sosmcc.design;
+                let bounds = CheckBounds::measured(d.phi_max, d.s_max).map_err(|e| {
+                    format!(
+                        "design bounds {e:?} (phi_max = {}, s_max = {}): must be measured, positive numbers \
+                         (exod check-gains --measure); a zero bound makes eq. 24 or 29 hold trivially",
+                        d.phi_max, d.s_max
+                    )
+                })?;
+                check_sosmcc(&self.sosmcc_gains(), &bounds, &plant)
+            }
+        })
+    }
+
+    /// `Ok` if every binding condition of `kind`'s gains holds, else the first that fails, in
+    /// words with its value and bound.
+    pub fn check(&self, kind: ControllerKind, dt: f64) -> Result<(), String> {
+        let report = self.report(kind, dt)?;
+        match report.first_failure() {
+            None => Ok(()),
+            Some(c) if c.bound.is_nan() => Err(format!("{} fails: {}", c.source, c.requirement)),
+            Some(c) => {
+                Err(format!("{} fails: {} (value {:.6e}, bound {:.6e})", c.source, c.requirement, c.value, c.bound))
+            }
+        }
+    }
+
+    /// The nominal loop the checker linearises: the model, the actuator, the torque limit.
+    pub fn check_plant(&self, dt: f64) -> CheckPlant {
+        let m = &self.model;
+        CheckPlant {
+            inertia_motor: m.motor_inertia,
+            damping_motor: m.motor_damping,
+            stiffness: m.stiffness,
+            inertia_link: m.link_inertia,
+            dt,
+            actuator: self.actuator_model(),
+            torque_limit: self.torque_limit_nm,
+        }
+    }
+
+    /// The drive as the controllers model it.
+    pub fn actuator_model(&self) -> ActuatorModel {
+        let a = &self.actuator;
+        ActuatorModel {
+            delay_periods: a.delay_periods,
+            torque_quantum: a.torque_quantum_nm,
+            torque_lag: a.torque_lag_s,
+        }
     }
 
     /// The nominal model under `n`.
@@ -579,18 +770,29 @@ impl JointConfig {
             observer_unmatched: obs(&s.observer_unmatched),
             observer_matched: obs(&s.observer_matched),
             model: self.nominal(s.normalisation),
+            actuator: self.actuator_model(),
+            ablation: Default::default(),
+        }
+    }
+
+    fn smc_gains_of(&self, s: &SmcConfig) -> SmcGains {
+        SmcGains {
+            surface: SurfaceGains::from_poles(s.z, s.omega_p),
+            k_s: s.k_s,
+            boundary_layer: s.boundary_layer,
+            velocity_cutoff: s.velocity_cutoff,
+            model: self.nominal(s.normalisation),
         }
     }
 
     /// SMC gains as the control crate takes them.
     pub fn smc_gains(&self) -> SmcGains {
-        let s = &self.smc;
-        SmcGains {
-            surface: SurfaceGains::from_poles(s.z, s.omega_p),
-            k_s: s.k_s,
-            velocity_cutoff: s.velocity_cutoff,
-            model: self.nominal(s.normalisation),
-        }
+        self.smc_gains_of(&self.smc)
+    }
+
+    /// Boundary-layer SMC gains as the control crate takes them.
+    pub fn smc_bl_gains(&self) -> SmcGains {
+        self.smc_gains_of(&self.smc_bl)
     }
 
     /// PD gains as the control crate takes them.
@@ -604,8 +806,24 @@ impl JointConfig {
         match kind {
             ControllerKind::Pd => AnyController::Pd(CascadePd::new(self.pd_gains(), dt)),
             ControllerKind::Smc => AnyController::Smc(ConventionalSmc::new(self.smc_gains(), dt)),
+            ControllerKind::SmcBl => AnyController::SmcBl(ConventionalSmc::new(self.smc_bl_gains(), dt)),
             ControllerKind::Sosmcc => AnyController::Sosmcc(Sosmcc::new(self.sosmcc_gains(), dt)),
         }
+    }
+
+    /// SOSMCC with this joint's gains, for the observers that run whatever law is active.
+    pub fn observers(&self, dt: f64) -> Sosmcc {
+        Sosmcc::new(self.sosmcc_gains(), dt)
+    }
+}
+
+/// The config section of law `kind`'s gains.
+pub fn config_section(kind: ControllerKind) -> &'static str {
+    match kind {
+        ControllerKind::Pd => "pd",
+        ControllerKind::Smc => "smc",
+        ControllerKind::SmcBl => "smc_bl",
+        ControllerKind::Sosmcc => "sosmcc",
     }
 }
 

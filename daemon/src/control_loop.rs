@@ -71,6 +71,10 @@ pub struct RtReply {
 #[derive(Clone, Copy, Debug)]
 struct Joint {
     controller: JointController,
+    /// The trajectory `StartTrajectory` starts, and whether it is shifted to start where the
+    /// joint is (the daemon's default: no step in the reference).
+    template: Reference,
+    anchored: bool,
     trajectory: Reference,
     trajectory_start: f64,
     trajectory_active: bool,
@@ -171,6 +175,26 @@ impl<R: Rig> ControlLoop<R> {
     /// The torques last written, N·m.
     pub fn torques(&self) -> &[f64] {
         &self.torques
+    }
+
+    /// Joint `i`'s law output of the last cycle (before the loop's slew limit and stop ramps).
+    pub fn law_output(&self, i: usize) -> Option<&Output> {
+        self.joints.get(i).map(|j| &j.last)
+    }
+
+    /// Joint `i`'s controller (the active law and the background observers).
+    pub fn controller(&self, i: usize) -> Option<&JointController> {
+        self.joints.get(i).map(|j| &j.controller)
+    }
+
+    /// The trajectory the next `StartTrajectory` starts on joint `i`: `anchored`, it is shifted
+    /// to start where the joint is (no step in the reference); not, it starts as given (an
+    /// experiment that starts off the reference). Setup only, before the trajectory runs.
+    pub fn set_trajectory(&mut self, i: usize, reference: Reference, anchored: bool) {
+        if let Some(j) = self.joints.get_mut(i) {
+            j.template = reference;
+            j.anchored = anchored;
+        }
     }
 
     fn time(&self) -> f64 {
@@ -330,7 +354,14 @@ impl<R: Rig> ControlLoop<R> {
                 let r = self.reference(i);
                 let old = self.joints[i].controller.law().kind();
                 let m = Measurement { torque_applied: self.joints[i].torque, ..m };
-                self.joints[i].controller.switch_to(law, &m, &r);
+                let stored = gain.is_some() && law.kind() != old;
+                if stored {
+                    // New gains for a law that is not running: kept for the switch to it (the
+                    // background observers take SOSMCC's at once).
+                    self.joints[i].controller.store_inactive(&law);
+                } else {
+                    self.joints[i].controller.switch_to(law, &m, &r);
+                }
                 match gain {
                     Some((id, was, now)) => {
                         self.event(sink, EventKind::ParameterChanged, joint, id as u32, (was, now), &req.origin)
@@ -344,7 +375,11 @@ impl<R: Rig> ControlLoop<R> {
                         &req.origin,
                     ),
                 }
-                ok("applied")
+                if stored {
+                    ok(not_active_text(law.kind()))
+                } else {
+                    ok("applied")
+                }
             }
             RtCommand::StartTrajectory => {
                 if self.mode != DaemonMode::Enabled {
@@ -355,7 +390,7 @@ impl<R: Rig> ControlLoop<R> {
                     let q = self.readings[i].q;
                     let j = &mut self.joints[i];
                     if !j.trajectory_active {
-                        j.trajectory = Reference::paper_knee().starting_at(q);
+                        j.trajectory = if j.anchored { j.template.starting_at(q) } else { j.template };
                         j.trajectory_start = t;
                         j.trajectory_active = true;
                     }
@@ -545,11 +580,26 @@ impl<R: Rig> ControlLoop<R> {
     }
 }
 
+/// The reply to new gains for a law that is not active (static: built off the real-time path).
+fn not_active_text(k: ControllerKind) -> &'static str {
+    match k {
+        ControllerKind::Pd => "stored: pd is not the active law; its gains apply when you switch to it",
+        ControllerKind::Smc => "stored: smc is not the active law; its gains apply when you switch to it",
+        ControllerKind::SmcBl => "stored: smc_bl is not the active law; its gains apply when you switch to it",
+        ControllerKind::Sosmcc => {
+            "stored: sosmcc is not the active law; its observers run with them now, the law when you switch to it"
+        }
+    }
+}
+
 impl Joint {
     fn new(j: &JointConfig, dt: f64) -> Self {
         let law = j.build(j.controller.into(), dt);
         Self {
-            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s),
+            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s)
+                .with_observers(j.observers(dt)),
+            template: Reference::paper_knee(),
+            anchored: true,
             trajectory: Reference::paper_knee(),
             trajectory_start: 0.0,
             trajectory_active: false,
@@ -565,6 +615,7 @@ pub fn wire(k: ControllerKind) -> u8 {
     match k {
         ControllerKind::Pd => ipc::Controller::Pd.to_raw(),
         ControllerKind::Smc => ipc::Controller::Smc.to_raw(),
+        ControllerKind::SmcBl => ipc::Controller::SmcBl.to_raw(),
         ControllerKind::Sosmcc => ipc::Controller::Sosmcc.to_raw(),
     }
 }

@@ -5,41 +5,49 @@
 
 use crate::config::{Config, JointConfig};
 use crate::control_loop::RtCommand;
-use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
 
-/// Bounds a gain must lie in to be accepted over IPC (beyond being finite).
-fn gain_bounds(id: GainId) -> (f64, f64) {
+/// The law whose parameter `id` is, given the active law: the surface of the active
+/// sliding-mode law (SOSMCC's when a baseline without one runs), the reaching gain of the
+/// active SMC (the conventional one's otherwise), every other gain of its one law.
+pub fn gain_owner(id: GainId, active: ControllerKind) -> ControllerKind {
+    use ControllerKind::*;
     match id {
-        GainId::K1 | GainId::K2 => (1e-6, 1e7),
-        GainId::K3 => (1e-6, 1e3),
-        GainId::SurfaceZ | GainId::SurfaceOmegaP => (1e-3, 5e3),
-        GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => (1e-3, 1e3),
-        GainId::Kp1 => (0.0, 1e3),
-        GainId::Kd1 => (0.0, 10.0),
-        GainId::Kp2 => (0.0, 1e4),
-        GainId::Kd2 => (0.0, 1e3),
-        GainId::Ks => (0.0, 1e10),
+        GainId::K1 | GainId::K2 | GainId::K3 | GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => Sosmcc,
+        GainId::SurfaceZ | GainId::SurfaceOmegaP => match active {
+            Smc | SmcBl => active,
+            _ => Sosmcc,
+        },
+        GainId::Kp1 | GainId::Kd1 | GainId::Kp2 | GainId::Kd2 => Pd,
+        GainId::Ks => match active {
+            SmcBl => SmcBl,
+            _ => Smc,
+        },
+        GainId::BoundaryLayer => SmcBl,
     }
 }
 
-/// Apply `id = value` to a joint's configuration; returns the old value.
-fn set_gain(j: &mut JointConfig, id: GainId, value: f64) -> f64 {
+/// Apply `id = value` to law `owner`'s gains in a joint's configuration; returns the old value.
+fn set_gain(j: &mut JointConfig, id: GainId, owner: ControllerKind, value: f64) -> f64 {
+    let smc = if owner == ControllerKind::SmcBl { &mut j.smc_bl } else { &mut j.smc };
     let slot = match id {
         GainId::K1 => &mut j.sosmcc.k1,
         GainId::K2 => &mut j.sosmcc.k2,
         GainId::K3 => &mut j.sosmcc.k3,
-        GainId::SurfaceZ => &mut j.sosmcc.z,
-        GainId::SurfaceOmegaP => &mut j.sosmcc.omega_p,
+        GainId::SurfaceZ if owner == ControllerKind::Sosmcc => &mut j.sosmcc.z,
+        GainId::SurfaceOmegaP if owner == ControllerKind::Sosmcc => &mut j.sosmcc.omega_p,
+        GainId::SurfaceZ => &mut smc.z,
+        GainId::SurfaceOmegaP => &mut smc.omega_p,
         GainId::ObserverBandwidth1 => &mut j.sosmcc.observer_unmatched.bandwidth,
         GainId::ObserverBandwidth2 => &mut j.sosmcc.observer_matched.bandwidth,
         GainId::Kp1 => &mut j.pd.kp1,
         GainId::Kd1 => &mut j.pd.kd1,
         GainId::Kp2 => &mut j.pd.kp2,
         GainId::Kd2 => &mut j.pd.kd2,
-        GainId::Ks => &mut j.smc.k_s,
+        GainId::Ks => &mut smc.k_s,
+        GainId::BoundaryLayer => &mut j.smc_bl.boundary_layer,
     };
     std::mem::replace(slot, value)
 }
@@ -220,6 +228,7 @@ impl CommandDesk {
                 let kind = match cmd.controller() {
                     Ok(ipc::Controller::Pd) => ControllerKind::Pd,
                     Ok(ipc::Controller::Smc) => ControllerKind::Smc,
+                    Ok(ipc::Controller::SmcBl) => ControllerKind::SmcBl,
                     Ok(ipc::Controller::Sosmcc) => ControllerKind::Sosmcc,
                     Err(e) => return Decision::Reject(ReasonCode::UnknownCommand, e.to_string()),
                 };
@@ -238,7 +247,9 @@ impl CommandDesk {
                     return Decision::Reject(ReasonCode::OutOfBounds, "no gains given".into());
                 }
                 let mut next = self.joints[j].clone();
+                let active = self.active[j];
                 let mut changed = None;
+                let mut owner = None;
                 for g in cmd.gains() {
                     let id = match g.id() {
                         Ok(id) => id,
@@ -250,26 +261,37 @@ impl CommandDesk {
                             format!("{} = {} is not a finite number", id.name(), g.value),
                         );
                     }
-                    let (lo, hi) = gain_bounds(id);
-                    if g.value < lo || g.value > hi {
+                    let law = gain_owner(id, active);
+                    if owner.is_some_and(|o| o != law) {
                         return Decision::Reject(
                             ReasonCode::OutOfBounds,
-                            format!("{} = {} is outside [{lo}, {hi}]", id.name(), g.value),
+                            format!(
+                                "{} is a gain of {}, the others of {}: one law per command",
+                                id.name(),
+                                law.name(),
+                                owner.map_or("", |o: ControllerKind| o.name())
+                            ),
                         );
                     }
-                    let old = set_gain(&mut next, id, g.value);
+                    owner = Some(law);
+                    let old = set_gain(&mut next, id, law, g.value);
                     changed = Some((id.to_raw(), old, g.value));
                 }
-                let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
-                if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
-                    return Decision::Reject(
-                        ReasonCode::GainCheckFailed,
-                        format!("{} fails: {}", c.source, c.requirement),
-                    );
+                let Some(kind) = owner else {
+                    return Decision::Reject(ReasonCode::OutOfBounds, "no gains given".into());
+                };
+                // Every law's gains go through exo-control's checker before they apply: the
+                // documented bounds, and stability on the nominal model.
+                if let Err(text) = next.check(kind, self.period) {
+                    let reason =
+                        if text.starts_with("bounds") { ReasonCode::OutOfBounds } else { ReasonCode::GainCheckFailed };
+                    return Decision::Reject(reason, format!("{} gains: {text}", kind.name()));
                 }
-                let kind = self.active[j];
+                if let Err((key, text)) = next.validate(self.period) {
+                    return Decision::Reject(ReasonCode::OutOfBounds, format!("{key}: {text}"));
+                }
                 let law = next.build(kind, self.period);
-                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind)))
+                Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, active)))
             }
         }
     }

@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod control_loop;
+pub mod design;
 pub mod desk;
 pub mod report;
 pub mod rt;

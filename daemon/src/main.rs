@@ -5,10 +5,10 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
-use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::simulate::{self, controller_name, RunSpec, Scenario};
+use exo_daemon::design;
+use exo_daemon::simulate::{self, controller_name, Law, RunSpec, Scenario};
 use std::path::PathBuf;
 
 // Every thread counts its heap allocations: the control thread publishes that it makes none.
@@ -24,10 +24,21 @@ struct Cli {
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum ScenarioArg {
+    /// The paper's reference, nominal (and ±30 %, noisy encoder).
     NoLoad,
+    /// A load at the end of the shank.
     Load,
+    /// A patient's velocity-dependent resistance (link side).
     Unmatched,
+    /// The paper's matched disturbance profile.
     Matched,
+    /// Starting off the reference by each of `[experiments] initial_offsets_deg`.
+    Offset,
+    /// The gait-like trajectory.
+    Gait,
+    /// A push the torque limit cannot match.
+    Saturation,
+    /// Every scenario.
     All,
 }
 
@@ -35,7 +46,9 @@ enum ScenarioArg {
 enum ControllerArg {
     Pd,
     Smc,
+    SmcBl,
     Sosmcc,
+    /// Every law, SOSMCC's ablations and the paper's verbatim SOSMCC gains.
     All,
 }
 
@@ -56,7 +69,8 @@ enum Command {
         #[arg(long)]
         no_rt: bool,
     },
-    /// Run the paper's experiments offline on the simulated knee (virtual clock).
+    /// The paper's experiments and the ones that test its claims, offline on the simulated knee
+    /// (virtual clock): summary.json (runs and claims), report.md, a CSV and an SVG per run.
     Simulate {
         /// Scenario.
         #[arg(long, value_enum, default_value = "all")]
@@ -64,12 +78,9 @@ enum Command {
         /// Controller.
         #[arg(long, value_enum, default_value = "all")]
         controller: ControllerArg,
-        /// Simulated seconds per run.
-        #[arg(long, default_value_t = 30.0)]
-        duration: f64,
-        /// Plant J, K, B off from the controller's nominal values by this fraction (e.g. 0.3).
-        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-        mismatch: f64,
+        /// Simulated seconds per run (default: `[experiments] duration_s`).
+        #[arg(long)]
+        duration: Option<f64>,
         /// Configuration file (default: the built-in one, = config/exod.toml).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -77,32 +88,39 @@ enum Command {
         #[arg(long, default_value = "sim-out")]
         out: PathBuf,
         /// Also run PD and SMC with the paper's verbatim gains (SOSMCC's verbatim variants
-        /// always run).
+        /// run with `--controller all` or `sosmcc`).
         #[arg(long)]
         paper_baselines: bool,
     },
-    /// Check SOSMCC gains against eqs. 24, 25, 29 and Lemma 2 (exit 3 if any fails).
+    /// Check every law's gains: the bounds, stability on the nominal model, and SOSMCC's
+    /// eqs. 24, 25, 29 with the measured bounds they need. Exit 3 if exod would refuse them,
+    /// 4 if it admits them but the paper's proof (eq. 24 against φ_max) does not cover them.
     CheckGains {
-        /// Configuration file whose joints' SOSMCC gains are checked.
+        /// Configuration file whose joints' gains are checked.
         #[arg(long, conflicts_with = "paper")]
         config: Option<PathBuf>,
-        /// Check the paper's verbatim gains instead (k1 = 15, k2 = 24, k3 = 1, its λ).
+        /// Check the paper's verbatim SOSMCC gains instead (k1 = 15, k2 = 24, k3 = 1, its λ).
         #[arg(long)]
         paper: bool,
-        /// φ_max of eq. 24: bound on the perturbation's derivative.
-        #[arg(long, default_value_t = 0.0)]
-        phi_max: f64,
-        /// Largest |s| of the operating region, for eq. 29.
-        #[arg(long, default_value_t = 1.0)]
-        s_max: f64,
+        /// φ_max of eq. 24 (default: the configured, measured `design.phi_max`).
+        #[arg(long)]
+        phi_max: Option<f64>,
+        /// Largest |s| of the operating region, for eq. 29 (default: `design.s_max`).
+        #[arg(long)]
+        s_max: Option<f64>,
+        /// Measure φ_max and the |s| bound on the scenarios first (SOSMCC runs of the suite)
+        /// and check with those; fails if the configured bounds understate them.
+        #[arg(long)]
+        measure: bool,
     },
-    /// Equal-effort grid search of one law's gains (256 points, worst RMS over the scenarios).
+    /// Equal-effort grid search of one law's gains (~250 points, worst RMS over the paper's
+    /// scenarios, nominal, ±30 % and with the noisy encoder).
     Tune {
         /// Which law.
         #[arg(long, value_enum)]
         controller: ControllerArg,
         /// Simulated seconds per run.
-        #[arg(long, default_value_t = 20.0)]
+        #[arg(long, default_value_t = 12.0)]
         duration: f64,
         /// How many of the best points to print.
         #[arg(long, default_value_t = 10)]
@@ -124,18 +142,22 @@ fn kinds(c: ControllerArg) -> Vec<ControllerKind> {
     match c {
         ControllerArg::Pd => vec![ControllerKind::Pd],
         ControllerArg::Smc => vec![ControllerKind::Smc],
+        ControllerArg::SmcBl => vec![ControllerKind::SmcBl],
         ControllerArg::Sosmcc => vec![ControllerKind::Sosmcc],
-        ControllerArg::All => vec![ControllerKind::Pd, ControllerKind::Smc, ControllerKind::Sosmcc],
+        ControllerArg::All => ControllerKind::ALL.to_vec(),
     }
 }
 
-fn scenarios(s: ScenarioArg) -> Vec<Scenario> {
+fn wanted(s: ScenarioArg, scenario: &Scenario) -> bool {
     match s {
-        ScenarioArg::NoLoad => vec![Scenario::NoLoad],
-        ScenarioArg::Load => vec![Scenario::Load],
-        ScenarioArg::Unmatched => vec![Scenario::Unmatched],
-        ScenarioArg::Matched => vec![Scenario::Matched],
-        ScenarioArg::All => Scenario::ALL.to_vec(),
+        ScenarioArg::All => true,
+        ScenarioArg::NoLoad => *scenario == Scenario::NoLoad,
+        ScenarioArg::Load => *scenario == Scenario::Load,
+        ScenarioArg::Unmatched => *scenario == Scenario::Unmatched,
+        ScenarioArg::Matched => *scenario == Scenario::Matched,
+        ScenarioArg::Offset => matches!(scenario, Scenario::Offset(_)),
+        ScenarioArg::Gait => *scenario == Scenario::Gait,
+        ScenarioArg::Saturation => *scenario == Scenario::Saturation,
     }
 }
 
@@ -178,104 +200,139 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Command::Simulate { scenario, controller, duration, mismatch, config, out, paper_baselines } => {
+        Command::Simulate { scenario, controller, duration, config, out, paper_baselines } => {
+            let cfg = load_config(&config)?;
+            let duration = duration.unwrap_or(cfg.experiments.duration_s);
             if !(duration.is_finite() && duration > 0.0 && duration <= 3600.0) {
                 bail!("--duration must be in (0, 3600] s, got {duration}");
             }
-            if !(mismatch.is_finite() && mismatch > -0.9 && mismatch < 10.0) {
-                bail!("--mismatch must be in (-0.9, 10), got {mismatch}");
-            }
-            let cfg = load_config(&config)?;
             let joint = &cfg.joints[0];
-            let mut jobs = Vec::new();
-            for &s in &scenarios(scenario) {
-                for &k in &kinds(controller) {
-                    jobs.push((
-                        controller_name(k).to_string(),
-                        joint.clone(),
-                        RunSpec { scenario: s, kind: k, duration, mismatch },
-                    ));
+            let mut laws: Vec<Law> = kinds(controller).into_iter().map(|k| Law::of(k, joint)).collect();
+            if matches!(controller, ControllerArg::All | ControllerArg::Sosmcc) {
+                laws.extend(simulate::ablations(joint));
+            }
+            let mut specs = Vec::new();
+            for (s, v) in simulate::suite(&cfg).into_iter().filter(|(s, _)| wanted(scenario, s)) {
+                for law in &laws {
+                    specs.push(RunSpec { scenario: s, variation: v, law: law.clone(), duration });
                 }
             }
-            let main_runs = jobs.len();
-            for &s in &scenarios(scenario) {
-                for (label, k, j) in simulate::paper_variants(joint) {
-                    if kinds(controller).contains(&k) && (k == ControllerKind::Sosmcc || paper_baselines) {
-                        jobs.push((label.to_string(), j, RunSpec { scenario: s, kind: k, duration, mismatch }));
+            // The paper's verbatim gains on its own scenarios, nominal.
+            for law in simulate::paper_variants(joint) {
+                let ours = kinds(controller).contains(&law.kind);
+                if ours && (law.kind == ControllerKind::Sosmcc || paper_baselines) {
+                    for s in Scenario::PAPER.into_iter().filter(|s| wanted(scenario, s)) {
+                        specs.push(RunSpec {
+                            scenario: s,
+                            variation: simulate::Variation::Nominal,
+                            law: law.clone(),
+                            duration,
+                        });
                     }
                 }
             }
-            let runs = simulate::run_all(&cfg, &jobs, threads());
+            let runs = simulate::run_all(&cfg, &specs, threads());
+            let scaling = if scenario == ScenarioArg::All && controller == ControllerArg::All {
+                simulate::band_scaling(&cfg, threads())
+            } else {
+                Vec::new()
+            };
+            let dt = cfg.control_loop.control_dt();
+            let band = design::predicted_band(joint, dt);
+            let claims = exo_daemon::report::claims(&runs, band, &scaling);
+            let notes = exo_daemon::report::DesignNotes {
+                check_gains: design::check_text(&cfg, None).0,
+                measured: (scenario == ScenarioArg::All).then(|| design::measure_bounds(&runs, joint)).flatten(),
+                band,
+            };
             std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-            exo_daemon::report::write_outputs(&out, &runs[..main_runs], &runs[main_runs..], &cfg, mismatch)?;
-            for r in &runs[..main_runs] {
+            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            exo_daemon::report::write_outputs(&out, &runs, &scaling, &claims, &notes, &command)?;
+            for r in &runs {
                 let s = &r.summary;
                 println!(
-                    "{:<10} {:<7} rms {:7.3}°  max {:7.3}°  conv {:5.2} s  tv {:9.2} N·m/s",
+                    "{:<26} {:<24} rms {:7.3}°  max>2s {:7.3}°  conv {:>6}  tv {:9.1} N·m/s  |s|p99 {:>9}  sta {:>6}  limited {:5.1} %{}",
                     s.scenario,
                     s.controller,
                     s.rms_error_deg,
-                    s.max_abs_error_deg,
-                    s.convergence_time_s,
-                    s.control_tv_nm_per_s
+                    s.max_error_after_2s_deg,
+                    s.convergence_s.map_or("never".into(), |c| format!("{c:.2} s")),
+                    s.control_tv_nm_s,
+                    s.s_abs_p99.map_or("-".into(), |v| format!("{v:.3e}")),
+                    s.sta_torque_share.map_or("-".into(), |v| format!("{v:.4}")),
+                    100.0 * r.limited_periods as f64 / r.samples.len().max(1) as f64,
+                    s.safety_fault.as_ref().map_or(String::new(), |f| format!("  FAULT {f}"))
                 );
+            }
+            if !claims.is_empty() {
+                println!("claims:");
+                for c in &claims {
+                    println!("  [{}] {}: {}", if c.holds { "holds" } else { "FAILS" }, c.claim, c.measured);
+                }
             }
             println!("wrote {}", out.join("report.md").display());
             Ok(())
         }
-        Command::CheckGains { config, paper, phi_max, s_max } => {
-            let gains: Vec<(String, _)> = if paper {
-                vec![("paper (section 5)".into(), exo_control::sosmcc::SosmccGains::paper(2.2e-3))]
-            } else {
-                let cfg = load_config(&config)?;
-                cfg.joints.iter().map(|j| (format!("joint {:?}", j.name), j.sosmcc_gains())).collect()
-            };
-            let bounds = CheckBounds { phi_max, s_max };
-            let mut all = true;
-            for (name, g) in &gains {
-                let report = check_sosmcc(g, &bounds);
-                let st = g.super_twisting;
-                println!(
-                    "SOSMCC gains of {name}: k1 = {}, k2 = {}, k3 = {} (phi_max = {phi_max}, |s| <= {s_max})",
-                    st.k1, st.k2, st.k3
-                );
-                for c in &report.conditions {
-                    let verdict = if c.holds { "holds" } else { "FAILS" };
-                    if c.bound.is_nan() {
-                        println!("  {verdict:5}  {:28} {}", c.source, c.requirement);
-                    } else {
-                        println!(
-                            "  {verdict:5}  {:28} {}: value {} vs bound {:.4}",
-                            c.source, c.requirement, c.value, c.bound
-                        );
-                    }
+        Command::CheckGains { config, paper, phi_max, s_max, measure } => {
+            let cfg = load_config(&config)?;
+            let measured = if measure {
+                let m = design::measure_on_suite(&cfg, threads());
+                if let Some((phi, s)) = m {
+                    println!("measured on the scenarios: phi_max = {phi:.4e} rad/s^5, |s| <= {s:.4e} rad/s^3");
                 }
-                all &= report.all_hold();
+                m
+            } else {
+                None
+            };
+            let bounds = match (phi_max, s_max, measured) {
+                (Some(p), Some(s), _) => Some((p, s)),
+                (None, None, m) => m,
+                (p, s, m) => {
+                    let (mp, ms) =
+                        m.unwrap_or((cfg.joints[0].sosmcc.design.phi_max, cfg.joints[0].sosmcc.design.s_max));
+                    Some((p.unwrap_or(mp), s.unwrap_or(ms)))
+                }
+            };
+            let (text, all) =
+                if paper { design::check_paper_text(&cfg, bounds) } else { design::check_text(&cfg, bounds) };
+            print!("{text}");
+            let understated = match (measured, paper) {
+                (Some((p, s)), false) => {
+                    cfg.joints.iter().any(|j| j.sosmcc.design.phi_max < p || j.sosmcc.design.s_max < s)
+                }
+                _ => false,
+            };
+            if understated {
+                println!("the configured design bounds understate the measured ones: raise [joint.sosmcc] design");
             }
-            if all {
+            if !all.admitted || understated {
+                println!("some conditions fail: exod refuses these gains");
+                std::process::exit(3)
+            } else if !all.proven {
+                println!("the gains are admitted, but the paper's stability proof does not cover them (eq. 24)");
+                std::process::exit(4)
+            } else {
                 println!("all conditions hold");
                 Ok(())
-            } else {
-                println!("some conditions fail");
-                std::process::exit(3)
             }
         }
         Command::Tune { controller, duration, top, config } => {
             let cfg = load_config(&config)?;
             for k in kinds(controller) {
                 let found = exo_daemon::tune::search(&cfg, k, duration, threads());
-                println!("{}: {} points, criterion = worst RMS error over no-load, load, unmatched, matched ({duration} s each)", controller_name(k), found.len());
+                println!(
+                    "{}: {} points, criterion = worst RMS error over the paper's scenarios, nominal, J,K,B +-30 % and noisy encoder ({duration} s each)",
+                    controller_name(k),
+                    found.len()
+                );
                 for c in found.iter().take(top) {
                     println!(
-                        "  worst {:8.4}°  [{:.4} {:.4} {:.4} {:.4}]  TV {:9.1} N·m/s  {}{}",
+                        "  worst {:8.4}° ({:<24})  TV {:9.1} N·m/s  {}{}",
                         c.score,
-                        c.rms_deg[0],
-                        c.rms_deg[1],
-                        c.rms_deg[2],
-                        c.rms_deg[3],
+                        c.worst_at,
                         c.tv_max,
                         c.label,
-                        c.fault.as_ref().map_or(String::new(), |f| format!("  FAULT {f}"))
+                        c.refused.as_ref().map_or(String::new(), |f| format!("  REFUSED {f}"))
                     );
                 }
             }

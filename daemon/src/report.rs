@@ -1,17 +1,13 @@
-//! What `exod simulate` writes: `summary.json`, one CSV and one SVG (the paper's three panels)
-//! per run, and `report.md` setting the paper's claims beside what we measured.
+//! What `exod simulate` writes: `summary.json` (every run's figures and the claims table), one
+//! CSV and one SVG (the paper's three panels) per run, and `report.md` setting the paper's
+//! claims beside what we measured.
 
-use crate::simulate::{Run, RunSummary};
+use crate::simulate::{BandPoint, Run, RunSummary};
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;
 
 const DEG: f64 = 180.0 / core::f64::consts::PI;
-
-/// The file stem of a run: `<scenario>_<controller>`.
-pub fn stem(s: &RunSummary) -> String {
-    format!("{}_{}", s.scenario, s.controller)
-}
 
 /// Append `x` with `decimals` fractional digits (≤ 9) to `out`. Float formatting through
 /// `core::fmt` is most of the cost of 30 000-row CSVs; fixed point through integers is ~5×
@@ -46,13 +42,13 @@ pub fn write_csv(path: &Path, run: &Run) -> std::io::Result<()> {
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
     writeln!(
         w,
-        "t_s,q_r_deg,q_deg,theta_deg,e_deg,tau_nm,s,u_m,z_m,x2_hat,x4_hat,z0_hat,z1_hat,eta0_hat,d1_true,d2_true"
+        "t_s,q_r_deg,q_deg,theta_deg,e_deg,tau_nm,s,u_m,z_m,x2_hat,x4_hat,z0_hat,z1_hat,eta0_hat,d1_true,d2_true,sta_torque_nm"
     )?;
     let mut line = String::with_capacity(256);
     for s in &run.samples {
         let t = &s.terms;
         line.clear();
-        let fields: [(f64, u32); 16] = [
+        let fields: [(f64, u32); 17] = [
             (s.t, 3),
             (s.q_r * DEG, 5),
             (s.q * DEG, 5),
@@ -69,6 +65,7 @@ pub fn write_csv(path: &Path, run: &Run) -> std::io::Result<()> {
             (t.eta0_hat, 4),
             (s.d1, 4),
             (s.d2, 4),
+            (t.sta_torque, 6),
         ];
         for (i, (v, d)) in fields.into_iter().enumerate() {
             if i > 0 {
@@ -199,7 +196,7 @@ pub fn write_svg(path: &Path, run: &Run) -> std::io::Result<()> {
     let _ = writeln!(
         out,
         r#"<rect width="100%" height="100%" fill="white"/><text x="10" y="20" font-size="15">{} — {} (rms {:.3}°, max after 2 s {:.3}°)</text>"#,
-        s.controller, s.scenario, s.rms_error_deg, s.max_abs_error_after_2s_deg
+        s.controller, s.scenario, s.rms_error_deg, s.max_error_after_2s_deg
     );
     for (i, p) in panels.iter().enumerate() {
         panel_svg(&mut out, p, 0.0, 30.0 + h * i as f64, w, h, t_max);
@@ -208,59 +205,175 @@ pub fn write_svg(path: &Path, run: &Run) -> std::io::Result<()> {
     std::fs::write(path, out)
 }
 
-fn table(out: &mut String, runs: &[Run]) {
-    out.push_str("| scenario | controller | rms error (°) | max error (°) | max after 2 s (°) | convergence (s) | control TV (N·m/s) | rms torque (N·m) | d1 est. rms err (rad/s²) | d2 est. rms err (rad/s²) | safety fault |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
-    let opt = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
-    for r in runs {
-        let s = &r.summary;
-        let _ = writeln!(
-            out,
-            "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.2} | {:.3} | {} | {} | {} |",
-            s.scenario,
-            s.controller,
-            s.rms_error_deg,
-            s.max_abs_error_deg,
-            s.max_abs_error_after_2s_deg,
-            s.convergence_time_s,
-            s.control_tv_nm_per_s,
-            s.rms_torque_nm,
-            opt(s.d1_estimate_rms_error),
-            opt(s.d2_estimate_rms_error),
-            s.fault.as_deref().unwrap_or("none")
-        );
-    }
-}
-
-/// How long q stays within `band_deg` of its maximum around the first reference peak
-/// (t = 2π s), s: the "flat top". The reference itself dwells 2·√(band/2.5) s there.
-pub fn flat_top_s(run: &Run, band_deg: f64) -> Option<f64> {
-    let window: Vec<_> = run.samples.iter().filter(|s| (s.t - 2.0 * core::f64::consts::PI).abs() < 2.0).collect();
-    let peak = window.iter().map(|s| s.q).fold(f64::NEG_INFINITY, f64::max);
-    if !peak.is_finite() {
-        return None;
-    }
-    let near: Vec<_> = window.iter().filter(|s| (peak - s.q) * DEG <= band_deg).collect();
-    Some(near.last()?.t - near.first()?.t)
+/// One line of the claims table: what is claimed, whether the runs bear it out, and the
+/// figures that decide it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Claim {
+    /// The claim.
+    pub claim: String,
+    /// Whether it holds on the runs.
+    pub holds: bool,
+    /// What was measured.
+    pub measured: String,
 }
 
 fn find<'a>(runs: &'a [Run], scenario: &str, controller: &str) -> Option<&'a RunSummary> {
     runs.iter().map(|r| &r.summary).find(|s| s.scenario == scenario && s.controller == controller)
 }
 
-/// Write summary.json, variants.json, a CSV and an SVG per run, and report.md into `dir`.
+/// The baselines a claim compares SOSMCC with.
+pub const BASELINES: [&str; 3] = ["pd", "smc", "smc_bl"];
+
+/// The claims table from the runs (issue 14's goals), never typed: each line is computed here
+/// from the summaries. `band` is the theory's |s| band for the configured SOSMCC at the
+/// configured step; `scaling` the band study.
+pub fn claims(runs: &[Run], band: f64, scaling: &[BandPoint]) -> Vec<Claim> {
+    let mut out = Vec::new();
+    let sums: Vec<&RunSummary> = runs.iter().map(|r| &r.summary).collect();
+    // 1. RMS ratio in every disturbance scenario, every variation.
+    let disturbed =
+        |sc: &str| ["load", "unmatched", "matched"].iter().any(|d| sc == *d || sc.starts_with(&format!("{d}/")));
+    let mut worst: Option<(f64, String)> = None;
+    let mut missing = Vec::new();
+    for s in sums.iter().filter(|s| s.controller == "sosmcc" && disturbed(&s.scenario)) {
+        let best = BASELINES
+            .iter()
+            .filter_map(|b| find(runs, &s.scenario, b))
+            .filter(|b| b.safety_fault.is_none())
+            .map(|b| b.rms_error_deg)
+            .fold(f64::INFINITY, f64::min);
+        if !best.is_finite() {
+            missing.push(s.scenario.clone());
+            continue;
+        }
+        let ratio = if s.safety_fault.is_some() { f64::INFINITY } else { s.rms_error_deg / best.max(1e-12) };
+        if worst.as_ref().is_none_or(|(w, _)| ratio > *w) {
+            worst = Some((ratio, s.scenario.clone()));
+        }
+    }
+    if let Some((w, at)) = worst {
+        out.push(Claim {
+            claim: "SOSMCC RMS error / best baseline's <= 0.5 in every disturbance scenario (load, unmatched, matched; nominal, J,K,B +-30 %, noisy encoder)".into(),
+            holds: w <= 0.5,
+            measured: format!("worst ratio {w:.3} ({at}){}", if missing.is_empty() { String::new() } else { format!("; no fault-free baseline in {}", missing.join(", ")) }),
+        });
+    }
+    // 2. Convergence from the smaller offset.
+    if let Some(s) = sums
+        .iter()
+        .filter(|s| s.controller == "sosmcc" && s.initial_offset_deg > 0.0)
+        .min_by(|a, b| a.initial_offset_deg.total_cmp(&b.initial_offset_deg))
+    {
+        out.push(Claim {
+            claim: format!(
+                "SOSMCC converges from {}° off the reference within 0.6 s (|e| < 0.5° from then on)",
+                s.initial_offset_deg
+            ),
+            holds: s.convergence_s.is_some_and(|c| c <= 0.6) && s.safety_fault.is_none(),
+            measured: match s.convergence_s {
+                Some(c) => {
+                    format!("{c:.3} s{}", s.safety_fault.as_ref().map_or(String::new(), |f| format!(" (fault: {f})")))
+                }
+                None => "never".into(),
+            },
+        });
+    }
+    // 3. Chattering: control TV SOSMCC / SMC over the paper's nominal scenarios.
+    let mut tv_worst: Option<(f64, String)> = None;
+    for sc in ["no-load", "load", "unmatched", "matched"] {
+        if let (Some(sos), Some(smc)) = (find(runs, sc, "sosmcc"), find(runs, sc, "smc")) {
+            let r = sos.control_tv_nm_s / smc.control_tv_nm_s.max(1e-12);
+            if tv_worst.as_ref().is_none_or(|(w, _)| r > *w) {
+                tv_worst = Some((r, sc.into()));
+            }
+        }
+    }
+    if let Some((w, at)) = tv_worst {
+        out.push(Claim {
+            claim: "control total variation SOSMCC / SMC <= 0.3 (paper's scenarios, nominal)".into(),
+            holds: w <= 0.3,
+            measured: format!("worst {w:.3} ({at})"),
+        });
+    }
+    // 4. |s| within the predicted band.
+    if let Some(s) = find(runs, "no-load", "sosmcc") {
+        let p99 = s.s_abs_p99.unwrap_or(f64::NAN);
+        out.push(Claim {
+            claim: "SOSMCC |s| p99 after convergence (no-load, nominal) within the band the sampled super-twisting law reaches at the control step".into(),
+            holds: p99 <= band,
+            measured: format!("|s| p99 {p99:.4e} vs band {band:.4e} rad/s^3 ({:.1}x)", p99 / band),
+        });
+    }
+    // 5. The band's scaling with the step.
+    let (sta, smc) = (crate::simulate::band_slope(scaling, "sosmcc"), crate::simulate::band_slope(scaling, "smc"));
+    if let (Some(a), Some(b)) = (sta, smc) {
+        out.push(Claim {
+            claim: "the sliding band scales with the step as O(dt^2) for SOSMCC's super-twisting law and O(dt) for the first-order SMC (ideal sensors and drive)".into(),
+            holds: (a - 2.0).abs() <= 0.5 && (b - 1.0).abs() <= 0.5,
+            measured: format!("slope of log|s|p99 against log dt: SOSMCC {a:.2}, SMC {b:.2}"),
+        });
+    }
+    out
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("–".to_string(), |x| format!("{x:.digits$}"))
+}
+
+fn opt_e(v: Option<f64>) -> String {
+    v.map_or("–".to_string(), |x| format!("{x:.3e}"))
+}
+
+fn table(out: &mut String, runs: &[&Run]) {
+    out.push_str("| scenario | controller | rms error (°) | max after 2 s (°) | convergence (s) | control TV (N·m/s) | \\|s\\| p50 | \\|s\\| p99 | STA torque share | safety fault |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in runs {
+        let s = &r.summary;
+        let _ = writeln!(
+            out,
+            "| {} | {} | {:.4} | {:.4} | {} | {:.1} | {} | {} | {} | {} |",
+            s.scenario,
+            s.controller,
+            s.rms_error_deg,
+            s.max_error_after_2s_deg,
+            s.convergence_s.map_or("never".into(), |c| format!("{c:.3}")),
+            s.control_tv_nm_s,
+            opt_e(s.s_abs_p50),
+            opt_e(s.s_abs_p99),
+            opt(s.sta_torque_share, 4),
+            s.safety_fault.as_deref().unwrap_or("none")
+        );
+    }
+}
+
+/// What the report says about SOSMCC's design besides the runs.
+pub struct DesignNotes {
+    /// The text of `exod check-gains` for the configured gains (the bounds used, each
+    /// condition).
+    pub check_gains: String,
+    /// The measured φ_max and |s| bound, if measured in this invocation.
+    pub measured: Option<(f64, f64)>,
+    /// The theory's band at the configured step.
+    pub band: f64,
+}
+
+/// Write summary.json, a CSV and an SVG per run, and report.md into `dir`. `command` is the
+/// invocation that produced them (printed beside every figure).
 pub fn write_outputs(
     dir: &Path,
     runs: &[Run],
-    variants: &[Run],
-    config: &crate::config::Config,
-    mismatch: f64,
+    scaling: &[BandPoint],
+    claims: &[Claim],
+    notes: &DesignNotes,
+    command: &str,
 ) -> std::io::Result<()> {
-    let summaries = |rs: &[Run]| serde_json::json!({ "runs": rs.iter().map(|r| &r.summary).collect::<Vec<_>>() });
-    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summaries(runs))? + "\n")?;
-    std::fs::write(dir.join("variants.json"), serde_json::to_string_pretty(&summaries(variants))? + "\n")?;
-    // One CSV and one SVG per run, written on as many threads as there are cores: the CSVs
-    // (30 000 rows each) are most of `exod simulate`'s wall time.
-    let all: Vec<&Run> = runs.iter().chain(variants).collect();
+    let summary = serde_json::json!({
+        "runs": runs.iter().map(|r| &r.summary).collect::<Vec<_>>(),
+        "claims": claims,
+        "band_scaling": scaling,
+    });
+    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
+    // One CSV and one SVG per run, written on as many threads as there are cores.
+    let all: Vec<&Run> = runs.iter().collect();
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     std::thread::scope(|scope| {
         let handles: Vec<_> = all
@@ -268,8 +381,9 @@ pub fn write_outputs(
             .map(|chunk| {
                 scope.spawn(move || -> std::io::Result<()> {
                     for r in chunk {
-                        write_csv(&dir.join(format!("{}.csv", stem(&r.summary))), r)?;
-                        write_svg(&dir.join(format!("{}.svg", stem(&r.summary))), r)?;
+                        let name = file_stem(&r.summary);
+                        write_csv(&dir.join(format!("{name}.csv")), r)?;
+                        write_svg(&dir.join(format!("{name}.svg")), r)?;
                     }
                     Ok(())
                 })
@@ -281,87 +395,77 @@ pub fn write_outputs(
     })?;
 
     let mut md = String::new();
-    let j = &config.joints[0];
-    let _ = writeln!(md, "# exo — the paper's experiments on the simulated knee\n");
+    let _ = writeln!(md, "# exo — the paper's claims tested on the simulated knee\n");
     let _ = writeln!(
         md,
-        "Generated by `exod simulate` ({} s per run, 1 kHz, plant J, K, B off by {:+.0} % from the controller's nominal values). \
-         The plant, its parameters and their reasons are in `config/exod.toml`; the controller only sees quantised encoders, \
-         and its torque acts one period later (the drive latches at the next SYNC).\n",
-        runs.first().and_then(|r| r.samples.last()).map_or(0.0, |s| s.t.round()),
-        mismatch * 100.0
+        "Generated by `{command}`. Every figure below is computed from the runs in summary.json; the plant, \
+         the sensors, the drive and their reasons are in `config/exod.toml`, the design in docs/tuning.md. \
+         The controller sees only the encoders (rounded to their counts, with noise) and the drive's reported \
+         torque; its torque acts one period after it is written, through the drive's current loop.\n"
     );
-    md.push_str("## The three laws as configured (the default `exod` runs)\n\n");
-    table(&mut md, runs);
-    let s = &j.sosmcc;
-    let _ = writeln!(
-        md,
-        "\nGains: SOSMCC {:?} normalisation, z = {}, ω_p = {}, k1 = {}, k2 = {}, k3 = {}, observer bandwidths {} and {} (λ of the paper scaled), γ = {:.4}; \
-         PD kp1 = {}, kd1 = {} s, kp2 = {} N·m/rad, kd2 = {} N·m·s/rad; SMC {:?}, z = {}, ω_p = {}, k_s = {}. \
-         The PD and SMC gains come from the same 256-point grid search and criterion as SOSMCC's (`exod tune`, see docs/tuning.md).\n",
-        s.normalisation, s.z, s.omega_p, s.k1, s.k2, s.k3, s.observer_unmatched.bandwidth, s.observer_matched.bandwidth, s.observer_unmatched.gamma,
-        j.pd.kp1, j.pd.kd1, j.pd.kp2, j.pd.kd2, j.smc.normalisation, j.smc.z, j.smc.omega_p, j.smc.k_s
-    );
-    md.push_str("## The paper's own gains, verbatim\n\n`sosmcc-paper`: b1 = 1 as printed, λ unscaled, k1 = 15, k2 = 24, k3 = 1; `sosmcc-paper-k1-18`: the same with k1 = 18, which satisfies eq. 25; `pd-paper`: kp1 = 0.48, kd1 = 0.005, kp2 = 0.36, kd2 = 0.01 read as SI; `smc-paper`: z = 2, ω_p = 12, k_s = 30 on b1 = 1. These gains belong to the paper's rig units and normalisation.\n\n");
-    table(&mut md, variants);
-
-    md.push_str(
-        "\n## The paper's claims beside what we measured\n\n| claim (paper, section 5) | measured here |\n|---|---|\n",
-    );
-    let conv: Vec<String> = runs
-        .iter()
-        .filter(|r| r.summary.controller == "sosmcc")
-        .map(|r| format!("{} {:.3} s", r.summary.scenario, r.summary.convergence_time_s))
-        .collect();
-    let _ = writeln!(
-        md,
-        "| SOSMCC tracks the reference after about 0.6 s | convergence (|e| < 0.5° from then on): {} |",
-        conv.join(", ")
-    );
-    if let Some(pd) = runs.iter().find(|r| r.summary.scenario == "no-load" && r.summary.controller == "pd") {
-        let ft = flat_top_s(pd, 0.02).unwrap_or(f64::NAN);
-        let reference = 2.0 * (0.02f64 / 2.5).sqrt();
-        let _ = writeln!(
-            md,
-            "| PD error within about ±1.5°, flat top at the extremes (cable delay) | no-load max |e| {:.3}°; q stays within 0.02° of its first peak for {:.2} s (the reference: {:.2} s) |",
-            pd.summary.max_abs_error_deg, ft, reference
-        );
+    md.push_str("## Claims\n\n| claim | holds | measured |\n|---|---|---|\n");
+    for c in claims {
+        let _ = writeln!(md, "| {} | {} | {} |", c.claim, if c.holds { "yes" } else { "**no**" }, c.measured);
     }
-    if let (Some(smc), Some(smcl), Some(sos)) =
-        (find(runs, "no-load", "smc"), find(runs, "load", "smc"), find(runs, "no-load", "sosmcc"))
-    {
-        let _ = writeln!(
-            md,
-            "| Conventional SMC chatters badly and does poorly with load | SMC control TV {:.1} N·m/s vs SOSMCC {:.1} ({:.1}×); SMC rms error {:.3}° no-load, {:.3}° with load |",
-            smc.control_tv_nm_per_s,
-            sos.control_tv_nm_per_s,
-            smc.control_tv_nm_per_s / sos.control_tv_nm_per_s.max(1e-12),
-            smc.rms_error_deg,
-            smcl.rms_error_deg
-        );
-    }
-    for sc in ["load", "unmatched", "matched", "no-load"] {
-        if let (Some(pd), Some(smc), Some(sos)) =
-            (find(runs, sc, "pd"), find(runs, sc, "smc"), find(runs, sc, "sosmcc"))
-        {
-            let best = pd.rms_error_deg.min(smc.rms_error_deg);
-            let _ = writeln!(
-                md,
-                "| SOSMCC keeps the error smallest ({sc}) | rms SOSMCC {:.4}°, PD {:.4}°, SMC {:.4}°: SOSMCC / best baseline = {:.2}; control TV SOSMCC / SMC = {:.3} |",
-                sos.rms_error_deg,
-                pd.rms_error_deg,
-                smc.rms_error_deg,
-                sos.rms_error_deg / best.max(1e-12),
-                sos.control_tv_nm_per_s / smc.control_tv_nm_per_s.max(1e-12)
-            );
+    let groups: [(&str, &dyn Fn(&RunSummary) -> bool); 4] = [
+        ("The laws as configured, the paper's scenarios (nominal plant)", &|s| {
+            !s.scenario.contains('/')
+                && ["no-load", "load", "unmatched", "matched"].contains(&s.scenario.as_str())
+                && !s.controller.contains("-")
+        }),
+        ("Robustness: J, K, B ±30 % and the noisy encoder", &|s| {
+            s.scenario.contains('/') && !s.controller.contains("-")
+        }),
+        ("Convergence from an offset, the gait, saturation", &|s| {
+            !["no-load", "load", "unmatched", "matched"].iter().any(|p| s.scenario.starts_with(p))
+                && !s.controller.contains("-")
+        }),
+        ("Ablations and the paper's verbatim gains", &|s| s.controller.contains('-')),
+    ];
+    for (title, pick) in groups {
+        let chosen: Vec<&Run> = runs.iter().filter(|r| pick(&r.summary)).collect();
+        if chosen.is_empty() {
+            continue;
         }
+        let _ = writeln!(md, "\n## {title}\n");
+        table(&mut md, &chosen);
     }
+    md.push_str("\n## The sliding band against the control step\n\nIdeal sensors and drive (the one-period latch kept), no load, no disturbance: the band left is the sampling's.\n\n| controller | dt (ms) | \\|s\\| p99 | fault |\n|---|---|---|---|\n");
+    for p in scaling {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.4e} | {} |",
+            p.controller,
+            p.dt * 1e3,
+            p.s_abs_p99,
+            p.safety_fault.as_deref().unwrap_or("none")
+        );
+    }
+    md.push_str("\n## SOSMCC's gains against eqs. 24, 25, 29\n\n```\n");
+    md.push_str(&notes.check_gains);
+    md.push_str("```\n");
+    if let Some((phi, s_max)) = notes.measured {
+        let _ = writeln!(md, "\nMeasured in this run: φ_max = {phi:.4e} rad/s⁵, |s| ≤ {s_max:.4e} rad/s³.");
+    }
+    let _ = writeln!(
+        md,
+        "\nThe sampled super-twisting law's own band at the control step (the theory's prediction): {:.4e} rad/s³.",
+        notes.band
+    );
     md.push_str(
         "\n## Figures\n\nEach figure shows (a) tracking, (b) error, (c) control input, like the paper's Figs. 3–9.\n\n",
     );
-    for r in runs.iter().chain(variants) {
-        let st = stem(&r.summary);
+    for r in runs {
+        let st = file_stem(&r.summary);
         let _ = writeln!(md, "### {} — {}\n\n![{st}]({st}.svg)\n", r.summary.scenario, r.summary.controller);
     }
     std::fs::write(dir.join("report.md"), md)
+}
+
+/// The file stem of a run: `<scenario>_<controller>`, with the variation's characters made
+/// file-name safe.
+pub fn file_stem(s: &RunSummary) -> String {
+    let safe: String =
+        s.scenario.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    format!("{safe}_{}", s.controller)
 }

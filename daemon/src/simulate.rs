@@ -1,55 +1,105 @@
-//! `exod simulate`: the paper's experiments (section 5) offline. The same control-crate code
-//! the daemon runs closes the loop around the simulated rig on a virtual clock: one
-//! [`Rig::begin_cycle`] per period, so a 30 s run takes milliseconds.
+//! `exod simulate`: the paper's experiments and the ones that test its claims, offline. The
+//! same control-crate code the daemon runs closes the loop around the simulated rig on a
+//! virtual clock: one [`Rig::begin_cycle`] per period, so a 20 s run takes milliseconds.
+//!
+//! A run is a scenario (what the knee does and what disturbs it), a variation of the plant
+//! (nominal, J/K/B ±30 %, a noisy encoder) and a law (the four laws, SOSMCC's ablations, the
+//! paper's verbatim gains).
 
 use crate::config::{Config, JointConfig};
 use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
-use exo_control::controller::Terms;
+use exo_control::controller::{AnyController, Terms};
+use exo_control::sosmcc::{Ablation, Sosmcc};
 use exo_control::{ControllerKind, Reference};
-use exo_drivers::plant::{Disturbance, LoadParams, Plant};
+use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_ipc_types::{Event, EventKind, StateSample};
 use serde::Serialize;
 
-/// One of the paper's scenarios.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
+/// What the knee does and what disturbs it.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Scenario {
-    /// No load, no external disturbance.
+    /// The paper's reference, no load, no external disturbance.
     NoLoad,
-    /// A load at the end of the shank.
+    /// A load at the end of the shank (the controller is not told).
     Load,
-    /// A link-side (unmatched) disturbance with the paper's profile.
+    /// A patient's velocity-dependent resistance on the link side (unmatched), from 5 s.
     Unmatched,
-    /// The paper's matched disturbance at the control input.
+    /// The paper's matched disturbance profile at the control input.
     Matched,
+    /// The paper's reference with the knee starting this many degrees above it.
+    Offset(f64),
+    /// A gait-like knee trajectory (0–60°, one cycle per `[experiments] gait_cycle_s`).
+    Gait,
+    /// A push on the shank the law's torque limit cannot match: the limit acts.
+    Saturation,
 }
 
 impl Scenario {
-    /// All four, in the paper's order.
-    pub const ALL: [Scenario; 4] = [Scenario::NoLoad, Scenario::Load, Scenario::Unmatched, Scenario::Matched];
-
-    /// The name used in files and JSON.
-    pub fn name(&self) -> &'static str {
+    /// The scenario's name in files and JSON.
+    pub fn name(&self) -> String {
         match self {
-            Scenario::NoLoad => "no-load",
-            Scenario::Load => "load",
-            Scenario::Unmatched => "unmatched",
-            Scenario::Matched => "matched",
+            Scenario::NoLoad => "no-load".into(),
+            Scenario::Load => "load".into(),
+            Scenario::Unmatched => "unmatched".into(),
+            Scenario::Matched => "matched".into(),
+            Scenario::Offset(d) => format!("offset-{d}"),
+            Scenario::Gait => "gait".into(),
+            Scenario::Saturation => "saturation".into(),
+        }
+    }
+
+    /// The paper's four (section 5), in its order.
+    pub const PAPER: [Scenario; 4] = [Scenario::NoLoad, Scenario::Load, Scenario::Unmatched, Scenario::Matched];
+
+    /// Whether an external disturbance or load acts (the claims compare laws there).
+    pub fn disturbed(&self) -> bool {
+        matches!(self, Scenario::Load | Scenario::Unmatched | Scenario::Matched)
+    }
+}
+
+/// The plant as it differs from the controller's nominal model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Variation {
+    /// As configured.
+    Nominal,
+    /// J, K and B of the plant × (1 + f).
+    Mismatch(f64),
+    /// Both encoders with this much Gaussian noise, counts.
+    NoisyEncoder(f64),
+}
+
+impl Variation {
+    /// The suffix of the run's scenario name ("" for nominal).
+    pub fn suffix(&self) -> String {
+        match self {
+            Variation::Nominal => String::new(),
+            Variation::Mismatch(f) => format!("/J,K,B{:+.0}%", f * 100.0),
+            Variation::NoisyEncoder(_) => "/noisy-encoder".into(),
         }
     }
 }
 
-/// The name of a controller kind in files and JSON.
-pub fn controller_name(k: ControllerKind) -> &'static str {
-    match k {
-        ControllerKind::Pd => "pd",
-        ControllerKind::Smc => "smc",
-        ControllerKind::Sosmcc => "sosmcc",
-    }
+/// The mismatch of a run as summary.json writes it.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct Mismatch {
+    /// Relative error of the plant's J.
+    #[serde(rename = "J")]
+    pub j: f64,
+    /// Of K.
+    #[serde(rename = "K")]
+    pub k: f64,
+    /// Of B.
+    #[serde(rename = "B")]
+    pub b: f64,
 }
 
-/// One sample of a run, for the CSV and the figures.
+/// The name of a controller kind in files and JSON.
+pub fn controller_name(k: ControllerKind) -> &'static str {
+    k.name()
+}
+
+/// One sample of a run, for the CSV, the figures and the statistics.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Sample {
     /// Time, s.
@@ -60,41 +110,44 @@ pub struct Sample {
     pub q: f64,
     /// True motor angle θ, rad.
     pub theta: f64,
-    /// Torque commanded, N·m.
+    /// Torque written to the drive, N·m.
     pub torque: f64,
-    /// Controller terms.
+    /// The law's terms.
     pub terms: Terms,
     /// True lumped unmatched disturbance d1 w.r.t. the controller's nominal model, rad/s².
     pub d1: f64,
-    /// True lumped matched disturbance d2 w.r.t. the nominal model, rad/s².
+    /// True lumped matched disturbance d2 w.r.t. the nominal model and the reported torque,
+    /// rad/s².
     pub d2: f64,
 }
 
-/// The figures of merit of one run (summary.json's fields).
+/// The figures of merit of one run: summary.json's `runs[]`, exactly the fields issue 14 names.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunSummary {
-    /// Scenario name.
+    /// Scenario name (with the variation, e.g. "load/J,K,B-30%").
     pub scenario: String,
     /// Controller name (a variant label may follow, e.g. "sosmcc-paper").
     pub controller: String,
-    /// RMS of q_r − q, degrees.
+    /// The plant's J, K, B relative to the nominal values, or null.
+    pub mismatch: Option<Mismatch>,
+    /// How far above the reference the knee started, deg.
+    pub initial_offset_deg: f64,
+    /// RMS of q_r − q over the run, deg.
     pub rms_error_deg: f64,
-    /// Max |q_r − q|, degrees.
-    pub max_abs_error_deg: f64,
-    /// Max |q_r − q| after the first 2 s, degrees.
-    pub max_abs_error_after_2s_deg: f64,
-    /// First time after which |q_r − q| stays below 0.5°, s (the duration if never).
-    pub convergence_time_s: f64,
-    /// Total variation of τ divided by the duration, N·m/s (chattering).
-    pub control_tv_nm_per_s: f64,
-    /// RMS torque, N·m.
-    pub rms_torque_nm: f64,
-    /// RMS of ẑ0 − d1, rad/s² (SOSMCC only).
-    pub d1_estimate_rms_error: Option<f64>,
-    /// RMS of η̂0 − d2, rad/s² (SOSMCC only).
-    pub d2_estimate_rms_error: Option<f64>,
-    /// The first fault the daemon's safety monitor raised, if any ("name at t s").
-    pub fault: Option<String>,
+    /// Max |q_r − q| after the first 2 s, deg.
+    pub max_error_after_2s_deg: f64,
+    /// The time from which |q_r − q| < 0.5° for the rest of the run, s; null if never.
+    pub convergence_s: Option<f64>,
+    /// Total variation of the torque over the run per second, N·m/s (chattering).
+    pub control_tv_nm_s: f64,
+    /// Median of |s| after convergence (laws with a surface), rad/s³.
+    pub s_abs_p50: Option<f64>,
+    /// 99th percentile of |s| after convergence.
+    pub s_abs_p99: Option<f64>,
+    /// RMS of the super-twisting term's torque over the RMS torque (laws with one).
+    pub sta_torque_share: Option<f64>,
+    /// The first fault the daemon's safety monitor raised, or null.
+    pub safety_fault: Option<String>,
 }
 
 /// What one run produced.
@@ -103,85 +156,66 @@ pub struct Run {
     pub summary: RunSummary,
     /// Every sample (one per period).
     pub samples: Vec<Sample>,
+    /// How many periods the SOSMCC anti-windup found the drive short of the request.
+    pub limited_periods: usize,
+}
+
+/// One law to run: its label, kind, gains and (for SOSMCC) which parts act.
+#[derive(Clone, Debug)]
+pub struct Law {
+    /// The controller name in the outputs.
+    pub label: String,
+    /// Which law.
+    pub kind: ControllerKind,
+    /// The joint configuration with its gains.
+    pub joint: JointConfig,
+    /// SOSMCC's ablation (Full for the other laws).
+    pub ablation: Ablation,
+}
+
+impl Law {
+    /// `kind` with `joint`'s gains, named as the law.
+    pub fn of(kind: ControllerKind, joint: &JointConfig) -> Self {
+        Law { label: kind.name().into(), kind, joint: joint.clone(), ablation: Ablation::Full }
+    }
 }
 
 /// How a run is set up.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct RunSpec {
     /// Which scenario.
     pub scenario: Scenario,
+    /// How the plant differs from the nominal model.
+    pub variation: Variation,
     /// Which law.
-    pub kind: ControllerKind,
+    pub law: Law,
     /// Simulated duration, s.
     pub duration: f64,
-    /// Plant J, K, B scaled by 1 + mismatch relative to the controller's nominal values.
-    pub mismatch: f64,
 }
 
 const DEG: f64 = 180.0 / core::f64::consts::PI;
 
-/// Run one experiment: joint 0 of `config` with its gains for `spec.kind`, against the
-/// simulated knee of `config.plant` in `spec.scenario`. It is the daemon's own control loop
-/// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled and
-/// started at t = 0, one cycle per period, as fast as the CPU goes. A run that trips the safety
-/// monitor carries the fault in its summary, and the knee's motion after it (torque cut).
-pub fn run(config: &Config, joint: &JointConfig, spec: &RunSpec) -> Run {
-    let dt = config.control_loop.control_dt();
-    let exp = &config.experiments;
-    let load = if spec.scenario == Scenario::Load { exp.load } else { LoadParams::default() };
-    let mut plant = Plant::new(config.plant.mismatched(spec.mismatch), load, Reference::paper_knee().sample(0.0).d[0]);
-    match spec.scenario {
-        Scenario::Unmatched => plant.w1 = Disturbance::PaperProfile { amplitude: exp.unmatched_amplitude_nm },
-        Scenario::Matched => plant.w2 = Disturbance::PaperProfile { amplitude: exp.matched_amplitude_nm },
-        _ => {}
-    }
-    let rig = SimRig::new(vec![plant], dt, config.plant.actuation_delay_periods as usize);
-    let nominal = match spec.kind {
-        ControllerKind::Smc => joint.nominal(joint.smc.normalisation),
-        _ => joint.nominal(joint.sosmcc.normalisation),
-    };
-    let mut one = config.clone();
-    one.joints = vec![JointConfig { controller: spec.kind.into(), ..joint.clone() }];
-    let mut lp = ControlLoop::new(rig, &one);
-    let mut events = FirstFault::default();
-    let origin = origin_bytes("simulate");
-    for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-        lp.apply(&RtRequest { id: 0, command, origin }, &mut events);
-    }
-    let steps = (spec.duration / dt).round() as usize;
-    let mut samples = Vec::with_capacity(steps);
-    let mut state = StateSample::new();
-    for k in 0..steps {
-        let t = (k + 1) as f64 * dt;
-        lp.cycle((t * 1e9) as u64, &mut events, &mut state);
-        let truth = lp.rig().truth(0).unwrap_or_default();
-        let applied = lp.rig().applied(0);
-        let js = &state.joints[0];
-        let x3 = truth.theta - truth.q;
-        samples.push(Sample {
-            t,
-            q_r: js.q_r[0],
-            q: truth.q,
-            theta: truth.theta,
-            torque: js.torque_command,
-            terms: Terms {
-                e1: js.e1,
-                s: js.s,
-                u_m: js.u_m,
-                z_m: js.z_m,
-                x2_hat: js.x2_hat,
-                x4_hat: js.x4_hat,
-                z0_hat: js.z0_hat,
-                z1_hat: js.z1_hat,
-                eta0_hat: js.eta0_hat,
-            },
-            d1: truth.ddq - nominal.b1 * x3,
-            d2: (truth.ddtheta - truth.ddq) - applied / nominal.inertia_motor + nominal.a3 * x3,
-        });
-    }
-    let mut summary = summarise(spec, &samples);
-    summary.fault = events.0.map(|(code, ns)| format!("{} at {:.3} s", fault::name(code), ns as f64 * 1e-9));
-    Run { summary, samples }
+/// A normal-gait knee flexion curve (deg against the fraction of the gait cycle), as six
+/// harmonics: fitted to the key values of Perry & Burnfield (Gait Analysis, 2nd ed., 2010,
+/// ch. 5: 5° at initial contact, ~18° loading-response peak at 12 %, ~5° in terminal stance,
+/// ~38° at toe-off (62 %), 60° peak flexion in initial swing (72 %), back to 5°), within 1.5° of
+/// each; 5.6° to 59°. Mean, then (amplitude, phase) of harmonics 1..6.
+pub const GAIT_KNEE_DEG: (f64, [(f64, f64); 6]) = (
+    22.095,
+    [(19.8233, -3.103), (14.4787, -1.193), (3.994, -0.1961), (0.8164, -1.769), (0.5305, -0.9718), (0.174, -1.7023)],
+);
+
+/// The gait-like reference with a cycle of `cycle_s` seconds.
+pub fn gait_reference(cycle_s: f64) -> Reference {
+    let (mean, h) = GAIT_KNEE_DEG;
+    let w = core::f64::consts::TAU / cycle_s;
+    let sines: Vec<(f64, f64, f64)> = h.iter().enumerate().map(|(k, &(a, p))| (a, w * (k + 1) as f64, p)).collect();
+    Reference::from_degrees(mean, &sines).unwrap_or_else(|_| Reference::constant(mean / DEG))
+}
+
+/// The largest speed of a reference over one period `t_max`, rad/s.
+fn peak_speed(r: &Reference, t_max: f64) -> f64 {
+    (0..2000).map(|i| r.sample(t_max * i as f64 / 2000.0).d[1].abs()).fold(0.0, f64::max)
 }
 
 /// Keeps the first fault a run raised, with its time.
@@ -197,6 +231,106 @@ impl EventSink for FirstFault {
     }
 }
 
+/// Run one experiment: joint 0 with `spec.law`, against the simulated knee of `config.plant`
+/// in `spec.scenario` and `spec.variation`. It is the daemon's own control loop
+/// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled
+/// and started at t = 0, one cycle per period. A run that trips the safety monitor carries the
+/// fault in its summary, and the knee's motion after it (torque cut or ramped).
+///
+/// Limits that only make sense for the paper's slow trajectory follow the scenario: the
+/// following-error floor grows by the initial offset (else a 10° start is a fault, not an
+/// experiment), and the over-speed limit is 1.5× the gait reference's peak speed in the gait
+/// scenario (the paper's passive trajectory peaks at 10°/s, a gait at ~310°/s).
+pub fn run(config: &Config, spec: &RunSpec) -> Run {
+    let dt = config.control_loop.control_dt();
+    let exp = &config.experiments;
+    let law = &spec.law;
+    let mut joint = law.joint.clone();
+    joint.controller = law.kind.into();
+    let (reference, anchored, offset) = match spec.scenario {
+        Scenario::Offset(d) => (Reference::paper_knee(), false, d),
+        Scenario::Gait => (gait_reference(exp.gait_cycle_s), false, 0.0),
+        _ => (Reference::paper_knee(), true, 0.0),
+    };
+    if offset > 0.0 {
+        joint.limits.following_error_floor_deg += offset;
+    }
+    if spec.scenario == Scenario::Gait {
+        let peak = peak_speed(&reference, exp.gait_cycle_s) * DEG;
+        joint.limits.max_velocity_deg_s = joint.limits.max_velocity_deg_s.max(1.5 * peak);
+    }
+    if spec.scenario == Scenario::Saturation {
+        joint.torque_limit_nm = exp.saturation.torque_limit_nm;
+    }
+    let load = if spec.scenario == Scenario::Load { exp.load } else { LoadParams::default() };
+    let mut params = config.plant;
+    match spec.variation {
+        Variation::Mismatch(f) => params = params.mismatched(f),
+        Variation::NoisyEncoder(c) => params = params.with_encoder_noise(c),
+        Variation::Nominal => {}
+    }
+    let mut plant = Plant::new(params, load, reference.sample(0.0).d[0] + offset / DEG);
+    match spec.scenario {
+        Scenario::Unmatched => plant.w1 = exp.unmatched(),
+        Scenario::Matched => plant.w2 = exp.matched(),
+        Scenario::Saturation => plant.w1 = exp.push(),
+        _ => {}
+    }
+    let rig = SimRig::new(vec![plant], dt, config.plant.actuation_delay_periods as usize);
+    let nominal = match law.kind {
+        ControllerKind::Smc => joint.nominal(joint.smc.normalisation),
+        ControllerKind::SmcBl => joint.nominal(joint.smc_bl.normalisation),
+        _ => joint.nominal(joint.sosmcc.normalisation),
+    };
+    let mut one = config.clone();
+    one.joints = vec![joint.clone()];
+    let mut lp = ControlLoop::new(rig, &one);
+    lp.set_trajectory(0, reference, anchored);
+    let mut events = FirstFault::default();
+    let origin = origin_bytes("simulate");
+    if law.ablation != Ablation::Full {
+        let mut g = joint.sosmcc_gains();
+        g.ablation = law.ablation;
+        let ablated = AnyController::Sosmcc(Sosmcc::new(g, dt));
+        lp.apply(
+            &RtRequest { id: 0, command: RtCommand::SetLaw { joint: 0, law: ablated, gain: None }, origin },
+            &mut events,
+        );
+    }
+    for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
+        lp.apply(&RtRequest { id: 0, command, origin }, &mut events);
+    }
+    let steps = (spec.duration / dt).round() as usize;
+    let mut samples = Vec::with_capacity(steps);
+    let mut state = StateSample::new();
+    let mut limited_periods = 0;
+    for k in 0..steps {
+        let t = (k + 1) as f64 * dt;
+        lp.cycle((t * 1e9) as u64, &mut events, &mut state);
+        let truth = lp.rig().truth(0).unwrap_or_default();
+        let reported = lp.rig().reported(0);
+        let terms = lp.law_output(0).map(|o| o.terms).unwrap_or_default();
+        if lp.controller(0).and_then(|c| c.sosmcc()).is_some_and(|s| s.limited()) {
+            limited_periods += 1;
+        }
+        let x3 = truth.theta - truth.q;
+        samples.push(Sample {
+            t,
+            q_r: state.joints[0].q_r[0],
+            q: truth.q,
+            theta: truth.theta,
+            torque: state.joints[0].torque_command,
+            terms,
+            d1: truth.ddq - nominal.b1 * x3,
+            d2: (truth.ddtheta - truth.ddq) - reported / nominal.inertia_motor + nominal.a3 * x3,
+        });
+    }
+    let fault_at = events.0.map_or(f64::INFINITY, |(_, ns)| ns as f64 * 1e-9);
+    let mut summary = summarise(spec, offset, &samples, fault_at);
+    summary.safety_fault = events.0.map(|(code, _)| fault::name(code).to_string());
+    Run { summary, samples, limited_periods }
+}
+
 fn rms(it: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = it.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
     if n == 0 {
@@ -206,35 +340,68 @@ fn rms(it: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-fn summarise(spec: &RunSpec, samples: &[Sample]) -> RunSummary {
-    let err = |s: &Sample| (s.q_r - s.q) * DEG;
-    let max_abs = |it: &mut dyn Iterator<Item = f64>| it.fold(0.0f64, |m, x| m.max(x.abs()));
-    let convergence = samples
-        .iter()
-        .rposition(|s| err(s).abs() >= 0.5)
-        .map(|i| samples.get(i + 1).map_or(spec.duration, |s| s.t))
-        .unwrap_or(0.0);
-    let tv: f64 = samples.windows(2).map(|w| (w[1].torque - w[0].torque).abs()).sum::<f64>() / spec.duration;
-    let sosmcc = spec.kind == ControllerKind::Sosmcc;
-    RunSummary {
-        scenario: spec.scenario.name().into(),
-        controller: controller_name(spec.kind).into(),
-        rms_error_deg: rms(samples.iter().map(err)),
-        max_abs_error_deg: max_abs(&mut samples.iter().map(err)),
-        max_abs_error_after_2s_deg: max_abs(&mut samples.iter().filter(|s| s.t > 2.0).map(err)),
-        convergence_time_s: convergence,
-        control_tv_nm_per_s: tv,
-        rms_torque_nm: rms(samples.iter().map(|s| s.torque)),
-        d1_estimate_rms_error: sosmcc.then(|| rms(samples.iter().map(|s| s.terms.z0_hat - s.d1))),
-        d2_estimate_rms_error: sosmcc.then(|| rms(samples.iter().map(|s| s.terms.eta0_hat - s.d2))),
-        fault: None,
+/// The `q`-quantile of `v` (sorted in place), or None if empty.
+pub fn quantile(v: &mut [f64], q: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    Some(v[((v.len() - 1) as f64 * q).round() as usize])
+}
+
+/// The time from which |e| < 0.5° to the end, s (0 if always), None if the last sample is off.
+pub fn convergence_time(samples: &[Sample]) -> Option<f64> {
+    let err = |s: &Sample| ((s.q_r - s.q) * DEG).abs();
+    match samples.iter().rposition(|s| err(s) >= 0.5) {
+        None => Some(0.0),
+        Some(i) => samples.get(i + 1).map(|s| s.t),
     }
 }
 
-/// The paper's own gains, verbatim, as joint configurations to compare against (section 5):
-/// SOSMCC with b1 = 1, unscaled λ, k1 = 15; the same with k1 = 18 (satisfying eq. 25); the
-/// cascade PD's no-load gains read as SI; conventional SMC with k_s = 30 on b1 = 1.
-pub fn paper_variants(joint: &JointConfig) -> Vec<(&'static str, ControllerKind, JointConfig)> {
+fn has_surface(k: ControllerKind) -> bool {
+    k != ControllerKind::Pd
+}
+
+fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> RunSummary {
+    let err = |s: &Sample| (s.q_r - s.q) * DEG;
+    let convergence = convergence_time(samples);
+    let tv: f64 = samples.windows(2).map(|w| (w[1].torque - w[0].torque).abs()).sum::<f64>() / spec.duration;
+    // |s| and the STA's share once the law has converged (the second half if it never does),
+    // while it still drives the knee (before a fault's reaction).
+    let settled = convergence.unwrap_or(0.5 * spec.duration);
+    let mut after: Vec<&Sample> = samples.iter().filter(|s| s.t >= settled && s.t < fault_at).collect();
+    if after.is_empty() {
+        after = samples.iter().filter(|s| s.t < fault_at).collect();
+    }
+    let law = &spec.law;
+    let surface = has_surface(law.kind);
+    let mut s_abs: Vec<f64> = if surface { after.iter().map(|s| s.terms.s.abs()).collect() } else { Vec::new() };
+    let sta = law.kind == ControllerKind::Sosmcc && !matches!(law.ablation, Ablation::ObserversLinear { .. });
+    let mismatch = match spec.variation {
+        Variation::Mismatch(f) => Some(Mismatch { j: f, k: f, b: f }),
+        _ => None,
+    };
+    RunSummary {
+        scenario: format!("{}{}", spec.scenario.name(), spec.variation.suffix()),
+        controller: law.label.clone(),
+        mismatch,
+        initial_offset_deg: offset,
+        rms_error_deg: rms(samples.iter().map(err)),
+        max_error_after_2s_deg: samples.iter().filter(|s| s.t > 2.0).map(|s| err(s).abs()).fold(0.0, f64::max),
+        convergence_s: convergence,
+        control_tv_nm_s: tv,
+        s_abs_p50: quantile(&mut s_abs.clone(), 0.5),
+        s_abs_p99: quantile(&mut s_abs, 0.99),
+        sta_torque_share: sta
+            .then(|| rms(after.iter().map(|s| s.terms.sta_torque)) / rms(after.iter().map(|s| s.torque)).max(1e-12)),
+        safety_fault: None,
+    }
+}
+
+/// The paper's own gains, verbatim, as laws to compare against (section 5): SOSMCC with
+/// b1 = 1, unscaled λ, k1 = 15; the same with k1 = 18 (satisfying eq. 25); the cascade PD's
+/// no-load gains read as SI; conventional SMC with k_s = 30 on b1 = 1.
+pub fn paper_variants(joint: &JointConfig) -> Vec<Law> {
     use crate::config::{ExponentReading, Normalisation};
     let mut sos = joint.clone();
     let s = &mut sos.sosmcc;
@@ -258,34 +425,193 @@ pub fn paper_variants(joint: &JointConfig) -> Vec<(&'static str, ControllerKind,
     let mut smc = joint.clone();
     smc.smc.normalisation = Normalisation::Paper;
     (smc.smc.z, smc.smc.omega_p, smc.smc.k_s) = (2.0, 12.0, 30.0);
+    let named = |label: &str, kind, joint| Law { label: label.into(), kind, joint, ablation: Ablation::Full };
     vec![
-        ("sosmcc-paper", ControllerKind::Sosmcc, sos),
-        ("sosmcc-paper-k1-18", ControllerKind::Sosmcc, sos18),
-        ("pd-paper", ControllerKind::Pd, pd),
-        ("smc-paper", ControllerKind::Smc, smc),
+        named("sosmcc-paper", ControllerKind::Sosmcc, sos),
+        named("sosmcc-paper-k1-18", ControllerKind::Sosmcc, sos18),
+        named("pd-paper", ControllerKind::Pd, pd),
+        named("smc-paper", ControllerKind::Smc, smc),
     ]
 }
 
-/// Run every job, spread over `threads` threads, keeping the jobs' order.
-pub fn run_all(config: &Config, jobs: &[(String, JointConfig, RunSpec)], threads: usize) -> Vec<Run> {
-    let threads = threads.clamp(1, jobs.len().max(1));
-    let per = jobs.len().div_ceil(threads).max(1);
+/// SOSMCC's ablations (issue 14 §4): the observers with linear surface feedback
+/// u_m = −k_lin·s instead of the super-twisting term (`[joint.sosmcc] ablation_k_lin`), and the
+/// super-twisting term without the observers' disturbance estimates.
+pub fn ablations(joint: &JointConfig) -> Vec<Law> {
+    let k_lin = joint.sosmcc.ablation_k_lin;
+    vec![
+        Law {
+            label: "sosmcc-observers-linear".into(),
+            kind: ControllerKind::Sosmcc,
+            joint: joint.clone(),
+            ablation: Ablation::ObserversLinear { k_lin },
+        },
+        Law {
+            label: "sosmcc-sta-only".into(),
+            kind: ControllerKind::Sosmcc,
+            joint: joint.clone(),
+            ablation: Ablation::StaOnly,
+        },
+    ]
+}
+
+/// Every (scenario, variation) of the suite: the paper's four, each nominal, J/K/B ±30 % and
+/// with the noisy encoder; the two offsets, the gait and the saturation scenario nominal.
+pub fn suite(config: &Config) -> Vec<(Scenario, Variation)> {
+    let e = &config.experiments;
+    let mut out = Vec::new();
+    for s in Scenario::PAPER {
+        for v in [
+            Variation::Nominal,
+            Variation::Mismatch(e.mismatch),
+            Variation::Mismatch(-e.mismatch),
+            Variation::NoisyEncoder(e.noisy_encoder_counts),
+        ] {
+            out.push((s, v));
+        }
+    }
+    for o in e.initial_offsets_deg {
+        out.push((Scenario::Offset(o), Variation::Nominal));
+    }
+    out.push((Scenario::Gait, Variation::Nominal));
+    out.push((Scenario::Saturation, Variation::Nominal));
+    out
+}
+
+/// Run every spec, spread over `threads` threads, keeping their order. Longest first would
+/// balance better, but the runs are of equal length.
+pub fn run_all(config: &Config, specs: &[RunSpec], threads: usize) -> Vec<Run> {
+    let threads = threads.clamp(1, specs.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut slots: Vec<Option<Run>> = (0..specs.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
-        let handles: Vec<_> = jobs
-            .chunks(per)
-            .map(|chunk| {
-                scope.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|(label, joint, spec)| {
-                            let mut r = run(config, joint, spec);
-                            r.summary.controller = label.clone();
-                            r
-                        })
-                        .collect::<Vec<_>>()
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(spec) = specs.get(i) else { break };
+                        done.push((i, run(config, spec)));
+                    }
+                    done
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("a simulation thread panicked")).collect()
-    })
+        for h in handles {
+            for (i, r) in h.join().expect("a simulation thread panicked") {
+                slots[i] = Some(r);
+            }
+        }
+    });
+    slots.into_iter().flatten().collect()
+}
+
+/// One point of the sliding-band study: a law's |s| after convergence at one control step.
+#[derive(Clone, Debug, Serialize)]
+pub struct BandPoint {
+    /// The law.
+    pub controller: String,
+    /// The control step, s.
+    pub dt: f64,
+    /// 99th percentile of |s| after 2 s, rad/s³.
+    pub s_abs_p99: f64,
+    /// The safety fault of the run, if any.
+    pub safety_fault: Option<String>,
+}
+
+/// The control steps of the band study, s.
+pub const BAND_STEPS: [f64; 4] = [2e-3, 1e-3, 5e-4, 2.5e-4];
+
+/// How the sliding band scales with the control step: SOSMCC (super-twisting: O(dt²)) and the
+/// conventional SMC (first order: O(dt)) on the nominal plant with ideal sensors and an ideal
+/// drive (exact angles, no current-loop lag, no torque grid, the one-period latch kept, so the
+/// delay shrinks with the step), no load, no disturbance, the paper's reference, 6 s each.
+/// Quantisation and noise would put a floor under the band that does not scale with dt: the
+/// real plant's band is in the runs.
+pub fn band_scaling(config: &Config, threads: usize) -> Vec<BandPoint> {
+    let mut specs = Vec::new();
+    let mut configs = Vec::new();
+    for dt in BAND_STEPS {
+        let mut c = config.clone();
+        c.control_loop.period_s = dt;
+        c.control_loop.control_dt_s = None;
+        let e = &mut c.plant.encoders;
+        (e.joint_counts_per_rev, e.motor_counts_per_rev) = (1e15, 1e15);
+        (e.joint_noise_counts, e.motor_noise_counts) = (0.0, 0.0);
+        c.plant.drive.torque_lag_s = 0.0;
+        c.plant.drive.torque_quantum_nm = 0.0;
+        c.plant.cable.friction_coefficient = 0.0;
+        c.plant.cable.backlash = 0.0;
+        // Enough RK4 substeps at the longest step for the motor mode, fewer at the short ones.
+        c.plant.substeps = ((dt / 2e-4).ceil() as u32).max(1);
+        let j = &mut c.joints[0];
+        j.actuator.torque_lag_s = 0.0;
+        j.actuator.torque_quantum_nm = 0.0;
+        // The SMC's velocity filters at a fixed fraction of the Nyquist rate, so that their lag
+        // shrinks with the step as the sampling's does.
+        j.smc.velocity_cutoff = 0.25 * core::f64::consts::PI / dt;
+        configs.push(c);
+    }
+    for (i, c) in configs.iter().enumerate() {
+        for kind in [ControllerKind::Sosmcc, ControllerKind::Smc] {
+            specs.push((
+                i,
+                RunSpec {
+                    scenario: Scenario::NoLoad,
+                    variation: Variation::Nominal,
+                    law: Law::of(kind, &c.joints[0]),
+                    duration: 6.0,
+                },
+            ));
+        }
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut out: Vec<(usize, BandPoint)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads.max(1))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some((i, spec)) = specs.get(k) else { break };
+                        let c = &configs[*i];
+                        let r = run(c, spec);
+                        let mut s: Vec<f64> = r.samples.iter().filter(|x| x.t > 2.0).map(|x| x.terms.s.abs()).collect();
+                        done.push((
+                            k,
+                            BandPoint {
+                                controller: spec.law.label.clone(),
+                                dt: c.control_loop.period_s,
+                                s_abs_p99: quantile(&mut s, 0.99).unwrap_or(f64::NAN),
+                                safety_fault: r.summary.safety_fault,
+                            },
+                        ));
+                    }
+                    done
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("a band-study thread panicked")).collect()
+    });
+    out.sort_by_key(|(k, _)| *k);
+    out.into_iter().map(|(_, p)| p).collect()
+}
+
+/// The slope of log |s| against log dt of `controller`'s points (least squares): 2 for a
+/// second-order sliding band, 1 for a first-order one.
+pub fn band_slope(points: &[BandPoint], controller: &str) -> Option<f64> {
+    let pts: Vec<(f64, f64)> = points
+        .iter()
+        .filter(|p| p.controller == controller && p.s_abs_p99 > 0.0 && p.s_abs_p99.is_finite())
+        .map(|p| (p.dt.ln(), p.s_abs_p99.ln()))
+        .collect();
+    if pts.len() < 2 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+    Some(sxy / sxx)
 }

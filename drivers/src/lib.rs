@@ -3,6 +3,7 @@
 
 pub mod can;
 pub mod canopen;
+pub mod noise;
 pub mod plant;
 pub mod rig;
 pub mod sim;

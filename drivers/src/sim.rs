@@ -11,7 +11,7 @@ pub struct SimRig {
     plants: Vec<Plant>,
     /// Written torques waiting to take effect, `delay + 1` per joint, oldest first.
     pending: Vec<Vec<f64>>,
-    /// What each joint applied over the period that just ended.
+    /// The target each joint's drive held over the period that just ended (quantised).
     applied: Vec<f64>,
     enabled: bool,
     period: f64,
@@ -37,9 +37,16 @@ impl SimRig {
         self.plants.get(i)
     }
 
-    /// The torque joint `i` applied over the period that just ended, N·m.
+    /// The torque target joint `i`'s drive held over the period that just ended, N·m (what
+    /// was written `delay` cycles before, on the drive's torque grid; 0 while disabled).
     pub fn applied(&self, i: usize) -> f64 {
         self.applied.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// The torque joint `i`'s drive reports: its current loop's output now, on its torque
+    /// grid (CiA 402 0x6077 in ‰ of the rated torque), N·m.
+    pub fn reported(&self, i: usize) -> f64 {
+        self.plants.get(i).map_or(0.0, |p| quantise(p.motor_torque(), p.params().drive.torque_quantum_nm))
     }
 }
 
@@ -50,7 +57,7 @@ impl Rig for SimRig {
 
     fn begin_cycle(&mut self) -> Result<(), RigFault> {
         for ((plant, queue), applied) in self.plants.iter_mut().zip(&mut self.pending).zip(&mut self.applied) {
-            let tau = if self.enabled { queue[0] } else { 0.0 };
+            let tau = if self.enabled { quantise(queue[0], plant.params().drive.torque_quantum_nm) } else { 0.0 };
             plant.advance(tau, self.period);
             *applied = tau;
         }
@@ -60,7 +67,7 @@ impl Rig for SimRig {
     fn read(&mut self, readings: &mut [JointReading]) -> Result<(), RigFault> {
         for (i, (r, p)) in readings.iter_mut().zip(&self.plants).enumerate() {
             let (q, theta) = p.encoders();
-            *r = JointReading { q, theta, torque_actual: self.applied(i), fresh: true };
+            *r = JointReading { q, theta, torque_actual: self.reported(i), fresh: true };
         }
         Ok(())
     }
@@ -90,5 +97,14 @@ impl Rig for SimRig {
 
     fn reset_fault(&mut self) -> Result<(), RigFault> {
         Ok(())
+    }
+}
+
+/// `x` on a grid of `quantum` (rounded to the nearest step; a zero quantum leaves it alone).
+fn quantise(x: f64, quantum: f64) -> f64 {
+    if quantum > 0.0 {
+        (x / quantum).round() * quantum
+    } else {
+        x
     }
 }

@@ -148,6 +148,9 @@ wire_enum! {
         /// Second-order sliding-mode composite control: super-twisting on the sliding surface
         /// plus the two finite-time disturbance observers.
         Sosmcc = 2 => "sosmcc",
+        /// Sliding-mode control with a boundary layer (sat(s/φ) instead of sign(s)), the
+        /// baseline practitioners use (gains [`GainId::Ks`], [`GainId::BoundaryLayer`]).
+        SmcBl = 3 => "smc_bl",
     }
 }
 
@@ -219,9 +222,12 @@ wire_enum! {
         K2 = 2 => "k2",
         /// Super-twisting gain k3 (SOSMCC).
         K3 = 3 => "k3",
-        /// Sliding-surface pole placement: real pole `z` (SOSMCC and SMC), rad/s.
+        /// Sliding-surface pole placement: real pole `z` of the active sliding-mode law
+        /// (SOSMCC, SMC or boundary-layer SMC; SOSMCC's when a baseline without a surface is
+        /// active), rad/s.
         SurfaceZ = 4 => "surface_z",
-        /// Sliding-surface pole placement: natural frequency ω_p (SOSMCC and SMC), rad/s.
+        /// Sliding-surface pole placement: natural frequency ω_p, of the same law as
+        /// [`GainId::SurfaceZ`], rad/s.
         SurfaceOmegaP = 5 => "surface_omega_p",
         /// Bandwidth scaling ω of the unmatched-disturbance finite-time observer, rad/s.
         ObserverBandwidth1 = 6 => "observer_bandwidth1",
@@ -235,8 +241,11 @@ wire_enum! {
         Kp2 = 10 => "kp2",
         /// Cascade PD inner derivative gain, N·m·s/rad.
         Kd2 = 11 => "kd2",
-        /// Conventional SMC reaching-law gain k_s.
+        /// Reaching-law gain k_s of the active SMC (conventional or boundary-layer; the
+        /// conventional one's when neither is active), rad/s⁴.
         Ks = 12 => "ks",
+        /// Width φ of the boundary-layer SMC's layer, in units of s (rad/s³).
+        BoundaryLayer = 13 => "boundary_layer",
     }
 }
 

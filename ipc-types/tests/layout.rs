@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 2);
+    assert_eq!(PROTOCOL_VERSION, 3);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -231,10 +231,10 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -243,7 +243,7 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
 }
 
 #[test]
@@ -267,7 +267,7 @@ fn code_values_are_pinned() {
     assert_eq!(daemon, [(0, "disabled"), (1, "enabled"), (2, "stopping"), (3, "fault")]);
 
     let ctl: Vec<(u8, &str)> = Controller::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
-    assert_eq!(ctl, [(0, "pd"), (1, "smc"), (2, "sosmcc")]);
+    assert_eq!(ctl, [(0, "pd"), (1, "smc"), (2, "sosmcc"), (3, "smc_bl")]);
 
     let joint: Vec<(u8, &str)> = JointMode::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(joint, [(0, "disabled"), (1, "tracking"), (2, "holding"), (3, "fault")]);
@@ -317,6 +317,7 @@ fn code_values_are_pinned() {
             (10, "kp2"),
             (11, "kd2"),
             (12, "ks"),
+            (13, "boundary_layer"),
         ]
     );
 
@@ -356,7 +357,7 @@ fn decoders_never_panic_and_round_trip() {
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
-        assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
+        assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
     }
     let err = Controller::try_from(7u8).unwrap_err();
@@ -377,6 +378,7 @@ fn decoders_never_panic_and_round_trip() {
     assert!(GainId::from_name("k1 ").is_err());
     assert_eq!(Controller::from_name("SOSMCC"), Ok(Controller::Sosmcc));
     assert_eq!(Controller::Sosmcc.to_string(), "sosmcc");
+    assert_eq!(Controller::from_name("smc-bl"), Ok(Controller::SmcBl));
     assert_eq!(CommandKind::from_name("reset-fault"), Ok(CommandKind::ResetFault));
 }
 

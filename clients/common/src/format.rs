@@ -21,17 +21,18 @@ pub fn joint_mode_name(raw: u8) -> String {
     JointMode::from_raw(raw).map(|m| m.name().to_owned()).unwrap_or_else(|_| format!("unknown({raw})"))
 }
 
-/// `name()` of a raw [`Controller`] (`pd`, `smc`, `sosmcc`), or `unknown(N)`.
+/// `name()` of a raw [`Controller`] (`pd`, `smc`, `sosmcc`, `smc_bl`), or `unknown(N)`.
 pub fn controller_name(raw: u8) -> String {
     Controller::from_raw(raw).map(|c| c.name().to_owned()).unwrap_or_else(|_| format!("unknown({raw})"))
 }
 
-/// The display label of a raw [`Controller`]: `PD`, `SMC`, `SOSMCC`, or `unknown(N)`.
+/// The display label of a raw [`Controller`]: `PD`, `SMC`, `SOSMCC`, `SMC-BL`, or `unknown(N)`.
 pub fn controller_label(raw: u8) -> String {
     match Controller::from_raw(raw) {
         Ok(Controller::Pd) => "PD".into(),
         Ok(Controller::Smc) => "SMC".into(),
         Ok(Controller::Sosmcc) => "SOSMCC".into(),
+        Ok(Controller::SmcBl) => "SMC-BL".into(),
         Err(_) => format!("unknown({raw})"),
     }
 }

@@ -94,7 +94,7 @@ enum Cmd {
 }
 
 fn parse_controller(s: &str) -> Result<Controller, String> {
-    Controller::from_name(s).map_err(|_| format!("controller must be pd, smc or sosmcc, got {s:?}"))
+    Controller::from_name(s).map_err(|_| format!("controller must be pd, smc, smc_bl (or smc-bl) or sosmcc, got {s:?}"))
 }
 
 fn origin() -> String {

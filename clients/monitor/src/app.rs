@@ -76,7 +76,7 @@ pub enum Key {
 /// Everything the screen shows.
 #[derive(Debug, Clone)]
 pub struct App {
-    /// Whether control keys (e/d/1/2/3) are allowed.
+    /// Whether control keys (e/d/1/2/3/4) are allowed.
     pub control: bool,
     /// The namespace prefix shown in the title.
     pub prefix: String,
@@ -189,7 +189,7 @@ impl App {
                 Action::Send(Box::new(cmd), label)
             } else {
                 app.set_message(
-                    "read-only: start exo-monitor with --control for e/d/1/2/3 (s = stop always works)",
+                    "read-only: start exo-monitor with --control for e/d/1/2/3/4 (s = stop always works)",
                     now,
                 );
                 Action::None
@@ -204,11 +204,12 @@ impl App {
             Key::Char('d') => {
                 control(self, Command::new(CommandKind::Disable).with_joint(ALL_JOINTS), "disable".into())
             }
-            Key::Char(c @ ('1' | '2' | '3')) => {
+            Key::Char(c @ ('1' | '2' | '3' | '4')) => {
                 let controller = match c {
                     '1' => Controller::Pd,
                     '2' => Controller::Smc,
-                    _ => Controller::Sosmcc,
+                    '3' => Controller::Sosmcc,
+                    _ => Controller::SmcBl,
                 };
                 let cmd = Command::new(CommandKind::SetController).with_joint(joint).with_controller(controller);
                 control(self, cmd, format!("joint {joint} → {}", controller.name()))

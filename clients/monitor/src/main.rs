@@ -19,7 +19,7 @@ use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind,
 #[derive(Parser)]
 #[command(name = "exo-monitor", version, about = "Live view of exod: plots, loop timing, mode, faults. s = stop.")]
 struct Cli {
-    /// Allow e/d (enable/disable) and 1/2/3 (controller); without it only s (stop) sends.
+    /// Allow e/d (enable/disable) and 1/2/3/4 (controller: pd, smc, sosmcc, smc_bl); without it only s (stop) sends.
     #[arg(long)]
     control: bool,
     /// Service-name prefix of the exod to watch.

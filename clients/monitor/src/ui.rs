@@ -232,9 +232,9 @@ fn render_events(frame: &mut Frame, area: Rect, app: &App) {
 
 fn render_footer(frame: &mut Frame, area: Rect, app: &App, now: Instant) {
     let keys = if app.control {
-        "s stop  e enable  d disable  1 PD  2 SMC  3 SOSMCC  ←/→ joint  q quit"
+        "s stop  e enable  d disable  1 PD  2 SMC  3 SOSMCC  4 SMC-BL  ←/→ joint  q quit"
     } else {
-        "s stop  ←/→ joint  q quit  (read-only: --control for e/d/1/2/3)"
+        "s stop  ←/→ joint  q quit  (read-only: --control for e/d/1/2/3/4)"
     };
     let mut spans = vec![Span::styled(keys, Style::new().add_modifier(Modifier::REVERSED))];
     if let Some((msg, at)) = &app.message {

@@ -1,5 +1,5 @@
-//! The one controller interface shared by SOSMCC and the two baselines, and the per-joint
-//! wrapper that makes switching bumpless and keeps the output finite and bounded.
+//! The one controller interface shared by SOSMCC and its baselines, and the per-joint wrapper
+//! that makes switching bumpless and keeps the output finite and bounded.
 
 use crate::math::clamp_sym;
 use crate::pd::CascadePd;
@@ -41,6 +41,8 @@ pub struct Terms {
     pub z1_hat: f64,
     /// Estimate η̂0 of the matched disturbance d2, rad/s².
     pub eta0_hat: f64,
+    /// The super-twisting term's part of the torque, −J·u_m/b1 (eq. 13), N·m.
+    pub sta_torque: f64,
 }
 
 /// A controller's output for one cycle.
@@ -64,6 +66,15 @@ pub trait Controller {
     /// One control period: the raw torque law and its terms (may be non-finite or unbounded;
     /// [`JointController`] guards the output).
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms);
+    /// The torque that was finally asked of the drive for this period (the law's own plus any
+    /// transfer offset, before the torque limit), for laws that compare it with what the
+    /// drive delivered.
+    fn requested(&mut self, _torque: f64) {}
+    /// Move the law's internal state so that its torque is `dtau` higher from now on (a
+    /// switch starts from the torque in use); false if the law has no state that can.
+    fn absorb(&mut self, _dtau: f64) -> bool {
+        false
+    }
 }
 
 /// Which law a joint runs.
@@ -73,11 +84,29 @@ pub enum ControllerKind {
     Pd,
     /// Conventional sliding-mode control (the second baseline).
     Smc,
+    /// Sliding-mode control with a boundary layer (what practitioners use).
+    SmcBl,
     /// Second-order sliding-mode composite control (the paper's method).
     Sosmcc,
 }
 
-/// Any of the three laws, statically dispatched (no heap, no vtable).
+impl ControllerKind {
+    /// Every law, baselines first.
+    pub const ALL: [ControllerKind; 4] =
+        [ControllerKind::Pd, ControllerKind::Smc, ControllerKind::SmcBl, ControllerKind::Sosmcc];
+
+    /// The law's name in files, commands and reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ControllerKind::Pd => "pd",
+            ControllerKind::Smc => "smc",
+            ControllerKind::SmcBl => "smc_bl",
+            ControllerKind::Sosmcc => "sosmcc",
+        }
+    }
+}
+
+/// Any of the laws, statically dispatched (no heap, no vtable).
 #[derive(Clone, Copy, Debug)]
 #[allow(clippy::large_enum_variant)]
 pub enum AnyController {
@@ -85,6 +114,8 @@ pub enum AnyController {
     Pd(CascadePd),
     /// Conventional SMC.
     Smc(ConventionalSmc),
+    /// Boundary-layer SMC.
+    SmcBl(ConventionalSmc),
     /// SOSMCC.
     Sosmcc(Sosmcc),
 }
@@ -95,8 +126,23 @@ impl AnyController {
         match self {
             AnyController::Pd(_) => ControllerKind::Pd,
             AnyController::Smc(_) => ControllerKind::Smc,
+            AnyController::SmcBl(_) => ControllerKind::SmcBl,
             AnyController::Sosmcc(_) => ControllerKind::Sosmcc,
         }
+    }
+
+    /// Take over the running state of `from` if it is the same law (a gain change): filters,
+    /// observers and integrator continue; returns whether it did.
+    fn inherit(&mut self, from: &AnyController) -> bool {
+        match (self, from) {
+            (AnyController::Pd(a), AnyController::Pd(b)) => a.inherit(b),
+            (AnyController::Smc(a), AnyController::Smc(b)) | (AnyController::SmcBl(a), AnyController::SmcBl(b)) => {
+                a.inherit(b)
+            }
+            (AnyController::Sosmcc(a), AnyController::Sosmcc(b)) => a.inherit(b),
+            _ => return false,
+        }
+        true
     }
 }
 
@@ -104,15 +150,26 @@ impl Controller for AnyController {
     fn reset(&mut self, m: &Measurement, r: &RefSample) {
         match self {
             AnyController::Pd(c) => c.reset(m, r),
-            AnyController::Smc(c) => c.reset(m, r),
+            AnyController::Smc(c) | AnyController::SmcBl(c) => c.reset(m, r),
             AnyController::Sosmcc(c) => c.reset(m, r),
         }
     }
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms) {
         match self {
             AnyController::Pd(c) => c.step(m, r),
-            AnyController::Smc(c) => c.step(m, r),
+            AnyController::Smc(c) | AnyController::SmcBl(c) => c.step(m, r),
             AnyController::Sosmcc(c) => c.step(m, r),
+        }
+    }
+    fn requested(&mut self, torque: f64) {
+        if let AnyController::Sosmcc(c) = self {
+            c.requested(torque)
+        }
+    }
+    fn absorb(&mut self, dtau: f64) -> bool {
+        match self {
+            AnyController::Sosmcc(c) => c.absorb(dtau),
+            _ => false,
         }
     }
 }
@@ -120,18 +177,24 @@ impl Controller for AnyController {
 /// Time constant of the torque average a live switch starts from, s.
 pub const TRANSFER_SMOOTHING_S: f64 = 0.02;
 
-/// One joint's controller as the loop runs it: the active law, its torque limit, and the
-/// bumpless-transfer offset.
+/// One joint's controller as the loop runs it: the active law, its torque limit, SOSMCC's
+/// observers kept running while another law is active, and the bumpless transfer.
 ///
-/// Switching laws live would step the torque (each law has its own internal state), so at a
-/// switch the difference between the torque the old law was applying and the new law's first
-/// torque is kept as an offset that decays with time constant `transfer_tau`: the motor sees a
-/// continuous torque and the new law takes over smoothly. "The torque the old law was applying"
-/// is its output averaged over 20 ms: a chattering law (SMC) has no meaningful instantaneous
-/// value, and holding one of its peaks for `transfer_tau` would wind the spring.
+/// A switch between laws (or to new gains) is bumpless: the torque right after it equals the
+/// torque before. The new law starts from the estimates in use: SOSMCC from the observers that
+/// kept running in the background (or, for new gains, from its own), a baseline with new gains
+/// from its own filters. Its first torque is then brought to the torque in use: SOSMCC takes
+/// the difference to the torque the old law was giving on average (its output over 20 ms: a
+/// chattering law has no meaningful instantaneous value) into its integrator z_m, so that the
+/// super-twisting law carries it on by its own dynamics; what is left (and, for the laws
+/// without an integrator, all of it) is an offset that decays with time constant
+/// `transfer_tau`.
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
     law: AnyController,
+    /// SOSMCC, stepped every period while another law is active: its observers follow the
+    /// joint, so that a switch to it starts from warm estimates.
+    background: Option<Sosmcc>,
     torque_limit: f64,
     transfer_decay: f64,
     offset: f64,
@@ -140,6 +203,8 @@ pub struct JointController {
     /// The output torque low-passed over ~20 ms: where a transfer starts from.
     smoothed: f64,
     smoothing: f64,
+    /// The last output torque.
+    last: f64,
 }
 
 impl JointController {
@@ -149,6 +214,7 @@ impl JointController {
         let transfer_decay = if transfer_tau > 0.0 { libm::exp(-dt / transfer_tau) } else { 0.0 };
         Self {
             law,
+            background: None,
             torque_limit,
             transfer_decay,
             offset: 0.0,
@@ -156,7 +222,17 @@ impl JointController {
             restart: false,
             smoothed: 0.0,
             smoothing: libm::exp(-dt / TRANSFER_SMOOTHING_S),
+            last: 0.0,
         }
+    }
+
+    /// The same, with `observers` (a SOSMCC instance) run in the background whenever the
+    /// active law is not SOSMCC.
+    pub fn with_observers(mut self, observers: Sosmcc) -> Self {
+        if self.law.kind() != ControllerKind::Sosmcc {
+            self.background = Some(observers);
+        }
+        self
     }
 
     /// The active law.
@@ -164,20 +240,55 @@ impl JointController {
         &self.law
     }
 
-    /// Restart the active law from the measurement with no offset (e.g. when enabling).
+    /// SOSMCC's state whichever law is active (the active law or the background observers).
+    pub fn sosmcc(&self) -> Option<&Sosmcc> {
+        match &self.law {
+            AnyController::Sosmcc(s) => Some(s),
+            _ => self.background.as_ref(),
+        }
+    }
+
+    /// Restart the active law (and the background observers) from the measurement with no
+    /// offset (e.g. when enabling).
     pub fn reset(&mut self, m: &Measurement, r: &RefSample) {
         self.law.reset(m, r);
+        if let Some(b) = self.background.as_mut() {
+            b.reset(m, r);
+        }
         self.offset = 0.0;
         self.pending_transfer = false;
         self.restart = false;
+        self.smoothed = m.torque_applied;
+        self.last = m.torque_applied;
     }
 
-    /// Switch to `law` at the next step, bumplessly with respect to the torque this controller
-    /// has been giving (its 20 ms average).
+    /// Switch to `law` (another law, or the same law with new gains) at the next step,
+    /// bumplessly with respect to the torque this controller has been giving.
     pub fn switch_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) {
-        law.reset(m, r);
-        self.law = law;
+        let running = match (&law, &self.background) {
+            (AnyController::Sosmcc(_), Some(b)) if self.law.kind() != ControllerKind::Sosmcc => {
+                AnyController::Sosmcc(*b)
+            }
+            _ => self.law,
+        };
+        if !law.inherit(&running) {
+            law.reset(m, r);
+        }
+        let old = core::mem::replace(&mut self.law, law);
+        self.background = match (old, law.kind()) {
+            (_, ControllerKind::Sosmcc) => None,
+            (AnyController::Sosmcc(s), _) => Some(s),
+            _ => self.background,
+        };
         self.pending_transfer = true;
+    }
+
+    /// New gains for a law that is not active: SOSMCC's go to the background observers at
+    /// once (their estimates kept); the others' only matter at a switch, which brings them.
+    pub fn store_inactive(&mut self, law: &AnyController) {
+        if let (AnyController::Sosmcc(new), Some(b)) = (law, self.background.as_mut()) {
+            b.set_gains(*new.gains());
+        }
     }
 
     /// One control period: a finite torque within ±torque_limit.
@@ -193,25 +304,47 @@ impl JointController {
             && r.d.iter().all(|v| v.is_finite()))
         {
             self.restart = true;
+            self.last = 0.0;
             return zero;
         }
         if self.restart {
             self.reset(m, r);
         }
         let (raw, terms) = self.law.step(m, r);
+        if let Some(b) = self.background.as_mut() {
+            let _ = b.step(m, r);
+        }
         if !raw.is_finite() {
             self.restart = true;
+            self.last = 0.0;
             return zero;
         }
+        let mut raw = raw;
         if self.pending_transfer {
-            self.offset = self.smoothed - raw;
+            // The law's own torque from now on: `target` if its integrator took the
+            // difference (from the next period on its state carries it), else its raw torque.
+            let target = self.smoothed;
+            if self.law.absorb(target - raw) {
+                raw = target;
+            }
+            self.offset = self.last - raw;
             self.pending_transfer = false;
         } else {
             self.offset *= self.transfer_decay;
         }
         let wanted = raw + self.offset;
+        if !wanted.is_finite() {
+            self.restart = true;
+            self.last = 0.0;
+            return zero;
+        }
+        self.law.requested(wanted);
+        if let Some(b) = self.background.as_mut() {
+            b.requested(wanted);
+        }
         let torque = clamp_sym(wanted, self.torque_limit);
         self.smoothed = self.smoothing * self.smoothed + (1.0 - self.smoothing) * torque;
+        self.last = torque;
         Output { torque, non_finite: false, saturated: torque != wanted, terms }
     }
 }

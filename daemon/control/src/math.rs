@@ -66,6 +66,26 @@ impl DirtyDerivative {
         Self { alpha: libm::exp(-omega_c * dt), prev: 0.0, rate: 0.0 }
     }
 
+    /// The state (previous sample, filtered rate): the gain checker linearises through it.
+    pub fn state(&self) -> [f64; 2] {
+        [self.prev, self.rate]
+    }
+
+    /// Set the state (previous sample, filtered rate).
+    pub fn set_state(&mut self, s: [f64; 2]) {
+        [self.prev, self.rate] = s;
+    }
+
+    /// A new cut-off, keeping the filter's state.
+    pub fn set_cutoff(&mut self, omega_c: f64, dt: f64) {
+        self.alpha = libm::exp(-omega_c * dt);
+    }
+
+    /// The filtered rate.
+    pub fn rate(&self) -> f64 {
+        self.rate
+    }
+
     /// Start at value `x` with rate `rate`.
     pub fn reset(&mut self, x: f64, rate: f64) {
         self.prev = x;

@@ -31,3 +31,32 @@ impl NominalModel {
         Self { inertia_motor, b1: stiffness / link_inertia, a3: stiffness / inertia_motor + stiffness / link_inertia }
     }
 }
+
+/// What the controller takes as known about the drive between its torque request and the
+/// torque that acts: a CiA 402 drive latches the target at a later SYNC, puts it on its torque
+/// grid (‰ of the rated torque) and delivers it through its current loop. The anti-windup of
+/// [`crate::sosmcc`] needs this to tell a limit that acted from a torque still on its way.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ActuatorModel {
+    /// Control periods between the request and the period over which the drive holds it
+    /// (the drive latches at the next SYNC: 1).
+    pub delay_periods: u32,
+    /// The drive's torque resolution, N·m (0: none).
+    pub torque_quantum: f64,
+    /// Time constant of the drive's current loop, s (0: none).
+    pub torque_lag: f64,
+}
+
+impl ActuatorModel {
+    /// An ideal actuator: the torque requested in one period acts, exactly, in the next.
+    pub const IDEAL: ActuatorModel = ActuatorModel { delay_periods: 1, torque_quantum: 0.0, torque_lag: 0.0 };
+
+    /// Most periods of delay the controllers model (the request history is this long).
+    pub const MAX_DELAY_PERIODS: u32 = 6;
+}
+
+impl Default for ActuatorModel {
+    fn default() -> Self {
+        Self::IDEAL
+    }
+}

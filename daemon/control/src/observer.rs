@@ -99,6 +99,12 @@ impl FiniteTimeObserver {
         &self.gains
     }
 
+    /// New gains; the estimates stay (they estimate the same signals whatever the gains).
+    pub fn set_gains(&mut self, gains: ObserverGains) {
+        self.gains = gains;
+        self.nu = gains.exponents.values();
+    }
+
     /// Start from a measured value `y` and derivative estimate `dy`, disturbances unknown (0).
     pub fn reset(&mut self, y: f64, dy: f64) {
         self.reset_with_disturbance(y, dy, 0.0);

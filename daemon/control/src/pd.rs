@@ -36,6 +36,37 @@ impl CascadePd {
         Self { gains, dt, d_outer: d, d_inner: d }
     }
 
+    /// The gains in use.
+    pub fn gains(&self) -> &PdGains {
+        &self.gains
+    }
+
+    /// New gains, keeping the derivative filters' state (re-tuned to the new cut-off).
+    pub fn set_gains(&mut self, gains: PdGains) {
+        self.gains = gains;
+        self.d_outer.set_cutoff(gains.derivative_cutoff, self.dt);
+        self.d_inner.set_cutoff(gains.derivative_cutoff, self.dt);
+    }
+
+    /// The filters' state, for the gain checker's linearisation.
+    pub(crate) fn filter_state(&self) -> [f64; 4] {
+        let ([a0, a1], [b0, b1]) = (self.d_outer.state(), self.d_inner.state());
+        [a0, a1, b0, b1]
+    }
+
+    /// Set the filters' state.
+    pub(crate) fn set_filter_state(&mut self, s: [f64; 4]) {
+        self.d_outer.set_state([s[0], s[1]]);
+        self.d_inner.set_state([s[2], s[3]]);
+    }
+
+    /// Continue from `from`'s derivative filters with these gains.
+    pub fn inherit(&mut self, from: &CascadePd) {
+        let gains = self.gains;
+        *self = *from;
+        self.set_gains(gains);
+    }
+
     fn motor_setpoint(&mut self, m: &Measurement, r: &RefSample) -> (f64, f64) {
         let e = r.d[0] - m.q;
         let de = self.d_outer.update(e, self.dt);
@@ -52,8 +83,10 @@ impl Controller for CascadePd {
     }
 
     /// θ_d = q_r + kp1 e + kd1 ė (outer, e = q_r − q), τ = kp2 ε + kd2 ε̇ (inner,
-    /// ε = θ_d − θ). The reference feeds forward into θ_d so that, unloaded, the motor moves
-    /// with the reference and the outer loop only corrects.
+    /// ε = θ_d − θ): the paper's cascade PD (section 5, "the inner ring PD controller to get
+    /// the desired motor rotation angle, and then ... the outer ring PD controller to get the
+    /// motor output torque"; no equation number). The reference feeds forward into θ_d so
+    /// that, unloaded, the motor moves with the reference and the outer loop only corrects.
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms) {
         let (e, theta_d) = self.motor_setpoint(m, r);
         let eps = theta_d - m.theta;

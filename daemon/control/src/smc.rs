@@ -1,8 +1,19 @@
 //! Conventional sliding-mode control, the paper's second baseline: the surface of eq. 11
-//! without the disturbance estimates, and the reaching law ṡ = −k_s sign(s).
+//! without the disturbance estimates, and the reaching law ṡ = −k_s sign(s); and the
+//! boundary-layer SMC practitioners use instead, ṡ = −k_s sat(s/φ).
 
 use crate::controller::{Controller, Measurement, Terms};
 use crate::math::{sign, DirtyDerivative};
+
+/// sign(s) (φ = 0) or sat(s/φ), the reaching law's switching function.
+#[inline]
+fn switching(s: f64, phi: f64) -> f64 {
+    if phi > 0.0 {
+        (s / phi).clamp(-1.0, 1.0)
+    } else {
+        sign(s)
+    }
+}
 use crate::model::NominalModel;
 use crate::reference::RefSample;
 use crate::surface::SurfaceGains;
@@ -14,6 +25,9 @@ pub struct SmcGains {
     pub surface: SurfaceGains,
     /// Reaching-law gain k_s (ṡ = −k_s sign(s)).
     pub k_s: f64,
+    /// Width φ of the boundary layer, in units of s (0: the conventional sign(s)). Inside
+    /// |s| < φ the reaching law is the linear −(k_s/φ)·s: no chattering, a band of width φ.
+    pub boundary_layer: f64,
     /// Cut-off of the velocity filters, rad/s.
     pub velocity_cutoff: f64,
     /// Nominal model (b1, a3, J).
@@ -35,6 +49,37 @@ impl ConventionalSmc {
         let d = DirtyDerivative::new(gains.velocity_cutoff, dt);
         Self { gains, dt, dq: d, dx3: d }
     }
+
+    /// The gains in use.
+    pub fn gains(&self) -> &SmcGains {
+        &self.gains
+    }
+
+    /// The filters' state, for the gain checker's linearisation.
+    pub(crate) fn filter_state(&self) -> [f64; 4] {
+        let ([a0, a1], [b0, b1]) = (self.dq.state(), self.dx3.state());
+        [a0, a1, b0, b1]
+    }
+
+    /// Set the filters' state.
+    pub(crate) fn set_filter_state(&mut self, s: [f64; 4]) {
+        self.dq.set_state([s[0], s[1]]);
+        self.dx3.set_state([s[2], s[3]]);
+    }
+
+    /// Continue from `from`'s velocity filters with these gains.
+    pub fn inherit(&mut self, from: &ConventionalSmc) {
+        let gains = self.gains;
+        *self = *from;
+        self.set_gains(gains);
+    }
+
+    /// New gains, keeping the filtered velocities (re-tuned to the new cut-off).
+    pub fn set_gains(&mut self, gains: SmcGains) {
+        self.gains = gains;
+        self.dq.set_cutoff(gains.velocity_cutoff, self.dt);
+        self.dx3.set_cutoff(gains.velocity_cutoff, self.dt);
+    }
 }
 
 impl Controller for ConventionalSmc {
@@ -44,7 +89,8 @@ impl Controller for ConventionalSmc {
     }
 
     /// s = c1 e1 + c2 e2 + c3 e3 + e4 with e3 = q̈_r − b1 x3, e4 = q_r⁽³⁾ − b1 x4 (eq. 11
-    /// without ẑ0, ẑ1), and the torque that makes ṡ = −k_s sign(s) on the nominal model:
+    /// without ẑ0, ẑ1), and the torque that makes ṡ = −k_s sign(s) (or −k_s sat(s/φ)) on the
+    /// nominal model (eq. 13 with u_m = −k_s sign(s), η̂0 = 0):
     /// τ = J·((c1 e2 + c2 e3 + c3 e4 + q_r⁽⁴⁾ + k_s sign(s))/b1 + a3 x3).
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms) {
         let g = &self.gains;
@@ -54,7 +100,7 @@ impl Controller for ConventionalSmc {
         let x4 = self.dx3.update(x3, self.dt);
         let e = [r.d[0] - m.q, r.d[1] - x2, r.d[2] - b1 * x3, r.d[3] - b1 * x4];
         let s = g.surface.s(&e);
-        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4] + g.k_s * sign(s)) / b1 + a3 * x3);
+        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4] + g.k_s * switching(s, g.boundary_layer)) / b1 + a3 * x3);
         (torque, Terms { e1: e[0], s, x2_hat: x2, x4_hat: x4, ..Terms::default() })
     }
 }

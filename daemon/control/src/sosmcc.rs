@@ -1,14 +1,33 @@
 //! Second-order sliding-mode composite control (paper section 3): the two finite-time
 //! observers (eqs. 8, 9), the surface with the unmatched estimate (eq. 11) and the
-//! super-twisting composite torque law (eqs. 10, 13).
+//! super-twisting composite torque law (eqs. 10, 13), with an anti-windup keyed to the
+//! saturation that really happened.
 
 use crate::controller::{Controller, Measurement, Terms};
 use crate::math::sign;
-use crate::model::NominalModel;
+use crate::model::{ActuatorModel, NominalModel};
 use crate::observer::{FiniteTimeObserver, ObserverGains};
 use crate::reference::RefSample;
 use crate::super_twisting::{SuperTwisting, SuperTwistingGains};
 use crate::surface::SurfaceGains;
+
+/// Which parts of SOSMCC act: the full law, or one of the ablations that show what each part
+/// contributes (`exod simulate` runs all three).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum Ablation {
+    /// Eqs. 8–13 as they are.
+    #[default]
+    Full,
+    /// The observers' estimates and feed-forward of eq. 13, with the super-twisting u_m of
+    /// eq. 10 replaced by the linear surface feedback u_m = −k_lin·s.
+    ObserversLinear {
+        /// Gain of the linear feedback, 1/s.
+        k_lin: f64,
+    },
+    /// The super-twisting law on the surface without the observers' disturbance estimates
+    /// (ẑ0 = ẑ1 = η̂0 = 0 in eqs. 11 and 13; the observers still give x̂2, x̂3, x̂4).
+    StaOnly,
+}
 
 /// Everything that parameterises SOSMCC.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -23,6 +42,10 @@ pub struct SosmccGains {
     pub observer_matched: ObserverGains,
     /// Nominal model (b1, a3, J).
     pub model: NominalModel,
+    /// The drive as the anti-windup sees it.
+    pub actuator: ActuatorModel,
+    /// Which parts act.
+    pub ablation: Ablation,
 }
 
 impl SosmccGains {
@@ -34,9 +57,14 @@ impl SosmccGains {
             observer_unmatched: ObserverGains::PAPER_UNMATCHED,
             observer_matched: ObserverGains::PAPER_MATCHED,
             model: NominalModel::paper(inertia_motor),
+            actuator: ActuatorModel::IDEAL,
+            ablation: Ablation::Full,
         }
     }
 }
+
+/// Requests remembered: the longest modelled delay plus the period the report lags by.
+const HISTORY: usize = ActuatorModel::MAX_DELAY_PERIODS as usize + 2;
 
 /// The SOSMCC law's state.
 #[derive(Clone, Copy, Debug)]
@@ -46,7 +74,15 @@ pub struct Sosmcc {
     unmatched: FiniteTimeObserver,
     matched: FiniteTimeObserver,
     st: SuperTwisting,
-    last_requested: f64,
+    /// The torques asked of the drive, newest first (what the joint controller requested,
+    /// before its limit: a limit that acts is a saturation).
+    requests: [f64; HISTORY],
+    /// The torque the drive reported in the previous period.
+    reported_prev: f64,
+    /// exp(−dt / T) of the drive's current loop.
+    lag_decay: f64,
+    /// Whether the last step found the drive short of the request (then z_m was held).
+    limited: bool,
     x3_prev: f64,
     x3_measured_prev: f64,
 }
@@ -60,7 +96,10 @@ impl Sosmcc {
             unmatched: FiniteTimeObserver::new(gains.observer_unmatched),
             matched: FiniteTimeObserver::new(gains.observer_matched),
             st: SuperTwisting::default(),
-            last_requested: 0.0,
+            requests: [0.0; HISTORY],
+            reported_prev: 0.0,
+            lag_decay: lag_decay(&gains.actuator, dt),
+            limited: false,
             x3_prev: 0.0,
             x3_measured_prev: 0.0,
         }
@@ -69,6 +108,23 @@ impl Sosmcc {
     /// The gains in use.
     pub fn gains(&self) -> &SosmccGains {
         &self.gains
+    }
+
+    /// New gains, keeping the observers' estimates, z_m and the request history: the
+    /// estimates stay estimates of the same plant whatever the gains, so a gain change
+    /// restarts nothing.
+    pub fn set_gains(&mut self, gains: SosmccGains) {
+        self.gains = gains;
+        self.unmatched.set_gains(gains.observer_unmatched);
+        self.matched.set_gains(gains.observer_matched);
+        self.lag_decay = lag_decay(&gains.actuator, self.dt);
+    }
+
+    /// Continue from `from`'s state (observers, z_m, request history) with these gains.
+    pub fn inherit(&mut self, from: &Sosmcc) {
+        let gains = self.gains;
+        *self = *from;
+        self.set_gains(gains);
     }
 
     /// The unmatched-disturbance observer (eq. 8).
@@ -80,29 +136,64 @@ impl Sosmcc {
     pub fn observer_matched(&self) -> &FiniteTimeObserver {
         &self.matched
     }
+
+    /// Whether the last step found the torque the drive delivered short of the request that
+    /// produced it (a limit acted; z_m was held in the direction that asks for more).
+    pub fn limited(&self) -> bool {
+        self.limited
+    }
+
+    /// The torque the drive should report now if nothing limited the request that produced
+    /// it: that request (`delay_periods` + 1 periods old: the drive latched it at the SYNC
+    /// after it was written and held it over the period that just ended) on the drive's
+    /// torque grid, through its current loop from what it reported a period ago.
+    fn predicted_report(&self) -> f64 {
+        let a = &self.gains.actuator;
+        let d = (a.delay_periods.min(ActuatorModel::MAX_DELAY_PERIODS) as usize).min(HISTORY - 1);
+        let target = quantise(self.requests[d], a.torque_quantum);
+        self.lag_decay * self.reported_prev + (1.0 - self.lag_decay) * target
+    }
+}
+
+fn lag_decay(a: &ActuatorModel, dt: f64) -> f64 {
+    if a.torque_lag > 0.0 {
+        libm::exp(-dt / a.torque_lag)
+    } else {
+        0.0
+    }
+}
+
+fn quantise(x: f64, q: f64) -> f64 {
+    if q > 0.0 {
+        libm::round(x / q) * q
+    } else {
+        x
+    }
 }
 
 impl Controller for Sosmcc {
     /// Start the observers as if the joint were at rest where it is: ẍ2 = ẍ4 = 0 gives
-    /// d1 = −b1·x3 (the spring holding gravity) and d2 = a3·x3 − J⁻¹τ. Starting them at zero
-    /// instead would make the first cycles fight a phantom disturbance the size of gravity, a
-    /// torque transient at every enable and every switch to SOSMCC.
+    /// d1 = −b1·x3 (the spring holding gravity) and d2 = a3·x3 − J⁻¹τ (eqs. 2, 3). Starting
+    /// them at zero instead would make the first cycles fight a phantom disturbance the size
+    /// of gravity, a torque transient at every enable.
     fn reset(&mut self, m: &Measurement, _r: &RefSample) {
         let NominalModel { inertia_motor: j, b1, a3 } = self.gains.model;
         let x3 = m.theta - m.q;
         self.unmatched.reset_with_disturbance(m.q, 0.0, -b1 * x3);
         self.matched.reset_with_disturbance(x3, 0.0, a3 * x3 - m.torque_applied / j);
         self.st = SuperTwisting::default();
-        self.last_requested = m.torque_applied;
-        self.x3_prev = m.theta - m.q;
-        self.x3_measured_prev = self.x3_prev;
+        self.requests = [m.torque_applied; HISTORY];
+        self.reported_prev = m.torque_applied;
+        self.limited = false;
+        self.x3_prev = x3;
+        self.x3_measured_prev = x3;
     }
 
-    /// One period of eqs. 8–13, with x2 and x4 replaced by the observers' x̂2 and x̂4 and the
-    /// nominal model's b1, a3 (b1 = 1, a3 = 0 gives the paper's eq. 13 exactly):
-    /// τ = J·((c1 e2 + c2 e3 + c3 e4 + q_r⁽⁴⁾ − u_m)/b1 + a3 x3 − η̂0).
+    /// One period of eqs. 8–13, with x2 and x4 replaced by the observers' x̂2 and x̂4, x3 by
+    /// x̂3, and the nominal model's b1, a3 (b1 = 1, a3 = 0 gives the paper's eq. 13 exactly):
+    /// τ = J·((c1 e2 + c2 e3 + c3 e4 + q_r⁽⁴⁾ − u_m)/b1 + a3 x̂3 − η̂0).
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms) {
-        let g = &self.gains;
+        let g = self.gains;
         let NominalModel { inertia_motor: j, b1, a3 } = g.model;
         let x1 = m.q;
         let x3_measured = m.theta - m.q;
@@ -119,28 +210,42 @@ impl Controller for Sosmcc {
         self.unmatched.step(x1, b1 * self.x3_prev, b1 * x3, self.dt);
         self.x3_prev = x3;
         let x2 = self.unmatched.rate();
-        let z0 = self.unmatched.disturbance();
-        let z1 = self.unmatched.disturbance_rate();
         let x4 = self.matched.rate();
-        let eta0 = self.matched.disturbance();
+        let (z0, z1, eta0) = match g.ablation {
+            Ablation::StaOnly => (0.0, 0.0, 0.0),
+            _ => (self.unmatched.disturbance(), self.unmatched.disturbance_rate(), self.matched.disturbance()),
+        };
 
         // Eq. 11 with the unmatched estimate.
         let e = [r.d[0] - x1, r.d[1] - x2, r.d[2] - b1 * x3 - z0, r.d[3] - b1 * x4 - z1];
         let s = g.surface.s(&e);
-        // Eq. 10.
-        let u_m = self.st.output(&g.super_twisting, s);
+        // Eq. 10 (or the ablation's linear feedback).
+        let u_m = match g.ablation {
+            Ablation::ObserversLinear { k_lin } => -k_lin * s,
+            _ => self.st.output(&g.super_twisting, s),
+        };
         // Eq. 13.
-        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4] - u_m) / b1 + a3 * x3 - eta0);
+        let sta_torque = -j * u_m / b1;
+        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4]) / b1 + a3 * x3 - eta0) + sta_torque;
 
-        // Anti-windup: when the torque applied fell short of what was asked (a limit acted,
-        // or the drive is disabled), do not integrate z_m further in the direction that
-        // asks for more of it (integrating z_m moves τ by +J k2 sign(s) dt / b1).
-        let shortfall = self.last_requested - m.torque_applied;
-        let limited = libm::fabs(shortfall) > 1e-9 * (1.0 + libm::fabs(self.last_requested));
-        if !(limited && sign(shortfall) == sign(s)) {
+        // Anti-windup keyed to the saturation that happened: the drive's report against the
+        // report the request that produced it should give (delay, torque grid and current
+        // loop accounted for). Short of it by more than the grid's rounding, a limit acted:
+        // then z_m does not integrate further in the direction that asks for more of it
+        // (integrating z_m moves τ by +J k2 sign(s) dt / b1).
+        let predicted = self.predicted_report();
+        let shortfall = predicted - m.torque_applied;
+        let tolerance = 1.01 * g.actuator.torque_quantum + 1e-9 * (1.0 + libm::fabs(predicted));
+        self.limited = libm::fabs(shortfall) > tolerance;
+        self.reported_prev = m.torque_applied;
+        if matches!(g.ablation, Ablation::ObserversLinear { .. }) {
+            self.st.z_m = 0.0;
+        } else if !(self.limited && sign(shortfall) == sign(s)) {
             self.st.advance(&g.super_twisting, s, self.dt);
         }
-        self.last_requested = torque;
+        // Until the joint controller says what it asked for, assume the law's torque.
+        self.requests.copy_within(0..HISTORY - 1, 1);
+        self.requests[0] = torque;
 
         let terms = Terms {
             e1: e[0],
@@ -152,7 +257,28 @@ impl Controller for Sosmcc {
             z0_hat: z0,
             z1_hat: z1,
             eta0_hat: eta0,
+            sta_torque,
         };
         (torque, terms)
+    }
+
+    fn requested(&mut self, torque: f64) {
+        self.requests[0] = torque;
+    }
+
+    /// Shift z_m so that the next torque is `dtau` higher (a switch starts from the torque in
+    /// use): τ moves by −J Δz_m / b1 (eq. 13), so Δz_m = −b1 dtau / J. The ablation without
+    /// an integrator cannot.
+    fn absorb(&mut self, dtau: f64) -> bool {
+        if matches!(self.gains.ablation, Ablation::ObserversLinear { .. }) {
+            return false;
+        }
+        let NominalModel { inertia_motor: j, b1, .. } = self.gains.model;
+        let dz = -b1 * dtau / j;
+        if !dz.is_finite() {
+            return false;
+        }
+        self.st.z_m += dz;
+        true
     }
 }

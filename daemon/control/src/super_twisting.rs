@@ -39,3 +39,37 @@ impl SuperTwisting {
         self.z_m = (self.z_m - dt * g.k2 * sign(s)) / (1.0 + dt * g.k3);
     }
 }
+
+/// The accuracy the sampled super-twisting law reaches on its own (Levant: |s| = O(dt²) for
+/// a sampling step dt): the largest |s| after convergence of ṡ = u_m + w, eq. 10 evaluated every
+/// `dt` on the sampled s and acting `delay_periods` periods later (as the drive latches it),
+/// with a perturbation whose derivative reaches `phi` (w = (φ/ω)·sin(ωt), the worst of a few
+/// ω). This is the band the theory predicts for the real loop when the perturbation it meets
+/// is bounded by `phi`, measurement noise aside.
+pub fn sampled_band(g: &SuperTwistingGains, dt: f64, delay_periods: u32, phi: f64) -> f64 {
+    let mut worst = 0.0f64;
+    let d = (delay_periods as usize).min(8);
+    for omega in [2.0, 20.0, 200.0] {
+        let mut st = SuperTwisting::default();
+        let mut s = 0.0;
+        let mut pending = [0.0f64; 9];
+        let steps = 40_000usize;
+        let inner = 10;
+        let h = dt / inner as f64;
+        for k in 0..steps {
+            let u = st.output(g, s);
+            st.advance(g, s, dt);
+            pending.copy_within(0..8, 1);
+            pending[0] = u;
+            let acting = pending[d];
+            for i in 0..inner {
+                let t = (k * inner + i) as f64 * h;
+                s += h * (acting + phi / omega * libm::sin(omega * t));
+            }
+            if k > steps / 2 {
+                worst = worst.max(libm::fabs(s));
+            }
+        }
+    }
+    worst
+}

@@ -34,7 +34,7 @@ static GLOBAL: Counting = Counting;
 
 const DT: f64 = 1e-3;
 
-fn laws() -> [AnyController; 3] {
+fn laws() -> [AnyController; 4] {
     let model = NominalModel::physical(2.2e-3, 114.59, 0.1088);
     let mut sos = SosmccGains::paper(2.2e-3);
     sos.model = model;
@@ -46,7 +46,23 @@ fn laws() -> [AnyController; 3] {
             DT,
         )),
         AnyController::Smc(ConventionalSmc::new(
-            SmcGains { surface: SurfaceGains::from_poles(2.0, 12.0), k_s: 3e4, velocity_cutoff: 100.0, model },
+            SmcGains {
+                surface: SurfaceGains::from_poles(2.0, 12.0),
+                k_s: 3e4,
+                boundary_layer: 0.0,
+                velocity_cutoff: 100.0,
+                model,
+            },
+            DT,
+        )),
+        AnyController::SmcBl(ConventionalSmc::new(
+            SmcGains {
+                surface: SurfaceGains::from_poles(2.0, 12.0),
+                k_s: 3e4,
+                boundary_layer: 1e3,
+                velocity_cutoff: 100.0,
+                model,
+            },
             DT,
         )),
         AnyController::Sosmcc(Sosmcc::new(sos, DT)),
@@ -125,7 +141,7 @@ fn step_allocates_nothing() {
 #[test]
 fn live_switch_is_bumpless() {
     let r = Reference::paper_knee();
-    let [pd, _, sos] = laws();
+    let [pd, _, _, sos] = laws();
     let mut c = JointController::new(pd, 15.0, DT, 0.2);
     let m = Measurement { q: 0.1, theta: 0.13, torque_applied: 0.0 };
     c.reset(&m, &r.sample(0.0));

@@ -23,7 +23,7 @@ use exo_drivers::can::emu::{plant_from_toml, EmuJointSpec, EmuOptions, RigEmulat
 use exo_drivers::can::socket::{monotonic_ns, wait_readable, SocketCanBus, SocketOpts, ALL_ERROR_CLASSES};
 use exo_drivers::can::CanRigConfig;
 use exo_drivers::canopen::CanFrame;
-use exo_drivers::plant::{Disturbance, LoadParams};
+use exo_drivers::plant::{Disturbance, LoadParams, SpasticityParams};
 
 /// The workspace's config: its `[plant]` is the default knee.
 const DEFAULT_EXOD_TOML: &str = include_str!("../../../config/exod.toml");
@@ -35,17 +35,18 @@ enum Scenario {
     NoLoad,
     /// The `[experiments]` load at the end of the shank.
     Load,
-    /// The link-side (unmatched) disturbance profile of `[experiments]`.
+    /// The link-side (unmatched) disturbance of `[experiments]`: a patient's velocity-dependent
+    /// resistance.
     Unmatched,
     /// The matched disturbance profile of `[experiments]` at the motor.
     Matched,
 }
 
 /// The part of exod.toml's `[experiments]` the scenarios use.
-#[derive(Debug, Default, serde::Deserialize)]
+#[derive(Debug, serde::Deserialize)]
 struct Experiments {
     load: LoadParams,
-    unmatched_amplitude_nm: f64,
+    spasticity: SpasticityParams,
     matched_amplitude_nm: f64,
 }
 
@@ -172,20 +173,20 @@ fn build(cli: &Cli) -> Result<(String, RigEmulator)> {
     let plant = plant_from_toml(&plant_text).map_err(|e| anyhow::anyhow!("[plant]: {e}"))?;
     let mut load = LoadParams { mass: cli.load_mass, distance: cli.load_distance };
     let exp = match cli.scenario {
-        Some(_) => experiments(&plant_text)?,
-        None => Experiments::default(),
+        Some(_) => Some(experiments(&plant_text)?),
+        None => None,
     };
-    if cli.scenario == Some(Scenario::Load) {
-        load = exp.load;
+    if let (Some(Scenario::Load), Some(e)) = (cli.scenario, &exp) {
+        load = e.load;
     }
     let mut joints =
         EmuJointSpec::from_config(&cfg, plant, load, cli.q0, cli.motor_offset).map_err(anyhow::Error::msg)?;
     for j in &mut joints {
-        match cli.scenario {
-            Some(Scenario::Unmatched) => {
-                j.plant.w1 = Disturbance::PaperProfile { amplitude: exp.unmatched_amplitude_nm }
+        match (cli.scenario, &exp) {
+            (Some(Scenario::Unmatched), Some(e)) => j.plant.w1 = e.spasticity.disturbance(),
+            (Some(Scenario::Matched), Some(e)) => {
+                j.plant.w2 = Disturbance::PaperProfile { amplitude: e.matched_amplitude_nm }
             }
-            Some(Scenario::Matched) => j.plant.w2 = Disturbance::PaperProfile { amplitude: exp.matched_amplitude_nm },
             _ => {}
         }
     }
@@ -222,7 +223,8 @@ fn experiments(text: &str) -> Result<Experiments> {
     for (k, v) in [
         ("load.mass", exp.load.mass),
         ("load.distance", exp.load.distance),
-        ("unmatched_amplitude_nm", exp.unmatched_amplitude_nm),
+        ("spasticity.peak_nm", exp.spasticity.peak_nm),
+        ("spasticity.velocity_scale_rad_s", exp.spasticity.velocity_scale_rad_s),
         ("matched_amplitude_nm", exp.matched_amplitude_nm),
     ] {
         if !(v.is_finite() && v >= 0.0) {

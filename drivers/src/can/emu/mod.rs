@@ -45,6 +45,7 @@ use crate::canopen::sdo::{
 };
 use crate::canopen::units::{Scaling, ScalingParams};
 use crate::canopen::{classify, CanFrame, CobKind, NodeId, CAN_ERR_FLAG};
+use crate::noise::uniform;
 use crate::plant::{LoadParams, Plant, PlantParams, PlantTruth};
 
 /// The `[plant]` section of a TOML document (an exod.toml); everything else in it is ignored.
@@ -246,20 +247,6 @@ pub struct RigEmulator {
     /// TPDOs held back by `delay-pdo`: (due, producing node, frame), in order of sending.
     delayed: Vec<(u64, u8, CanFrame)>,
     summary: EmuSummary,
-}
-
-/// SplitMix64: a small, fast, well-mixed generator; deterministic per seed.
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// A uniform draw in [0, 1).
-fn uniform(state: &mut u64) -> f64 {
-    (splitmix64(state) >> 11) as f64 / (1u64 << 53) as f64
 }
 
 fn state_name(s: DriveState) -> &'static str {
@@ -717,10 +704,13 @@ impl RigEmulator {
         let (drive, enc) = (self.drive_node(j), self.encoder_node(j));
         let jt = &self.joints[j];
         let t = jt.plant.truth(0.0);
-        let pos = jt.scaling.increments_from_theta(t.theta).wrapping_add(jt.motor_offset);
+        // The encoders see the plant's noisy angles (as the simulated rig's do); the drive
+        // reports the torque its current loop delivers.
+        let (q, theta) = jt.plant.sensed();
+        let pos = jt.scaling.increments_from_theta(theta).wrapping_add(jt.motor_offset);
         let vel = jt.scaling.wire_velocity_from_joint(t.dtheta);
-        let counts = jt.frozen.unwrap_or_else(|| jt.scaling.encoder_from_q(t.q + jt.slip));
-        let pm = jt.applied_pm;
+        let counts = jt.frozen.unwrap_or_else(|| jt.scaling.encoder_from_q(q + jt.slip));
+        let pm = jt.scaling.per_mille_from_joint_torque(jt.plant.motor_torque());
         if let Some(od) = self.node_od_mut(drive) {
             od.set(0x6064, 0, pos as u32);
             od.set(0x606C, 0, vel as u32);
