@@ -155,6 +155,8 @@ pub struct SaturationConfig {
     pub duration_s: f64,
     /// The law's torque limit in this scenario, N·m.
     pub torque_limit_nm: f64,
+    /// How much more following error the scenario allows than `[joint.limits]`, deg.
+    pub following_allowance_deg: f64,
 }
 
 impl ExperimentConfig {
@@ -532,6 +534,7 @@ impl Config {
             ("experiments.saturation.push_nm", e.saturation.push_nm.abs()),
             ("experiments.saturation.start_s", e.saturation.start_s),
             ("experiments.saturation.duration_s", e.saturation.duration_s),
+            ("experiments.saturation.following_allowance_deg", e.saturation.following_allowance_deg),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(k, "must be a finite number >= 0"));
@@ -849,7 +852,7 @@ mod tests {
     /// A bad value names its key.
     #[test]
     fn bad_value_names_key() {
-        let text = DEFAULT_CONFIG.replace("torque_limit_nm = ", "torque_limit_nm = -");
+        let text = DEFAULT_CONFIG.replace("torque_limit_nm = 15.0", "torque_limit_nm = -15.0");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(e.contains("joint[0].torque_limit_nm"), "{e}");
     }
@@ -890,5 +893,40 @@ mod tests {
         assert!(e.contains("loop.control_dt_s"), "{e}");
         let text = DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.001\ncontrol_dt_s = 0.001");
         assert_eq!(Config::parse(&text, "x.toml").unwrap().control_loop.control_dt(), 0.001);
+    }
+
+    /// The keys this engineer's sections added are validated by name: the drive, the noise, the
+    /// actuator model, the boundary layer, the design bounds, the experiments.
+    #[test]
+    fn new_keys_are_validated_by_name() {
+        for (from, to, key) in [
+            ("torque_lag_s = 0.0005", "torque_lag_s = -1.0", "plant.drive.torque_lag_s"),
+            ("joint_noise_counts = 0.25", "joint_noise_counts = -1.0", "plant.encoders.joint_noise_counts"),
+            ("\ndelay_periods = 1", "\ndelay_periods = 99", "joint[0].actuator.delay_periods"),
+            ("boundary_layer = 1.0e4", "boundary_layer = 0.0", "joint[0].smc_bl.boundary_layer"),
+            ("design = { phi_max = 2.8e9", "design = { phi_max = 0.0", "joint[0].sosmcc"),
+            ("mismatch = 0.3", "mismatch = 2.0", "experiments.mismatch"),
+            ("gait_cycle_s = 1.0", "gait_cycle_s = 0.0", "experiments.gait_cycle_s"),
+            (
+                "initial_offsets_deg = [5.0, 10.0]",
+                "initial_offsets_deg = [5.0, 90.0]",
+                "experiments.initial_offsets_deg",
+            ),
+            ("kp2 = ", "kp2 = 4900.0\nkd2_unused = ", "kd2_unused"),
+        ] {
+            let text = DEFAULT_CONFIG.replacen(from, to, 1);
+            assert_ne!(text, DEFAULT_CONFIG, "{from}");
+            let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains("x.toml"), "{key}: {e}");
+        }
+    }
+
+    /// A PD set that is unstable on the nominal model is refused at load, naming the law and
+    /// the failing condition.
+    #[test]
+    fn unstable_gains_are_refused_at_load() {
+        let text = DEFAULT_CONFIG.replacen("kp2 = ", "kp2 = 4900.0\n# was: kp2 = ", 1);
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("joint[0].pd") && e.contains("closed loop"), "{e}");
     }
 }

@@ -424,4 +424,64 @@ mod tests {
             ReasonCode::Replayed
         );
     }
+
+    fn set_gains(d: &mut CommandDesk, id: u64, gains: &[(GainId, f64)]) -> Decision {
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 7 << 32 | id, NOW).with_joint(0);
+        for &(g, v) in gains {
+            c.push_gain(g, v).unwrap();
+        }
+        d.decide(&c, NOW)
+    }
+
+    /// Every law's gains go through the checker: out of their documented bounds (kp2 = 10⁴,
+    /// k_s = 10¹⁰) refused as out of bounds, inside them but unstable on the nominal model
+    /// (kp2 = 4900, a sampled loop pole outside the unit circle) or failing eq. 25 refused by the
+    /// checker, a good set forwarded to the law it belongs to.
+    #[test]
+    fn every_law_s_gains_are_checked() {
+        let mut d = desk();
+        let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp2, 1e4)])).unwrap();
+        assert_eq!(r, ReasonCode::OutOfBounds, "{text}");
+        assert!(text.contains("pd gains") && text.contains("kp2"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 2, &[(GainId::Kp2, 4900.0)])).unwrap();
+        assert_eq!(r, ReasonCode::GainCheckFailed, "{text}");
+        assert!(text.contains("closed loop"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 3, &[(GainId::Ks, 1e10)])).unwrap();
+        assert!(matches!(r, ReasonCode::OutOfBounds | ReasonCode::GainCheckFailed), "{text}");
+        assert!(text.contains("smc gains"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 4, &[(GainId::K1, 1.0)])).unwrap();
+        assert_eq!(r, ReasonCode::GainCheckFailed, "{text}");
+        assert!(text.contains("eq. 25"), "{text}");
+        let kp1 = Config::default_config().joints[0].pd.kp1;
+        match set_gains(&mut d, 5, &[(GainId::Kp1, kp1 * 1.1)]) {
+            Decision::Forward(RtCommand::SetLaw { law, gain: Some((id, old, new)), .. }, Some(commit)) => {
+                assert_eq!(law.kind(), ControllerKind::Pd, "a PD gain builds the PD, not the active law");
+                assert_eq!((id, old, new), (GainId::Kp1.to_raw(), kp1, kp1 * 1.1));
+                assert_eq!(commit.2, ControllerKind::Sosmcc, "the active law stays");
+            }
+            _ => panic!("a good PD gain is forwarded"),
+        }
+    }
+
+    /// One command changes one law's gains: a PD and a SOSMCC gain together are refused.
+    #[test]
+    fn gains_of_two_laws_in_one_command_are_refused() {
+        let mut d = desk();
+        let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp1, 4.0), (GainId::K2, 1e5)])).unwrap();
+        assert_eq!(r, ReasonCode::OutOfBounds);
+        assert!(text.contains("one law per command"), "{text}");
+    }
+
+    /// The surface and reaching gains belong to the active sliding-mode law.
+    #[test]
+    fn shared_gain_ids_follow_the_active_law() {
+        use ControllerKind::*;
+        assert_eq!(gain_owner(GainId::SurfaceZ, Smc), Smc);
+        assert_eq!(gain_owner(GainId::SurfaceZ, SmcBl), SmcBl);
+        assert_eq!(gain_owner(GainId::SurfaceZ, Pd), Sosmcc);
+        assert_eq!(gain_owner(GainId::Ks, SmcBl), SmcBl);
+        assert_eq!(gain_owner(GainId::Ks, Sosmcc), Smc);
+        assert_eq!(gain_owner(GainId::BoundaryLayer, Pd), SmcBl);
+        assert_eq!(gain_owner(GainId::Kd2, Sosmcc), Pd);
+    }
 }

@@ -217,8 +217,9 @@ fn main() -> Result<()> {
                     specs.push(RunSpec { scenario: s, variation: v, law: law.clone(), duration });
                 }
             }
-            // The paper's verbatim gains on its own scenarios, nominal.
-            for law in simulate::paper_variants(joint) {
+            // The paper's verbatim gains, and the gains its proof asks for, on its own scenarios,
+            // nominal.
+            for law in simulate::paper_variants(joint).into_iter().chain(simulate::proof_variants(joint)) {
                 let ours = kinds(controller).contains(&law.kind);
                 if ours && (law.kind == ControllerKind::Sosmcc || paper_baselines) {
                     for s in Scenario::PAPER.into_iter().filter(|s| wanted(scenario, s)) {

@@ -381,7 +381,7 @@ pub fn write_outputs(
             .map(|chunk| {
                 scope.spawn(move || -> std::io::Result<()> {
                     for r in chunk {
-                        let name = file_stem(&r.summary);
+                        let name = file_stem(&r.summary.scenario, &r.summary.controller);
                         write_csv(&dir.join(format!("{name}.csv")), r)?;
                         write_svg(&dir.join(format!("{name}.svg")), r)?;
                     }
@@ -456,7 +456,7 @@ pub fn write_outputs(
         "\n## Figures\n\nEach figure shows (a) tracking, (b) error, (c) control input, like the paper's Figs. 3–9.\n\n",
     );
     for r in runs {
-        let st = file_stem(&r.summary);
+        let st = file_stem(&r.summary.scenario, &r.summary.controller);
         let _ = writeln!(md, "### {} — {}\n\n![{st}]({st}.svg)\n", r.summary.scenario, r.summary.controller);
     }
     std::fs::write(dir.join("report.md"), md)
@@ -464,8 +464,7 @@ pub fn write_outputs(
 
 /// The file stem of a run: `<scenario>_<controller>`, with the variation's characters made
 /// file-name safe.
-pub fn file_stem(s: &RunSummary) -> String {
-    let safe: String =
-        s.scenario.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
-    format!("{safe}_{}", s.controller)
+pub fn file_stem(scenario: &str, controller: &str) -> String {
+    let safe: String = scenario.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    format!("{safe}_{controller}")
 }

@@ -240,7 +240,9 @@ impl EventSink for FirstFault {
 /// Limits that only make sense for the paper's slow trajectory follow the scenario: the
 /// following-error floor grows by the initial offset (else a 10° start is a fault, not an
 /// experiment), and the over-speed limit is 1.5× the gait reference's peak speed in the gait
-/// scenario (the paper's passive trajectory peaks at 10°/s, a gait at ~310°/s).
+/// scenario (the paper's passive trajectory peaks at 10°/s, a gait at ~310°/s); in the
+/// saturation scenario the torque limit is the scenario's and the following-error floor grows
+/// by its allowance.
 pub fn run(config: &Config, spec: &RunSpec) -> Run {
     let dt = config.control_loop.control_dt();
     let exp = &config.experiments;
@@ -260,7 +262,10 @@ pub fn run(config: &Config, spec: &RunSpec) -> Run {
         joint.limits.max_velocity_deg_s = joint.limits.max_velocity_deg_s.max(1.5 * peak);
     }
     if spec.scenario == Scenario::Saturation {
+        // The push moves the knee while the limit holds the torque: a following error that
+        // the experiment is about, not a fault to stop it.
         joint.torque_limit_nm = exp.saturation.torque_limit_nm;
+        joint.limits.following_error_floor_deg += exp.saturation.following_allowance_deg;
     }
     let load = if spec.scenario == Scenario::Load { exp.load } else { LoadParams::default() };
     let mut params = config.plant;
@@ -434,6 +439,25 @@ pub fn paper_variants(joint: &JointConfig) -> Vec<Law> {
     ]
 }
 
+/// SOSMCC with the super-twisting gains the paper's proof asks for on this plant, everything
+/// else as configured: k2 = 1.1·φ_max (eq. 24 with the measured `design.phi_max`) and k1 1.1×
+/// the least that eq. 25 admits, over the normalisations of s (`sosmcc-eq24-25`) and as
+/// printed (`sosmcc-eq24-25-printed`, k1 > k2/√2). They show what the proof's gains do with a
+/// bounded torque.
+pub fn proof_variants(joint: &JointConfig) -> Vec<Law> {
+    use exo_control::gains::{design_super_twisting, k1_lower_bound, CheckBounds};
+    let d = joint.sosmcc.design;
+    let Ok(bounds) = CheckBounds::measured(d.phi_max, d.s_max) else { return Vec::new() };
+    let st = design_super_twisting(&bounds, 1.1, joint.sosmcc.k3);
+    let mut rescaled = joint.clone();
+    (rescaled.sosmcc.k1, rescaled.sosmcc.k2, rescaled.sosmcc.k3) = (st.k1, st.k2, st.k3);
+    let mut printed = rescaled.clone();
+    printed.sosmcc.k1 = 1.1 * k1_lower_bound(st.k2);
+    let named =
+        |label: &str, joint| Law { label: label.into(), kind: ControllerKind::Sosmcc, joint, ablation: Ablation::Full };
+    vec![named("sosmcc-eq24-25", rescaled), named("sosmcc-eq24-25-printed", printed)]
+}
+
 /// SOSMCC's ablations (issue 14 §4): the observers with linear surface feedback
 /// u_m = −k_lin·s instead of the super-twisting term (`[joint.sosmcc] ablation_k_lin`), and the
 /// super-twisting term without the observers' disturbance estimates.
@@ -598,12 +622,13 @@ pub fn band_scaling(config: &Config, threads: usize) -> Vec<BandPoint> {
     out.into_iter().map(|(_, p)| p).collect()
 }
 
-/// The slope of log |s| against log dt of `controller`'s points (least squares): 2 for a
-/// second-order sliding band, 1 for a first-order one.
+/// The slope of log |s| against log dt of `controller`'s points that ran without a fault (least
+/// squares): 2 for a second-order sliding band, 1 for a first-order one.
 pub fn band_slope(points: &[BandPoint], controller: &str) -> Option<f64> {
     let pts: Vec<(f64, f64)> = points
         .iter()
-        .filter(|p| p.controller == controller && p.s_abs_p99 > 0.0 && p.s_abs_p99.is_finite())
+        .filter(|p| p.controller == controller && p.safety_fault.is_none())
+        .filter(|p| p.s_abs_p99 > 0.0 && p.s_abs_p99.is_finite())
         .map(|p| (p.dt.ln(), p.s_abs_p99.ln()))
         .collect();
     if pts.len() < 2 {

@@ -151,7 +151,8 @@ fn drive_lag_and_torque_grid() {
     let mut r = [JointReading::default()];
     rig.set_enabled(true).unwrap();
     rig.write(&[1.004]).unwrap();
-    for _ in 0..3 {
+    // Latched one period later, then through the 0.5 ms lag: settled to the grid after 6 ms.
+    for _ in 0..6 {
         rig.begin_cycle().unwrap();
         rig.write(&[1.004]).unwrap();
     }

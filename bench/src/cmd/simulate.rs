@@ -1,8 +1,7 @@
 //! `exod simulate` speed: simulated seconds per wall second of
-//! `exod simulate --scenario all --controller all --out DIR`, the figure being
-//! 12 runs × 30 s / wall time (median of `repeats` invocations, process start and all the
-//! CSV/SVG/report output included). exod also runs the SOSMCC verbatim variants in the same
-//! invocation (counted from the CSV files it writes); `details.all_runs_speedup` counts them.
+//! `exod simulate --scenario all --controller all --out DIR`: every run it writes (one CSV each)
+//! × the configured run length / wall time (median of `repeats` invocations, process start,
+//! the sliding-band study and all the CSV/SVG/report output included).
 
 use super::Common;
 use anyhow::{bail, Context, Result};
@@ -20,9 +19,6 @@ pub struct Args {
     #[arg(long, env = "SIM_REPEATS", default_value_t = 3)]
     pub repeats: usize,
 }
-
-const MAIN_RUNS: f64 = 12.0;
-const RUN_SECONDS: f64 = 30.0;
 
 /// Run and write `<out>/simulate.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
@@ -74,17 +70,18 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     env.finish();
     out.env = serde_json::to_value(&env)?;
     let wall = median(&walls);
-    let speedup = wall.map(|w| round3(MAIN_RUNS * RUN_SECONDS / w));
+    let run_seconds = exo_daemon::config::Config::default_config().experiments.duration_s;
     let all_runs = csvs.last().copied().unwrap_or(0) as f64;
+    let speedup = wall.map(|w| round3(all_runs * run_seconds / w));
     let why = if errors.is_empty() { "exod simulate did not run".to_owned() } else { errors.join("; ") };
     out.metrics.insert("simulate_speedup".into(), Metric::maybe(speedup, "x", None, &why));
     out.details = json!({
         "command": format!("{} simulate --scenario all --controller all --out DIR", c.exod.display()),
         "wall_s": walls,
         "median_wall_s": wall,
-        "formula": "12 runs x 30 s / median wall time",
+        "formula": "runs written x experiments.duration_s / median wall time",
         "runs_written": all_runs,
-        "all_runs_speedup": wall.map(|w| round3(all_runs * RUN_SECONDS / w)),
+        "run_seconds": run_seconds,
         "threads": env.cpus,
         "errors": errors,
     });

@@ -136,13 +136,26 @@ impl AnyController {
     fn inherit(&mut self, from: &AnyController) -> bool {
         match (self, from) {
             (AnyController::Pd(a), AnyController::Pd(b)) => a.inherit(b),
-            (AnyController::Smc(a), AnyController::Smc(b)) | (AnyController::SmcBl(a), AnyController::SmcBl(b)) => {
+            // The two SMCs share their surface and filters: either continues from the other's.
+            (AnyController::Smc(a) | AnyController::SmcBl(a), AnyController::Smc(b) | AnyController::SmcBl(b)) => {
                 a.inherit(b)
             }
             (AnyController::Sosmcc(a), AnyController::Sosmcc(b)) => a.inherit(b),
             _ => return false,
         }
         true
+    }
+}
+
+impl AnyController {
+    /// After a reset, start the baselines' velocity filters from SOSMCC's estimates of q̇ and
+    /// θ̇ − q̇ instead of from rest (the joint is moving when a switch comes).
+    fn seed_rates(&mut self, m: &Measurement, r: &RefSample, x2: f64, x4: f64) {
+        match self {
+            AnyController::Pd(c) => c.seed_rates(m, r, x2, x4),
+            AnyController::Smc(c) | AnyController::SmcBl(c) => c.seed_rates(m, x2, x4),
+            AnyController::Sosmcc(_) => {}
+        }
     }
 }
 
@@ -180,14 +193,15 @@ pub const TRANSFER_SMOOTHING_S: f64 = 0.02;
 /// One joint's controller as the loop runs it: the active law, its torque limit, SOSMCC's
 /// observers kept running while another law is active, and the bumpless transfer.
 ///
-/// A switch between laws (or to new gains) is bumpless: the torque right after it equals the
-/// torque before. The new law starts from the estimates in use: SOSMCC from the observers that
-/// kept running in the background (or, for new gains, from its own), a baseline with new gains
-/// from its own filters. Its first torque is then brought to the torque in use: SOSMCC takes
-/// the difference to the torque the old law was giving on average (its output over 20 ms: a
-/// chattering law has no meaningful instantaneous value) into its integrator z_m, so that the
-/// super-twisting law carries it on by its own dynamics; what is left (and, for the laws
-/// without an integrator, all of it) is an offset that decays with time constant
+/// A switch between laws (or to new gains) is bumpless: the torque right after it is the
+/// torque the old law was giving, on average over the last 20 ms (a chattering law has no
+/// meaningful instantaneous value: starting from one of its peaks and holding it while it
+/// decays would wind the spring; for a smooth law the average is its last value). The new law
+/// starts from the estimates in use: SOSMCC from the observers that kept running in the
+/// background (or, for new gains, from its own), a baseline with new gains from its own
+/// filters. SOSMCC takes the difference between that torque and its own first torque into its
+/// integrator z_m, so that the super-twisting law carries it on by its own dynamics; the laws
+/// without an integrator carry it as an offset that decays with time constant
 /// `transfer_tau`.
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
@@ -203,7 +217,7 @@ pub struct JointController {
     /// The output torque low-passed over ~20 ms: where a transfer starts from.
     smoothed: f64,
     smoothing: f64,
-    /// The last output torque.
+    /// The last output torque (where the 20 ms average restarts from).
     last: f64,
 }
 
@@ -273,6 +287,13 @@ impl JointController {
         };
         if !law.inherit(&running) {
             law.reset(m, r);
+            let observers = match &running {
+                AnyController::Sosmcc(s) => Some(s),
+                _ => self.background.as_ref(),
+            };
+            if let Some(o) = observers {
+                law.seed_rates(m, r, o.observer_unmatched().rate(), o.observer_matched().rate());
+            }
         }
         let old = core::mem::replace(&mut self.law, law);
         self.background = match (old, law.kind()) {
@@ -321,13 +342,14 @@ impl JointController {
         }
         let mut raw = raw;
         if self.pending_transfer {
-            // The law's own torque from now on: `target` if its integrator took the
-            // difference (from the next period on its state carries it), else its raw torque.
+            // Start from the torque in use: the old law's 20 ms average. The law's own torque
+            // from now on is `target` if its integrator took the difference (from the next
+            // period its state carries it), else its raw torque plus a decaying offset.
             let target = self.smoothed;
             if self.law.absorb(target - raw) {
                 raw = target;
             }
-            self.offset = self.last - raw;
+            self.offset = target - raw;
             self.pending_transfer = false;
         } else {
             self.offset *= self.transfer_decay;

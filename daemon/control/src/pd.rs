@@ -60,6 +60,16 @@ impl CascadePd {
         self.d_inner.set_state([s[2], s[3]]);
     }
 
+    /// Start the derivative filters from q̇ = `x2`, θ̇ − q̇ = `x4` (estimates from elsewhere):
+    /// ė = q̇_r − q̇, ε̇ = θ̇_d − θ̇ with θ̇_d ≈ q̇_r + kp1·ė.
+    pub fn seed_rates(&mut self, m: &Measurement, r: &RefSample, x2: f64, x4: f64) {
+        let e = r.d[0] - m.q;
+        let de = r.d[1] - x2;
+        self.d_outer.reset(e, de);
+        let eps = r.d[0] + self.gains.kp1 * e - m.theta;
+        self.d_inner.reset(eps, r.d[1] + self.gains.kp1 * de - (x2 + x4));
+    }
+
     /// Continue from `from`'s derivative filters with these gains.
     pub fn inherit(&mut self, from: &CascadePd) {
         let gains = self.gains;

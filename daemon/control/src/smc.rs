@@ -67,6 +67,12 @@ impl ConventionalSmc {
         self.dx3.set_state([s[2], s[3]]);
     }
 
+    /// Start the velocity filters at q̇ = `x2`, θ̇ − q̇ = `x4` (estimates from elsewhere).
+    pub fn seed_rates(&mut self, m: &Measurement, x2: f64, x4: f64) {
+        self.dq.reset(m.q, x2);
+        self.dx3.reset(m.theta - m.q, x4);
+    }
+
     /// Continue from `from`'s velocity filters with these gains.
     pub fn inherit(&mut self, from: &ConventionalSmc) {
         let gains = self.gains;

@@ -75,3 +75,40 @@ fn exponent_values() {
         assert!((a - b).abs() < 1e-12);
     }
 }
+
+/// The time after which every estimation error stays below `eps` (of an initial error of 1 in
+/// the measured state), observing a constant signal the observer's model describes exactly.
+fn settling_times(exponents: Exponents, eps: &[f64]) -> Vec<f64> {
+    let g = ObserverGains { exponents, substeps: 10, ..ObserverGains::PAPER_UNMATCHED }.scaled(10.0);
+    let mut o = FiniteTimeObserver::new(g);
+    o.reset(1.0, 0.0);
+    let dt = 1e-4;
+    let mut last_above = vec![0.0; eps.len()];
+    for k in 1..=40_000 {
+        o.step(0.0, 0.0, 0.0, dt);
+        let err = [o.measured(), o.rate(), o.disturbance(), o.disturbance_rate(), o.disturbance_accel()]
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()));
+        for (i, &e) in eps.iter().enumerate() {
+            if err >= e {
+                last_above[i] = k as f64 * dt;
+            }
+        }
+    }
+    last_above
+}
+
+/// Lemma 2's observer converges in finite time, the linear one (γ = 0) only exponentially: the
+/// exponential observer needs about the same extra time for every further decade of accuracy
+/// (t ≈ ln(1/ε)/σ: at least 50 ms per decade here), while the homogeneous one (γ = −2/15) gets
+/// from 10⁻² to 10⁻⁶ in a tenth of that time: its settling time has a finite limit as ε → 0.
+#[test]
+fn finite_time_versus_exponential_convergence() {
+    let eps = [1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6];
+    let linear = settling_times(Exponents::Homogeneous { gamma: -1e-12 }, &eps);
+    let finite = settling_times(Exponents::Homogeneous { gamma: -2.0 / 15.0 }, &eps);
+    assert!(linear.windows(2).all(|w| w[1] - w[0] > 0.05), "linear {linear:?}");
+    let (tail_linear, tail_finite) = (linear[5] - linear[1], finite[5] - finite[1]);
+    assert!(tail_finite < 0.1 * tail_linear, "finite {finite:?} linear {linear:?}");
+    assert!(finite[5] < linear[5], "finite {finite:?} linear {linear:?}");
+}

@@ -9,7 +9,7 @@ if [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.03; else CAN_PERIOD=0.005;
 can_write_config "$VCAN_OUT/rig.toml"
 rm -f "$VCAN_OUT/py.ready"
 "$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
-    --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" >"$VCAN_OUT/py.out" 2>&1 &
+    --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" --encoder-counts "$CAN_ENCODER_COUNTS" >"$VCAN_OUT/py.out" 2>&1 &
 py=$!
 trap 'kill -TERM "$py" 2>/dev/null; [ -n "$rec" ] && kill -TERM "$rec" 2>/dev/null' EXIT
 vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }

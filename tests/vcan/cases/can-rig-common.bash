@@ -39,6 +39,9 @@ if command -v chrt >/dev/null 2>&1 && chrt -f 10 true 2>/dev/null; then
     RT=(chrt -f 50)
 fi
 
+# The joint encoder's counts per revolution: config/exod.toml's [plant.encoders] (14 bits), so that
+# the CAN rig and `exod simulate` see the same quantisation.
+CAN_ENCODER_COUNTS=16384
 # can_write_config FILE: the [rig.can] section both sides use.
 can_write_config() {
     cat >"$1" <<TOML
@@ -68,7 +71,7 @@ motor_increments_per_rev = 4096
 gear_ratio = 30.0
 pulley_ratio = 1.0
 rated_torque_mnm = 250
-encoder_counts_per_rev = 131072
+encoder_counts_per_rev = $CAN_ENCODER_COUNTS
 encoder_zero_offset = 1000
 TOML
 }

@@ -1,0 +1,173 @@
+//! The experiments of `exod simulate` on the simulated knee, and exod's offline commands.
+
+use exo_control::ControllerKind;
+use exo_daemon::config::Config;
+use exo_daemon::simulate::{band_scaling, band_slope, run, Law, RunSpec, Scenario, Variation, BAND_STEPS};
+use std::process::Command;
+
+fn exod() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_exod"))
+}
+
+fn spec(cfg: &Config, scenario: Scenario, kind: ControllerKind, duration: f64) -> RunSpec {
+    RunSpec { scenario, variation: Variation::Nominal, law: Law::of(kind, &cfg.joints[0]), duration }
+}
+
+/// The paper's verbatim gains (b1 = 1, unscaled λ, k1 = 15) do not track the SI plant: the
+/// knee runs away until the daemon's safety monitor stops it.
+#[test]
+fn paper_verbatim_gains_do_not_track_the_si_plant() {
+    let cfg = Config::default_config();
+    let law = exo_daemon::simulate::paper_variants(&cfg.joints[0]).remove(0);
+    let r = run(&cfg, &RunSpec { scenario: Scenario::NoLoad, variation: Variation::Nominal, law, duration: 10.0 });
+    assert!(r.summary.safety_fault.is_some() && r.summary.rms_error_deg > 1.0, "{:?}", r.summary);
+}
+
+/// Every law as configured tracks the paper's nominal scenarios without a fault: the tuned
+/// gains are usable on the rig (starting off the reference is another matter: report.md).
+#[test]
+fn every_law_runs_the_paper_scenarios_without_a_fault() {
+    let cfg = Config::default_config();
+    for kind in ControllerKind::ALL {
+        for s in Scenario::PAPER {
+            let r = run(&cfg, &spec(&cfg, s, kind, 10.0));
+            assert_eq!(r.summary.safety_fault, None, "{kind:?} in {s:?}: {:?}", r.summary);
+            assert!(r.summary.rms_error_deg.is_finite() && r.summary.rms_error_deg > 0.0, "{:?}", r.summary);
+        }
+    }
+}
+
+/// The sliding band on the nominal plant (ideal sensors and drive, the one-period latch
+/// kept): SOSMCC's |s| settles within a few times the band the sampled super-twisting law
+/// reaches on its own at that step (a law whose super-twisting term were inert or broken sits
+/// orders of magnitude above), and the band shrinks as dt² for the super-twisting law, about as
+/// dt for the first-order SMC.
+#[test]
+fn sliding_band_and_its_scaling_with_the_step() {
+    let cfg = Config::default_config();
+    let points = band_scaling(&cfg, 2);
+    assert_eq!(points.len(), 2 * BAND_STEPS.len());
+    let at_1ms = points.iter().find(|p| p.controller == "sosmcc" && (p.dt - 1e-3).abs() < 1e-12).unwrap();
+    let band = exo_daemon::design::predicted_band(&cfg.joints[0], 1e-3);
+    assert!(at_1ms.safety_fault.is_none(), "{at_1ms:?}");
+    assert!(at_1ms.s_abs_p99 < 3.0 * band && at_1ms.s_abs_p99 > band / 30.0, "{at_1ms:?} vs band {band}");
+    let sta = band_slope(&points, "sosmcc").unwrap();
+    assert!((sta - 2.0).abs() < 0.5, "super-twisting band slope {sta}: {points:?}");
+    let smc = band_slope(&points, "smc").unwrap();
+    assert!((smc - 1.0).abs() < 0.5, "first-order SMC band slope {smc}: {points:?}");
+}
+
+/// `exod check-gains` prints the bounds it used; the shipped gains are admitted, and it says
+/// (exit 4) that the paper's proof does not cover them: eq. 24 against the measured φ_max. The
+/// paper's verbatim gains fail eq. 25 as printed. Defaulted bounds are refused.
+#[test]
+fn check_gains_reports_the_bounds_and_what_fails() {
+    let out = exod().args(["check-gains"]).output().expect("exod runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(4), "{text}");
+    assert!(text.contains("phi_max = 2.8000e9"), "{text}");
+    assert!(text.lines().any(|l| l.contains("FAILS") && l.contains("eq. 24") && l.contains("proof")), "{text}");
+    for law in ["pd gains", "smc gains", "smc_bl gains", "sosmcc gains"] {
+        assert!(text.contains(law), "{law}: {text}");
+    }
+    let paper = exod().args(["check-gains", "--paper"]).output().expect("exod runs");
+    let text = String::from_utf8_lossy(&paper.stdout);
+    assert!(matches!(paper.status.code(), Some(3 | 4)), "{text}");
+    assert!(text.lines().any(|l| l.contains("eq. 25 as printed") && l.contains("fails")), "{text}");
+    let zero = exod().args(["check-gains", "--phi-max", "0", "--s-max", "1"]).output().expect("exod runs");
+    let text = String::from_utf8_lossy(&zero.stdout);
+    assert_eq!(zero.status.code(), Some(3), "{text}");
+    assert!(text.contains("must be measured"), "{text}");
+}
+
+fn keys(v: &serde_json::Value) -> Vec<String> {
+    let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+    k.sort();
+    k
+}
+
+/// `exod simulate --scenario all --controller all` writes summary.json with every run of the
+/// suite (exactly issue 14's fields) and the claims table, a CSV and an SVG per run, and
+/// report.md whose claims are summary.json's, line for line.
+#[test]
+fn simulate_writes_runs_and_claims() {
+    let dir = std::env::temp_dir().join(format!("exo-sim-{}", std::process::id()));
+    let out = exod().args(["simulate", "--duration", "4", "--out"]).arg(&dir).output().expect("exod runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    let runs = summary["runs"].as_array().unwrap();
+    let cfg = Config::default_config();
+    let suite = exo_daemon::simulate::suite(&cfg).len();
+    // Four laws and two ablations on every case; the paper's two verbatim SOSMCC sets and the
+    // two its proof asks for on its four scenarios.
+    assert_eq!(runs.len(), suite * 6 + 4 * 4);
+    let mut want = vec![
+        "scenario",
+        "controller",
+        "mismatch",
+        "initial_offset_deg",
+        "rms_error_deg",
+        "max_error_after_2s_deg",
+        "convergence_s",
+        "control_tv_nm_s",
+        "s_abs_p50",
+        "s_abs_p99",
+        "sta_torque_share",
+        "safety_fault",
+    ];
+    want.sort();
+    for r in runs {
+        assert_eq!(keys(r), want, "{r}");
+        assert!(r["rms_error_deg"].as_f64().is_some_and(f64::is_finite), "{r}");
+        let stem = exo_daemon::report::file_stem(r["scenario"].as_str().unwrap(), r["controller"].as_str().unwrap());
+        let csv = std::fs::read_to_string(dir.join(format!("{stem}.csv"))).unwrap();
+        assert_eq!(csv.lines().count(), 4001, "{stem}: header + 4000 samples");
+        assert!(std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap().starts_with("<svg"));
+    }
+    let mism = runs.iter().find(|r| r["scenario"] == "load/J,K,B-30%").unwrap();
+    assert_eq!(mism["mismatch"], serde_json::json!({"J": -0.3, "K": -0.3, "B": -0.3}));
+    let off = runs.iter().find(|r| r["scenario"] == "offset-10" && r["controller"] == "pd").unwrap();
+    assert_eq!(off["initial_offset_deg"], 10.0);
+    assert!(off["sta_torque_share"].is_null() && off["s_abs_p99"].is_null());
+    let sos = runs.iter().find(|r| r["scenario"] == "no-load" && r["controller"] == "sosmcc").unwrap();
+    assert!(sos["sta_torque_share"].as_f64().is_some_and(|v| v > 0.0), "{sos}");
+    let claims = summary["claims"].as_array().unwrap();
+    assert_eq!(claims.len(), 5, "{claims:?}");
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for c in claims {
+        assert_eq!(keys(c), ["claim", "holds", "measured"]);
+        let line = format!(
+            "| {} | {} | {} |",
+            c["claim"].as_str().unwrap(),
+            if c["holds"].as_bool().unwrap() { "yes" } else { "**no**" },
+            c["measured"].as_str().unwrap()
+        );
+        assert!(report.contains(&line), "report.md lacks {line}");
+    }
+    assert!(report.contains("simulate --duration 4"), "the command beside the figures");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Bad command-line values are rejected with a message, not a panic.
+#[test]
+fn bad_arguments_are_rejected() {
+    for args in [
+        vec!["simulate", "--duration", "-1"],
+        vec!["simulate", "--scenario", "moon"],
+        vec!["simulate", "--controller", "lqr"],
+    ] {
+        let out = exod().args(&args).output().expect("exod runs");
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert!(!err.is_empty());
+    }
+    let dir = std::env::temp_dir().join(format!("exo-badcfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("bad.toml");
+    std::fs::write(&f, exo_daemon::config::DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.5")).unwrap();
+    let out = exod().args(["check-gains", "--config"]).arg(&f).output().expect("exod runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("loop.period_s") && err.contains("bad.toml"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
