@@ -235,7 +235,7 @@ impl EventSink for FirstFault {
 /// in `spec.scenario` and `spec.variation`. It is the daemon's own control loop
 /// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled
 /// and started at t = 0, one cycle per period. A run that trips the safety monitor carries the
-/// fault in its summary, and the knee's motion after it (torque cut or ramped).
+/// fault in its summary, and the knee's motion after it (under the fault's reaction: a cut, a ramp or a hold).
 ///
 /// Limits that only make sense for the paper's slow trajectory follow the scenario: the
 /// following-error floor grows by the initial offset (else a 10° start is a fault, not an

@@ -337,6 +337,32 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (14, "malformed"),
+        ]
+    );
+
+    let faults: Vec<(u8, &str, Option<u8>)> =
+        Fault::ALL.iter().map(|f| (f.to_raw(), f.name(), f.reaction().stop_category())).collect();
+    assert_eq!(
+        faults,
+        [
+            (0, "overrun", Some(0)),
+            (1, "non_finite", Some(0)),
+            (2, "sensor_timeout", Some(0)),
+            (3, "drive_fault", Some(0)),
+            (4, "heartbeat_timeout", Some(0)),
+            (5, "bus_error", Some(0)),
+            (6, "bus_io", Some(0)),
+            (7, "protective_stop", Some(2)),
+            (8, "supervisor_lost", Some(1)),
+            (9, "rom_soft", None),
+            (10, "rom_hard", Some(0)),
+            (11, "over_speed", Some(0)),
+            (12, "interaction_torque", Some(1)),
+            (13, "following_error", Some(2)),
+            (14, "encoder_disagreement", Some(0)),
+            (15, "encoder_jump", Some(0)),
+            (16, "encoder_frozen", Some(0)),
         ]
     );
 }
@@ -350,6 +376,7 @@ fn decoders_never_panic_and_round_trip() {
             (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (Fault::try_from(raw).is_ok(), raw <= 16),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
@@ -358,7 +385,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });
