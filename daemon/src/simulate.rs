@@ -354,10 +354,12 @@ pub fn quantile(v: &mut [f64], q: f64) -> Option<f64> {
     Some(v[((v.len() - 1) as f64 * q).round() as usize])
 }
 
-/// The time from which |e| < 0.5° to the end, s (0 if always), None if the last sample is off.
+/// The time from which |e| < 0.5° to the end of `samples`, s (0 if always), None if the last
+/// sample is off or there are none.
 pub fn convergence_time(samples: &[Sample]) -> Option<f64> {
     let err = |s: &Sample| ((s.q_r - s.q) * DEG).abs();
     match samples.iter().rposition(|s| err(s) >= 0.5) {
+        None if samples.is_empty() => None,
         None => Some(0.0),
         Some(i) => samples.get(i + 1).map(|s| s.t),
     }
@@ -369,14 +371,21 @@ fn has_surface(k: ControllerKind) -> bool {
 
 fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> RunSummary {
     let err = |s: &Sample| (s.q_r - s.q) * DEG;
-    let convergence = convergence_time(samples);
+    // What the law did: the samples while it drove the knee, before a fault's reaction (a
+    // category-2 hold converges by itself: that is not the law's convergence, nor its |s|).
+    // The fault's own cycle is the reaction's (1 µs: the clock is whole nanoseconds).
+    let driven = &samples[..samples.partition_point(|s| s.t < fault_at - 1e-6)];
+    let convergence = convergence_time(driven);
     let tv: f64 = samples.windows(2).map(|w| (w[1].torque - w[0].torque).abs()).sum::<f64>() / spec.duration;
-    // |s| and the STA's share once the law has converged (the second half if it never does),
-    // while it still drives the knee (before a fault's reaction).
+    // |s| and the STA's share once the law has converged (the second half if it never does);
+    // none if the law drove the knee for less than 0.1 s.
     let settled = convergence.unwrap_or(0.5 * spec.duration);
-    let mut after: Vec<&Sample> = samples.iter().filter(|s| s.t >= settled && s.t < fault_at).collect();
+    let mut after: Vec<&Sample> = driven.iter().filter(|s| s.t >= settled).collect();
     if after.is_empty() {
-        after = samples.iter().filter(|s| s.t < fault_at).collect();
+        after = driven.iter().collect();
+    }
+    if driven.last().is_none_or(|s| s.t < 0.1) {
+        after.clear();
     }
     let law = &spec.law;
     let surface = has_surface(law.kind);
@@ -397,7 +406,7 @@ fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> 
         control_tv_nm_s: tv,
         s_abs_p50: quantile(&mut s_abs.clone(), 0.5),
         s_abs_p99: quantile(&mut s_abs, 0.99),
-        sta_torque_share: sta
+        sta_torque_share: (sta && !after.is_empty())
             .then(|| rms(after.iter().map(|s| s.terms.sta_torque)) / rms(after.iter().map(|s| s.torque)).max(1e-12)),
         safety_fault: None,
     }

@@ -171,3 +171,20 @@ fn bad_arguments_are_rejected() {
     assert!(!out.status.success() && err.contains("loop.period_s") && err.contains("bad.toml"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run that faults is measured while its law drove the knee: the super-twisting ablation on
+/// the loaded plant at +30 % trips the following-error hold early, and the hold's convergence
+/// and its zero |s| are not reported as the law's (they read 1.817 s, the fault's own cycle, and
+/// exactly 0 before).
+#[test]
+fn a_faulted_run_is_measured_before_its_fault() {
+    let cfg = Config::default_config();
+    let law =
+        exo_daemon::simulate::ablations(&cfg.joints[0]).into_iter().find(|l| l.label == "sosmcc-sta-only").unwrap();
+    let r = run(&cfg, &RunSpec { scenario: Scenario::Load, variation: Variation::Mismatch(0.3), law, duration: 10.0 });
+    let s = &r.summary;
+    assert!(s.safety_fault.is_some(), "{s:?}");
+    assert!(s.s_abs_p50.is_none_or(|v| v > 0.0) && s.s_abs_p99.is_none_or(|v| v > 0.0), "{s:?}");
+    assert!(s.sta_torque_share.is_none_or(|v| v > 0.0), "{s:?}");
+    assert!(s.convergence_s.is_none_or(|t| t < 1.0), "the hold's convergence: {s:?}");
+}
