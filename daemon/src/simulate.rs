@@ -375,11 +375,14 @@ fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> 
     // category-2 hold converges by itself: that is not the law's convergence, nor its |s|).
     // The fault's own cycle is the reaction's (1 µs: the clock is whole nanoseconds).
     let driven = &samples[..samples.partition_point(|s| s.t < fault_at - 1e-6)];
-    let convergence = convergence_time(driven);
+    // A law the safety monitor stopped did not converge "from then on", whatever its error
+    // was before the fault.
+    let convergence = if fault_at.is_finite() { None } else { convergence_time(driven) };
     let tv: f64 = samples.windows(2).map(|w| (w[1].torque - w[0].torque).abs()).sum::<f64>() / spec.duration;
-    // |s| and the STA's share once the law has converged (the second half if it never does);
+    // |s| and the STA's share once the law has converged (the second half of the time it drove
+    // the knee if it never did);
     // none if the law drove the knee for less than 0.1 s.
-    let settled = convergence.unwrap_or(0.5 * spec.duration);
+    let settled = convergence.unwrap_or(0.5 * driven.last().map_or(0.0, |s| s.t));
     let mut after: Vec<&Sample> = driven.iter().filter(|s| s.t >= settled).collect();
     if after.is_empty() {
         after = driven.iter().collect();

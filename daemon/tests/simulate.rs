@@ -186,5 +186,5 @@ fn a_faulted_run_is_measured_before_its_fault() {
     assert!(s.safety_fault.is_some(), "{s:?}");
     assert!(s.s_abs_p50.is_none_or(|v| v > 0.0) && s.s_abs_p99.is_none_or(|v| v > 0.0), "{s:?}");
     assert!(s.sta_torque_share.is_none_or(|v| v > 0.0), "{s:?}");
-    assert!(s.convergence_s.is_none_or(|t| t < 1.0), "the hold's convergence: {s:?}");
+    assert_eq!(s.convergence_s, None, "the hold's convergence: {s:?}");
 }
