@@ -407,7 +407,7 @@ pub fn write_outputs(
     for c in claims {
         let _ = writeln!(md, "| {} | {} | {} |", c.claim, if c.holds { "yes" } else { "**no**" }, c.measured);
     }
-    let groups: [(&str, &dyn Fn(&RunSummary) -> bool); 4] = [
+    let groups: [(&str, &RunFilter); 4] = [
         ("The laws as configured, the paper's scenarios (nominal plant)", &|s| {
             !s.scenario.contains('/')
                 && ["no-load", "load", "unmatched", "matched"].contains(&s.scenario.as_str())
@@ -461,6 +461,9 @@ pub fn write_outputs(
     }
     std::fs::write(dir.join("report.md"), md)
 }
+
+/// Which runs a table of report.md shows.
+type RunFilter = dyn Fn(&RunSummary) -> bool;
 
 /// The file stem of a run: `<scenario>_<controller>`, with the variation's characters made
 /// file-name safe.

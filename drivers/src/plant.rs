@@ -354,7 +354,7 @@ pub struct PlantTruth {
 }
 
 /// The seed of the encoders' noise when none is given: runs are reproducible.
-pub const DEFAULT_NOISE_SEED: u64 = 0x5EED_0F_E4C0DE;
+pub const DEFAULT_NOISE_SEED: u64 = 0x5EED_0FE4_C0DE;
 
 impl Plant {
     /// A knee at rest at angle `q0` (rad) with `load` at its end.
