@@ -8,8 +8,7 @@
 
 use crate::config::{Config, ControllerName, JointConfig};
 use crate::simulate::{run, suite, Law, RunSpec, Scenario, Variation};
-use exo_control::gains::{best_normalisation, check_super_twisting, CheckBounds};
-use exo_control::super_twisting::SuperTwistingGains;
+use exo_control::gains::{least_k1_eq25, CheckBounds};
 use exo_control::ControllerKind;
 
 /// One evaluated grid point.
@@ -47,21 +46,7 @@ fn grid<const N: usize>(axes: [&[f64]; N]) -> Vec<[f64; N]> {
 /// 1.1: SOSMCC's k1 follows k2 by the design rule rather than being searched.
 pub fn k1_for(k2: f64) -> f64 {
     let b = CheckBounds { phi_max: 1e-12, s_max: 1e-12 };
-    let ok = |k1: f64| {
-        let g = SuperTwistingGains { k1, k2, k3: 1e-12 };
-        let (beta, _) = best_normalisation(&g, &b);
-        check_super_twisting(&g, &b, beta)[1].holds
-    };
-    let (mut lo, mut hi) = (0.0, 10.0 * k2.sqrt() + 10.0);
-    for _ in 0..100 {
-        let mid = 0.5 * (lo + hi);
-        if ok(mid) {
-            hi = mid;
-        } else {
-            lo = mid;
-        }
-    }
-    (1.1 * hi * 100.0).round() / 100.0
+    (1.1 * least_k1_eq25(k2, &b) * 100.0).round() / 100.0
 }
 
 /// The candidates for `kind` around the joint `base`.

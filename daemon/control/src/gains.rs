@@ -608,17 +608,13 @@ pub fn observers_hurwitz(g: &SosmccGains) -> bool {
     hurwitz_condition("", &g.observer_unmatched).holds && hurwitz_condition("", &g.observer_matched).holds
 }
 
-/// The super-twisting design the checker accepts for φ_max and |s| ≤ s_max: k2 = margin·φ_max
-/// (eq. 24), k1 = margin times the least k1 that eq. 25 allows over the normalisations β
-/// (≈ 1.41·√k2), k3 = min(k3, half of eq. 29's bound at that β).
-pub fn design_super_twisting(b: &CheckBounds, margin: f64, k3: f64) -> SuperTwistingGains {
-    let k2 = margin * b.phi_max;
-    // Smallest admissible k1 over β: bisect on k1 with the best normalisation's margin.
+/// The least k1 that eq. 25 admits for `k2` over the normalisations β of s (≈ 1.41·√k2), with
+/// the bounds `b` (bisection on the best normalisation's margin).
+pub fn least_k1_eq25(k2: f64, b: &CheckBounds) -> f64 {
     let ok = |k1: f64| {
         let g = SuperTwistingGains { k1, k2, k3: 1e-12 };
         let (beta, _) = best_normalisation(&g, b);
-        let [_, c25, _] = check_super_twisting(&g, b, beta);
-        c25.holds
+        check_super_twisting(&g, b, beta)[1].holds
     };
     let (mut lo, mut hi) = (0.0, 10.0 * libm::sqrt(k2) + 10.0);
     for _ in 0..100 {
@@ -629,7 +625,15 @@ pub fn design_super_twisting(b: &CheckBounds, margin: f64, k3: f64) -> SuperTwis
             lo = mid;
         }
     }
-    let k1 = margin * hi;
+    hi
+}
+
+/// The super-twisting design the checker accepts for φ_max and |s| ≤ s_max: k2 = margin·φ_max
+/// (eq. 24), k1 = margin times the least k1 that eq. 25 allows over the normalisations β
+/// (≈ 1.41·√k2), k3 = min(k3, half of eq. 29's bound at that β).
+pub fn design_super_twisting(b: &CheckBounds, margin: f64, k3: f64) -> SuperTwistingGains {
+    let k2 = margin * b.phi_max;
+    let k1 = margin * least_k1_eq25(k2, b);
     let g = SuperTwistingGains { k1, k2, k3: 1e-12 };
     let (beta, _) = best_normalisation(&g, b);
     let [_, _, c29] = check_super_twisting(&g, b, beta);
