@@ -4,7 +4,7 @@
 //! checker, and the law built off the real-time thread so that applying it is a copy.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::RtCommand;
+use crate::control_loop::{GainChange, GainChanges, RtCommand};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
@@ -258,7 +258,7 @@ impl CommandDesk {
                 };
                 let law = self.joints[j].build(kind, self.period);
                 Ok(Decision::Forward(
-                    RtCommand::SetLaw { joint: j as u8, law, gain: None },
+                    RtCommand::SetLaw { joint: j as u8, law, gains: GainChanges::default() },
                     Some((j, self.joints[j].clone(), kind)),
                 ))
             }
@@ -269,7 +269,7 @@ impl CommandDesk {
                 }
                 let mut next = self.joints[j].clone();
                 let active = self.active[j];
-                let mut changed = None;
+                let mut changes = GainChanges::default();
                 let mut owner = None;
                 for (n, g) in cmd.gains().iter().enumerate() {
                     let id = g.id().map_err(|e| (ReasonCode::UnknownCommand, e.to_string()))?;
@@ -296,7 +296,8 @@ impl CommandDesk {
                     }
                     owner = Some(law);
                     let old = set_gain(&mut next, id, law, g.value);
-                    changed = Some((id.to_raw(), old, g.value));
+                    // cmd.gains() holds at most MAX_GAINS_PER_COMMAND, as many as fit.
+                    let _ = changes.push(GainChange { id: id.to_raw(), old, new: g.value });
                 }
                 let Some(kind) = owner else {
                     return Err((ReasonCode::OutOfBounds, "no gains given".into()));
@@ -312,7 +313,10 @@ impl CommandDesk {
                     return Err((ReasonCode::OutOfBounds, format!("{key}: {text}")));
                 }
                 let law = next.build(kind, self.period);
-                Ok(Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, active))))
+                Ok(Decision::Forward(
+                    RtCommand::SetLaw { joint: j as u8, law, gains: changes },
+                    Some((j, next, active)),
+                ))
             }
         }
     }
@@ -347,6 +351,65 @@ mod tests {
         assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 2, NOW), NOW)).is_none());
         // Exactly at the limit (0.25 s) is still in time.
         assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 7, NOW - 250 * MS), NOW)).is_none());
+    }
+
+    /// The audit trail: every gain of a set-gains command reaches the control thread with its
+    /// old and new value, in command order (`set-gains 0 kp1=33 kd1=0.06 kp2=101`).
+    #[test]
+    fn set_gains_forwards_every_gain_with_its_old_and_new_value() {
+        let mut d = desk();
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 1, NOW).with_joint(0);
+        for (id, v) in [(GainId::Kp1, 33.0), (GainId::Kd1, 0.06), (GainId::Kp2, 101.0)] {
+            c.push_gain(id, v).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { joint, gains, .. }, Some(commit)) = d.decide(&c, NOW) else {
+            panic!("set-gains was not forwarded as a law change");
+        };
+        assert_eq!(joint, 0);
+        let got: Vec<(u16, f64, f64)> = gains.as_slice().iter().map(|g| (g.id, g.old, g.new)).collect();
+        let pd = Config::default_config().joints[0].pd;
+        assert_eq!(
+            got,
+            [
+                (GainId::Kp1.to_raw(), pd.kp1, 33.0),
+                (GainId::Kd1.to_raw(), pd.kd1, 0.06),
+                (GainId::Kp2.to_raw(), pd.kp2, 101.0)
+            ]
+        );
+        d.commit(commit);
+        // The next change starts from the committed values, and the largest command one law
+        // takes fits whole: SOSMCC's seven gains, set to what they are (the gain check still
+        // holds). One law per command (`gains_of_two_laws_in_one_command_are_refused`): a
+        // command with all MAX_GAINS_PER_COMMAND slots filled mixes laws and is refused.
+        let sos = d.joints[0].sosmcc;
+        let full = [
+            (GainId::K1, sos.k1),
+            (GainId::K2, sos.k2),
+            (GainId::K3, sos.k3),
+            (GainId::SurfaceZ, sos.z),
+            (GainId::SurfaceOmegaP, sos.omega_p),
+            (GainId::ObserverBandwidth1, sos.observer_unmatched.bandwidth),
+            (GainId::ObserverBandwidth2, sos.observer_matched.bandwidth),
+        ];
+        assert_eq!(full.len(), ipc::MAX_GAINS_PER_COMMAND - 1);
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 2, NOW).with_joint(0);
+        for (id, v) in full {
+            c.push_gain(id, v).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&c, NOW) else { panic!("not forwarded") };
+        let got: Vec<(u16, f64)> = gains.as_slice().iter().map(|g| (g.id, g.new)).collect();
+        assert_eq!(got, full.map(|(id, v)| (id.to_raw(), v)));
+        assert_eq!((gains.as_slice()[0].old, gains.as_slice()[6].old), (sos.k1, sos.observer_matched.bandwidth));
+        // The PD's committed value is where its next change starts.
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 4, NOW).with_joint(0);
+        c.push_gain(GainId::Kp1, 33.5).unwrap();
+        let decision = d.decide(&c, NOW);
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = decision else { panic!("{:?}", reason(decision)) };
+        assert_eq!(gains.as_slice()[0].old, 33.0);
+        // A controller switch carries no gains (its event is controller_changed).
+        let sw = cmd(CommandKind::SetController, "exoctl", 3, NOW).with_joint(0).with_controller(ipc::Controller::Pd);
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&sw, NOW) else { panic!("not forwarded") };
+        assert!(gains.as_slice().is_empty());
     }
 
     #[test]
@@ -549,9 +612,9 @@ mod tests {
         assert!(text.contains("eq. 25"), "{text}");
         let kp1 = Config::default_config().joints[0].pd.kp1;
         match set_gains(&mut d, 5, &[(GainId::Kp1, kp1 * 1.1)]) {
-            Decision::Forward(RtCommand::SetLaw { law, gain: Some((id, old, new)), .. }, Some(commit)) => {
+            Decision::Forward(RtCommand::SetLaw { law, gains, .. }, Some(commit)) => {
                 assert_eq!(law.kind(), ControllerKind::Pd, "a PD gain builds the PD, not the active law");
-                assert_eq!((id, old, new), (GainId::Kp1.to_raw(), kp1, kp1 * 1.1));
+                assert_eq!(gains.as_slice(), [GainChange { id: GainId::Kp1.to_raw(), old: kp1, new: kp1 * 1.1 }]);
                 assert_eq!(commit.2, ControllerKind::Sosmcc, "the active law stays");
             }
             _ => panic!("a good PD gain is forwarded"),

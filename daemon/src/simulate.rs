@@ -7,7 +7,7 @@
 //! paper's verbatim gains).
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, GainChanges, RtCommand, RtRequest};
 use exo_control::controller::{AnyController, Terms};
 use exo_control::sosmcc::{Ablation, Sosmcc};
 use exo_control::{ControllerKind, Reference};
@@ -298,7 +298,11 @@ pub fn run(config: &Config, spec: &RunSpec) -> Run {
         g.ablation = law.ablation;
         let ablated = AnyController::Sosmcc(Sosmcc::new(g, dt));
         lp.apply(
-            &RtRequest { id: 0, command: RtCommand::SetLaw { joint: 0, law: ablated, gain: None }, origin },
+            &RtRequest {
+                id: 0,
+                command: RtCommand::SetLaw { joint: 0, law: ablated, gains: GainChanges::default() },
+                origin,
+            },
             &mut events,
         );
     }

@@ -4,7 +4,7 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use exo_daemon::control_loop::{origin_bytes, ControlLoop, EventSink, GainChange, GainChanges, RtCommand, RtRequest};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_ipc_types::{Event, ReasonCode, StateSample};
@@ -16,6 +16,12 @@ impl EventSink for Events {
         self.0.push(e);
         true
     }
+}
+
+fn one_gain(id: u16, old: f64, new: f64) -> GainChanges {
+    let mut g = GainChanges::default();
+    g.push(GainChange { id, old, new }).unwrap();
+    g
 }
 
 fn request(command: RtCommand) -> RtRequest {
@@ -88,7 +94,7 @@ fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
         let (mut lp, mut ev) = tracking(&cfg, from, 3.0);
         let before = lp.law_output(0).unwrap().torque;
         let law = cfg.joints[0].build(to, dt);
-        let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gain: None }), &mut ev);
+        let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() }), &mut ev);
         assert_eq!(reply.reason, ReasonCode::Ok);
         let mut s = StateSample::new();
         let mut prev = before;
@@ -151,13 +157,13 @@ fn gains_for_a_law_that_is_not_active_say_so() {
     let mut pd = cfg.joints[0].clone();
     pd.pd.kp1 *= 1.1;
     let law = pd.build(ControllerKind::Pd, dt);
-    let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gain: Some((8, 4.0, 4.4)) }), &mut ev);
+    let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: one_gain(8, 4.0, 4.4) }), &mut ev);
     assert_eq!(reply.reason, ReasonCode::Ok);
     assert!(reply.text.contains("pd is not the active law"), "{}", reply.text);
     assert_eq!(lp.controller(0).unwrap().law().kind(), ControllerKind::Sosmcc);
     let mut sos = cfg.joints[0].clone();
     sos.sosmcc.k2 *= 1.1;
     let law = sos.build(ControllerKind::Sosmcc, dt);
-    let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gain: Some((2, 1.0, 1.1)) }), &mut ev);
+    let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: one_gain(2, 1.0, 1.1) }), &mut ev);
     assert_eq!(reply.text, "applied");
 }

@@ -1,16 +1,17 @@
 //! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
 //! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat and prints the status line. Ordinary scheduling: it may allocate and block briefly,
-//! the control thread never waits for it.
+//! heartbeat, turns the logger's status into events and prints the status line. Ordinary
+//! scheduling: it may allocate and block briefly, the control thread never waits for it.
 
+use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
-use crate::rt::spsc::{Consumer, Producer};
 use anyhow::Result;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
+use rtrb::{Consumer, Producer};
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -81,6 +82,8 @@ pub(super) fn bus_thread(
     let events_pub = bus::open_events_publisher(&node, &ns)?;
     let server = bus::open_command_server(&node, &ns)?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
+    let mut logger = LoggerWatch::open(&node, &ns)?;
+    let mut numbers = EventNumbers::default();
     shared.bus_ready.store(true, Ordering::Release);
     let mut last_heartbeat: Option<Instant> = None;
     let mut supervisor_lost_sent = false;
@@ -116,15 +119,29 @@ pub(super) fn bus_thread(
                     requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
             }
         }
-        while let Some(mut s) = states.pop() {
-            busy = true;
-            latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
-            s.timing.minor_faults_in_loop = faults_seen;
-            let _ = state_pub.send_copy(s);
-            status.take(&s, no_rt, start);
+        // Published in place: each sample is copied once, from its ring slot straight into
+        // the loaned shared-memory sample (bench: `exo-bench ipc`, loan vs send_copy).
+        if let Ok(chunk) = states.read_chunk(states.slots()) {
+            busy = busy || !chunk.is_empty();
+            let (first, second) = chunk.as_slices();
+            for s in first.iter().chain(second) {
+                latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
+                if let Ok(loan) = state_pub.loan_uninit() {
+                    let mut sample = loan.write_payload(*s);
+                    sample.payload_mut().timing.minor_faults_in_loop = faults_seen;
+                    let _ = sample.send();
+                }
+                status.take(s, no_rt, start);
+            }
+            chunk.commit_all();
         }
-        while let Some(e) = events.pop() {
+        while let Ok(mut e) = events.pop() {
             busy = true;
+            numbers.control(&mut e);
+            let _ = events_pub.send_copy(e);
+        }
+        if let Some(mut e) = logger.poll(os::now_ns()) {
+            numbers.own(&mut e);
             let _ = events_pub.send_copy(e);
         }
         while let Some(request) = server.receive()? {
@@ -151,7 +168,7 @@ pub(super) fn bus_thread(
                 }
             }
         }
-        while let Some(r) = replies.pop() {
+        while let Ok(r) = replies.pop() {
             busy = true;
             if let Some((request, commit)) = pending.remove(&r.id) {
                 let client_id = request.request_id;
