@@ -809,13 +809,14 @@ fn every_gain_and_the_loggers_health_are_events() {
         .map(|e| (e.code, e.old_value, e.new_value, e.origin().to_owned()))
         .collect();
     let g = |id: GainId| u32::from(id.to_raw());
+    let pd = exo_daemon::config::Config::default_config().joints[0].pd;
     let who = || "exoctl/tester".to_owned();
     assert_eq!(
         changes,
         [
-            (g(GainId::Kp1), 32.0, 33.0, who()),
-            (g(GainId::Kd1), 0.05, 0.06, who()),
-            (g(GainId::Kp2), 100.0, 101.0, who())
+            (g(GainId::Kp1), pd.kp1, 33.0, who()),
+            (g(GainId::Kd1), pd.kd1, 0.06, who()),
+            (g(GainId::Kp2), pd.kp2, 101.0, who())
         ]
     );
 
