@@ -42,8 +42,10 @@ pub enum RtCommand {
     Stop,
     /// Protective stop (the supervisor asked): latch a fault, reaction per docs/safety.md.
     ProtectiveStop,
-    /// The supervisor's heartbeat stopped while the drive was enabled.
+    /// The supervisor's heartbeat stopped being fresh while the drive was driven.
     SupervisorLost,
+    /// The previous exod ended uncleanly: latch [`fault::UNCLEAN_RESTART`].
+    UncleanRestart,
 }
 
 /// One gain a command set: the raw [`ipc::GainId`], the value before and the value after (SI).
@@ -351,7 +353,12 @@ impl<R: Rig> ControlLoop<R> {
             let enabled = self.rig.is_enabled();
             match wanted {
                 Reaction::Cut => self.cut(),
-                _ if !enabled => self.drive = Drive::Off,
+                // Nothing to ramp, hold or make transparent (a CAN drive still on its way to
+                // Operation enabled): make sure it does not get there.
+                _ if !enabled => {
+                    self.drive = Drive::Off;
+                    let _ = self.rig.set_enabled(false);
+                }
                 Reaction::Ramp => self.start_ramp(),
                 Reaction::Hold => self.start_hold(),
                 Reaction::Transparent => self.drive = Drive::Transparent,
@@ -574,10 +581,14 @@ impl<R: Rig> ControlLoop<R> {
                 ok("protective stop: fault latched, the knee held where it is (stop category 2)")
             }
             RtCommand::SupervisorLost => {
-                if self.rig.is_enabled() {
+                if self.rig.is_enabled() || matches!(self.mode, DaemonMode::Enabled | DaemonMode::Stopping) {
                     self.raise_fault(sink, fault::SUPERVISOR_LOST, &req.origin);
                 }
                 ok("supervisor lost")
+            }
+            RtCommand::UncleanRestart => {
+                self.raise_fault(sink, fault::UNCLEAN_RESTART, &req.origin);
+                ok("latched: the previous run ended uncleanly")
             }
         }
     }
