@@ -1,5 +1,6 @@
 //! A stand-in for exod's loop on the CAN rig, for the vcan suite: brings the rig up over
-//! SocketCAN, runs a fixed-period loop (SYNC, TPDOs, the cascade PD of exo-control, RPDO1),
+//! SocketCAN, runs a fixed-period loop (SYNC, TPDOs, the cascade PD of exo-control with the
+//! shipped config/exod.toml's `[joint.pd]` gains, as exod would run it; RPDO1),
 //! enables when told, and records what the rig reported and when: bring-up time, SYNC period
 //! jitter, every fault latched (cycle, kind, detection time on the wall clock for comparison
 //! with a capture), whether it stayed latched, tracking error. Writes it all as JSON.
@@ -69,6 +70,36 @@ struct Cli {
     json: Option<PathBuf>,
 }
 
+/// The shipped configuration, built in: the loop runs exod's cascade PD gains, found by
+/// `exod tune` with robustness in the criterion (the 14-bit joint encoder, its noise, ±30 % model
+/// error). Gains of its own would make this stand-in a different controller from the one exod
+/// runs; the old ones (kp2 = 200, kd2 = 1) turned every joint-encoder count into a 5-6 N·m torque
+/// step and limit-cycled at the torque limit when a loaded VM lost a third of the TPDOs.
+const EXOD_TOML: &str = include_str!("../../config/exod.toml");
+
+/// `[joint.pd]` of the first `[[joint]]` of `text`.
+fn configured_pd_gains(text: &str) -> Result<PdGains> {
+    let doc: toml::Table = toml::from_str(text).context("config/exod.toml")?;
+    let pd = doc
+        .get("joint")
+        .and_then(|j| j.as_array())
+        .and_then(|j| j.first())
+        .and_then(|j| j.get("pd"))
+        .context("config/exod.toml has no [joint.pd]")?;
+    let gain = |k: &str| {
+        pd.get(k)
+            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+            .with_context(|| format!("config/exod.toml: [joint.pd] {k} is not a number"))
+    };
+    Ok(PdGains {
+        kp1: gain("kp1")?,
+        kd1: gain("kd1")?,
+        kp2: gain("kp2")?,
+        kd2: gain("kd2")?,
+        derivative_cutoff: gain("derivative_cutoff")?,
+    })
+}
+
 fn sleep_until(t_ns: u64) {
     let ts = TimeSpec::new((t_ns / 1_000_000_000) as _, (t_ns % 1_000_000_000) as _);
     while let Err(nix::errno::Errno::EINTR) =
@@ -134,7 +165,11 @@ fn main() -> Result<()> {
     report["bring_up_wall_end_ns"] = json!(realtime_ns());
     eprintln!("can_closed_loop: bring-up took {bring_up_s:.3} s");
 
-    let gains = PdGains { kp1: 32.0, kd1: 0.05, kp2: 200.0, kd2: 1.0, derivative_cutoff: 200.0 };
+    let gains = configured_pd_gains(EXOD_TOML)?;
+    report["pd_gains"] = json!({
+        "kp1": gains.kp1, "kd1": gains.kd1, "kp2": gains.kp2, "kd2": gains.kd2,
+        "derivative_cutoff": gains.derivative_cutoff,
+    });
     let mut pd = CascadePd::new(gains, dt);
     let shape = match cli.reference.as_str() {
         "sine" => Reference::from_degrees(10.0, &[(10.0, 2.0, -core::f64::consts::FRAC_PI_2)])

@@ -18,7 +18,9 @@ independently of the Rust codec that produces it.
 """
 
 import json
+import os
 import sys
+import tomllib
 
 ERR_FLAG = 0x20000000
 EFF_FLAG = 0x80000000
@@ -224,10 +226,15 @@ def rpdo_after_tpdos(ids):
 
 
 def ran_clean(loop):
-    """can_closed_loop brought the rig up, enabled it and raised no fault."""
+    """can_closed_loop brought the rig up, enabled it with exod's cascade PD gains (those of the
+    workspace's config/exod.toml) and raised no fault."""
     check(loop.get("bring_up_error") is None, f"bring-up failed: {loop.get('bring_up_error')}")
     check(loop["faults"] == [], f"faults: {loop['faults']}")
     check(loop["enabled_at_cycle"] is not None, "never enabled")
+    exod_toml = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "config", "exod.toml")
+    with open(exod_toml, "rb") as f:
+        pd = tomllib.load(f)["joint"][0]["pd"]
+    check(loop.get("pd_gains") == pd, f"the loop ran PD gains {loop.get('pd_gains')}, config/exod.toml has {pd}")
 
 
 def run_commands(cmds, doc):
