@@ -19,8 +19,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use exo_control::pd::{CascadePd, PdGains};
+use exo_control::pd::CascadePd;
 use exo_control::{Controller, Measurement, Reference};
+use exo_drivers::can::emu::pd_gains_from_toml;
 use exo_drivers::can::socket::{monotonic_ns, realtime_ns};
 use exo_drivers::can::{CanRig, CanRigConfig};
 use exo_drivers::{JointReading, Rig, RigFault};
@@ -76,29 +77,6 @@ struct Cli {
 /// runs; the old ones (kp2 = 200, kd2 = 1) turned every joint-encoder count into a 5-6 N·m torque
 /// step and limit-cycled at the torque limit when a loaded VM lost a third of the TPDOs.
 const EXOD_TOML: &str = include_str!("../../config/exod.toml");
-
-/// `[joint.pd]` of the first `[[joint]]` of `text`.
-fn configured_pd_gains(text: &str) -> Result<PdGains> {
-    let doc: toml::Table = toml::from_str(text).context("config/exod.toml")?;
-    let pd = doc
-        .get("joint")
-        .and_then(|j| j.as_array())
-        .and_then(|j| j.first())
-        .and_then(|j| j.get("pd"))
-        .context("config/exod.toml has no [joint.pd]")?;
-    let gain = |k: &str| {
-        pd.get(k)
-            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-            .with_context(|| format!("config/exod.toml: [joint.pd] {k} is not a number"))
-    };
-    Ok(PdGains {
-        kp1: gain("kp1")?,
-        kd1: gain("kd1")?,
-        kp2: gain("kp2")?,
-        kd2: gain("kd2")?,
-        derivative_cutoff: gain("derivative_cutoff")?,
-    })
-}
 
 fn sleep_until(t_ns: u64) {
     let ts = TimeSpec::new((t_ns / 1_000_000_000) as _, (t_ns % 1_000_000_000) as _);
@@ -165,7 +143,7 @@ fn main() -> Result<()> {
     report["bring_up_wall_end_ns"] = json!(realtime_ns());
     eprintln!("can_closed_loop: bring-up took {bring_up_s:.3} s");
 
-    let gains = configured_pd_gains(EXOD_TOML)?;
+    let gains = pd_gains_from_toml(EXOD_TOML).map_err(|e| anyhow::anyhow!("config/exod.toml: {e}"))?;
     report["pd_gains"] = json!({
         "kp1": gains.kp1, "kd1": gains.kd1, "kp2": gains.kp2, "kd2": gains.kd2,
         "derivative_cutoff": gains.derivative_cutoff,

@@ -7,7 +7,7 @@ use std::time::Duration;
 use crate::can::bus::{CanBus, MemBus, Origin};
 use crate::can::config::EXAMPLE_TOML;
 use crate::can::emu::inject::Injection;
-use crate::can::emu::{plant_from_toml, EmuJointSpec, EmuOptions, RigEmulator};
+use crate::can::emu::{pd_gains_from_toml, plant_from_toml, EmuJointSpec, EmuOptions, RigEmulator};
 use crate::can::{BringUpError, CanRig, CanRigConfig};
 use crate::canopen::cia402::DriveState;
 use crate::canopen::error_frame::{ControllerStatus, ErrorClass};
@@ -254,9 +254,20 @@ fn the_knee_follows_a_setpoint_in_closed_loop() {
 
 /// The cascade PD follows 0° → 20° → 0° (period π s) for `cycles` cycles, every step
 /// checked to succeed; `each` sees every reading. The RMS tracking error after 0.5 s, degrees.
-fn track(rig: &mut TestRig, cycles: u32, mut each: impl FnMut(&JointReading)) -> f64 {
+fn track(rig: &mut TestRig, cycles: u32, each: impl FnMut(&JointReading)) -> f64 {
+    track_with(rig, exod_pd_gains(), cycles, each)
+}
+
+/// exod's cascade PD gains: config/exod.toml's `[joint.pd]`, as the `can_closed_loop` example
+/// runs them.
+fn exod_pd_gains() -> PdGains {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/exod.toml")).unwrap();
+    pd_gains_from_toml(&text).unwrap()
+}
+
+/// [`track`] with `gains`.
+fn track_with(rig: &mut TestRig, gains: PdGains, cycles: u32, mut each: impl FnMut(&JointReading)) -> f64 {
     let dt = PERIOD.as_secs_f64();
-    let gains = PdGains { kp1: 32.0, kd1: 0.05, kp2: 200.0, kd2: 1.0, derivative_cutoff: 200.0 };
     let mut pd = CascadePd::new(gains, dt);
     // 0° to 20° and back, period π s
     let reference = Reference::from_degrees(10.0, &[(10.0, 2.0, -core::f64::consts::FRAC_PI_2)]).unwrap();
@@ -277,9 +288,9 @@ fn track(rig: &mut TestRig, cycles: u32, mut each: impl FnMut(&JointReading)) ->
             sq += (reading.q - r.d[0]).powi(2);
             n += 1;
         }
-        // the rig's q agrees with the plant's (up to the one cycle a lost sample is held)
+        // the rig's fresh q agrees with the plant's (a lost sample is held: it lags)
         let truth = rig.bus().peer.truth(0).unwrap();
-        assert!((reading.q - truth.q).abs() < 2e-3, "q {} vs {}", reading.q, truth.q);
+        assert!(!reading.fresh || (reading.q - truth.q).abs() < 2e-3, "q {} vs {}", reading.q, truth.q);
         assert!(reading.q.to_degrees().abs() < 25.0, "q {}°", reading.q.to_degrees());
     }
     (sq / f64::from(n)).sqrt().to_degrees()
@@ -945,6 +956,34 @@ fn five_percent_tpdo_loss_is_counted_held_and_tracked_without_a_fault() {
     enable(&mut again);
     track(&mut again, 3000, |_| ());
     assert_eq!(again.joint_status(0).unwrap().missing_total, status.missing_total);
+}
+
+/// vcan case 09 in a VM: the 14-bit joint encoder (16384 counts) and a third of the TPDOs lost
+/// to a loaded host (343 of 2700 in the run that failed). exod's PD gains still track (the loop
+/// holds what did not arrive); the example's former gains of its own (kp2 = 200, kd2 = 1: one
+/// encoder count a 5-6 N·m torque step) are printed beside them: ~8x worse here, and in the VM,
+/// where the losses come in bursts, a limit cycle at the torque limit.
+#[test]
+fn exods_pd_gains_track_on_the_14_bit_encoder_with_a_third_of_the_tpdos_lost() {
+    let mut c = cfg();
+    c.joints[0].encoder_counts_per_rev = 16384;
+    // the VM's limit (a second of cycles, at least 20): i.i.d. losses of 1/3 never reach it
+    c.missing_pdo_limit = 20;
+    let run = |gains: PdGains| {
+        let mut rig = up_with(&c, emulator(&c, &["lossy:at=0.02:drop=0.33:seed=9"], 0.0));
+        enable(&mut rig);
+        let rms = track_with(&mut rig, gains, 3000, |_| ());
+        assert_eq!(rig.latched_fault(), None);
+        let st = *rig.stats();
+        (rms, st.missing_pdos as f64 / (3.0 * st.cycles as f64))
+    };
+    let (rms, lost) = run(exod_pd_gains());
+    let old = PdGains { kp1: 32.0, kd1: 0.05, kp2: 200.0, kd2: 1.0, derivative_cutoff: 200.0 };
+    let (old_rms, _) = run(old);
+    println!("exod's gains: RMS {rms:.3}°; the example's former gains: RMS {old_rms:.3}°; {:.0} % lost", lost * 100.0);
+    assert!((0.28..0.38).contains(&lost), "{lost}");
+    // 0.056° measured over four seeds; the former gains 0.42-0.51°.
+    assert!(rms < 0.2, "RMS error {rms}° with exod's gains");
 }
 
 #[test]

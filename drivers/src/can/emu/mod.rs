@@ -66,6 +66,37 @@ pub fn plant_from_toml(text: &str) -> Result<PlantParams, String> {
     Ok(p)
 }
 
+/// The cascade PD gains of a TOML document (an exod.toml): `[joint.pd]` of its first
+/// `[[joint]]`; everything else in it is ignored. The stand-ins for exod's loop (the
+/// `can_closed_loop` example, the closed-loop tests here) run these, the gains exod runs.
+pub fn pd_gains_from_toml(text: &str) -> Result<exo_control::pd::PdGains, String> {
+    #[derive(serde::Deserialize)]
+    struct Pd {
+        kp1: f64,
+        kd1: f64,
+        kp2: f64,
+        kd2: f64,
+        derivative_cutoff: f64,
+    }
+    #[derive(serde::Deserialize)]
+    struct Joint {
+        pd: Pd,
+    }
+    #[derive(serde::Deserialize)]
+    struct Doc {
+        joint: Vec<Joint>,
+    }
+    let doc = toml::from_str::<Doc>(text).map_err(|e| e.to_string())?;
+    let pd = &doc.joint.first().ok_or("no [[joint]]")?.pd;
+    Ok(exo_control::pd::PdGains {
+        kp1: pd.kp1,
+        kd1: pd.kd1,
+        kp2: pd.kp2,
+        kd2: pd.kd2,
+        derivative_cutoff: pd.derivative_cutoff,
+    })
+}
+
 /// How the emulated rig runs.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EmuOptions {
