@@ -2,23 +2,15 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{
-    fault, origin_bytes, ControlLoop, EventSink, GainChange, GainChanges, RtCommand, RtRequest,
-};
+use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
+use exo_ipc_types::{Controller, DaemonMode, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
 
-/// Collects events.
-#[derive(Default)]
-struct Events(Vec<Event>);
-impl EventSink for Events {
-    fn emit(&mut self, e: Event) -> bool {
-        self.0.push(e);
-        true
-    }
-}
+#[path = "common/events.rs"]
+mod events;
+use events::Events;
 
 /// Rewrites joint 0's reading in a given rig cycle.
 type Corruption = Box<dyn FnMut(u64, &mut JointReading)>;

@@ -4,19 +4,14 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{origin_bytes, ControlLoop, EventSink, GainChange, GainChanges, RtCommand, RtRequest};
+use exo_daemon::control_loop::{origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
-use exo_ipc_types::{Event, ReasonCode, StateSample};
+use exo_ipc_types::{ReasonCode, StateSample};
 
-#[derive(Default)]
-struct Events(Vec<Event>);
-impl EventSink for Events {
-    fn emit(&mut self, e: Event) -> bool {
-        self.0.push(e);
-        true
-    }
-}
+#[path = "common/events.rs"]
+mod events;
+use events::Events;
 
 fn one_gain(id: u16, old: f64, new: f64) -> GainChanges {
     let mut g = GainChanges::default();

@@ -393,21 +393,34 @@ fn as_printed(source: &'static str) -> &'static str {
     }
 }
 
+/// A report with every gain's bound checked, and the law's filter `cutoff` below the Nyquist
+/// rate of `dt` (a faster filter than the sampling can carry only passes quantisation through).
+fn bounds_and_cutoff<const N: usize>(
+    bounds: &[Bound; N],
+    values: [f64; N],
+    what: &'static str,
+    cutoff: f64,
+    dt: f64,
+) -> GainReport {
+    let mut r = GainReport::default();
+    for (b, v) in bounds.iter().zip(values) {
+        check_bound(&mut r, b, v);
+    }
+    let nyquist = core::f64::consts::PI / dt;
+    r.push(Condition::new("sampling", what, cutoff <= nyquist, cutoff, nyquist));
+    r
+}
+
 /// The cascade PD's report: the bounds, the derivative cut-off below Nyquist, and the closed
 /// loop's poles on the nominal model inside the unit circle.
 pub fn check_pd(g: &PdGains, plant: &CheckPlant) -> GainReport {
-    let mut r = GainReport::default();
-    for (b, v) in PD_BOUNDS.iter().zip([g.kp1, g.kd1, g.kp2, g.kd2, g.derivative_cutoff]) {
-        check_bound(&mut r, b, v);
-    }
-    let nyquist = core::f64::consts::PI / plant.dt;
-    r.push(Condition::new(
-        "sampling",
+    let mut r = bounds_and_cutoff(
+        &PD_BOUNDS,
+        [g.kp1, g.kd1, g.kp2, g.kd2, g.derivative_cutoff],
         "derivative cut-off at most the Nyquist rate pi/dt",
-        g.derivative_cutoff <= nyquist,
         g.derivative_cutoff,
-        nyquist,
-    ));
+        plant.dt,
+    );
     if r.all_hold() {
         let mut law = CascadePd::new(*g, plant.dt);
         let rho = spectral_radius(plant, &mut LinearLaw::Pd(&mut law));
@@ -428,19 +441,14 @@ pub fn check_pd(g: &PdGains, plant: &CheckPlant) -> GainReport {
 /// inside the unit circle; without one, its equivalent-control part (k_s = 0) must not diverge
 /// (|pole| ≤ 1: the switching term has to hold s, not rescue it).
 pub fn check_smc(g: &SmcGains, plant: &CheckPlant) -> GainReport {
-    let mut r = GainReport::default();
     let c = &g.surface;
-    for (b, v) in SMC_BOUNDS.iter().zip([c.c3, c.c1, g.k_s, g.boundary_layer, g.velocity_cutoff]) {
-        check_bound(&mut r, b, v);
-    }
-    let nyquist = core::f64::consts::PI / plant.dt;
-    r.push(Condition::new(
-        "sampling",
+    let mut r = bounds_and_cutoff(
+        &SMC_BOUNDS,
+        [c.c3, c.c1, g.k_s, g.boundary_layer, g.velocity_cutoff],
         "velocity cut-off at most the Nyquist rate pi/dt",
-        g.velocity_cutoff <= nyquist,
         g.velocity_cutoff,
-        nyquist,
-    ));
+        plant.dt,
+    );
     r.push(surface_condition(&g.surface));
     let NominalModel { inertia_motor: j, b1, .. } = g.model;
     let switching = j * g.k_s / b1;
