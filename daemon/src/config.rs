@@ -3,7 +3,8 @@
 //! binary and shipped as `config/exod.toml`.
 
 use exo_control::controller::AnyController;
-use exo_control::model::NominalModel;
+use exo_control::gains::{check_pd, check_smc, check_sosmcc, CheckBounds, CheckPlant, GainReport};
+use exo_control::model::{ActuatorModel, NominalModel};
 use exo_control::observer::{Exponents, ObserverGains};
 use exo_control::pd::{CascadePd, PdGains};
 use exo_control::smc::{ConventionalSmc, SmcGains};
@@ -11,7 +12,7 @@ use exo_control::sosmcc::{Sosmcc, SosmccGains};
 use exo_control::super_twisting::SuperTwistingGains;
 use exo_control::surface::SurfaceGains;
 use exo_control::ControllerKind;
-use exo_drivers::plant::{LoadParams, PlantParams};
+use exo_drivers::plant::{Disturbance, LoadParams, PlantParams, SpasticityParams};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -179,16 +180,64 @@ pub const fn default_command_max_age_s() -> f64 {
     0.25
 }
 
-/// The paper's experiment scenarios as the simulated rig reproduces them.
+/// The offline experiments (`exod simulate`): the paper's scenarios and the ones that test its
+/// claims, as the simulated rig reproduces them.
 #[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// The load at the end of the shank in the "load" scenario.
     pub load: LoadParams,
-    /// Amplitude of the link-side (unmatched) disturbance w1, N·m, with the paper's profile.
-    pub unmatched_amplitude_nm: f64,
-    /// Amplitude of the matched disturbance at the control input, N·m (paper: 0.066).
+    /// The unmatched (link-side) disturbance: a patient's velocity-dependent resistance.
+    pub spasticity: SpasticityParams,
+    /// Amplitude of the matched disturbance at the control input, N·m, with the paper's profile.
     pub matched_amplitude_nm: f64,
+    /// Initial offsets from the reference of the convergence scenarios, deg.
+    pub initial_offsets_deg: [f64; 2],
+    /// Duration of one gait cycle of the gait-like trajectory, s.
+    pub gait_cycle_s: f64,
+    /// Model mismatch of the robustness runs: J, K, B of the plant × (1 ± this).
+    pub mismatch: f64,
+    /// Standard deviation of both encoders' noise in the noisy-encoder runs, counts.
+    pub noisy_encoder_counts: f64,
+    /// The saturation scenario: a push on the shank larger than the law's torque limit there.
+    pub saturation: SaturationConfig,
+    /// Simulated seconds per run.
+    pub duration_s: f64,
+}
+
+/// The scenario in which the drive's limit really acts: a patient pushing against the knee
+/// harder than the law may answer.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SaturationConfig {
+    /// The push on the shank, N·m (link side).
+    pub push_nm: f64,
+    /// When it starts, s.
+    pub start_s: f64,
+    /// How long it lasts, s.
+    pub duration_s: f64,
+    /// The law's torque limit in this scenario, N·m.
+    pub torque_limit_nm: f64,
+    /// How much more following error the scenario allows than `[joint.limits]`, deg.
+    pub following_allowance_deg: f64,
+}
+
+impl ExperimentConfig {
+    /// The unmatched disturbance of the "unmatched" scenario.
+    pub fn unmatched(&self) -> Disturbance {
+        self.spasticity.disturbance()
+    }
+
+    /// The matched disturbance of the "matched" scenario.
+    pub fn matched(&self) -> Disturbance {
+        Disturbance::PaperProfile { amplitude: self.matched_amplitude_nm }
+    }
+
+    /// The push of the saturation scenario.
+    pub fn push(&self) -> Disturbance {
+        let s = &self.saturation;
+        Disturbance::Pulse { amplitude: s.push_nm, start: s.start_s, duration: s.duration_s }
+    }
 }
 
 /// Which law is active on a joint.
@@ -201,6 +250,9 @@ pub enum ControllerName {
     Smc,
     /// SOSMCC.
     Sosmcc,
+    /// Boundary-layer SMC.
+    #[serde(rename = "smc_bl")]
+    SmcBl,
 }
 
 impl From<ControllerKind> for ControllerName {
@@ -208,6 +260,7 @@ impl From<ControllerKind> for ControllerName {
         match c {
             ControllerKind::Pd => ControllerName::Pd,
             ControllerKind::Smc => ControllerName::Smc,
+            ControllerKind::SmcBl => ControllerName::SmcBl,
             ControllerKind::Sosmcc => ControllerName::Sosmcc,
         }
     }
@@ -218,6 +271,7 @@ impl From<ControllerName> for ControllerKind {
         match c {
             ControllerName::Pd => ControllerKind::Pd,
             ControllerName::Smc => ControllerKind::Smc,
+            ControllerName::SmcBl => ControllerKind::SmcBl,
             ControllerName::Sosmcc => ControllerKind::Sosmcc,
         }
     }
@@ -238,14 +292,30 @@ pub struct JointConfig {
     pub transfer_tau_s: f64,
     /// What the controller believes about the plant.
     pub model: ModelConfig,
+    /// What the controller believes about the drive.
+    pub actuator: ActuatorConfig,
     /// The safety limits the daemon enforces every cycle (docs/safety.md).
     pub limits: LimitsConfig,
     /// Cascade PD gains.
     pub pd: PdConfig,
     /// Conventional SMC gains.
     pub smc: SmcConfig,
+    /// Boundary-layer SMC gains.
+    pub smc_bl: SmcConfig,
     /// SOSMCC gains.
     pub sosmcc: SosmccConfig,
+}
+
+/// The drive between the torque request and the torque that acts, as the controller models it.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorConfig {
+    /// Control periods from writing a torque to the period the drive holds it.
+    pub delay_periods: u32,
+    /// The drive's torque resolution at the joint, N·m.
+    pub torque_quantum_nm: f64,
+    /// Time constant of the drive's current loop, s.
+    pub torque_lag_s: f64,
 }
 
 /// A joint's safety limits, in degrees at this edge (SI inside).
@@ -298,6 +368,8 @@ pub struct ModelConfig {
     pub stiffness: f64,
     /// M, kg·m² (without any load: the controller does not know the load).
     pub link_inertia: f64,
+    /// B, N·m·s/rad: not in any law, only in the gain checker's nominal loop.
+    pub motor_damping: f64,
 }
 
 /// Cascade PD gains (SI).
@@ -328,6 +400,9 @@ pub struct SmcConfig {
     pub omega_p: f64,
     /// Reaching gain k_s.
     pub k_s: f64,
+    /// Boundary layer φ in units of s (0 or absent: the conventional sign(s)).
+    #[serde(default)]
+    pub boundary_layer: f64,
     /// Velocity filter cut-off, rad/s.
     pub velocity_cutoff: f64,
 }
@@ -378,6 +453,21 @@ pub struct SosmccConfig {
     pub observer_unmatched: ObserverConfig,
     /// Matched observer (eq. 9).
     pub observer_matched: ObserverConfig,
+    /// The bounds the super-twisting conditions are checked with, measured on the scenarios.
+    pub design: DesignBounds,
+    /// Gain of the linear surface feedback u_m = −k_lin·s that replaces the super-twisting
+    /// term in the "observers only" ablation of `exod simulate`, 1/s.
+    pub ablation_k_lin: f64,
+}
+
+/// φ_max and the |s| bound of eqs. 24 and 29, as `exod check-gains --measure` found them.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DesignBounds {
+    /// φ_max of eq. 24, rad/s⁵.
+    pub phi_max: f64,
+    /// The largest |s| of the operating region (eq. 29), rad/s³.
+    pub s_max: f64,
 }
 
 /// A configuration error: where and what.
@@ -523,6 +613,22 @@ impl Config {
                 if can.joints.len() != self.joints.len() {
                     return Err(bad("rig.can.joint", "needs one [[rig.can.joint]] per [[joint]]"));
                 }
+                // The drive reports its torque on a grid of 1 ‰ of its rated torque: SOSMCC's
+                // anti-windup rounds its request to the same grid before comparing, so any other
+                // quantum reads the rounding as saturation (or misses a real one).
+                for (i, (cj, j)) in can.joints.iter().zip(&self.joints).enumerate() {
+                    let step = cj.scaling().map_err(|e| bad("rig.can", &e.to_string()))?.joint_torque_from_per_mille(1);
+                    let q = j.actuator.torque_quantum_nm;
+                    if (q - step).abs() > 1e-9 * step {
+                        return Err(bad(
+                            &format!("joint[{i}].actuator.torque_quantum_nm"),
+                            &format!(
+                                "is {q} N·m, but the drive of rig.can.joint[{i}] reports torque in steps of 1 ‰ of \
+                                 rated_torque_mnm, {step} N·m at the knee"
+                            ),
+                        ));
+                    }
+                }
             }
             (RigKind::Sim, _) => {}
         }
@@ -560,18 +666,42 @@ impl Config {
         for (k, v) in [
             ("experiments.load.mass", e.load.mass),
             ("experiments.load.distance", e.load.distance),
-            ("experiments.unmatched_amplitude_nm", e.unmatched_amplitude_nm),
+            ("experiments.spasticity.peak_nm", e.spasticity.peak_nm),
             ("experiments.matched_amplitude_nm", e.matched_amplitude_nm),
+            ("experiments.noisy_encoder_counts", e.noisy_encoder_counts),
+            ("experiments.saturation.push_nm", e.saturation.push_nm.abs()),
+            ("experiments.saturation.start_s", e.saturation.start_s),
+            ("experiments.saturation.duration_s", e.saturation.duration_s),
+            ("experiments.saturation.following_allowance_deg", e.saturation.following_allowance_deg),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(k, "must be a finite number >= 0"));
             }
         }
+        for (k, v) in [
+            ("experiments.spasticity.velocity_scale_rad_s", e.spasticity.velocity_scale_rad_s),
+            ("experiments.gait_cycle_s", e.gait_cycle_s),
+            ("experiments.saturation.torque_limit_nm", e.saturation.torque_limit_nm),
+            ("experiments.duration_s", e.duration_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(k, "must be a finite number > 0"));
+            }
+        }
+        if !(e.mismatch.is_finite() && (0.0..0.9).contains(&e.mismatch)) {
+            return Err(bad("experiments.mismatch", "must be in [0, 0.9)"));
+        }
+        if !e.initial_offsets_deg.iter().all(|o| o.is_finite() && (0.0..=30.0).contains(o)) {
+            return Err(bad("experiments.initial_offsets_deg", "must be in [0, 30] deg"));
+        }
+        if e.duration_s > 3600.0 {
+            return Err(bad("experiments.duration_s", "must be at most 3600 s"));
+        }
         if self.joints.is_empty() || self.joints.len() > 6 {
             return Err(bad("joint", "there must be 1 to 6 [[joint]] tables"));
         }
         for (i, j) in self.joints.iter().enumerate() {
-            j.validate(i).map_err(|(k, m)| bad(&format!("joint[{i}].{k}"), &m))?;
+            j.validate(self.control_loop.control_dt()).map_err(|(k, m)| bad(&format!("joint[{i}].{k}"), &m))?;
         }
         Ok(())
     }
@@ -621,7 +751,9 @@ fn non_negative(key: &str, v: f64) -> Result<(), (String, String)> {
 }
 
 impl JointConfig {
-    fn validate(&self, _index: usize) -> Result<(), (String, String)> {
+    /// Every value of this joint, its limits and all four laws' gains (bounds and stability), as
+    /// exod accepts them: `Err((key, problem))`, the key relative to the joint.
+    pub fn validate(&self, dt: f64) -> Result<(), (String, String)> {
         positive("torque_limit_nm", self.torque_limit_nm)?;
         non_negative("transfer_tau_s", self.transfer_tau_s)?;
         let l = &self.limits;
@@ -658,21 +790,35 @@ impl JointConfig {
         positive("model.motor_inertia", self.model.motor_inertia)?;
         positive("model.stiffness", self.model.stiffness)?;
         positive("model.link_inertia", self.model.link_inertia)?;
-        let pd = &self.pd;
-        for (k, v) in [("pd.kp1", pd.kp1), ("pd.kd1", pd.kd1), ("pd.kp2", pd.kp2), ("pd.kd2", pd.kd2)] {
-            non_negative(k, v)?;
+        non_negative("model.motor_damping", self.model.motor_damping)?;
+        let a = &self.actuator;
+        if a.delay_periods > ActuatorModel::MAX_DELAY_PERIODS {
+            return Err((
+                "actuator.delay_periods".into(),
+                format!("must be at most {} (got {})", ActuatorModel::MAX_DELAY_PERIODS, a.delay_periods),
+            ));
         }
-        positive("pd.derivative_cutoff", pd.derivative_cutoff)?;
-        positive("smc.z", self.smc.z)?;
-        positive("smc.omega_p", self.smc.omega_p)?;
-        non_negative("smc.k_s", self.smc.k_s)?;
-        positive("smc.velocity_cutoff", self.smc.velocity_cutoff)?;
+        non_negative("actuator.torque_quantum_nm", a.torque_quantum_nm)?;
+        if !(a.torque_lag_s.is_finite() && (0.0..=0.1).contains(&a.torque_lag_s)) {
+            return Err(("actuator.torque_lag_s".into(), format!("must be in [0, 0.1] s (got {})", a.torque_lag_s)));
+        }
+        positive("pd.derivative_cutoff", self.pd.derivative_cutoff)?;
+        for (name, c) in [("smc", &self.smc), ("smc_bl", &self.smc_bl)] {
+            positive(&format!("{name}.z"), c.z)?;
+            positive(&format!("{name}.omega_p"), c.omega_p)?;
+            positive(&format!("{name}.velocity_cutoff"), c.velocity_cutoff)?;
+            non_negative(&format!("{name}.boundary_layer"), c.boundary_layer)?;
+        }
+        if self.smc.boundary_layer != 0.0 {
+            return Err(("smc.boundary_layer".into(), "the conventional SMC has none (use [joint.smc_bl])".into()));
+        }
+        if self.smc_bl.boundary_layer <= 0.0 {
+            return Err(("smc_bl.boundary_layer".into(), "must be > 0 (0 is the conventional SMC)".into()));
+        }
         let s = &self.sosmcc;
         positive("sosmcc.z", s.z)?;
         positive("sosmcc.omega_p", s.omega_p)?;
-        positive("sosmcc.k1", s.k1)?;
-        positive("sosmcc.k2", s.k2)?;
-        positive("sosmcc.k3", s.k3)?;
+        positive("sosmcc.ablation_k_lin", s.ablation_k_lin)?;
         for (name, o) in
             [("sosmcc.observer_unmatched", &s.observer_unmatched), ("sosmcc.observer_matched", &s.observer_matched)]
         {
@@ -700,7 +846,71 @@ impl JointConfig {
                 ));
             }
         }
+        for kind in ControllerKind::ALL {
+            if let Err(text) = self.check(kind, dt) {
+                return Err((config_section(kind).into(), text));
+            }
+        }
         Ok(())
+    }
+
+    /// The gain checker's report on this joint's gains for `kind` at period `dt` (exo-control's
+    /// bounds and stability conditions; SOSMCC with the configured design bounds).
+    pub fn report(&self, kind: ControllerKind, dt: f64) -> Result<GainReport, String> {
+        let plant = self.check_plant(dt);
+        Ok(match kind {
+            ControllerKind::Pd => check_pd(&self.pd_gains(), &plant),
+            ControllerKind::Smc => check_smc(&self.smc_gains(), &plant),
+            ControllerKind::SmcBl => check_smc(&self.smc_bl_gains(), &plant),
+            ControllerKind::Sosmcc => {
+                let d = &self.sosmcc.design;
+                let bounds = CheckBounds::measured(d.phi_max, d.s_max).map_err(|e| {
+                    format!(
+                        "design bounds {e:?} (phi_max = {}, s_max = {}): must be measured, positive numbers \
+                         (exod check-gains --measure); a zero bound makes eq. 24 or 29 hold trivially",
+                        d.phi_max, d.s_max
+                    )
+                })?;
+                check_sosmcc(&self.sosmcc_gains(), &bounds, &plant)
+            }
+        })
+    }
+
+    /// `Ok` if every binding condition of `kind`'s gains holds, else the first that fails, in
+    /// words with its value and bound.
+    pub fn check(&self, kind: ControllerKind, dt: f64) -> Result<(), String> {
+        let report = self.report(kind, dt)?;
+        match report.first_failure() {
+            None => Ok(()),
+            Some(c) if c.bound.is_nan() => Err(format!("{} fails: {}", c.source, c.requirement)),
+            Some(c) => {
+                Err(format!("{} fails: {} (value {:.6e}, bound {:.6e})", c.source, c.requirement, c.value, c.bound))
+            }
+        }
+    }
+
+    /// The nominal loop the checker linearises: the model, the actuator, the torque limit.
+    pub fn check_plant(&self, dt: f64) -> CheckPlant {
+        let m = &self.model;
+        CheckPlant {
+            inertia_motor: m.motor_inertia,
+            damping_motor: m.motor_damping,
+            stiffness: m.stiffness,
+            inertia_link: m.link_inertia,
+            dt,
+            actuator: self.actuator_model(),
+            torque_limit: self.torque_limit_nm,
+        }
+    }
+
+    /// The drive as the controllers model it.
+    pub fn actuator_model(&self) -> ActuatorModel {
+        let a = &self.actuator;
+        ActuatorModel {
+            delay_periods: a.delay_periods,
+            torque_quantum: a.torque_quantum_nm,
+            torque_lag: a.torque_lag_s,
+        }
     }
 
     /// The nominal model under `n`.
@@ -728,18 +938,29 @@ impl JointConfig {
             observer_unmatched: obs(&s.observer_unmatched),
             observer_matched: obs(&s.observer_matched),
             model: self.nominal(s.normalisation),
+            actuator: self.actuator_model(),
+            ablation: Default::default(),
+        }
+    }
+
+    fn smc_gains_of(&self, s: &SmcConfig) -> SmcGains {
+        SmcGains {
+            surface: SurfaceGains::from_poles(s.z, s.omega_p),
+            k_s: s.k_s,
+            boundary_layer: s.boundary_layer,
+            velocity_cutoff: s.velocity_cutoff,
+            model: self.nominal(s.normalisation),
         }
     }
 
     /// SMC gains as the control crate takes them.
     pub fn smc_gains(&self) -> SmcGains {
-        let s = &self.smc;
-        SmcGains {
-            surface: SurfaceGains::from_poles(s.z, s.omega_p),
-            k_s: s.k_s,
-            velocity_cutoff: s.velocity_cutoff,
-            model: self.nominal(s.normalisation),
-        }
+        self.smc_gains_of(&self.smc)
+    }
+
+    /// Boundary-layer SMC gains as the control crate takes them.
+    pub fn smc_bl_gains(&self) -> SmcGains {
+        self.smc_gains_of(&self.smc_bl)
     }
 
     /// PD gains as the control crate takes them.
@@ -753,8 +974,24 @@ impl JointConfig {
         match kind {
             ControllerKind::Pd => AnyController::Pd(CascadePd::new(self.pd_gains(), dt)),
             ControllerKind::Smc => AnyController::Smc(ConventionalSmc::new(self.smc_gains(), dt)),
+            ControllerKind::SmcBl => AnyController::SmcBl(ConventionalSmc::new(self.smc_bl_gains(), dt)),
             ControllerKind::Sosmcc => AnyController::Sosmcc(Sosmcc::new(self.sosmcc_gains(), dt)),
         }
+    }
+
+    /// SOSMCC with this joint's gains, for the observers that run whatever law is active.
+    pub fn observers(&self, dt: f64) -> Sosmcc {
+        Sosmcc::new(self.sosmcc_gains(), dt)
+    }
+}
+
+/// The config section of law `kind`'s gains.
+pub fn config_section(kind: ControllerKind) -> &'static str {
+    match kind {
+        ControllerKind::Pd => "pd",
+        ControllerKind::Smc => "smc",
+        ControllerKind::SmcBl => "smc_bl",
+        ControllerKind::Sosmcc => "sosmcc",
     }
 }
 
@@ -780,7 +1017,7 @@ mod tests {
     /// A bad value names its key.
     #[test]
     fn bad_value_names_key() {
-        let text = DEFAULT_CONFIG.replace("torque_limit_nm = ", "torque_limit_nm = -");
+        let text = DEFAULT_CONFIG.replace("torque_limit_nm = 15.0", "torque_limit_nm = -15.0");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(e.contains("joint[0].torque_limit_nm"), "{e}");
     }
@@ -835,6 +1072,9 @@ mod tests {
             ("motor_inertia", "2.2e-3"),
             ("stiffness", "114.59"),
             ("link_inertia", "0.1088"),
+            ("motor_damping", "0.2"),
+            ("torque_quantum_nm", "0.0075"),
+            ("torque_lag_s", "0.0005"),
         ] {
             let start = text.find(&format!("\n{key} = \"{PLACEHOLDER}")).unwrap_or_else(|| panic!("{key}")) + 1;
             let end = start + text[start..].find('\n').unwrap();
@@ -850,7 +1090,7 @@ mod tests {
     fn the_can_template_names_every_value_to_fill_in_and_then_validates() {
         let e = Config::parse(CAN_TEMPLATE, "exod-can.toml").unwrap_err();
         let ConfigError::Unfilled { keys, .. } = &e else { panic!("{e}") };
-        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(keys.len(), 20, "{keys:?}");
         for key in ["rig.can.joint[0].drive_node", "rig.can.joint[0].rated_torque_mnm", "joint[0].torque_limit_nm"] {
             assert!(keys.iter().any(|k| k == key), "{key} in {keys:?}");
         }
@@ -863,7 +1103,12 @@ mod tests {
         assert_eq!(can.joints[0].max_torque_nm, Some(15.0), "0x6072 from torque_limit_nm");
         let sim = Config::default_config();
         let (a, b) = (&c.joints[0], &sim.joints[0]);
-        assert_eq!((a.pd, a.smc, a.sosmcc), (b.pd, b.smc, b.sosmcc), "the gains are config/exod.toml's");
+        assert_eq!(
+            (a.pd, a.smc, a.smc_bl, &a.sosmcc),
+            (b.pd, b.smc, b.smc_bl, &b.sosmcc),
+            "the gains are config/exod.toml's"
+        );
+        assert_eq!((a.model, a.actuator), (b.model, b.actuator), "exo-rig-sim's knee, filled in as config/exod.toml's");
         assert_eq!((c.plant, c.experiments, c.control_loop), (sim.plant, sim.experiments, sim.control_loop));
     }
 
@@ -876,6 +1121,22 @@ mod tests {
         let text = filled_can_template().replace("velocity_unit = ", "max_torque_nm = 16.0\nvelocity_unit = ");
         let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
         assert!(e.contains("rig.can.joint[0].max_torque_nm") && e.contains("torque_limit_nm = 15"), "{e}");
+    }
+
+    /// On a CAN rig the anti-windup's torque grid is the drive's: 1 ‰ of the rated torque at the
+    /// knee (0.25 N·m × 30 = 7.5 mN·m here), nothing else.
+    #[test]
+    fn the_torque_quantum_on_a_can_rig_is_the_drives_per_mille_step() {
+        let ok = filled_can_template();
+        assert_eq!(Config::parse(&ok, "x.toml").unwrap().joints[0].actuator.torque_quantum_nm, 0.0075);
+        for wrong in ["0.0", "0.0074", "0.075"] {
+            let text = ok.replace("torque_quantum_nm = 0.0075", &format!("torque_quantum_nm = {wrong}"));
+            let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+            assert!(e.contains("joint[0].actuator.torque_quantum_nm") && e.contains("0.0075"), "{wrong}: {e}");
+        }
+        let text = ok.replace("rated_torque_mnm = 250", "rated_torque_mnm = 500");
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("joint[0].actuator.torque_quantum_nm") && e.contains("0.015"), "{e}");
     }
 
     /// A positive but extreme observer bandwidth is rejected: the scaled gains would vanish or
@@ -922,5 +1183,40 @@ mod tests {
         assert!(e.contains("loop.control_dt_s"), "{e}");
         let text = DEFAULT_CONFIG.replace("period_s = 0.001", "period_s = 0.001\ncontrol_dt_s = 0.001");
         assert_eq!(Config::parse(&text, "x.toml").unwrap().control_loop.control_dt(), 0.001);
+    }
+
+    /// The keys this engineer's sections added are validated by name: the drive, the noise, the
+    /// actuator model, the boundary layer, the design bounds, the experiments.
+    #[test]
+    fn new_keys_are_validated_by_name() {
+        for (from, to, key) in [
+            ("torque_lag_s = 0.0005", "torque_lag_s = -1.0", "plant.drive.torque_lag_s"),
+            ("joint_noise_counts = 0.25", "joint_noise_counts = -1.0", "plant.encoders.joint_noise_counts"),
+            ("\ndelay_periods = 1", "\ndelay_periods = 99", "joint[0].actuator.delay_periods"),
+            ("boundary_layer = 1.0e4", "boundary_layer = 0.0", "joint[0].smc_bl.boundary_layer"),
+            ("design = { phi_max = 2.8e9", "design = { phi_max = 0.0", "joint[0].sosmcc"),
+            ("mismatch = 0.3", "mismatch = 2.0", "experiments.mismatch"),
+            ("gait_cycle_s = 1.0", "gait_cycle_s = 0.0", "experiments.gait_cycle_s"),
+            (
+                "initial_offsets_deg = [5.0, 10.0]",
+                "initial_offsets_deg = [5.0, 90.0]",
+                "experiments.initial_offsets_deg",
+            ),
+            ("kp2 = ", "kp2 = 4900.0\nkd2_unused = ", "kd2_unused"),
+        ] {
+            let text = DEFAULT_CONFIG.replacen(from, to, 1);
+            assert_ne!(text, DEFAULT_CONFIG, "{from}");
+            let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains("x.toml"), "{key}: {e}");
+        }
+    }
+
+    /// A PD set that is unstable on the nominal model is refused at load, naming the law and
+    /// the failing condition.
+    #[test]
+    fn unstable_gains_are_refused_at_load() {
+        let text = DEFAULT_CONFIG.replacen("kp2 = ", "kp2 = 4900.0\n# was: kp2 = ", 1);
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("joint[0].pd") && e.contains("closed loop"), "{e}");
     }
 }

@@ -5,41 +5,49 @@
 
 use crate::config::{Config, JointConfig};
 use crate::control_loop::{GainChange, GainChanges, RtCommand};
-use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
 
-/// Bounds a gain must lie in to be accepted over IPC (beyond being finite).
-fn gain_bounds(id: GainId) -> (f64, f64) {
+/// The law whose parameter `id` is, given the active law: the surface of the active
+/// sliding-mode law (SOSMCC's when a baseline without one runs), the reaching gain of the
+/// active SMC (the conventional one's otherwise), every other gain of its one law.
+pub fn gain_owner(id: GainId, active: ControllerKind) -> ControllerKind {
+    use ControllerKind::*;
     match id {
-        GainId::K1 | GainId::K2 => (1e-6, 1e7),
-        GainId::K3 => (1e-6, 1e3),
-        GainId::SurfaceZ | GainId::SurfaceOmegaP => (1e-3, 5e3),
-        GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => (1e-3, 1e3),
-        GainId::Kp1 => (0.0, 1e3),
-        GainId::Kd1 => (0.0, 10.0),
-        GainId::Kp2 => (0.0, 1e4),
-        GainId::Kd2 => (0.0, 1e3),
-        GainId::Ks => (0.0, 1e10),
+        GainId::K1 | GainId::K2 | GainId::K3 | GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => Sosmcc,
+        GainId::SurfaceZ | GainId::SurfaceOmegaP => match active {
+            Smc | SmcBl => active,
+            _ => Sosmcc,
+        },
+        GainId::Kp1 | GainId::Kd1 | GainId::Kp2 | GainId::Kd2 => Pd,
+        GainId::Ks => match active {
+            SmcBl => SmcBl,
+            _ => Smc,
+        },
+        GainId::BoundaryLayer => SmcBl,
     }
 }
 
-/// Apply `id = value` to a joint's configuration; returns the old value.
-fn set_gain(j: &mut JointConfig, id: GainId, value: f64) -> f64 {
+/// Apply `id = value` to law `owner`'s gains in a joint's configuration; returns the old value.
+fn set_gain(j: &mut JointConfig, id: GainId, owner: ControllerKind, value: f64) -> f64 {
+    let smc = if owner == ControllerKind::SmcBl { &mut j.smc_bl } else { &mut j.smc };
     let slot = match id {
         GainId::K1 => &mut j.sosmcc.k1,
         GainId::K2 => &mut j.sosmcc.k2,
         GainId::K3 => &mut j.sosmcc.k3,
-        GainId::SurfaceZ => &mut j.sosmcc.z,
-        GainId::SurfaceOmegaP => &mut j.sosmcc.omega_p,
+        GainId::SurfaceZ if owner == ControllerKind::Sosmcc => &mut j.sosmcc.z,
+        GainId::SurfaceOmegaP if owner == ControllerKind::Sosmcc => &mut j.sosmcc.omega_p,
+        GainId::SurfaceZ => &mut smc.z,
+        GainId::SurfaceOmegaP => &mut smc.omega_p,
         GainId::ObserverBandwidth1 => &mut j.sosmcc.observer_unmatched.bandwidth,
         GainId::ObserverBandwidth2 => &mut j.sosmcc.observer_matched.bandwidth,
         GainId::Kp1 => &mut j.pd.kp1,
         GainId::Kd1 => &mut j.pd.kd1,
         GainId::Kp2 => &mut j.pd.kp2,
         GainId::Kd2 => &mut j.pd.kd2,
-        GainId::Ks => &mut j.smc.k_s,
+        GainId::Ks => &mut smc.k_s,
+        GainId::BoundaryLayer => &mut j.smc_bl.boundary_layer,
     };
     std::mem::replace(slot, value)
 }
@@ -245,6 +253,7 @@ impl CommandDesk {
                 let kind = match cmd.controller() {
                     Ok(ipc::Controller::Pd) => ControllerKind::Pd,
                     Ok(ipc::Controller::Smc) => ControllerKind::Smc,
+                    Ok(ipc::Controller::SmcBl) => ControllerKind::SmcBl,
                     Ok(ipc::Controller::Sosmcc) => ControllerKind::Sosmcc,
                     Err(e) => return Err((ReasonCode::UnknownCommand, e.to_string())),
                 };
@@ -260,7 +269,9 @@ impl CommandDesk {
                     return Err((ReasonCode::OutOfBounds, "no gains given".into()));
                 }
                 let mut next = self.joints[j].clone();
+                let active = self.active[j];
                 let mut changes = GainChanges::default();
+                let mut owner = None;
                 for (n, g) in cmd.gains().iter().enumerate() {
                     let id = g.id().map_err(|e| (ReasonCode::UnknownCommand, e.to_string()))?;
                     if cmd.gains()[..n].iter().any(|earlier| earlier.id == g.id) {
@@ -272,24 +283,41 @@ impl CommandDesk {
                             format!("{} = {} is not a finite number", id.name(), g.value),
                         ));
                     }
-                    let (lo, hi) = gain_bounds(id);
-                    if g.value < lo || g.value > hi {
+                    let law = gain_owner(id, active);
+                    if owner.is_some_and(|o| o != law) {
                         return Err((
                             ReasonCode::OutOfBounds,
-                            format!("{} = {} is outside [{lo}, {hi}]", id.name(), g.value),
+                            format!(
+                                "{} is a gain of {}, the others of {}: one law per command",
+                                id.name(),
+                                law.name(),
+                                owner.map_or("", |o: ControllerKind| o.name())
+                            ),
                         ));
                     }
-                    let old = set_gain(&mut next, id, g.value);
+                    owner = Some(law);
+                    let old = set_gain(&mut next, id, law, g.value);
                     // cmd.gains() holds at most MAX_GAINS_PER_COMMAND, as many as fit.
                     let _ = changes.push(GainChange { id: id.to_raw(), old, new: g.value });
                 }
-                let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
-                if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
-                    return Err((ReasonCode::GainCheckFailed, format!("{} fails: {}", c.source, c.requirement)));
+                let Some(kind) = owner else {
+                    return Err((ReasonCode::OutOfBounds, "no gains given".into()));
+                };
+                // Every law's gains go through exo-control's checker before they apply: the
+                // documented bounds, and stability on the nominal model.
+                if let Err(text) = next.check(kind, self.period) {
+                    let reason =
+                        if text.starts_with("bounds") { ReasonCode::OutOfBounds } else { ReasonCode::GainCheckFailed };
+                    return Err((reason, format!("{} gains: {text}", kind.name())));
                 }
-                let kind = self.active[j];
+                if let Err((key, text)) = next.validate(self.period) {
+                    return Err((ReasonCode::OutOfBounds, format!("{key}: {text}")));
+                }
                 let law = next.build(kind, self.period);
-                Ok(Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gains: changes }, Some((j, next, kind))))
+                Ok(Decision::Forward(
+                    RtCommand::SetLaw { joint: j as u8, law, gains: changes },
+                    Some((j, next, active)),
+                ))
             }
         }
     }
@@ -340,29 +368,31 @@ mod tests {
         };
         assert_eq!(joint, 0);
         let got: Vec<(u16, f64, f64)> = gains.as_slice().iter().map(|g| (g.id, g.old, g.new)).collect();
+        let pd = Config::default_config().joints[0].pd;
         assert_eq!(
             got,
             [
-                (GainId::Kp1.to_raw(), 32.0, 33.0),
-                (GainId::Kd1.to_raw(), 0.05, 0.06),
-                (GainId::Kp2.to_raw(), 100.0, 101.0)
+                (GainId::Kp1.to_raw(), pd.kp1, 33.0),
+                (GainId::Kd1.to_raw(), pd.kd1, 0.06),
+                (GainId::Kp2.to_raw(), pd.kp2, 101.0)
             ]
         );
         d.commit(commit);
-        // The next change starts from the committed values, and a full command fits whole (the
-        // SOSMCC gains set to what they are: the gain check still holds).
-        let sosmcc = d.joints[0].sosmcc;
+        // The next change starts from the committed values, and the largest command one law
+        // takes fits whole: SOSMCC's seven gains, set to what they are (the gain check still
+        // holds). One law per command (`gains_of_two_laws_in_one_command_are_refused`): a
+        // command with all MAX_GAINS_PER_COMMAND slots filled mixes laws and is refused.
+        let sos = d.joints[0].sosmcc;
         let full = [
-            (GainId::Kp1, 40.0),
-            (GainId::Kd1, 0.07),
-            (GainId::Kp2, 110.0),
-            (GainId::Kd2, 1.5),
-            (GainId::Ks, 3.0),
-            (GainId::K1, sosmcc.k1),
-            (GainId::K2, sosmcc.k2),
-            (GainId::K3, sosmcc.k3),
+            (GainId::K1, sos.k1),
+            (GainId::K2, sos.k2),
+            (GainId::K3, sos.k3),
+            (GainId::SurfaceZ, sos.z),
+            (GainId::SurfaceOmegaP, sos.omega_p),
+            (GainId::ObserverBandwidth1, sos.observer_unmatched.bandwidth),
+            (GainId::ObserverBandwidth2, sos.observer_matched.bandwidth),
         ];
-        assert_eq!(full.len(), ipc::MAX_GAINS_PER_COMMAND);
+        assert_eq!(full.len(), ipc::MAX_GAINS_PER_COMMAND - 1);
         let mut c = cmd(CommandKind::SetGains, "exoctl", 2, NOW).with_joint(0);
         for (id, v) in full {
             c.push_gain(id, v).unwrap();
@@ -370,7 +400,13 @@ mod tests {
         let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&c, NOW) else { panic!("not forwarded") };
         let got: Vec<(u16, f64)> = gains.as_slice().iter().map(|g| (g.id, g.new)).collect();
         assert_eq!(got, full.map(|(id, v)| (id.to_raw(), v)));
-        assert_eq!((gains.as_slice()[0].old, gains.as_slice()[7].old), (33.0, sosmcc.k3));
+        assert_eq!((gains.as_slice()[0].old, gains.as_slice()[6].old), (sos.k1, sos.observer_matched.bandwidth));
+        // The PD's committed value is where its next change starts.
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 4, NOW).with_joint(0);
+        c.push_gain(GainId::Kp1, 33.5).unwrap();
+        let decision = d.decide(&c, NOW);
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = decision else { panic!("{:?}", reason(decision)) };
+        assert_eq!(gains.as_slice()[0].old, 33.0);
         // A controller switch carries no gains (its event is controller_changed).
         let sw = cmd(CommandKind::SetController, "exoctl", 3, NOW).with_joint(0).with_controller(ipc::Controller::Pd);
         let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&sw, NOW) else { panic!("not forwarded") };
@@ -546,5 +582,65 @@ mod tests {
             reason(d.decide(&cmd(CommandKind::Enable, "busy", 3, later + 3), later + 500)).unwrap().0,
             ReasonCode::Replayed
         );
+    }
+
+    fn set_gains(d: &mut CommandDesk, id: u64, gains: &[(GainId, f64)]) -> Decision {
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 7 << 32 | id, NOW).with_joint(0);
+        for &(g, v) in gains {
+            c.push_gain(g, v).unwrap();
+        }
+        d.decide(&c, NOW)
+    }
+
+    /// Every law's gains go through the checker: out of their documented bounds (kp2 = 10⁴,
+    /// k_s = 10¹⁰) refused as out of bounds, inside them but unstable on the nominal model
+    /// (kp2 = 4900, a sampled loop pole outside the unit circle) or failing eq. 25 refused by the
+    /// checker, a good set forwarded to the law it belongs to.
+    #[test]
+    fn every_law_s_gains_are_checked() {
+        let mut d = desk();
+        let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp2, 1e4)])).unwrap();
+        assert_eq!(r, ReasonCode::OutOfBounds, "{text}");
+        assert!(text.contains("pd gains") && text.contains("kp2"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 2, &[(GainId::Kp2, 4900.0)])).unwrap();
+        assert_eq!(r, ReasonCode::GainCheckFailed, "{text}");
+        assert!(text.contains("closed loop"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 3, &[(GainId::Ks, 1e10)])).unwrap();
+        assert!(matches!(r, ReasonCode::OutOfBounds | ReasonCode::GainCheckFailed), "{text}");
+        assert!(text.contains("smc gains"), "{text}");
+        let (r, text) = reason(set_gains(&mut d, 4, &[(GainId::K1, 1.0)])).unwrap();
+        assert_eq!(r, ReasonCode::GainCheckFailed, "{text}");
+        assert!(text.contains("eq. 25"), "{text}");
+        let kp1 = Config::default_config().joints[0].pd.kp1;
+        match set_gains(&mut d, 5, &[(GainId::Kp1, kp1 * 1.1)]) {
+            Decision::Forward(RtCommand::SetLaw { law, gains, .. }, Some(commit)) => {
+                assert_eq!(law.kind(), ControllerKind::Pd, "a PD gain builds the PD, not the active law");
+                assert_eq!(gains.as_slice(), [GainChange { id: GainId::Kp1.to_raw(), old: kp1, new: kp1 * 1.1 }]);
+                assert_eq!(commit.2, ControllerKind::Sosmcc, "the active law stays");
+            }
+            _ => panic!("a good PD gain is forwarded"),
+        }
+    }
+
+    /// One command changes one law's gains: a PD and a SOSMCC gain together are refused.
+    #[test]
+    fn gains_of_two_laws_in_one_command_are_refused() {
+        let mut d = desk();
+        let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp1, 4.0), (GainId::K2, 1e5)])).unwrap();
+        assert_eq!(r, ReasonCode::OutOfBounds);
+        assert!(text.contains("one law per command"), "{text}");
+    }
+
+    /// The surface and reaching gains belong to the active sliding-mode law.
+    #[test]
+    fn shared_gain_ids_follow_the_active_law() {
+        use ControllerKind::*;
+        assert_eq!(gain_owner(GainId::SurfaceZ, Smc), Smc);
+        assert_eq!(gain_owner(GainId::SurfaceZ, SmcBl), SmcBl);
+        assert_eq!(gain_owner(GainId::SurfaceZ, Pd), Sosmcc);
+        assert_eq!(gain_owner(GainId::Ks, SmcBl), SmcBl);
+        assert_eq!(gain_owner(GainId::Ks, Sosmcc), Smc);
+        assert_eq!(gain_owner(GainId::BoundaryLayer, Pd), SmcBl);
+        assert_eq!(gain_owner(GainId::Kd2, Sosmcc), Pd);
     }
 }

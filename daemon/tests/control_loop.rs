@@ -2,23 +2,15 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{
-    fault, origin_bytes, ControlLoop, EventSink, GainChange, GainChanges, RtCommand, RtRequest,
-};
+use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
+use exo_ipc_types::{Controller, DaemonMode, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
 
-/// Collects events.
-#[derive(Default)]
-struct Events(Vec<Event>);
-impl EventSink for Events {
-    fn emit(&mut self, e: Event) -> bool {
-        self.0.push(e);
-        true
-    }
-}
+#[path = "common/events.rs"]
+mod events;
+use events::Events;
 
 /// Rewrites joint 0's reading in a given rig cycle.
 type Corruption = Box<dyn FnMut(u64, &mut JointReading)>;
@@ -379,8 +371,9 @@ enum Driving {
 /// A limit, and how the encoders are made to show its breach.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Limit {
-    /// The knee driven slowly (100°/s, q and θ together: no jump, no deflection) past the
-    /// hard range of motion.
+    /// The knee driven slowly (70°/s, q and θ together: no jump, no deflection) past the
+    /// hard range of motion: below the over-speed limit by more than the two counts of the
+    /// 14-bit joint encoder (22°/s each) a one-period difference can add.
     HardRom,
     /// The knee at 150°/s (0.15° per cycle, far below an encoder jump).
     OverSpeed,
@@ -392,7 +385,7 @@ impl Limit {
     /// Moves the encoders' view one cycle further toward the breach.
     fn creep(self, offset: &mut [f64; 2]) {
         let (dq, dtheta) = match self {
-            Limit::HardRom => (0.1, 0.1),
+            Limit::HardRom => (0.07, 0.07),
             Limit::OverSpeed => (0.15, 0.15),
             Limit::Interaction => (0.0, 1.5),
         };
@@ -463,8 +456,7 @@ fn every_motion_limit_is_checked_in_every_mode_that_drives_the_knee() {
             let case = format!("{limit:?} while {driving:?}");
             let mut cfg = Config::default_config();
             let l = &mut cfg.joints[0].limits;
-            // The hard limit 0.3° above the posture (3 cycles of the creep: too soon for any law
-            // to move the knee); outside transparency the soft band is closed there, so the hard
+            // The hard limit 0.3° above the posture (about 5 cycles of the creep); outside transparency the soft band is closed there, so the hard
             // limit is the first one the creep meets.
             let (soft, hard) = match (driving, limit) {
                 (Transparent, HardRom) => (0.2, 0.5),
@@ -650,8 +642,8 @@ fn loaded_at_40(cfg: &Config) -> (ControlLoop<Injecting>, Events) {
 
 /// Why the protective stop is category 2: a loaded shank at 40° stays where it is under the
 /// hold (3 ramp times later within 1°, the drive enabled, no other fault), where the same
-/// shank under a category-1 ramp (supervisor lost, at the same moment) comes down to the
-/// gravity-neutral hang (below 5°).
+/// shank under a category-1 ramp (supervisor lost, at the same moment) has come down to the
+/// gravity-neutral hang (below 5°) in the same time.
 #[test]
 fn a_protective_stop_holds_a_loaded_shank_where_a_ramp_lowers_it() {
     let cfg = Config::default_config();
@@ -675,9 +667,9 @@ fn a_protective_stop_holds_a_loaded_shank_where_a_ramp_lowers_it() {
     let (mut lp, mut ev) = loaded_at_40(&cfg);
     lp.apply(&request(RtCommand::SupervisorLost), &mut ev);
     let rows: Vec<Row> = (0..3 * n).map(|_| step(&mut lp, &mut ev)).collect();
-    let end = rows[n].q.to_degrees();
+    let end = rows[3 * n - 1].q.to_degrees();
     assert!(end < 5.0, "the ramp lowered the shank to {end:.1}°");
-    eprintln!("supervisor lost at 40°: the ramp lowered the shank to {end:.1}° in {n} cycles");
+    eprintln!("supervisor lost at 40°: the ramp lowered the shank to {end:.1}° in {} cycles", 3 * n);
 }
 
 /// The controlled stop (`stop_ramp_s`, exod.toml) lowers the knee, it does not drop it: under
@@ -697,15 +689,17 @@ fn a_controlled_stop_lowers_the_knee_under_every_law() {
                 let (mut lp, mut ev) = started(&cfg, rig_at(&cfg, 0.0, load));
                 let law = cfg.joints[0].build(kind, cfg.control_loop.period_s);
                 lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() }), &mut ev);
-                let mut prev = run(&mut lp, &mut ev, stop_s * 1000).joints[0].q;
+                run(&mut lp, &mut ev, stop_s * 1000);
                 assert_eq!(lp.fault_bits(), 0, "{case}: before the stop");
                 lp.apply(&request(RtCommand::Stop), &mut ev);
                 for _ in 0..ramp_cycles(&cfg) + 500 {
                     let r = step(&mut lp, &mut ev);
                     assert_eq!(r.bits, 0, "{case}: a fault while lowering: {r:?}");
-                    peak = peak.max(((r.q - prev) / cfg.control_loop.period_s).abs());
+                    // The knee's own speed: a one-period difference of the 14-bit reading moves
+                    // in steps of 22°/s.
+                    let truth = lp.rig().inner.truth(0).unwrap();
+                    peak = peak.max(truth.dq.abs());
                     lowest = lowest.min(r.q);
-                    prev = r.q;
                 }
                 assert_eq!(lp.mode(), DaemonMode::Disabled, "{case}");
                 assert!(!lp.rig().is_enabled(), "{case}");

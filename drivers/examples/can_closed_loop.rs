@@ -1,5 +1,6 @@
 //! A stand-in for exod's loop on the CAN rig, for the vcan suite: brings the rig up over
-//! SocketCAN, runs a fixed-period loop (SYNC, TPDOs, the cascade PD of exo-control, RPDO1),
+//! SocketCAN, runs a fixed-period loop (SYNC, TPDOs, the cascade PD of exo-control with the
+//! shipped config/exod.toml's `[joint.pd]` gains, as exod would run it; RPDO1),
 //! enables when told, and records what the rig reported and when: bring-up time, SYNC period
 //! jitter, every fault latched (cycle, kind, detection time on the wall clock for comparison
 //! with a capture), whether it stayed latched, tracking error. Writes it all as JSON.
@@ -18,8 +19,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use exo_control::pd::{CascadePd, PdGains};
+use exo_control::pd::CascadePd;
 use exo_control::{Controller, Measurement, Reference};
+use exo_drivers::can::emu::pd_gains_from_toml;
 use exo_drivers::can::socket::{monotonic_ns, realtime_ns};
 use exo_drivers::can::{CanRig, CanRigConfig};
 use exo_drivers::{JointReading, Rig, RigFault};
@@ -68,6 +70,13 @@ struct Cli {
     #[arg(long)]
     json: Option<PathBuf>,
 }
+
+/// The shipped configuration, built in: the loop runs exod's cascade PD gains, found by
+/// `exod tune` with robustness in the criterion (the 14-bit joint encoder, its noise, ±30 % model
+/// error). Gains of its own would make this stand-in a different controller from the one exod
+/// runs; the old ones (kp2 = 200, kd2 = 1) turned every joint-encoder count into a 5-6 N·m torque
+/// step and limit-cycled at the torque limit when a loaded VM lost a third of the TPDOs.
+const EXOD_TOML: &str = include_str!("../../config/exod.toml");
 
 fn sleep_until(t_ns: u64) {
     let ts = TimeSpec::new((t_ns / 1_000_000_000) as _, (t_ns % 1_000_000_000) as _);
@@ -134,7 +143,11 @@ fn main() -> Result<()> {
     report["bring_up_wall_end_ns"] = json!(realtime_ns());
     eprintln!("can_closed_loop: bring-up took {bring_up_s:.3} s");
 
-    let gains = PdGains { kp1: 32.0, kd1: 0.05, kp2: 200.0, kd2: 1.0, derivative_cutoff: 200.0 };
+    let gains = pd_gains_from_toml(EXOD_TOML).map_err(|e| anyhow::anyhow!("config/exod.toml: {e}"))?;
+    report["pd_gains"] = json!({
+        "kp1": gains.kp1, "kd1": gains.kd1, "kp2": gains.kp2, "kd2": gains.kd2,
+        "derivative_cutoff": gains.derivative_cutoff,
+    });
     let mut pd = CascadePd::new(gains, dt);
     let shape = match cli.reference.as_str() {
         "sine" => Reference::from_degrees(10.0, &[(10.0, 2.0, -core::f64::consts::FRAC_PI_2)])

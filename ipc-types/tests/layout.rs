@@ -300,7 +300,7 @@ fn code_values_are_pinned() {
     assert_eq!(daemon, [(0, "disabled"), (1, "enabled"), (2, "stopping"), (3, "fault")]);
 
     let ctl: Vec<(u8, &str)> = Controller::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
-    assert_eq!(ctl, [(0, "pd"), (1, "smc"), (2, "sosmcc")]);
+    assert_eq!(ctl, [(0, "pd"), (1, "smc"), (2, "sosmcc"), (3, "smc_bl")]);
 
     let joint: Vec<(u8, &str)> = JointMode::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(joint, [(0, "disabled"), (1, "tracking"), (2, "holding"), (3, "fault")]);
@@ -356,6 +356,7 @@ fn code_values_are_pinned() {
             (10, "kp2"),
             (11, "kd2"),
             (12, "ks"),
+            (13, "boundary_layer"),
         ]
     );
 
@@ -440,7 +441,7 @@ fn decoders_never_panic_and_round_trip() {
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
-        assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
+        assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 12 || raw == 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
@@ -461,6 +462,7 @@ fn decoders_never_panic_and_round_trip() {
     assert!(GainId::from_name("k1 ").is_err());
     assert_eq!(Controller::from_name("SOSMCC"), Ok(Controller::Sosmcc));
     assert_eq!(Controller::Sosmcc.to_string(), "sosmcc");
+    assert_eq!(Controller::from_name("smc-bl"), Ok(Controller::SmcBl));
     assert_eq!(CommandKind::from_name("reset-fault"), Ok(CommandKind::ResetFault));
 }
 

@@ -187,6 +187,12 @@ fn check_config(c: &Config) {
             assert_eq!(can.joints.len(), c.joints.len());
             assert!(can.master_heartbeat_period_s >= l.period_s);
             assert!(can.heartbeat_timeout_s >= 2.0 * l.period_s);
+            // The anti-windup's torque grid is the drive's: 1 ‰ of the rated torque at the knee.
+            for (cj, j) in can.joints.iter().zip(&c.joints) {
+                let step = cj.scaling().expect("accepted scaling").joint_torque_from_per_mille(1);
+                let q = j.actuator.torque_quantum_nm;
+                assert!((q - step).abs() <= 1e-9 * step, "torque_quantum_nm {q} on a drive of {step} N·m per ‰");
+            }
         }
         RigKind::Sim => {}
     }
@@ -201,8 +207,9 @@ fn check_config(c: &Config) {
     for (k, v) in [
         ("load.mass", e.load.mass),
         ("load.distance", e.load.distance),
-        ("unmatched", e.unmatched_amplitude_nm),
+        ("spasticity.peak_nm", e.spasticity.peak_nm),
         ("matched", e.matched_amplitude_nm),
+        ("noisy_encoder_counts", e.noisy_encoder_counts),
     ] {
         finite_non_neg(k, v);
     }
