@@ -71,7 +71,7 @@ mod reference {
 
 mod cycle {
     use super::*;
-    use exo_daemon::control_loop::{origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+    use exo_daemon::control_loop::{origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest, Sender};
     use exo_drivers::plant::{LoadParams, Plant};
     use exo_drivers::sim::SimRig;
     use exo_ipc_types::{Event, StateSample};
@@ -100,7 +100,8 @@ mod cycle {
         let mut lp = ControlLoop::new(rig, &c);
         let mut sink = Discard;
         for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-            let _ = lp.apply(&RtRequest { id: 0, command, origin: origin_bytes("bench") }, &mut sink);
+            let _ =
+                lp.apply(&RtRequest { id: 0, command, origin: origin_bytes("bench"), sender: Sender::EXOD }, &mut sink);
         }
         let mut sample = StateSample::new();
         let period_ns = (dt * 1e9).round() as u64;

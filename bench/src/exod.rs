@@ -16,6 +16,8 @@ pub struct ConfigEdit {
     pub priority: Option<u8>,
     /// `[ipc] prefix` (a benchmark never shares the production `exo/...` services).
     pub prefix: Option<String>,
+    /// `[paths] runtime_dir` (a benchmark's exod never uses /run/exo on the build machine).
+    pub runtime_dir: Option<PathBuf>,
     /// Number of identical `[[joint]]` tables (copies of the first one).
     pub joints: Option<usize>,
     /// `[loop] period_s`.
@@ -24,6 +26,23 @@ pub struct ConfigEdit {
     pub overrun_limit: Option<u32>,
     /// Drive the CAN rig: `[rig] kind = "can"`, `auto_start = false`, and this `[rig.can]`.
     pub can_rig: Option<toml::Table>,
+}
+
+impl ConfigEdit {
+    /// An edit that puts exod into `domain` (its prefix and runtime directory); keep `domain`
+    /// alive while exod runs (an isolated domain's directory goes with it).
+    pub fn in_domain(domain: &exo_ipc_types::domain::Domain) -> ConfigEdit {
+        ConfigEdit {
+            prefix: Some(domain.ns().prefix().to_owned()),
+            runtime_dir: Some(domain.runtime_dir().to_owned()),
+            ..ConfigEdit::default()
+        }
+    }
+}
+
+/// A domain of its own for one benchmark run (see `Domain::isolated`).
+pub fn bench_domain(label: &str) -> exo_ipc_types::domain::Domain {
+    exo_ipc_types::domain::Domain::isolated(&format!("bench-{label}"))
 }
 
 /// The base configuration text with `edit` applied (TOML re-serialised; comments dropped).
@@ -53,6 +72,11 @@ pub fn edited_config(base: &str, edit: &ConfigEdit) -> Result<String> {
     if let Some(prefix) = &edit.prefix {
         let ipc = t.get_mut("ipc").and_then(|v| v.as_table_mut()).context("no [ipc] table")?;
         ipc.insert("prefix".into(), toml::Value::String(prefix.clone()));
+    }
+    if let Some(dir) = &edit.runtime_dir {
+        let mut paths = toml::Table::new();
+        paths.insert("runtime_dir".into(), toml::Value::String(dir.display().to_string()));
+        t.insert("paths".into(), toml::Value::Table(paths));
     }
     if let Some(n) = edit.joints {
         let joints = t.get_mut("joint").and_then(|v| v.as_array_mut()).context("no [[joint]] table")?;
@@ -218,6 +242,7 @@ mod tests {
             cpu: Some(0),
             priority: Some(80),
             prefix: Some("exobench/t".into()),
+            runtime_dir: Some("/dev/shm/exobench-t".into()),
             joints: Some(6),
             ..Default::default()
         };
@@ -225,5 +250,6 @@ mod tests {
         let c = exo_daemon::config::Config::parse(&text, "edited.toml").unwrap();
         assert_eq!(c.joints.len(), 6);
         assert_eq!(c.control_loop.cpu, 0);
+        assert_eq!(c.paths.runtime_dir, Some("/dev/shm/exobench-t".into()));
     }
 }

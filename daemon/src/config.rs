@@ -40,6 +40,50 @@ pub struct Config {
     /// heartbeat settings here and leaves the rest to the supervisor.
     #[serde(default)]
     pub supervisor: Option<toml::Table>,
+    /// Where exod keeps its files.
+    #[serde(default)]
+    pub paths: PathsConfig,
+    /// Who may do what: the Unix groups that hold each role.
+    #[serde(default)]
+    pub roles: RolesConfig,
+}
+
+/// Where exod keeps its files.
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PathsConfig {
+    /// The runtime directory: the prefix and CAN interface locks, the command socket and the
+    /// iceoryx2 domain (`docs/ipc.md`). Absent: `$EXO_RUNTIME_DIR`, else /run/exo if it exists
+    /// or exod runs as root, else `$XDG_RUNTIME_DIR/exo`. Must be on a tmpfs.
+    #[serde(default)]
+    pub runtime_dir: Option<std::path::PathBuf>,
+}
+
+/// The Unix groups whose members hold each role (docs/ipc.md, "Roles"). exod takes a sender's
+/// groups from the kernel (`SO_PEERCRED`, `SO_PEERGROUPS`), never from the command.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolesConfig {
+    /// Read state and events (`exoctl status`, `watch`). Root and exod's own user always may.
+    pub read: Vec<String>,
+    /// Enable, disable, start and stop the trajectory, reset a fault.
+    pub operator: Vec<String>,
+    /// Set gains and the controller.
+    pub engineer: Vec<String>,
+    /// A stop from a member is a protective stop (latched).
+    pub supervisor: Vec<String>,
+}
+
+impl Default for RolesConfig {
+    fn default() -> Self {
+        let one = |g: &str| vec![g.to_owned()];
+        RolesConfig {
+            read: one("exo"),
+            operator: one("exo-operator"),
+            engineer: one("exo-engineer"),
+            supervisor: one("exo-supervisor"),
+        }
+    }
 }
 
 /// Timing and scheduling of the control loop.
@@ -430,6 +474,29 @@ impl Config {
         {
             return Err(bad("ipc.prefix", "must be non-empty ASCII letters, digits, '-', '_' or '/'"));
         }
+        if let Some(dir) = &self.paths.runtime_dir {
+            if !dir.is_absolute() {
+                return Err(bad("paths.runtime_dir", "must be an absolute path"));
+            }
+        }
+        for (role, groups) in [
+            ("read", &self.roles.read),
+            ("operator", &self.roles.operator),
+            ("engineer", &self.roles.engineer),
+            ("supervisor", &self.roles.supervisor),
+        ] {
+            let valid = |g: &String| {
+                !g.is_empty()
+                    && g.len() <= 32
+                    && g.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'))
+            };
+            if let Some(g) = groups.iter().find(|g| !valid(g)) {
+                return Err(bad(
+                    &format!("roles.{role}"),
+                    &format!("{g:?} is not a group name (1..=32 of ASCII letters, digits, '-', '_', '.')"),
+                ));
+            }
+        }
         self.plant.validate().map_err(|m| {
             let (k, what) = m.split_once(' ').unwrap_or((m, ""));
             bad(&format!("plant.{k}"), what)
@@ -658,6 +725,25 @@ mod tests {
             let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
             assert!(e.contains("observer_unmatched.bandwidth"), "{e}");
         }
+    }
+
+    /// [paths] and [roles] default when absent and are checked by key.
+    #[test]
+    fn paths_and_roles_default_and_are_validated() {
+        let c = Config::default_config();
+        assert_eq!(c.paths.runtime_dir, None);
+        assert_eq!(c.roles, RolesConfig::default());
+        assert_eq!(c.roles.operator, ["exo-operator"]);
+        let e = Config::parse(&format!("{DEFAULT_CONFIG}\n[paths]\nruntime_dir = \"run/exo\"\n"), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("paths.runtime_dir"), "{e}");
+        let text = DEFAULT_CONFIG.replace("operator = [\"exo-operator\"]", "operator = [\"exo operator\"]");
+        assert_ne!(text, DEFAULT_CONFIG);
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("roles.operator"), "{e}");
+        let text = DEFAULT_CONFIG.replace("[roles]", "[roles]\nadmin = [\"wheel\"]");
+        assert!(Config::parse(&text, "x.toml").is_err(), "unknown role");
     }
 
     /// A control step apart from the period is only for the lockstep CAN emulator, and never

@@ -52,8 +52,25 @@ pub struct RtRequest {
     pub id: u64,
     /// What to do.
     pub command: RtCommand,
-    /// Who asked (for events).
+    /// Who asked (for events): the sender's own label.
     pub origin: [u8; ipc::ORIGIN_LEN],
+    /// Who asked, as the kernel identified the sender, and the role it was accepted under.
+    pub sender: Sender,
+}
+
+/// The kernel-identified sender of a command, recorded in the events it causes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Sender {
+    /// Its uid (`SO_PEERCRED`).
+    pub uid: u32,
+    /// The role the command was accepted under.
+    pub role: ipc::Role,
+}
+
+impl Sender {
+    /// exod itself (start-up, faults, shutdown): the bus thread writes exod's own uid into the
+    /// events.
+    pub const EXOD: Sender = Sender { uid: 0, role: ipc::Role::Exod };
 }
 
 /// The real-time thread's answer.
@@ -99,6 +116,8 @@ pub struct ControlLoop<R: Rig> {
     fault_bits: u64,
     cycle: u64,
     event_sequence: u64,
+    /// Whose command is being applied (events record it), [`Sender::EXOD`] otherwise.
+    sender: Sender,
     now_ns: u64,
     squared_error_sum: f64,
     error_samples: u64,
@@ -133,6 +152,7 @@ impl<R: Rig> ControlLoop<R> {
             fault_bits: 0,
             cycle: 0,
             event_sequence: 0,
+            sender: Sender::EXOD,
             now_ns: 0,
             squared_error_sum: 0.0,
             error_samples: 0,
@@ -195,6 +215,8 @@ impl<R: Rig> ControlLoop<R> {
         e.old_value = old;
         e.new_value = new;
         e.origin = *origin;
+        e.role = self.sender.role.to_raw();
+        e.sender_uid = self.sender.uid;
         let _ = sink.emit(e);
     }
 
@@ -285,8 +307,15 @@ impl<R: Rig> ControlLoop<R> {
         }
     }
 
-    /// Apply one request at the cycle boundary.
+    /// Apply one request at the cycle boundary; the events it causes record its sender.
     pub fn apply(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
+        self.sender = req.sender;
+        let reply = self.apply_request(req, sink);
+        self.sender = Sender::EXOD;
+        reply
+    }
+
+    fn apply_request(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
         let ok = |text| RtReply { id: req.id, reason: ReasonCode::Ok, text };
         let no = |reason, text| RtReply { id: req.id, reason, text };
         let faulted = self.mode == DaemonMode::Fault;

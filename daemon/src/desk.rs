@@ -210,8 +210,11 @@ impl CommandDesk {
             CommandKind::StartTrajectory => Decision::Forward(RtCommand::StartTrajectory, None),
             CommandKind::StopTrajectory => Decision::Forward(RtCommand::StopTrajectory, None),
             CommandKind::ResetFault => Decision::Forward(RtCommand::ResetFault, None),
-            CommandKind::Stop if cmd.origin() == "exo-supervisor" => Decision::Forward(RtCommand::ProtectiveStop, None),
+            // A supervisor's stop is made a protective stop by its role (run/command_port.rs).
             CommandKind::Stop => Decision::Forward(RtCommand::Stop, None),
+            CommandKind::Watch => {
+                Decision::Reject(ReasonCode::UnknownCommand, "watch is answered by the command socket".into())
+            }
             CommandKind::SetController => {
                 let j = match self.joint(cmd) {
                     Ok(j) => j,

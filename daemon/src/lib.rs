@@ -1,6 +1,7 @@
 //! exod, the exo daemon, as a library: configuration, the offline experiments and their
 //! report. The binary (`src/main.rs`) is the command line around it.
 
+pub mod auth;
 pub mod config;
 pub mod control_loop;
 pub mod desk;

@@ -143,7 +143,21 @@ fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    match exod() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:?}");
+            if e.downcast_ref::<exo_daemon::run::AlreadyRunning>().is_some() {
+                std::process::ExitCode::from(exo_daemon::run::EXIT_ALREADY_RUNNING)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+fn exod() -> Result<()> {
     // Die quietly on a closed pipe (`exod simulate | head`) like any Unix tool, not with a panic.
     // SAFETY: setting a signal disposition to the default before any thread exists.
     let _ =

@@ -3,7 +3,7 @@
 //! [`Rig::begin_cycle`] per period, so a 30 s run takes milliseconds.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest, Sender};
 use exo_control::controller::Terms;
 use exo_control::{ControllerKind, Reference};
 use exo_drivers::plant::{Disturbance, LoadParams, Plant};
@@ -146,7 +146,7 @@ pub fn run(config: &Config, joint: &JointConfig, spec: &RunSpec) -> Run {
     let mut events = FirstFault::default();
     let origin = origin_bytes("simulate");
     for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-        lp.apply(&RtRequest { id: 0, command, origin }, &mut events);
+        lp.apply(&RtRequest { id: 0, command, origin, sender: Sender::EXOD }, &mut events);
     }
     let steps = (spec.duration / dt).round() as usize;
     let mut samples = Vec::with_capacity(steps);

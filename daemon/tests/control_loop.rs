@@ -2,7 +2,7 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest};
+use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, EventSink, RtCommand, RtRequest, Sender};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
@@ -71,7 +71,7 @@ fn rig(cfg: &Config) -> Injecting {
 }
 
 fn request(command: RtCommand) -> RtRequest {
-    RtRequest { id: 1, command, origin: origin_bytes("test") }
+    RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD }
 }
 
 /// Enabled and tracking, then `cycles` cycles; returns the last sample.

@@ -5,6 +5,8 @@
 
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, CommandReply, Controller, DaemonMode, GainId, ReasonCode, StateSample};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -23,18 +25,41 @@ fn exod() -> Process {
 /// the limit put back ([`overrun_stop_at`]).
 const LOAD_TOLERANT_OVERRUN_LIMIT: &str = "overrun_limit = 1000000";
 
-/// A config like the shipped one but on its own iceoryx2 prefix, so tests never meet each other,
-/// with the load-tolerant overrun limit.
-fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Namespace) {
-    let prefix = format!("exotest_{}_{label}", std::process::id());
+/// The name of this process's primary group: the tests' commands hold the operator and
+/// engineer roles through it.
+fn my_group() -> String {
+    nix::unistd::Group::from_gid(nix::unistd::getgid()).unwrap().expect("the test user's group").name
+}
+
+/// A config like the shipped one but in a domain of its own (runtime directory and prefix), so
+/// tests never meet each other, with the load-tolerant overrun limit and the operator and
+/// engineer roles granted to this process's group.
+fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Domain) {
+    let domain = Domain::isolated(label);
+    let g = my_group();
     let text = exo_daemon::config::DEFAULT_CONFIG
-        .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
-        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT);
+        .replace("prefix = \"exo\"", &format!("prefix = \"{}\"", domain.ns().prefix()))
+        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT)
+        .replace("operator = [\"exo-operator\"]", &format!("operator = [\"{g}\"]"))
+        .replace("engineer = [\"exo-engineer\"]", &format!("engineer = [\"{g}\"]"))
+        + &format!("\n[paths]\nruntime_dir = \"{}\"\n", domain.runtime_dir().display());
     let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("exod.toml");
     std::fs::write(&path, edit(text)).unwrap();
-    (path, Namespace::new(prefix).unwrap())
+    (path, domain)
+}
+
+/// A connection to exod's command socket, once exod listens.
+fn connect(domain: &Domain) -> Socket {
+    let start = Instant::now();
+    loop {
+        match Socket::connect(&domain.socket_path()) {
+            Ok(s) => return s,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("exod's command socket never appeared: {e}"),
+        }
+    }
 }
 
 fn is_root() -> bool {
@@ -46,16 +71,24 @@ fn now_ns() -> u64 {
     exo_daemon::rt::os::now_ns()
 }
 
-/// Sends `cmd` (stamped now unless the caller stamped it) and waits for the reply.
-fn wait_reply(client: &bus::CommandClient, cmd: Command) -> CommandReply {
+/// Sends `cmd` (stamped now unless the caller stamped it) on exod's command socket and waits for
+/// its reply.
+fn wait_reply(client: &Socket, cmd: Command) -> CommandReply {
     let cmd = if cmd.issued_ns == 0 { cmd.with_issued_ns(now_ns()) } else { cmd };
-    let pending = client.send_copy(cmd).expect("send command");
+    assert!(client.send(&cmd).expect("send command"), "exod's queue is full");
+    let mut buf = [0u8; MAX_PACKET];
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(5) {
-        if let Some(r) = pending.receive().expect("receive reply") {
-            return *r;
+        match client.recv(&mut buf).expect("receive reply") {
+            Received::Packet(n) => match FromExod::decode(&buf[..n]) {
+                Some(FromExod::Reply(r)) if r.request_id == cmd.request_id => return r,
+                _ => {}
+            },
+            Received::Nothing => {
+                let _ = client.wait_readable(Duration::from_millis(10));
+            }
+            Received::Closed => panic!("exod closed the connection"),
         }
-        std::thread::sleep(Duration::from_millis(1));
     }
     panic!("no reply within 5 s");
 }
@@ -77,9 +110,10 @@ fn spawn(args: &[&str], cfg: &PathBuf) -> Child {
 /// their reasons); SIGTERM ends exod with exit 0 and zero torque in the last sample.
 #[test]
 fn state_stream_commands_and_sigterm() {
-    let (cfg, ns) = config("stream", |t| t);
+    let (cfg, domain) = config("stream", |t| t);
+    let ns = domain.ns().clone();
     let mut child = spawn(&["--no-rt"], &cfg);
-    let node = bus::create_node("exod-test").unwrap();
+    let node = bus::create_node("exod-test", &domain).unwrap();
     let start = Instant::now();
     let sub = loop {
         match bus::open_state_subscriber(&node, &ns, 4096) {
@@ -88,7 +122,7 @@ fn state_stream_commands_and_sigterm() {
             Err(e) => panic!("exod's state service never appeared: {e}"),
         }
     };
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let client = connect(&domain);
     let (mut first, mut last, mut gaps, mut count) = (None, 0u64, 0u64, 0u64);
     let mut commands_done = false;
     let mut last_sample = None;
@@ -215,8 +249,9 @@ fn control_thread_allocates_nothing() {
 /// publishes again.
 #[test]
 fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
-    let (cfg, ns) = config("sigkill", |t| t.replace("auto_start = true", "auto_start = false"));
-    let node = bus::create_node("exod-test-kill").unwrap();
+    let (cfg, domain) = config("sigkill", |t| t.replace("auto_start = true", "auto_start = false"));
+    let ns = domain.ns().clone();
+    let node = bus::create_node("exod-test-kill", &domain).unwrap();
     let wait_for_state = |ns: &Namespace| {
         let start = Instant::now();
         loop {
@@ -266,9 +301,10 @@ fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
 /// latched supervisor-lost fault (controlled stop), with no supervisor process involved.
 #[test]
 fn supervisor_heartbeat_loss_stops_the_drive() {
-    let (cfg, ns) = config("hb", |t| t);
+    let (cfg, domain) = config("hb", |t| t);
+    let ns = domain.ns().clone();
     let mut child = spawn(&["--no-rt"], &cfg);
-    let node = bus::create_node("exod-test-hb").unwrap();
+    let node = bus::create_node("exod-test-hb", &domain).unwrap();
     let start = Instant::now();
     let sub = loop {
         match bus::open_state_subscriber(&node, &ns, 4096) {
@@ -395,7 +431,7 @@ const OVERRUN: u64 = 1 << fault::OVERRUN;
 /// caused before the injection (the overrun stop is live in these tests) is reset and the drive
 /// enabled again, at most a few times: the injection must start from a clean state.
 fn clean_and_enabled(
-    client: &bus::CommandClient,
+    client: &Socket,
     sub: &bus::StateSubscriber,
     seen: &mut Vec<StateSample>,
     next_id: &mut u64,
@@ -429,11 +465,11 @@ fn clean_and_enabled(
 /// counted (at least one missed period) and trips the stop exactly if its run reached the limit.
 #[test]
 fn a_stalled_process_counts_every_missed_period_and_cuts_the_torque() {
-    let (cfg, ns) = config("stall", overrun_stop_at(10));
+    let (cfg, domain) = config("stall", overrun_stop_at(10));
     let mut child = Running(spawn(&rt_args(), &cfg));
-    let node = bus::create_node("exod-test-stall").unwrap();
-    let sub = open_state(&node, &ns);
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let node = bus::create_node("exod-test-stall", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
+    let client = connect(&domain);
     let mut seen = Vec::new();
     let mut id = 0;
     let before = clean_and_enabled(&client, &sub, &mut seen, &mut id);
@@ -507,13 +543,13 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
         assert_ne!(std::env::var("EXO_REQUIRE_STRESS").as_deref(), Ok("1"), "EXO_REQUIRE_STRESS=1: stress-ng missing");
         return;
     }
-    let (cfg, ns) = config("stress", overrun_stop_at(10));
+    let (cfg, domain) = config("stress", overrun_stop_at(10));
     let stats = std::env::temp_dir().join(format!("exod-stress-{}.json", std::process::id()));
     let duration_s = 5u64;
     let d = duration_s.to_string();
     let mut child = Running(spawn(&["--no-rt", "--duration", &d, "--stats-json", stats.to_str().unwrap()], &cfg));
-    let node = bus::create_node("exod-test-stress").unwrap();
-    let sub = open_state(&node, &ns);
+    let node = bus::create_node("exod-test-stress", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
     let mut seen = Vec::new();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| !s.is_empty()));
     let mut stress = Process::new("stress-ng")
@@ -577,11 +613,11 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
 /// accepted, and an old `stop` still works. The loop runs on: no fault, no sequence gap.
 #[test]
 fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
-    let (cfg, ns) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
+    let (cfg, domain) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
     let mut child = Running(spawn(&rt_args(), &cfg));
-    let node = bus::create_node("exod-test-stale").unwrap();
-    let sub = open_state(&node, &ns);
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let node = bus::create_node("exod-test-stale", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
+    let client = connect(&domain);
     let mut seen = Vec::new();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > 200));
     let sender = 77u64 << 32;

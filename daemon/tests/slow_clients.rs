@@ -9,6 +9,7 @@
 //! its path in `EXO_LOGGER`.
 
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::domain::Domain;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
@@ -17,6 +18,8 @@ use std::time::{Duration, Instant};
 
 /// The environment variable that makes [`subscriber_process`] the victim subscriber.
 const VICTIM_PREFIX_ENV: &str = "EXO_TEST_VICTIM_PREFIX";
+/// ... and the runtime directory it subscribes in.
+const VICTIM_DIR_ENV: &str = "EXO_TEST_VICTIM_DIR";
 
 fn logger_binary() -> PathBuf {
     if let Some(p) = std::env::var_os("EXO_LOGGER") {
@@ -78,9 +81,9 @@ fn wait_line(rx: &mpsc::Receiver<String>, needle: &str) {
 #[test]
 fn subscriber_process() {
     let Ok(prefix) = std::env::var(VICTIM_PREFIX_ENV) else { return };
-    let ns = Namespace::new(prefix).unwrap();
-    let node = bus::create_node("exod-test-victim").unwrap();
-    let sub = bus::open_state_subscriber(&node, &ns, 64).unwrap();
+    let domain = Domain::new(std::env::var(VICTIM_DIR_ENV).unwrap(), Namespace::new(prefix).unwrap()).unwrap();
+    let node = bus::create_node("exod-test-victim", &domain).unwrap();
+    let sub = bus::open_state_subscriber(&node, domain.ns(), 64).unwrap();
     let mut held = Vec::new();
     let mut announced = false;
     loop {
@@ -108,7 +111,8 @@ fn subscriber_process() {
 fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
     let logger = logger_binary();
     let label = "slowclients";
-    let prefix = format!("exotest_{}_{label}", std::process::id());
+    let domain = Domain::isolated(label);
+    let prefix = domain.ns().prefix().to_owned();
     let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join("log")).unwrap();
@@ -116,10 +120,11 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
     // own timing on a loaded test machine is tested elsewhere (daemon/tests/run.rs).
     let text = exo_daemon::config::DEFAULT_CONFIG
         .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
-        .replace("overrun_limit = 10", "overrun_limit = 1000000");
+        .replace("overrun_limit = 10", "overrun_limit = 1000000")
+        + &format!("\n[paths]\nruntime_dir = \"{}\"\n", domain.runtime_dir().display());
     let cfg = dir.join("exod.toml");
     std::fs::write(&cfg, text).unwrap();
-    let ns = Namespace::new(prefix.clone()).unwrap();
+    let ns = domain.ns().clone();
     let stats = dir.join("stats.json");
 
     let mut rec = Process::new(&logger)
@@ -127,6 +132,8 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
         .arg(dir.join("log"))
         .args(["--prefix", &prefix, "--exod-config"])
         .arg(&cfg)
+        .arg("--runtime-dir")
+        .arg(domain.runtime_dir())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -152,7 +159,7 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
             .expect("exod starts"),
     );
 
-    let node = bus::create_node("exod-test-slow").unwrap();
+    let node = bus::create_node("exod-test-slow", &domain).unwrap();
     let t0 = Instant::now();
     let (never, hoarder) = loop {
         match (bus::open_state_subscriber(&node, &ns, 4096), bus::open_state_subscriber(&node, &ns, 16)) {
@@ -173,6 +180,7 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
     let mut victim = Process::new(std::env::current_exe().unwrap())
         .args(["--exact", "subscriber_process", "--nocapture", "--test-threads", "1"])
         .env(VICTIM_PREFIX_ENV, &prefix)
+        .env(VICTIM_DIR_ENV, domain.runtime_dir())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

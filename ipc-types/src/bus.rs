@@ -9,13 +9,14 @@
 //! loop starts. See `docs/ipc.md` for what the per-cycle calls (`loan`/`send`/`receive`) cost.
 //!
 //! ```no_run
-//! use exo_ipc_types::{bus, StateSample};
+//! use exo_ipc_types::{bus, domain::Domain, StateSample};
 //!
-//! # fn main() -> Result<(), bus::BusError> {
-//! let report = bus::cleanup_dead_nodes(bus::Config::global_config())?; // before create_node
-//! let node = bus::create_node("exod")?;
-//! let ns = bus::Namespace::default(); // "exo"
-//! let state_pub = bus::open_state_publisher(&node, &ns)?;
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let domain = Domain::system(bus::Namespace::default())?; // /run/exo, prefix "exo"
+//! domain.prepare()?; // exod: create the runtime directory and the iceoryx2 root
+//! let report = bus::cleanup_dead_nodes(&domain)?; // before create_node
+//! let node = bus::create_node("exod", &domain)?;
+//! let state_pub = bus::open_state_publisher(&node, domain.ns())?;
 //! let mut sample = StateSample::new();
 //! sample.sequence = 1;
 //! state_pub.send_copy(sample).ok(); // never blocks
@@ -23,6 +24,14 @@
 //! # Ok(())
 //! # }
 //! ```
+//!
+//! # The domain
+//!
+//! Every node is created in a [`Domain`]: iceoryx2's root is the runtime directory's
+//! `iceoryx2/` (0700, exo's user only) and the flavour [`Ipc`] keeps every segment a file
+//! there, never in `/dev/shm` (see `flavour.rs` and docs/ipc.md's threat model). Commands do
+//! not travel over iceoryx2 but over exod's command socket ([`crate::control`]), where the
+//! kernel identifies the sender.
 //!
 //! # Threads
 //!
@@ -35,18 +44,18 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use iceoryx2::node::{NodeBuilder, NodeCleanupFailure, NodeState};
 use iceoryx2::prelude::{BackpressureStrategy, CallbackProgression, NodeName, ServiceName};
 use iceoryx2::signal_handling_mode::SignalHandlingMode;
+use std::os::unix::fs::PermissionsExt;
+use std::path::Path;
 
 pub use iceoryx2::config::Config;
 pub use iceoryx2::port::update_connections::UpdateConnections;
 
-use crate::{
-    Command, CommandReply, Event, StateSample, SupervisorHeartbeat, COMMAND_SUFFIX, DEFAULT_PREFIX, EVENTS_SUFFIX,
-    HEARTBEAT_SUFFIX, STATE_SUFFIX,
-};
+use crate::domain::Domain;
+use crate::{Event, StateSample, SupervisorHeartbeat, DEFAULT_PREFIX, EVENTS_SUFFIX, HEARTBEAT_SUFFIX, STATE_SUFFIX};
 
-/// The iceoryx2 service flavour used for every exo service: inter-process, POSIX shared memory
-/// under `/dev/shm`, single-threaded ports.
-pub type Ipc = iceoryx2::service::ipc::Service;
+/// The iceoryx2 service flavour used for every exo service: inter-process, every segment a
+/// file under the domain's iceoryx2 root (a tmpfs), single-threaded ports.
+pub type Ipc = crate::flavour::ExoIpc;
 /// An iceoryx2 node of the [`Ipc`] flavour.
 pub type BusNode = iceoryx2::node::Node<Ipc>;
 /// Publisher of [`StateSample`] (exod).
@@ -65,26 +74,16 @@ pub type EventRef = iceoryx2::sample::Sample<Ipc, Event, ()>;
 pub type HeartbeatPublisher = iceoryx2::port::publisher::Publisher<Ipc, SupervisorHeartbeat, ()>;
 /// Subscriber of [`SupervisorHeartbeat`] (exod).
 pub type HeartbeatSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, SupervisorHeartbeat, ()>;
-/// Server side of the command service (exod): `receive()` yields [`ActiveCommand`]s.
-pub type CommandServer = iceoryx2::port::server::Server<Ipc, Command, (), CommandReply, ()>;
-/// Client side of the command service: `send_copy(cmd)` yields a [`PendingReply`].
-pub type CommandClient = iceoryx2::port::client::Client<Ipc, Command, (), CommandReply, ()>;
-/// A received command on the server; derefs to [`Command`], answer with
-/// `send_copy(CommandReply)`. Dropping it ends the request.
-pub type ActiveCommand = iceoryx2::active_request::ActiveRequest<Ipc, Command, (), CommandReply, ()>;
-/// A sent command on the client; poll `receive()` for the [`CommandReply`].
-pub type PendingReply = iceoryx2::pending_response::PendingResponse<Ipc, Command, (), CommandReply, ()>;
-/// A received [`CommandReply`].
-pub type ReplyRef = iceoryx2::response::Response<Ipc, CommandReply, ()>;
 
 /// The QoS every exo service is created and opened with.
 ///
 /// Changing a value here changes what a *creating* process sets and what an *opening* process
 /// requires (iceoryx2 checks `existing >= required`), so all processes must be rebuilt together.
 pub mod qos {
-    /// `exo/state`: max publishers. exod is the only intended publisher; the second slot is
-    /// slack for a stale port of a crashed exod that has not been cleaned up yet.
-    pub const STATE_MAX_PUBLISHERS: usize = 2;
+    /// `exo/state`: max publishers: exactly one writer, exod. A SIGKILLed exod's stale port is
+    /// removed by the dead-node cleanup before the next exod creates its publisher
+    /// (`daemon/tests/access.rs` kills one and starts another).
+    pub const STATE_MAX_PUBLISHERS: usize = 1;
     /// `exo/state`: max subscribers (loggers, GUIs, supervisor, CLIs).
     pub const STATE_MAX_SUBSCRIBERS: usize = 16;
     /// `exo/state`: max processes that may have the service open at once.
@@ -111,8 +110,8 @@ pub mod qos {
         + STATE_PUBLISHER_MAX_LOANED
         + STATE_HISTORY;
 
-    /// `exo/events`: max publishers (exod + slack).
-    pub const EVENTS_MAX_PUBLISHERS: usize = 2;
+    /// `exo/events`: max publishers: exod alone (as for state).
+    pub const EVENTS_MAX_PUBLISHERS: usize = 1;
     /// `exo/events`: max subscribers.
     pub const EVENTS_MAX_SUBSCRIBERS: usize = 16;
     /// `exo/events`: max nodes.
@@ -127,8 +126,8 @@ pub mod qos {
     /// started after a fault still sees it.
     pub const EVENTS_HISTORY: usize = 16;
 
-    /// `exo/supervisor-heartbeat`: max publishers (supervisor + slack).
-    pub const HEARTBEAT_MAX_PUBLISHERS: usize = 2;
+    /// `exo/supervisor-heartbeat`: max publishers: the supervisor alone.
+    pub const HEARTBEAT_MAX_PUBLISHERS: usize = 1;
     /// `exo/supervisor-heartbeat`: max subscribers (exod, loggers).
     pub const HEARTBEAT_MAX_SUBSCRIBERS: usize = 4;
     /// `exo/supervisor-heartbeat`: max nodes.
@@ -137,23 +136,6 @@ pub mod qos {
     pub const HEARTBEAT_SUBSCRIBER_BUFFER: usize = 4;
     /// `exo/supervisor-heartbeat`: samples a subscriber may borrow at once.
     pub const HEARTBEAT_SUBSCRIBER_MAX_BORROWED: usize = 2;
-
-    /// `exo/command`: max servers (exod + slack for a stale port).
-    pub const COMMAND_MAX_SERVERS: usize = 2;
-    /// `exo/command`: max clients.
-    pub const COMMAND_MAX_CLIENTS: usize = 16;
-    /// `exo/command`: max nodes.
-    pub const COMMAND_MAX_NODES: usize = 32;
-    /// `exo/command`: requests one client may have in flight.
-    pub const COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
-    /// `exo/command`: responses buffered per pending request.
-    pub const COMMAND_MAX_RESPONSE_BUFFER: usize = 4;
-    /// `exo/command`: requests a client may loan at once.
-    pub const COMMAND_MAX_LOANED_REQUESTS: usize = 2;
-    /// `exo/command`: responses a client may borrow per pending request.
-    pub const COMMAND_MAX_BORROWED_RESPONSES: usize = 2;
-    /// `exo/command`: responses the server loans per request (exod sends exactly one).
-    pub const COMMAND_MAX_LOANED_RESPONSES_PER_REQUEST: usize = 1;
 }
 
 /// Why a bus setup call failed. iceoryx2's own error values are carried as text: these calls
@@ -224,6 +206,14 @@ pub enum BusError {
     /// The list of iceoryx2 nodes could not be read.
     #[error("cannot list iceoryx2 nodes: {0}")]
     NodeList(String),
+    /// The domain's file system cannot hold exo's segments.
+    #[error("{dir}: {reason}")]
+    Space {
+        /// The iceoryx2 root.
+        dir: String,
+        /// What is missing.
+        reason: String,
+    },
 }
 
 /// The service-name prefix under which all exo services live: `"{prefix}/state"`,
@@ -295,10 +285,22 @@ impl Default for Namespace {
     }
 }
 
-/// Creates a node named `name` with the global iceoryx2 config (see
-/// [`create_node_with_config`]).
-pub fn create_node(name: &str) -> Result<BusNode, BusError> {
-    create_node_with_config(name, Config::global_config())
+/// Creates a node named `name` in `domain` (see [`create_node_with_config`]) and takes the
+/// write permission for others off the domain's global management segment (iceoryx2 creates
+/// it 0666; it is shared by the domain's nodes, which all run as its owner).
+pub fn create_node(name: &str, domain: &Domain) -> Result<BusNode, BusError> {
+    let node = create_node_with_config(name, &domain.iceoryx2_config())?;
+    restrict_global_segments(&domain.iceoryx2_root());
+    Ok(node)
+}
+
+fn restrict_global_segments(root: &Path) {
+    let Ok(entries) = std::fs::read_dir(root) else { return };
+    for entry in entries.flatten() {
+        if entry.file_name().to_string_lossy().ends_with(".global_mgmt") {
+            let _ = std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
 }
 
 /// Creates a node named `name` (shown by `iox2 node list`; need not be unique) with `config`.
@@ -347,7 +349,12 @@ pub struct CleanupReport {
 ///
 /// Call it before [`create_node`]: node creation silently performs the same cleanup with the
 /// default config, after which this function would report 0.
-pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, BusError> {
+pub fn cleanup_dead_nodes(domain: &Domain) -> Result<CleanupReport, BusError> {
+    cleanup_dead_nodes_with_config(&domain.iceoryx2_config())
+}
+
+/// [`cleanup_dead_nodes`] with an explicit iceoryx2 config.
+pub fn cleanup_dead_nodes_with_config(config: &Config) -> Result<CleanupReport, BusError> {
     let mut report = CleanupReport::default();
     BusNode::list(config, |state| {
         match state {
@@ -387,8 +394,6 @@ fn check_buffer(ns: &Namespace, suffix: &str, requested: usize, max: usize) -> R
 type StateService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, StateSample, ()>;
 type EventsService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, Event, ()>;
 type HeartbeatService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, SupervisorHeartbeat, ()>;
-type CommandService =
-    iceoryx2::service::port_factory::request_response::PortFactory<Ipc, Command, (), CommandReply, ()>;
 
 fn state_service(node: &BusNode, ns: &Namespace) -> Result<StateService, BusError> {
     use qos::*;
@@ -433,28 +438,6 @@ fn heartbeat_service(node: &BusNode, ns: &Namespace) -> Result<HeartbeatService,
         .max_nodes(HEARTBEAT_MAX_NODES)
         .open_or_create()
         .map_err(|e| service_error(ns, HEARTBEAT_SUFFIX, e))
-}
-
-fn command_service(node: &BusNode, ns: &Namespace) -> Result<CommandService, BusError> {
-    use qos::*;
-    node.service_builder(&ns.service_name(COMMAND_SUFFIX)?)
-        .request_response::<Command, CommandReply>()
-        // A full request queue must not silently drop the oldest command (it may be a Stop);
-        // clients get back-pressure instead (see open_command_client).
-        .enable_safe_overflow_for_requests(false)
-        // The daemon must never wait for a slow client: overwrite its oldest reply.
-        .enable_safe_overflow_for_responses(true)
-        // A client may send e.g. Stop and exit without waiting; exod still executes it.
-        .enable_fire_and_forget_requests(true)
-        .max_active_requests_per_client(COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT)
-        .max_response_buffer_size(COMMAND_MAX_RESPONSE_BUFFER)
-        .max_loaned_requests(COMMAND_MAX_LOANED_REQUESTS)
-        .max_borrowed_responses_per_pending_response(COMMAND_MAX_BORROWED_RESPONSES)
-        .max_servers(COMMAND_MAX_SERVERS)
-        .max_clients(COMMAND_MAX_CLIENTS)
-        .max_nodes(COMMAND_MAX_NODES)
-        .open_or_create()
-        .map_err(|e| service_error(ns, COMMAND_SUFFIX, e))
 }
 
 /// Opens (or creates) `{ns}/state` and creates exod's publisher.
@@ -536,37 +519,81 @@ pub fn open_heartbeat_subscriber(node: &BusNode, ns: &Namespace) -> Result<Heart
         .map_err(|e| port_error(ns, HEARTBEAT_SUFFIX, "subscriber", e))
 }
 
-/// Opens (or creates) `{ns}/command` and creates exod's server. Poll it with
-/// `server.receive()` (non-blocking; `Ok(None)` when idle) and answer each
-/// [`ActiveCommand`] once with `send_copy(reply)`. Replies never block the server
-/// (`DiscardData`, and the response queue overflows safely).
-pub fn open_command_server(node: &BusNode, ns: &Namespace) -> Result<CommandServer, BusError> {
-    let service = command_service(node, ns)?;
-    service
-        .server_builder()
-        .max_loaned_responses_per_request(qos::COMMAND_MAX_LOANED_RESPONSES_PER_REQUEST)
-        .backpressure_strategy(BackpressureStrategy::DiscardData)
-        .create()
-        .map_err(|e| port_error(ns, COMMAND_SUFFIX, "server", e))
-}
-
-/// Opens (or creates) `{ns}/command` and creates a client. `client.send_copy(cmd)` returns a
-/// [`PendingReply`]; poll its `receive()` with a timeout. If the server's queue for this client
-/// is full the request is discarded (`DiscardData`) rather than blocking the client, so a
-/// client must treat "no reply within its timeout" as failure.
-pub fn open_command_client(node: &BusNode, ns: &Namespace) -> Result<CommandClient, BusError> {
-    let service = command_service(node, ns)?;
-    service
-        .client_builder()
-        .max_active_requests(qos::COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT)
-        .backpressure_strategy(BackpressureStrategy::DiscardData)
-        .create()
-        .map_err(|e| port_error(ns, COMMAND_SUFFIX, "client", e))
-}
-
 /// Set iceoryx2's own log level from `IOX2_LOG_LEVEL` if given, else to errors only: its
 /// warnings (e.g. "no config file was loaded", which is expected with the default config) would
 /// otherwise interleave with every exo process's output.
 pub fn init_logging() {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
+
+/// Free space the domain's file system must have before exod creates its services: twice the
+/// state service's data segment (its publisher's preallocation) plus 8 MiB for the events,
+/// heartbeat, connection and management segments.
+pub const REQUIRED_FREE_BYTES: u64 =
+    2 * (qos::STATE_PREALLOCATED_SAMPLES * core::mem::size_of::<StateSample>()) as u64 + (8 << 20);
+
+/// Before exod creates its services: the domain's file system has [`REQUIRED_FREE_BYTES`]
+/// free, else a clear error (instead of a SIGBUS when a page of a segment is first touched).
+pub fn check_space(domain: &Domain) -> Result<(), BusError> {
+    let root = domain.iceoryx2_root();
+    let free = free_bytes(&root).map_err(|e| BusError::Space {
+        dir: root.display().to_string(),
+        reason: format!("cannot read the free space: {e}"),
+    })?;
+    if free < REQUIRED_FREE_BYTES {
+        return Err(BusError::Space {
+            dir: root.display().to_string(),
+            reason: format!(
+                "only {} KiB free on its file system, exod's services need {} KiB",
+                free >> 10,
+                REQUIRED_FREE_BYTES >> 10
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn free_bytes(path: &Path) -> std::io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).map_err(std::io::Error::other)?;
+    let mut st: libc::statvfs = unsafe { core::mem::zeroed() };
+    // SAFETY: c is NUL-terminated, st a valid out-pointer.
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+/// After exod created its ports: allocates the pages of every segment file of the domain
+/// (`fallocate`, keeping the size), so that no later first touch of a page can find the file
+/// system full and raise SIGBUS. Returns the bytes reserved; `Err` (ENOSPC) means the file
+/// system is full now, reported at start-up instead of as a crash later.
+pub fn reserve_segments(domain: &Domain) -> Result<u64, BusError> {
+    use std::os::fd::AsRawFd;
+    let root = domain.iceoryx2_root();
+    let err = |reason: String| BusError::Space { dir: root.display().to_string(), reason };
+    let entries = std::fs::read_dir(&root).map_err(|e| err(format!("cannot list: {e}")))?;
+    let mut reserved = 0u64;
+    for entry in entries.flatten() {
+        let Ok(meta) = entry.metadata() else { continue };
+        if !meta.is_file() || meta.len() == 0 || meta.permissions().mode() & 0o200 == 0 {
+            continue;
+        }
+        let Ok(file) = std::fs::OpenOptions::new().write(true).open(entry.path()) else { continue };
+        // SAFETY: fallocate on an open descriptor; mode 0 allocates without changing the size.
+        let rc = unsafe { libc::fallocate(file.as_raw_fd(), 0, 0, meta.len() as libc::off_t) };
+        if rc != 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() == Some(libc::EOPNOTSUPP) {
+                continue;
+            }
+            return Err(err(format!(
+                "cannot allocate the {} KiB of {}: {e}",
+                meta.len() >> 10,
+                entry.path().display()
+            )));
+        }
+        reserved += meta.len();
+    }
+    Ok(reserved)
 }

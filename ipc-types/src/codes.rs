@@ -204,8 +204,48 @@ wire_enum! {
         StopTrajectory = 6 => "stop_trajectory",
         /// Clear latched faults (only if their cause is gone).
         ResetFault = 7 => "reset_fault",
-        /// Controlled stop of everything: ramp torques down, then disable.
+        /// Controlled stop of everything: ramp torques down, then disable. From a sender holding
+        /// [`Role::Supervisor`] it is a protective stop (a latched fault).
         Stop = 8 => "stop",
+        /// Stream state samples (every [`crate::control::WATCH_PERIOD_MS`]) and events to this
+        /// connection of the command socket. Moves nothing.
+        Watch = 9 => "watch",
+    }
+}
+
+impl CommandKind {
+    /// The role a sender must hold for exod to accept this command (docs/ipc.md, "Roles").
+    /// `stop` needs none: a stop must always work.
+    pub const fn required_role(self) -> Role {
+        match self {
+            CommandKind::Stop => Role::Anyone,
+            CommandKind::Watch => Role::Read,
+            CommandKind::Enable
+            | CommandKind::Disable
+            | CommandKind::StartTrajectory
+            | CommandKind::StopTrajectory
+            | CommandKind::ResetFault => Role::Operator,
+            CommandKind::SetGains | CommandKind::SetController => Role::Engineer,
+        }
+    }
+}
+
+wire_enum! {
+    /// Who may do what, by kernel-reported identity ([`crate::Event::role`]; exod maps roles to
+    /// Unix groups in its `[roles]` config).
+    pub enum Role: u8 {
+        /// exod itself (faults, shutdown, start-up): no command caused it.
+        Exod = 0 => "exod",
+        /// Any connected peer: what `stop` needs.
+        Anyone = 1 => "anyone",
+        /// Read state and events (`watch`, `exoctl status`).
+        Read = 2 => "read",
+        /// Run the rig: enable, disable, start/stop the trajectory, reset a fault.
+        Operator = 3 => "operator",
+        /// Change how the knee moves: gains, controller.
+        Engineer = 4 => "engineer",
+        /// The independent supervisor: its `stop` is a protective stop (latched).
+        Supervisor = 5 => "supervisor",
     }
 }
 
@@ -269,5 +309,8 @@ wire_enum! {
         /// The command repeats one already answered (same origin and request id) or was issued
         /// before the last one accepted from the same sender.
         Replayed = 11 => "replayed",
+        /// The sender (as the kernel identifies it) does not hold the role the command needs;
+        /// the reply text names the role and its groups.
+        NotAuthorized = 13 => "not_authorized",
     }
 }

@@ -4,14 +4,14 @@ use std::borrow::Cow;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::codes::{EventKind, UnknownValue};
+use crate::codes::{EventKind, Role, UnknownValue};
 use crate::text::{read_text, read_text_lossy, write_text};
 use crate::{EVENT_REASON_LEN, NO_JOINT, ORIGIN_LEN, PROTOCOL_VERSION};
 
 /// Something that happened in exod, published on `exo/events` (rare, human-rate).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::Event::v2")]
+#[type_name("exo::Event::v3")]
 pub struct Event {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -19,16 +19,20 @@ pub struct Event {
     pub kind: u16,
     /// Joint index the event concerns, or [`NO_JOINT`].
     pub joint: u8,
-    /// Always zero.
-    pub reserved0: u8,
+    /// Raw [`Role`] under which the command that caused the event was accepted
+    /// ([`Role::Exod`] for what exod does by itself); read with [`Event::role`].
+    pub role: u8,
     /// Event counter, +1 per published event; a gap means the subscriber lost events.
     pub sequence: u64,
+    /// The publishing exod's session id (see [`crate::StateSample::session`]).
+    pub session: u64,
     /// CLOCK_MONOTONIC time of the event, ns.
     pub monotonic_ns: u64,
     /// Kind-specific code: fault code, raw [`crate::GainId`], raw [`crate::ReasonCode`], ...
     pub code: u32,
-    /// Always zero.
-    pub reserved1: u32,
+    /// The uid of the command's sender as the kernel reported it (`SO_PEERCRED`), or exod's
+    /// own uid for what exod does by itself.
+    pub sender_uid: u32,
     /// Value before the change (kind-specific, SI or a raw code), 0 if not applicable.
     pub old_value: f64,
     /// Value after the change (kind-specific, SI or a raw code), 0 if not applicable.
@@ -43,7 +47,7 @@ pub struct Event {
 
 impl Event {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::Event::v2";
+    pub const TYPE_NAME: &'static str = "exo::Event::v3";
 
     /// An event of `kind` with the current [`PROTOCOL_VERSION`], no joint, zero values, empty
     /// texts.
@@ -52,11 +56,12 @@ impl Event {
             protocol_version: PROTOCOL_VERSION,
             kind: kind.to_raw(),
             joint: NO_JOINT,
-            reserved0: 0,
+            role: Role::Exod.to_raw(),
             sequence: 0,
+            session: 0,
             monotonic_ns: 0,
             code: 0,
-            reserved1: 0,
+            sender_uid: 0,
             old_value: 0.0,
             new_value: 0.0,
             origin: [0; ORIGIN_LEN],
@@ -81,6 +86,11 @@ impl Event {
         } else {
             Some(self.joint)
         }
+    }
+
+    /// The role under which the causing command was accepted.
+    pub const fn role(&self) -> Result<Role, UnknownValue> {
+        Role::from_raw(self.role)
     }
 
     /// The origin text (valid UTF-8 prefix up to the first NUL; never allocates).

@@ -1,10 +1,12 @@
 //! The one place that defines what crosses a process boundary in exo.
 //!
-//! Everything `exod` publishes or accepts over iceoryx2 is declared here: the fixed-layout
-//! payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`], [`SupervisorHeartbeat`]),
-//! the wire codes inside them (small `#[repr(u8/u16)]` enums with never-panicking decoders),
-//! the service names, and, in [`bus`], the one set of QoS settings with which every process
-//! opens those services.
+//! Everything `exod` publishes over iceoryx2 or exchanges over its command socket is declared
+//! here: the fixed-layout payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`],
+//! [`SupervisorHeartbeat`]), the wire codes inside them (small `#[repr(u8/u16)]` enums with
+//! never-panicking decoders, [`Role`]), the service names, in [`bus`] the one set of QoS
+//! settings with which every process opens the iceoryx2 services, in [`control`] the command
+//! socket, and in [`domain`] where they all live (the runtime directory, the one-master locks,
+//! the session id).
 //!
 //! # Layout rules
 //!
@@ -13,7 +15,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v2"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v3"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -26,13 +28,16 @@
 pub mod bus;
 mod codes;
 mod command;
+pub mod control;
+pub mod domain;
 mod event;
+mod flavour;
 mod heartbeat;
 mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, ReasonCode, UnknownName, UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, ReasonCode, Role, UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
@@ -40,11 +45,11 @@ pub use heartbeat::SupervisorHeartbeat;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v2`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v3`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;
@@ -75,8 +80,6 @@ pub const DEFAULT_PREFIX: &str = "exo";
 pub const STATE_SUFFIX: &str = "state";
 /// Service suffix of the event stream.
 pub const EVENTS_SUFFIX: &str = "events";
-/// Service suffix of the command request-response service.
-pub const COMMAND_SUFFIX: &str = "command";
 /// Service suffix of the supervisor heartbeat stream.
 pub const HEARTBEAT_SUFFIX: &str = "supervisor-heartbeat";
 
@@ -84,9 +87,6 @@ pub const HEARTBEAT_SUFFIX: &str = "supervisor-heartbeat";
 pub const STATE_SERVICE: &str = "exo/state";
 /// Full name of the event service under the default prefix: publish-subscribe of [`Event`].
 pub const EVENTS_SERVICE: &str = "exo/events";
-/// Full name of the command service under the default prefix: request-response
-/// [`Command`] → [`CommandReply`].
-pub const COMMAND_SERVICE: &str = "exo/command";
 /// Full name of the heartbeat service under the default prefix: publish-subscribe of
 /// [`SupervisorHeartbeat`].
 pub const HEARTBEAT_SERVICE: &str = "exo/supervisor-heartbeat";
@@ -98,8 +98,8 @@ const _: () = {
     assert!(size_of::<Percentiles>() == 32);
     assert!(size_of::<LoopTiming>() == 104);
     assert!(size_of::<JointState>() == 144);
-    assert!(size_of::<StateSample>() == 1008);
-    assert!(size_of::<Event>() == 144);
+    assert!(size_of::<StateSample>() == 1016);
+    assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
     assert!(size_of::<Command>() == 192);
     assert!(size_of::<CommandReply>() == 112);

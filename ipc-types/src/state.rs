@@ -8,7 +8,7 @@ use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v2")]
+#[type_name("exo::Percentiles::v3")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -23,7 +23,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v2")]
+#[type_name("exo::LoopTiming::v3")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -64,7 +64,7 @@ pub const JOINT_FLAG_NON_FINITE: u8 = 1 << 1;
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v2")]
+#[type_name("exo::JointState::v3")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -178,7 +178,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v2")]
+#[type_name("exo::StateSample::v3")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -193,6 +193,10 @@ pub struct StateSample {
     pub reserved0: u8,
     /// Publication counter, +1 per published sample; a gap means the subscriber lost samples.
     pub sequence: u64,
+    /// The publishing exod's session id: random per start, written into its prefix lock
+    /// (`Domain::holder`). A sample whose session is not the lock holder's is not from the one
+    /// exod of this prefix (readers reject or flag it). 0: not stamped.
+    pub session: u64,
     /// CLOCK_MONOTONIC timestamp of the cycle (its scheduled start), ns.
     pub monotonic_ns: u64,
     /// Control cycle index this sample belongs to.
@@ -207,7 +211,7 @@ pub struct StateSample {
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v2";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v3";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {
@@ -218,6 +222,7 @@ impl StateSample {
             no_rt: 0,
             reserved0: 0,
             sequence: 0,
+            session: 0,
             monotonic_ns: 0,
             cycle: 0,
             fault_bits: 0,

@@ -1,16 +1,17 @@
 //! Round trips through real iceoryx2 shared memory, in one process. Every test uses its own
-//! `Namespace::isolated` prefix, so tests run in parallel and never touch a live daemon's
-//! `exo/...` services.
+//! `Domain::isolated` (a runtime directory of its own and an isolated prefix), so tests run in
+//! parallel and never touch a live daemon's services.
 
 use std::time::{Duration, Instant};
 
-use exo_ipc_types::bus::{self, qos, BusError, Namespace, UpdateConnections};
+use exo_ipc_types::bus::{self, qos, BusError, UpdateConnections};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::*;
 
 const TIMEOUT: Duration = Duration::from_secs(5);
 
-fn node(label: &str) -> bus::BusNode {
-    bus::create_node(label).expect("create node")
+fn node(label: &str, domain: &Domain) -> bus::BusNode {
+    bus::create_node(label, domain).expect("create node")
 }
 
 fn state(seq: u64) -> StateSample {
@@ -35,8 +36,9 @@ fn state(seq: u64) -> StateSample {
 
 #[test]
 fn state_round_trip_2000_samples_in_order() {
-    let ns = Namespace::isolated("state_round_trip");
-    let node = node("roundtrip");
+    let domain = Domain::isolated("state_round_trip");
+    let ns = domain.ns().clone();
+    let node = node("roundtrip", &domain);
     let subscriber = bus::open_state_subscriber(&node, &ns, qos::STATE_SUBSCRIBER_MAX_BUFFER).expect("subscriber");
     let publisher = bus::open_state_publisher(&node, &ns).expect("publisher");
 
@@ -70,8 +72,9 @@ fn state_round_trip_2000_samples_in_order() {
 /// blocks or fails.
 #[test]
 fn slow_state_subscriber_overflows_safely() {
-    let ns = Namespace::isolated("state_overflow");
-    let node = node("overflow");
+    let domain = Domain::isolated("state_overflow");
+    let ns = domain.ns().clone();
+    let node = node("overflow", &domain);
     let slow = bus::open_state_subscriber(&node, &ns, 16).expect("subscriber");
     assert_eq!(slow.buffer_size(), 16);
     let publisher = bus::open_state_publisher(&node, &ns).expect("publisher");
@@ -90,8 +93,9 @@ fn slow_state_subscriber_overflows_safely() {
 /// (qos::STATE_PREALLOCATED_SAMPLES) must still never run out of slots.
 #[test]
 fn reduced_preallocation_survives_full_buffers() {
-    let ns = Namespace::isolated("state_prealloc");
-    let node = node("prealloc");
+    let domain = Domain::isolated("state_prealloc");
+    let ns = domain.ns().clone();
+    let node = node("prealloc", &domain);
     let publisher = bus::open_state_publisher(&node, &ns).expect("publisher");
     let subscribers: Vec<_> =
         (0..4).map(|_| bus::open_state_subscriber(&node, &ns, qos::STATE_SUBSCRIBER_MAX_BUFFER).unwrap()).collect();
@@ -120,8 +124,9 @@ fn reduced_preallocation_survives_full_buffers() {
 
 #[test]
 fn subscriber_limits_are_enforced() {
-    let ns = Namespace::isolated("limits");
-    let node = node("limits");
+    let domain = Domain::isolated("limits");
+    let ns = domain.ns().clone();
+    let node = node("limits", &domain);
     let err = bus::open_state_subscriber(&node, &ns, qos::STATE_SUBSCRIBER_MAX_BUFFER + 1).unwrap_err();
     assert!(matches!(err, BusError::BufferTooLarge { requested: 4097, max: 4096, .. }), "{err}");
 
@@ -133,17 +138,85 @@ fn subscriber_limits_are_enforced() {
     drop(subs);
     bus::open_state_subscriber(&node, &ns, 1).expect("slots are released on drop");
 
+    // Exactly one writer per stream: a second exod (or a forger) cannot publish beside it.
     let _p1 = bus::open_state_publisher(&node, &ns).unwrap();
-    let _p2 = bus::open_state_publisher(&node, &ns).unwrap();
-    assert!(bus::open_state_publisher(&node, &ns).is_err(), "max 2 publishers");
+    let err = bus::open_state_publisher(&node, &ns).unwrap_err();
+    assert!(matches!(err, BusError::Port { port: "publisher", .. }), "{err}");
+    let _e1 = bus::open_events_publisher(&node, &ns).unwrap();
+    assert!(bus::open_events_publisher(&node, &ns).is_err(), "max 1 events publisher");
+    let _h1 = bus::open_heartbeat_publisher(&node, &ns).unwrap();
+    assert!(bus::open_heartbeat_publisher(&node, &ns).is_err(), "max 1 heartbeat publisher");
+}
+
+/// The domain is one directory only its owner can enter: every segment a file there, none
+/// writable by group or others (the global management segment that iceoryx2 makes 0666 is
+/// taken back to 0600), and nothing of it in /dev/shm.
+#[test]
+fn the_domain_is_owner_only_and_outside_dev_shm() {
+    use std::os::unix::fs::PermissionsExt;
+    let domain = Domain::isolated("owner_only");
+    domain.prepare().unwrap();
+    let node = node("owner_only", &domain);
+    let ns = domain.ns().clone();
+    let publisher = bus::open_state_publisher(&node, &ns).unwrap();
+    let sub = bus::open_state_subscriber(&node, &ns, 4).unwrap();
+    let _events = bus::open_events_publisher(&node, &ns).unwrap();
+    publisher.send_copy(state(1)).unwrap();
+    assert_eq!(sub.receive().unwrap().map(|s| s.sequence), Some(1));
+
+    let root = domain.iceoryx2_root();
+    let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o7777;
+    assert_eq!(mode(&root), 0o700, "the iceoryx2 root");
+    let mut files = Vec::new();
+    let mut dirs = vec![root.clone()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            if e.file_type().unwrap().is_dir() {
+                dirs.push(e.path());
+            } else {
+                files.push(e.path());
+            }
+        }
+    }
+    assert!(files.iter().any(|f| f.to_string_lossy().ends_with(".global_mgmt")), "{files:?}");
+    assert!(files.iter().any(|f| f.to_string_lossy().ends_with(".data")), "{files:?}");
+    for f in &files {
+        assert_eq!(mode(f) & 0o077, 0, "{} is accessible to group or others ({:o})", f.display(), mode(f));
+    }
+    // The segments' names carry the node's and ports' unique ids; none of them is in /dev/shm
+    // (the global management segment's name is the same in every domain, hence left out).
+    let names: Vec<String> = files
+        .iter()
+        .map(|f| f.file_name().unwrap().to_string_lossy().into_owned())
+        .filter(|n| !n.ends_with(".global_mgmt"))
+        .collect();
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        assert!(!names.contains(&n), "{n} is in /dev/shm");
+    }
+}
+
+/// exod's start-up checks: too little space is a clear error before anything is created, and
+/// the segments' pages are allocated at start, so a later first touch cannot SIGBUS.
+#[test]
+fn space_is_checked_and_segments_are_reserved() {
+    let domain = Domain::isolated("space");
+    domain.prepare().unwrap();
+    bus::check_space(&domain).expect("/dev/shm has room");
+    let node = node("space", &domain);
+    let _publisher = bus::open_state_publisher(&node, domain.ns()).unwrap();
+    let reserved = bus::reserve_segments(&domain).unwrap();
+    let data = (qos::STATE_PREALLOCATED_SAMPLES * core::mem::size_of::<StateSample>()) as u64;
+    assert!(reserved >= data, "reserved {reserved} B, the state data segment alone is {data} B");
 }
 
 /// A service of the same name with another payload type (e.g. an older protocol version) is
 /// refused at open time instead of being misread.
 #[test]
 fn incompatible_payload_type_is_refused() {
-    let ns = Namespace::isolated("incompatible");
-    let node = node("incompatible");
+    let domain = Domain::isolated("incompatible");
+    let ns = domain.ns().clone();
+    let node = node("incompatible", &domain);
     let _foreign = node
         .service_builder(&ns.service_name(STATE_SUFFIX).unwrap())
         .publish_subscribe::<u64>()
@@ -155,8 +228,9 @@ fn incompatible_payload_type_is_refused() {
 
 #[test]
 fn events_round_trip_with_history_for_late_subscribers() {
-    let ns = Namespace::isolated("events");
-    let node = node("events");
+    let domain = Domain::isolated("events");
+    let ns = domain.ns().clone();
+    let node = node("events", &domain);
     let publisher = bus::open_events_publisher(&node, &ns).expect("publisher");
     for seq in 1..=40u64 {
         let mut e = Event::new(EventKind::ParameterChanged);
@@ -187,8 +261,9 @@ fn events_round_trip_with_history_for_late_subscribers() {
 
 #[test]
 fn heartbeat_round_trip() {
-    let ns = Namespace::isolated("heartbeat");
-    let node = node("heartbeat");
+    let domain = Domain::isolated("heartbeat");
+    let ns = domain.ns().clone();
+    let node = node("heartbeat", &domain);
     let sub = bus::open_heartbeat_subscriber(&node, &ns).unwrap();
     let publisher = bus::open_heartbeat_publisher(&node, &ns).unwrap();
     for seq in 1..=10u64 {
@@ -204,127 +279,4 @@ fn heartbeat_round_trip() {
     assert_eq!(newest.sequence, 10);
     assert!(newest.is_healthy());
     assert_eq!(newest.last_seen_exod_sequence, 1000);
-}
-
-/// What exod's loop does with the command server: poll non-blockingly, answer, move on.
-fn serve_once(server: &bus::CommandServer) -> usize {
-    let mut served = 0;
-    while let Some(request) = server.receive().expect("server receive") {
-        let cmd: &Command = &request;
-        let reply = if !cmd.has_current_protocol() {
-            CommandReply::reject(cmd.request_id, ReasonCode::ProtocolMismatch, "protocol")
-        } else {
-            match cmd.kind() {
-                Err(e) => CommandReply::reject(cmd.request_id, ReasonCode::UnknownCommand, &e.to_string()),
-                Ok(CommandKind::SetGains) if cmd.gains().iter().any(|g| !g.value.is_finite()) => {
-                    CommandReply::reject(cmd.request_id, ReasonCode::NotFinite, "gain is NaN")
-                }
-                Ok(CommandKind::SetController) if cmd.controller().is_err() => {
-                    CommandReply::reject(cmd.request_id, ReasonCode::UnknownCommand, "controller")
-                }
-                Ok(_) => CommandReply::accept(cmd.request_id),
-            }
-        };
-        request.send_copy(reply).expect("reply");
-        served += 1;
-    }
-    served
-}
-
-fn wait_reply(server: &bus::CommandServer, pending: &bus::PendingReply) -> CommandReply {
-    let start = Instant::now();
-    loop {
-        serve_once(server);
-        if let Some(reply) = pending.receive().expect("client receive") {
-            return *reply;
-        }
-        assert!(start.elapsed() < TIMEOUT, "no reply");
-        std::thread::sleep(Duration::from_micros(200));
-    }
-}
-
-#[test]
-fn command_request_response_round_trip() {
-    let ns = Namespace::isolated("command");
-    let node = node("command");
-    let server = bus::open_command_server(&node, &ns).expect("server");
-    let client = bus::open_command_client(&node, &ns).expect("client");
-
-    // Idle polling returns immediately with nothing.
-    assert!(server.receive().unwrap().is_none());
-
-    let mut gains = Command::new(CommandKind::SetGains).with_joint(0).with_request_id(41).with_origin("exoctl");
-    gains.push_gain(GainId::K1, 18.0).unwrap();
-    gains.push_gain(GainId::SurfaceOmegaP, 30.0).unwrap();
-    let pending = client.send_copy(gains).expect("send");
-    let reply = wait_reply(&server, &pending);
-    assert_eq!(reply.request_id, 41);
-    assert!(reply.is_accepted());
-    assert_eq!(reply.reason_code(), Ok(ReasonCode::Ok));
-
-    let mut bad = Command::new(CommandKind::SetGains).with_request_id(42);
-    bad.push_gain(GainId::Kp1, f64::NAN).unwrap();
-    let reply = wait_reply(&server, &client.send_copy(bad).unwrap());
-    assert_eq!(reply.request_id, 42);
-    assert!(!reply.is_accepted());
-    assert_eq!(reply.reason_code(), Ok(ReasonCode::NotFinite));
-    assert_eq!(reply.reason_text(), "gain is NaN");
-
-    let mut garbage = Command::new(CommandKind::Stop).with_request_id(43);
-    garbage.kind = 999;
-    let reply = wait_reply(&server, &client.send_copy(garbage).unwrap());
-    assert_eq!(reply.reason_code(), Ok(ReasonCode::UnknownCommand));
-    assert_eq!(reply.reason_text(), "unknown CommandKind value 999");
-
-    let mut old = Command::new(CommandKind::Enable).with_request_id(44);
-    old.protocol_version = 0;
-    let reply = wait_reply(&server, &client.send_copy(old).unwrap());
-    assert_eq!(reply.reason_code(), Ok(ReasonCode::ProtocolMismatch));
-
-    // Several requests in flight at once, answered in one poll. A live PendingReply occupies
-    // one of the client's COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT slots.
-    drop(pending);
-    let pendings: Vec<_> = (100..100 + qos::COMMAND_MAX_ACTIVE_REQUESTS_PER_CLIENT as u64)
-        .map(|id| client.send_copy(Command::new(CommandKind::Enable).with_joint(1).with_request_id(id)).unwrap())
-        .collect();
-    assert_eq!(serve_once(&server), pendings.len());
-    for (i, p) in pendings.iter().enumerate() {
-        let reply = p.receive().unwrap().expect("reply already sent");
-        assert_eq!(reply.request_id, 100 + i as u64);
-    }
-}
-
-/// A client may send Stop and go away without waiting; the daemon still receives it — provided
-/// the server had connected to that client (any `receive()` poll after the client's creation)
-/// before the client port was dropped.
-#[test]
-fn fire_and_forget_command_still_reaches_the_server() {
-    let ns = Namespace::isolated("fire_and_forget");
-    let node = node("fire_and_forget");
-    let server = bus::open_command_server(&node, &ns).unwrap();
-    {
-        let client = bus::open_command_client(&node, &ns).unwrap();
-        assert!(server.receive().unwrap().is_none()); // exod's next poll connects to the client
-        drop(client.send_copy(Command::new(CommandKind::Stop).with_request_id(7)).unwrap());
-    }
-    let request = server.receive().unwrap().expect("request delivered");
-    assert_eq!(request.kind(), Ok(CommandKind::Stop));
-    assert_eq!(request.request_id, 7);
-    // Answering a gone client is harmless.
-    let _ = request.send_copy(CommandReply::accept(7));
-}
-
-/// Documents an iceoryx2 0.10 limitation (see docs/ipc.md): if the client port disappears
-/// before the server ever polled after the client's creation, its request is lost. Clients must
-/// therefore wait for the reply (with a timeout) instead of exiting right after sending.
-#[test]
-fn request_of_a_client_that_vanished_before_the_server_polled_is_lost() {
-    let ns = Namespace::isolated("vanished_client");
-    let node = node("vanished_client");
-    let server = bus::open_command_server(&node, &ns).unwrap();
-    {
-        let client = bus::open_command_client(&node, &ns).unwrap();
-        drop(client.send_copy(Command::new(CommandKind::Stop).with_request_id(8)).unwrap());
-    }
-    assert!(server.receive().unwrap().is_none());
 }

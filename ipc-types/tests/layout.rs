@@ -31,7 +31,9 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 2);
+    assert_eq!(PROTOCOL_VERSION, 3);
+    assert_eq!(control::WATCH_PERIOD_MS, 10);
+    assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -45,15 +47,13 @@ fn protocol_constants() {
 fn service_names() {
     assert_eq!(STATE_SERVICE, "exo/state");
     assert_eq!(EVENTS_SERVICE, "exo/events");
-    assert_eq!(COMMAND_SERVICE, "exo/command");
     assert_eq!(HEARTBEAT_SERVICE, "exo/supervisor-heartbeat");
     let ns = bus::Namespace::default();
     assert_eq!(ns.prefix(), DEFAULT_PREFIX);
     assert_eq!(ns.full_name(STATE_SUFFIX), STATE_SERVICE);
     assert_eq!(ns.full_name(EVENTS_SUFFIX), EVENTS_SERVICE);
-    assert_eq!(ns.full_name(COMMAND_SUFFIX), COMMAND_SERVICE);
     assert_eq!(ns.full_name(HEARTBEAT_SUFFIX), HEARTBEAT_SERVICE);
-    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, COMMAND_SUFFIX, HEARTBEAT_SUFFIX] {
+    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, HEARTBEAT_SUFFIX] {
         assert_eq!(ns.service_name(suffix).unwrap().as_str(), ns.full_name(suffix));
     }
 }
@@ -126,7 +126,7 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1008,
+        size = 1016,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -135,11 +135,12 @@ fn state_sample_layout() {
             (no_rt, 6, 1),
             (reserved0, 7, 1),
             (sequence, 8, 8),
-            (monotonic_ns, 16, 8),
-            (cycle, 24, 8),
-            (fault_bits, 32, 8),
-            (timing, 40, 104),
-            (joints, 144, 144 * MAX_JOINTS),
+            (session, 16, 8),
+            (monotonic_ns, 24, 8),
+            (cycle, 32, 8),
+            (fault_bits, 40, 8),
+            (timing, 48, 104),
+            (joints, 152, 144 * MAX_JOINTS),
         ]
     );
 }
@@ -148,21 +149,22 @@ fn state_sample_layout() {
 fn event_layout() {
     assert_layout!(
         Event,
-        size = 144,
+        size = 152,
         align = 8,
         [
             (protocol_version, 0, 4),
             (kind, 4, 2),
             (joint, 6, 1),
-            (reserved0, 7, 1),
+            (role, 7, 1),
             (sequence, 8, 8),
-            (monotonic_ns, 16, 8),
-            (code, 24, 4),
-            (reserved1, 28, 4),
-            (old_value, 32, 8),
-            (new_value, 40, 8),
-            (origin, 48, ORIGIN_LEN),
-            (reason, 80, EVENT_REASON_LEN),
+            (session, 16, 8),
+            (monotonic_ns, 24, 8),
+            (code, 32, 4),
+            (sender_uid, 36, 4),
+            (old_value, 40, 8),
+            (new_value, 48, 8),
+            (origin, 56, ORIGIN_LEN),
+            (reason, 88, EVENT_REASON_LEN),
         ]
     );
 }
@@ -231,10 +233,10 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v2"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v2"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v2"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v2"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -243,7 +245,7 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v2");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
 }
 
 #[test]
@@ -298,6 +300,26 @@ fn code_values_are_pinned() {
             (6, "stop_trajectory"),
             (7, "reset_fault"),
             (8, "stop"),
+            (9, "watch"),
+        ]
+    );
+
+    let roles: Vec<(u8, &str)> = Role::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(roles, [(0, "exod"), (1, "anyone"), (2, "read"), (3, "operator"), (4, "engineer"), (5, "supervisor")]);
+    // Who may do what (docs/ipc.md, "Roles"): pinned, a change here is a change of policy.
+    let needs: Vec<(&str, &str)> = CommandKind::ALL.iter().map(|k| (k.name(), k.required_role().name())).collect();
+    assert_eq!(
+        needs,
+        [
+            ("enable", "operator"),
+            ("disable", "operator"),
+            ("set_controller", "engineer"),
+            ("set_gains", "engineer"),
+            ("start_trajectory", "operator"),
+            ("stop_trajectory", "operator"),
+            ("reset_fault", "operator"),
+            ("stop", "anyone"),
+            ("watch", "read"),
         ]
     );
 
@@ -336,6 +358,7 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (13, "not_authorized"),
         ]
     );
 }
@@ -355,9 +378,9 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 13);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });
@@ -427,8 +450,11 @@ fn typed_accessors_reject_garbage_without_panicking() {
     c.gains[0].id = 0;
     assert!(c.gains[0].id().is_err(), "an empty gain slot must not decode as a gain");
 
-    let e = Event::new(EventKind::CommandRejected);
+    let mut e = Event::new(EventKind::CommandRejected);
     assert_eq!(e.joint(), None);
+    assert_eq!(e.role(), Ok(Role::Exod));
+    e.role = 77;
+    assert!(e.role().is_err());
     let mut r = CommandReply::accept(1);
     assert!(r.is_accepted());
     r.reason_code = 1000;

@@ -14,7 +14,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use exo_ipc_types::bus::{self, Namespace, UpdateConnections};
+use exo_ipc_types::bus::{self, UpdateConnections};
+use exo_ipc_types::control::{Listener, Packet, Received, Socket, MAX_PACKET};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::*;
 
 struct CountingAllocator;
@@ -82,8 +84,9 @@ const N: u64 = 1000;
 #[test]
 fn publish_subscribe_allocations() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let ns = Namespace::isolated("alloc_pubsub");
-    let node = bus::create_node("alloc").unwrap();
+    let domain = Domain::isolated("alloc_pubsub");
+    let ns = domain.ns().clone();
+    let node = bus::create_node("alloc", &domain).unwrap();
     let subscriber = bus::open_state_subscriber(&node, &ns, 64).unwrap();
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
     let sample = StateSample::new();
@@ -162,52 +165,46 @@ fn publish_subscribe_allocations() {
     assert!(send_with_new_subscriber > 1);
 }
 
+/// exod's side of the command socket: polling, receiving a command and replying are system
+/// calls on a preallocated buffer, no heap allocation.
 #[test]
-fn request_response_allocations() {
+fn command_socket_allocations() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let ns = Namespace::isolated("alloc_rr");
-    let node = bus::create_node("alloc_rr").unwrap();
-    let server = bus::open_command_server(&node, &ns).unwrap();
-    let client = bus::open_command_client(&node, &ns).unwrap();
-    // Warm-up and connect.
-    let p = client.send_copy(Command::new(CommandKind::Stop)).unwrap();
-    while let Some(r) = server.receive().unwrap() {
-        r.send_copy(CommandReply::accept(0)).unwrap();
-    }
-    drop(p);
-
-    let (idle_poll, ()) = allocations_in(|| {
+    let domain = Domain::isolated("alloc_socket");
+    let listener = Listener::bind(&domain.socket_path(), 0o600).unwrap();
+    let client = Socket::connect(&domain.socket_path()).unwrap();
+    let server = loop {
+        if let Some(s) = listener.accept().unwrap() {
+            break s;
+        }
+    };
+    let mut buf = [0u8; MAX_PACKET];
+    let (idle, ()) = allocations_in(|| {
         for _ in 0..N {
-            assert!(server.receive().unwrap().is_none());
+            assert_eq!(server.recv(&mut buf).unwrap(), Received::Nothing);
+            assert!(listener.accept().unwrap().is_none());
         }
     });
-
-    let mut receive_total = 0;
-    let mut reply_total = 0;
-    let mut drop_total = 0;
     const M: u64 = 100;
+    let mut served = 0;
     for i in 0..M {
-        let pending = client.send_copy(Command::new(CommandKind::Enable).with_request_id(i)).unwrap();
-        let (a, request) = allocations_in(|| server.receive().unwrap().unwrap());
-        let (b, ()) = allocations_in(|| request.send_copy(CommandReply::accept(i)).unwrap());
-        let (c, ()) = allocations_in(|| drop(request));
-        receive_total += a;
-        reply_total += b;
-        drop_total += c;
-        assert_eq!(pending.receive().unwrap().unwrap().request_id, i);
+        assert!(client.send(&Command::new(CommandKind::Enable).with_request_id(i)).unwrap());
+        let (a, ()) = allocations_in(|| {
+            assert!(matches!(server.recv(&mut buf).unwrap(), Received::Packet(_)));
+            let cmd = Command::from_bytes(&buf[..core::mem::size_of::<Command>()]).unwrap();
+            assert!(server.send(&CommandReply::accept(cmd.request_id)).unwrap());
+        });
+        served += a;
+        assert!(client.wait_readable(std::time::Duration::from_secs(5)).unwrap());
+        assert!(matches!(client.recv(&mut buf).unwrap(), Received::Packet(112)));
     }
-    println!("server allocations (per call):");
-    println!("  server.receive (idle)                    {:.3}", idle_poll as f64 / N as f64);
-    println!("  server.receive (one request)             {:.3}", receive_total as f64 / M as f64);
-    println!("  active_request.send_copy (reply)         {:.3}", reply_total as f64 / M as f64);
-    println!("  drop(active_request)                     {:.3}", drop_total as f64 / M as f64);
-
-    assert_eq!(idle_poll, 0, "idle polling is allocation-free");
-    // iceoryx2 0.10: Server::receive creates `Arc::new(AtomicUsize)` per ActiveRequest, and
-    // the reply loan allocates like a publisher loan.
-    assert_eq!(receive_total, M);
-    assert_eq!(reply_total, M);
-    assert_eq!(drop_total, 0);
+    println!(
+        "command socket allocations (per call): idle poll {:.3}, command + reply {:.3}",
+        idle as f64 / N as f64,
+        served as f64 / M as f64
+    );
+    assert_eq!(idle, 0);
+    assert_eq!(served, 0);
 }
 
 fn marker(name: &str) {
@@ -219,34 +216,23 @@ fn marker(name: &str) {
 #[test]
 #[ignore = "diagnostic; run under strace"]
 fn syscall_probe() {
-    let ns = Namespace::isolated("syscall_probe");
-    let node = bus::create_node("probe").unwrap();
+    let domain = Domain::isolated("syscall_probe");
+    let ns = domain.ns().clone();
+    let node = bus::create_node("probe", &domain).unwrap();
     let subscriber = bus::open_state_subscriber(&node, &ns, 64).unwrap();
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
-    let server = bus::open_command_server(&node, &ns).unwrap();
-    let client = bus::open_command_client(&node, &ns).unwrap();
     let sample = StateSample::new();
     for _ in 0..10 {
         publisher.send_copy(sample).unwrap();
         while subscriber.receive().unwrap().is_some() {}
-        assert!(server.receive().unwrap().is_none());
     }
 
     marker("steady-begin");
     for _ in 0..N {
         publisher.send_copy(sample).unwrap();
         let _ = subscriber.receive().unwrap();
-        assert!(server.receive().unwrap().is_none());
     }
     marker("steady-end");
-
-    let pending = client.send_copy(Command::new(CommandKind::Stop)).unwrap();
-    marker("request-begin");
-    let request = server.receive().unwrap().unwrap();
-    request.send_copy(CommandReply::accept(0)).unwrap();
-    drop(request);
-    marker("request-end");
-    let _ = pending.receive();
 
     let late = bus::open_state_subscriber(&node, &ns, 64).unwrap();
     marker("connect-begin");
@@ -272,8 +258,9 @@ fn thread_minor_faults() -> u64 {
 #[test]
 #[ignore = "diagnostic"]
 fn page_fault_probe() {
-    let ns = Namespace::isolated("pagefault_probe");
-    let node = bus::create_node("probe").unwrap();
+    let domain = Domain::isolated("pagefault_probe");
+    let ns = domain.ns().clone();
+    let node = bus::create_node("probe", &domain).unwrap();
     let logger = bus::open_state_subscriber(&node, &ns, bus::qos::STATE_SUBSCRIBER_MAX_BUFFER).unwrap();
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
     let sample = StateSample::new();
@@ -306,16 +293,17 @@ fn iceoryx2_leaves_sigint_and_sigterm_alone() {
     const SIGINT_BIT: u64 = 1 << (2 - 1);
     const SIGTERM_BIT: u64 = 1 << (15 - 1);
     let before = caught_signals();
-    let ns = Namespace::isolated("signal_probe");
-    let node = bus::create_node("probe").unwrap();
+    let domain = Domain::isolated("signal_probe");
+    let ns = domain.ns().clone();
+    let node = bus::create_node("probe", &domain).unwrap();
     let subscriber = bus::open_state_subscriber(&node, &ns, 8).unwrap();
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
-    let server = bus::open_command_server(&node, &ns).unwrap();
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let events = bus::open_events_publisher(&node, &ns).unwrap();
+    let heartbeat = bus::open_heartbeat_subscriber(&node, &ns).unwrap();
     publisher.send_copy(StateSample::new()).unwrap();
+    events.send_copy(Event::new(EventKind::DaemonStarted)).unwrap();
     let _ = subscriber.receive().unwrap();
-    let _pending = client.send_copy(Command::new(CommandKind::Stop)).unwrap();
-    let _ = server.receive().unwrap();
+    let _ = heartbeat.receive().unwrap();
     node.wait(std::time::Duration::ZERO).unwrap();
     let after = caught_signals();
     assert_eq!(before & (SIGINT_BIT | SIGTERM_BIT), 0);
@@ -328,11 +316,11 @@ fn iceoryx2_leaves_sigint_and_sigterm_alone() {
 #[ignore = "diagnostic"]
 fn latency_probe() {
     use std::time::Instant;
-    let ns = Namespace::isolated("latency_probe");
-    let node = bus::create_node("probe").unwrap();
+    let domain = Domain::isolated("latency_probe");
+    let ns = domain.ns().clone();
+    let node = bus::create_node("probe", &domain).unwrap();
     let subscriber = bus::open_state_subscriber(&node, &ns, 64).unwrap();
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
-    let server = bus::open_command_server(&node, &ns).unwrap();
     let sample = StateSample::new();
     for _ in 0..1000 {
         publisher.send_copy(sample).unwrap();
@@ -348,11 +336,6 @@ fn latency_probe() {
     }
     let total = start.elapsed().as_nanos() / 10_000;
     println!("send_copy + receive: mean {total} ns/iteration, worst send_copy {worst} ns");
-    let t = Instant::now();
-    for _ in 0..10_000 {
-        assert!(server.receive().unwrap().is_none());
-    }
-    println!("server.receive idle: {} ns/call", t.elapsed().as_nanos() / 10_000);
     for round in 0..3 {
         let late = bus::open_state_subscriber(&node, &ns, 4096).unwrap();
         let t = Instant::now();

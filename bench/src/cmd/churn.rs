@@ -11,11 +11,13 @@
 use super::{have_rt, wait_timeout, Common};
 use anyhow::{Context, Result};
 use exo_bench::env::Environment;
-use exo_bench::exod::{bench_prefix, write_config, ConfigEdit, ExodRun, ExodStats};
+use exo_bench::exod::{bench_domain, write_config, ConfigEdit, ExodRun, ExodStats};
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{geomean, ratio, round3};
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::domain::Domain;
 use serde_json::json;
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -45,6 +47,9 @@ pub struct ClientArgs {
     /// Service prefix.
     #[arg(long)]
     pub prefix: String,
+    /// exod's runtime directory.
+    #[arg(long)]
+    pub runtime_dir: PathBuf,
     /// Attach/detach cycles per second.
     #[arg(long, default_value_t = 10.0)]
     pub hz: f64,
@@ -62,14 +67,15 @@ pub struct ClientArgs {
 /// One attaching/detaching process.
 pub fn client(a: &ClientArgs) -> Result<()> {
     bus::init_logging();
-    let ns = Namespace::new(a.prefix.clone())?;
-    let node = bus::create_node(&format!("exo-bench-churn-{}", a.id))?;
+    let domain = Domain::new(&a.runtime_dir, Namespace::new(a.prefix.clone())?)?;
+    let ns = domain.ns();
+    let node = bus::create_node(&format!("exo-bench-churn-{}", a.id), &domain)?;
     let period = Duration::from_secs_f64(1.0 / a.hz.max(0.1));
     let end = Instant::now() + Duration::from_secs_f64(a.seconds);
     let (mut attached, mut received, mut failed) = (0u64, 0u64, 0u64);
     let mut next = Instant::now();
     while Instant::now() < end {
-        match bus::open_state_subscriber(&node, &ns, a.buffer) {
+        match bus::open_state_subscriber(&node, ns, a.buffer) {
             Ok(sub) => {
                 attached += 1;
                 let detach_at = next + period / 2;
@@ -91,9 +97,9 @@ pub fn client(a: &ClientArgs) -> Result<()> {
 
 fn exod_run(c: &Common, a: &Args, label: &str, churn: bool) -> Result<(ExodStats, Vec<String>)> {
     let dir = c.scratch("churn")?;
-    let prefix = bench_prefix(&format!("churn-{label}"));
+    let domain = bench_domain(&format!("churn-{label}"));
     let cfg = dir.join(format!("{label}.toml"));
-    write_config(&c.base_config, &ConfigEdit { prefix: Some(prefix.clone()), ..Default::default() }, &cfg)?;
+    write_config(&c.base_config, &ConfigEdit::in_domain(&domain), &cfg)?;
     let run = ExodRun {
         bin: c.exod.clone(),
         config: cfg,
@@ -112,7 +118,9 @@ fn exod_run(c: &Common, a: &Args, label: &str, churn: bool) -> Result<(ExodStats
             let child = Command::new(std::env::current_exe()?)
                 .arg("churn-client")
                 .arg("--prefix")
-                .arg(&prefix)
+                .arg(domain.ns().prefix())
+                .arg("--runtime-dir")
+                .arg(domain.runtime_dir())
                 .arg("--hz")
                 .arg(a.hz.to_string())
                 .arg("--seconds")

@@ -1,6 +1,6 @@
 //! `exo/state` publish→receive latency: iceoryx2 (through `exo_ipc_types::bus`, exod's own
 //! QoS, `send_copy` as exod's bus thread does) against a Unix datagram socket carrying the
-//! same 1008 payload bytes.
+//! same 1016 payload bytes.
 //!
 //! Same placement for both: the publisher is this process's main thread (pinned to one CPU,
 //! SCHED_FIFO 10 as root), the receiver is a child process (`exo-bench ipc-sub`, pinned to the
@@ -17,6 +17,7 @@ use exo_bench::env::Environment;
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{percentiles, ratio, round3};
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::StateSample;
 use serde_json::json;
 use std::io::{BufRead, BufReader, Write};
@@ -55,6 +56,9 @@ pub struct SubArgs {
     /// Service prefix.
     #[arg(long)]
     pub prefix: String,
+    /// The publisher's runtime directory.
+    #[arg(long)]
+    pub runtime_dir: PathBuf,
     /// Path of the Unix datagram socket to bind.
     #[arg(long)]
     pub uds: PathBuf,
@@ -104,9 +108,9 @@ pub fn sub(a: &SubArgs) -> Result<()> {
         set_fifo(a.fifo)?;
     }
     bus::init_logging();
-    let ns = Namespace::new(a.prefix.clone())?;
-    let node = bus::create_node("exo-bench-ipc-sub")?;
-    let subscriber = bus::open_state_subscriber(&node, &ns, a.buffer)?;
+    let domain = Domain::new(&a.runtime_dir, Namespace::new(a.prefix.clone())?)?;
+    let node = bus::create_node("exo-bench-ipc-sub", &domain)?;
+    let subscriber = bus::open_state_subscriber(&node, domain.ns(), a.buffer)?;
     let _ = std::fs::remove_file(&a.uds);
     let sock = UnixDatagram::bind(&a.uds).with_context(|| format!("cannot bind {}", a.uds.display()))?;
     sock.set_nonblocking(true)?;
@@ -198,7 +202,7 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
     let block = a.block.max(1);
     let per_transport = a.samples.div_ceil(block).max(1);
     let blocks = 2 + 2 * per_transport;
-    let prefix = exo_bench::exod::bench_prefix("ipc");
+    let domain = exo_bench::exod::bench_domain("ipc");
     let uds_path = std::env::temp_dir().join(format!("exo-bench-ipc-{}.sock", std::process::id()));
     let lat_path = dir.join("latencies.json");
     let pin = !a.no_pin && cpus >= 2;
@@ -210,14 +214,15 @@ fn measure(c: &Common, a: &Args, cpus: usize) -> Result<Measured> {
         set_fifo(fifo)?;
     }
     bus::init_logging();
-    let ns = Namespace::new(prefix.clone())?;
-    let node = bus::create_node("exo-bench-ipc-pub")?;
-    let publisher = bus::open_state_publisher(&node, &ns)?;
+    let node = bus::create_node("exo-bench-ipc-pub", &domain)?;
+    let publisher = bus::open_state_publisher(&node, domain.ns())?;
 
     let mut cmd = Command::new(std::env::current_exe()?);
     cmd.arg("ipc-sub")
         .arg("--prefix")
-        .arg(&prefix)
+        .arg(domain.ns().prefix())
+        .arg("--runtime-dir")
+        .arg(domain.runtime_dir())
         .arg("--uds")
         .arg(&uds_path)
         .arg("--blocks")

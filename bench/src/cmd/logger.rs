@@ -6,9 +6,10 @@
 use super::{find_program, sibling_binary, stop_child, Common};
 use anyhow::{bail, Context, Result};
 use exo_bench::env::Environment;
-use exo_bench::exod::bench_prefix;
+use exo_bench::exod::bench_domain;
 use exo_bench::metric::{HarnessOutput, Metric};
-use exo_ipc_types::bus::{self, Namespace, UpdateConnections};
+use exo_ipc_types::bus::{self, UpdateConnections};
+use exo_ipc_types::domain::{new_session_id, Holder};
 use exo_ipc_types::StateSample;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -68,20 +69,27 @@ fn wait_for_text(path: &Path, needle: &str, timeout: Duration) -> bool {
     false
 }
 
-fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: f64) -> Result<Step> {
+fn one_rate(logger: &Path, dir: &Path, rate: u64, seconds: f64) -> Result<Step> {
     let rdir = dir.join(format!("rate-{rate}"));
     let _ = std::fs::remove_dir_all(&rdir);
     std::fs::create_dir_all(&rdir)?;
-    let prefix = bench_prefix(&format!("logger{rate}"));
-    let ns = Namespace::new(prefix.clone())?;
-    let publisher = bus::open_state_publisher(node, &ns)?;
+    // This process plays exod: it holds the prefix lock and stamps its session, which is what
+    // the logger admits.
+    let domain = bench_domain(&format!("logger{rate}"));
+    domain.prepare()?;
+    let session = new_session_id();
+    let _lock = domain.lock_prefix(&Holder::this_process(session))?;
+    let node = bus::create_node("exo-bench-replay", &domain)?;
+    let publisher = bus::open_state_publisher(&node, domain.ns())?;
     let log = rdir.join("exo-logger.log");
     let mut child = Command::new(logger)
         .arg("record")
         .arg("--dir")
         .arg(rdir.join("files"))
         .arg("--prefix")
-        .arg(&prefix)
+        .arg(domain.ns().prefix())
+        .arg("--runtime-dir")
+        .arg(domain.runtime_dir())
         .stdin(Stdio::null())
         .stdout(std::fs::File::create(rdir.join("exo-logger.stdout"))?)
         .stderr(std::fs::File::create(&log)?)
@@ -94,6 +102,7 @@ fn one_rate(logger: &Path, node: &bus::BusNode, dir: &Path, rate: u64, seconds: 
     let _ = publisher.update_connections();
     let mut sample = StateSample::new();
     sample.joint_count = 1;
+    sample.session = session;
     let n = (rate as f64 * seconds).round() as u64;
     let period_ns = 1e9 / rate as f64;
     let t0 = Instant::now();
@@ -189,14 +198,13 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     };
     let dir = c.scratch("logger")?;
     bus::init_logging();
-    let node = bus::create_node("exo-bench-replay")?;
     let mut steps = Vec::new();
     let mut best: Option<u64> = None;
     let mut first_loss: Option<u64> = None;
     let mut error = None;
     let mut publisher_limit: Option<u64> = None;
     for &rate in &a.rates {
-        match one_rate(&logger, &node, &dir, rate, a.step_seconds) {
+        match one_rate(&logger, &dir, rate, a.step_seconds) {
             Ok(s) => {
                 println!(
                     "logger: {rate:>7} Hz: sent {} (achieved {:.0} Hz), recorded {}, lost {}",

@@ -5,7 +5,7 @@
 use super::{have_rt, Common};
 use anyhow::Result;
 use exo_bench::env::Environment;
-use exo_bench::exod::{bench_prefix, write_config, ConfigEdit, ExodRun};
+use exo_bench::exod::{bench_domain, write_config, ConfigEdit, ExodRun};
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{ratio, round3};
 use serde_json::json;
@@ -31,8 +31,8 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     let mut errors = Vec::new();
     for &n in &a.joints {
         let cfg = dir.join(format!("joints-{n}.toml"));
-        let edit =
-            ConfigEdit { joints: Some(n), prefix: Some(bench_prefix(&format!("scale{n}"))), ..Default::default() };
+        let domain = bench_domain(&format!("scale{n}"));
+        let edit = ConfigEdit { joints: Some(n), ..ConfigEdit::in_domain(&domain) };
         let run = ExodRun {
             bin: c.exod.clone(),
             config: cfg.clone(),

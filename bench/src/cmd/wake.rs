@@ -12,7 +12,7 @@ use super::{find_program, have_rt, stop_child, wait_timeout, Common};
 use anyhow::{bail, Context, Result};
 use exo_bench::cyclictest::{exod_quantised_us, parse_verbose, skip_equivalent};
 use exo_bench::env::Environment;
-use exo_bench::exod::{bench_prefix, write_config, ConfigEdit, ExodRun, ExodStats};
+use exo_bench::exod::{bench_domain, write_config, ConfigEdit, ExodRun, ExodStats};
 use exo_bench::metric::{HarnessOutput, Metric};
 use exo_bench::stats::{geomean, ratio, round3, Percentiles};
 use serde::Serialize;
@@ -111,12 +111,9 @@ fn phase(
 ) -> Result<Phase> {
     let dir = c.scratch("wake")?;
     let cfg = dir.join(format!("phase{n}.toml"));
-    let edit = ConfigEdit {
-        cpu: Some(exod_cpu),
-        priority: Some(priority),
-        prefix: Some(bench_prefix(&format!("wake{n}"))),
-        ..Default::default()
-    };
+    // Lives until this phase's exod is done (the isolated runtime directory goes with it).
+    let domain = bench_domain(&format!("wake{n}"));
+    let edit = ConfigEdit { cpu: Some(exod_cpu), priority: Some(priority), ..ConfigEdit::in_domain(&domain) };
     write_config(&c.base_config, &edit, &cfg)?;
     // exod records after 200 warm-up cycles and keeps cycling through its stop ramp: choose the
     // duration so that it records about as many cycles as cyclictest runs.

@@ -1,78 +1,173 @@
-//! Sending a [`Command`] to exod and waiting for its [`CommandReply`].
+//! Talking to exod over its command socket: commands and their replies, and the watched state
+//! and event stream. Every client (exoctl, exo-monitor, exo-supervisor, a web HMI) uses
+//! [`CommandSender`]; nothing else knows the socket.
 //!
-//! iceoryx2 0.10 loses the request of a client that goes away before exod's server has polled
-//! once after the client appeared (docs/ipc.md), and the client side never blocks
-//! (`DiscardData`): so every command is followed by a bounded wait for its reply, and "no
-//! reply in time" is a failure. A request sent while no server is connected reaches nobody;
-//! [`InFlight::poll`] then sends it again (same request id) every [`RESEND_INTERVAL`] until a
-//! server is there or the caller gives up. A request that reached a server is never re-sent
-//! (it could run twice).
+//! ```no_run
+//! use exo_client_common::command::{CommandSender, DEFAULT_TIMEOUT};
+//! use exo_ipc_types::{bus::Namespace, domain::Domain, Command, CommandKind};
 //!
-//! Every send stamps the command with the sender's `CLOCK_MONOTONIC` ([`crate::clock::monotonic_ns`]): exod
-//! rejects a command older than its `ipc.command_max_age_s`, so a stale command stream (a client
-//! that hung between building and sending, a queue that delivered late) never moves the knee. A
-//! re-send to a server that was not there yet gets a fresh stamp: exod never saw the first one.
+//! let domain = Domain::system(Namespace::default()).unwrap();
+//! let mut exod = CommandSender::new(&domain, "my-hmi");
+//! let reply = exod.send_and_wait(Command::new(CommandKind::Enable), DEFAULT_TIMEOUT).unwrap();
+//! println!("{}", reply.reason_text());
+//! exod.watch().unwrap(); // then: exod.next_packet() yields state (100 Hz) and events
+//! ```
+//!
+//! exod learns who sends from the kernel (`SO_PEERCRED`), so the client's user decides what it
+//! may do (docs/ipc.md, "Roles"); `origin` is only a label for people. The client in turn checks
+//! that the process answering on the socket is the exod holding the prefix lock (the lock file
+//! names its pid). A command is sent once: on a connected socket it waits in exod's queue even
+//! if this process exits right after. A command sent while no exod listens is sent again every
+//! [`RESEND_INTERVAL`] until one does or the caller gives up; one whose connection broke before
+//! the reply is never sent again (it may have run).
+//!
+//! Every send stamps the command with the sender's `CLOCK_MONOTONIC`
+//! ([`crate::clock::monotonic_ns`]): exod rejects a command older than its
+//! `ipc.command_max_age_s`, so a stale command stream never moves the knee.
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use exo_ipc_types::bus::{BusError, CommandClient, PendingReply};
-use exo_ipc_types::{Command, CommandReply};
+use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
+use exo_ipc_types::domain::{effective_uid, user_name, Domain, DomainError};
+use exo_ipc_types::{Command, CommandKind, CommandReply, Event, ReasonCode, StateSample};
 
 use crate::clock::monotonic_ns;
-use crate::connect::Bus;
 
-/// How often a request that reached no server is sent again.
+/// How often a command that reached no exod is sent again.
 pub const RESEND_INTERVAL: Duration = Duration::from_millis(50);
 
 /// Default reply timeout of the CLIs.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(2);
 
+/// State samples and events kept for [`CommandSender::next_packet`] (4 s of watched state).
+const STREAM_QUEUE: usize = 512;
+/// Replies kept until their command is polled.
+const MAX_KEPT_REPLIES: usize = 64;
+
 /// Why no reply was obtained.
 #[derive(Debug, thiserror::Error)]
 pub enum CommandError {
-    /// No command server (exod) was connected at any attempt within the timeout.
-    #[error("exod is not running (no command server within {:.1} s)", .0.as_secs_f64())]
-    NoServer(Duration),
-    /// The request reached a server but no reply came within the timeout.
-    #[error("exod is not running or not answering (no reply within {:.1} s)", .0.as_secs_f64())]
+    /// No exod listened on the socket at any attempt within the timeout.
+    #[error("exod is not running (nothing listens on {socket} within {:.1} s)", .timeout.as_secs_f64())]
+    NoServer {
+        /// The socket.
+        socket: String,
+        /// How long we tried.
+        timeout: Duration,
+    },
+    /// The command reached exod but no reply came within the timeout.
+    #[error("exod is not answering (no reply within {:.1} s)", .0.as_secs_f64())]
     Timeout(Duration),
-    /// Opening the client failed.
+    /// exod closed the connection before it answered (it stopped or restarted): the command
+    /// may or may not have run.
+    #[error("exod closed the connection before answering (it stopped or restarted); check `exoctl status`")]
+    Closed,
+    /// This user may not connect to the socket at all.
+    #[error(
+        "permission denied on {socket}: user {user} may not talk to exod; only members of the socket's group \
+         {group} (and root) may: sudo usermod -aG {group} {user}, then log in again"
+    )]
+    Permission {
+        /// The socket.
+        socket: String,
+        /// This process's user.
+        user: String,
+        /// The socket's group.
+        group: String,
+    },
+    /// The process on the socket is not the exod holding the prefix lock.
+    #[error("the process answering on {socket} (pid {pid}) is not the exod holding {lock} ({holder})")]
+    Impostor {
+        /// The socket.
+        socket: String,
+        /// The peer's pid.
+        pid: u32,
+        /// The lock file.
+        lock: String,
+        /// What the lock says.
+        holder: String,
+    },
+    /// The runtime directory or the lock file could not be read.
     #[error(transparent)]
-    Bus(#[from] BusError),
-    /// iceoryx2 refused to send the request.
-    #[error("cannot send the command: {0}")]
-    Send(String),
-    /// iceoryx2 failed while receiving the reply.
-    #[error("cannot receive the reply: {0}")]
-    Receive(String),
+    Domain(#[from] DomainError),
+    /// The socket failed.
+    #[error("exod's command socket {socket}: {source}")]
+    Socket {
+        /// The socket.
+        socket: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// exod refused this connection (too many clients): its reason.
+    #[error("exod refused the connection: {0}")]
+    Refused(String),
 }
 
 impl CommandError {
-    /// Whether the error means "exod did not answer" (as opposed to a local failure).
+    /// Whether the error means "exod did not answer" (as opposed to a local failure or a
+    /// refusal).
     pub fn is_not_running(&self) -> bool {
-        matches!(self, CommandError::NoServer(_) | CommandError::Timeout(_))
+        matches!(self, CommandError::NoServer { .. } | CommandError::Timeout(_) | CommandError::Closed)
     }
 }
 
-/// A command client with an origin name and request-id counter. Create it once and keep it:
-/// a long-lived client is connected to exod's server before it sends anything.
+fn group_name(gid: u32) -> String {
+    let mut buf = vec![0u8; 4096];
+    let mut grp: libc::group = unsafe { core::mem::zeroed() };
+    let mut result: *mut libc::group = core::ptr::null_mut();
+    // SAFETY: getgrgid_r writes into grp and buf (whose length we pass) and sets result.
+    let rc = unsafe { libc::getgrgid_r(gid, &mut grp, buf.as_mut_ptr().cast(), buf.len(), &mut result) };
+    if rc != 0 || result.is_null() {
+        return gid.to_string();
+    }
+    // SAFETY: on success gr_name points to a NUL-terminated string inside buf.
+    unsafe { std::ffi::CStr::from_ptr(grp.gr_name) }.to_string_lossy().into_owned()
+}
+
+/// A connection to exod that has been checked: the peer is the lock holder.
+struct Connection {
+    socket: Socket,
+    session: u64,
+    /// Requests sent on this connection and not answered yet.
+    outstanding: Vec<u64>,
+}
+
+/// One client's connection to exod: commands with replies, and (after [`CommandSender::watch`])
+/// the state and event stream. Create it once and keep it.
 pub struct CommandSender {
-    client: CommandClient,
+    domain: Domain,
     origin: String,
     id_base: u64,
     counter: u64,
+    conn: Option<Connection>,
+    last_connect: Option<Instant>,
+    /// Replies that arrived, by request id, and requests whose connection broke.
+    replies: Vec<(u64, Result<CommandReply, ()>)>,
+    stream: VecDeque<Watched>,
+    watch_wanted: bool,
+    refused: Option<String>,
+    buf: Box<[u8; MAX_PACKET + 1]>,
 }
 
 impl CommandSender {
-    /// Opens a command client on `bus`; commands go out with `origin` (e.g. `"exo-supervisor"`).
-    pub fn new(bus: &Bus, origin: &str) -> Result<CommandSender, BusError> {
-        Ok(CommandSender {
-            client: bus.command_client()?,
+    /// A client of `domain`'s exod; commands go out with `origin` (e.g. `"exo-supervisor"`).
+    /// Connects on first use.
+    pub fn new(domain: &Domain, origin: &str) -> CommandSender {
+        CommandSender {
+            domain: domain.clone(),
             origin: origin.to_owned(),
             // pid in the high half: request ids of concurrent clients do not collide.
             id_base: u64::from(std::process::id()) << 32,
             counter: 0,
-        })
+            conn: None,
+            last_connect: None,
+            replies: Vec::new(),
+            stream: VecDeque::new(),
+            watch_wanted: false,
+            refused: None,
+            buf: Box::new([0; MAX_PACKET + 1]),
+        }
     }
 
     /// The origin written into every command.
@@ -80,24 +175,158 @@ impl CommandSender {
         &self.origin
     }
 
-    /// Stamps `cmd` with a fresh request id, this sender's origin and the time of issue, and sends
-    /// it. Returns at once; poll the result.
-    pub fn start(&mut self, mut cmd: Command) -> Result<InFlight, CommandError> {
+    /// The session id of the exod this client is connected to (from its lock), if connected.
+    pub fn session(&self) -> Option<u64> {
+        self.conn.as_ref().map(|c| c.session)
+    }
+
+    fn socket_text(&self) -> String {
+        self.domain.socket_path().display().to_string()
+    }
+
+    /// Connects if not connected. `Ok(false)`: no exod listens (yet).
+    fn connect(&mut self) -> Result<bool, CommandError> {
+        if self.conn.is_some() {
+            return Ok(true);
+        }
+        self.last_connect = Some(Instant::now());
+        let path = self.domain.socket_path();
+        let socket = match Socket::connect(&path) {
+            Ok(s) => s,
+            Err(e) => {
+                return match e.raw_os_error() {
+                    Some(libc::ENOENT | libc::ECONNREFUSED | libc::EAGAIN) => Ok(false),
+                    Some(libc::EACCES | libc::EPERM) => {
+                        let group = std::fs::metadata(&path)
+                            .map(|m| group_name(std::os::unix::fs::MetadataExt::gid(&m)))
+                            .unwrap_or_else(|_| "exo".to_owned());
+                        Err(CommandError::Permission {
+                            socket: self.socket_text(),
+                            user: user_name(effective_uid()),
+                            group,
+                        })
+                    }
+                    _ => Err(CommandError::Socket { socket: self.socket_text(), source: e }),
+                };
+            }
+        };
+        let server = socket.peer().map_err(|source| CommandError::Socket { socket: self.socket_text(), source })?;
+        let holder = self.domain.holder()?;
+        let Some(holder) = holder.filter(|h| h.pid == server.pid) else {
+            return Err(CommandError::Impostor {
+                socket: self.socket_text(),
+                pid: server.pid,
+                lock: self.domain.lock_path().display().to_string(),
+                holder: holder.map_or_else(|| "held by nobody".to_owned(), |h| h.to_string()),
+            });
+        };
+        self.conn = Some(Connection { socket, session: holder.session, outstanding: Vec::new() });
+        if self.watch_wanted {
+            // A new connection of a watcher watches again (after an exod restart).
+            let cmd = self.stamp(Command::new(CommandKind::Watch));
+            self.send_now(&cmd)?;
+        }
+        Ok(true)
+    }
+
+    fn stamp(&mut self, mut cmd: Command) -> Command {
         self.counter = self.counter.wrapping_add(1);
         cmd.request_id = self.id_base | (self.counter & 0xFFFF_FFFF);
         cmd.set_origin(&self.origin);
-        let mut inflight =
-            InFlight { cmd, pending: None, started: Instant::now(), last_send: Instant::now(), reached: false };
-        inflight.send(&self.client)?;
+        cmd.issued_ns = monotonic_ns();
+        cmd
+    }
+
+    /// Sends `cmd` on the open connection. `Ok(false)`: not connected.
+    fn send_now(&mut self, cmd: &Command) -> Result<bool, CommandError> {
+        let Some(conn) = &mut self.conn else { return Ok(false) };
+        match conn.socket.send(cmd) {
+            Ok(true) => {
+                conn.outstanding.push(cmd.request_id);
+                Ok(true)
+            }
+            // exod's queue for us is full: as if not sent yet, try again later.
+            Ok(false) => Ok(false),
+            Err(_) => {
+                self.lost_connection();
+                Ok(false)
+            }
+        }
+    }
+
+    fn lost_connection(&mut self) {
+        if let Some(conn) = self.conn.take() {
+            for id in conn.outstanding {
+                self.keep_reply(id, Err(()));
+            }
+        }
+    }
+
+    /// Reads everything exod has sent, without waiting.
+    fn drain(&mut self) -> Result<(), CommandError> {
+        loop {
+            let received = match &self.conn {
+                Some(c) => c.socket.recv(&mut self.buf[..]),
+                None => return Ok(()),
+            };
+            match received {
+                Ok(Received::Packet(n)) => match FromExod::decode(&self.buf[..n.min(self.buf.len())]) {
+                    Some(FromExod::Reply(r)) if r.request_id == 0 && r.reason_code() == Ok(ReasonCode::Busy) => {
+                        // Not an answer to a command of ours: exod refuses the connection.
+                        self.refused = Some(r.reason_text_lossy().into_owned());
+                    }
+                    Some(FromExod::Reply(r)) => {
+                        if let Some(c) = &mut self.conn {
+                            c.outstanding.retain(|&id| id != r.request_id);
+                        }
+                        self.keep_reply(r.request_id, Ok(r));
+                    }
+                    Some(FromExod::State(s)) => self.queue(Watched::State(Box::new(s))),
+                    Some(FromExod::Event(e)) => self.queue(Watched::Event(e)),
+                    None => {}
+                },
+                Ok(Received::Nothing) => return Ok(()),
+                Ok(Received::Closed) | Err(_) => {
+                    self.lost_connection();
+                    return match self.refused.take() {
+                        Some(why) => Err(CommandError::Refused(why)),
+                        None => Ok(()),
+                    };
+                }
+            }
+        }
+    }
+
+    /// Stamps `cmd` with a fresh request id, this sender's origin and the time of issue, and sends
+    /// it (connecting first if needed). Returns at once; poll the result.
+    pub fn start(&mut self, cmd: Command) -> Result<InFlight, CommandError> {
+        let cmd = self.stamp(cmd);
+        let mut inflight = InFlight { cmd, started: Instant::now(), sent: false };
+        if self.connect()? {
+            inflight.sent = self.send_now(&inflight.cmd)?;
+        }
         Ok(inflight)
     }
 
-    /// Polls `inflight` (see [`InFlight::poll`]).
-    pub fn poll(&self, inflight: &mut InFlight) -> Result<Option<CommandReply>, CommandError> {
-        inflight.poll(&self.client)
+    /// Returns the reply of `inflight` if it arrived. A command not sent yet (no exod listened)
+    /// is sent again, freshly stamped, once [`RESEND_INTERVAL`] has passed. Never blocks.
+    pub fn poll(&mut self, inflight: &mut InFlight) -> Result<Option<CommandReply>, CommandError> {
+        self.drain()?;
+        let id = inflight.cmd.request_id;
+        if let Some(i) = self.replies.iter().position(|(r, _)| *r == id) {
+            return match self.replies.swap_remove(i).1 {
+                Ok(reply) => Ok(Some(reply)),
+                Err(()) => Err(CommandError::Closed),
+            };
+        }
+        if !inflight.sent && self.last_connect.is_none_or(|t| t.elapsed() >= RESEND_INTERVAL) && self.connect()? {
+            inflight.cmd.issued_ns = monotonic_ns();
+            inflight.sent = self.send_now(&inflight.cmd)?;
+        }
+        Ok(None)
     }
 
-    /// Sends `cmd` and waits up to `timeout` for its reply, polling every 0.5 ms.
+    /// Sends `cmd` and waits up to `timeout` for its reply.
     pub fn send_and_wait(&mut self, cmd: Command, timeout: Duration) -> Result<CommandReply, CommandError> {
         let mut inflight = self.start(cmd)?;
         loop {
@@ -105,36 +334,93 @@ impl CommandSender {
                 return Ok(reply);
             }
             if inflight.elapsed() >= timeout {
-                return Err(inflight.timeout_error(timeout));
+                return Err(self.timeout_error(&inflight, timeout));
             }
-            std::thread::sleep(Duration::from_micros(500));
+            self.wait(Duration::from_millis(5));
         }
     }
-}
 
-/// A command on its way: the pending request and what is needed to send it again.
-pub struct InFlight {
-    cmd: Command,
-    pending: Option<PendingReply>,
-    started: Instant,
-    last_send: Instant,
-    reached: bool,
-}
-
-impl InFlight {
-    fn send(&mut self, client: &CommandClient) -> Result<(), CommandError> {
-        self.pending = None; // frees its request slot first
-                             // Stamped at each send: only a send that reached no server is ever repeated.
-        self.cmd.issued_ns = monotonic_ns();
-        let pending = client.send_copy(self.cmd).map_err(|e| CommandError::Send(format!("{e:?}")))?;
-        self.last_send = Instant::now();
-        if pending.number_of_server_connections() > 0 {
-            self.reached = true;
+    /// The error to report when giving up on `inflight` after `timeout`.
+    pub fn timeout_error(&self, inflight: &InFlight, timeout: Duration) -> CommandError {
+        if inflight.sent {
+            CommandError::Timeout(timeout)
+        } else {
+            CommandError::NoServer { socket: self.socket_text(), timeout }
         }
-        self.pending = Some(pending);
+    }
+
+    /// Waits until exod sent something or `timeout` passed (a sleep while not connected).
+    pub fn wait(&self, timeout: Duration) {
+        match &self.conn {
+            Some(c) => {
+                let _ = c.socket.wait_readable(timeout);
+            }
+            None => std::thread::sleep(timeout.min(RESEND_INTERVAL)),
+        }
+    }
+
+    /// Subscribes this connection to exod's state (every
+    /// [`WATCH_PERIOD_MS`](exo_ipc_types::control::WATCH_PERIOD_MS)) and events; after a
+    /// reconnection it watches again by itself. Read them with [`CommandSender::next_packet`].
+    pub fn watch(&mut self) -> Result<(), CommandError> {
+        self.watch_wanted = true;
+        if self.conn.is_some() {
+            let cmd = self.stamp(Command::new(CommandKind::Watch));
+            self.send_now(&cmd)?;
+        } else {
+            self.connect()?;
+        }
         Ok(())
     }
 
+    /// The next state sample or event exod streamed, if any (never blocks; connects when not
+    /// connected, at most every [`RESEND_INTERVAL`]).
+    pub fn next_packet(&mut self) -> Result<Option<Watched>, CommandError> {
+        if self.conn.is_none() && self.last_connect.is_none_or(|t| t.elapsed() >= RESEND_INTERVAL) {
+            self.connect()?;
+        }
+        self.drain()?;
+        Ok(self.stream.pop_front())
+    }
+
+    /// Replies nobody asks for (a watch's, a command the caller gave up on) must not pile up.
+    fn keep_reply(&mut self, id: u64, reply: Result<CommandReply, ()>) {
+        if self.replies.len() >= MAX_KEPT_REPLIES {
+            let _ = self.replies.remove(0);
+        }
+        self.replies.push((id, reply));
+    }
+
+    fn queue(&mut self, w: Watched) {
+        if self.stream.len() >= STREAM_QUEUE {
+            self.stream.pop_front();
+        }
+        self.stream.push_back(w);
+    }
+
+    /// Whether a connection to exod is open.
+    pub fn is_connected(&self) -> bool {
+        self.conn.is_some()
+    }
+}
+
+/// What a watching connection receives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Watched {
+    /// A state sample (boxed: 1 KB).
+    State(Box<StateSample>),
+    /// An event.
+    Event(Event),
+}
+
+/// A command on its way.
+pub struct InFlight {
+    cmd: Command,
+    started: Instant,
+    sent: bool,
+}
+
+impl InFlight {
     /// The command as sent (with its request id, origin and time of issue).
     pub fn command(&self) -> &Command {
         &self.cmd
@@ -145,38 +431,13 @@ impl InFlight {
         self.cmd.request_id
     }
 
-    /// Time since the first send.
+    /// Time since the first attempt.
     pub fn elapsed(&self) -> Duration {
         self.started.elapsed()
     }
 
-    /// Whether any send reached a connected server.
+    /// Whether it was sent to a listening exod.
     pub fn reached_server(&self) -> bool {
-        self.reached
-    }
-
-    /// The error to report when giving up after `timeout`.
-    pub fn timeout_error(&self, timeout: Duration) -> CommandError {
-        if self.reached {
-            CommandError::Timeout(timeout)
-        } else {
-            CommandError::NoServer(timeout)
-        }
-    }
-
-    /// Returns the reply if it arrived; re-sends the request if it has not reached a server yet
-    /// and [`RESEND_INTERVAL`] has passed. Never blocks.
-    pub fn poll(&mut self, client: &CommandClient) -> Result<Option<CommandReply>, CommandError> {
-        if let Some(pending) = &self.pending {
-            while let Some(reply) = pending.receive().map_err(|e| CommandError::Receive(format!("{e:?}")))? {
-                if reply.request_id == self.cmd.request_id {
-                    return Ok(Some(*reply));
-                }
-            }
-        }
-        if !self.reached && self.last_send.elapsed() >= RESEND_INTERVAL {
-            self.send(client)?;
-        }
-        Ok(None)
+        self.sent
     }
 }

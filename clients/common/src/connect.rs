@@ -1,5 +1,9 @@
 //! One iceoryx2 node per client and the ports it needs, always through
-//! [`exo_ipc_types::bus`].
+//! [`exo_ipc_types::bus`], in the exod's [`Domain`] (its runtime directory's iceoryx2 root).
+//! Only processes of the domain's owner (user exo) may open it: [`Bus::new`] refuses any other
+//! user, root included, up front with one line naming the user to run as (the files another
+//! user created there could not be used by exod). Commands and the watched state do not need
+//! iceoryx2: see [`crate::command`].
 //!
 //! Opening a port never needs exod: `bus` opens *or creates* each service with the daemon's
 //! QoS, and iceoryx2 connects the ports of a (re)started exod to existing clients by itself.
@@ -9,7 +13,21 @@
 
 use std::time::{Duration, Instant};
 
+use std::path::PathBuf;
+
 use exo_ipc_types::bus::{self, BusError, BusNode, Namespace};
+use exo_ipc_types::domain::{Domain, DomainError};
+
+/// Why a client could not open the iceoryx2 domain.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    /// The runtime directory is missing or belongs to another user.
+    #[error(transparent)]
+    Domain(#[from] DomainError),
+    /// iceoryx2 failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
 
 /// A client's iceoryx2 node and the namespace (service-name prefix) it talks in.
 pub struct Bus {
@@ -18,9 +36,11 @@ pub struct Bus {
 }
 
 impl Bus {
-    /// Creates a node called `node_name` (e.g. `"exo-logger"`) for the services under `ns`.
-    pub fn new(node_name: &str, ns: Namespace) -> Result<Bus, BusError> {
-        Ok(Bus { node: bus::create_node(node_name)?, ns })
+    /// Creates a node called `node_name` (e.g. `"exo-logger"`) in `domain`, after checking that
+    /// this process's user owns the domain.
+    pub fn new(node_name: &str, domain: &Domain) -> Result<Bus, ConnectError> {
+        domain.check_iceoryx2_access()?;
+        Ok(Bus { node: bus::create_node(node_name, domain)?, ns: domain.ns().clone() })
     }
 
     /// The iceoryx2 node.
@@ -43,11 +63,6 @@ impl Bus {
         bus::open_events_subscriber(&self.node, &self.ns, buffer)
     }
 
-    /// A client of `{ns}/command`.
-    pub fn command_client(&self) -> Result<bus::CommandClient, BusError> {
-        bus::open_command_client(&self.node, &self.ns)
-    }
-
     /// The publisher of `{ns}/supervisor-heartbeat`.
     pub fn heartbeat_publisher(&self) -> Result<bus::HeartbeatPublisher, BusError> {
         bus::open_heartbeat_publisher(&self.node, &self.ns)
@@ -57,6 +72,15 @@ impl Bus {
 /// Parses a `--prefix` argument into a [`Namespace`] (for clap's `value_parser`).
 pub fn parse_prefix(s: &str) -> Result<Namespace, String> {
     Namespace::new(s).map_err(|e| e.to_string())
+}
+
+/// The domain of a client's `--runtime-dir` (if given) and `--prefix`: the runtime directory
+/// given, else [`exo_ipc_types::domain::default_runtime_dir`].
+pub fn domain(runtime_dir: Option<PathBuf>, ns: Namespace) -> Result<Domain, DomainError> {
+    match runtime_dir {
+        Some(dir) => Domain::new(dir, ns),
+        None => Domain::system(ns),
+    }
 }
 
 /// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, else to `Error`: its warnings (e.g. "No
@@ -69,12 +93,12 @@ pub fn quiet_iceoryx2_logs() {
 /// Calls `attempt` until it succeeds or `give_up()` returns true, sleeping `interval` between
 /// attempts and logging failures to stderr as `"{who}: {what}: {error}, retrying"` (the first
 /// one, then every 30 s). Returns `None` if it gave up.
-pub fn retry<T>(
+pub fn retry<T, E: std::fmt::Display>(
     who: &str,
     what: &str,
     interval: Duration,
     give_up: &dyn Fn() -> bool,
-    mut attempt: impl FnMut() -> Result<T, BusError>,
+    mut attempt: impl FnMut() -> Result<T, E>,
 ) -> Option<T> {
     let mut last_log: Option<Instant> = None;
     let mut failures = 0u64;
@@ -98,24 +122,6 @@ pub fn retry<T>(
             }
         }
         std::thread::sleep(interval);
-    }
-}
-
-/// Whether this process runs as root (the owner of `/proc/self`). The exo clients must run as
-/// the user `exo` on a rig: files root creates under `/tmp/iceoryx2` are unusable for exod
-/// (see docs/deploy.md).
-pub fn running_as_root() -> bool {
-    use std::os::unix::fs::MetadataExt;
-    std::fs::metadata("/proc/self").map(|m| m.uid() == 0).unwrap_or(false)
-}
-
-/// Prints a warning to stderr when running as root against the production namespace.
-pub fn warn_if_root(who: &str, ns: &Namespace) {
-    if ns.prefix() == exo_ipc_types::DEFAULT_PREFIX && running_as_root() {
-        eprintln!(
-            "{who}: warning: running as root; iceoryx2 files created now are root-owned and exod \
-             (user exo) cannot use them. Run as exo: sudo -u exo {who} ..."
-        );
     }
 }
 
@@ -148,7 +154,7 @@ mod tests {
         assert_eq!(calls.get(), 3);
 
         let got: Option<()> =
-            retry("t", "open", Duration::from_millis(1), &|| true, || Err(BusError::NodeList("x".into())));
+            retry("t", "open", Duration::from_millis(1), &|| true, || Err::<(), _>(BusError::NodeList("x".into())));
         assert_eq!(got, None);
     }
 }

@@ -1,8 +1,10 @@
 //! A fake exod for the clients' tests (feature `fake-daemon`; never in a shipped binary).
 //!
 //! [`FakeDaemon::spawn`] starts a thread that owns an iceoryx2 node in the given (isolated)
-//! namespace and, like exod, publishes a [`StateSample`] every period (default 1 ms, absolute
-//! deadlines), publishes [`Event`]s, serves `command` and drains the supervisor heartbeat. The
+//! domain and, like exod, holds the prefix lock (with a session id stamped into every sample
+//! and event), publishes a [`StateSample`] every period (default 1 ms, absolute deadlines),
+//! publishes [`Event`]s, serves the command socket (commands, and the watched stream) and drains
+//! the supervisor heartbeat. The
 //! test drives it: pause/resume publishing, simulate an exod restart (new node, sequence back
 //! to 1, a `daemon_started` event), alter samples with a mutator, and inspect the commands and
 //! heartbeats it received.
@@ -20,7 +22,9 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::bus;
+use exo_ipc_types::control::Server;
+use exo_ipc_types::domain::{new_session_id, Domain, Holder};
 use exo_ipc_types::{
     Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, ReasonCode, StateSample,
     SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
@@ -71,6 +75,8 @@ struct Shared {
     last_sequence: AtomicU64,
     sessions: AtomicU64,
     commands: Mutex<Vec<Command>>,
+    senders: Mutex<Vec<u32>>,
+    session: AtomicU64,
     heartbeats: Mutex<Vec<SupervisorHeartbeat>>,
     mutator: Mutex<Option<Mutator>>,
     error: Mutex<Option<String>>,
@@ -84,29 +90,29 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 pub struct FakeDaemon {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
-    ns: Namespace,
+    domain: Domain,
 }
 
 impl FakeDaemon {
-    /// Starts the fake daemon in `ns` and waits until its ports exist. Panics (this is test
+    /// Starts the fake daemon in `domain` and waits until its ports exist. Panics (this is test
     /// code) if they cannot be created within 10 s.
-    pub fn spawn(ns: &Namespace, options: FakeOptions) -> FakeDaemon {
+    pub fn spawn(domain: &Domain, options: FakeOptions) -> FakeDaemon {
         let shared = Arc::new(Shared::default());
         shared.publishing.store(options.publishing, Ordering::SeqCst);
         let thread = {
             let shared = Arc::clone(&shared);
-            let ns = ns.clone();
+            let domain = domain.clone();
             std::thread::Builder::new()
                 .name("fake-exod".into())
                 .spawn(move || {
-                    if let Err(e) = run(&ns, &options, &shared) {
+                    if let Err(e) = run(&domain, &options, &shared) {
                         *lock(&shared.error) = Some(e);
                         shared.ready.store(true, Ordering::SeqCst);
                     }
                 })
                 .expect("spawn fake exod")
         };
-        let daemon = FakeDaemon { shared, thread: Some(thread), ns: ns.clone() };
+        let daemon = FakeDaemon { shared, thread: Some(thread), domain: domain.clone() };
         let start = Instant::now();
         while !daemon.shared.ready.load(Ordering::SeqCst) {
             assert!(start.elapsed() < Duration::from_secs(10), "fake exod did not come up");
@@ -118,9 +124,14 @@ impl FakeDaemon {
         daemon
     }
 
-    /// The namespace it runs in.
-    pub fn namespace(&self) -> &Namespace {
-        &self.ns
+    /// The domain it runs in.
+    pub fn domain(&self) -> &Domain {
+        &self.domain
+    }
+
+    /// The session id of the current session (in its lock and every sample and event).
+    pub fn session(&self) -> u64 {
+        self.shared.session.load(Ordering::SeqCst)
     }
 
     /// Stops publishing state (the command server keeps running): a hung control loop.
@@ -167,9 +178,15 @@ impl FakeDaemon {
         self.shared.sessions.load(Ordering::SeqCst)
     }
 
-    /// Every command received so far, in order.
+    /// Every command received so far, in order (`watch` included).
     pub fn commands(&self) -> Vec<Command> {
         lock(&self.shared.commands).clone()
+    }
+
+    /// The uid of the sender of each command in [`FakeDaemon::commands`], as the kernel
+    /// reported it.
+    pub fn command_senders(&self) -> Vec<u32> {
+        lock(&self.shared.senders).clone()
     }
 
     /// Every heartbeat received so far, in order.
@@ -214,11 +231,13 @@ impl Drop for FakeDaemon {
 struct Model {
     sample: StateSample,
     event_sequence: u64,
+    session: u64,
 }
 
 impl Model {
-    fn new(options: &FakeOptions) -> Model {
+    fn new(options: &FakeOptions, session: u64) -> Model {
         let mut sample = StateSample::new();
+        sample.session = session;
         sample.joint_count = options.joint_count.clamp(1, MAX_JOINTS as u8);
         sample.set_mode(options.initial_mode);
         sample.set_no_rt(true);
@@ -230,7 +249,7 @@ impl Model {
                 JointMode::Disabled
             });
         }
-        Model { sample, event_sequence: 0 }
+        Model { sample, event_sequence: 0, session }
     }
 
     /// The sample of control cycle `cycle`: a slow sine around 20° like the paper's knee
@@ -283,6 +302,7 @@ impl Model {
         self.event_sequence += 1;
         let mut e = Event::new(kind);
         e.sequence = self.event_sequence;
+        e.session = self.session;
         e.monotonic_ns = monotonic_ns();
         e.joint = joint;
         e.code = code;
@@ -407,6 +427,7 @@ impl Model {
                 }
                 CommandReply::accept(id)
             }
+            CommandKind::Watch => CommandReply::accept(id),
             CommandKind::ResetFault => {
                 self.sample.fault_bits = 0;
                 if self.sample.mode == DaemonMode::Fault.to_raw() {
@@ -419,14 +440,19 @@ impl Model {
     }
 }
 
-/// One session: node + ports, until stop or restart is requested.
-fn session(ns: &Namespace, options: &FakeOptions, shared: &Shared) -> Result<bool, String> {
-    let node = bus::create_node("fake-exod").map_err(|e| e.to_string())?;
+/// One session: the prefix lock, node, ports and command socket, until stop or restart is
+/// requested.
+fn session(domain: &Domain, options: &FakeOptions, shared: &Shared) -> Result<bool, String> {
+    let session_id = new_session_id();
+    let _lock = domain.lock_prefix(&Holder::this_process(session_id)).map_err(|e| e.to_string())?;
+    shared.session.store(session_id, Ordering::SeqCst);
+    let ns = domain.ns();
+    let node = bus::create_node("fake-exod", domain).map_err(|e| e.to_string())?;
     let state = bus::open_state_publisher(&node, ns).map_err(|e| e.to_string())?;
     let events = bus::open_events_publisher(&node, ns).map_err(|e| e.to_string())?;
-    let server = bus::open_command_server(&node, ns).map_err(|e| e.to_string())?;
+    let mut server = Server::bind(&domain.socket_path()).map_err(|e| e.to_string())?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, ns).map_err(|e| e.to_string())?;
-    let mut model = Model::new(options);
+    let mut model = Model::new(options, session_id);
     let started = model.event(EventKind::DaemonStarted, NO_JOINT, PROTOCOL_VERSION, (0.0, 0.0), "exod", "fake exod");
     let _ = events.send_copy(started);
     shared.sessions.fetch_add(1, Ordering::SeqCst);
@@ -469,11 +495,12 @@ fn session(ns: &Namespace, options: &FakeOptions, shared: &Shared) -> Result<boo
                 shared.published.fetch_add(1, Ordering::SeqCst);
                 shared.last_sequence.store(sample.sequence, Ordering::SeqCst);
             }
+            server.publish_state(&sample);
         }
 
-        while let Ok(Some(request)) = server.receive() {
-            let cmd: Command = *request;
+        server.poll(|server, conn, cmd| {
             lock(&shared.commands).push(cmd);
+            lock(&shared.senders).push(server.peer(conn).map_or(u32::MAX, |p| p.uid));
             let reply = model.handle(&cmd, &mut pending_events);
             if !reply.is_accepted() {
                 let code = u32::from(reply.reason_code);
@@ -487,12 +514,16 @@ fn session(ns: &Namespace, options: &FakeOptions, shared: &Shared) -> Result<boo
                 );
                 pending_events.push(e);
             }
-            if options.answer_commands {
-                let _ = request.send_copy(reply);
+            if cmd.kind() == Ok(CommandKind::Watch) {
+                server.watch(conn);
             }
-        }
+            if options.answer_commands {
+                server.reply(conn, &reply);
+            }
+        });
         for e in pending_events.drain(..) {
             let _ = events.send_copy(e);
+            server.publish_event(&e);
         }
 
         while let Ok(Some(hb)) = heartbeat.receive() {
@@ -504,7 +535,8 @@ fn session(ns: &Namespace, options: &FakeOptions, shared: &Shared) -> Result<boo
     }
 }
 
-fn run(ns: &Namespace, options: &FakeOptions, shared: &Shared) -> Result<(), String> {
-    while session(ns, options, shared)? {}
+fn run(domain: &Domain, options: &FakeOptions, shared: &Shared) -> Result<(), String> {
+    domain.prepare().map_err(|e| e.to_string())?;
+    while session(domain, options, shared)? {}
     Ok(())
 }

@@ -187,6 +187,8 @@ impl From<&JointState> for JointJson {
 pub struct StateJson {
     pub protocol_version: u32,
     pub sequence: u64,
+    /// The publishing exod's session id, 16 hex digits.
+    pub session: String,
     /// exod's CLOCK_MONOTONIC time of the cycle, ns.
     pub monotonic_ns: u64,
     pub cycle: u64,
@@ -202,6 +204,7 @@ impl From<&StateSample> for StateJson {
         StateJson {
             protocol_version: s.protocol_version,
             sequence: s.sequence,
+            session: session_hex(s.session),
             monotonic_ns: s.monotonic_ns,
             cycle: s.cycle,
             mode: mode_name(s.mode),
@@ -219,6 +222,8 @@ impl From<&StateSample> for StateJson {
 pub struct EventJson {
     pub protocol_version: u32,
     pub sequence: u64,
+    /// The publishing exod's session id, 16 hex digits.
+    pub session: String,
     pub monotonic_ns: u64,
     pub kind: String,
     /// `null` for events that concern no joint.
@@ -227,7 +232,16 @@ pub struct EventJson {
     pub old_value: Num,
     pub new_value: Num,
     pub origin: String,
+    /// The role the causing command was accepted under (`exod` for what exod did itself).
+    pub role: String,
+    /// The uid of the causing command's sender, from the kernel (exod's own for `exod`).
+    pub sender_uid: u32,
     pub reason: String,
+}
+
+/// A session id as written in JSON: 16 hex digits (JSON numbers lose bits above 2^53).
+pub fn session_hex(session: u64) -> String {
+    format!("{session:016x}")
 }
 
 impl From<&Event> for EventJson {
@@ -235,6 +249,7 @@ impl From<&Event> for EventJson {
         EventJson {
             protocol_version: e.protocol_version,
             sequence: e.sequence,
+            session: session_hex(e.session),
             monotonic_ns: e.monotonic_ns,
             kind: event_kind_name(e.kind),
             joint: e.joint(),
@@ -242,6 +257,8 @@ impl From<&Event> for EventJson {
             old_value: e.old_value.into(),
             new_value: e.new_value.into(),
             origin: e.origin_lossy().into_owned(),
+            role: e.role().map_or_else(|_| format!("unknown({})", e.role), |r| r.name().to_owned()),
+            sender_uid: e.sender_uid,
             reason: e.reason_lossy().into_owned(),
         }
     }
@@ -259,6 +276,9 @@ pub enum GapKind {
     /// No sample for more than the discontinuity timeout (exod stopped, hung or restarting);
     /// `lost` is 0, `silent_ms` says how long.
     Discontinuity,
+    /// `lost` samples arrived whose session is not the one of the exod holding the prefix lock
+    /// (a forged or stray publisher): rejected, not in `exo/state`.
+    Foreign,
 }
 
 /// A record on [`GAPS_TOPIC`].
@@ -299,12 +319,13 @@ pub fn state_schema() -> Value {
     json!({
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": STATE_SCHEMA_NAME,
-        "description": "One exod control cycle (exo_ipc_types::StateSample v1). SI units: rad, rad/s, N·m, ns. Non-finite numbers are the strings NaN, inf, -inf.",
+        "description": "One exod control cycle (exo_ipc_types::StateSample v3). SI units: rad, rad/s, N·m, ns. Non-finite numbers are the strings NaN, inf, -inf.",
         "type": "object",
         "$defs": {"num": num_schema(), "percentiles": percentiles_schema()},
         "properties": {
             "protocol_version": {"type": "integer"},
             "sequence": {"type": "integer", "description": "+1 per published sample; restarts at 1 with exod"},
+            "session": {"type": "string", "description": "the publishing exod's session id (16 hex digits, new at every start)"},
             "monotonic_ns": {"type": "integer", "description": "exod CLOCK_MONOTONIC at the cycle's scheduled start"},
             "cycle": {"type": "integer"},
             "mode": {"type": "string", "description": "disabled | enabled | stopping | fault | unknown(N)"},
@@ -354,8 +375,8 @@ pub fn state_schema() -> Value {
                 }
             }
         },
-        "required": ["protocol_version", "sequence", "monotonic_ns", "cycle", "mode", "no_rt", "fault_bits",
-                     "timing", "joints"]
+        "required": ["protocol_version", "sequence", "session", "monotonic_ns", "cycle", "mode", "no_rt",
+                     "fault_bits", "timing", "joints"]
     })
 }
 
@@ -364,23 +385,26 @@ pub fn event_schema() -> Value {
     json!({
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": EVENT_SCHEMA_NAME,
-        "description": "Something that happened in exod (exo_ipc_types::Event v1).",
+        "description": "Something that happened in exod (exo_ipc_types::Event v3).",
         "type": "object",
         "$defs": {"num": num_schema()},
         "properties": {
             "protocol_version": {"type": "integer"},
             "sequence": {"type": "integer"},
+            "session": {"type": "string", "description": "the publishing exod's session id (16 hex digits)"},
             "monotonic_ns": {"type": "integer"},
             "kind": {"type": "string", "description": "mode_changed | fault_raised | fault_cleared | parameter_changed | controller_changed | command_rejected | daemon_started | unknown(N)"},
             "joint": {"type": ["integer", "null"]},
             "code": {"type": "integer", "description": "fault code, GainId, ReasonCode, ... by kind"},
             "old_value": {"$ref": "#/$defs/num"},
             "new_value": {"$ref": "#/$defs/num"},
-            "origin": {"type": "string"},
+            "origin": {"type": "string", "description": "the sender's own label"},
+            "role": {"type": "string", "description": "exod | anyone | read | operator | engineer | supervisor: the role the causing command was accepted under"},
+            "sender_uid": {"type": "integer", "description": "uid of the causing command's sender (kernel-reported; exod's own for role exod)"},
             "reason": {"type": "string"}
         },
-        "required": ["protocol_version", "sequence", "monotonic_ns", "kind", "joint", "code", "old_value",
-                     "new_value", "origin", "reason"]
+        "required": ["protocol_version", "sequence", "session", "monotonic_ns", "kind", "joint", "code", "old_value",
+                     "new_value", "origin", "role", "sender_uid", "reason"]
     })
 }
 
@@ -392,7 +416,7 @@ pub fn gap_schema() -> Value {
         "description": "Written by exo-logger where the state stream is not contiguous.",
         "type": "object",
         "properties": {
-            "kind": {"enum": ["gap", "restart", "discontinuity"]},
+            "kind": {"enum": ["gap", "restart", "discontinuity", "foreign"]},
             "after_sequence": {"type": "integer", "description": "last sequence before it, 0 if none"},
             "lost": {"type": "integer", "description": "samples known to be lost"},
             "next_sequence": {"type": ["integer", "null"]},

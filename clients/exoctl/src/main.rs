@@ -5,13 +5,15 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::{Parser, Subcommand};
-use exo_client_common::command::CommandSender;
-use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root, Bus};
+use exo_client_common::command::{CommandError, CommandSender, Watched};
+use exo_client_common::connect::{domain, parse_prefix};
 use exo_client_common::format::reply_text;
 use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
 use exoctl::args::{check_gains, parse_gain, parse_joint, parse_timeout};
 use exoctl::status;
+use std::path::PathBuf;
 
 const EXIT_REJECTED: u8 = 1;
 const EXIT_USAGE: u8 = 2;
@@ -23,12 +25,19 @@ const EXIT_IPC: u8 = 4;
     name = "exoctl",
     version,
     about = "Status and control of exod.",
-    after_help = "Exit status: 0 accepted, 1 rejected, 2 bad arguments (nothing sent), 3 exod is not running, 4 iceoryx2 error."
+    after_help = "Exit status: 0 accepted, 1 rejected (the reason names it, e.g. not_authorized and the role needed), \
+2 bad arguments (nothing sent), 3 exod is not running, 4 exod cannot be reached (permission, socket error).\n\
+exoctl talks to exod over its command socket only: it works as any member of the socket's group (exo) and \
+as root; exod decides what the user may do from the kernel's word on who it is."
 )]
 struct Cli {
     /// Service-name prefix of the exod to talk to.
     #[arg(long, global = true, default_value = "exo", value_parser = parse_prefix)]
     prefix: Namespace,
+    /// exod's runtime directory (default: $EXO_RUNTIME_DIR, else /run/exo if it exists, else
+    /// $XDG_RUNTIME_DIR/exo).
+    #[arg(long, global = true, value_name = "DIR")]
+    runtime_dir: Option<PathBuf>,
     /// How long to wait for exod's reply (or state): 2, 1.5s, 500ms.
     #[arg(long, global = true, default_value = "2s", value_parser = parse_timeout)]
     timeout: Duration,
@@ -131,7 +140,7 @@ fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // Everything is checked before the bus is touched.
+    // Everything is checked before exod is contacted.
     let command = match build(&cli.command) {
         Ok(c) => c,
         Err(e) => {
@@ -139,34 +148,36 @@ fn main() -> ExitCode {
             return ExitCode::from(EXIT_USAGE);
         }
     };
-    quiet_iceoryx2_logs();
-    warn_if_root("exoctl", &cli.prefix);
-    let bus = match Bus::new("exoctl", cli.prefix.clone()) {
-        Ok(b) => b,
+    let domain = match domain(cli.runtime_dir.clone(), cli.prefix.clone()) {
+        Ok(d) => d,
         Err(e) => {
             eprintln!("exoctl: {e}");
             return ExitCode::from(EXIT_IPC);
         }
     };
+    let mut sender = CommandSender::new(&domain, &origin());
     match (&cli.command, command) {
-        (Cmd::Status { json }, _) => status_cmd(&bus, *json, cli.timeout),
-        (_, Some(cmd)) => command_cmd(&bus, cmd, cli.timeout),
+        (Cmd::Status { json }, _) => status_cmd(&mut sender, &domain, *json, cli.timeout),
+        (_, Some(cmd)) => command_cmd(&mut sender, cmd, cli.timeout),
         (_, None) => ExitCode::from(EXIT_USAGE),
     }
 }
 
-fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
-    let sub = match bus.state_subscriber(4) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("exoctl: {e}");
-            return ExitCode::from(EXIT_IPC);
-        }
-    };
+fn failure(e: &CommandError) -> ExitCode {
+    eprintln!("exoctl: {e}");
+    ExitCode::from(if e.is_not_running() { EXIT_NOT_RUNNING } else { EXIT_IPC })
+}
+
+/// One state sample, watched over the command socket (no iceoryx2: works for every user who
+/// may read, root included).
+fn status_cmd(sender: &mut CommandSender, domain: &Domain, json: bool, timeout: Duration) -> ExitCode {
     let start = Instant::now();
+    if let Err(e) = sender.watch() {
+        return failure(&e);
+    }
     loop {
-        match sub.receive() {
-            Ok(Some(sample)) => {
+        match sender.next_packet() {
+            Ok(Some(Watched::State(sample))) => {
                 if json {
                     println!("{}", status::json(&sample));
                 } else {
@@ -174,32 +185,35 @@ fn status_cmd(bus: &Bus, json: bool, timeout: Duration) -> ExitCode {
                 }
                 return ExitCode::SUCCESS;
             }
-            Ok(None) => {}
-            Err(e) => {
-                eprintln!("exoctl: receiving state: {e:?}");
-                return ExitCode::from(EXIT_IPC);
-            }
+            Ok(_) => {}
+            Err(e) => return failure(&e),
         }
         if start.elapsed() >= timeout {
-            eprintln!(
-                "exoctl: exod is not running (no state sample on {} within {:.1} s)",
-                bus.ns().full_name("state"),
-                timeout.as_secs_f64()
-            );
+            let e = if sender.is_connected() {
+                // Connected but nothing came: the watch was refused (not allowed to read) or
+                // exod's loop does not publish.
+                match sender.send_and_wait(Command::new(CommandKind::Watch), Duration::from_millis(500)) {
+                    Ok(reply) if !reply.is_accepted() => {
+                        println!("{}", reply_text(&reply));
+                        return ExitCode::from(EXIT_REJECTED);
+                    }
+                    _ => format!("exod is not publishing (no state sample within {:.1} s)", timeout.as_secs_f64()),
+                }
+            } else {
+                format!(
+                    "exod is not running (nothing listens on {} within {:.1} s)",
+                    domain.socket_path().display(),
+                    timeout.as_secs_f64()
+                )
+            };
+            eprintln!("exoctl: {e}");
             return ExitCode::from(EXIT_NOT_RUNNING);
         }
-        std::thread::sleep(Duration::from_millis(1));
+        sender.wait(Duration::from_millis(5));
     }
 }
 
-fn command_cmd(bus: &Bus, cmd: Command, timeout: Duration) -> ExitCode {
-    let mut sender = match CommandSender::new(bus, &origin()) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("exoctl: {e}");
-            return ExitCode::from(EXIT_IPC);
-        }
-    };
+fn command_cmd(sender: &mut CommandSender, cmd: Command, timeout: Duration) -> ExitCode {
     match sender.send_and_wait(cmd, timeout) {
         Ok(reply) => {
             println!("{}", reply_text(&reply));
@@ -209,14 +223,7 @@ fn command_cmd(bus: &Bus, cmd: Command, timeout: Duration) -> ExitCode {
                 ExitCode::from(EXIT_REJECTED)
             }
         }
-        Err(e) if e.is_not_running() => {
-            eprintln!("exoctl: {e}");
-            ExitCode::from(EXIT_NOT_RUNNING)
-        }
-        Err(e) => {
-            eprintln!("exoctl: {e}");
-            ExitCode::from(EXIT_IPC)
-        }
+        Err(e) => failure(&e),
     }
 }
 

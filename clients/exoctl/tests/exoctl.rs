@@ -1,15 +1,26 @@
 //! exoctl end to end: the real binary against the fake exod (or against nothing), each test in
-//! its own `Namespace::isolated` prefix.
+//! its own `Domain::isolated` (runtime directory and prefix).
 
 use std::process::{Command as Process, Output};
 use std::time::Duration;
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
-use exo_ipc_types::bus::Namespace;
-use exo_ipc_types::{CommandKind, Controller, DaemonMode, GainId};
+use exo_ipc_types::domain::Domain;
+use exo_ipc_types::{Command, CommandKind, Controller, DaemonMode, GainId};
 
-fn exoctl(ns: &Namespace, args: &[&str]) -> Output {
-    Process::new(env!("CARGO_BIN_EXE_exoctl")).args(["--prefix", ns.prefix()]).args(args).output().expect("run exoctl")
+fn exoctl(domain: &Domain, args: &[&str]) -> Output {
+    Process::new(env!("CARGO_BIN_EXE_exoctl"))
+        .args(["--prefix", domain.ns().prefix()])
+        .arg("--runtime-dir")
+        .arg(domain.runtime_dir())
+        .args(args)
+        .output()
+        .expect("run exoctl")
+}
+
+/// What the fake received, without the watches of `status`.
+fn commands(fake: &FakeDaemon) -> Vec<Command> {
+    fake.commands().into_iter().filter(|c| c.kind() != Ok(CommandKind::Watch)).collect()
 }
 
 fn text(b: &[u8]) -> String {
@@ -18,7 +29,7 @@ fn text(b: &[u8]) -> String {
 
 #[test]
 fn non_finite_or_garbage_gains_are_rejected_locally_with_status_2_before_sending() {
-    let ns = Namespace::isolated("ctl_nan");
+    let ns = Domain::isolated("ctl_nan");
     let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
     for (arg, needle) in [
         ("k1=nan", "not a finite number"),
@@ -39,12 +50,12 @@ fn non_finite_or_garbage_gains_are_rejected_locally_with_status_2_before_sending
     assert_eq!(out.status.code(), Some(2));
     // Give a stray request time to arrive: there must be none.
     std::thread::sleep(Duration::from_millis(200));
-    assert!(fake.commands().is_empty(), "nothing was sent: {:?}", fake.commands());
+    assert!(commands(&fake).is_empty(), "nothing was sent: {:?}", fake.commands());
 }
 
 #[test]
 fn accepted_commands_print_accepted_and_exit_0() {
-    let ns = Namespace::isolated("ctl_ok");
+    let ns = Domain::isolated("ctl_ok");
     let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
 
     let out = exoctl(&ns, &["enable"]);
@@ -62,7 +73,7 @@ fn accepted_commands_print_accepted_and_exit_0() {
         assert_eq!(out.status.code(), Some(0), "{args:?}: {}", text(&out.stderr));
     }
 
-    let cmds = fake.commands();
+    let cmds = commands(&fake);
     let kinds: Vec<_> = cmds.iter().map(|c| c.kind().unwrap()).collect();
     assert_eq!(
         kinds,
@@ -79,6 +90,9 @@ fn accepted_commands_print_accepted_and_exit_0() {
         "each command exactly once"
     );
     assert!(cmds.iter().all(|c| c.origin().starts_with("exoctl")));
+    // exod learns who sent each one from the kernel, whatever the origin text says.
+    let me = exo_ipc_types::domain::effective_uid();
+    assert!(fake.command_senders().iter().all(|&uid| uid == me), "{:?}", fake.command_senders());
     let gains = cmds[1].gains();
     assert_eq!((gains[0].id(), gains[0].value), (Ok(GainId::K1), 18.5));
     assert_eq!((gains[1].id(), gains[1].value), (Ok(GainId::SurfaceOmegaP), 96.0));
@@ -88,7 +102,7 @@ fn accepted_commands_print_accepted_and_exit_0() {
 
 #[test]
 fn rejected_commands_print_the_reason_and_exit_1() {
-    let ns = Namespace::isolated("ctl_rejected");
+    let ns = Domain::isolated("ctl_rejected");
     let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 1, ..FakeOptions::default() });
     // Joint 3 is a valid index for exoctl but not on this one-joint rig: exod says no.
     let out = exoctl(&ns, &["set-controller", "3", "smc"]);
@@ -96,18 +110,18 @@ fn rejected_commands_print_the_reason_and_exit_1() {
     assert_eq!(text(&out.stdout).trim(), "rejected: no joint 3 (bad_joint)");
 
     let fault = FakeDaemon::spawn(
-        &Namespace::isolated("ctl_fault"),
+        &Domain::isolated("ctl_fault"),
         FakeOptions { initial_mode: DaemonMode::Fault, ..FakeOptions::default() },
     );
-    let out = exoctl(fault.namespace(), &["enable"]);
+    let out = exoctl(fault.domain(), &["enable"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(text(&out.stdout).starts_with("rejected: reset the fault first (fault_active)"), "{}", text(&out.stdout));
-    assert_eq!(fake.commands().len(), 1);
+    assert_eq!(commands(&fake).len(), 1);
 }
 
 #[test]
 fn exit_3_when_exod_is_not_running_or_not_answering() {
-    let ns = Namespace::isolated("ctl_nothing");
+    let ns = Domain::isolated("ctl_nothing");
     let out = exoctl(&ns, &["--timeout", "300ms", "stop"]);
     assert_eq!(out.status.code(), Some(3));
     assert!(text(&out.stderr).contains("exod is not running"), "{}", text(&out.stderr));
@@ -116,17 +130,17 @@ fn exit_3_when_exod_is_not_running_or_not_answering() {
     assert_eq!(out.status.code(), Some(3));
     assert!(text(&out.stderr).contains("exod is not running"), "{}", text(&out.stderr));
 
-    let mute = Namespace::isolated("ctl_mute");
+    let mute = Domain::isolated("ctl_mute");
     let fake = FakeDaemon::spawn(&mute, FakeOptions { answer_commands: false, ..FakeOptions::default() });
     let out = exoctl(&mute, &["--timeout", "300ms", "enable"]);
     assert_eq!(out.status.code(), Some(3));
-    assert!(text(&out.stderr).contains("exod is not running or not answering"), "{}", text(&out.stderr));
-    assert_eq!(fake.commands().len(), 1, "the request reached the server exactly once");
+    assert!(text(&out.stderr).contains("exod is not answering"), "{}", text(&out.stderr));
+    assert_eq!(commands(&fake).len(), 1, "the request reached the server exactly once");
 }
 
 #[test]
 fn status_prints_text_or_a_json_object() {
-    let ns = Namespace::isolated("ctl_status");
+    let ns = Domain::isolated("ctl_status");
     let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     fake.set_mutator(|s| {
         s.joints[0].q = 30f64.to_radians();

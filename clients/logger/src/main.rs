@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
-use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs};
+use exo_client_common::connect::{domain, parse_prefix, quiet_iceoryx2_logs};
 use exo_ipc_types::bus::Namespace;
 use exo_logger::record::{self, RecordConfig};
 use exo_logger::{export, verify};
@@ -62,6 +62,10 @@ struct RecordArgs {
     /// Service-name prefix of the exod to record.
     #[arg(long, default_value = "exo", value_parser = parse_prefix)]
     prefix: Namespace,
+    /// exod's runtime directory (default: $EXO_RUNTIME_DIR, else /run/exo if it exists, else
+    /// $XDG_RUNTIME_DIR/exo).
+    #[arg(long, value_name = "DIR")]
+    runtime_dir: Option<PathBuf>,
     /// exod's configuration file to embed in each file's metadata (default: /etc/exo/exod.toml
     /// if it exists).
     #[arg(long, value_name = "FILE")]
@@ -110,7 +114,14 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    let mut cfg = RecordConfig::new(a.dir, a.prefix);
+    let domain = match domain(a.runtime_dir, a.prefix) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("exo-logger: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let mut cfg = RecordConfig::new(a.dir, domain);
     cfg.rotate_bytes = a.rotate_mb.map(|mb| mb * 1024 * 1024);
     cfg.rotate_after = a.rotate_s.map(Duration::from_secs);
     cfg.chunk_interval = Duration::from_millis(a.chunk_ms);
@@ -119,13 +130,14 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
         Ok(o) => {
             let s = o.stats;
             eprintln!(
-                "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} exod restarts, {} discontinuities in {} file(s)",
+                "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} exod restarts, {} discontinuities, {} foreign rejected in {} file(s)",
                 s.samples,
                 o.events,
                 s.gaps,
                 s.lost,
                 s.restarts,
                 s.discontinuities,
+                o.foreign,
                 o.files.len()
             );
             for f in &o.files {
@@ -133,7 +145,7 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
             }
             ExitCode::SUCCESS
         }
-        Err(e @ record::RecordError::Dir { .. }) => {
+        Err(e @ (record::RecordError::Dir { .. } | record::RecordError::Access(_))) => {
             eprintln!("exo-logger: {e}");
             ExitCode::from(2)
         }
@@ -149,7 +161,7 @@ fn verify_cmd(file: &std::path::Path) -> ExitCode {
         Ok(c) => {
             let r = verify::report(&c);
             print!("{}", verify::render(file, &c, &r));
-            if c.complete {
+            if c.complete && !r.has_foreign() {
                 ExitCode::SUCCESS
             } else {
                 ExitCode::from(1)

@@ -6,7 +6,9 @@
 //! discontinuity record after 1 s of silence, closes the current chunk every 100 ms and
 //! rotates files by size and age. The subscribers stay open across exod restarts: iceoryx2
 //! connects a restarted exod's publisher to them, and the sequence going back marks the new
-//! session. When `stop` is set (SIGTERM/SIGINT) it drains once more, then finishes the file.
+//! session. Only samples and events of the exod holding the prefix lock are recorded
+//! ([`SessionGate`]); others are counted in a `foreign` gap record. When `stop` is set
+//! (SIGTERM/SIGINT) it drains once more, then finishes the file.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -14,7 +16,10 @@ use std::time::{Duration, Instant};
 
 use exo_client_common::clock::{realtime_ns, utc_compact};
 use exo_client_common::connect::{retry, Bus};
-use exo_ipc_types::bus::{qos, Namespace};
+use exo_client_common::json::{GapJson, GapKind};
+use exo_client_common::session::{Admission, SessionGate};
+use exo_ipc_types::bus::qos;
+use exo_ipc_types::domain::{Domain, DomainError};
 
 use crate::file::{FileError, FileMeta, LogFile};
 use crate::tracker::{SequenceTracker, Stats};
@@ -28,8 +33,8 @@ pub struct RecordConfig {
     pub rotate_bytes: Option<u64>,
     /// Start a new file once the current one is this old.
     pub rotate_after: Option<Duration>,
-    /// The namespace to record.
-    pub ns: Namespace,
+    /// The domain (runtime directory and prefix) to record.
+    pub domain: Domain,
     /// Close a chunk at least this often (bounds what a SIGKILL loses).
     pub chunk_interval: Duration,
     /// Silence after which a discontinuity is recorded.
@@ -42,12 +47,12 @@ pub struct RecordConfig {
 
 impl RecordConfig {
     /// Defaults: no rotation, 100 ms chunks, 1 s discontinuity timeout.
-    pub fn new(dir: PathBuf, ns: Namespace) -> Self {
+    pub fn new(dir: PathBuf, domain: Domain) -> Self {
         RecordConfig {
             dir,
             rotate_bytes: None,
             rotate_after: None,
-            ns,
+            domain,
             chunk_interval: Duration::from_millis(100),
             discontinuity_after: Duration::from_secs(1),
             exod_config: None,
@@ -70,6 +75,9 @@ pub enum RecordError {
     /// Writing a file failed.
     #[error(transparent)]
     File(#[from] FileError),
+    /// This user may not open exod's iceoryx2 domain.
+    #[error(transparent)]
+    Access(DomainError),
 }
 
 /// What a recording produced.
@@ -81,6 +89,8 @@ pub struct Outcome {
     pub stats: Stats,
     /// Events written.
     pub events: u64,
+    /// Samples and events rejected as foreign (not from the exod holding the lock).
+    pub foreign: u64,
 }
 
 fn new_file_path(dir: &Path) -> PathBuf {
@@ -105,7 +115,12 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
     let retry_every = Duration::from_millis(500);
     let mut outcome = Outcome::default();
 
-    let Some(bus) = retry(who, "create iceoryx2 node", retry_every, &give_up, || Bus::new(who, cfg.ns.clone())) else {
+    let ns = cfg.domain.ns();
+    // The wrong user is refused at once, not retried: it would never work.
+    if let Err(e @ DomainError::WrongUser { .. }) = cfg.domain.check_iceoryx2_access() {
+        return Err(RecordError::Access(e));
+    }
+    let Some(bus) = retry(who, "create iceoryx2 node", retry_every, &give_up, || Bus::new(who, &cfg.domain)) else {
         return Ok(outcome);
     };
     let Some(states) = retry(who, "open state subscriber", retry_every, &give_up, || {
@@ -119,17 +134,15 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         return Ok(outcome);
     };
 
-    let mut meta = FileMeta { prefix: cfg.ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() };
+    let mut meta = FileMeta { prefix: ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() };
     let mut file = LogFile::create(&new_file_path(&cfg.dir), &meta)?;
     if cfg.verbose {
-        eprintln!(
-            "{who}: recording {}/state and {}/events to {}",
-            cfg.ns.prefix(),
-            cfg.ns.prefix(),
-            file.path().display()
-        );
+        eprintln!("{who}: recording {}/state and {}/events to {}", ns.prefix(), ns.prefix(), file.path().display());
     }
     let mut tracker = SequenceTracker::new();
+    let mut gate = SessionGate::new(&cfg.domain);
+    // Foreign samples since the last foreign record.
+    let mut foreign = 0u64;
     let mut last_publish_ns = 0u64;
     let mut last_error_log: Option<Instant> = None;
     let mut log_error = |what: &str, e: String| {
@@ -146,6 +159,26 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
             match states.receive() {
                 Ok(Some(sample)) => {
                     let rx = realtime_ns();
+                    match gate.admit(sample.session) {
+                        Admission::Foreign => {
+                            if foreign == 0 && cfg.verbose {
+                                eprintln!(
+                                    "{who}: REJECTING samples of session {:016x}: not the exod holding {}",
+                                    sample.session,
+                                    cfg.domain.lock_path().display()
+                                );
+                            }
+                            foreign += 1;
+                            continue;
+                        }
+                        Admission::NewSession if cfg.verbose => {
+                            eprintln!("{who}: recording exod session {:016x}", sample.session);
+                        }
+                        _ => {}
+                    }
+                    if foreign > 0 {
+                        write_foreign(&mut file, &mut foreign, &tracker, rx, last_publish_ns)?;
+                    }
                     if let Some(gap) = tracker.observe(sample.sequence, Instant::now()) {
                         if cfg.verbose {
                             eprintln!("{who}: {:?} after sequence {}: {} lost", gap.kind, gap.after_sequence, gap.lost);
@@ -165,6 +198,10 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         loop {
             match events.receive() {
                 Ok(Some(event)) => {
+                    if gate.admit(event.session) == Admission::Foreign {
+                        foreign += 1;
+                        continue;
+                    }
                     file.write_event(&event, realtime_ns())?;
                     outcome.events += 1;
                 }
@@ -186,6 +223,9 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
             break;
         }
         if file.since_last_chunk() >= cfg.chunk_interval {
+            if foreign > 0 {
+                write_foreign(&mut file, &mut foreign, &tracker, realtime_ns(), last_publish_ns)?;
+            }
             file.flush_chunk()?;
             let too_big = cfg.rotate_bytes.is_some_and(|b| file.size() >= b);
             let too_old = cfg.rotate_after.is_some_and(|d| file.age() >= d);
@@ -201,8 +241,26 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         }
         std::thread::sleep(Duration::from_millis(1));
     }
+    if foreign > 0 {
+        write_foreign(&mut file, &mut foreign, &tracker, realtime_ns(), last_publish_ns)?;
+    }
     let done = file.finish()?;
     outcome.files.push(done);
     outcome.stats = tracker.stats();
+    outcome.foreign = gate.foreign();
     Ok(outcome)
+}
+
+/// Records that `foreign` samples or events were rejected since the last such record.
+fn write_foreign(
+    file: &mut LogFile,
+    foreign: &mut u64,
+    tracker: &SequenceTracker,
+    log_time: u64,
+    publish_time: u64,
+) -> Result<(), FileError> {
+    let after_sequence = tracker.last_sequence().unwrap_or(0);
+    let gap = GapJson { kind: GapKind::Foreign, after_sequence, lost: *foreign, next_sequence: None, silent_ms: None };
+    *foreign = 0;
+    file.write_gap(&gap, log_time, publish_time)
 }

@@ -162,6 +162,12 @@ pub struct Report {
     pub lost: u64,
     /// Discontinuity records.
     pub discontinuities: u64,
+    /// Samples and events the recorder rejected as foreign (not from the exod holding the
+    /// prefix lock), per its `foreign` records.
+    pub foreign: u64,
+    /// State samples whose session differs from the one before without a restart: samples of
+    /// two publishers interleaved in the file.
+    pub session_switches: u64,
     /// Gaps found by checking the sequences themselves (within each session).
     pub sequence_gaps: u64,
     /// Samples missing according to the sequences themselves.
@@ -172,6 +178,13 @@ pub struct Report {
     pub log_span: Option<(u64, u64)>,
 }
 
+impl Report {
+    /// Whether anything not from the one exod was seen: `verify` then fails.
+    pub fn has_foreign(&self) -> bool {
+        self.foreign > 0 || self.session_switches > 0
+    }
+}
+
 /// Computes the [`Report`] of `c`.
 pub fn report(c: &Contents) -> Report {
     let mut r = Report { samples: c.states.len() as u64, events: c.events, ..Report::default() };
@@ -180,22 +193,27 @@ pub fn report(c: &Contents) -> Report {
             GapKind::Gap => r.gaps += 1,
             GapKind::Restart => {}
             GapKind::Discontinuity => r.discontinuities += 1,
+            GapKind::Foreign => {
+                r.foreign += g.lost;
+                continue;
+            }
         }
         r.lost += g.lost;
     }
-    let mut last: Option<u64> = None;
+    let mut last: Option<(u64, &str)> = None;
     for s in &c.states {
         let seq = s.state.sequence;
         match last {
             None => r.sessions = 1,
-            Some(l) if seq == l + 1 => {}
-            Some(l) if seq > l => {
+            Some((l, _)) if seq <= l => r.sessions += 1,
+            Some((_, session)) if session != s.state.session => r.session_switches += 1,
+            Some((l, _)) if seq == l + 1 => {}
+            Some((l, _)) => {
                 r.sequence_gaps += 1;
                 r.sequence_lost += seq - l - 1;
             }
-            Some(_) => r.sessions += 1,
         }
-        last = Some(seq);
+        last = Some((seq, &s.state.session));
     }
     if let (Some(first), Some(last)) = (c.states.first(), c.states.last()) {
         r.publish_span = Some((first.publish_time, last.publish_time));
@@ -254,6 +272,18 @@ pub fn render(path: &Path, c: &Contents, r: &Report) -> String {
     line(format!("gaps: {}", r.gaps));
     line(format!("lost samples: {}", r.lost));
     line(format!("sequence check: {} gaps, {} samples missing", r.sequence_gaps, r.sequence_lost));
+    if r.foreign > 0 {
+        line(format!(
+            "FOREIGN: {} samples/events not from the exod holding the prefix lock were offered and rejected",
+            r.foreign
+        ));
+    }
+    if r.session_switches > 0 {
+        line(format!(
+            "FOREIGN: {} samples switch session without a restart: two publishers are interleaved",
+            r.session_switches
+        ));
+    }
     if c.undecodable > 0 {
         line(format!("undecodable messages: {}", c.undecodable));
     }

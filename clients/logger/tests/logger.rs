@@ -1,5 +1,5 @@
 //! exo-logger end to end: the real binary as a child process against the fake exod, each
-//! test in its own `Namespace::isolated` prefix and its own directory.
+//! test in its own `Domain::isolated` (runtime directory and prefix) and its own directory.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -11,7 +11,8 @@ use std::time::{Duration, Instant};
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_client_common::json::GapKind;
-use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::bus;
+use exo_ipc_types::domain::Domain;
 use exo_logger::verify;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -38,11 +39,13 @@ struct Logger {
 }
 
 impl Logger {
-    fn start(dir: &Path, ns: &Namespace, extra: &[&str]) -> Logger {
+    fn start(dir: &Path, domain: &Domain, extra: &[&str]) -> Logger {
         let mut child = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
             .args(["record", "--dir"])
             .arg(dir)
-            .args(["--prefix", ns.prefix(), "--exod-config", "/dev/null"])
+            .args(["--prefix", domain.ns().prefix(), "--exod-config", "/dev/null"])
+            .arg("--runtime-dir")
+            .arg(domain.runtime_dir())
             .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -87,9 +90,8 @@ impl Logger {
         self.signal(Signal::SIGTERM);
         let status = self.child.wait().unwrap();
         let mut seen = self.seen;
-        seen.extend(self.lines.try_iter());
-        // The reader thread may still be flushing the last lines.
-        std::thread::sleep(Duration::from_millis(50));
+        // To the end of its output: the reader thread ends (and the channel with it) at EOF.
+        seen.extend(self.lines.iter());
         (status, seen)
     }
 }
@@ -110,24 +112,26 @@ fn wait_published(fake: &FakeDaemon, n: u64) {
 
 #[test]
 fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
-    let ns = Namespace::isolated("logger_10s");
+    let domain = Domain::isolated("logger_10s");
     let dir = test_dir("10s");
-    let logger = Logger::start(&dir, &ns, &[]);
+    let logger = Logger::start(&dir, &domain, &[]);
     const N: u64 = 10_000;
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(N), ..FakeOptions::default() });
+    let fake =
+        FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, max_samples: Some(N), ..FakeOptions::default() });
 
     // Another client attaches and detaches all the time: each connect/disconnect costs the
     // publisher shared-memory setup in its send().
     let done = Arc::new(AtomicBool::new(false));
     let churn = {
         let done = Arc::clone(&done);
-        let ns = ns.clone();
+        let domain = domain.clone();
         std::thread::spawn(move || {
-            let node = bus::create_node("churn").unwrap();
+            let node = bus::create_node("churn", &domain).unwrap();
+            let ns = domain.ns();
             let mut cycles = 0u64;
             while !done.load(Ordering::SeqCst) {
                 let sub =
-                    bus::open_state_subscriber(&node, &ns, if cycles.is_multiple_of(2) { 4096 } else { 8 }).unwrap();
+                    bus::open_state_subscriber(&node, ns, if cycles.is_multiple_of(2) { 4096 } else { 8 }).unwrap();
                 std::thread::sleep(Duration::from_millis(20));
                 while let Ok(Some(_)) = sub.receive() {}
                 drop(sub);
@@ -161,17 +165,17 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     assert!(c.states[0].log_time > 1_600_000_000_000_000_000, "log time = wall-clock receipt time");
     let meta = &c.metadata["exo-logger"];
     assert_eq!(meta["ipc_protocol_version"], exo_ipc_types::PROTOCOL_VERSION.to_string());
-    assert_eq!(meta["prefix"], ns.prefix());
+    assert_eq!(meta["prefix"], domain.ns().prefix());
     assert!(meta.contains_key("start_time_utc") && meta.contains_key("logger_version"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn after_sigkill_verify_reads_back_the_completed_chunks() {
-    let ns = Namespace::isolated("logger_kill");
+    let domain = Domain::isolated("logger_kill");
     let dir = test_dir("kill");
-    let mut logger = Logger::start(&dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    let mut logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions::default());
     wait_published(&fake, 1500);
     std::thread::sleep(Duration::from_millis(500));
     logger.signal(Signal::SIGKILL);
@@ -205,10 +209,10 @@ fn after_sigkill_verify_reads_back_the_completed_chunks() {
 
 #[test]
 fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
-    let ns = Namespace::isolated("logger_restart");
+    let domain = Domain::isolated("logger_restart");
     let dir = test_dir("restart");
-    let mut logger = Logger::start(&dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(500), ..FakeOptions::default() });
+    let mut logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(500), ..FakeOptions::default() });
     wait_published(&fake, 500);
     logger.wait_for_line("exod stopped or restarting");
     fake.restart();
@@ -235,12 +239,46 @@ fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Samples whose session is not the one of the exod holding the prefix lock (a forged or
+/// stray publisher) are not recorded as state; the file says how many were rejected, and
+/// `verify` does not pass it silently.
+#[test]
+fn samples_of_a_foreign_session_are_rejected_and_verify_reports_them() {
+    let domain = Domain::isolated("logger_foreign");
+    let dir = test_dir("foreign");
+    let logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(1000), ..FakeOptions::default() });
+    fake.set_mutator(|s| {
+        if (401..=500).contains(&s.sequence) {
+            s.session = 0x0bad_5e55_1017;
+        }
+    });
+    wait_published(&fake, 1000);
+    std::thread::sleep(Duration::from_millis(300));
+    let (status, lines) = logger.stop();
+    assert!(status.success());
+    assert!(lines.iter().any(|l| l.contains("REJECTING samples of session 00000bad5e551017")), "{lines:?}");
+
+    let files = mcap_files(&dir);
+    let c = verify::read(&files[0]).unwrap();
+    assert_eq!(c.states.len(), 900, "the 100 foreign samples are not in exo/state");
+    assert!(c.states.iter().all(|s| s.state.session == format!("{:016x}", fake.session())));
+    let r = verify::report(&c);
+    assert_eq!(r.foreign, 100, "{:?}", c.gaps);
+    assert!(r.has_foreign());
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(&files[0]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    assert!(text.contains("FOREIGN: 100 samples/events not from the exod holding the prefix lock"), "{text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
-    let ns = Namespace::isolated("logger_rotate");
+    let domain = Domain::isolated("logger_rotate");
     let dir = test_dir("rotate");
-    let logger = Logger::start(&dir, &ns, &["--rotate-s", "1"]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
+    let logger = Logger::start(&dir, &domain, &["--rotate-s", "1"]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
     wait_published(&fake, 3000);
     std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();
@@ -260,11 +298,11 @@ fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
 
 #[test]
 fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
-    let ns = Namespace::isolated("logger_export");
+    let domain = Domain::isolated("logger_export");
     let dir = test_dir("export");
-    let logger = Logger::start(&dir, &ns, &[]);
+    let logger = Logger::start(&dir, &domain, &[]);
     let fake =
-        FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
+        FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
     wait_published(&fake, 1000);
     std::thread::sleep(Duration::from_millis(300));
     let (status, _) = logger.stop();

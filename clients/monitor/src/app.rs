@@ -8,8 +8,10 @@ use exo_ipc_types::{Command, CommandKind, Controller, Event, StateSample, ALL_JO
 
 /// Length of the plotted history, s.
 pub const WINDOW_S: f64 = 10.0;
-/// One plotted point per this many seconds of exod time (200 Hz).
-pub const DECIMATE_S: f64 = 0.005;
+/// One plotted point per this many seconds of exod time (100 Hz: the rate exod streams state
+/// to a watcher).
+pub const DECIMATE_S: f64 = WATCH_PERIOD_NS as f64 * 1e-9;
+const WATCH_PERIOD_NS: u64 = exo_ipc_types::control::WATCH_PERIOD_MS * 1_000_000;
 /// exod counts as not running when no sample came for this long.
 pub const STALE_AFTER: Duration = Duration::from_secs(1);
 /// Events kept for display.
@@ -92,7 +94,8 @@ pub struct App {
     pub events: VecDeque<String>,
     /// The status-line message and when it was set.
     pub message: Option<(String, Instant)>,
-    /// Sequence gaps seen (the monitor's own subscriber fell behind).
+    /// Gaps in the watched stream: a sample more than two watch periods after the one before
+    /// (exod streams every `WATCH_PERIOD_MS`, so consecutive sequences are that many apart).
     pub gaps: u64,
     /// exod restarts seen.
     pub restarts: u64,
@@ -131,7 +134,7 @@ impl App {
             if s.sequence <= prev.sequence {
                 self.restarts += 1;
                 self.push_event(format!("exod restarted (sequence {} → {})", prev.sequence, s.sequence));
-            } else if s.sequence > prev.sequence + 1 {
+            } else if s.monotonic_ns.saturating_sub(prev.monotonic_ns) > 2 * WATCH_PERIOD_NS {
                 self.gaps += 1;
             }
         }
@@ -139,7 +142,9 @@ impl App {
         if self.history.back().is_some_and(|p| t < p.t) {
             self.history.clear(); // a clock that went back: start over
         }
-        if self.history.back().is_none_or(|p| t - p.t >= DECIMATE_S) {
+        // 1 µs of slack: the difference of two f64 times in s is not exact, and the watched
+        // stream's samples are exactly DECIMATE_S apart.
+        if self.history.back().is_none_or(|p| t - p.t >= DECIMATE_S - 1e-6) {
             let mut joints = [JointPoint::default(); MAX_JOINTS];
             for (i, j) in s.joints().iter().enumerate() {
                 joints[i] = JointPoint {
@@ -244,15 +249,16 @@ mod tests {
     fn history_is_decimated_and_bounded_to_the_window() {
         let mut app = App::new(false, "exo");
         let now = Instant::now();
-        for seq in 1..=20_000 {
+        // The watched stream: every 10th cycle.
+        for seq in (10..=20_000).step_by(10) {
             app.on_sample(&sample(seq, 1), now);
         }
         let span = app.history.back().unwrap().t - app.history.front().unwrap().t;
-        assert!(span <= WINDOW_S + 1e-9 && span > WINDOW_S - 0.01, "{span}");
+        assert!(span <= WINDOW_S + 1e-9 && span > WINDOW_S - 2.0 * DECIMATE_S, "{span}");
         assert!(app.history.len() <= (WINDOW_S / DECIMATE_S) as usize + 1);
         assert_eq!(app.gaps, 0);
-        app.on_sample(&sample(20_005, 1), now);
-        assert_eq!(app.gaps, 1);
+        app.on_sample(&sample(20_050, 1), now);
+        assert_eq!(app.gaps, 1, "four watched samples missing");
         app.on_sample(&sample(1, 1), now);
         assert_eq!(app.restarts, 1);
     }

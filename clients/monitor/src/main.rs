@@ -8,13 +8,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Parser;
-use exo_client_common::command::{CommandSender, InFlight, DEFAULT_TIMEOUT};
-use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root, Bus};
+use exo_client_common::command::{CommandSender, InFlight, Watched, DEFAULT_TIMEOUT};
+use exo_client_common::connect::{domain, parse_prefix};
 use exo_client_common::format::reply_text;
 use exo_ipc_types::bus::Namespace;
 use exo_monitor::app::{Action, App, Key};
 use exo_monitor::ui;
 use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind, KeyModifiers};
+use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(name = "exo-monitor", version, about = "Live view of exod: plots, loop timing, mode, faults. s = stop.")]
@@ -25,6 +26,10 @@ struct Cli {
     /// Service-name prefix of the exod to watch.
     #[arg(long, default_value = "exo", value_parser = parse_prefix)]
     prefix: Namespace,
+    /// exod's runtime directory (default: $EXO_RUNTIME_DIR, else /run/exo if it exists, else
+    /// $XDG_RUNTIME_DIR/exo).
+    #[arg(long, value_name = "DIR")]
+    runtime_dir: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -33,8 +38,6 @@ fn main() -> ExitCode {
         eprintln!("exo-monitor: standard output is not a terminal; use exoctl status for scripts");
         return ExitCode::from(2);
     }
-    quiet_iceoryx2_logs();
-    warn_if_root("exo-monitor", &cli.prefix);
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -60,10 +63,11 @@ fn key_of(code: KeyCode, mods: KeyModifiers) -> Option<Key> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let user = std::env::var("SUDO_USER").or_else(|_| std::env::var("USER")).unwrap_or_default();
     let origin = if user.is_empty() { "exo-monitor".to_owned() } else { format!("exo-monitor/{user}") };
-    let bus = Bus::new("exo-monitor", cli.prefix.clone()).context("iceoryx2 node")?;
-    let states = bus.state_subscriber(1024).context("state subscriber")?;
-    let events = bus.events_subscriber(64).context("events subscriber")?;
-    let mut sender = CommandSender::new(&bus, &origin).context("command client")?;
+    let domain = domain(cli.runtime_dir.clone(), cli.prefix.clone())?;
+    // State (100 Hz) and events come over exod's command socket, like the commands: the monitor
+    // needs no iceoryx2 and works for every user who may read (docs/ipc.md, "Roles").
+    let mut sender = CommandSender::new(&domain, &origin);
+    sender.watch().context("watching exod")?;
     let stop = exo_client_common::signals::termination_flag().context("signal handlers")?;
 
     let mut app = App::new(cli.control, cli.prefix.prefix());
@@ -72,11 +76,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let result = (|| -> anyhow::Result<()> {
         while !stop.load(Ordering::SeqCst) {
             let now = Instant::now();
-            while let Ok(Some(s)) = states.receive() {
-                app.on_sample(&s, now);
-            }
-            while let Ok(Some(e)) = events.receive() {
-                app.on_event(&e);
+            loop {
+                match sender.next_packet() {
+                    Ok(Some(Watched::State(s))) => app.on_sample(&s, now),
+                    Ok(Some(Watched::Event(e))) => app.on_event(&e),
+                    Ok(None) => break,
+                    Err(e) => {
+                        app.set_message(format!("exod: {e}"), now);
+                        break;
+                    }
+                }
             }
             inflight.retain_mut(|(f, label)| match sender.poll(f) {
                 Ok(Some(reply)) => {
@@ -84,7 +93,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     false
                 }
                 Ok(None) if f.elapsed() >= DEFAULT_TIMEOUT => {
-                    app.set_message(format!("{label}: {}", f.timeout_error(DEFAULT_TIMEOUT)), now);
+                    app.set_message(format!("{label}: {}", sender.timeout_error(f, DEFAULT_TIMEOUT)), now);
                     false
                 }
                 Ok(None) => true,

@@ -3,10 +3,9 @@
 
 use std::time::{Duration, Instant};
 
-use exo_client_common::command::CommandSender;
-use exo_client_common::connect::Bus;
+use exo_client_common::command::{CommandSender, Watched};
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
-use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{CommandKind, Controller, DaemonMode, Event, EventKind, JointMode, StateSample};
 use exo_monitor::app::{Action, App, Key};
 use exo_monitor::ui::{render, NOT_RUNNING};
@@ -137,20 +136,23 @@ fn a_tiny_terminal_does_not_panic() {
 
 #[test]
 fn live_samples_from_the_fake_exod_and_stop_from_a_read_only_monitor() {
-    let ns = Namespace::isolated("monitor_live");
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { initial_mode: DaemonMode::Enabled, ..FakeOptions::default() });
+    let domain = Domain::isolated("monitor_live");
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { initial_mode: DaemonMode::Enabled, ..FakeOptions::default() });
     fake.set_mutator(|s| s.joints[0].q = 12.5f64.to_radians());
-    let bus = Bus::new("exo-monitor-test", ns.clone()).unwrap();
-    let states = bus.state_subscriber(1024).unwrap();
-    let mut sender = CommandSender::new(&bus, "exo-monitor").unwrap();
-    let mut app = App::new(false, ns.prefix());
+    // Like the monitor: state and events watched over the command socket.
+    let mut sender = CommandSender::new(&domain, "exo-monitor");
+    sender.watch().unwrap();
+    let mut app = App::new(false, domain.ns().prefix());
     let start = Instant::now();
     while app.history.len() <= 50 {
         assert!(start.elapsed() < Duration::from_secs(30), "no samples from the fake exod");
-        while let Ok(Some(s)) = states.receive() {
-            app.on_sample(&s, Instant::now());
+        while let Ok(Some(w)) = sender.next_packet() {
+            if let Watched::State(s) = w {
+                assert_eq!(s.session, fake.session(), "the watched stream is the lock holder's");
+                app.on_sample(&s, Instant::now());
+            }
         }
-        std::thread::sleep(Duration::from_millis(2));
+        sender.wait(Duration::from_millis(2));
     }
     let text = screen(&app, Instant::now(), 140, 42);
     assert!(text.contains("q 12.50°") && text.contains("SOSMCC") && text.contains("ENABLED"), "{text}");
@@ -160,7 +162,7 @@ fn live_samples_from_the_fake_exod_and_stop_from_a_read_only_monitor() {
     let Action::Send(cmd, _) = app.on_key(Key::Char('s'), Instant::now()) else { panic!("s must send") };
     let reply = sender.send_and_wait(*cmd, Duration::from_secs(10)).unwrap();
     assert!(reply.is_accepted());
-    let cmds = fake.commands();
+    let cmds: Vec<_> = fake.commands().into_iter().filter(|c| c.kind() != Ok(CommandKind::Watch)).collect();
     assert_eq!(cmds.len(), 1, "only the stop: {cmds:?}");
     assert_eq!(cmds[0].kind(), Ok(CommandKind::Stop));
     assert_eq!(cmds[0].origin(), "exo-monitor");

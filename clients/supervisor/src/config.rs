@@ -86,6 +86,9 @@ pub struct SupervisorConfig {
     pub latch_file: Option<PathBuf>,
     /// One envelope per joint slot ([`MAX_JOINTS`] entries).
     pub envelopes: Vec<Envelope>,
+    /// exod's runtime directory when the file is exod's and names one (`[paths] runtime_dir`):
+    /// the supervisor then watches that exod.
+    pub runtime_dir: Option<PathBuf>,
 }
 
 #[derive(Deserialize, Default)]
@@ -93,6 +96,12 @@ struct FileToml {
     supervisor: Option<SectionToml>,
     #[serde(default)]
     joint: Vec<ExodJointToml>,
+    paths: Option<ExodPathsToml>,
+}
+
+#[derive(Deserialize)]
+struct ExodPathsToml {
+    runtime_dir: Option<PathBuf>,
 }
 
 #[derive(Deserialize)]
@@ -247,6 +256,7 @@ pub fn parse(text: &str, path: &str) -> Result<SupervisorConfig, ConfigError> {
         envelopes.push(env);
     }
     Ok(SupervisorConfig {
+        runtime_dir: file.paths.and_then(|p| p.runtime_dir),
         source: path.to_owned(),
         deadline,
         heartbeat_period,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use exo_client_common::connect::{parse_prefix, quiet_iceoryx2_logs, warn_if_root};
+use exo_client_common::connect::{domain, parse_prefix, quiet_iceoryx2_logs};
 use exo_ipc_types::bus::Namespace;
 use exo_supervisor::config;
 
@@ -30,6 +30,10 @@ enum Cmd {
         /// Service-name prefix of the exod to watch.
         #[arg(long, default_value = "exo", value_parser = parse_prefix)]
         prefix: Namespace,
+        /// exod's runtime directory (default: the config's [paths] runtime_dir, else
+        /// $EXO_RUNTIME_DIR, else /run/exo if it exists, else $XDG_RUNTIME_DIR/exo).
+        #[arg(long, value_name = "DIR")]
+        runtime_dir: Option<PathBuf>,
         /// Persist the latch here (overrides supervisor.latch_file).
         #[arg(long, value_name = "FILE")]
         latch_file: Option<PathBuf>,
@@ -60,7 +64,7 @@ fn load(path: Option<&std::path::Path>) -> Result<config::SupervisorConfig, Exit
 
 fn main() -> ExitCode {
     match Cli::parse().command {
-        Cmd::Run { config, prefix, latch_file } => {
+        Cmd::Run { config, prefix, runtime_dir, latch_file } => {
             let mut cfg = match load(config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
@@ -69,7 +73,13 @@ fn main() -> ExitCode {
                 cfg.latch_file = latch_file;
             }
             quiet_iceoryx2_logs();
-            warn_if_root("exo-supervisor", &prefix);
+            let domain = match domain(runtime_dir.or_else(|| cfg.runtime_dir.clone()), prefix) {
+                Ok(d) => d,
+                Err(e) => {
+                    eprintln!("exo-supervisor: {e}");
+                    return ExitCode::from(2);
+                }
+            };
             let stop = match exo_client_common::signals::termination_flag() {
                 Ok(f) => f,
                 Err(e) => {
@@ -77,7 +87,7 @@ fn main() -> ExitCode {
                     return ExitCode::from(1);
                 }
             };
-            match exo_supervisor::run::run(&cfg, &prefix, &stop) {
+            match exo_supervisor::run::run(&cfg, &domain, &stop) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("exo-supervisor: {e}");

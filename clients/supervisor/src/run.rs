@@ -24,7 +24,8 @@ use exo_client_common::clock::{monotonic_ns, realtime_ns, utc_rfc3339};
 use exo_client_common::command::{CommandSender, InFlight};
 use exo_client_common::connect::{retry, Bus};
 use exo_client_common::format::{mode_name, reply_text};
-use exo_ipc_types::bus::Namespace;
+use exo_client_common::session::{Admission, SessionGate};
+use exo_ipc_types::domain::{Domain, DomainError};
 use exo_ipc_types::{Command, CommandKind, DaemonMode, StateSample, SupervisorHeartbeat};
 
 use crate::config::SupervisorConfig;
@@ -185,6 +186,9 @@ pub enum RunError {
         /// Why.
         source: std::io::Error,
     },
+    /// This user may not open exod's iceoryx2 domain.
+    #[error(transparent)]
+    Access(DomainError),
 }
 
 /// Log lines of one kind at most once per interval, counting the ones left out.
@@ -215,8 +219,9 @@ impl Throttle {
     }
 }
 
-/// Runs the supervisor on `ns` until `stop` is set.
-pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<(), RunError> {
+/// Runs the supervisor on `domain`'s exod until `stop` is set.
+pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result<(), RunError> {
+    let ns = domain.ns();
     let who = ORIGIN;
     let latch = match &cfg.latch_file {
         Some(p) => read_latch(p).map_err(|source| RunError::LatchFile { path: p.display().to_string(), source })?,
@@ -227,7 +232,11 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
     }
     let give_up = || stop.load(Ordering::SeqCst);
     let every = Duration::from_millis(500);
-    let Some(bus) = retry(who, "create iceoryx2 node", every, &give_up, || Bus::new(who, ns.clone())) else {
+    // The wrong user is refused at once, not retried: it would never work.
+    if let Err(e @ DomainError::WrongUser { .. }) = domain.check_iceoryx2_access() {
+        return Err(RunError::Access(e));
+    }
+    let Some(bus) = retry(who, "create iceoryx2 node", every, &give_up, || Bus::new(who, domain)) else {
         return Ok(());
     };
     let Some(states) = retry(who, "open state subscriber", every, &give_up, || bus.state_subscriber(STATE_BUFFER))
@@ -237,10 +246,9 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
     let Some(heartbeats) = retry(who, "open heartbeat publisher", every, &give_up, || bus.heartbeat_publisher()) else {
         return Ok(());
     };
-    let Some(mut sender) = retry(who, "open command client", every, &give_up, || CommandSender::new(&bus, ORIGIN))
-    else {
-        return Ok(());
-    };
+    let mut sender = CommandSender::new(domain, ORIGIN);
+    let mut gate = SessionGate::new(domain);
+    let mut foreign_log = Throttle::new(Duration::from_secs(10));
     eprintln!(
         "{who}: watching {} (deadline {} ms, heartbeat every {} ms, config {})",
         ns.full_name("state"),
@@ -276,6 +284,21 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
                     break;
                 }
             };
+            match gate.admit(sample.session) {
+                Admission::Foreign => {
+                    // Not from the exod holding the lock: never judged, never counted as alive.
+                    if let Some(more) = foreign_log.ready() {
+                        eprintln!(
+                            "{who}: IGNORING samples of session {:016x}: not the exod holding {}{more}",
+                            sample.session,
+                            domain.lock_path().display()
+                        );
+                    }
+                    continue;
+                }
+                Admission::NewSession => eprintln!("{who}: watching exod session {:016x}", sample.session),
+                Admission::Admitted => {}
+            }
             let now = Instant::now();
             for f in watch.on_sample(&sample, now) {
                 match f {
@@ -346,7 +369,7 @@ pub fn run(cfg: &SupervisorConfig, ns: &Namespace, stop: &AtomicBool) -> Result<
                 }
                 Ok(None) if f.elapsed() >= stop_timeout => {
                     if let Some(more) = stop_log.ready() {
-                        eprintln!("{who}: Stop: {}{more}", f.timeout_error(stop_timeout));
+                        eprintln!("{who}: Stop: {}{more}", sender.timeout_error(f, stop_timeout));
                     }
                     inflight = None;
                 }

@@ -1,5 +1,5 @@
 //! exo-supervisor end to end: the real binary against the fake exod, each test in its own
-//! `Namespace::isolated` prefix.
+//! `Domain::isolated` (runtime directory and prefix).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -9,7 +9,7 @@ use std::sync::mpsc::{self, Receiver};
 use std::time::{Duration, Instant};
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
-use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, DaemonMode};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -49,11 +49,13 @@ struct Supervisor {
 }
 
 impl Supervisor {
-    fn start(ns: &Namespace, config: &Path, extra: &[&str]) -> Supervisor {
+    fn start(domain: &Domain, config: &Path, extra: &[&str]) -> Supervisor {
         let mut child = Process::new(env!("CARGO_BIN_EXE_exo-supervisor"))
             .args(["run", "--config"])
             .arg(config)
-            .args(["--prefix", ns.prefix()])
+            .args(["--prefix", domain.ns().prefix()])
+            .arg("--runtime-dir")
+            .arg(domain.runtime_dir())
             .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -95,6 +97,11 @@ impl Supervisor {
     }
 }
 
+/// Commands other than the watch a client may send.
+fn commands(fake: &FakeDaemon) -> Vec<Command> {
+    fake.commands().into_iter().filter(|c| c.kind() != Ok(CommandKind::Watch)).collect()
+}
+
 fn stops_from_supervisor(cmds: &[Command]) -> usize {
     cmds.iter().filter(|c| c.kind() == Ok(CommandKind::Stop) && c.origin() == "exo-supervisor").count()
 }
@@ -117,10 +124,10 @@ fn wait_healthy(fake: &FakeDaemon) {
 
 #[test]
 fn a_healthy_run_sends_no_command_and_a_healthy_100hz_heartbeat() {
-    let ns = Namespace::isolated("sup_healthy");
+    let domain = Domain::isolated("sup_healthy");
     let dir = test_dir("healthy");
-    let fake = FakeDaemon::spawn(&ns, enabled());
-    let mut sup = Supervisor::start(&ns, &write_config(&dir, 2000), &[]);
+    let fake = FakeDaemon::spawn(&domain, enabled());
+    let mut sup = Supervisor::start(&domain, &write_config(&dir, 2000), &[]);
     sup.wait_for_line("exod connected");
     wait_healthy(&fake);
     std::thread::sleep(Duration::from_millis(500));
@@ -131,17 +138,17 @@ fn a_healthy_run_sends_no_command_and_a_healthy_100hz_heartbeat() {
     let last = hbs.last().unwrap();
     assert!(last.is_healthy() && last.has_current_protocol());
     assert!(last.last_seen_exod_sequence > 0 && last.last_seen_exod_sequence <= fake.last_sequence());
-    assert!(fake.commands().is_empty(), "a healthy supervisor sends nothing: {:?}", fake.commands());
+    assert!(commands(&fake).is_empty(), "a healthy supervisor sends nothing: {:?}", fake.commands());
     assert!(sup.stop().success());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn an_envelope_breach_sends_stop_and_latches_unhealthy() {
-    let ns = Namespace::isolated("sup_breach");
+    let domain = Domain::isolated("sup_breach");
     let dir = test_dir("breach");
-    let fake = FakeDaemon::spawn(&ns, enabled());
-    let mut sup = Supervisor::start(&ns, &write_config(&dir, 2000), &[]);
+    let fake = FakeDaemon::spawn(&domain, enabled());
+    let mut sup = Supervisor::start(&domain, &write_config(&dir, 2000), &[]);
     wait_healthy(&fake);
     fake.set_mutator(|s| s.joints[0].q = 2.5); // beyond q_max = 2.0 rad
     assert!(fake.wait_until(GENEROUS, |d| stops_from_supervisor(&d.commands()) >= 1), "no Stop from the supervisor");
@@ -159,12 +166,12 @@ fn an_envelope_breach_sends_stop_and_latches_unhealthy() {
 
 #[test]
 fn missing_state_with_torque_on_sends_stop_and_latches() {
-    let ns = Namespace::isolated("sup_deadline");
+    let domain = Domain::isolated("sup_deadline");
     let dir = test_dir("deadline");
-    let fake = FakeDaemon::spawn(&ns, enabled());
-    let mut sup = Supervisor::start(&ns, &write_config(&dir, 100), &[]);
+    let fake = FakeDaemon::spawn(&domain, enabled());
+    let mut sup = Supervisor::start(&domain, &write_config(&dir, 100), &[]);
     wait_healthy(&fake);
-    assert!(fake.commands().is_empty());
+    assert!(commands(&fake).is_empty());
     fake.pause(); // exod's loop hangs; its command server still answers
     assert!(fake.wait_until(GENEROUS, |d| stops_from_supervisor(&d.commands()) >= 1), "no Stop after the deadline");
     sup.wait_for_line("DEADLINE MISSED");
@@ -180,14 +187,14 @@ fn missing_state_with_torque_on_sends_stop_and_latches() {
 
 #[test]
 fn a_restarted_supervisor_keeps_its_latch_and_never_resets_anything() {
-    let ns = Namespace::isolated("sup_restart");
+    let domain = Domain::isolated("sup_restart");
     let dir = test_dir("restart");
     let config = write_config(&dir, 2000);
     let latch = dir.join("latch");
     let latch_arg = latch.to_str().unwrap();
-    let fake = FakeDaemon::spawn(&ns, enabled());
+    let fake = FakeDaemon::spawn(&domain, enabled());
 
-    let mut first = Supervisor::start(&ns, &config, &["--latch-file", latch_arg]);
+    let mut first = Supervisor::start(&domain, &config, &["--latch-file", latch_arg]);
     wait_healthy(&fake);
     fake.set_mutator(|s| s.joints[0].torque_command = 40.0);
     assert!(fake.wait_until(GENEROUS, |d| stops_from_supervisor(&d.commands()) >= 1));
@@ -198,7 +205,7 @@ fn a_restarted_supervisor_keeps_its_latch_and_never_resets_anything() {
 
     // The fault is gone and exod healthy; a new supervisor must still not clear anything.
     let n = fake.heartbeats().len();
-    let mut second = Supervisor::start(&ns, &config, &["--latch-file", latch_arg]);
+    let mut second = Supervisor::start(&domain, &config, &["--latch-file", latch_arg]);
     second.wait_for_line("starting LATCHED");
     second.wait_for_line("exod connected");
     assert!(fake.wait_until(GENEROUS, |d| d.heartbeats().len() >= n + 30));
@@ -214,10 +221,33 @@ fn a_restarted_supervisor_keeps_its_latch_and_never_resets_anything() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(!latch.exists());
-    let third = Supervisor::start(&ns, &config, &["--latch-file", latch_arg]);
+    let third = Supervisor::start(&domain, &config, &["--latch-file", latch_arg]);
     wait_healthy(&fake);
     no_reset_fault(&fake);
     assert!(third.stop().success());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Samples whose session is not the lock holder's (a forged or stray publisher) are not judged
+/// and do not count as exod being alive: the supervisor says so, and with torque possibly on
+/// the silence of the real exod is a missed deadline and a Stop.
+#[test]
+fn samples_of_a_foreign_session_are_ignored_and_count_as_silence() {
+    let domain = Domain::isolated("sup_foreign");
+    let dir = test_dir("foreign");
+    let fake = FakeDaemon::spawn(&domain, enabled());
+    let mut sup = Supervisor::start(&domain, &write_config(&dir, 100), &[]);
+    wait_healthy(&fake);
+    // From now on every sample claims another session, and one far outside the envelope.
+    fake.set_mutator(|s| {
+        s.session ^= 0x5a5a;
+        s.joints[0].q = 99.0;
+    });
+    sup.wait_for_line("IGNORING samples of session");
+    assert!(fake.wait_until(GENEROUS, |d| stops_from_supervisor(&d.commands()) >= 1), "no Stop");
+    sup.wait_for_line("DEADLINE MISSED");
+    assert!(!sup.seen.iter().any(|l| l.contains("BREACH")), "a foreign sample was judged: {:?}", sup.seen);
+    assert!(sup.stop().success());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

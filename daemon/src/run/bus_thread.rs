@@ -1,17 +1,20 @@
-//! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
-//! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat and prints the status line. Ordinary scheduling: it may allocate and block briefly,
-//! the control thread never waits for it.
+//! The bus thread: owns the iceoryx2 node and ports and the command socket, publishes what the
+//! control thread handed over (stamped with this exod's session id), passes commands through
+//! the [`CommandPort`] and the [`CommandDesk`], answers them, watches the supervisor's heartbeat
+//! and prints the status line. Ordinary scheduling: it may allocate, never waits for a client,
+//! and the control thread never waits for it.
 
+use super::command_port::CommandPort;
 use super::Shared;
-use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
-use crate::desk::{CommandDesk, Commit, Decision};
-use crate::rt::os;
+use crate::auth::Roles;
+use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest, Sender};
+use crate::desk::CommandDesk;
 use crate::rt::spsc::{Consumer, Producer};
-use anyhow::Result;
-use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
-use std::collections::HashMap;
+use anyhow::{Context, Result};
+use exo_ipc_types::bus;
+use exo_ipc_types::control::Server;
+use exo_ipc_types::domain::Domain;
+use exo_ipc_types::{self as ipc, DaemonMode, Event, Role, StateSample};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -64,9 +67,16 @@ impl Status {
     }
 }
 
+/// Who this exod is on the bus: its domain, the session id in its lock, its roles.
+pub(super) struct Identity {
+    pub domain: Domain,
+    pub session: u64,
+    pub roles: Roles,
+}
+
 #[allow(clippy::too_many_arguments)]
 pub(super) fn bus_thread(
-    ns: Namespace,
+    identity: Identity,
     supervisor_timeout: Duration,
     mut desk: CommandDesk,
     no_rt: bool,
@@ -76,20 +86,34 @@ pub(super) fn bus_thread(
     mut requests: Producer<RtRequest>,
     mut replies: Consumer<RtReply>,
 ) -> Result<()> {
-    let node = bus::create_node("exod")?;
-    let state_pub = bus::open_state_publisher(&node, &ns)?;
-    let events_pub = bus::open_events_publisher(&node, &ns)?;
-    let server = bus::open_command_server(&node, &ns)?;
-    let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
+    let Identity { domain, session, roles } = identity;
+    let ns = domain.ns();
+    let node = bus::create_node("exod", &domain)?;
+    let state_pub = bus::open_state_publisher(&node, ns)?;
+    let events_pub = bus::open_events_publisher(&node, ns)?;
+    let heartbeat = bus::open_heartbeat_subscriber(&node, ns)?;
+    // Every page of exod's segments now, so that no later first touch can meet a full file
+    // system (a SIGBUS would end the process, control thread included).
+    bus::reserve_segments(&domain)?;
+    let socket = domain.socket_path();
+    let server = Server::bind(&socket).with_context(|| format!("cannot listen on {}", socket.display()))?;
+    let mut port = CommandPort::new(server, roles);
     shared.bus_ready.store(true, Ordering::Release);
+    let exod_uid = ipc::domain::effective_uid();
+    // What exod did by itself carries its own uid; every event and sample its session.
+    let stamp = |e: &mut Event| {
+        e.session = session;
+        if e.role == Role::Exod.to_raw() {
+            e.sender_uid = exod_uid;
+        }
+    };
     let mut last_heartbeat: Option<Instant> = None;
     let mut supervisor_lost_sent = false;
     let mut latest_mode = DaemonMode::Disabled;
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
+    stamp(&mut started);
     let _ = events_pub.send_copy(started);
-    let mut pending: HashMap<u64, (bus::ActiveCommand, Option<Commit>)> = HashMap::new();
-    let mut next_id = 1u64;
     let mut status = Status::default();
     let start = Instant::now();
     let mut faults_seen = 0u64;
@@ -112,68 +136,32 @@ pub(super) fn bus_thread(
             let driving = matches!(latest_mode, DaemonMode::Enabled | DaemonMode::Stopping);
             if driving && !supervisor_lost_sent && t.elapsed() > supervisor_timeout {
                 let origin = origin_bytes("exod-bus");
-                supervisor_lost_sent =
-                    requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_ok();
+                let lost = RtRequest { id: 0, command: RtCommand::SupervisorLost, origin, sender: Sender::EXOD };
+                supervisor_lost_sent = requests.push(lost).is_ok();
             }
         }
         while let Some(mut s) = states.pop() {
             busy = true;
             latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
             s.timing.minor_faults_in_loop = faults_seen;
+            s.session = session;
             let _ = state_pub.send_copy(s);
+            port.publish_state(&s);
             status.take(&s, no_rt, start);
         }
-        while let Some(e) = events.pop() {
+        while let Some(mut e) = events.pop() {
             busy = true;
+            stamp(&mut e);
             let _ = events_pub.send_copy(e);
+            port.publish_event(&e);
         }
-        while let Some(request) = server.receive()? {
-            busy = true;
-            let cmd: ipc::Command = *request;
-            match desk.decide(&cmd, os::now_ns()) {
-                Decision::Reject(reason, text) => {
-                    let _ = request.send_copy(CommandReply::reject(cmd.request_id, reason, &text));
-                }
-                Decision::Forward(command, commit) => {
-                    let id = next_id;
-                    next_id += 1;
-                    let mut origin = [0u8; ipc::ORIGIN_LEN];
-                    origin.copy_from_slice(&cmd.origin);
-                    if requests.push(RtRequest { id, command, origin }).is_err() {
-                        let _ = request.send_copy(CommandReply::reject(
-                            cmd.request_id,
-                            ReasonCode::Busy,
-                            "command queue full",
-                        ));
-                    } else {
-                        pending.insert(id, (request, commit));
-                    }
-                }
-            }
-        }
+        busy |= port.poll(&mut desk, &mut requests) > 0;
         while let Some(r) = replies.pop() {
             busy = true;
-            if let Some((request, commit)) = pending.remove(&r.id) {
-                let client_id = request.request_id;
-                let reply = if r.reason == ReasonCode::Ok {
-                    if let Some(commit) = commit {
-                        desk.commit(commit);
-                    }
-                    let mut ok = CommandReply::accept(client_id);
-                    ok.set_reason_text(r.text);
-                    ok
-                } else {
-                    CommandReply::reject(client_id, r.reason, r.text)
-                };
-                let _ = request.send_copy(reply);
-            }
+            port.on_reply(&r, &mut desk);
         }
         if shared.rt_done.load(Ordering::Acquire) && !busy {
-            // Anything still pending will never be answered by the control thread.
-            for (_, (request, _)) in pending.drain() {
-                let id = request.request_id;
-                let _ = request.send_copy(CommandReply::reject(id, ReasonCode::WrongMode, "exod is shutting down"));
-            }
+            port.shut_down();
             return Ok(());
         }
         if !busy {

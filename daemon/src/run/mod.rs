@@ -13,17 +13,20 @@
 //! They talk only through the wait-free rings of [`crate::rt::spsc`] and a few atomics.
 
 mod bus_thread;
+mod command_port;
 mod control_thread;
 mod rig;
 
+use crate::auth::{group_id, Roles};
 use crate::config::Config;
-use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtRequest};
+use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::CommandDesk;
 use crate::rt::histogram::Summary;
 use crate::rt::os;
 use crate::rt::spsc;
 use anyhow::{bail, Context, Result};
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::domain::{self, Domain, DomainError, Holder, Lock};
 use exo_ipc_types::{Event, StateSample};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
@@ -103,6 +106,39 @@ fn install_signal_handlers() -> Result<()> {
     Ok(())
 }
 
+/// Another exod holds the lock of this prefix or CAN interface: exod refuses to start (exit
+/// status [`EXIT_ALREADY_RUNNING`]).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}; refusing to start a second master")]
+pub struct AlreadyRunning(pub DomainError);
+
+/// exod's exit status when another exod already drives the prefix or the CAN interface:
+/// EX_TEMPFAIL (75), distinct from 78 (configuration error); systemd may retry it.
+pub const EXIT_ALREADY_RUNNING: u8 = 75;
+
+/// The domain of the configuration: `[paths] runtime_dir`, else the default runtime directory.
+pub fn domain_of(cfg: &Config) -> Result<Domain> {
+    let ns = Namespace::new(cfg.ipc.prefix.clone())?;
+    Ok(match &cfg.paths.runtime_dir {
+        Some(dir) => Domain::new(dir, ns)?,
+        None => Domain::system(ns)?,
+    })
+}
+
+/// The one-master locks: the prefix, and the CAN interface if the rig is on CAN. Held for as
+/// long as the returned locks live (the process, however it ends).
+fn take_locks(cfg: &Config, domain: &Domain, holder: &Holder) -> Result<Vec<Lock>> {
+    let held = |e: DomainError| match e {
+        e @ DomainError::Held { .. } => anyhow::Error::new(AlreadyRunning(e)),
+        e => anyhow::Error::new(e),
+    };
+    let mut locks = vec![domain.lock_prefix(holder).map_err(held)?];
+    if let Some(can) = cfg.rig.can.as_ref().filter(|_| cfg.rig.kind == crate::config::RigKind::Can) {
+        locks.push(domain.lock_can(&can.interface, holder).map_err(held)?);
+    }
+    Ok(locks)
+}
+
 /// Run the daemon until a signal, `--duration`, or a fatal error.
 pub fn run(opts: RunOptions) -> Result<RunStats> {
     let cfg = &opts.config;
@@ -117,14 +153,29 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     }
     install_signal_handlers()?;
     bus::init_logging();
-    let ns = Namespace::new(cfg.ipc.prefix.clone())?;
-    let cleaned = bus::cleanup_dead_nodes(bus::Config::global_config())?;
+    let domain = domain_of(cfg)?;
+    domain.prepare()?;
+    let session = domain::new_session_id();
+    let _locks = take_locks(cfg, &domain, &Holder::this_process(session))?;
+    let (roles, warnings) = Roles::resolve(&cfg.roles, domain::effective_uid(), group_id);
+    for w in warnings {
+        eprintln!("exod: {w}");
+    }
+    let cleaned = bus::cleanup_dead_nodes(&domain)?;
     if cleaned.cleaned > 0 {
         println!(
             "exod: removed the resources of {} dead iceoryx2 node(s) (a previous exod was killed?)",
             cleaned.cleaned
         );
     }
+
+    bus::check_space(&domain)?;
+    println!(
+        "exod: prefix {:?} in {} (session {session:016x}; commands on {})",
+        domain.ns().prefix(),
+        domain.runtime_dir().display(),
+        domain.socket_path().display()
+    );
 
     let shared = Arc::new(Shared::default());
     let (state_tx, state_rx) = spsc::channel::<StateSample>(4096);
@@ -133,7 +184,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let (reply_tx, reply_rx) = spsc::channel::<RtReply>(64);
     if cfg.rig.auto_start {
         for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-            let _ = req_tx.push(RtRequest { id: 0, command, origin: origin_bytes("auto_start") });
+            let _ = req_tx.push(RtRequest { id: 0, command, origin: origin_bytes("auto_start"), sender: Sender::EXOD });
         }
     }
     let desk = CommandDesk::new(cfg);
@@ -143,7 +194,18 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         let shared = shared.clone();
         let no_rt = opts.no_rt;
         std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
-            bus_thread::bus_thread(ns, supervisor_timeout, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
+            let identity = bus_thread::Identity { domain, session, roles };
+            bus_thread::bus_thread(
+                identity,
+                supervisor_timeout,
+                desk,
+                no_rt,
+                &shared,
+                state_rx,
+                event_rx,
+                req_tx,
+                reply_rx,
+            )
         })?
     };
     while !shared.bus_ready.load(Ordering::Acquire) {

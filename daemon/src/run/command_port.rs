@@ -1,0 +1,113 @@
+//! The bus thread's end of exod's command socket: every command from every client arrives
+//! here with the kernel's word on its sender, is authorized by role ([`crate::auth`]), passed
+//! through the [`CommandDesk`] and handed to the control thread; the reply goes back on the
+//! sender's connection. Watching connections get the state (100 Hz) and every event.
+//!
+//! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
+//! number of packets per connection, and a client whose queue is full loses packets
+//! (`exo_ipc_types::control::Server`).
+
+use crate::auth::Roles;
+use crate::control_loop::{RtCommand, RtReply, RtRequest, Sender};
+use crate::desk::{CommandDesk, Commit, Decision};
+use crate::rt::os;
+use crate::rt::spsc::Producer;
+use exo_ipc_types::control::{ConnId, Server};
+use exo_ipc_types::{CommandKind, CommandReply, Event, ReasonCode, Role, StateSample};
+use std::collections::HashMap;
+
+/// A command forwarded to the control thread, waiting for its reply.
+struct Pending {
+    conn: ConnId,
+    client_id: u64,
+    commit: Option<Commit>,
+}
+
+/// The command socket with its authorization and the commands in flight.
+pub(super) struct CommandPort {
+    server: Server,
+    roles: Roles,
+    pending: HashMap<u64, Pending>,
+    next_id: u64,
+}
+
+impl CommandPort {
+    pub(super) fn new(server: Server, roles: Roles) -> Self {
+        CommandPort { server, roles, pending: HashMap::new(), next_id: 1 }
+    }
+
+    /// Takes what clients sent: authorizes each command, lets the desk decide, forwards it to
+    /// the control thread (or answers at once). Returns the number of commands taken.
+    pub(super) fn poll(&mut self, desk: &mut CommandDesk, requests: &mut Producer<RtRequest>) -> usize {
+        let CommandPort { server, roles, pending, next_id } = self;
+        server.poll(|server, conn, cmd| {
+            let reject = |server: &mut Server, reason, text: &str| {
+                server.reply(conn, &CommandReply::reject(cmd.request_id, reason, text));
+            };
+            let Some(peer) = server.peer(conn).cloned() else { return };
+            let Ok(kind) = cmd.kind() else {
+                return reject(server, ReasonCode::UnknownCommand, &format!("unknown command kind {}", cmd.kind));
+            };
+            let role = match roles.authorize(&peer, kind) {
+                Ok(role) => role,
+                Err(text) => return reject(server, ReasonCode::NotAuthorized, &text),
+            };
+            if kind == CommandKind::Watch {
+                server.watch(conn);
+                return server.reply(conn, &CommandReply::accept(cmd.request_id));
+            }
+            match desk.decide(&cmd, os::now_ns()) {
+                Decision::Reject(reason, text) => reject(server, reason, &text),
+                Decision::Forward(command, commit) => {
+                    // The supervisor's stop, recognised by its role: a latched protective stop.
+                    let command = match command {
+                        RtCommand::Stop if role == Role::Supervisor => RtCommand::ProtectiveStop,
+                        c => c,
+                    };
+                    let id = *next_id;
+                    *next_id += 1;
+                    let sender = Sender { uid: peer.uid, role };
+                    if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
+                        reject(server, ReasonCode::Busy, "command queue full");
+                    } else {
+                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit });
+                    }
+                }
+            }
+        })
+    }
+
+    /// The control thread answered request `r`: commit the desk's change if accepted, reply.
+    pub(super) fn on_reply(&mut self, r: &RtReply, desk: &mut CommandDesk) {
+        let Some(p) = self.pending.remove(&r.id) else { return };
+        let reply = if r.reason == ReasonCode::Ok {
+            if let Some(commit) = p.commit {
+                desk.commit(commit);
+            }
+            let mut ok = CommandReply::accept(p.client_id);
+            ok.set_reason_text(r.text);
+            ok
+        } else {
+            CommandReply::reject(p.client_id, r.reason, r.text)
+        };
+        self.server.reply(p.conn, &reply);
+    }
+
+    /// Streams `s` to the watchers that are due one.
+    pub(super) fn publish_state(&mut self, s: &StateSample) {
+        self.server.publish_state(s);
+    }
+
+    /// Streams `e` to every watcher.
+    pub(super) fn publish_event(&mut self, e: &Event) {
+        self.server.publish_event(e);
+    }
+
+    /// exod is going: whatever is still pending will never be answered by the control thread.
+    pub(super) fn shut_down(&mut self) {
+        for (_, p) in self.pending.drain() {
+            self.server
+                .reply(p.conn, &CommandReply::reject(p.client_id, ReasonCode::WrongMode, "exod is shutting down"));
+        }
+    }
+}
