@@ -99,9 +99,9 @@ if [ "${1:-}" = "--inside" ]; then
             sim_pid=$!
             for _ in $(seq 1 400); do [ -e "$VOUT/sim.ready" ] && break; sleep 0.05; done
             seconds=$(awk -v u="$period_us" -v n="$n_passive" 'BEGIN { printf "%d", (n + 200) * u / 1e6 + 30 }')
-            # A private /tmp/iceoryx2 for iceoryx2's files (earlier runs may have left some), in a
-            # private mount namespace; only that directory: the workspace may live under /tmp.
-            unshare -m bash -c 'mkdir -p /tmp/iceoryx2 && mount -t tmpfs -o mode=1777 tmpfs /tmp/iceoryx2 && exec "$@"' \
+            # A private runtime directory (exod's locks, command socket and iceoryx2 domain; an
+            # earlier run may have left files), a tmpfs in a private mount namespace.
+            unshare -m bash -c 'mkdir -p /run/exo && mount -t tmpfs -o mode=0750 tmpfs /run/exo && exec "$@"' \
                 exod "$BIN/exod" run \
                 --config "$VOUT/exod-can.toml" --duration "$seconds" --stats-json "$VOUT/exod-stats.json" \
                 >"$VOUT/exod.log" 2>&1 &

@@ -22,7 +22,7 @@
 #   systemd/*.service, exo.target   -> /usr/local/lib/systemd/system/
 #   systemd/dropins/exod-*.conf     -> /etc/systemd/system/exod.service.d/10-can.conf
 #   systemd/exo.sysusers            -> /usr/lib/sysusers.d/exo.conf   (+ systemd-sysusers)
-#   systemd/exo.tmpfiles            -> /usr/lib/tmpfiles.d/exo.conf   (+ systemd-tmpfiles --create)
+#   systemd/exo.tmpfiles            -> /usr/lib/tmpfiles.d/exo.conf   (+ systemd-tmpfiles --create: /run/exo)
 #   config/exod.toml                -> /etc/exo/exod.toml (root:exo 0640), never overwritten:
 #                                      a different existing file gets exod.toml.new beside it
 #   systemd/80-*.network/.netdev    -> /etc/systemd/network/          (only with --can)
@@ -205,15 +205,15 @@ do_install() {
     gid="$(exo_gid)"
     [ -n "$gid" ] || { [ "$IS_ROOT_USER" -eq 0 ] || die "group exo does not exist in ${ROOT}/etc/group"; gid=0; }
 
-    # 2. iceoryx2's directory.
+    # 2. exod's runtime directory (/run/exo: locks, command socket, the iceoryx2 domain).
     put "$SELF_DIR/exo.tmpfiles" "$TMPFILES" 0644
     if [ "$IS_ROOT_USER" -eq 0 ]; then
         warn "not root: systemd-tmpfiles skipped"
     elif command -v systemd-tmpfiles >/dev/null; then
-        # --create only: --remove would empty /tmp/iceoryx2 under running services.
+        # --create only: --remove would empty /run/exo under running services.
         systemd-tmpfiles "${root_args[@]}" --create exo.conf
     else
-        warn "systemd-tmpfiles not found: create /tmp/iceoryx2 (0700 exo:exo) by hand"
+        warn "systemd-tmpfiles not found: create /run/exo (0750 exo:exo) and /run/exo/iceoryx2 (0700 exo:exo) by hand"
     fi
 
     # 3. binaries.

@@ -26,7 +26,11 @@ cargo fmt --all --check
 echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --profile "$EXO_PROFILE" -- -D warnings
 echo "== cargo test"
-EXO_REQUIRE_STRESS=1 cargo test --workspace --profile "$EXO_PROFILE"
+# As root (CI), the tests that switch users (daemon/tests/access.rs: roles, the wrong user,
+# the shared-memory attacks) must run: a SKIP would fail.
+require_root=0
+[ "$(id -u)" = 0 ] && require_root=1
+EXO_REQUIRE_STRESS=1 EXO_REQUIRE_ROOT_TESTS=$require_root cargo test --workspace --profile "$EXO_PROFILE"
 echo "== systemd units"
 bash tests/systemd/verify.sh
 echo "== vcan loopback suite"

@@ -142,7 +142,8 @@ pub struct RigConfig {
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct IpcConfig {
-    /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/command, ...).
+    /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/events, ...) and of the
+    /// command socket and lock file names in the runtime directory.
     pub prefix: String,
     /// Once a supervisor heartbeat has been seen, its absence for this long while the drive is
     /// enabled is a fault (controlled stop), s.

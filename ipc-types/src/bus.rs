@@ -218,7 +218,7 @@ pub enum BusError {
 
 /// The service-name prefix under which all exo services live: `"{prefix}/state"`,
 /// `"{prefix}/events"`, ... The default is [`DEFAULT_PREFIX`] (`"exo"`); tests use
-/// [`Namespace::isolated`] so that they can run in parallel with each other and with a live
+/// [`Namespace::isolated`] (inside `Domain::isolated`) so that they can run in parallel with each other and with a live
 /// daemon.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Namespace {
@@ -532,22 +532,23 @@ pub fn init_logging() {
 pub const REQUIRED_FREE_BYTES: u64 =
     2 * (qos::STATE_PREALLOCATED_SAMPLES * core::mem::size_of::<StateSample>()) as u64 + (8 << 20);
 
-/// Before exod creates its services: the domain's file system has [`REQUIRED_FREE_BYTES`]
-/// free, else a clear error (instead of a SIGBUS when a page of a segment is first touched).
-pub fn check_space(domain: &Domain) -> Result<(), BusError> {
+/// Free space a client (logger, supervisor) needs for its node, port and connection segments:
+/// 1 MiB (a 4096-sample subscriber's connection segment is about 100 KiB).
+pub const CLIENT_FREE_BYTES: u64 = 1 << 20;
+
+/// Before a process creates iceoryx2 resources: the domain's file system has `needed` bytes
+/// free ([`REQUIRED_FREE_BYTES`] for exod, [`CLIENT_FREE_BYTES`] for a client), else a clear
+/// error (instead of a SIGBUS when a page of a segment is first touched).
+pub fn check_space(domain: &Domain, needed: u64) -> Result<(), BusError> {
     let root = domain.iceoryx2_root();
     let free = free_bytes(&root).map_err(|e| BusError::Space {
         dir: root.display().to_string(),
         reason: format!("cannot read the free space: {e}"),
     })?;
-    if free < REQUIRED_FREE_BYTES {
+    if free < needed {
         return Err(BusError::Space {
             dir: root.display().to_string(),
-            reason: format!(
-                "only {} KiB free on its file system, exod's services need {} KiB",
-                free >> 10,
-                REQUIRED_FREE_BYTES >> 10
-            ),
+            reason: format!("only {} KiB free on its file system, this process needs {} KiB", free >> 10, needed >> 10),
         });
     }
     Ok(())

@@ -41,8 +41,9 @@ impl GainSetting {
 #[error("a command holds at most {MAX_GAINS_PER_COMMAND} gain settings")]
 pub struct GainsFull;
 
-/// A request to exod on `exo/command`. A tagged, fixed-layout struct: `kind` says which of the
-/// other fields are meaningful.
+/// A request to exod on its command socket ([`crate::control`]). A tagged, fixed-layout struct:
+/// `kind` says which of the other fields are meaningful. Who sent it is the kernel's word on the
+/// socket's peer; `origin` is only a label.
 ///
 /// | kind              | uses                                   |
 /// |-------------------|----------------------------------------|

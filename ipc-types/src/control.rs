@@ -176,6 +176,13 @@ pub enum Received {
     Closed,
 }
 
+impl AsRawFd for Socket {
+    /// The descriptor, for a client's own `poll`/`epoll` loop (it is non-blocking).
+    fn as_raw_fd(&self) -> std::os::fd::RawFd {
+        self.fd.as_raw_fd()
+    }
+}
+
 impl Socket {
     /// Connects to the command socket at `path`. Never waits: a listener whose backlog is full
     /// gives `WouldBlock`.

@@ -202,7 +202,9 @@ fn the_domain_is_owner_only_and_outside_dev_shm() {
 fn space_is_checked_and_segments_are_reserved() {
     let domain = Domain::isolated("space");
     domain.prepare().unwrap();
-    bus::check_space(&domain).expect("/dev/shm has room");
+    bus::check_space(&domain, bus::REQUIRED_FREE_BYTES).expect("/dev/shm has room");
+    let e = bus::check_space(&domain, u64::MAX).unwrap_err().to_string();
+    assert!(e.contains("KiB free on its file system, this process needs"), "{e}");
     let node = node("space", &domain);
     let _publisher = bus::open_state_publisher(&node, domain.ns()).unwrap();
     let reserved = bus::reserve_segments(&domain).unwrap();

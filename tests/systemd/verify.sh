@@ -127,20 +127,25 @@ check "tmpfiles entry installed as /usr/lib/tmpfiles.d/exo.conf" cmp "$SD/exo.tm
 EXO_UID="$(awk -F: '$1 == "exo" { print $3 }' "$CAN_ROOT/etc/passwd" 2>/dev/null)"
 EXO_GID="$(awk -F: '$1 == "exo" { print $3 }' "$CAN_ROOT/etc/group" 2>/dev/null)"
 check "systemd-sysusers created user and group exo" test -n "$EXO_UID" -a -n "$EXO_GID"
-check "exo is a system user (UID < 1000: logind's RemoveIPC= leaves its shm alone)" test "${EXO_UID:-99999}" -lt 1000
+check "exo is a system user (UID < 1000: logind's RemoveIPC= never touches it)" test "${EXO_UID:-99999}" -lt 1000
 check "exo has no login shell" bash -c "awk -F: '\$1 == \"exo\" { print \$7 }' '$CAN_ROOT/etc/passwd' | grep -q nologin"
-check "systemd-tmpfiles created /tmp/iceoryx2 0700 exo:exo" \
-    test "$(stat -c '%a %u %g' "$CAN_ROOT/tmp/iceoryx2" 2>/dev/null)" = "700 $EXO_UID $EXO_GID"
-for d in nodes services; do
-    check "systemd-tmpfiles created /tmp/iceoryx2/$d 0700 exo:exo" \
-        test "$(stat -c '%a %u %g' "$CAN_ROOT/tmp/iceoryx2/$d" 2>/dev/null)" = "700 $EXO_UID $EXO_GID"
+# The role groups of config/exod.toml's [roles] (docs/ipc.md, "Roles").
+for g in exo-operator exo-engineer exo-supervisor; do
+    check "systemd-sysusers created the role group $g" grep -q "^$g:" "$CAN_ROOT/etc/group"
+    check "config/exod.toml grants a role to group $g" grep -Eq "^[a-z]+ = \[\"$g\"\]" "$REPO/config/exod.toml"
 done
-touch "$CAN_ROOT/tmp/iceoryx2/services/iox2_probe.service"
-check "tmpfiles --create (the units' ExecStartPre) keeps iceoryx2's files: safe under running services" \
-    bash -c "systemd-tmpfiles --root='$CAN_ROOT' --create exo.conf && test -e '$CAN_ROOT/tmp/iceoryx2/services/iox2_probe.service'"
-rm -f "$CAN_ROOT/tmp/iceoryx2/services/iox2_probe.service"
+check "config/exod.toml: reading needs group exo" grep -qx 'read = \["exo"\]' "$REPO/config/exod.toml"
+check "systemd-tmpfiles created /run/exo 0750 exo:exo (the runtime directory: locks, command socket)" \
+    test "$(stat -c '%a %u %g' "$CAN_ROOT/run/exo" 2>/dev/null)" = "750 $EXO_UID $EXO_GID"
+check "systemd-tmpfiles created /run/exo/iceoryx2 0700 exo:exo (the iceoryx2 domain: exo only)" \
+    test "$(stat -c '%a %u %g' "$CAN_ROOT/run/exo/iceoryx2" 2>/dev/null)" = "700 $EXO_UID $EXO_GID"
+check "nothing of exo in /tmp/iceoryx2 any more" bash -c "! grep -rq /tmp/iceoryx2 '$SD'"
+touch "$CAN_ROOT/run/exo/iceoryx2/iox2_probe.data" "$CAN_ROOT/run/exo/exod.exo.lock"
+check "tmpfiles --create (the units' ExecStartPre) keeps the runtime files: safe under running services" \
+    bash -c "systemd-tmpfiles --root='$CAN_ROOT' --create exo.conf && test -e '$CAN_ROOT/run/exo/iceoryx2/iox2_probe.data' && test -e '$CAN_ROOT/run/exo/exod.exo.lock'"
+rm -f "$CAN_ROOT/run/exo/iceoryx2/iox2_probe.data" "$CAN_ROOT/run/exo/exod.exo.lock"
 for u in exod exo-logger exo-supervisor; do
-    check "$u: ExecStartPre re-creates /tmp/iceoryx2 from the installed tmpfiles entry" \
+    check "$u: ExecStartPre re-creates /run/exo from the installed tmpfiles entry" \
         has_line "$SD/$u.service" "ExecStartPre=+/usr/bin/systemd-tmpfiles --create /usr/lib/tmpfiles.d/exo.conf"
 done
 check "/etc/exo is 0750 root:exo" test "$(stat -c '%a %u %g' "$CAN_ROOT/etc/exo" 2>/dev/null)" = "750 0 $EXO_GID"
@@ -213,10 +218,12 @@ check "exod: the user is the one sysusers creates" test "$(unit_value "$X" User)
 check "exod: CapabilityBoundingSet= and AmbientCapabilities= empty" \
     bash -c "has() { grep -qx \"\$1\" '$X'; }; has 'CapabilityBoundingSet=' && has 'AmbientCapabilities=' && ! grep -Eq '^(CapabilityBoundingSet|AmbientCapabilities)=.+' '$X'"
 check "exod: Restart=on-failure" test "$(unit_value "$X" Restart)" = on-failure
-check "exod: no PrivateTmp=yes / DynamicUser=yes / RemoveIPC=yes (iceoryx2 files must be shared)" \
-    bash -c "! grep -Eq '^(PrivateTmp|DynamicUser|RemoveIPC)=(yes|true|1)' '$X'"
+check "exod: no DynamicUser=yes (the iceoryx2 domain is shared by one static user)" \
+    bash -c "! grep -Eq '^DynamicUser=(yes|true|1)' '$X'"
+check "exod: no PrivateUsers=yes (SO_PEERCRED would show every client as nobody: no roles)" \
+    bash -c "! grep -Eq '^PrivateUsers=(yes|true|1|self|identity)' '$X'"
 check "exod: RestrictRealtime=no" test "$(unit_value "$X" RestrictRealtime)" = no
-check "exod: ReadWritePaths= includes /tmp/iceoryx2" bash -c "grep -Eq '^ReadWritePaths=(.* )?-?/tmp/iceoryx2/?( |\$)' '$X'"
+check "exod: ReadWritePaths= includes /run/exo" bash -c "grep -Eq '^ReadWritePaths=(.* )?-?/run/exo/?( |\$)' '$X'"
 check "exod: ProtectSystem=strict" test "$(unit_value "$X" ProtectSystem)" = strict
 check "exod: PartOf=exo.target" has_line "$X" "PartOf=exo.target"
 check "exod: ExecStart runs 'exod run --config /etc/exo/exod.toml'" \
@@ -232,9 +239,17 @@ for name in exo-logger exo-supervisor; do
     check "$name: Restart=on-failure" test "$(unit_value "$X" Restart)" = on-failure
     check "$name: NoNewPrivileges=yes, no capabilities" \
         bash -c "grep -qx 'NoNewPrivileges=yes' '$X' && grep -qx 'CapabilityBoundingSet=' '$X'"
-    check "$name: no PrivateTmp=yes / DynamicUser=yes / RemoveIPC=yes" \
-        bash -c "! grep -Eq '^(PrivateTmp|DynamicUser|RemoveIPC)=(yes|true|1)' '$X'"
+    check "$name: no DynamicUser=yes (it shares the iceoryx2 domain with exod's user)" \
+        bash -c "! grep -Eq '^DynamicUser=(yes|true|1)' '$X'"
+    check "$name: ReadWritePaths= includes /run/exo" bash -c "grep -Eq '^ReadWritePaths=(.* )?-?/run/exo/?( |\$)' '$X'"
 done
+X="$SD/exo-supervisor.service"
+check "exo-supervisor: SupplementaryGroups=exo-supervisor (its stop is a protective stop by this group)" \
+    test "$(unit_value "$X" SupplementaryGroups)" = exo-supervisor
+check "exo-supervisor: no PrivateUsers=yes (it would not map the supervisor group)" \
+    bash -c "! grep -Eq '^PrivateUsers=(yes|true|1|self|identity)' '$X'"
+check "only exo-supervisor.service holds the supervisor group" \
+    bash -c "[ \"\$(grep -l '^SupplementaryGroups=.*exo-supervisor' '$SD'/*.service | wc -l)\" = 1 ]"
 X="$SD/exo-logger.service"
 check "exo-logger: LogsDirectory=exo" test "$(unit_value "$X" LogsDirectory)" = exo
 check "exo-logger: TimeoutStopSec >= 15s (time to close the MCAP file)" \

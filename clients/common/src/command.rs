@@ -197,7 +197,10 @@ impl CommandSender {
                 return match e.raw_os_error() {
                     Some(libc::ENOENT | libc::ECONNREFUSED | libc::EAGAIN) => Ok(false),
                     Some(libc::EACCES | libc::EPERM) => {
+                        // The socket's group, or the runtime directory's when even that is
+                        // closed to this user (both are exod's group on a rig).
                         let group = std::fs::metadata(&path)
+                            .or_else(|_| std::fs::metadata(self.domain.runtime_dir()))
                             .map(|m| group_name(std::os::unix::fs::MetadataExt::gid(&m)))
                             .unwrap_or_else(|_| "exo".to_owned());
                         Err(CommandError::Permission {

@@ -37,9 +37,11 @@ pub struct Bus {
 
 impl Bus {
     /// Creates a node called `node_name` (e.g. `"exo-logger"`) in `domain`, after checking that
-    /// this process's user owns the domain.
+    /// this process's user owns the domain and that its file system has room
+    /// ([`bus::CLIENT_FREE_BYTES`]): a full one is a clear error, not a SIGBUS.
     pub fn new(node_name: &str, domain: &Domain) -> Result<Bus, ConnectError> {
         domain.check_iceoryx2_access()?;
+        bus::check_space(domain, bus::CLIENT_FREE_BYTES)?;
         Ok(Bus { node: bus::create_node(node_name, domain)?, ns: domain.ns().clone() })
     }
 

@@ -134,7 +134,7 @@ impl FakeDaemon {
         self.shared.session.load(Ordering::SeqCst)
     }
 
-    /// Stops publishing state (the command server keeps running): a hung control loop.
+    /// Stops publishing state (the command socket keeps answering): a hung control loop.
     pub fn pause(&self) {
         self.shared.publishing.store(false, Ordering::SeqCst);
     }

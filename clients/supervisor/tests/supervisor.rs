@@ -172,7 +172,7 @@ fn missing_state_with_torque_on_sends_stop_and_latches() {
     let mut sup = Supervisor::start(&domain, &write_config(&dir, 100), &[]);
     wait_healthy(&fake);
     assert!(commands(&fake).is_empty());
-    fake.pause(); // exod's loop hangs; its command server still answers
+    fake.pause(); // exod's loop hangs; its command socket still answers
     assert!(fake.wait_until(GENEROUS, |d| stops_from_supervisor(&d.commands()) >= 1), "no Stop after the deadline");
     sup.wait_for_line("DEADLINE MISSED");
     assert!(fake.wait_until(GENEROUS, |d| d.heartbeats().last().is_some_and(|h| !h.is_healthy())));

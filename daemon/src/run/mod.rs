@@ -169,7 +169,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         );
     }
 
-    bus::check_space(&domain)?;
+    bus::check_space(&domain, bus::REQUIRED_FREE_BYTES)?;
     println!(
         "exod: prefix {:?} in {} (session {session:016x}; commands on {})",
         domain.ns().prefix(),

@@ -1,5 +1,7 @@
 //! `exo_ipc_types::Command` (and `CommandReply`) built field by field from arbitrary bytes, as a
-//! buggy or hostile client could fill the shared-memory payload.
+//! buggy or hostile client could send it on exod's command socket; and any packet decoded as
+//! a client decodes exod's (`control::FromExod::decode`, by length: never a panic, and only the
+//! payload lengths decode).
 //!
 //! Checks: no accessor panics; the typed accessors accept exactly the raw values of their enum
 //! and round-trip (raw, name, `FromStr`); `gains()` never exposes more than
@@ -12,6 +14,7 @@
 #![no_main]
 
 use arbitrary::{Arbitrary, Unstructured};
+use exo_ipc_types::control::FromExod;
 use exo_ipc_types::text::{read_text, read_text_lossy, text_bytes, write_text};
 use exo_ipc_types::{
     Command, CommandKind, CommandReply, Controller, GainId, GainSetting, GainsFull, ReasonCode, ALL_JOINTS,
@@ -73,6 +76,15 @@ fn check_codes() {
 }
 
 fuzz_target!(|data: &[u8]| {
+    if let Some(p) = FromExod::decode(data) {
+        let len = match p {
+            FromExod::Reply(_) => core::mem::size_of::<CommandReply>(),
+            FromExod::State(_) => core::mem::size_of::<exo_ipc_types::StateSample>(),
+            FromExod::Event(_) => core::mem::size_of::<exo_ipc_types::Event>(),
+        };
+        assert_eq!(data.len(), len, "decoded a packet of another length");
+        let _ = format!("{p:?}");
+    }
     let mut u = Unstructured::new(data);
     let _ = (|| -> arbitrary::Result<()> {
         let mut cmd = command(&mut u)?;

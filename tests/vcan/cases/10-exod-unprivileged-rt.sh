@@ -13,12 +13,14 @@ chmod 644 "$cfg"
 chmod 777 "$VCAN_OUT"
 as_nobody=(setpriv --reuid=65534 --regid=65534 --clear-groups --inh-caps=-all --bounding-set=-all --)
 
-# A private /tmp/iceoryx2 (iceoryx2's directory, which earlier root runs may own 0750), in a
-# private mount namespace. Only that directory: the workspace itself may live under /tmp.
+# A runtime directory nobody may create (exod's locks, command socket and iceoryx2 domain): a
+# private tmpfs in a private mount namespace, named by EXO_RUNTIME_DIR (the root-owned /run/exo of
+# the other cases is not nobody's).
 unshare -m bash -s "$exod" "$cfg" "$VCAN_OUT" "${as_nobody[@]}" <<'INNER'
 set -u
 exod=$1 cfg=$2 out=$3; shift 3
-mkdir -p /tmp/iceoryx2 && mount -t tmpfs -o mode=1777 tmpfs /tmp/iceoryx2 || exit 10
+mkdir -p /run/exo-unpriv && mount -t tmpfs -o mode=1777 tmpfs /run/exo-unpriv || exit 10
+export EXO_RUNTIME_DIR=/run/exo-unpriv/rt
 echo "== without the rlimits"
 "$@" "$exod" run --duration 1 --config "$cfg" >"$out/refused.out" 2>"$out/refused.err"
 rc=$?

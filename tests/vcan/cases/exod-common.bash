@@ -29,6 +29,9 @@ exod_write_config() {
         sed -i -e 's/^overrun_limit = .*/overrun_limit = 1000000/' \
             -e 's/^command_max_age_s = .*/command_max_age_s = 2.0/' "$cfg"
     fi
+    # The cases' exoctl runs as root, whose only group is root: give it the operator and engineer
+    # roles (the shipped groups exo-operator/exo-engineer do not exist in the guest).
+    sed -i -e 's/^operator = .*/operator = ["root"]/' -e 's/^engineer = .*/engineer = ["root"]/' "$cfg"
     # Motion on hardware needs an explicit enable: auto_start is false on a CAN rig.
     sed -e 's/^kind = "can"$/kind = "can"\nauto_start = false/' "$VCAN_OUT/rig.toml" >>"$cfg"
 }
