@@ -31,16 +31,19 @@ mod command;
 pub mod control;
 pub mod domain;
 mod event;
+mod fault;
 mod flavour;
 mod heartbeat;
 mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, GainId, JointMode, ReasonCode, Role, UnknownName, UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, ReasonCode, Role, UnknownName,
+    UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
+pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
 

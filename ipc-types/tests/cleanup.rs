@@ -48,12 +48,15 @@ impl Drop for KillOnDrop {
     }
 }
 
-/// The child: behaves like exod (node, publishers, server), then waits to be killed.
+/// Not a test of its own (ignored: libtest lists it as skipped, never as passed): the child
+/// that [`sigkilled_daemon_is_cleaned_up`] starts (this test binary again, `--ignored --exact
+/// cleanup_child_entry`, [`CHILD_ENV`] set). It behaves like exod (node, publishers, heartbeat
+/// subscriber), then waits to be killed.
 #[test]
+#[ignore = "the SIGKILLed child of sigkilled_daemon_is_cleaned_up, started by it"]
 fn cleanup_child_entry() {
-    let Ok(dir) = std::env::var(CHILD_ENV) else {
-        return; // running as a normal test: nothing to do
-    };
+    let dir =
+        std::env::var(CHILD_ENV).expect("run by sigkilled_daemon_is_cleaned_up, which sets EXO_IPC_CLEANUP_CHILD_DIR");
     let domain = Domain::new(dir, Namespace::new("exo").unwrap()).unwrap();
     let ns = domain.ns();
     let node = bus::create_node("exod", &domain).unwrap();
@@ -71,9 +74,6 @@ fn cleanup_child_entry() {
 
 #[test]
 fn sigkilled_daemon_is_cleaned_up() {
-    if std::env::var(CHILD_ENV).is_ok() {
-        return;
-    }
     let test_domain = Domain::isolated("cleanup");
     let domain = Domain::new(test_domain.runtime_dir(), Namespace::new("exo").unwrap()).unwrap();
     let config = domain.iceoryx2_config();
@@ -81,7 +81,7 @@ fn sigkilled_daemon_is_cleaned_up() {
 
     let mut child = KillOnDrop(
         Process::new(std::env::current_exe().unwrap())
-            .args(["--exact", "cleanup_child_entry", "--nocapture", "--test-threads=1"])
+            .args(["--ignored", "--exact", "cleanup_child_entry", "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, domain.runtime_dir())
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
