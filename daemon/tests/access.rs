@@ -10,8 +10,9 @@
 //! 4. clients of the wrong user work (root's exoctl) or refuse up front (root's exo-logger), and
 //!    misbehaving clients cost the state stream nothing (gap probe).
 //!
-//! Items 2-4 switch users with `setpriv` and need root (CI runs as root); without root they
-//! print SKIP with the reason (`EXO_REQUIRE_ROOT_TESTS=1` makes that a failure). The other users
+//! Items 2-4 switch users with `setpriv` and need root (tests/run-all.sh runs as root, as CI
+//! does): without root, or without what they need (the groups, a build tree other users may
+//! execute, `unshare -m`), they fail with the reason, never pass unchecked. The other users
 //! are uids no account uses (the kernel needs no passwd entry for them), so the test leaves
 //! nothing behind in /etc/passwd; the roles' groups are standard Debian groups (`users`,
 //! `audio`, `video`, `games`), named in the test's `[roles]`.
@@ -45,16 +46,6 @@ fn is_root() -> bool {
     nix::unistd::geteuid().is_root()
 }
 
-/// Whether a test that needs root runs; prints SKIP with the reason if not.
-fn root_or_skip(what: &str) -> bool {
-    if is_root() {
-        return true;
-    }
-    eprintln!("\n!!!!!!!! SKIP {what}: needs root (it switches users with setpriv)\n");
-    assert_ne!(std::env::var("EXO_REQUIRE_ROOT_TESTS").as_deref(), Ok("1"), "EXO_REQUIRE_ROOT_TESTS=1: not root");
-    false
-}
-
 fn gid_of(name: &str) -> Option<u32> {
     nix::unistd::Group::from_name(name).ok().flatten().map(|g| g.gid.as_raw())
 }
@@ -82,15 +73,21 @@ struct Ids {
     games: u32,
 }
 
+/// The users and groups of a root test, after checking that it can run here: it fails (with
+/// the reason) rather than pass without having checked anything.
+fn root_test_ids(what: &str) -> Ids {
+    assert!(
+        is_root(),
+        "{what} needs root (it switches users with setpriv): run as root, as tests/run-all.sh and CI do"
+    );
+    let ids = ids().unwrap_or_else(|| panic!("{what} needs the groups users, audio, video and games (Debian's)"));
+    assert!(tree_usable_by(&ids), "{what}: the build tree is not executable by other users (chmod o+rx up to target/)");
+    ids
+}
+
 fn ids() -> Option<Ids> {
     let base = 61_000 + (std::process::id() % 400) * 10;
-    let (Some(users), Some(audio), Some(video), Some(games)) =
-        (gid_of("users"), gid_of("audio"), gid_of("video"), gid_of("games"))
-    else {
-        eprintln!("\n!!!!!!!! SKIP: the groups users, audio, video and games do not all exist here\n");
-        assert_ne!(std::env::var("EXO_REQUIRE_ROOT_TESTS").as_deref(), Ok("1"), "the test groups are missing");
-        return None;
-    };
+    let (users, audio, video, games) = (gid_of("users")?, gid_of("audio")?, gid_of("video")?, gid_of("games")?);
     Some(Ids {
         service: base,
         reader: base + 1,
@@ -364,16 +361,11 @@ fn exod_as_service(cfg: &Path, ids: &Ids) -> Running {
 
 /// Whether this build tree can be run by another user (it must be, for these tests).
 fn tree_usable_by(ids: &Ids) -> bool {
-    let ok = as_user(ids.reader, ids.users, &[], Path::new("/bin/sh"))
+    as_user(ids.reader, ids.users, &[], Path::new("/bin/sh"))
         .arg("-c")
         .arg(format!("test -x '{}' && test -x '{}'", env!("CARGO_BIN_EXE_exod"), sibling("exoctl").display()))
         .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        eprintln!("\n!!!!!!!! SKIP: the build tree is not executable by other users (chmod o+rx up to target/)\n");
-        assert_ne!(std::env::var("EXO_REQUIRE_ROOT_TESTS").as_deref(), Ok("1"), "build tree not usable");
-    }
-    ok
+        .is_ok_and(|s| s.success())
 }
 
 const PROBE_DIR_ENV: &str = "EXO_ACCESS_PROBE_DIR";
@@ -383,12 +375,14 @@ const PROBE_STOP_ENV: &str = "EXO_ACCESS_PROBE_STOP";
 /// client, main's 1 s iceoryx2 open timeout) shows as a sequence gap; a healthy one never does.
 const PROBE_BUFFER: usize = 512;
 
-/// Not a test of its own: with [`PROBE_DIR_ENV`] set, the state-stream gap probe (this test
-/// binary again, run as exod's user): a subscriber with a [`PROBE_BUFFER`] queue counting
+/// Not a test of its own (ignored: libtest lists it as skipped, never as passed): the
+/// state-stream gap probe (this test binary again, `--ignored --exact gap_probe_entry`, run as
+/// exod's user with [`PROBE_DIR_ENV`] set): a subscriber with a [`PROBE_BUFFER`] queue counting
 /// sequence gaps until the stop file appears.
 #[test]
+#[ignore = "the gap probe, started by the wrong-user and shared-memory tests"]
 fn gap_probe_entry() {
-    let Ok(dir) = std::env::var(PROBE_DIR_ENV) else { return };
+    let dir = std::env::var(PROBE_DIR_ENV).expect("run by Probe::start, which sets EXO_ACCESS_PROBE_DIR");
     let ns = bus::Namespace::new(std::env::var(PROBE_PREFIX_ENV).unwrap()).unwrap();
     let stop = PathBuf::from(std::env::var(PROBE_STOP_ENV).unwrap());
     let domain = Domain::new(dir, ns).unwrap();
@@ -438,7 +432,7 @@ impl Probe {
             .arg(format!("--regid={}", ids.users))
             .arg("--clear-groups")
             .arg(std::env::current_exe().unwrap());
-        p.args(["--exact", "gap_probe_entry", "--nocapture", "--test-threads=1"])
+        p.args(["--ignored", "--exact", "gap_probe_entry", "--nocapture", "--test-threads=1"])
             .env(PROBE_DIR_ENV, domain.runtime_dir())
             .env(PROBE_PREFIX_ENV, domain.ns().prefix())
             .env(PROBE_STOP_ENV, &stop)
@@ -507,13 +501,7 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
 /// accepted command's event carries the sender's uid and role.
 #[test]
 fn roles_come_from_the_kernel_and_every_accepted_command_records_uid_and_role() {
-    if !root_or_skip("the roles test") {
-        return;
-    }
-    let Some(ids) = ids() else { return };
-    if !tree_usable_by(&ids) {
-        return;
-    }
+    let ids = root_test_ids("the roles test");
     let domain = Domain::isolated("roles");
     give_to_service(domain.runtime_dir(), &ids);
     let cfg =
@@ -603,13 +591,7 @@ fn roles_come_from_the_kernel_and_every_accepted_command_records_uid_and_role() 
 /// connections, makes the state stream miss a sample (the gap probe's 0.5 s queue).
 #[test]
 fn clients_of_the_wrong_user_work_or_refuse_and_never_stall_the_bus_thread() {
-    if !root_or_skip("the wrong-user test") {
-        return;
-    }
-    let Some(ids) = ids() else { return };
-    if !tree_usable_by(&ids) {
-        return;
-    }
+    let ids = root_test_ids("the wrong-user test");
     let domain = Domain::isolated("wronguser");
     give_to_service(domain.runtime_dir(), &ids);
     let cfg = write_config(&domain, "wronguser", Some(TEST_ROLES), |t| t);
@@ -729,10 +711,9 @@ fn free_bytes(path: &Path) -> u64 {
 /// exo-logger work; a runtime file system too small for exod's segments is a clear error at
 /// start, not a SIGBUS.
 #[test]
+#[ignore = "run by no_other_user_can_stall_exo_through_shared_memory in a private mount namespace"]
 fn shm_attack_entry() {
-    if std::env::var(SHM_CHILD_ENV).is_err() {
-        return;
-    }
+    assert!(std::env::var(SHM_CHILD_ENV).is_ok(), "run by no_other_user_can_stall_exo_through_shared_memory");
     let ids = ids().expect("the groups exist (checked by the parent)");
     mount_tmpfs(Path::new("/dev/shm"), "size=16m,mode=1777");
     let rt = std::env::temp_dir().join(format!("exo-access-rt-{}", std::process::id()));
@@ -832,24 +813,11 @@ fn shm_attack_entry() {
 /// the machine's /dev/shm is touched.
 #[test]
 fn no_other_user_can_stall_exo_through_shared_memory() {
-    if !root_or_skip("the shared-memory attack test") {
-        return;
-    }
-    let Some(ids) = ids() else { return };
-    if !tree_usable_by(&ids) {
-        return;
-    }
-    let probe = Process::new("unshare").args(["-m", "--propagation", "private", "true"]).output();
-    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
-        let why = probe.map_or_else(|e| e.to_string(), |o| text(&o.stderr));
-        eprintln!("\n!!!!!!!! SKIP the shared-memory attack test: unshare -m fails here: {why}\n");
-        assert_ne!(std::env::var("EXO_REQUIRE_ROOT_TESTS").as_deref(), Ok("1"), "unshare -m fails");
-        return;
-    }
+    root_test_ids("the shared-memory attack test");
     let out = Process::new("unshare")
         .args(["-m", "--propagation", "private"])
         .arg(std::env::current_exe().unwrap())
-        .args(["--exact", "shm_attack_entry", "--nocapture", "--test-threads=1"])
+        .args(["--ignored", "--exact", "shm_attack_entry", "--nocapture", "--test-threads=1"])
         .env(SHM_CHILD_ENV, "1")
         .output()
         .unwrap();
@@ -861,21 +829,28 @@ fn no_other_user_can_stall_exo_through_shared_memory() {
 // ------------------------------------------------------------------------------------------
 // A developer's exod (README: `exod run --no-rt` without privileges)
 
+/// `exod run --no-rt --duration 1 --config cfg` as user `reader`, in a private mount namespace
+/// whose /run is an empty tmpfs: there is no /run/exo there even on a machine where exo is
+/// installed, so the developer's fallback is what runs.
+fn developers_exod(ids: &Ids, cfg: &Path) -> Process {
+    let mut p = Process::new("unshare");
+    p.args(["-m", "--propagation", "private", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /run && exec \"$@\"", "sh"])
+        .arg("setpriv")
+        .arg(format!("--reuid={}", ids.reader))
+        .arg(format!("--regid={}", ids.users))
+        .arg("--clear-groups")
+        .arg(env!("CARGO_BIN_EXE_exod"))
+        .args(["run", "--no-rt", "--duration", "1", "--config"])
+        .arg(cfg)
+        .env_remove(exo_ipc_types::domain::RUNTIME_DIR_ENV);
+    p
+}
+
 /// Not root and no `[paths] runtime_dir`: exod runs in `$XDG_RUNTIME_DIR/exo` (the desktop
 /// session's own tmpfs), or, without it, says in one line how to give it a runtime directory.
 #[test]
 fn a_developers_exod_runs_in_its_xdg_runtime_dir_or_says_why_not() {
-    if !root_or_skip("the developer-run test") {
-        return;
-    }
-    let Some(ids) = ids() else { return };
-    if !tree_usable_by(&ids) {
-        return;
-    }
-    if Path::new(exo_ipc_types::domain::SYSTEM_RUNTIME_DIR).exists() {
-        eprintln!("\n!!!!!!!! SKIP the developer-run test: /run/exo exists here, so every exod uses it\n");
-        return;
-    }
+    let ids = root_test_ids("the developer-run test");
     // The built-in config on its own prefix, no [paths]: what README command 1 runs.
     let domain = Domain::isolated("devrun");
     let config_text = exo_daemon::config::DEFAULT_CONFIG
@@ -890,25 +865,12 @@ fn a_developers_exod_runs_in_its_xdg_runtime_dir_or_says_why_not() {
     std::fs::create_dir(&xdg).unwrap();
     std::os::unix::fs::chown(&xdg, Some(ids.reader), Some(ids.users)).unwrap();
     std::os::unix::fs::chown(domain.runtime_dir(), Some(ids.reader), Some(ids.users)).unwrap();
-    let exod = Path::new(env!("CARGO_BIN_EXE_exod"));
 
-    let out = as_user(ids.reader, ids.users, &[], exod)
-        .args(["run", "--no-rt", "--duration", "1", "--config"])
-        .arg(&cfg)
-        .env_remove(exo_ipc_types::domain::RUNTIME_DIR_ENV)
-        .env("XDG_RUNTIME_DIR", &xdg)
-        .output()
-        .unwrap();
+    let out = developers_exod(&ids, &cfg).env("XDG_RUNTIME_DIR", &xdg).output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert!(text(&out.stdout).contains(&format!("in {}", xdg.join("exo").display())), "{}", text(&out.stdout));
 
-    let out = as_user(ids.reader, ids.users, &[], exod)
-        .args(["run", "--no-rt", "--duration", "1", "--config"])
-        .arg(&cfg)
-        .env_remove(exo_ipc_types::domain::RUNTIME_DIR_ENV)
-        .env_remove("XDG_RUNTIME_DIR")
-        .output()
-        .unwrap();
+    let out = developers_exod(&ids, &cfg).env_remove("XDG_RUNTIME_DIR").output().unwrap();
     let err = text(&out.stderr);
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("no runtime directory") && err.contains("[paths] runtime_dir"), "{err}");

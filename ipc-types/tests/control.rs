@@ -137,3 +137,71 @@ fn a_stale_socket_file_is_replaced_and_anything_else_is_refused() {
     assert!(Listener::bind(&plain, 0o600).is_err(), "a regular file is never removed");
     assert!(Socket::connect(&domain.runtime_dir().join("nothing")).is_err());
 }
+
+/// The first packet of `socket` that is a reply.
+fn reply_of(socket: &Socket) -> CommandReply {
+    loop {
+        if let Some(FromExod::Reply(r)) = FromExod::decode(&recv(socket)) {
+            return r;
+        }
+    }
+}
+
+/// The server's bounds, each one a promise of docs/ipc.md: one user holds at most
+/// `MAX_CONNECTIONS_PER_USER` connections (the next is told `busy`, request id 0, and closed,
+/// and the user's own connections still work); one poll takes at most `MAX_PACKETS_PER_POLL`
+/// commands from a connection (a flood gets its share, and the rest waits for the next poll);
+/// a packet that is not a command is answered `protocol_mismatch`, counted, and nothing else.
+#[test]
+fn the_server_bounds_connections_per_user_and_packets_per_poll() {
+    use exo_ipc_types::control::{Server, MAX_CONNECTIONS_PER_USER, MAX_PACKETS_PER_POLL};
+    let domain = Domain::isolated("control_bounds");
+    let mut server = Server::bind(&domain.socket_path()).unwrap();
+    let clients: Vec<Socket> =
+        (0..MAX_CONNECTIONS_PER_USER).map(|_| Socket::connect(&domain.socket_path()).unwrap()).collect();
+    let start = Instant::now();
+    while server.connections() < MAX_CONNECTIONS_PER_USER {
+        server.poll(|_, _, _| {});
+        assert!(start.elapsed() < TIMEOUT, "{} connections accepted", server.connections());
+    }
+    let one_more = Socket::connect(&domain.socket_path()).unwrap();
+    while server.counters().refused == 0 {
+        server.poll(|_, _, _| {});
+        assert!(start.elapsed() < TIMEOUT, "the connection over the limit was never refused");
+    }
+    let r = reply_of(&one_more);
+    assert_eq!((r.request_id, r.reason_code()), (0, Ok(ReasonCode::Busy)));
+    assert!(
+        r.reason_text().contains(&format!("already holds {MAX_CONNECTIONS_PER_USER} connections")),
+        "{}",
+        r.reason_text()
+    );
+    assert!(one_more.wait_readable(TIMEOUT).unwrap());
+    let mut buf = [0u8; MAX_PACKET];
+    assert_eq!(one_more.recv(&mut buf).unwrap(), Received::Closed, "refused and closed");
+    assert_eq!(server.connections(), MAX_CONNECTIONS_PER_USER);
+
+    // A flood of 3 polls' worth on one connection, and one command on another.
+    let flood = 3 * MAX_PACKETS_PER_POLL;
+    for id in 1..=flood as u64 {
+        assert!(clients[0].send(&Command::new(CommandKind::Stop).with_request_id(id)).unwrap());
+    }
+    assert!(clients[1].send(&Command::new(CommandKind::Stop).with_request_id(1000)).unwrap());
+    assert!(clients[2].send(&Event::new(EventKind::ModeChanged)).unwrap(), "not a command");
+    // Both queued before the first poll: the flooder gets MAX_PACKETS_PER_POLL, the other its one.
+    let mut per_poll = Vec::new();
+    let mut ids = Vec::new();
+    while ids.len() < flood + 1 {
+        let n = server.poll(|_, _, cmd| ids.push(cmd.request_id));
+        if n > 0 {
+            per_poll.push(n);
+        }
+        assert!(start.elapsed() < TIMEOUT, "taken {ids:?}");
+    }
+    assert!(per_poll.iter().all(|&n| n <= MAX_PACKETS_PER_POLL + 1), "{per_poll:?}");
+    assert_eq!(per_poll[0], MAX_PACKETS_PER_POLL + 1, "{per_poll:?}: 8 of the flood and the other one");
+    assert!(ids[..=MAX_PACKETS_PER_POLL].contains(&1000), "the other's command in the first poll: {ids:?}");
+    let r = reply_of(&clients[2]);
+    assert_eq!((r.request_id, r.reason_code()), (0, Ok(ReasonCode::ProtocolMismatch)));
+    assert_eq!(server.counters().malformed, 1);
+}
