@@ -22,7 +22,7 @@
 use exo_ipc_types::bus;
 use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
 use exo_ipc_types::domain::{Domain, Holder};
-use exo_ipc_types::{Command, CommandKind, DaemonMode, Event, EventKind, Role, StateSample};
+use exo_ipc_types::{Command, CommandKind, CommandReply, DaemonMode, Event, EventKind, Role, StateSample};
 use std::io::{BufRead, BufReader};
 use std::os::fd::AsRawFd;
 use std::os::unix::fs::PermissionsExt;
@@ -233,6 +233,28 @@ impl Watcher {
 
     fn last(&self) -> StateSample {
         *self.states.last().unwrap()
+    }
+}
+
+/// The reply to request `id` on `socket` (a plain connection, not watching).
+fn reply_to(socket: &Socket, id: u64) -> CommandReply {
+    let mut buf = [0u8; MAX_PACKET];
+    let start = Instant::now();
+    loop {
+        match socket.recv(&mut buf).unwrap() {
+            Received::Packet(n) => {
+                if let Some(FromExod::Reply(r)) = FromExod::decode(&buf[..n]) {
+                    if r.request_id == id {
+                        return r;
+                    }
+                }
+            }
+            Received::Nothing => {
+                assert!(start.elapsed() < GENEROUS, "no reply to request {id}");
+                let _ = socket.wait_readable(Duration::from_millis(20));
+            }
+            Received::Closed => panic!("exod closed the connection"),
+        }
     }
 }
 
@@ -531,6 +553,8 @@ fn roles_come_from_the_kernel_and_every_accepted_command_records_uid_and_role() 
     accepted(&out);
     assert!(text(&out.stdout).contains("\"mode\""));
     rejected(&exoctl(&domain, Some(reader), &["enable"]), "enable needs role operator (group audio)");
+    // stop needs no role: a reader's is accepted (a no-op while disabled).
+    accepted(&exoctl(&domain, Some(reader), &["stop"]));
 
     // An operator.
     accepted(&exoctl(&domain, Some(operator), &["enable"]));
@@ -552,11 +576,19 @@ fn roles_come_from_the_kernel_and_every_accepted_command_records_uid_and_role() 
         .with_issued_ns(exo_daemon::rt::os::now_ns());
     let root = connect(&domain);
     assert!(root.send(&forged).unwrap());
+    let reply = reply_to(&root, 7);
+    assert!(reply.is_accepted(), "root's stop: {}", reply.reason_text());
     assert!(w.until(|w| w.last().mode() == Ok(DaemonMode::Disabled)), "the stop stopped");
     let e = event(&w, EventKind::ModeChanged, 0).expect("root's stop changed the mode");
     assert_eq!(e.role(), Ok(Role::Anyone));
     assert_eq!(e.origin(), "exo-supervisor", "the text is kept, as a label");
     assert_eq!(w.last().fault_bits, 0, "no protective stop for words");
+    // The ramp's end is exod's own doing: role exod, exod's uid.
+    let last_mode = w.events.iter().rev().find(|e| e.kind() == Ok(EventKind::ModeChanged)).unwrap();
+    assert_eq!(
+        (last_mode.role(), last_mode.sender_uid, last_mode.new_value),
+        (Ok(Role::Exod), ids.service, f64::from(DaemonMode::Disabled.to_raw()))
+    );
 
     // The supervisor's stop, by its group: a protective stop (latched), and nothing else.
     accepted(&exoctl(&domain, Some(operator), &["enable"]));
