@@ -127,22 +127,12 @@ fn runtime_dir_from(env: Option<PathBuf>, system: bool, xdg: Option<PathBuf>) ->
 
 /// This process's effective uid.
 pub fn effective_uid() -> u32 {
-    // SAFETY: geteuid cannot fail and touches no memory.
-    unsafe { libc::geteuid() }
+    nix::unistd::geteuid().as_raw()
 }
 
 /// The name of user `uid` from the user database, or the number as text.
 pub fn user_name(uid: u32) -> String {
-    let mut buf = vec![0u8; 4096];
-    let mut pwd: libc::passwd = unsafe { core::mem::zeroed() };
-    let mut result: *mut libc::passwd = core::ptr::null_mut();
-    // SAFETY: getpwuid_r writes into pwd and buf (whose length we pass) and sets result.
-    let rc = unsafe { libc::getpwuid_r(uid, &mut pwd, buf.as_mut_ptr().cast(), buf.len(), &mut result) };
-    if rc != 0 || result.is_null() {
-        return uid.to_string();
-    }
-    // SAFETY: on success pw_name points to a NUL-terminated string inside buf.
-    unsafe { std::ffi::CStr::from_ptr(pwd.pw_name) }.to_string_lossy().into_owned()
+    nix::unistd::User::from_uid(uid.into()).ok().flatten().map_or_else(|| uid.to_string(), |u| u.name)
 }
 
 /// `prefix` as one file-name component: `/` becomes `+` (prefixes never contain `+`).

@@ -112,17 +112,9 @@ impl CommandError {
     }
 }
 
+/// The name of group `gid` from the group database, or the number as text.
 fn group_name(gid: u32) -> String {
-    let mut buf = vec![0u8; 4096];
-    let mut grp: libc::group = unsafe { core::mem::zeroed() };
-    let mut result: *mut libc::group = core::ptr::null_mut();
-    // SAFETY: getgrgid_r writes into grp and buf (whose length we pass) and sets result.
-    let rc = unsafe { libc::getgrgid_r(gid, &mut grp, buf.as_mut_ptr().cast(), buf.len(), &mut result) };
-    if rc != 0 || result.is_null() {
-        return gid.to_string();
-    }
-    // SAFETY: on success gr_name points to a NUL-terminated string inside buf.
-    unsafe { std::ffi::CStr::from_ptr(grp.gr_name) }.to_string_lossy().into_owned()
+    nix::unistd::Group::from_gid(gid.into()).ok().flatten().map_or_else(|| gid.to_string(), |g| g.name)
 }
 
 /// A connection to exod that has been checked: the peer is the lock holder.
