@@ -25,6 +25,12 @@ echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --profile "$EXO_PROFILE" -- -D warnings
 echo "== cargo test"
 cargo test --workspace --profile "$EXO_PROFILE"
+echo "== the logger's root-only tests (they mount: a power cut on a loop device, a full tmpfs)"
+if [ "$(id -u)" = 0 ]; then
+  cargo test --profile "$EXO_PROFILE" -p exo-logger --test logger -- --ignored
+else
+  echo "SKIP  the logger's root-only tests: not root (cargo test lists them as ignored)"
+fi
 echo "== systemd units"
 bash tests/systemd/verify.sh
 echo "== skipped checks are counted as skipped"

@@ -4,7 +4,7 @@
 //! checker, and the law built off the real-time thread so that applying it is a copy.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::RtCommand;
+use crate::control_loop::{GainChange, GainChanges, RtCommand};
 use exo_control::gains::{check_sosmcc, CheckBounds};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
@@ -250,7 +250,7 @@ impl CommandDesk {
                 };
                 let law = self.joints[j].build(kind, self.period);
                 Ok(Decision::Forward(
-                    RtCommand::SetLaw { joint: j as u8, law, gain: None },
+                    RtCommand::SetLaw { joint: j as u8, law, gains: GainChanges::default() },
                     Some((j, self.joints[j].clone(), kind)),
                 ))
             }
@@ -260,7 +260,7 @@ impl CommandDesk {
                     return Err((ReasonCode::OutOfBounds, "no gains given".into()));
                 }
                 let mut next = self.joints[j].clone();
-                let mut changed = None;
+                let mut changes = GainChanges::default();
                 for (n, g) in cmd.gains().iter().enumerate() {
                     let id = g.id().map_err(|e| (ReasonCode::UnknownCommand, e.to_string()))?;
                     if cmd.gains()[..n].iter().any(|earlier| earlier.id == g.id) {
@@ -280,7 +280,8 @@ impl CommandDesk {
                         ));
                     }
                     let old = set_gain(&mut next, id, g.value);
-                    changed = Some((id.to_raw(), old, g.value));
+                    // cmd.gains() holds at most MAX_GAINS_PER_COMMAND, as many as fit.
+                    let _ = changes.push(GainChange { id: id.to_raw(), old, new: g.value });
                 }
                 let report = check_sosmcc(&next.sosmcc_gains(), &CheckBounds::default());
                 if let Some(c) = report.conditions.iter().find(|c| !c.holds) {
@@ -288,7 +289,7 @@ impl CommandDesk {
                 }
                 let kind = self.active[j];
                 let law = next.build(kind, self.period);
-                Ok(Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gain: changed }, Some((j, next, kind))))
+                Ok(Decision::Forward(RtCommand::SetLaw { joint: j as u8, law, gains: changes }, Some((j, next, kind))))
             }
         }
     }
@@ -323,6 +324,57 @@ mod tests {
         assert!(reason(d.decide(&cmd(CommandKind::Enable, "exoctl", 1 << 32 | 2, NOW), NOW)).is_none());
         // Exactly at the limit (0.25 s) is still in time.
         assert!(reason(d.decide(&cmd(CommandKind::Disable, "monitor", 7, NOW - 250 * MS), NOW)).is_none());
+    }
+
+    /// The audit trail: every gain of a set-gains command reaches the control thread with its
+    /// old and new value, in command order (`set-gains 0 kp1=33 kd1=0.06 kp2=101`).
+    #[test]
+    fn set_gains_forwards_every_gain_with_its_old_and_new_value() {
+        let mut d = desk();
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 1, NOW).with_joint(0);
+        for (id, v) in [(GainId::Kp1, 33.0), (GainId::Kd1, 0.06), (GainId::Kp2, 101.0)] {
+            c.push_gain(id, v).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { joint, gains, .. }, Some(commit)) = d.decide(&c, NOW) else {
+            panic!("set-gains was not forwarded as a law change");
+        };
+        assert_eq!(joint, 0);
+        let got: Vec<(u16, f64, f64)> = gains.as_slice().iter().map(|g| (g.id, g.old, g.new)).collect();
+        assert_eq!(
+            got,
+            [
+                (GainId::Kp1.to_raw(), 32.0, 33.0),
+                (GainId::Kd1.to_raw(), 0.05, 0.06),
+                (GainId::Kp2.to_raw(), 100.0, 101.0)
+            ]
+        );
+        d.commit(commit);
+        // The next change starts from the committed values, and a full command fits whole (the
+        // SOSMCC gains set to what they are: the gain check still holds).
+        let sosmcc = d.joints[0].sosmcc;
+        let full = [
+            (GainId::Kp1, 40.0),
+            (GainId::Kd1, 0.07),
+            (GainId::Kp2, 110.0),
+            (GainId::Kd2, 1.5),
+            (GainId::Ks, 3.0),
+            (GainId::K1, sosmcc.k1),
+            (GainId::K2, sosmcc.k2),
+            (GainId::K3, sosmcc.k3),
+        ];
+        assert_eq!(full.len(), ipc::MAX_GAINS_PER_COMMAND);
+        let mut c = cmd(CommandKind::SetGains, "exoctl", 2, NOW).with_joint(0);
+        for (id, v) in full {
+            c.push_gain(id, v).unwrap();
+        }
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&c, NOW) else { panic!("not forwarded") };
+        let got: Vec<(u16, f64)> = gains.as_slice().iter().map(|g| (g.id, g.new)).collect();
+        assert_eq!(got, full.map(|(id, v)| (id.to_raw(), v)));
+        assert_eq!((gains.as_slice()[0].old, gains.as_slice()[7].old), (33.0, sosmcc.k3));
+        // A controller switch carries no gains (its event is controller_changed).
+        let sw = cmd(CommandKind::SetController, "exoctl", 3, NOW).with_joint(0).with_controller(ipc::Controller::Pd);
+        let Decision::Forward(RtCommand::SetLaw { gains, .. }, _) = d.decide(&sw, NOW) else { panic!("not forwarded") };
+        assert!(gains.as_slice().is_empty());
     }
 
     #[test]

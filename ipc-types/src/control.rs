@@ -11,6 +11,7 @@
 //! | exod → client | [`CommandReply`] (112 B) | one per command, in order |
 //! | exod → client | [`StateSample`] (1016 B) | every [`WATCH_PERIOD_MS`] after `watch` |
 //! | exod → client | [`Event`] (152 B) | every event after `watch` |
+//! | exod → client | [`LoggerStatus`] (136 B) | after `watch` exo-logger's latest (if one came in the last [`LOGGER_STATUS_FRESH_MS`]), then each one exod receives |
 //!
 //! exod reads the peer's uid, gid and pid (`SO_PEERCRED`) and supplementary groups
 //! (`SO_PEERGROUPS`) from the kernel when it accepts the connection: what the payload says
@@ -23,11 +24,15 @@ use std::os::unix::ffi::OsStrExt;
 use std::path::Path;
 use std::time::Duration;
 
-use crate::{Command, CommandReply, Event, StateSample};
+use crate::{Command, CommandReply, Event, LoggerStatus, StateSample};
 
 /// Period of the state samples exod streams to a watching connection (100 Hz: a display's
 /// rate; the 1 kHz stream is iceoryx2's `state` service).
 pub const WATCH_PERIOD_MS: u64 = 10;
+
+/// A watcher gets exo-logger's latest status at once only if exod received it this recently
+/// (the logger publishes one every second): an older one is from a logger that is gone.
+pub const LOGGER_STATUS_FRESH_MS: u64 = 3000;
 
 /// Largest packet on the socket (a [`StateSample`]); receive buffers need this much.
 pub const MAX_PACKET: usize = core::mem::size_of::<StateSample>();
@@ -54,7 +59,7 @@ pub unsafe trait Packet: Copy {
     }
 }
 
-// SAFETY: all four are repr(C), integers/floats/byte arrays only, no implicit padding
+// SAFETY: all five are repr(C), integers/floats/byte arrays only, no implicit padding
 // (compile-time size pins in lib.rs, offsets in tests/layout.rs).
 unsafe impl Packet for Command {}
 // SAFETY: as above.
@@ -63,6 +68,8 @@ unsafe impl Packet for CommandReply {}
 unsafe impl Packet for StateSample {}
 // SAFETY: as above.
 unsafe impl Packet for Event {}
+// SAFETY: as above.
+unsafe impl Packet for LoggerStatus {}
 
 /// What a client received from exod.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -74,6 +81,8 @@ pub enum FromExod {
     State(StateSample),
     /// An event (watching connections).
     Event(Event),
+    /// exo-logger's status, as exod received it (watching connections).
+    Logger(LoggerStatus),
 }
 
 impl FromExod {
@@ -84,6 +93,7 @@ impl FromExod {
             n if n == core::mem::size_of::<CommandReply>() => CommandReply::from_bytes(bytes).map(FromExod::Reply),
             n if n == core::mem::size_of::<StateSample>() => StateSample::from_bytes(bytes).map(FromExod::State),
             n if n == core::mem::size_of::<Event>() => Event::from_bytes(bytes).map(FromExod::Event),
+            n if n == core::mem::size_of::<LoggerStatus>() => LoggerStatus::from_bytes(bytes).map(FromExod::Logger),
             _ => None,
         }
     }
@@ -489,9 +499,23 @@ impl Server {
 
     /// Hands event `e` to every watcher.
     pub fn publish_event(&mut self, e: &Event) {
+        self.send_to_watchers(e);
+    }
+
+    /// Hands exo-logger's status `l` to every watcher.
+    pub fn publish_logger_status(&mut self, l: &LoggerStatus) {
+        self.send_to_watchers(l);
+    }
+
+    /// Sends exo-logger's status `l` on connection `id` (a new watcher).
+    pub fn send_logger_status(&mut self, id: ConnId, l: &LoggerStatus) {
+        self.send_to(id.0, l);
+    }
+
+    fn send_to_watchers(&mut self, packet: &impl Packet) {
         for i in 0..self.conns.len() {
             if matches!(&self.conns[i], Some(c) if c.watching) {
-                self.send_to(i, e);
+                self.send_to(i, packet);
             }
         }
     }

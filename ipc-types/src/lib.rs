@@ -2,11 +2,11 @@
 //!
 //! Everything `exod` publishes over iceoryx2 or exchanges over its command socket is declared
 //! here: the fixed-layout payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`],
-//! [`SupervisorHeartbeat`]), the wire codes inside them (small `#[repr(u8/u16)]` enums with
-//! never-panicking decoders, [`Role`]), the service names, in [`bus`] the one set of QoS
-//! settings with which every process opens the iceoryx2 services, in [`control`] the command
-//! socket, and in [`domain`] where they all live (the runtime directory, the one-master locks,
-//! the session id).
+//! [`SupervisorHeartbeat`], [`LoggerStatus`]), the wire codes inside them (small
+//! `#[repr(u8/u16)]` enums with never-panicking decoders, [`Role`]), the service names, in
+//! [`bus`] the one set of QoS settings with which every process opens the iceoryx2 services, in
+//! [`control`] the command socket, and in [`domain`] where they all live (the runtime
+//! directory, the one-master locks, the session id).
 //!
 //! # Layout rules
 //!
@@ -34,17 +34,19 @@ mod event;
 mod fault;
 mod flavour;
 mod heartbeat;
+mod logger;
 mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, ReasonCode, Role, UnknownName,
-    UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, Role,
+    UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
+pub use logger::LoggerStatus;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
@@ -62,6 +64,10 @@ pub const ORIGIN_LEN: usize = 32;
 
 /// Length in bytes of the `reason` text of [`Event`].
 pub const EVENT_REASON_LEN: usize = 64;
+
+/// Length in bytes of the `reason` text of [`LoggerStatus`]: the same as an event's, so exod
+/// can pass it on whole.
+pub const LOGGER_REASON_LEN: usize = EVENT_REASON_LEN;
 
 /// Length in bytes of the `reason_text` of [`CommandReply`].
 pub const REPLY_REASON_LEN: usize = 96;
@@ -85,6 +91,8 @@ pub const STATE_SUFFIX: &str = "state";
 pub const EVENTS_SUFFIX: &str = "events";
 /// Service suffix of the supervisor heartbeat stream.
 pub const HEARTBEAT_SUFFIX: &str = "supervisor-heartbeat";
+/// Service suffix of the logger's status stream.
+pub const LOGGER_STATUS_SUFFIX: &str = "logger-status";
 
 /// Full name of the state service under the default prefix: publish-subscribe of [`StateSample`].
 pub const STATE_SERVICE: &str = "exo/state";
@@ -93,6 +101,9 @@ pub const EVENTS_SERVICE: &str = "exo/events";
 /// Full name of the heartbeat service under the default prefix: publish-subscribe of
 /// [`SupervisorHeartbeat`].
 pub const HEARTBEAT_SERVICE: &str = "exo/supervisor-heartbeat";
+/// Full name of the logger status service under the default prefix: publish-subscribe of
+/// [`LoggerStatus`] (published by exo-logger).
+pub const LOGGER_STATUS_SERVICE: &str = "exo/logger-status";
 
 // Layout pins. If one of these fails you changed a wire layout: bump PROTOCOL_VERSION and the
 // `::vN` type names, then update the numbers here, in tests/layout.rs and in docs/ipc.md.
@@ -107,9 +118,11 @@ const _: () = {
     assert!(size_of::<Command>() == 192);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
+    assert!(size_of::<LoggerStatus>() == 136);
     assert!(align_of::<StateSample>() == 8);
     assert!(align_of::<Event>() == 8);
     assert!(align_of::<Command>() == 8);
     assert!(align_of::<CommandReply>() == 8);
     assert!(align_of::<SupervisorHeartbeat>() == 8);
+    assert!(align_of::<LoggerStatus>() == 8);
 };

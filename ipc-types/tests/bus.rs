@@ -146,6 +146,8 @@ fn subscriber_limits_are_enforced() {
     assert!(bus::open_events_publisher(&node, &ns).is_err(), "max 1 events publisher");
     let _h1 = bus::open_heartbeat_publisher(&node, &ns).unwrap();
     assert!(bus::open_heartbeat_publisher(&node, &ns).is_err(), "max 1 heartbeat publisher");
+    let _l1 = bus::open_logger_status_publisher(&node, &ns).unwrap();
+    assert!(bus::open_logger_status_publisher(&node, &ns).is_err(), "max 1 logger-status publisher");
 }
 
 /// The domain is one directory only its owner can enter: every segment a file there, none
@@ -161,6 +163,7 @@ fn the_domain_is_owner_only_and_outside_dev_shm() {
     let publisher = bus::open_state_publisher(&node, &ns).unwrap();
     let sub = bus::open_state_subscriber(&node, &ns, 4).unwrap();
     let _events = bus::open_events_publisher(&node, &ns).unwrap();
+    let _logger_status = bus::open_logger_status_publisher(&node, &ns).unwrap();
     publisher.send_copy(state(1)).unwrap();
     assert_eq!(sub.receive().unwrap().map(|s| s.sequence), Some(1));
 
@@ -281,4 +284,30 @@ fn heartbeat_round_trip() {
     assert_eq!(newest.sequence, 10);
     assert!(newest.is_healthy());
     assert_eq!(newest.last_seen_exod_sequence, 1000);
+}
+
+#[test]
+fn logger_status_reaches_a_late_subscriber_who_knows_a_logger_is_there() {
+    let domain = Domain::isolated("logger_status");
+    let ns = domain.ns().clone();
+    let node = node("logger_status", &domain);
+    let (_, loggers) = bus::open_logger_status_subscriber(&node, &ns).unwrap();
+    assert_eq!(loggers, 0, "no logger yet: nothing worth waiting for");
+    let publisher = bus::open_logger_status_publisher(&node, &ns).unwrap();
+    for seq in 1..=3u64 {
+        let mut st = LoggerStatus::new();
+        st.sequence = seq;
+        st.samples_dropped = 10 * seq;
+        st.bytes_free = 4096;
+        st.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+        publisher.send_copy(st).unwrap();
+    }
+    let (late, loggers) = bus::open_logger_status_subscriber(&node, &ns).unwrap();
+    assert_eq!(loggers, 1);
+    publisher.update_connections().unwrap();
+    let got: Vec<LoggerStatus> = std::iter::from_fn(|| late.receive().unwrap().map(|s| *s)).collect();
+    assert_eq!(got.len(), qos::LOGGER_STATUS_HISTORY, "the latest status, at once");
+    let last = got.last().unwrap();
+    assert_eq!((last.sequence, last.samples_dropped, last.is_healthy()), (3, 30, false));
+    assert_eq!(last.reason(), "No space left on device (os error 28)");
 }

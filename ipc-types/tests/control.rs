@@ -73,6 +73,11 @@ fn command_and_reply_round_trip_with_the_kernels_identity_of_the_sender() {
     assert!(
         matches!(FromExod::decode(&recv(&client)), Some(FromExod::Event(e)) if e.kind() == Ok(EventKind::ModeChanged))
     );
+    let mut logger = LoggerStatus::new();
+    logger.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+    logger.samples_dropped = 17;
+    assert!(server.send(&logger).unwrap());
+    assert_eq!(FromExod::decode(&recv(&client)), Some(FromExod::Logger(logger)));
     // Anything else is not a packet of this protocol.
     assert_eq!(FromExod::decode(&[0u8; 7]), None);
     assert_eq!(FromExod::decode(cmd.as_bytes()), None);

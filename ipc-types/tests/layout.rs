@@ -34,10 +34,23 @@ fn protocol_constants() {
     assert_eq!(PROTOCOL_VERSION, 3);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
+    assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
+    // A packet on the command socket is typed by its length: all distinct.
+    let mut lengths = [
+        size_of::<Command>(),
+        size_of::<CommandReply>(),
+        size_of::<StateSample>(),
+        size_of::<Event>(),
+        size_of::<LoggerStatus>(),
+    ];
+    lengths.sort();
+    assert!(lengths.windows(2).all(|w| w[0] < w[1]), "{lengths:?}");
+    assert_eq!(*lengths.last().unwrap(), control::MAX_PACKET);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
     assert_eq!(REPLY_REASON_LEN, 96);
+    assert_eq!(LOGGER_REASON_LEN, 64);
     assert_eq!(MAX_GAINS_PER_COMMAND, 8);
     assert_eq!(NO_JOINT, 0xFF);
     assert_eq!(ALL_JOINTS, 0xFF);
@@ -48,12 +61,14 @@ fn service_names() {
     assert_eq!(STATE_SERVICE, "exo/state");
     assert_eq!(EVENTS_SERVICE, "exo/events");
     assert_eq!(HEARTBEAT_SERVICE, "exo/supervisor-heartbeat");
+    assert_eq!(LOGGER_STATUS_SERVICE, "exo/logger-status");
     let ns = bus::Namespace::default();
     assert_eq!(ns.prefix(), DEFAULT_PREFIX);
     assert_eq!(ns.full_name(STATE_SUFFIX), STATE_SERVICE);
     assert_eq!(ns.full_name(EVENTS_SUFFIX), EVENTS_SERVICE);
     assert_eq!(ns.full_name(HEARTBEAT_SUFFIX), HEARTBEAT_SERVICE);
-    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, HEARTBEAT_SUFFIX] {
+    assert_eq!(ns.full_name(LOGGER_STATUS_SUFFIX), LOGGER_STATUS_SERVICE);
+    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, HEARTBEAT_SUFFIX, LOGGER_STATUS_SUFFIX] {
         assert_eq!(ns.service_name(suffix).unwrap().as_str(), ns.full_name(suffix));
     }
 }
@@ -221,6 +236,29 @@ fn heartbeat_layout() {
     );
 }
 
+#[test]
+fn logger_status_layout() {
+    assert_layout!(
+        LoggerStatus,
+        size = 136,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (health, 4, 1),
+            (reserved0, 5, 3),
+            (sequence, 8, 8),
+            (monotonic_ns, 16, 8),
+            (samples_written, 24, 8),
+            (samples_dropped, 32, 8),
+            (events_dropped, 40, 8),
+            (bytes_free, 48, 8),
+            (files_deleted, 56, 8),
+            (durable_sequence, 64, 8),
+            (reason, 72, LOGGER_REASON_LEN),
+        ]
+    );
+}
+
 /// The iceoryx2 type name is what makes incompatible peers fail at `open` time.
 #[test]
 fn type_names_are_explicit_and_versioned() {
@@ -233,6 +271,7 @@ fn type_names_are_explicit_and_versioned() {
             (<Command as ZeroCopySend>::type_name(), Command::TYPE_NAME),
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
+            (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
             (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
             (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
             (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
@@ -246,6 +285,7 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
     assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v3");
 }
 
 #[test]
@@ -260,6 +300,10 @@ fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     assert!(CommandReply::accept(7).has_current_protocol());
     assert!(CommandReply::reject(7, ReasonCode::Busy, "x").has_current_protocol());
     assert!(SupervisorHeartbeat::new().has_current_protocol());
+    let l = LoggerStatus::new();
+    assert!(l.has_current_protocol() && l.is_healthy());
+    assert_eq!(l.reserved0, [0; 3]);
+    assert_eq!(l, LoggerStatus::default());
 }
 
 /// Wire values are part of the protocol: pin every one.
@@ -285,8 +329,14 @@ fn code_values_are_pinned() {
             (5, "controller_changed"),
             (6, "command_rejected"),
             (7, "daemon_started"),
+            (8, "logger_degraded"),
+            (9, "logger_recovered"),
+            (10, "trajectory_changed"),
         ]
     );
+
+    let logger: Vec<(u8, &str)> = LoggerHealth::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(logger, [(1, "healthy"), (2, "degraded")]);
 
     let cmd: Vec<(u16, &str)> = CommandKind::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(
@@ -398,13 +448,14 @@ fn decoders_never_panic_and_round_trip() {
             (DaemonMode::try_from(raw).is_ok(), DaemonMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
+            (LoggerHealth::try_from(raw).is_ok(), (1..=2).contains(&raw)),
             (Fault::try_from(raw).is_ok(), raw <= 16),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=7).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 13 || raw == 14);
@@ -482,6 +533,13 @@ fn typed_accessors_reject_garbage_without_panicking() {
     assert_eq!(e.role(), Ok(Role::Exod));
     e.role = 77;
     assert!(e.role().is_err());
+    let mut l = LoggerStatus::new();
+    l.health = 0;
+    assert!(l.health().is_err() && !l.is_healthy(), "a zeroed health is not healthy");
+    l.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
+    assert_eq!((l.health(), l.reason()), (Ok(LoggerHealth::Degraded), "No space left on device (os error 28)"));
+    l.reason[0] = 0xFF;
+    assert_eq!(l.reason(), "");
     let mut r = CommandReply::accept(1);
     assert!(r.is_accepted());
     r.reason_code = 1000;

@@ -30,7 +30,7 @@ use std::time::{Duration, Instant};
 
 use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
 use exo_ipc_types::domain::{effective_uid, user_name, Domain, DomainError};
-use exo_ipc_types::{Command, CommandKind, CommandReply, Event, ReasonCode, StateSample};
+use exo_ipc_types::{Command, CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, StateSample};
 
 use crate::clock::monotonic_ns;
 
@@ -278,6 +278,7 @@ impl CommandSender {
                     }
                     Some(FromExod::State(s)) => self.queue(Watched::State(Box::new(s))),
                     Some(FromExod::Event(e)) => self.queue(Watched::Event(e)),
+                    Some(FromExod::Logger(l)) => self.queue(Watched::Logger(l)),
                     None => {}
                 },
                 Ok(Received::Nothing) => return Ok(()),
@@ -368,7 +369,7 @@ impl CommandSender {
         Ok(())
     }
 
-    /// The next state sample or event exod streamed, if any (never blocks; connects when not
+    /// The next state sample, event or logger status exod streamed, if any (never blocks; connects when not
     /// connected, at most every [`RESEND_INTERVAL`]).
     pub fn next_packet(&mut self) -> Result<Option<Watched>, CommandError> {
         if self.conn.is_none() && self.last_connect.is_none_or(|t| t.elapsed() >= RESEND_INTERVAL) {
@@ -406,6 +407,8 @@ pub enum Watched {
     State(Box<StateSample>),
     /// An event.
     Event(Event),
+    /// exo-logger's status (on `watch` its latest, if exod has a recent one, then each new one).
+    Logger(LoggerStatus),
 }
 
 /// A command on its way.

@@ -17,18 +17,20 @@
 //! mode enabled, joints tracking; `disable`/`stop` → disabled; `reset_fault` clears
 //! `fault_bits`; `set_controller` switches the joint. Every command, accepted or not, is
 //! recorded.
+//!
+//! [`FakeLogger`] plays exo-logger's status publisher on `exo/logger-status`.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use exo_ipc_types::bus;
+use exo_ipc_types::bus::{self, UpdateConnections};
 use exo_ipc_types::control::Server;
 use exo_ipc_types::domain::{new_session_id, Domain, Holder};
 use exo_ipc_types::{
-    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, ReasonCode, StateSample,
-    SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
+    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, LoggerStatus, ReasonCode,
+    StateSample, SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
 };
 
 use crate::clock::monotonic_ns;
@@ -79,6 +81,7 @@ struct Shared {
     senders: Mutex<Vec<u32>>,
     session: AtomicU64,
     heartbeats: Mutex<Vec<SupervisorHeartbeat>>,
+    logger_statuses: AtomicU64,
     mutator: Mutex<Option<Mutator>>,
     error: Mutex<Option<String>>,
 }
@@ -195,6 +198,11 @@ impl FakeDaemon {
         lock(&self.shared.heartbeats).clone()
     }
 
+    /// exo-logger statuses received so far (each handed on to the watchers, like exod does).
+    pub fn logger_statuses(&self) -> u64 {
+        self.shared.logger_statuses.load(Ordering::SeqCst)
+    }
+
     /// Polls `cond` every 2 ms until it holds (true) or `timeout` passes (false).
     pub fn wait_until(&self, timeout: Duration, cond: impl Fn(&FakeDaemon) -> bool) -> bool {
         let start = Instant::now();
@@ -225,6 +233,60 @@ impl FakeDaemon {
 impl Drop for FakeDaemon {
     fn drop(&mut self) {
         self.stop_thread();
+    }
+}
+
+/// A fake exo-logger status publisher: a thread that publishes the status set with
+/// [`FakeLogger::set`] every 10 ms and updates its connections every millisecond (so a late
+/// subscriber gets the latest at once), like exo-logger. Dropping it stops the thread.
+pub struct FakeLogger {
+    status: Arc<Mutex<LoggerStatus>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl FakeLogger {
+    /// Starts publishing `status` in `domain`; returns once the publisher exists.
+    pub fn spawn(domain: &Domain, status: LoggerStatus) -> FakeLogger {
+        let shared = Arc::new(Mutex::new(status));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready) = std::sync::mpsc::channel();
+        let thread = {
+            let (domain, shared, stop) = (domain.clone(), Arc::clone(&shared), Arc::clone(&stop));
+            std::thread::spawn(move || {
+                let node = bus::create_node("fake-exo-logger", &domain).expect("fake logger node");
+                let publisher = bus::open_logger_status_publisher(&node, domain.ns()).expect("fake logger publisher");
+                let _ = ready_tx.send(());
+                let mut n = 0u64;
+                while !stop.load(Ordering::SeqCst) {
+                    if n.is_multiple_of(10) {
+                        let mut s = *lock(&shared);
+                        s.sequence = n / 10 + 1;
+                        s.monotonic_ns = monotonic_ns();
+                        let _ = publisher.send_copy(s);
+                    }
+                    let _ = publisher.update_connections();
+                    n += 1;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            })
+        };
+        let _ = ready.recv();
+        FakeLogger { status: shared, stop, thread: Some(thread) }
+    }
+
+    /// Publishes `status` from now on.
+    pub fn set(&self, status: LoggerStatus) {
+        *lock(&self.status) = status;
+    }
+}
+
+impl Drop for FakeLogger {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 
@@ -458,6 +520,8 @@ fn session(domain: &Domain, options: &FakeOptions, shared: &Shared) -> Result<bo
     let events = bus::open_events_publisher(&node, ns).map_err(|e| e.to_string())?;
     let mut server = Server::bind(&domain.socket_path()).map_err(|e| e.to_string())?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, ns).map_err(|e| e.to_string())?;
+    let (logger, _) = bus::open_logger_status_subscriber(&node, ns).map_err(|e| e.to_string())?;
+    let mut latest_logger: Option<LoggerStatus> = None;
     let mut model = Model::new(options, session_id);
     let started = model.event(EventKind::DaemonStarted, NO_JOINT, PROTOCOL_VERSION, (0.0, 0.0), "exod", "fake exod");
     let _ = events.send_copy(started);
@@ -504,6 +568,11 @@ fn session(domain: &Domain, options: &FakeOptions, shared: &Shared) -> Result<bo
             server.publish_state(&sample);
         }
 
+        while let Ok(Some(l)) = logger.receive() {
+            latest_logger = Some(*l);
+            server.publish_logger_status(&l);
+            shared.logger_statuses.fetch_add(1, Ordering::SeqCst);
+        }
         server.poll(|server, conn, cmd| {
             lock(&shared.commands).push(cmd);
             lock(&shared.senders).push(server.peer(conn).map_or(u32::MAX, |p| p.uid));
@@ -525,6 +594,9 @@ fn session(domain: &Domain, options: &FakeOptions, shared: &Shared) -> Result<bo
             }
             if options.answer_commands {
                 server.reply(conn, &reply);
+                if let (Ok(CommandKind::Watch), Some(l)) = (cmd.kind(), &latest_logger) {
+                    server.send_logger_status(conn, l);
+                }
             }
         });
         for e in pending_events.drain(..) {

@@ -168,20 +168,23 @@ fn failure(e: &CommandError) -> ExitCode {
     ExitCode::from(if e.is_not_running() { EXIT_NOT_RUNNING } else { EXIT_IPC })
 }
 
-/// One state sample, watched over the command socket (no iceoryx2: works for every user who
-/// may read, root included).
+/// One state sample and exo-logger's latest status, watched over the command socket (no
+/// iceoryx2: works for every user who may read, root included). exod sends the logger's status
+/// right after accepting the watch, before any state sample, if it has a recent one.
 fn status_cmd(sender: &mut CommandSender, domain: &Domain, json: bool, timeout: Duration) -> ExitCode {
     let start = Instant::now();
     if let Err(e) = sender.watch() {
         return failure(&e);
     }
+    let mut logger = None;
     loop {
         match sender.next_packet() {
+            Ok(Some(Watched::Logger(l))) => logger = Some(l),
             Ok(Some(Watched::State(sample))) => {
                 if json {
-                    println!("{}", status::json(&sample));
+                    println!("{}", status::json(&sample, logger.as_ref()));
                 } else {
-                    print!("{}", status::text(&sample));
+                    print!("{}", status::text(&sample, logger.as_ref()));
                 }
                 return ExitCode::SUCCESS;
             }

@@ -2,6 +2,7 @@
 //! test in its own `Domain::isolated` (runtime directory and prefix) and its own directory.
 
 use std::io::{BufRead, BufReader};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -13,6 +14,7 @@ use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_client_common::json::GapKind;
 use exo_ipc_types::bus;
 use exo_ipc_types::domain::Domain;
+use exo_ipc_types::LoggerStatus;
 use exo_logger::verify;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -35,8 +37,7 @@ fn test_dir(label: &str) -> PathBuf {
 struct Logger {
     child: Child,
     lines: Receiver<String>,
-    /// The thread reading the child's stderr: it ends at EOF, when the child has exited.
-    reader: std::thread::JoinHandle<()>,
+    reader: Option<std::thread::JoinHandle<()>>,
     seen: Vec<String>,
 }
 
@@ -58,10 +59,11 @@ impl Logger {
         let reader = std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 eprintln!("[exo-logger] {line}");
+                // The receiver may be gone (a test that ended early): keep reading to EOF.
                 let _ = tx.send(line);
             }
         });
-        let mut logger = Logger { child, lines, reader, seen: Vec::new() };
+        let mut logger = Logger { child, lines, reader: Some(reader), seen: Vec::new() };
         logger.wait_for_line("recording");
         logger
     }
@@ -85,13 +87,19 @@ impl Logger {
         kill(Pid::from_raw(self.child.id() as i32), sig).expect("signal exo-logger");
     }
 
-    /// SIGTERM, then the exit status and every line the logger printed: the reader is joined
-    /// (it reads to EOF, which comes when the logger has exited), so no last line is missed.
-    fn stop(mut self) -> (std::process::ExitStatus, Vec<String>) {
+    /// SIGTERM, then the exit status and every line it wrote (read to EOF).
+    fn stop(self) -> (std::process::ExitStatus, Vec<String>) {
         self.signal(Signal::SIGTERM);
+        self.wait()
+    }
+
+    /// Waits for the exit; the exit status and every line it wrote (read to EOF).
+    fn wait(mut self) -> (std::process::ExitStatus, Vec<String>) {
         let status = self.child.wait().unwrap();
-        self.reader.join().expect("the stderr reader");
-        let mut seen = self.seen;
+        if let Some(reader) = self.reader.take() {
+            reader.join().expect("the stderr reader");
+        }
+        let mut seen = std::mem::take(&mut self.seen);
         seen.extend(self.lines.try_iter());
         (status, seen)
     }
@@ -170,47 +178,154 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `exo-logger verify FILE`: exit status and stdout.
+fn verify_cmd(file: &Path) -> (Option<i32>, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(file).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    eprintln!("{text}");
+    (out.status.code(), text)
+}
+
+/// The number after `prefix` on a line of `text`.
+fn number_after(text: &str, prefix: &str) -> u64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(prefix))
+        .and_then(|n| n.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no {prefix:?} line in {text}"))
+}
+
+/// Waits until `file` holds `n` state samples (what a SIGKILL cannot take away any more).
+fn wait_in_file(file: &Path, n: usize) {
+    let t = Instant::now();
+    loop {
+        let held = verify::read(file).map(|c| c.states.len()).unwrap_or(0);
+        if held >= n {
+            return;
+        }
+        assert!(t.elapsed() < GENEROUS, "{} holds {held} of {n} samples", file.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// `exo-logger recover INPUT --out OUT`.
+fn recover_cmd(input: &Path, out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("recover").arg(input).arg("--out").arg(out).output().unwrap()
+}
+
+/// The Python checks are never skipped: tests/run-all.sh installs the package.
+fn assert_python_mcap() {
+    let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
+    assert!(
+        has_mcap,
+        "the Python check needs `python3 -c 'import mcap'` (pip install mcap lz4, as tests/run-all.sh does)"
+    );
+}
+
+/// The reference Python reader on `file`, without any of our code, through its index
+/// (`make_reader`, which needs the summary): per topic, the messages decoded (each one's JSON
+/// parsed, its schema checked, a state's publish_time its `monotonic_ns`, the recording's
+/// metadata there), and under `state_joints` the joint counts the state messages hold.
+fn python_counts(file: &Path) -> serde_json::Value {
+    assert_python_mcap();
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+counts = {}
+with open(sys.argv[1], "rb") as f:
+    reader = make_reader(f)
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None, "no summary"
+    assert summary.chunk_indexes, "no chunk index"
+    meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert "start_time_utc" in meta["exo-logger"], meta
+    joints = set()
+    for schema, channel, message in reader.iter_messages():
+        assert schema.encoding == "jsonschema", schema.encoding
+        assert json.loads(schema.data)["type"] == "object"
+        assert channel.message_encoding == "json"
+        obj = json.loads(message.data)
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        if channel.topic == "exo/state":
+            joints.add(len(obj["joints"]))
+            assert message.publish_time == obj["monotonic_ns"]
+    by_id = {c.id: c.topic for c in summary.channels.values()}
+    stats = {by_id[i]: n for i, n in summary.statistics.channel_message_counts.items()}
+    assert stats == counts, (stats, counts)
+    assert summary.statistics.message_count == sum(counts.values())
+    counts["state_joints"] = sorted(joints)
+print(json.dumps(counts, sort_keys=True))
+"#;
+    let out = Command::new("python3").arg("-c").arg(script).arg(file).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python mcap reader on {}: {}{stdout}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(stdout.trim()).unwrap()
+}
+
+/// A SIGKILL loses only the chunk being built: once the stream pauses, every sample received
+/// is in a closed chunk (the time-based close, `--chunk-ms`) and survives the kill. `verify`
+/// reads the truncated file; `recover` makes it a complete, indexed file with the same
+/// messages, which the reference Python reader decodes whole, every channel.
 #[test]
-fn after_sigkill_verify_reads_back_the_completed_chunks() {
+fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
     let domain = Domain::isolated("logger_kill");
     let dir = test_dir("kill");
     let mut logger = Logger::start(&dir, &domain, &[]);
-    let fake = FakeDaemon::spawn(&domain, FakeOptions::default());
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 1500);
-    // Killed once it has completed two chunks (as a reader of the growing file sees them).
-    let start = Instant::now();
-    let two_chunks =
-        |dir: &Path| mcap_files(dir).first().and_then(|f| verify::read(f).ok()).is_some_and(|c| c.chunks >= 2);
-    while !two_chunks(&dir) {
-        assert!(start.elapsed() < GENEROUS, "exo-logger never completed two chunks");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    logger.signal(Signal::SIGKILL);
-    logger.child.wait().unwrap();
+    // A pause longer than the discontinuity timeout: a record on exo/gaps too.
+    fake.pause();
+    logger.wait_for_line("exod stopped or restarting");
+    fake.resume();
+    wait_published(&fake, 2500);
+    fake.pause();
     let published = fake.published();
-
     let files = mcap_files(&dir);
     assert_eq!(files.len(), 1);
-    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(&files[0]).output().unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    eprintln!("{text}");
-    assert_eq!(out.status.code(), Some(1), "a truncated file: exit status 1");
-    assert!(text.contains("status: TRUNCATED"), "{text}");
-    let samples: u64 = text
-        .lines()
-        .find_map(|l| l.strip_prefix("samples: "))
-        .and_then(|n| n.trim().parse().ok())
-        .expect("a samples line");
-    assert!(samples >= 100 && samples <= published, "recovered {samples} of {published}");
-    assert!(text.contains("lost samples: 0"), "{text}");
+    wait_in_file(&files[0], published as usize);
+    logger.signal(Signal::SIGKILL);
+    let (status, _) = logger.wait();
+    assert_eq!(status.signal(), Some(9));
 
+    let (code, text) = verify_cmd(&files[0]);
+    assert_eq!(code, Some(1), "a truncated file: exit status 1");
+    assert!(text.contains("status: TRUNCATED"), "{text}");
+    assert_eq!(number_after(&text, "samples: "), published, "every sample of a closed chunk");
+    assert!(text.contains("lost samples: 0") && text.contains("discontinuities: 1"), "{text}");
     let c = verify::read(&files[0]).unwrap();
-    assert!(!c.complete);
-    assert!(c.chunks >= 2, "several complete chunks: {}", c.chunks);
+    assert!(!c.complete && c.chunks >= 2, "{} chunks", c.chunks);
     assert!(c.metadata.contains_key("exo-logger"));
     let seqs: Vec<u64> = c.states.iter().map(|s| s.state.sequence).collect();
-    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "the recovered samples are contiguous");
-    assert_eq!(seqs.len() as u64, samples);
+    assert!(seqs.iter().copied().eq(1..=published), "contiguous from 1");
+    assert!(c.events >= 1 && c.gaps.len() == 1, "{} events, {:?}", c.events, c.gaps);
+
+    let recovered = dir.join("recovered.mcap");
+    let out = recover_cmd(&files[0], &recovered);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(said.contains("source: no footer") || said.contains("cut off"), "{said}");
+    let (code, text) = verify_cmd(&recovered);
+    assert_eq!(code, Some(0), "the recovered file is complete: {text}");
+    let r = verify::read(&recovered).unwrap();
+    assert_eq!(r.states.len(), c.states.len());
+    assert!(r.states.iter().zip(&c.states).all(|(a, b)| a.state == b.state && a.log_time == b.log_time));
+    assert_eq!((r.events, r.gaps.clone()), (c.events, c.gaps.clone()));
+    assert_eq!(r.metadata["exo-logger"], c.metadata["exo-logger"], "the recording's metadata carried over");
+    assert_eq!(r.metadata["exo-logger-recover"]["source_complete"], "false");
+    // Never overwrites.
+    let again = recover_cmd(&files[0], &recovered);
+    assert_eq!(again.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwrites"));
+
+    let counts = python_counts(&recovered);
+    assert_eq!(counts["exo/state"], published);
+    assert_eq!(counts["exo/events"], c.events);
+    assert_eq!(counts["exo/gaps"], 1);
+    assert_eq!(counts["state_joints"], serde_json::json!([2]));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -344,40 +459,10 @@ fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
     let q: f64 = rows[10][q_col].parse().unwrap();
     assert!(q.is_finite() && q.abs() < 1.0, "q in rad: {q}");
 
-    // The reference Python reader, without any of our code.
-    // Never skipped: tests/run-all.sh installs the package.
-    let has_mcap = Command::new("python3").args(["-c", "import mcap"]).status().is_ok_and(|s| s.success());
-    assert!(
-        has_mcap,
-        "the Python check needs `python3 -c 'import mcap'` (pip install mcap lz4, as tests/run-all.sh does)"
-    );
-    let script = r#"
-import json, sys
-from mcap.reader import make_reader
-counts = {}
-with open(sys.argv[1], "rb") as f:
-    reader = make_reader(f)
-    summary = reader.get_summary()
-    assert summary is not None and summary.statistics is not None
-    meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert "start_time_utc" in meta["exo-logger"], meta
-    for schema, channel, message in reader.iter_messages():
-        assert schema.encoding == "jsonschema", schema.encoding
-        assert json.loads(schema.data)["type"] == "object"
-        assert channel.message_encoding == "json"
-        obj = json.loads(message.data)
-        counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        if channel.topic == "exo/state":
-            assert len(obj["joints"]) == 2
-            assert message.publish_time == obj["monotonic_ns"]
-print(json.dumps(counts, sort_keys=True))
-"#;
-    let out = Command::new("python3").arg("-c").arg(script).arg(&file).output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "python mcap reader failed: {}{stdout}", String::from_utf8_lossy(&out.stderr));
-    let counts: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let counts = python_counts(&file);
     assert_eq!(counts["exo/state"], 1000);
     assert!(counts["exo/events"].as_u64().unwrap() >= 1);
+    assert_eq!(counts["state_joints"], serde_json::json!([2]), "only the meaningful joints");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -406,5 +491,417 @@ fn bad_input_gets_a_message_and_a_non_zero_status() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read --exod-config"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn is_root() -> bool {
+    nix::unistd::geteuid().is_root()
+}
+
+/// Runs a system command; its stdout, or why it failed.
+fn sh(program: &str, args: &[&std::ffi::OsStr]) -> Result<String, String> {
+    let out = Command::new(program).args(args).output().map_err(|e| format!("{program}: {e}"))?;
+    if !out.status.success() {
+        return Err(format!("{program} {args:?}: {}{}", out.status, String::from_utf8_lossy(&out.stderr)));
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// A file system mounted for one test, unmounted (and its loop device freed) on drop.
+struct Mounted(PathBuf);
+
+impl Mounted {
+    /// `mount -t tmpfs -o size=SIZE` on `dir`.
+    fn tmpfs(dir: &Path, size: &str) -> Result<Mounted, String> {
+        std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+        let opts = format!("size={size},mode=0755");
+        sh(
+            "mount",
+            &["-t".as_ref(), "tmpfs".as_ref(), "-o".as_ref(), opts.as_ref(), "tmpfs".as_ref(), dir.as_os_str()],
+        )?;
+        Ok(Mounted(dir.to_owned()))
+    }
+
+    /// The ext4 image `image` on a loop device, mounted on `dir` (its journal replayed, as at a
+    /// boot after a power cut).
+    fn image(image: &Path, dir: &Path) -> Result<Mounted, String> {
+        std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+        sh("mount", &["-o".as_ref(), "loop".as_ref(), image.as_os_str(), dir.as_os_str()])?;
+        Ok(Mounted(dir.to_owned()))
+    }
+}
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        if let Err(e) = sh("umount", &[self.0.as_os_str()]) {
+            eprintln!("cleanup: {e}");
+        }
+    }
+}
+
+// The tests that mount a file system need root. They are `#[ignore]`d, so that a plain `cargo
+// test` lists them as ignored (skipped, with the reason), never as passed; tests/run-all.sh runs
+// them as root with `cargo test -p exo-logger --test logger -- --ignored`.
+
+/// A root-only test run without root fails, saying why.
+fn need_root() {
+    assert!(is_root(), "needs root (it mounts a file system): run as root, as tests/run-all.sh does in CI");
+}
+
+/// For a root-only test: its directory and a tmpfs of `size` mounted on `<dir>/fs`.
+fn small_tmpfs(label: &str, size: &str) -> (PathBuf, PathBuf, Mounted) {
+    need_root();
+    let dir = test_dir(label);
+    let fs = dir.join("fs");
+    let mounted = Mounted::tmpfs(&fs, size).expect("mount a tmpfs");
+    (dir, fs, mounted)
+}
+
+/// For a power-cut test: its directory, and an empty ext4 image in it mounted on `<dir>/disk`
+/// through a loop device.
+fn ext4_disk(label: &str) -> (PathBuf, PathBuf, Mounted) {
+    need_root();
+    let dir = test_dir(label);
+    let image = dir.join("disk.img");
+    let prepared = std::fs::File::create(&image)
+        .and_then(|f| f.set_len(64 << 20))
+        .map_err(|e| e.to_string())
+        .and_then(|()| sh("mkfs.ext4", &["-q".as_ref(), "-F".as_ref(), image.as_os_str()]));
+    if let Err(e) = prepared {
+        panic!("cannot make the ext4 image: {e}");
+    }
+    let disk = Mounted::image(&image, &dir.join("disk")).expect("mount the image on a loop device");
+    (dir, image, disk)
+}
+
+/// The power cut: a copy of `image` as the disk holds it now (what the page cache has not
+/// written back is not in it), `<dir>/cut.img`.
+fn power_cut(image: &Path, dir: &Path) -> PathBuf {
+    let cut = dir.join("cut.img");
+    std::fs::copy(image, &cut).expect("copy the disk at the cut");
+    cut
+}
+
+/// Case 23, a power cut while recording, simulated: the log is on an ext4 file system in an
+/// image on a loop device; the logger is SIGKILLed and the image copied at once: the copy is
+/// what the disk held at the cut (the page cache, which a SIGKILL keeps but a power cut does
+/// not, has not reached it). Mounted again (journal replay, as at the next boot), the copy
+/// holds every sample the logger had reported durable on `exo/logger-status` before the cut
+/// (a completed fdatasync covers it). With `--fsync off` nothing would be: the kernel writes
+/// dirty pages back after ~30 s.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn a_power_cut_keeps_every_sample_reported_durable() {
+    let (dir, image, disk) = ext4_disk("powercut");
+    let log_dir = dir.join("disk/log");
+    let domain = Domain::isolated("logger_powercut");
+    let status = StatusWatch::new(&domain);
+    let logger = Logger::start(&log_dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    wait_published(&fake, 3000);
+    let durable = status.wait("with samples on the disk", |s| s.durable_sequence > 2000).durable_sequence;
+    logger.signal(Signal::SIGKILL);
+    let _ = logger.wait();
+    let cut_image = power_cut(&image, &dir);
+    fake.pause();
+
+    let files = mcap_files(&log_dir);
+    assert_eq!(files.len(), 1);
+    let live = verify::read(&files[0]).unwrap();
+    drop(disk);
+    let cut_disk = Mounted::image(&cut_image, &dir.join("cut")).expect("mount the copy");
+    let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
+    let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the file after the cut: {e}"));
+    println!(
+        "power cut: the page cache held {} chunks ({} samples), the disk {} chunks ({} samples); reported durable: {durable}",
+        live.chunks,
+        live.states.len(),
+        cut.chunks,
+        cut.states.len()
+    );
+    let seqs: Vec<u64> = cut.states.iter().map(|s| s.state.sequence).collect();
+    assert!(seqs.iter().copied().eq(1..=seqs.len() as u64), "contiguous from 1");
+    assert!(seqs.len() as u64 >= durable, "the disk lost samples reported durable: {} < {durable}", seqs.len());
+    let recovered = dir.join("recovered.mcap");
+    let out = recover_cmd(&cut_file, &recovered);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(verify::read(&recovered).unwrap().states.len(), cut.states.len());
+    drop(cut_disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Even with `--fsync off`, a new file is on the disk as soon as the logger says it records:
+/// its name in the directory, the header, the metadata, the schemas and channels (a power cut
+/// must not leave a file nobody can decode, or none at all). The cut comes right after the
+/// `recording` line, long before ext4's 5 s journal commit or the kernel's writeback.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn a_new_file_is_on_the_disk_at_once() {
+    let (dir, image, disk) = ext4_disk("newfile");
+    let log_dir = dir.join("disk/log");
+    let domain = Domain::isolated("logger_newfile");
+    let logger = Logger::start(&log_dir, &domain, &["--fsync", "off"]);
+    let cut_image = power_cut(&image, &dir);
+    let (_, lines) = logger.stop();
+    let files = written_files(&lines);
+    assert_eq!(files.len(), 1, "{lines:?}");
+    drop(disk);
+    let cut_disk = Mounted::image(&cut_image, &dir.join("cut")).expect("mount the copy");
+    let cut_file = dir.join("cut/log").join(files[0].file_name().unwrap());
+    assert!(cut_file.exists(), "the file's directory entry was not on the disk at the cut");
+    let cut = verify::read(&cut_file).unwrap_or_else(|e| panic!("the new file after the cut: {e}"));
+    assert!(cut.chunks >= 1 && cut.metadata.contains_key("exo-logger"), "{} chunks, {:?}", cut.chunks, cut.metadata);
+    let recovered = dir.join("recovered.mcap");
+    let out = recover_cmd(&cut_file, &recovered);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (code, text) = verify_cmd(&recovered);
+    assert_eq!(code, Some(0), "the recovered file is complete: {text}");
+    drop(cut_disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The logger's status as a test sees it on `exo/logger-status`.
+struct StatusWatch {
+    _node: bus::BusNode,
+    sub: bus::LoggerStatusSubscriber,
+}
+
+impl StatusWatch {
+    fn new(domain: &Domain) -> StatusWatch {
+        let node = bus::create_node("status-watch", domain).unwrap();
+        let (sub, _) = bus::open_logger_status_subscriber(&node, domain.ns()).unwrap();
+        StatusWatch { _node: node, sub }
+    }
+
+    /// Waits for a status that meets `cond`.
+    fn wait(&self, what: &str, cond: impl Fn(&LoggerStatus) -> bool) -> LoggerStatus {
+        let t = Instant::now();
+        let mut last = None;
+        loop {
+            while let Some(s) = self.sub.receive().unwrap() {
+                if cond(&s) {
+                    return *s;
+                }
+                last = Some(*s);
+            }
+            assert!(t.elapsed() < GENEROUS, "no logger status {what}; the last: {last:?}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// Fills the file system of `dir` with a file `dir/filler` until `leave` bytes are free.
+fn fill(dir: &Path, leave: u64) -> PathBuf {
+    use std::io::Write;
+    let path = dir.join("filler");
+    let mut f = std::fs::File::create(&path).unwrap();
+    for size in [64 << 10, 4 << 10] {
+        let block = vec![0xA5u8; size];
+        while exo_logger::retention::free_bytes(dir).unwrap() >= leave + size as u64 {
+            if f.write_all(&block).is_err() {
+                break; // full
+            }
+        }
+    }
+    let _ = f.sync_all();
+    path
+}
+
+/// The files the logger says it wrote, in order (its `wrote …` lines).
+fn written_files(lines: &[String]) -> Vec<PathBuf> {
+    lines.iter().filter_map(|l| l.strip_prefix("exo-logger: wrote ")).map(PathBuf::from).collect()
+}
+
+/// The full-disk case: the log's file system fills up. The logger keeps running in the degraded
+/// mode (it does not exit), says so on exo/logger-status with the samples it drops, and writes
+/// again into a new file once there is room; the log then accounts for every sample: written,
+/// or in the `dropped` record between the files.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
+    let (dir, fs, mounted) = small_tmpfs("full", "8m");
+    let filler = fill(&fs, 600 << 10);
+    let domain = Domain::isolated("logger_full");
+    let status = StatusWatch::new(&domain);
+    let mut logger = Logger::start(&fs.join("log"), &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    logger.wait_for_line("DEGRADED");
+    let degraded = status.wait("degraded, dropping", |s| !s.is_healthy() && s.samples_dropped > 500);
+    assert!(degraded.reason().contains("No space left on device"), "{:?}", degraded.reason());
+    assert!(degraded.samples_written > 0 && degraded.bytes_free < 4 << 20, "{degraded:?}");
+    assert!(logger.child.try_wait().unwrap().is_none(), "the logger keeps running on a full disk");
+    // An event while the log cannot be written: kept, and written once there is room.
+    let mut sender = exo_client_common::command::CommandSender::new(&domain, "full-test");
+    let mut gains = exo_ipc_types::Command::new(exo_ipc_types::CommandKind::SetGains).with_joint(0);
+    gains.push_gain(exo_ipc_types::GainId::K1, 18.0).unwrap();
+    assert!(sender.send_and_wait(gains, GENEROUS).unwrap().is_accepted());
+    status.wait("still degraded after the event", |s| !s.is_healthy() && s.samples_dropped > degraded.samples_dropped);
+
+    std::fs::remove_file(&filler).unwrap();
+    logger.wait_for_line("writing again");
+    let back = status.wait("healthy again", |s| s.is_healthy() && s.samples_written > degraded.samples_written);
+    let resumed_at = fake.published();
+    wait_published(&fake, resumed_at + 1000);
+    fake.pause();
+    let published = fake.published();
+    let files = logger.seen.iter().filter(|l| l.contains("exo-logger: writing again")).count();
+    assert_eq!(files, 1, "one degraded period");
+    let (exit, lines) = logger.stop();
+    assert!(exit.success(), "exit status {exit}");
+    let stopped = lines.iter().find(|l| l.contains("stopped:")).expect("the stop line");
+
+    let files = written_files(&lines);
+    assert_eq!(files.len(), 2, "the file cut short and the one after: {files:?}");
+    let (code, text) = verify_cmd(&files[0]);
+    assert_eq!(code, Some(1), "the first file ends on its last complete chunk: {text}");
+    let first = verify::read(&files[0]).unwrap();
+    let second = verify::read(&files[1]).unwrap();
+    assert!(second.complete, "{:?}", second.damage);
+    let dropped: Vec<_> = second.gaps.iter().filter(|g| g.kind == GapKind::Dropped).collect();
+    assert_eq!(dropped.len(), 1, "{:?}", second.gaps);
+    let d = dropped[0];
+    let last_first = first.states.last().unwrap().state.sequence;
+    let first_second = second.states.first().unwrap().state.sequence;
+    assert_eq!((d.after_sequence, d.next_sequence), (last_first, Some(first_second)));
+    assert_eq!(d.lost, first_second - last_first - 1, "the record accounts for the gap between the files");
+    assert!(d.lost >= degraded.samples_dropped && d.lost >= back.samples_dropped, "{d:?} vs {back:?}");
+    assert!(stopped.contains(&format!(" {} dropped", d.lost)), "{stopped}");
+    let all: Vec<u64> = first.states.iter().chain(&second.states).map(|s| s.state.sequence).collect();
+    let written = all.len() as u64;
+    assert_eq!(written + d.lost, published, "written + dropped = published");
+    assert!(all.windows(2).all(|w| w[1] == w[0] + 1 || w[1] == w[0] + d.lost + 1), "contiguous but for the drop");
+    assert_eq!((first.events, second.events), (1, 1), "daemon_started before, the kept parameter_changed after");
+    assert_eq!(back.events_dropped, 0);
+    assert_eq!(verify::report(&second).dropped, d.lost);
+    drop(mounted);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A logger that cannot write from the start (a full file system) still runs, reports it,
+/// and exits 1 when stopped: the recording is incomplete.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn a_logger_stopped_while_it_cannot_write_exits_1() {
+    let (dir, fs, mounted) = small_tmpfs("nospace", "1m");
+    std::fs::create_dir_all(fs.join("log")).unwrap();
+    let _filler = fill(&fs, 0);
+    let domain = Domain::isolated("logger_nospace");
+    let status = StatusWatch::new(&domain);
+    let logger = Logger::start(&fs.join("log"), &domain, &[]);
+    assert!(logger.seen.iter().any(|l| l.contains("DEGRADED")), "{:?}", logger.seen);
+    let s = status.wait("degraded", |s| !s.is_healthy());
+    assert!(s.reason().contains("No space left on device"), "{:?}", s.reason());
+    let (exit, lines) = logger.stop();
+    assert_eq!(exit.code(), Some(1), "{lines:?}");
+    assert!(lines.iter().any(|l| l.contains("the recording is incomplete: stopped while DEGRADED")), "{lines:?}");
+    assert!(mcap_files(&fs.join("log")).is_empty(), "no half-made file is left behind");
+    drop(mounted);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The retention lines: (deleted file, why).
+fn deletions(lines: &[String]) -> Vec<(PathBuf, String)> {
+    lines
+        .iter()
+        .filter_map(|l| l.strip_prefix("exo-logger: retention: deleted "))
+        .map(|rest| {
+            let (path, why) = rest.split_once(" (").expect("deleted PATH (SIZE): WHY");
+            (PathBuf::from(path), why.split_once("): ").map(|(_, w)| w.to_owned()).unwrap_or_default())
+        })
+        .collect()
+}
+
+/// An old log file of `size` bytes (sparse) with its modification time `age` ago.
+fn old_log(dir: &Path, name: &str, size: u64, age: Duration) -> PathBuf {
+    let path = dir.join(name);
+    let f = std::fs::File::create(&path).unwrap();
+    f.set_len(size).unwrap();
+    f.set_modified(std::time::SystemTime::now() - age).unwrap();
+    path
+}
+
+/// `--max-total-mb`: at the start and after every rotation the oldest log files go first,
+/// each deletion is logged and counted in the status, the file being written and files not
+/// named like logs stay, and the finished files never exceed the bound.
+#[test]
+fn retention_deletes_the_oldest_logs_first_and_keeps_the_total() {
+    let dir = test_dir("retain");
+    let oldest = old_log(&dir, "exo-20200101T000000Z.mcap", 700 << 10, Duration::from_secs(3000));
+    let older = old_log(&dir, "exo-20200101T010000Z.mcap", 700 << 10, Duration::from_secs(2000));
+    let notes = old_log(&dir, "notes.txt", 4 << 20, Duration::from_secs(4000));
+    let domain = Domain::isolated("logger_retain");
+    let status = StatusWatch::new(&domain);
+    let mut logger = Logger::start(&dir, &domain, &["--max-total-mb", "1", "--rotate-s", "1"]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions::default());
+    // Four rotations, and the status agreeing with the deletions logged so far (it counts them
+    // after logging them, so it catches up).
+    let t = Instant::now();
+    loop {
+        logger.seen.extend(logger.lines.try_iter());
+        let closed = logger.seen.iter().filter(|l| l.contains("exo-logger: closed ")).count();
+        let logged = deletions(&logger.seen).len() as u64;
+        let counted = std::iter::from_fn(|| status.sub.receive().unwrap().map(|s| *s)).last();
+        if closed >= 4 && logged >= 2 && counted.is_some_and(|s| s.files_deleted == logged && s.is_healthy()) {
+            break;
+        }
+        assert!(t.elapsed() < GENEROUS, "{closed} rotations, {logged} deletions, status {counted:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    fake.pause();
+    let (exit, lines) = logger.stop();
+    assert!(exit.success());
+    let deleted = deletions(&lines);
+    assert!(deleted.len() >= 2, "{deleted:?}");
+    assert_eq!(deleted[0].0, oldest, "the oldest first");
+    assert!(deleted[0].1.contains("more than --max-total-mb 1"), "{:?}", deleted[0].1);
+    // Age order throughout: the two old files, then the logger's own in the order it closed them.
+    let closed: Vec<PathBuf> =
+        lines.iter().filter_map(|l| l.strip_prefix("exo-logger: closed ")).map(PathBuf::from).collect();
+    let by_age: Vec<&PathBuf> = [&oldest, &older].into_iter().chain(closed.iter()).collect();
+    let positions: Vec<usize> =
+        deleted.iter().map(|(p, _)| by_age.iter().position(|q| *q == p).expect("a log file")).collect();
+    assert!(positions.windows(2).all(|w| w[0] < w[1]), "oldest first: {deleted:?}");
+    assert!(notes.exists(), "not a log file: kept");
+    let files = written_files(&lines);
+    let current = files.last().unwrap();
+    assert!(current.exists() && deleted.iter().all(|(p, _)| p != current));
+    let kept: u64 =
+        exo_logger::retention::log_files(&dir).unwrap().iter().filter(|e| &e.path != current).map(|e| e.size).sum();
+    assert!(kept <= 1 << 20, "the finished files take {kept} bytes");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--min-free-mb`: on a file system with less free space than the floor, the oldest log files
+/// go until the floor holds, and no more.
+#[test]
+#[ignore = "needs root: mounts a file system (tests/run-all.sh runs it as root with --ignored)"]
+fn retention_keeps_the_free_space_floor() {
+    let (dir, fs, mounted) = small_tmpfs("floor", "8m");
+    let mut made = Vec::new();
+    for (i, name) in
+        ["exo-20200101T000000Z.mcap", "exo-20200101T010000Z.mcap", "exo-20200101T020000Z.mcap"].iter().enumerate()
+    {
+        let path = fs.join(name);
+        std::fs::write(&path, vec![0x5Au8; 2 << 20]).unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(std::time::SystemTime::now() - Duration::from_secs(3000 - 100 * i as u64))
+            .unwrap();
+        made.push(path);
+    }
+    let free = exo_logger::retention::free_bytes(&fs).unwrap();
+    assert!(free < 3 << 20, "{free} bytes free");
+    let domain = Domain::isolated("logger_floor");
+    let logger = Logger::start(&fs, &domain, &["--min-free-mb", "3"]);
+    let (exit, lines) = logger.stop();
+    assert!(exit.success());
+    let deleted = deletions(&lines);
+    assert_eq!(deleted.len(), 1, "one file brings the free space above 3 MiB: {deleted:?}");
+    assert_eq!(deleted[0].0, made[0]);
+    assert!(deleted[0].1.contains("less than --min-free-mb 3"), "{}", deleted[0].1);
+    assert!(made[1].exists() && made[2].exists());
+    drop(mounted);
     let _ = std::fs::remove_dir_all(&dir);
 }

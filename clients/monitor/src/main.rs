@@ -64,8 +64,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let user = std::env::var("SUDO_USER").or_else(|_| std::env::var("USER")).unwrap_or_default();
     let origin = if user.is_empty() { "exo-monitor".to_owned() } else { format!("exo-monitor/{user}") };
     let domain = domain(cli.runtime_dir.clone(), cli.prefix.clone())?;
-    // State (100 Hz) and events come over exod's command socket, like the commands: the monitor
-    // needs no iceoryx2 and works for every user who may read (docs/ipc.md, "Roles").
+    // State (100 Hz), events and exo-logger's status come over exod's command socket, like the
+    // commands: the monitor needs no iceoryx2 and works for every user who may read (docs/ipc.md,
+    // "Roles").
     let mut sender = CommandSender::new(&domain, &origin);
     sender.watch().context("watching exod")?;
     let stop = exo_client_common::signals::termination_flag().context("signal handlers")?;
@@ -80,6 +81,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 match sender.next_packet() {
                     Ok(Some(Watched::State(s))) => app.on_sample(&s, now),
                     Ok(Some(Watched::Event(e))) => app.on_event(&e),
+                    Ok(Some(Watched::Logger(l))) => app.on_logger_status(&l),
                     Ok(None) => break,
                     Err(e) => {
                         app.set_message(format!("exod: {e}"), now);

@@ -1,20 +1,22 @@
 //! The bus thread: owns the iceoryx2 node and ports and the command socket, publishes what the
 //! control thread handed over (stamped with this exod's session id), passes commands through
-//! the [`CommandPort`] and the [`CommandDesk`], answers them, watches the supervisor's heartbeat
-//! and prints the status line. Ordinary scheduling: it may allocate, never waits for a client,
-//! and the control thread never waits for it.
+//! the [`CommandPort`] and the [`CommandDesk`], answers them, watches the supervisor's heartbeat,
+//! turns the logger's status into events and prints the status line. Ordinary scheduling: it
+//! may allocate, never waits for a client, and the control thread never waits for it.
 
 use super::command_port::CommandPort;
+use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
 use crate::auth::Roles;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::CommandDesk;
-use crate::rt::spsc::{Consumer, Producer};
+use crate::rt::os;
 use anyhow::{Context, Result};
 use exo_ipc_types::bus;
 use exo_ipc_types::control::Server;
 use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{self as ipc, DaemonMode, Event, Role, StateSample};
+use rtrb::{Consumer, Producer};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -92,12 +94,14 @@ pub(super) fn bus_thread(
     let state_pub = bus::open_state_publisher(&node, ns)?;
     let events_pub = bus::open_events_publisher(&node, ns)?;
     let heartbeat = bus::open_heartbeat_subscriber(&node, ns)?;
+    let mut logger = LoggerWatch::open(&node, ns)?;
     // Every page of exod's segments now, so that no later first touch can meet a full file
     // system (a SIGBUS would end the process, control thread included).
     bus::reserve_segments(&domain)?;
     let socket = domain.socket_path();
     let server = Server::bind(&socket).with_context(|| format!("cannot listen on {}", socket.display()))?;
     let mut port = CommandPort::new(server, roles);
+    let mut numbers = EventNumbers::default();
     shared.bus_ready.store(true, Ordering::Release);
     let exod_uid = ipc::domain::effective_uid();
     // What exod did by itself carries its own uid; every event and sample its session.
@@ -140,23 +144,46 @@ pub(super) fn bus_thread(
                 supervisor_lost_sent = requests.push(lost).is_ok();
             }
         }
-        while let Some(mut s) = states.pop() {
-            busy = true;
-            latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
-            s.timing.minor_faults_in_loop = faults_seen;
-            s.session = session;
-            let _ = state_pub.send_copy(s);
-            port.publish_state(&s);
-            status.take(&s, no_rt, start);
+        // Published in place: each sample is copied once, from its ring slot straight into
+        // the loaned shared-memory sample (bench: `exo-bench ipc`, loan vs send_copy).
+        if let Ok(chunk) = states.read_chunk(states.slots()) {
+            busy = busy || !chunk.is_empty();
+            let (first, second) = chunk.as_slices();
+            for s in first.iter().chain(second) {
+                latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
+                let stamp_state = |p: &mut StateSample| {
+                    p.timing.minor_faults_in_loop = faults_seen;
+                    p.session = session;
+                };
+                if let Ok(loan) = state_pub.loan_uninit() {
+                    let mut sample = loan.write_payload(*s);
+                    stamp_state(sample.payload_mut());
+                    port.publish_state(sample.payload());
+                    let _ = sample.send();
+                } else {
+                    let mut copy = *s;
+                    stamp_state(&mut copy);
+                    port.publish_state(&copy);
+                }
+                status.take(s, no_rt, start);
+            }
+            chunk.commit_all();
         }
-        while let Some(mut e) = events.pop() {
+        while let Ok(mut e) = events.pop() {
             busy = true;
+            numbers.control(&mut e);
+            stamp(&mut e);
+            let _ = events_pub.send_copy(e);
+            port.publish_event(&e);
+        }
+        if let Some(mut e) = logger.poll(os::now_ns(), |l| port.publish_logger_status(l)) {
+            numbers.own(&mut e);
             stamp(&mut e);
             let _ = events_pub.send_copy(e);
             port.publish_event(&e);
         }
         busy |= port.poll(&mut desk, &mut requests) > 0;
-        while let Some(r) = replies.pop() {
+        while let Ok(r) = replies.pop() {
             busy = true;
             port.on_reply(&r, &mut desk);
         }

@@ -1,7 +1,8 @@
 //! The bus thread's end of exod's command socket: every command from every client arrives
 //! here with the kernel's word on its sender, is authorized by role ([`crate::auth`]), passed
 //! through the [`CommandDesk`] and handed to the control thread; the reply goes back on the
-//! sender's connection. Watching connections get the state (100 Hz) and every event.
+//! sender's connection. Watching connections get the state (100 Hz), every event and
+//! exo-logger's status.
 //!
 //! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
 //! number of packets per connection, and a client whose queue is full loses packets
@@ -11,10 +12,11 @@ use crate::auth::Roles;
 use crate::control_loop::{RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
-use crate::rt::spsc::Producer;
-use exo_ipc_types::control::{ConnId, Server};
-use exo_ipc_types::{CommandKind, CommandReply, Event, ReasonCode, Role, StateSample};
+use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
+use exo_ipc_types::{CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, Role, StateSample};
+use rtrb::Producer;
 use std::collections::HashMap;
+use std::time::{Duration, Instant};
 
 /// A command forwarded to the control thread, waiting for its reply.
 struct Pending {
@@ -29,17 +31,21 @@ pub(super) struct CommandPort {
     roles: Roles,
     pending: HashMap<u64, Pending>,
     next_id: u64,
+    /// exo-logger's latest status and when it came, for a new watcher.
+    logger: Option<(LoggerStatus, Instant)>,
 }
 
 impl CommandPort {
     pub(super) fn new(server: Server, roles: Roles) -> Self {
-        CommandPort { server, roles, pending: HashMap::new(), next_id: 1 }
+        CommandPort { server, roles, pending: HashMap::new(), next_id: 1, logger: None }
     }
 
     /// Takes what clients sent: authorizes each command, lets the desk decide, forwards it to
     /// the control thread (or answers at once). Returns the number of commands taken.
     pub(super) fn poll(&mut self, desk: &mut CommandDesk, requests: &mut Producer<RtRequest>) -> usize {
-        let CommandPort { server, roles, pending, next_id } = self;
+        let CommandPort { server, roles, pending, next_id, logger } = self;
+        let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
+        let logger = (*logger).filter(|(_, at)| at.elapsed() < fresh).map(|(l, _)| l);
         server.poll(|server, conn, cmd| {
             let reject = |server: &mut Server, reason, text: &str| {
                 server.reply(conn, &CommandReply::reject(cmd.request_id, reason, text));
@@ -54,7 +60,11 @@ impl CommandPort {
             };
             if kind == CommandKind::Watch {
                 server.watch(conn);
-                return server.reply(conn, &CommandReply::accept(cmd.request_id));
+                server.reply(conn, &CommandReply::accept(cmd.request_id));
+                if let Some(l) = &logger {
+                    server.send_logger_status(conn, l);
+                }
+                return;
             }
             match desk.decide(&cmd, os::now_ns()) {
                 Decision::Reject(reason, text) => reject(server, reason, &text),
@@ -96,6 +106,12 @@ impl CommandPort {
     /// Streams `s` to the watchers that are due one.
     pub(super) fn publish_state(&mut self, s: &StateSample) {
         self.server.publish_state(s);
+    }
+
+    /// Keeps exo-logger's status `l` for new watchers and streams it to every watcher.
+    pub(super) fn publish_logger_status(&mut self, l: &LoggerStatus) {
+        self.logger = Some((*l, Instant::now()));
+        self.server.publish_logger_status(l);
     }
 
     /// Streams `e` to every watcher.
