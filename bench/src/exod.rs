@@ -74,9 +74,10 @@ pub fn edited_config(base: &str, edit: &ConfigEdit) -> Result<String> {
         ipc.insert("prefix".into(), toml::Value::String(prefix.clone()));
     }
     if let Some(dir) = &edit.runtime_dir {
-        let mut paths = toml::Table::new();
-        paths.insert("runtime_dir".into(), toml::Value::String(dir.display().to_string()));
-        t.insert("paths".into(), toml::Value::Table(paths));
+        let paths = t.entry("paths").or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if let Some(paths) = paths.as_table_mut() {
+            paths.insert("runtime_dir".into(), toml::Value::String(dir.display().to_string()));
+        }
     }
     if let Some(n) = edit.joints {
         let joints = t.get_mut("joint").and_then(|v| v.as_array_mut()).context("no [[joint]] table")?;

@@ -128,7 +128,14 @@ fn write_config(domain: &Domain, label: &str, roles: Option<&str>, edit: impl Fn
         let end = start + text[start..].find("\n[").map_or(text.len() - start, |i| i + 1);
         text.replace_range(start..end, &format!("[roles]\n{r}\n"));
     }
-    text += &format!("\n[paths]\nruntime_dir = \"{}\"\n", domain.runtime_dir().display());
+    // The run marker in the runtime directory: whichever user runs exod there owns it.
+    let paths = format!(
+        "[paths]\nruntime_dir = {:?}\nstate_dir = {:?}\n",
+        domain.runtime_dir().display().to_string(),
+        domain.runtime_dir().join("state").display().to_string()
+    );
+    assert!(text.contains("[paths]\n"), "the shipped config has [paths]");
+    text = text.replace("[paths]\n", &paths);
     let dir = std::env::temp_dir().join(format!("exod-access-{}-{label}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
@@ -305,7 +312,12 @@ fn a_second_exod_on_the_same_prefix_or_can_interface_refuses_with_status_75() {
             .unwrap();
     let _can = other.lock_can("vcan7", &Holder::this_process(42)).unwrap();
     let can_cfg = write_config(&other, "second-can", None, |t| {
-        t.replace("kind = \"sim\"", "kind = \"can\"").replace("auto_start = true", "auto_start = false") + CAN_RIG
+        assert!(t.contains("require_supervisor = false\n"), "the shipped sim config");
+        // A CAN rig always requires the supervisor (a configuration error otherwise, exit 78).
+        t.replace("kind = \"sim\"", "kind = \"can\"")
+            .replace("auto_start = true", "auto_start = false")
+            .replace("require_supervisor = false\n", "")
+            + CAN_RIG
     });
     let out = exod_process(&can_cfg).output().unwrap();
     let err = text(&out.stderr);
@@ -898,11 +910,15 @@ fn a_developers_exod_runs_in_its_xdg_runtime_dir_or_says_why_not() {
     std::os::unix::fs::chown(&xdg, Some(ids.reader), Some(ids.users)).unwrap();
     std::os::unix::fs::chown(domain.runtime_dir(), Some(ids.reader), Some(ids.users)).unwrap();
 
-    let out = developers_exod(&ids, &cfg).env("XDG_RUNTIME_DIR", &xdg).output().unwrap();
+    // The developer's own home: the run marker goes to ~/.local/state/exo.
+    let home = domain.runtime_dir().join("home");
+    std::fs::create_dir(&home).unwrap();
+    std::os::unix::fs::chown(&home, Some(ids.reader), Some(ids.users)).unwrap();
+    let out = developers_exod(&ids, &cfg).env("XDG_RUNTIME_DIR", &xdg).env("HOME", &home).output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert!(text(&out.stdout).contains(&format!("in {}", xdg.join("exo").display())), "{}", text(&out.stdout));
 
-    let out = developers_exod(&ids, &cfg).env_remove("XDG_RUNTIME_DIR").output().unwrap();
+    let out = developers_exod(&ids, &cfg).env_remove("XDG_RUNTIME_DIR").env("HOME", &home).output().unwrap();
     let err = text(&out.stderr);
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("no runtime directory") && err.contains("[paths] runtime_dir"), "{err}");

@@ -126,7 +126,14 @@ fn slow_and_killed_subscribers_cost_exod_and_the_logger_nothing() {
     let text = exo_daemon::config::DEFAULT_CONFIG
         .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
         .replace("overrun_limit = 10", "overrun_limit = 1000000")
-        + &format!("\n[paths]\nruntime_dir = \"{}\"\n", domain.runtime_dir().display());
+        .replace(
+            "[paths]\n",
+            &format!(
+                "[paths]\nruntime_dir = {:?}\nstate_dir = {:?}\n",
+                domain.runtime_dir().display().to_string(),
+                dir.join("state").display().to_string()
+            ),
+        );
     let cfg = dir.join("exod.toml");
     std::fs::write(&cfg, text).unwrap();
     let ns = domain.ns().clone();

@@ -9,7 +9,7 @@
 //! |---|---|---|
 //! | client → exod | [`Command`] (192 B) | any time; [`CommandKind::Watch`](crate::CommandKind::Watch) subscribes this connection |
 //! | exod → client | [`CommandReply`] (112 B) | one per command, in order |
-//! | exod → client | [`StateSample`] (1016 B) | every [`WATCH_PERIOD_MS`] after `watch` |
+//! | exod → client | [`StateSample`] (1024 B) | every [`WATCH_PERIOD_MS`] after `watch` |
 //! | exod → client | [`Event`] (152 B) | every event after `watch` |
 //! | exod → client | [`LoggerStatus`] (136 B) | after `watch` exo-logger's latest (if one came in the last [`LOGGER_STATUS_FRESH_MS`]), then each one exod receives |
 //!

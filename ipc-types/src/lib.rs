@@ -15,7 +15,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v3"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v4"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -40,7 +40,7 @@ pub mod text;
 
 pub use codes::{
     CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, Role,
-    UnknownName, UnknownValue,
+    SupervisorStatus, UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
@@ -50,11 +50,11 @@ pub use logger::LoggerStatus;
 pub use state::{JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED};
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v3`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v4`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;
@@ -112,7 +112,7 @@ const _: () = {
     assert!(size_of::<Percentiles>() == 32);
     assert!(size_of::<LoopTiming>() == 104);
     assert!(size_of::<JointState>() == 144);
-    assert!(size_of::<StateSample>() == 1016);
+    assert!(size_of::<StateSample>() == 1024);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
     assert!(size_of::<Command>() == 192);

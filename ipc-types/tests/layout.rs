@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 3);
+    assert_eq!(PROTOCOL_VERSION, 4);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -141,14 +141,14 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1016,
+        size = 1024,
         align = 8,
         [
             (protocol_version, 0, 4),
             (joint_count, 4, 1),
             (mode, 5, 1),
             (no_rt, 6, 1),
-            (reserved0, 7, 1),
+            (supervisor, 7, 1),
             (sequence, 8, 8),
             (session, 16, 8),
             (monotonic_ns, 24, 8),
@@ -156,6 +156,7 @@ fn state_sample_layout() {
             (fault_bits, 40, 8),
             (timing, 48, 104),
             (joints, 152, 144 * MAX_JOINTS),
+            (supervisor_age_ns, 1016, 8),
         ]
     );
 }
@@ -272,10 +273,10 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v4"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v4"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v4"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v4"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -284,15 +285,15 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v3");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v4");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v4");
 }
 
 #[test]
 fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     let s = StateSample::new();
     assert!(s.has_current_protocol());
-    assert_eq!(s.reserved0, 0);
+    assert_eq!(s.supervisor(), Ok(SupervisorStatus::Absent));
     assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
     assert_eq!(s, StateSample::default());
     assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
@@ -408,8 +409,23 @@ fn code_values_are_pinned() {
             (9, "protocol_mismatch"),
             (10, "stale"),
             (11, "replayed"),
+            (12, "supervisor_missing"),
             (13, "not_authorized"),
             (14, "malformed"),
+        ]
+    );
+
+    let sup: Vec<(u8, &str, &str)> =
+        SupervisorStatus::ALL.iter().map(|v| (v.to_raw(), v.name(), v.state_name())).collect();
+    assert_eq!(
+        sup,
+        [
+            (0, "absent", "absent"),
+            (1, "fresh", "fresh"),
+            (2, "old", "stale"),
+            (3, "unhealthy", "stale"),
+            (4, "lagging", "stale"),
+            (5, "invalid", "stale"),
         ]
     );
 
@@ -435,6 +451,7 @@ fn code_values_are_pinned() {
             (14, "encoder_disagreement", Some(0)),
             (15, "encoder_jump", Some(0)),
             (16, "encoder_frozen", Some(0)),
+            (17, "unclean_restart", Some(0)),
         ]
     );
 }
@@ -449,7 +466,8 @@ fn decoders_never_panic_and_round_trip() {
             (Controller::try_from(raw).is_ok(), Controller::ALL.iter().any(|v| v.to_raw() == raw)),
             (JointMode::try_from(raw).is_ok(), JointMode::ALL.iter().any(|v| v.to_raw() == raw)),
             (LoggerHealth::try_from(raw).is_ok(), (1..=2).contains(&raw)),
-            (Fault::try_from(raw).is_ok(), raw <= 16),
+            (SupervisorStatus::try_from(raw).is_ok(), SupervisorStatus::ALL.iter().any(|v| v.to_raw() == raw)),
+            (Fault::try_from(raw).is_ok(), raw <= 17),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
@@ -458,7 +476,7 @@ fn decoders_never_panic_and_round_trip() {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=12).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 11 || raw == 13 || raw == 14);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

@@ -1,5 +1,5 @@
 //! `exo/state` publish→receive latency: iceoryx2 (through `exo_ipc_types::bus`, exod's own
-//! QoS) against a Unix datagram socket carrying the same 1016 payload bytes. iceoryx2 twice:
+//! QoS) against a Unix datagram socket carrying the same 1024 payload bytes. iceoryx2 twice:
 //! loaned in place (`loan_uninit`, the payload written once into shared memory, `send`: what
 //! exod's bus thread does) and `send_copy` (iceoryx2's copying call), so that the cost of the
 //! copy itself is measured against the rest of iceoryx2's publish path.

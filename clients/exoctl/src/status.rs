@@ -4,37 +4,35 @@
 use serde::Serialize;
 
 use exo_client_common::format::{
-    controller_name, fault_bit_list, fault_name, joint_line, joint_mode_name, logger_status_line, mode_name,
-    sample_header, timing_text,
+    fault_bit_list, fault_name, joint_line, logger_status_line, sample_header, supervisor_text, timing_text,
 };
-use exo_client_common::json::{Num, TimingJson};
-use exo_ipc_types::{LoggerStatus, StateSample};
+use exo_client_common::json::StateJson;
+use exo_ipc_types::{LoggerStatus, StateSample, SupervisorStatus};
 
-/// One joint in `status --json` (SI: rad, N·m).
+/// What exod knew of the supervisor, in `status --json`.
 #[derive(Debug, Serialize)]
-pub struct JointStatus {
-    /// Joint index.
-    pub index: usize,
-    /// `pd`, `smc`, `sosmcc`.
-    pub controller: String,
-    /// `disabled`, `tracking`, `holding`, `fault`.
-    pub mode: String,
-    /// Whether a trajectory runs.
-    pub trajectory_active: bool,
-    /// Joint angle q, rad.
-    pub q: Num,
-    /// Reference q_r, rad.
-    pub q_r: Num,
-    /// Tracking error e1 = q_r − q, rad.
-    pub error: Num,
-    /// Torque command, N·m.
-    pub torque: Num,
-    /// Motor angle θ, rad.
-    pub theta: Num,
-    /// The torque was limited this cycle.
-    pub saturated: bool,
-    /// The law produced a non-finite value this cycle.
-    pub non_finite: bool,
+pub struct SupervisorJson {
+    /// `fresh`, `stale` or `absent`.
+    pub state: String,
+    /// Why: `fresh`, `absent`, `old`, `unhealthy`, `lagging`, `invalid`.
+    pub status: String,
+    /// Age of the newest heartbeat (exod's clock minus its stamp), ms; null while absent.
+    pub age_ms: Option<f64>,
+}
+
+impl From<&StateSample> for SupervisorJson {
+    fn from(s: &StateSample) -> Self {
+        match s.supervisor() {
+            Ok(st) => SupervisorJson {
+                state: st.state_name().into(),
+                status: st.name().into(),
+                age_ms: (st != SupervisorStatus::Absent).then(|| s.supervisor_age_ns as f64 / 1e6),
+            },
+            Err(_) => {
+                SupervisorJson { state: "stale".into(), status: format!("unknown({})", s.supervisor), age_ms: None }
+            }
+        }
+    }
 }
 
 /// One latched fault in `status --json`: its bit and the fault table's name.
@@ -46,27 +44,18 @@ pub struct FaultStatus {
     pub name: String,
 }
 
-/// The `status --json` object.
+/// The `status --json` object: the sample as the log has it ([`StateJson`]: the same field
+/// names, SI, a non-finite number left out), the latched faults by name, the supervisor as exod
+/// saw it, and the logger.
 #[derive(Debug, Serialize)]
 pub struct Status {
-    /// Sample sequence.
-    pub sequence: u64,
-    /// exod's CLOCK_MONOTONIC time, ns.
-    pub monotonic_ns: u64,
-    /// Control cycle.
-    pub cycle: u64,
-    /// `disabled`, `enabled`, `stopping`, `fault`.
-    pub mode: String,
-    /// exod runs without real-time privileges.
-    pub no_rt: bool,
-    /// Raw fault word.
-    pub fault_bits: u64,
+    /// The sample.
+    #[serde(flatten)]
+    pub sample: StateJson,
     /// The latched faults, by bit.
     pub faults: Vec<FaultStatus>,
-    /// Loop timing.
-    pub timing: TimingJson,
-    /// The joints.
-    pub joints: Vec<JointStatus>,
+    /// The supervisor as exod saw it.
+    pub supervisor: SupervisorJson,
     /// exo-logger's latest status; `null` if no logger publishes one.
     pub logger: Option<LoggerJson>,
 }
@@ -111,35 +100,12 @@ impl Status {
     /// The status of sample `s`, with the logger's status if there is one.
     pub fn new(s: &StateSample, logger: Option<&LoggerStatus>) -> Status {
         Status {
-            sequence: s.sequence,
-            monotonic_ns: s.monotonic_ns,
-            cycle: s.cycle,
-            mode: mode_name(s.mode),
-            no_rt: s.is_no_rt(),
-            fault_bits: s.fault_bits,
+            sample: StateJson::from(s),
             faults: fault_bit_list(s.fault_bits)
                 .into_iter()
                 .map(|bit| FaultStatus { bit, name: fault_name(bit) })
                 .collect(),
-            timing: (&s.timing).into(),
-            joints: s
-                .joints()
-                .iter()
-                .enumerate()
-                .map(|(index, j)| JointStatus {
-                    index,
-                    controller: controller_name(j.controller),
-                    mode: joint_mode_name(j.mode),
-                    trajectory_active: j.is_trajectory_active(),
-                    q: j.q.into(),
-                    q_r: j.q_r[0].into(),
-                    error: j.e1.into(),
-                    torque: j.torque_command.into(),
-                    theta: j.theta.into(),
-                    saturated: j.is_saturated(),
-                    non_finite: j.is_non_finite(),
-                })
-                .collect(),
+            supervisor: s.into(),
             logger: logger.map(LoggerJson::from),
         }
     }
@@ -154,6 +120,7 @@ pub fn json(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
 pub fn text(s: &StateSample, logger: Option<&LoggerStatus>) -> String {
     let mut out = sample_header(s);
     out.push('\n');
+    out.push_str(&format!("supervisor: {}\n", supervisor_text(s)));
     out.push_str(&format!("timing: {}\n", timing_text(s)));
     if s.joints().is_empty() {
         out.push_str("no joints\n");
@@ -187,6 +154,8 @@ mod tests {
         s.joints[0].e1 = 0.01;
         s.joints[0].torque_command = 2.5;
         s.joints[0].set_controller(Controller::Smc);
+        s.set_supervisor(SupervisorStatus::Fresh);
+        s.supervisor_age_ns = 8_500_000;
         s
     }
 
@@ -197,8 +166,16 @@ mod tests {
         assert_eq!(v["faults"], serde_json::json!([{"bit": 2, "name": "sensor_timeout"}]));
         assert_eq!(v["timing"]["overruns"], 3);
         let j = &v["joints"][0];
-        assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["error"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
-        assert_eq!(j["torque"], 2.5);
+        assert_eq!((j["q"].as_f64(), j["q_r"].as_f64(), j["e1"].as_f64()), (Some(0.25), Some(0.26), Some(0.01)));
+        assert_eq!(j["torque_command"], 2.5);
+        // One JSON view of a sample: the log's.
+        let mut logged = serde_json::to_value(StateJson::from(&sample())).unwrap();
+        let logged = logged.as_object_mut().unwrap();
+        for (k, value) in logged.iter() {
+            assert_eq!(&v[k], value, "{k} as in the log");
+        }
+        let extra: Vec<&String> = v.as_object().unwrap().keys().filter(|k| !logged.contains_key(*k)).collect();
+        assert_eq!(extra, ["faults", "logger", "supervisor"]);
         assert_eq!(j["controller"], "smc");
         assert!(v["logger"].is_null());
         let mut l = LoggerStatus::new();
@@ -209,6 +186,14 @@ mod tests {
         assert_eq!(v["logger"]["health"], "degraded");
         assert_eq!(v["logger"]["samples_dropped"], 42);
         assert_eq!(v["logger"]["reason"], "No space left on device (os error 28)");
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "fresh", "status": "fresh", "age_ms": 8.5}));
+        let mut s = sample();
+        s.set_supervisor(SupervisorStatus::Lagging);
+        let v: serde_json::Value = serde_json::from_str(&json(&s, None)).unwrap();
+        assert_eq!((&v["supervisor"]["state"], &v["supervisor"]["status"]), (&"stale".into(), &"lagging".into()));
+        s.set_supervisor(SupervisorStatus::Absent);
+        let v: serde_json::Value = serde_json::from_str(&json(&s, None)).unwrap();
+        assert_eq!(v["supervisor"], serde_json::json!({"state": "absent", "status": "absent", "age_ms": null}));
     }
 
     #[test]
@@ -219,5 +204,6 @@ mod tests {
         assert!(t.contains(&format!("q {:.3}°", 0.25f64.to_degrees())), "{t}");
         assert!(t.contains("overruns 3"), "{t}");
         assert!(t.contains("logger: no status from exo-logger"), "{t}");
+        assert!(t.contains("supervisor: fresh (heartbeat 8.50 ms old)"), "{t}");
     }
 }

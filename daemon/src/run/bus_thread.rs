@@ -1,8 +1,10 @@
 //! The bus thread: owns the iceoryx2 node and ports and the command socket, publishes what the
 //! control thread handed over (stamped with this exod's session id), passes commands through
-//! the [`CommandPort`] and the [`CommandDesk`], answers them, watches the supervisor's heartbeat,
-//! turns the logger's status into events and prints the status line. Ordinary scheduling: it
-//! may allocate, never waits for a client, and the control thread never waits for it.
+//! the [`CommandPort`] (the sender's role, the [`CommandDesk`], the supervisor gate) and answers
+//! them, watches the supervisor's heartbeat ([`SupervisorWatch`]: the status each sample
+//! carries, the gate on motion, the stop when it is lost), turns the logger's status into
+//! events and prints the status line. Ordinary scheduling: it may allocate, never waits for a
+//! client, and the control thread never waits for it.
 
 use super::command_port::CommandPort;
 use super::logger_watch::{EventNumbers, LoggerWatch};
@@ -11,6 +13,7 @@ use crate::auth::Roles;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::CommandDesk;
 use crate::rt::os;
+use crate::supervision::SupervisorWatch;
 use anyhow::{Context, Result};
 use exo_ipc_types::bus;
 use exo_ipc_types::control::Server;
@@ -79,7 +82,7 @@ pub(super) struct Identity {
 #[allow(clippy::too_many_arguments)]
 pub(super) fn bus_thread(
     identity: Identity,
-    supervisor_timeout: Duration,
+    mut watch: SupervisorWatch,
     mut desk: CommandDesk,
     no_rt: bool,
     shared: &Shared,
@@ -111,9 +114,7 @@ pub(super) fn bus_thread(
             e.sender_uid = exod_uid;
         }
     };
-    let mut last_heartbeat: Option<Instant> = None;
-    let mut supervisor_lost_sent = false;
-    let mut latest_mode = DaemonMode::Disabled;
+    let mut exod_sequence = 0u64;
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
     stamp(&mut started);
@@ -123,6 +124,7 @@ pub(super) fn bus_thread(
     let mut faults_seen = 0u64;
     let mut last_fault_read = Instant::now();
     loop {
+        shared.bus_rounds.fetch_add(1, Ordering::Release);
         let mut busy = false;
         if shared.warm.load(Ordering::Acquire) && last_fault_read.elapsed() > Duration::from_millis(200) {
             last_fault_read = Instant::now();
@@ -131,27 +133,37 @@ pub(super) fn bus_thread(
             }
         }
         while let Some(hb) = heartbeat.receive()? {
-            if hb.healthy != 0 {
-                last_heartbeat = Some(Instant::now());
-                supervisor_lost_sent = false;
-            }
-        }
-        if let Some(t) = last_heartbeat {
-            let driving = matches!(latest_mode, DaemonMode::Enabled | DaemonMode::Stopping);
-            if driving && !supervisor_lost_sent && t.elapsed() > supervisor_timeout {
-                let origin = origin_bytes("exod-bus");
-                let lost = RtRequest { id: 0, command: RtCommand::SupervisorLost, origin, sender: Sender::EXOD };
-                supervisor_lost_sent = requests.push(lost).is_ok();
-            }
+            watch.on_heartbeat(&hb, os::now_ns(), exod_sequence);
         }
         // Published in place: each sample is copied once, from its ring slot straight into
-        // the loaned shared-memory sample (bench: `exo-bench ipc`, loan vs send_copy).
+        // the loaned shared-memory sample (bench: `exo-bench ipc`, loan vs send_copy); what
+        // the bus thread knows (the supervisor, the loop's page faults) is stamped on the loan.
         if let Ok(chunk) = states.read_chunk(states.slots()) {
             busy = busy || !chunk.is_empty();
             let (first, second) = chunk.as_slices();
             for s in first.iter().chain(second) {
-                latest_mode = s.mode().unwrap_or(DaemonMode::Fault);
+                exod_sequence = s.sequence;
+                let now = os::now_ns();
+                let driving = matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_))
+                    || s.joints().iter().any(|j| j.torque_command != 0.0);
+                if watch.loss_due(driving, now) {
+                    eprintln!(
+                        "exod: the supervisor is not fresh while the drive is driven ({}, newest heartbeat {:.0} ms old): \
+                         stopping (fault {})",
+                        watch.status(now).name(),
+                        watch.age_ns(now) as f64 / 1e6,
+                        fault::name(fault::SUPERVISOR_LOST)
+                    );
+                    let origin = origin_bytes("exod-bus");
+                    let lost = RtRequest { id: 0, command: RtCommand::SupervisorLost, origin, sender: Sender::EXOD };
+                    if requests.push(lost).is_err() {
+                        watch.loss_not_delivered();
+                    }
+                }
+                shared.supervision_holds.store(watch.holds(driving, now), Ordering::Release);
                 let stamp_state = |p: &mut StateSample| {
+                    p.set_supervisor(watch.status(now));
+                    p.supervisor_age_ns = watch.age_ns(now);
                     p.timing.minor_faults_in_loop = faults_seen;
                     p.session = session;
                 };
@@ -182,7 +194,7 @@ pub(super) fn bus_thread(
             let _ = events_pub.send_copy(e);
             port.publish_event(&e);
         }
-        busy |= port.poll(&mut desk, &mut requests) > 0;
+        busy |= port.poll(&mut desk, &watch, &mut requests) > 0;
         while let Ok(r) = replies.pop() {
             busy = true;
             port.on_reply(&r, &mut desk);

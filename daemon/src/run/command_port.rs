@@ -1,6 +1,7 @@
 //! The bus thread's end of exod's command socket: every command from every client arrives
 //! here with the kernel's word on its sender, is authorized by role ([`crate::auth`]), passed
-//! through the [`CommandDesk`] and handed to the control thread; the reply goes back on the
+//! through the [`CommandDesk`] and the supervisor gate ([`SupervisorWatch::refusal`]) and handed
+//! to the control thread (a command must pass all three); the reply goes back on the
 //! sender's connection. Watching connections get the state (100 Hz), every event and
 //! exo-logger's status.
 //!
@@ -12,6 +13,7 @@ use crate::auth::Roles;
 use crate::control_loop::{RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::{CommandDesk, Commit, Decision};
 use crate::rt::os;
+use crate::supervision::SupervisorWatch;
 use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
 use exo_ipc_types::{CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, Role, StateSample};
 use rtrb::Producer;
@@ -40,9 +42,15 @@ impl CommandPort {
         CommandPort { server, roles, pending: HashMap::new(), next_id: 1, logger: None }
     }
 
-    /// Takes what clients sent: authorizes each command, lets the desk decide, forwards it to
-    /// the control thread (or answers at once). Returns the number of commands taken.
-    pub(super) fn poll(&mut self, desk: &mut CommandDesk, requests: &mut Producer<RtRequest>) -> usize {
+    /// Takes what clients sent: authorizes each command, lets the desk decide and the supervisor
+    /// gate refuse motion, forwards it to the control thread (or answers at once). Returns the
+    /// number of commands taken.
+    pub(super) fn poll(
+        &mut self,
+        desk: &mut CommandDesk,
+        supervisor: &SupervisorWatch,
+        requests: &mut Producer<RtRequest>,
+    ) -> usize {
         let CommandPort { server, roles, pending, next_id, logger } = self;
         let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
         let logger = (*logger).filter(|(_, at)| at.elapsed() < fresh).map(|(l, _)| l);
@@ -66,7 +74,15 @@ impl CommandPort {
                 }
                 return;
             }
-            match desk.decide(&cmd, os::now_ns()) {
+            let now = os::now_ns();
+            let decision = match desk.decide(&cmd, now) {
+                Decision::Forward(command, commit) => match supervisor.refusal(&command, now) {
+                    Some(text) => Decision::Reject(ReasonCode::SupervisorMissing, text),
+                    None => Decision::Forward(command, commit),
+                },
+                refused => refused,
+            };
+            match decision {
                 Decision::Reject(reason, text) => reject(server, reason, &text),
                 Decision::Forward(command, commit) => {
                     // The supervisor's stop, recognised by its role: a latched protective stop.
