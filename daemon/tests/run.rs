@@ -699,6 +699,56 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
     );
 }
 
+/// Docs/ipc.md: the command socket gives one reply per command, in the order the connection
+/// sent them. A burst sent without waiting alternates commands exod answers later (a `stop`, which
+/// goes to the control thread) and commands it answers at once (an `enable` of joint 5, refused
+/// on the bus thread): a reply answered at once must not overtake the one before it, and none is
+/// answered twice or left out (the marker command at the end is answered last, and only once
+/// every other one was).
+#[test]
+fn one_reply_per_command_in_the_order_sent() {
+    let (cfg, domain) = config("order", |t| t.replace("auto_start = true", "auto_start = false"));
+    let _child = Running(spawn(&["--no-rt"], &cfg));
+    let client = connect(&domain);
+    // exod is serving once a first command is answered.
+    assert!(send(&client, Command::new(CommandKind::Stop).with_request_id(1000)).is_accepted());
+    const BURST: u64 = 24;
+    for id in 1..=BURST + 1 {
+        let cmd =
+            if id % 2 == 1 { Command::new(CommandKind::Stop) } else { Command::new(CommandKind::Enable).with_joint(5) };
+        let cmd = cmd.with_origin("exod-test").with_request_id(id).with_issued_ns(now_ns());
+        assert!(client.send(&cmd).expect("send"), "exod's queue is full");
+    }
+    let mut replies = Vec::new();
+    let mut buf = [0u8; MAX_PACKET];
+    let start = Instant::now();
+    while replies.last().is_none_or(|r: &exo_ipc_types::CommandReply| r.request_id != BURST + 1) {
+        assert!(start.elapsed() < Duration::from_secs(20), "no reply to the marker; got {:?}", ids(&replies));
+        match client.recv(&mut buf).expect("receive") {
+            Received::Packet(n) => {
+                if let Some(FromExod::Reply(r)) = FromExod::decode(&buf[..n]) {
+                    replies.push(r);
+                }
+            }
+            Received::Nothing => {
+                let _ = client.wait_readable(Duration::from_millis(10));
+            }
+            Received::Closed => panic!("exod closed the connection"),
+        }
+    }
+    fn ids(r: &[exo_ipc_types::CommandReply]) -> Vec<u64> {
+        r.iter().map(|r| r.request_id).collect()
+    }
+    assert_eq!(ids(&replies), (1..=BURST + 1).collect::<Vec<_>>(), "one reply per command, in the order sent");
+    for r in &replies {
+        if r.request_id % 2 == 1 {
+            assert!(r.is_accepted(), "stop {}: {}", r.request_id, r.reason_text());
+        } else {
+            assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "enable --joint 5 ({})", r.request_id);
+        }
+    }
+}
+
 /// Case 6: a stale command stream. Commands stamped 1 s in the past or 1 s in the future are
 /// rejected as stale (a stale enable does not enable), a replay of an answered request and a
 /// command issued before the last accepted one from the same sender as replayed; a fresh one is

@@ -332,14 +332,21 @@ pub const MAX_CONNECTIONS_PER_USER: usize = 8;
 /// the bus thread, never all of it.
 pub const MAX_PACKETS_PER_POLL: usize = 8;
 
-/// Index of a connection of a [`Server`] (valid until the connection closes).
+/// One connection of a [`Server`], for as long as it is open: a later connection in the same
+/// slot has another id, so a reply that comes late never reaches another client.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct ConnId(usize);
+pub struct ConnId {
+    slot: usize,
+    generation: u64,
+}
 
 #[derive(Debug)]
 struct Conn {
     socket: Socket,
     peer: Peer,
+    generation: u64,
+    /// Nothing more is read from it until [`Server::release`].
+    held: bool,
     watching: bool,
     /// Sample time (`monotonic_ns`) from which the next state sample goes to a watcher.
     next_state_ns: u64,
@@ -367,6 +374,7 @@ pub struct Server {
     conns: Vec<Option<Conn>>,
     counters: ServerCounters,
     buf: Box<[u8; MAX_PACKET + 1]>,
+    generations: u64,
 }
 
 impl Server {
@@ -378,6 +386,7 @@ impl Server {
             conns: (0..MAX_CONNECTIONS).map(|_| None).collect(),
             counters: ServerCounters::default(),
             buf: Box::new([0; MAX_PACKET + 1]),
+            generations: 0,
         })
     }
 
@@ -393,12 +402,37 @@ impl Server {
 
     /// The peer of connection `id`.
     pub fn peer(&self, id: ConnId) -> Option<&Peer> {
-        self.conns.get(id.0).and_then(Option::as_ref).map(|c| &c.peer)
+        self.conn(id).map(|c| &c.peer)
+    }
+
+    fn conn(&self, id: ConnId) -> Option<&Conn> {
+        self.conns.get(id.slot)?.as_ref().filter(|c| c.generation == id.generation)
+    }
+
+    fn conn_mut(&mut self, id: ConnId) -> Option<&mut Conn> {
+        self.conns.get_mut(id.slot)?.as_mut().filter(|c| c.generation == id.generation)
+    }
+
+    /// Reads nothing more from connection `id` until [`Server::release`]: for a command answered
+    /// later (by exod's control thread), so that the connection's next command, which may be
+    /// answered at once, waits in the client's own socket queue instead of overtaking it. Every
+    /// connection gets one reply per command, in the order it sent them.
+    pub fn hold(&mut self, id: ConnId) {
+        if let Some(c) = self.conn_mut(id) {
+            c.held = true;
+        }
+    }
+
+    /// Reads connection `id` again (its held command was answered).
+    pub fn release(&mut self, id: ConnId) {
+        if let Some(c) = self.conn_mut(id) {
+            c.held = false;
+        }
     }
 
     /// Accepts what connects, then takes up to [`MAX_PACKETS_PER_POLL`] commands from every
-    /// connection and hands each to `on_command`, which answers it (now, with
-    /// [`Server::reply`], or later). A packet that is not a command is answered with
+    /// connection not held and hands each to `on_command`, which answers it (now, with
+    /// [`Server::reply`], or later, having [held](Server::hold) the connection). A packet that is not a command is answered with
     /// `protocol_mismatch` (request id 0); a closed connection is dropped. Returns the number
     /// of commands taken.
     pub fn poll(&mut self, mut on_command: impl FnMut(&mut Server, ConnId, Command)) -> usize {
@@ -406,12 +440,13 @@ impl Server {
         let mut taken = 0;
         for i in 0..self.conns.len() {
             for _ in 0..MAX_PACKETS_PER_POLL {
-                let Some(conn) = &self.conns[i] else { break };
+                let Some(conn) = self.conns[i].as_ref().filter(|c| !c.held) else { break };
+                let id = ConnId { slot: i, generation: conn.generation };
                 match conn.socket.recv(&mut self.buf[..]) {
                     Ok(Received::Packet(n)) => match Command::from_bytes(&self.buf[..n.min(self.buf.len())]) {
                         Some(cmd) if n == core::mem::size_of::<Command>() => {
                             taken += 1;
-                            on_command(self, ConnId(i), cmd);
+                            on_command(self, id, cmd);
                         }
                         _ => {
                             self.counters.malformed += 1;
@@ -420,7 +455,7 @@ impl Server {
                                 crate::PROTOCOL_VERSION,
                                 core::mem::size_of::<Command>()
                             );
-                            self.reply(ConnId(i), &CommandReply::reject(0, crate::ReasonCode::ProtocolMismatch, &text));
+                            self.reply(id, &CommandReply::reject(0, crate::ReasonCode::ProtocolMismatch, &text));
                         }
                     },
                     Ok(Received::Nothing) => break,
@@ -460,7 +495,10 @@ impl Server {
             };
             match (why, free) {
                 (None, Some(slot)) => {
-                    self.conns[slot] = Some(Conn { socket, peer, watching: false, next_state_ns: 0 });
+                    self.generations += 1;
+                    let generation = self.generations;
+                    self.conns[slot] =
+                        Some(Conn { socket, peer, generation, held: false, watching: false, next_state_ns: 0 });
                 }
                 (why, _) => {
                     self.counters.refused += 1;
@@ -473,12 +511,14 @@ impl Server {
 
     /// Sends `reply` on connection `id` (dropped, and counted, if its queue is full).
     pub fn reply(&mut self, id: ConnId, reply: &CommandReply) {
-        self.send_to(id.0, reply);
+        if self.conn(id).is_some() {
+            self.send_to(id.slot, reply);
+        }
     }
 
     /// Makes connection `id` a watcher: it gets the state stream and every event from now on.
     pub fn watch(&mut self, id: ConnId) {
-        if let Some(Some(c)) = self.conns.get_mut(id.0) {
+        if let Some(c) = self.conn_mut(id) {
             c.watching = true;
         }
     }
@@ -509,7 +549,9 @@ impl Server {
 
     /// Sends exo-logger's status `l` on connection `id` (a new watcher).
     pub fn send_logger_status(&mut self, id: ConnId, l: &LoggerStatus) {
-        self.send_to(id.0, l);
+        if self.conn(id).is_some() {
+            self.send_to(id.slot, l);
+        }
     }
 
     fn send_to_watchers(&mut self, packet: &impl Packet) {

@@ -3,7 +3,9 @@
 //! through the [`CommandDesk`] and the supervisor gate ([`SupervisorWatch::refusal`]) and handed
 //! to the control thread (a command must pass all three); the reply goes back on the
 //! sender's connection. Watching connections get the state (100 Hz), every event and
-//! exo-logger's status.
+//! exo-logger's status. One reply per command, in the order each connection sent them: a
+//! connection whose command waits for the control thread is not read until its reply is out
+//! ([`Server::hold`]), so a later command answered at once cannot overtake it.
 //!
 //! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
 //! number of packets per connection, and a client whose queue is full loses packets
@@ -96,6 +98,9 @@ impl CommandPort {
                     if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
                         reject(server, ReasonCode::Busy, "command queue full");
                     } else {
+                        // Its reply comes later: the connection's next command, which may be
+                        // answered at once, must not overtake it.
+                        server.hold(conn);
                         pending.insert(id, Pending { conn, client_id: cmd.request_id, commit });
                     }
                 }
@@ -117,6 +122,7 @@ impl CommandPort {
             CommandReply::reject(p.client_id, r.reason, r.text)
         };
         self.server.reply(p.conn, &reply);
+        self.server.release(p.conn);
     }
 
     /// Streams `s` to the watchers that are due one.
