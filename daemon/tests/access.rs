@@ -923,3 +923,38 @@ fn a_developers_exod_runs_in_its_xdg_runtime_dir_or_says_why_not() {
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("no runtime directory") && err.contains("[paths] runtime_dir"), "{err}");
 }
+
+/// Root with no `[paths] runtime_dir` and no `$EXO_RUNTIME_DIR` (config/exod.toml: "/run/exo
+/// (created by systemd/exo.tmpfiles, or by exod when it runs as root)"): exod runs in /run/exo
+/// and creates it, 0750, with its iceoryx2 root 0700, both root's. In a private mount namespace
+/// whose /run is an empty tmpfs, so this machine's own /run/exo is neither used nor touched.
+#[test]
+fn a_root_exod_creates_the_system_runtime_dir() {
+    assert!(is_root(), "the root-run test needs root: run as root, as tests/run-all.sh and CI do");
+    let domain = Domain::isolated("rootrun");
+    let state_dir = domain.runtime_dir().join("state");
+    let config_text = exo_daemon::config::DEFAULT_CONFIG
+        .replace("prefix = \"exo\"", &format!("prefix = \"{}\"", domain.ns().prefix()))
+        .replace("[paths]\n", &format!("[paths]\nstate_dir = {:?}\n", state_dir.display().to_string()));
+    assert!(!config_text.contains("\nruntime_dir"), "no runtime_dir in the shipped config");
+    let cfg = domain.runtime_dir().join("exod.toml");
+    std::fs::write(&cfg, config_text).unwrap();
+    let script = "mount -t tmpfs -o size=256m tmpfs /run && test ! -e /run/exo && \"$@\" && \
+                  stat -c '%n %a %u %F' /run/exo /run/exo/iceoryx2";
+    let out = Process::new("unshare")
+        .args(["-m", "--propagation", "private", "sh", "-c", script, "sh"])
+        .arg(env!("CARGO_BIN_EXE_exod"))
+        .args(["run", "--no-rt", "--duration", "1", "--config"])
+        .arg(&cfg)
+        .env_remove(exo_ipc_types::domain::RUNTIME_DIR_ENV)
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (text(&out.stdout), text(&out.stderr));
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("in /run/exo"), "{stdout}");
+    assert!(
+        stdout.contains("/run/exo 750 0 directory") && stdout.contains("/run/exo/iceoryx2 700 0 directory"),
+        "{stdout}"
+    );
+}
