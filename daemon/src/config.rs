@@ -879,6 +879,7 @@ mod tests {
         let (a, b) = (&c.joints[0], &sim.joints[0]);
         assert_eq!((a.pd, a.smc, a.sosmcc), (b.pd, b.smc, b.sosmcc), "the gains are config/exod.toml's");
         assert_eq!((c.plant, c.experiments, c.control_loop), (sim.plant, sim.experiments, sim.control_loop));
+        assert_eq!((&c.roles, &c.paths), (&sim.roles, &sim.paths), "the roles and paths are config/exod.toml's");
     }
 
     /// The drive's own torque limit is the joint's unless set lower, never higher.
