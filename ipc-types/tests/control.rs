@@ -210,3 +210,66 @@ fn the_server_bounds_connections_per_user_and_packets_per_poll() {
     assert_eq!((r.request_id, r.reason_code()), (0, Ok(ReasonCode::ProtocolMismatch)));
     assert_eq!(server.counters().malformed, 1);
 }
+
+/// A held connection is not read until released (its next commands wait in its own queue, the
+/// other connections are served), and a reply for a connection that has closed never reaches
+/// the next connection in its slot.
+#[test]
+fn a_held_connection_waits_and_a_late_reply_never_reaches_a_later_connection() {
+    use exo_ipc_types::control::{ConnId, Server};
+    let domain = Domain::isolated("control_hold");
+    let mut server = Server::bind(&domain.socket_path()).unwrap();
+    let (a, b) = (Socket::connect(&domain.socket_path()).unwrap(), Socket::connect(&domain.socket_path()).unwrap());
+    for id in [1, 2] {
+        assert!(a.send(&Command::new(CommandKind::Stop).with_request_id(id)).unwrap());
+    }
+    assert!(b.send(&Command::new(CommandKind::Stop).with_request_id(10)).unwrap());
+    let start = Instant::now();
+    let mut taken: Vec<(ConnId, u64)> = Vec::new();
+    // Every command of a is held on: a's second waits, b's is taken.
+    while taken.len() < 2 {
+        server.poll(|server, conn, cmd| {
+            if cmd.request_id < 10 {
+                server.hold(conn);
+            }
+            taken.push((conn, cmd.request_id));
+        });
+        assert!(start.elapsed() < TIMEOUT, "taken {taken:?}");
+    }
+    for _ in 0..5 {
+        server.poll(|_, conn, cmd| taken.push((conn, cmd.request_id)));
+    }
+    let ids: Vec<u64> = taken.iter().map(|t| t.1).collect();
+    assert_eq!(ids, [1, 10], "a's second command waits while a is held");
+    let a_id = taken[0].0;
+    server.reply(a_id, &CommandReply::accept(1));
+    server.release(a_id);
+    while taken.len() < 3 {
+        server.poll(|_, conn, cmd| taken.push((conn, cmd.request_id)));
+        assert!(start.elapsed() < TIMEOUT, "a's second command after the release");
+    }
+    assert_eq!((taken[2].0, taken[2].1), (a_id, 2));
+    assert_eq!(reply_of(&a).request_id, 1);
+
+    // a goes; c comes, into a's slot (the first free one).
+    drop(a);
+    while server.connections() > 1 {
+        server.poll(|_, _, _| {});
+        assert!(start.elapsed() < TIMEOUT, "a's end never seen");
+    }
+    let c = Socket::connect(&domain.socket_path()).unwrap();
+    while server.connections() < 2 {
+        server.poll(|_, _, _| {});
+        assert!(start.elapsed() < TIMEOUT, "c never accepted");
+    }
+    server.reply(a_id, &CommandReply::accept(2));
+    assert!(c.send(&Command::new(CommandKind::Stop).with_request_id(20)).unwrap());
+    let mut c_id = None;
+    while c_id.is_none() {
+        server.poll(|_, conn, _| c_id = Some(conn));
+        assert!(start.elapsed() < TIMEOUT, "c's command");
+    }
+    assert_ne!(c_id, Some(a_id), "another connection, another id");
+    server.reply(c_id.unwrap(), &CommandReply::accept(20));
+    assert_eq!(reply_of(&c).request_id, 20, "c gets its own reply first: a's late one went nowhere");
+}
