@@ -48,17 +48,52 @@ pub struct Config {
     /// Where exod keeps files.
     #[serde(default)]
     pub paths: PathsConfig,
+    /// Who may do what: the Unix groups that hold each role.
+    #[serde(default)]
+    pub roles: RolesConfig,
 }
 
 /// Directories exod uses (`[paths]`).
 #[derive(Clone, Debug, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PathsConfig {
+    /// The runtime directory: the prefix and CAN interface locks, the command socket and the
+    /// iceoryx2 domain (`docs/ipc.md`). Absent: `$EXO_RUNTIME_DIR`, else /run/exo if it exists
+    /// or exod runs as root, else `$XDG_RUNTIME_DIR/exo`. Must be on a tmpfs.
+    #[serde(default)]
+    pub runtime_dir: Option<PathBuf>,
     /// What must outlive the process: the marker that tells the next start whether this one
     /// ended cleanly. Absent: `$STATE_DIRECTORY` (systemd's `StateDirectory=`), else
     /// `$XDG_STATE_HOME/exo`, else `$HOME/.local/state/exo`.
     #[serde(default)]
     pub state_dir: Option<PathBuf>,
+}
+
+/// The Unix groups whose members hold each role (docs/ipc.md, "Roles"). exod takes a sender's
+/// groups from the kernel (`SO_PEERCRED`, `SO_PEERGROUPS`), never from the command.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolesConfig {
+    /// Read state and events (`exoctl status`, `watch`). Root and exod's own user always may.
+    pub read: Vec<String>,
+    /// Enable, disable, start and stop the trajectory, reset a fault.
+    pub operator: Vec<String>,
+    /// Set gains and the controller.
+    pub engineer: Vec<String>,
+    /// A stop from a member is a protective stop (latched).
+    pub supervisor: Vec<String>,
+}
+
+impl Default for RolesConfig {
+    fn default() -> Self {
+        let one = |g: &str| vec![g.to_owned()];
+        RolesConfig {
+            read: one("exo"),
+            operator: one("exo-operator"),
+            engineer: one("exo-engineer"),
+            supervisor: one("exo-supervisor"),
+        }
+    }
 }
 
 /// Timing and scheduling of the control loop.
@@ -151,7 +186,8 @@ pub struct RigConfig {
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct IpcConfig {
-    /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/command, ...).
+    /// Prefix of every iceoryx2 service name ("exo" gives exo/state, exo/events, ...) and of the
+    /// command socket and lock file names in the runtime directory.
     pub prefix: String,
     /// A supervisor heartbeat older than this (by its own `monotonic_ns`), or whose
     /// `last_seen_exod_sequence` lags exod by more than this many seconds of cycles, is not
@@ -658,6 +694,29 @@ impl Config {
         {
             return Err(bad("ipc.prefix", "must be non-empty ASCII letters, digits, '-', '_' or '/'"));
         }
+        if let Some(dir) = &self.paths.runtime_dir {
+            if !dir.is_absolute() {
+                return Err(bad("paths.runtime_dir", "must be an absolute path"));
+            }
+        }
+        for (role, groups) in [
+            ("read", &self.roles.read),
+            ("operator", &self.roles.operator),
+            ("engineer", &self.roles.engineer),
+            ("supervisor", &self.roles.supervisor),
+        ] {
+            let valid = |g: &String| {
+                !g.is_empty()
+                    && g.len() <= 32
+                    && g.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'))
+            };
+            if let Some(g) = groups.iter().find(|g| !valid(g)) {
+                return Err(bad(
+                    &format!("roles.{role}"),
+                    &format!("{g:?} is not a group name (1..=32 of ASCII letters, digits, '-', '_', '.')"),
+                ));
+            }
+        }
         self.plant.validate().map_err(|m| {
             let (k, what) = m.split_once(' ').unwrap_or((m, ""));
             bad(&format!("plant.{k}"), what)
@@ -1110,6 +1169,7 @@ mod tests {
         );
         assert_eq!((a.model, a.actuator), (b.model, b.actuator), "exo-rig-sim's knee, filled in as config/exod.toml's");
         assert_eq!((c.plant, c.experiments, c.control_loop), (sim.plant, sim.experiments, sim.control_loop));
+        assert_eq!((&c.roles, &c.paths), (&sim.roles, &sim.paths), "the roles and paths are config/exod.toml's");
     }
 
     /// The drive's own torque limit is the joint's unless set lower, never higher.
@@ -1169,6 +1229,26 @@ mod tests {
         assert!(e.contains("at most 16 CPUs"), "{e}");
         let absent = DEFAULT_CONFIG.replace("housekeeping_cpus = [0]\n", "");
         assert_eq!(Config::parse(&absent, "x.toml").unwrap().control_loop.housekeeping_cpus, None);
+    }
+
+    /// [paths] and [roles] default when absent and are checked by key.
+    #[test]
+    fn paths_and_roles_default_and_are_validated() {
+        let c = Config::default_config();
+        assert_eq!(c.paths.runtime_dir, None);
+        assert_eq!(c.roles, RolesConfig::default());
+        assert_eq!(c.roles.operator, ["exo-operator"]);
+        assert!(DEFAULT_CONFIG.contains("[paths]\n"));
+        let e = Config::parse(&DEFAULT_CONFIG.replace("[paths]\n", "[paths]\nruntime_dir = \"run/exo\"\n"), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("paths.runtime_dir"), "{e}");
+        let text = DEFAULT_CONFIG.replace("operator = [\"exo-operator\"]", "operator = [\"exo operator\"]");
+        assert_ne!(text, DEFAULT_CONFIG);
+        let e = Config::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(e.contains("roles.operator"), "{e}");
+        let text = DEFAULT_CONFIG.replace("[roles]", "[roles]\nadmin = [\"wheel\"]");
+        assert!(Config::parse(&text, "x.toml").is_err(), "unknown role");
     }
 
     /// A control step apart from the period is only for the lockstep CAN emulator, and never

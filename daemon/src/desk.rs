@@ -240,14 +240,15 @@ impl CommandDesk {
         }
         let forward = |c| Ok(Decision::Forward(c, None));
         match kind {
-            // Stop stops everything whatever its joint field says.
-            CommandKind::Stop if cmd.origin() == "exo-supervisor" => forward(RtCommand::ProtectiveStop),
+            // Stop stops everything whatever its joint field says. A supervisor's stop is made a
+            // protective stop by its role, never by its origin text (run/command_port.rs).
             CommandKind::Stop => forward(RtCommand::Stop),
             CommandKind::Enable => self.every_joint(cmd).and(forward(RtCommand::Enable)),
             CommandKind::Disable => self.every_joint(cmd).and(forward(RtCommand::Disable)),
             CommandKind::StartTrajectory => self.every_joint(cmd).and(forward(RtCommand::StartTrajectory)),
             CommandKind::StopTrajectory => self.every_joint(cmd).and(forward(RtCommand::StopTrajectory)),
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
+            CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {

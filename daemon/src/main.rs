@@ -30,7 +30,8 @@ const EX_USAGE: u8 = 2;
 #[error("{0}")]
 struct Usage(String);
 
-/// The exit status for `e`: 78 if anything in its chain is a configuration error.
+/// The exit status for `e`: 75 if another exod drives the prefix or CAN interface, 78 if anything
+/// in its chain is a configuration error.
 fn exit_status(e: &anyhow::Error) -> u8 {
     let config = e.chain().any(|c| {
         c.is::<ConfigError>()
@@ -42,7 +43,9 @@ fn exit_status(e: &anyhow::Error) -> u8 {
                 )
             )
     });
-    if config {
+    if e.chain().any(|c| c.is::<exo_daemon::run::AlreadyRunning>()) {
+        exo_daemon::run::EXIT_ALREADY_RUNNING
+    } else if config {
         EX_CONFIG
     } else if e.is::<Usage>() {
         EX_USAGE

@@ -7,7 +7,7 @@
 //! paper's verbatim gains).
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, GainChanges, RtCommand, RtRequest};
+use crate::control_loop::{fault, origin_bytes, ControlLoop, EventSink, GainChanges, RtCommand, RtRequest, Sender};
 use exo_control::controller::{AnyController, Terms};
 use exo_control::sosmcc::{Ablation, Sosmcc};
 use exo_control::{ControllerKind, Reference};
@@ -302,12 +302,13 @@ pub fn run(config: &Config, spec: &RunSpec) -> Run {
                 id: 0,
                 command: RtCommand::SetLaw { joint: 0, law: ablated, gains: GainChanges::default() },
                 origin,
+                sender: Sender::EXOD,
             },
             &mut events,
         );
     }
     for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-        lp.apply(&RtRequest { id: 0, command, origin }, &mut events);
+        lp.apply(&RtRequest { id: 0, command, origin, sender: Sender::EXOD }, &mut events);
     }
     let steps = (spec.duration / dt).round() as usize;
     let mut samples = Vec::with_capacity(steps);

@@ -2,7 +2,9 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{fault, origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest};
+use exo_daemon::control_loop::{
+    fault, origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest, Sender,
+};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
@@ -87,7 +89,7 @@ fn rig_at(cfg: &Config, q0_deg: f64, load: LoadParams) -> Injecting {
 }
 
 fn request(command: RtCommand) -> RtRequest {
-    RtRequest { id: 1, command, origin: origin_bytes("test") }
+    RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD }
 }
 
 /// Enabled and tracking, then `cycles` cycles; returns the last sample.

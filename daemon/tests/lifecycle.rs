@@ -98,8 +98,9 @@ fn start(s: &common::Setup, node: &bus::BusNode) -> (Running, bus::StateSubscrib
 #[test]
 fn after_an_unclean_end_the_next_start_is_latched_after_a_clean_one_it_is_not() {
     let s = setup("latch", |t| t);
-    let marker = s.state_dir.join(format!("exod-{}.running", s.ns.prefix()));
-    let node = bus::create_node("exod-test-latch").unwrap();
+    // One marker per prefix, its '/' written as '%' (daemon/src/run/marker.rs).
+    let marker = s.state_dir.join(format!("exod-{}.running", s.ns.prefix().replace('/', "%")));
+    let node = bus::create_node("exod-test-latch", &s.domain).unwrap();
     let unclean = 1u64 << fault::UNCLEAN_RESTART;
 
     // A first start, and SIGTERM: clean.
@@ -125,7 +126,7 @@ fn after_an_unclean_end_the_next_start_is_latched_after_a_clean_one_it_is_not() 
             x.mode() != Ok(DaemonMode::Fault) || x.joints()[0].torque_command != 0.0
         });
         assert!(never_driven.is_none(), "auto_start did not enable after {kill}: {never_driven:?}");
-        let client = bus::open_command_client(&node, &s.ns).unwrap();
+        let client = common::connect(&s.domain);
         refused(&client, CommandKind::Enable, 1, ReasonCode::FaultActive);
         accepted(&client, CommandKind::ResetFault, 2);
         accepted(&client, CommandKind::Enable, 3);
@@ -246,7 +247,7 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
     p.env("NOTIFY_SOCKET", &socket).env("WATCHDOG_USEC", "200000");
     let t_start = now_ns();
     let exod = Running::spawn(p);
-    let node = bus::create_node("exod-test-watchdog").unwrap();
+    let node = bus::create_node("exod-test-watchdog", &s.domain).unwrap();
     let states = open_state(&node, &s.ns);
     let ready = notes.wait_for("READY=1", t_start).expect("READY=1");
     notes.wait_for("WATCHDOG=1", ready).expect("WATCHDOG=1 after READY=1");
@@ -264,8 +265,8 @@ fn the_watchdog_is_fed_only_while_both_threads_run_and_the_supervision_holds() {
         gaps.push((name, ms(back - t0)));
     }
 
-    let client = bus::open_command_client(&node, &s.ns).unwrap();
-    let beater = Beater::start(&s.ns);
+    let client = common::connect(&s.domain);
+    let beater = Beater::start(&s.domain);
     beater.set(Beat::Fresh);
     sample_where(&states, WAIT, |x| x.supervisor() == Ok(exo_ipc_types::SupervisorStatus::Fresh)).expect("fresh");
     accepted(&client, CommandKind::Enable, 1);

@@ -5,9 +5,11 @@
 
 mod common;
 
-use common::{is_root, now_ns, open_state, send};
+use common::{connect, is_root, now_ns, open_state, send, LOAD_TOLERANT_OVERRUN_LIMIT};
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, Controller, DaemonMode, GainId, ReasonCode, StateSample};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -21,27 +23,12 @@ fn exod() -> Process {
     Process::new(env!("CARGO_BIN_EXE_exod"))
 }
 
-/// The overrun limit of tests about something else. A stall counts every period it lasts, so on
-/// a loaded test machine (parallel tests, builds, a VM's stolen time) ten missed periods in a
-/// row happen without real-time guarantees, and the consecutive-overrun stop would latch a fault
-/// in the middle of a test of commands or heartbeats. The stop itself is tested on its own, with
-/// the limit put back ([`overrun_stop_at`]).
-const LOAD_TOLERANT_OVERRUN_LIMIT: &str = "overrun_limit = 1000000";
-
-/// A config like the shipped one but on its own iceoryx2 prefix, so tests never meet each other,
-/// with the load-tolerant overrun limit.
-fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Namespace) {
-    let prefix = format!("exotest_{}_{label}", std::process::id());
-    let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
-    let state_dir = format!("state_dir = {:?}\n", dir.join("state").display().to_string());
-    let text = exo_daemon::config::DEFAULT_CONFIG
-        .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
-        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT)
-        .replace("[paths]\n", &format!("[paths]\n{state_dir}"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("exod.toml");
-    std::fs::write(&path, edit(text)).unwrap();
-    (path, Namespace::new(prefix).unwrap())
+/// A config like the shipped one in a domain (runtime directory and prefix) and state directory
+/// of its own, so tests never meet each other, with the load-tolerant overrun limit and the
+/// operator and engineer roles granted to this process's group (`common::setup`).
+fn config(label: &str, edit: impl Fn(String) -> String) -> (PathBuf, Domain) {
+    let s = common::setup(label, edit);
+    (s.config, s.domain)
 }
 
 fn spawn(args: &[&str], cfg: &PathBuf) -> Child {
@@ -61,9 +48,10 @@ fn spawn(args: &[&str], cfg: &PathBuf) -> Child {
 /// their reasons); SIGTERM ends exod with exit 0 and zero torque in the last sample.
 #[test]
 fn state_stream_commands_and_sigterm() {
-    let (cfg, ns) = config("stream", |t| t);
+    let (cfg, domain) = config("stream", |t| t);
+    let ns = domain.ns().clone();
     let mut child = spawn(&["--no-rt"], &cfg);
-    let node = bus::create_node("exod-test").unwrap();
+    let node = bus::create_node("exod-test", &domain).unwrap();
     let start = Instant::now();
     let sub = loop {
         match bus::open_state_subscriber(&node, &ns, 4096) {
@@ -72,7 +60,7 @@ fn state_stream_commands_and_sigterm() {
             Err(e) => panic!("exod's state service never appeared: {e}"),
         }
     };
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let client = connect(&domain);
     let (mut first, mut last, mut gaps, mut count) = (None, 0u64, 0u64, 0u64);
     let mut commands_done = false;
     let mut last_sample = None;
@@ -231,12 +219,12 @@ fn every_thread_runs_on_its_configured_cpus() {
     assert!(is_root(), "needs root (exod places its threads only with real-time scheduling): run as root, as CI does");
     let online = nix::unistd::sysconf(nix::unistd::SysconfVar::_NPROCESSORS_ONLN).unwrap().unwrap();
     assert!(online >= 2, "needs 2 CPUs to keep one for the control thread ({online} online)");
-    let (cfg, ns) = config("affinity", |t| t);
+    let (cfg, domain) = config("affinity", |t| t);
     let text = std::fs::read_to_string(&cfg).unwrap();
     assert!(text.contains("\ncpu = 1\n") && text.contains("\nhousekeeping_cpus = [0]\n"), "the shipped placement");
     let mut child = Running(spawn(&[], &cfg));
-    let node = bus::create_node("exod-test").unwrap();
-    let sub = open_state(&node, &ns);
+    let node = bus::create_node("exod-test", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
     assert!(common::sample_where(&sub, Duration::from_secs(20), |_| true).is_some(), "exod published no state");
     let task = format!("/proc/{}/task", child.id());
     let mut threads: Vec<(String, String)> = std::fs::read_dir(&task)
@@ -266,8 +254,9 @@ fn every_thread_runs_on_its_configured_cpus() {
 /// unclean end latched, and publishes again.
 #[test]
 fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
-    let (cfg, ns) = config("sigkill", |t| t.replace("auto_start = true", "auto_start = false"));
-    let node = bus::create_node("exod-test-kill").unwrap();
+    let (cfg, domain) = config("sigkill", |t| t.replace("auto_start = true", "auto_start = false"));
+    let ns = domain.ns().clone();
+    let node = bus::create_node("exod-test-kill", &domain).unwrap();
     let wait_for_state = |ns: &Namespace| {
         let start = Instant::now();
         loop {
@@ -332,7 +321,7 @@ fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_en
     // A timeout a loaded test machine cannot reach by stalling this test's beats (the shipped
     // 0.2 s is 20 beats; here 1 s is 100).
     let timeout_s = 1.0;
-    let (cfg, ns) = config("hb", |t| {
+    let (cfg, domain) = config("hb", |t| {
         let shipped =
             format!("supervisor_timeout_s = {}", exo_daemon::config::Config::default_config().ipc.supervisor_timeout_s);
         assert!(t.contains(&shipped), "the shipped config sets {shipped}");
@@ -340,9 +329,10 @@ fn supervisor_heartbeat_loss_ramps_the_drive_down_and_restart_needs_reset_and_en
     });
     let timeout_ns = (timeout_s * 1e9) as u64;
     let mut child = Running(spawn(&["--no-rt"], &cfg));
-    let node = bus::create_node("exod-test-hb").unwrap();
+    let ns = domain.ns().clone();
+    let node = bus::create_node("exod-test-hb", &domain).unwrap();
     let sub = open_state(&node, &ns);
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let client = connect(&domain);
     let hb = bus::open_heartbeat_publisher(&node, &ns).unwrap();
     let mut seen = Vec::new();
     let mut beat = exo_ipc_types::SupervisorHeartbeat::new();
@@ -481,6 +471,32 @@ impl Drop for Running {
     }
 }
 
+/// The uid `child` runs as (from /proc).
+fn child_uid(child: &Child) -> u32 {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(format!("/proc/{}", child.id())).unwrap().uid()
+}
+
+/// The next exo-logger status on a watching connection (other packets skipped).
+fn next_logger_status(watcher: &Socket) -> exo_ipc_types::LoggerStatus {
+    let mut buf = [0u8; MAX_PACKET];
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(30) {
+        match watcher.recv(&mut buf).expect("receive") {
+            Received::Packet(n) => {
+                if let Some(FromExod::Logger(l)) = FromExod::decode(&buf[..n]) {
+                    return l;
+                }
+            }
+            Received::Nothing => {
+                let _ = watcher.wait_readable(Duration::from_millis(10));
+            }
+            Received::Closed => panic!("exod closed the connection"),
+        }
+    }
+    panic!("no logger status within 30 s");
+}
+
 fn signal(child: &Child, sig: Signal) {
     kill(Pid::from_raw(child.id() as i32), sig).expect("signal exod");
 }
@@ -518,7 +534,7 @@ const OVERRUN: u64 = 1 << fault::OVERRUN;
 /// caused before the injection (the overrun stop is live in these tests) is reset and the drive
 /// enabled again, at most a few times: the injection must start from a clean state.
 fn clean_and_enabled(
-    client: &bus::CommandClient,
+    client: &Socket,
     sub: &bus::StateSubscriber,
     seen: &mut Vec<StateSample>,
     next_id: &mut u64,
@@ -552,11 +568,11 @@ fn clean_and_enabled(
 /// counted (at least one missed period) and trips the stop exactly if its run reached the limit.
 #[test]
 fn a_stalled_process_counts_every_missed_period_and_cuts_the_torque() {
-    let (cfg, ns) = config("stall", overrun_stop_at(10));
+    let (cfg, domain) = config("stall", overrun_stop_at(10));
     let mut child = Running(spawn(&rt_args(), &cfg));
-    let node = bus::create_node("exod-test-stall").unwrap();
-    let sub = open_state(&node, &ns);
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let node = bus::create_node("exod-test-stall", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
+    let client = connect(&domain);
     let mut seen = Vec::new();
     let mut id = 0;
     let before = clean_and_enabled(&client, &sub, &mut seen, &mut id);
@@ -655,13 +671,13 @@ impl Drop for CpuHogs {
 /// also shows the latched overrun fault and zero torque.
 #[test]
 fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
-    let (cfg, ns) = config("stress", overrun_stop_at(10));
+    let (cfg, domain) = config("stress", overrun_stop_at(10));
     let stats = std::env::temp_dir().join(format!("exod-stress-{}.json", std::process::id()));
     let duration_s = 5u64;
     let d = duration_s.to_string();
     let mut child = Running(spawn(&["--no-rt", "--duration", &d, "--stats-json", stats.to_str().unwrap()], &cfg));
-    let node = bus::create_node("exod-test-stress").unwrap();
-    let sub = open_state(&node, &ns);
+    let node = bus::create_node("exod-test-stress", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
     let mut seen = Vec::new();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| !s.is_empty()));
     let mut hogs = Some(CpuHogs::start());
@@ -722,6 +738,56 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
     );
 }
 
+/// Docs/ipc.md: the command socket gives one reply per command, in the order the connection
+/// sent them. A burst sent without waiting alternates commands exod answers later (a `stop`, which
+/// goes to the control thread) and commands it answers at once (an `enable` of joint 5, refused
+/// on the bus thread): a reply answered at once must not overtake the one before it, and none is
+/// answered twice or left out (the marker command at the end is answered last, and only once
+/// every other one was).
+#[test]
+fn one_reply_per_command_in_the_order_sent() {
+    let (cfg, domain) = config("order", |t| t.replace("auto_start = true", "auto_start = false"));
+    let _child = Running(spawn(&["--no-rt"], &cfg));
+    let client = connect(&domain);
+    // exod is serving once a first command is answered.
+    assert!(send(&client, Command::new(CommandKind::Stop).with_request_id(1000)).is_accepted());
+    const BURST: u64 = 24;
+    for id in 1..=BURST + 1 {
+        let cmd =
+            if id % 2 == 1 { Command::new(CommandKind::Stop) } else { Command::new(CommandKind::Enable).with_joint(5) };
+        let cmd = cmd.with_origin("exod-test").with_request_id(id).with_issued_ns(now_ns());
+        assert!(client.send(&cmd).expect("send"), "exod's queue is full");
+    }
+    let mut replies = Vec::new();
+    let mut buf = [0u8; MAX_PACKET];
+    let start = Instant::now();
+    while replies.last().is_none_or(|r: &exo_ipc_types::CommandReply| r.request_id != BURST + 1) {
+        assert!(start.elapsed() < Duration::from_secs(20), "no reply to the marker; got {:?}", ids(&replies));
+        match client.recv(&mut buf).expect("receive") {
+            Received::Packet(n) => {
+                if let Some(FromExod::Reply(r)) = FromExod::decode(&buf[..n]) {
+                    replies.push(r);
+                }
+            }
+            Received::Nothing => {
+                let _ = client.wait_readable(Duration::from_millis(10));
+            }
+            Received::Closed => panic!("exod closed the connection"),
+        }
+    }
+    fn ids(r: &[exo_ipc_types::CommandReply]) -> Vec<u64> {
+        r.iter().map(|r| r.request_id).collect()
+    }
+    assert_eq!(ids(&replies), (1..=BURST + 1).collect::<Vec<_>>(), "one reply per command, in the order sent");
+    for r in &replies {
+        if r.request_id % 2 == 1 {
+            assert!(r.is_accepted(), "stop {}: {}", r.request_id, r.reason_text());
+        } else {
+            assert_eq!(r.reason_code(), Ok(ReasonCode::BadJoint), "enable --joint 5 ({})", r.request_id);
+        }
+    }
+}
+
 /// Case 6: a stale command stream. Commands stamped 1 s in the past or 1 s in the future are
 /// rejected as stale (a stale enable does not enable), a replay of an answered request and a
 /// command issued before the last accepted one from the same sender as replayed; a fresh one is
@@ -729,11 +795,11 @@ fn cpu_stress_overrun_counts_are_consistent_and_the_limit_cuts() {
 /// loop runs on: no fault, no sequence gap.
 #[test]
 fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
-    let (cfg, ns) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
+    let (cfg, domain) = config("stale", |t| t.replace("auto_start = true", "auto_start = false"));
     let mut child = Running(spawn(&rt_args(), &cfg));
-    let node = bus::create_node("exod-test-stale").unwrap();
-    let sub = open_state(&node, &ns);
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let node = bus::create_node("exod-test-stale", &domain).unwrap();
+    let sub = open_state(&node, domain.ns());
+    let client = connect(&domain);
     let mut seen = Vec::new();
     assert!(collect_until(&sub, &mut seen, Duration::from_secs(10), |s| s.len() > 200));
     let sender = 77u64 << 32;
@@ -778,20 +844,24 @@ fn stale_future_and_replayed_commands_are_rejected_and_the_loop_runs_on() {
 
 /// The audit trail and the black box's notice through a whole exod: `set-gains 0 kp1=33
 /// kd1=0.06 kp2=101` gives one `parameter_changed` event per gain, each with its old and new
-/// value and the sender's origin; a degraded status on `exo/logger-status` becomes one
-/// `logger_degraded` event (with the logger's reason), a healthy one `logger_recovered`; the
-/// events stay numbered +1 each; the control thread allocated nothing for any of it.
+/// value, the sender's origin, its uid (the kernel's) and the role it was accepted under; a
+/// degraded status on `exo/logger-status` becomes one `logger_degraded` event (with the
+/// logger's reason, role exod and exod's uid), a healthy one `logger_recovered`, and a watcher
+/// of the command socket gets each status (a new watcher the latest at once); the events stay
+/// numbered +1 each; the control thread allocated nothing for any of it.
 #[test]
 fn every_gain_and_the_loggers_health_are_events() {
-    use exo_ipc_types::{Event, EventKind, LoggerHealth, LoggerStatus};
-    let (cfg, ns) = config("audit", |t| t);
+    use exo_ipc_types::{Event, EventKind, LoggerHealth, LoggerStatus, Role};
+    let (cfg, domain) = config("audit", |t| t);
+    let ns = domain.ns();
     let stats = std::env::temp_dir().join(format!("exod-audit-stats-{}.json", std::process::id()));
     let mut child = spawn(&["--no-rt", "--stats-json", stats.to_str().unwrap()], &cfg);
-    let node = bus::create_node("exod-test-audit").unwrap();
-    let state = open_state(&node, &ns);
+    let node = bus::create_node("exod-test-audit", &domain).unwrap();
+    let state = open_state(&node, ns);
     assert!(collect_until(&state, &mut Vec::new(), Duration::from_secs(30), |s| !s.is_empty()), "exod never published");
-    let events = bus::open_events_subscriber(&node, &ns, 256).unwrap();
-    let client = bus::open_command_client(&node, &ns).unwrap();
+    let events = bus::open_events_subscriber(&node, ns, 256).unwrap();
+    let client = connect(&domain);
+    let me = nix::unistd::getuid().as_raw();
     let mut seen: Vec<Event> = Vec::new();
     let mut wait_for = |what: &str, cond: &dyn Fn(&[Event]) -> bool| {
         let t = Instant::now();
@@ -819,6 +889,9 @@ fn every_gain_and_the_loggers_health_are_events() {
         .filter(|e| kind(EventKind::ParameterChanged)(e))
         .map(|e| (e.code, e.old_value, e.new_value, e.origin().to_owned()))
         .collect();
+    for e in got.iter().filter(|e| kind(EventKind::ParameterChanged)(e)) {
+        assert_eq!((e.sender_uid, e.role()), (me, Ok(Role::Engineer)), "who changed the gain: {e:?}");
+    }
     let g = |id: GainId| u32::from(id.to_raw());
     let pd = exo_daemon::config::Config::default_config().joints[0].pd;
     let who = || "exoctl/tester".to_owned();
@@ -831,7 +904,9 @@ fn every_gain_and_the_loggers_health_are_events() {
         ]
     );
 
-    let logger = bus::open_logger_status_publisher(&node, &ns).unwrap();
+    let watcher = connect(&domain);
+    assert!(send(&watcher, Command::new(CommandKind::Watch).with_request_id(10)).is_accepted());
+    let logger = bus::open_logger_status_publisher(&node, ns).unwrap();
     let mut status = LoggerStatus::new();
     status.set_health(LoggerHealth::Degraded, "No space left on device (os error 28)");
     (status.samples_dropped, status.bytes_free) = (17, 4096);
@@ -842,6 +917,11 @@ fn every_gain_and_the_loggers_health_are_events() {
         (d.reason(), d.origin(), d.old_value, d.new_value),
         ("No space left on device (os error 28)", "exo-logger", 17.0, 4096.0)
     );
+    assert_eq!((d.role(), d.sender_uid), (Ok(Role::Exod), child_uid(&child)), "exod's own event");
+    assert_eq!(next_logger_status(&watcher).samples_dropped, 17, "the watcher got the status");
+    let late = connect(&domain);
+    assert!(send(&late, Command::new(CommandKind::Watch).with_request_id(11)).is_accepted());
+    assert_eq!(next_logger_status(&late).samples_dropped, 17, "a new watcher gets the latest at once");
     logger.send_copy(status).unwrap();
     status.set_health(LoggerHealth::Healthy, "");
     status.samples_dropped = 40;

@@ -22,10 +22,10 @@ const WAIT: Duration = Duration::from_secs(10);
 fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
     let s = setup("gate", supervised);
     let exod = Running::spawn(common::exod_run(&[], &s.config));
-    let node = bus::create_node("exod-test-gate").unwrap();
+    let node = bus::create_node("exod-test-gate", &s.domain).unwrap();
     let states = open_state(&node, &s.ns);
-    let client = bus::open_command_client(&node, &s.ns).unwrap();
-    let beater = Beater::start(&s.ns);
+    let client = common::connect(&s.domain);
+    let beater = Beater::start(&s.domain);
     let mut id = 0;
     let mut next = || {
         id += 1;

@@ -4,7 +4,7 @@
 
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
-use exo_daemon::control_loop::{origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest};
+use exo_daemon::control_loop::{origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest, Sender};
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_ipc_types::{ReasonCode, StateSample};
@@ -20,7 +20,7 @@ fn one_gain(id: u16, old: f64, new: f64) -> GainChanges {
 }
 
 fn request(command: RtCommand) -> RtRequest {
-    RtRequest { id: 1, command, origin: origin_bytes("test") }
+    RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD }
 }
 
 /// A loop running `from` on the simulated knee, enabled and tracking for `seconds`.

@@ -31,7 +31,21 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 3);
+    assert_eq!(PROTOCOL_VERSION, 4);
+    assert_eq!(control::WATCH_PERIOD_MS, 10);
+    assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
+    assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
+    // A packet on the command socket is typed by its length: all distinct.
+    let mut lengths = [
+        size_of::<Command>(),
+        size_of::<CommandReply>(),
+        size_of::<StateSample>(),
+        size_of::<Event>(),
+        size_of::<LoggerStatus>(),
+    ];
+    lengths.sort();
+    assert!(lengths.windows(2).all(|w| w[0] < w[1]), "{lengths:?}");
+    assert_eq!(*lengths.last().unwrap(), control::MAX_PACKET);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
@@ -46,17 +60,15 @@ fn protocol_constants() {
 fn service_names() {
     assert_eq!(STATE_SERVICE, "exo/state");
     assert_eq!(EVENTS_SERVICE, "exo/events");
-    assert_eq!(COMMAND_SERVICE, "exo/command");
     assert_eq!(HEARTBEAT_SERVICE, "exo/supervisor-heartbeat");
     assert_eq!(LOGGER_STATUS_SERVICE, "exo/logger-status");
     let ns = bus::Namespace::default();
     assert_eq!(ns.prefix(), DEFAULT_PREFIX);
     assert_eq!(ns.full_name(STATE_SUFFIX), STATE_SERVICE);
     assert_eq!(ns.full_name(EVENTS_SUFFIX), EVENTS_SERVICE);
-    assert_eq!(ns.full_name(COMMAND_SUFFIX), COMMAND_SERVICE);
     assert_eq!(ns.full_name(HEARTBEAT_SUFFIX), HEARTBEAT_SERVICE);
     assert_eq!(ns.full_name(LOGGER_STATUS_SUFFIX), LOGGER_STATUS_SERVICE);
-    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, COMMAND_SUFFIX, HEARTBEAT_SUFFIX, LOGGER_STATUS_SUFFIX] {
+    for suffix in [STATE_SUFFIX, EVENTS_SUFFIX, HEARTBEAT_SUFFIX, LOGGER_STATUS_SUFFIX] {
         assert_eq!(ns.service_name(suffix).unwrap().as_str(), ns.full_name(suffix));
     }
 }
@@ -129,7 +141,7 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1016,
+        size = 1024,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -138,12 +150,13 @@ fn state_sample_layout() {
             (no_rt, 6, 1),
             (supervisor, 7, 1),
             (sequence, 8, 8),
-            (monotonic_ns, 16, 8),
-            (cycle, 24, 8),
-            (fault_bits, 32, 8),
-            (timing, 40, 104),
-            (joints, 144, 144 * MAX_JOINTS),
-            (supervisor_age_ns, 1008, 8),
+            (session, 16, 8),
+            (monotonic_ns, 24, 8),
+            (cycle, 32, 8),
+            (fault_bits, 40, 8),
+            (timing, 48, 104),
+            (joints, 152, 144 * MAX_JOINTS),
+            (supervisor_age_ns, 1016, 8),
         ]
     );
 }
@@ -152,21 +165,22 @@ fn state_sample_layout() {
 fn event_layout() {
     assert_layout!(
         Event,
-        size = 144,
+        size = 152,
         align = 8,
         [
             (protocol_version, 0, 4),
             (kind, 4, 2),
             (joint, 6, 1),
-            (reserved0, 7, 1),
+            (role, 7, 1),
             (sequence, 8, 8),
-            (monotonic_ns, 16, 8),
-            (code, 24, 4),
-            (reserved1, 28, 4),
-            (old_value, 32, 8),
-            (new_value, 40, 8),
-            (origin, 48, ORIGIN_LEN),
-            (reason, 80, EVENT_REASON_LEN),
+            (session, 16, 8),
+            (monotonic_ns, 24, 8),
+            (code, 32, 4),
+            (sender_uid, 36, 4),
+            (old_value, 40, 8),
+            (new_value, 48, 8),
+            (origin, 56, ORIGIN_LEN),
+            (reason, 88, EVENT_REASON_LEN),
         ]
     );
 }
@@ -259,10 +273,10 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v3"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v3"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v3"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v3"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v4"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v4"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v4"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v4"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -271,8 +285,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v3");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v3");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v4");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v4");
 }
 
 #[test]
@@ -337,6 +351,26 @@ fn code_values_are_pinned() {
             (6, "stop_trajectory"),
             (7, "reset_fault"),
             (8, "stop"),
+            (9, "watch"),
+        ]
+    );
+
+    let roles: Vec<(u8, &str)> = Role::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(roles, [(0, "exod"), (1, "anyone"), (2, "read"), (3, "operator"), (4, "engineer"), (5, "supervisor")]);
+    // Who may do what (docs/ipc.md, "Roles"): pinned, a change here is a change of policy.
+    let needs: Vec<(&str, &str)> = CommandKind::ALL.iter().map(|k| (k.name(), k.required_role().name())).collect();
+    assert_eq!(
+        needs,
+        [
+            ("enable", "operator"),
+            ("disable", "operator"),
+            ("set_controller", "engineer"),
+            ("set_gains", "engineer"),
+            ("start_trajectory", "operator"),
+            ("stop_trajectory", "operator"),
+            ("reset_fault", "operator"),
+            ("stop", "anyone"),
+            ("watch", "read"),
         ]
     );
 
@@ -377,6 +411,7 @@ fn code_values_are_pinned() {
             (10, "stale"),
             (11, "replayed"),
             (12, "supervisor_missing"),
+            (13, "not_authorized"),
             (14, "malformed"),
         ]
     );
@@ -440,9 +475,9 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=8).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 12 || raw == 14);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 14);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });
@@ -518,8 +553,11 @@ fn typed_accessors_reject_garbage_without_panicking() {
     c.gains[0].id = 0;
     assert!(c.gains[0].id().is_err(), "an empty gain slot must not decode as a gain");
 
-    let e = Event::new(EventKind::CommandRejected);
+    let mut e = Event::new(EventKind::CommandRejected);
     assert_eq!(e.joint(), None);
+    assert_eq!(e.role(), Ok(Role::Exod));
+    e.role = 77;
+    assert!(e.role().is_err());
     let mut l = LoggerStatus::new();
     l.health = 0;
     assert!(l.health().is_err() && !l.is_healthy(), "a zeroed health is not healthy");

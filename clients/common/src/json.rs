@@ -275,6 +275,8 @@ pub struct StateJson {
     pub protocol_version: u32,
     /// +1 per published sample; restarts at 1 with exod.
     pub sequence: u64,
+    /// The publishing exod's session id, 16 hex digits.
+    pub session: String,
     /// exod's CLOCK_MONOTONIC time of the cycle's scheduled start, ns.
     pub monotonic_ns: u64,
     /// Control cycle count.
@@ -296,6 +298,7 @@ impl From<&StateSample> for StateJson {
         StateJson {
             protocol_version: s.protocol_version,
             sequence: s.sequence,
+            session: session_hex(s.session),
             monotonic_ns: s.monotonic_ns,
             cycle: s.cycle,
             mode: mode_name(s.mode),
@@ -314,6 +317,8 @@ pub struct EventJson {
     pub protocol_version: u32,
     /// +1 per event.
     pub sequence: u64,
+    /// The publishing exod's session id, 16 hex digits.
+    pub session: String,
     /// exod's CLOCK_MONOTONIC time, ns.
     pub monotonic_ns: u64,
     /// `mode_changed`, `fault_raised`, `fault_cleared`, `parameter_changed`, ... (exo_ipc_types::EventKind), `unknown(N)`.
@@ -331,8 +336,17 @@ pub struct EventJson {
     pub new_value: Num,
     /// Who caused it.
     pub origin: String,
+    /// The role the causing command was accepted under (`exod` for what exod did itself).
+    pub role: String,
+    /// The uid of the causing command's sender, from the kernel (exod's own for `exod`).
+    pub sender_uid: u32,
     /// Why.
     pub reason: String,
+}
+
+/// A session id as written in JSON: 16 hex digits (JSON numbers lose bits above 2^53).
+pub fn session_hex(session: u64) -> String {
+    format!("{session:016x}")
 }
 
 impl From<&Event> for EventJson {
@@ -340,6 +354,7 @@ impl From<&Event> for EventJson {
         EventJson {
             protocol_version: e.protocol_version,
             sequence: e.sequence,
+            session: session_hex(e.session),
             monotonic_ns: e.monotonic_ns,
             kind: event_kind_name(e.kind),
             joint: e.joint(),
@@ -347,6 +362,8 @@ impl From<&Event> for EventJson {
             old_value: e.old_value.into(),
             new_value: e.new_value.into(),
             origin: e.origin_lossy().into_owned(),
+            role: e.role().map_or_else(|_| format!("unknown({})", e.role), |r| r.name().to_owned()),
+            sender_uid: e.sender_uid,
             reason: e.reason_lossy().into_owned(),
         }
     }
@@ -364,6 +381,9 @@ pub enum GapKind {
     /// No sample for more than the discontinuity timeout (exod stopped, hung or restarting);
     /// `lost` is 0, `silent_ms` says how long.
     Discontinuity,
+    /// `lost` samples arrived whose session is not the one of the exod holding the prefix lock
+    /// (a forged or stray publisher): rejected, not in `exo/state`.
+    Foreign,
     /// `lost` samples after `after_sequence` reached the logger but could not be written (disk
     /// full, I/O error); `next_sequence` is the first written again (absent if it stopped first).
     Dropped,
@@ -371,7 +391,8 @@ pub enum GapKind {
 
 impl GapKind {
     /// Every kind.
-    pub const ALL: [GapKind; 4] = [GapKind::Gap, GapKind::Restart, GapKind::Discontinuity, GapKind::Dropped];
+    pub const ALL: [GapKind; 5] =
+        [GapKind::Gap, GapKind::Restart, GapKind::Discontinuity, GapKind::Foreign, GapKind::Dropped];
 }
 
 /// A string with the kinds' names as its `enum` (a derived schema would be a `oneOf` of
@@ -599,7 +620,8 @@ mod tests {
                 GapKind::Gap => 0,
                 GapKind::Restart => 1,
                 GapKind::Discontinuity => 2,
-                GapKind::Dropped => 3,
+                GapKind::Foreign => 3,
+                GapKind::Dropped => 4,
             };
             assert_eq!(kind["enum"][i], serde_json::to_value(k).unwrap());
         }

@@ -6,8 +6,10 @@
 //! discontinuity record after 1 s of silence, closes the current chunk every 100 ms, fdatasyncs
 //! as the [`SyncPolicy`] says, rotates files by size and age and applies the [`Retention`]. The
 //! subscribers stay open across exod restarts: iceoryx2 connects a restarted exod's publisher
-//! to them, and the sequence going back marks the new session. When `stop` is set
-//! (SIGTERM/SIGINT) it drains once more, then finishes the file.
+//! to them, and the sequence going back marks the new session. Only samples and events of the
+//! exod holding the prefix lock are recorded ([`SessionGate`]); others are counted in a
+//! `foreign` gap record. When `stop` is set (SIGTERM/SIGINT) it drains once more, then finishes
+//! the file.
 //!
 //! **Degraded mode.** A write error (disk full, I/O error) does not end the recording: the file
 //! is cut back to its last complete chunk, and the logger keeps receiving. It counts every state
@@ -26,7 +28,9 @@ use std::time::{Duration, Instant};
 use exo_client_common::clock::{monotonic_ns, realtime_ns, utc_compact};
 use exo_client_common::connect::{retry, Bus};
 use exo_client_common::json::{GapJson, GapKind};
-use exo_ipc_types::bus::{qos, LoggerStatusPublisher, Namespace, UpdateConnections};
+use exo_client_common::session::{Admission, SessionGate};
+use exo_ipc_types::bus::{qos, LoggerStatusPublisher, UpdateConnections};
+use exo_ipc_types::domain::{Domain, DomainError};
 use exo_ipc_types::{LoggerHealth, LoggerStatus, StateSample};
 
 use crate::durability::{SyncPolicy, SyncStats, Syncer};
@@ -50,8 +54,8 @@ pub struct RecordConfig {
     pub rotate_bytes: Option<u64>,
     /// Start a new file once the current one is this old.
     pub rotate_after: Option<Duration>,
-    /// The namespace to record.
-    pub ns: Namespace,
+    /// The domain (runtime directory and prefix) to record.
+    pub domain: Domain,
     /// Close a chunk at least this often (bounds what a SIGKILL loses).
     pub chunk_interval: Duration,
     /// When to fdatasync (bounds, with the chunk interval, what a power cut loses).
@@ -73,12 +77,12 @@ pub struct RecordConfig {
 impl RecordConfig {
     /// Defaults: no rotation, no retention, 100 ms chunks, [`SyncPolicy::DEFAULT`], checks every
     /// second, 10 000 records kept while degraded, 1 s discontinuity timeout.
-    pub fn new(dir: PathBuf, ns: Namespace) -> Self {
+    pub fn new(dir: PathBuf, domain: Domain) -> Self {
         RecordConfig {
             dir,
             rotate_bytes: None,
             rotate_after: None,
-            ns,
+            domain,
             chunk_interval: Duration::from_millis(100),
             sync: SyncPolicy::DEFAULT,
             retention: Retention::default(),
@@ -105,6 +109,9 @@ pub enum RecordError {
     /// The fdatasync thread cannot be started.
     #[error("cannot start the fdatasync thread")]
     Thread,
+    /// This user may not open exod's iceoryx2 domain.
+    #[error(transparent)]
+    Access(DomainError),
 }
 
 /// What a recording produced.
@@ -114,7 +121,7 @@ pub struct Outcome {
     pub files: Vec<PathBuf>,
     /// Sequence statistics.
     pub stats: Stats,
-    /// Events received.
+    /// Events received from the exod holding the prefix lock.
     pub events: u64,
     /// State samples written.
     pub written: u64,
@@ -131,6 +138,8 @@ pub struct Outcome {
     pub sync: SyncStats,
     /// Set if the recording did not end with a finished file: why.
     pub unfinished: Option<String>,
+    /// Samples and events rejected as foreign (not from the exod holding the lock).
+    pub foreign: u64,
 }
 
 fn new_file_path(dir: &Path) -> PathBuf {
@@ -166,6 +175,10 @@ struct Recorder<'a> {
     dropped_record: Option<(u64, u64)>,
     pending: VecDeque<Record>,
     tracker: SequenceTracker,
+    /// Admits the samples and events of the exod holding the prefix lock.
+    gate: SessionGate,
+    /// Samples and events rejected since the last `foreign` record.
+    foreign: u64,
     last_publish_ns: u64,
     last_sync: Instant,
     syncer: Syncer,
@@ -197,8 +210,51 @@ impl Recorder<'_> {
         Ok(())
     }
 
+    /// Whether a sample or event of `session` is from the exod holding the prefix lock; one that
+    /// is not is counted for the next `foreign` record.
+    fn admit(&mut self, session: u64) -> bool {
+        match self.gate.admit(session) {
+            Admission::Foreign => {
+                if self.foreign == 0 {
+                    self.say(format!(
+                        "REJECTING samples of session {session:016x}: not the exod holding {}",
+                        self.cfg.domain.lock_path().display()
+                    ));
+                }
+                self.foreign += 1;
+                false
+            }
+            Admission::NewSession => {
+                self.say(format!("recording exod session {session:016x}"));
+                true
+            }
+            Admission::Admitted => true,
+        }
+    }
+
+    /// The `foreign` record of what was rejected since the last one, if anything was.
+    fn foreign_record(&mut self, log_time: u64) {
+        if self.foreign == 0 {
+            return;
+        }
+        let after_sequence = self.tracker.last_sequence().unwrap_or(0);
+        let gap = GapJson {
+            kind: GapKind::Foreign,
+            after_sequence,
+            lost: self.foreign,
+            next_sequence: None,
+            silent_ms: None,
+        };
+        self.foreign = 0;
+        self.record(Record::Gap { gap, log_time, publish_time: self.last_publish_ns });
+    }
+
     fn state(&mut self, sample: &StateSample) {
+        if !self.admit(sample.session) {
+            return;
+        }
         let rx = realtime_ns();
+        self.foreign_record(rx);
         if self.file.is_some() {
             if let Some((after, lost)) = self.dropped_record.take() {
                 let gap = GapJson {
@@ -330,10 +386,11 @@ impl Recorder<'_> {
 
     /// Chunk, sync and rotation, when due.
     fn chunk_if_due(&mut self) {
-        let Some(f) = &mut self.file else { return };
-        if f.since_last_chunk() < self.cfg.chunk_interval {
+        if self.file.as_ref().is_none_or(|f| f.since_last_chunk() < self.cfg.chunk_interval) {
             return;
         }
+        self.foreign_record(realtime_ns());
+        let Some(f) = &mut self.file else { return };
         if let Err(e) = f.flush_chunk() {
             return self.fail(e);
         }
@@ -454,6 +511,7 @@ impl Recorder<'_> {
 
     /// After the last drain: the `dropped` record if samples never resumed, and the file finished.
     fn finish(mut self) -> Outcome {
+        self.foreign_record(realtime_ns());
         if let Some((after, lost)) = self.dropped_record.take() {
             let gap =
                 GapJson { kind: GapKind::Dropped, after_sequence: after, lost, next_sequence: None, silent_ms: None };
@@ -484,6 +542,7 @@ impl Recorder<'_> {
             ));
         }
         self.out.stats = self.tracker.stats();
+        self.out.foreign = self.gate.foreign();
         self.publish_status();
         self.out
     }
@@ -496,7 +555,11 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
     let give_up = || stop.load(Ordering::SeqCst);
     let retry_every = Duration::from_millis(500);
 
-    let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, cfg.ns.clone())) else {
+    // The wrong user is refused at once, not retried: it would never work.
+    if let Err(e @ DomainError::WrongUser { .. }) = cfg.domain.check_iceoryx2_access() {
+        return Err(RecordError::Access(e));
+    }
+    let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
         return Ok(Outcome::default());
     };
     let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || {
@@ -515,19 +578,22 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         return Ok(Outcome::default());
     };
 
+    let ns = cfg.domain.ns();
     let Ok(syncer) = Syncer::start() else {
         return Err(RecordError::Thread);
     };
     let now = Instant::now();
     let mut r = Recorder {
         cfg,
-        meta: FileMeta { prefix: cfg.ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() },
+        meta: FileMeta { prefix: ns.prefix().to_owned(), file_index: 1, exod_config: cfg.exod_config.clone() },
         file: None,
         degraded: None,
         logged_through: 0,
         dropped_record: None,
         pending: VecDeque::new(),
         tracker: SequenceTracker::new(),
+        gate: SessionGate::new(&cfg.domain),
+        foreign: 0,
         last_publish_ns: 0,
         last_sync: now,
         syncer,
@@ -548,8 +614,8 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
     };
     r.say(format!(
         "recording {}/state and {}/events to {target} (fsync {}, retention {})",
-        cfg.ns.prefix(),
-        cfg.ns.prefix(),
+        ns.prefix(),
+        ns.prefix(),
         cfg.sync,
         retention_text(&cfg.retention)
     ));
@@ -576,8 +642,10 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         loop {
             match events.receive() {
                 Ok(Some(event)) => {
-                    r.out.events += 1;
-                    r.record(Record::Event { event: *event, log_time: realtime_ns() });
+                    if r.admit(event.session) {
+                        r.out.events += 1;
+                        r.record(Record::Event { event: *event, log_time: realtime_ns() });
+                    }
                 }
                 Ok(None) => break,
                 Err(e) => {

@@ -1,5 +1,5 @@
 //! exo-logger end to end: the real binary as a child process against the fake exod, each
-//! test in its own `Namespace::isolated` prefix and its own directory.
+//! test in its own `Domain::isolated` (runtime directory and prefix) and its own directory.
 
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::ExitStatusExt;
@@ -12,7 +12,8 @@ use std::time::{Duration, Instant};
 
 use exo_client_common::fake::{FakeDaemon, FakeOptions};
 use exo_client_common::json::{self, GapKind};
-use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::bus;
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::LoggerStatus;
 use exo_logger::verify;
 use nix::sys::signal::{kill, Signal};
@@ -41,11 +42,13 @@ struct Logger {
 }
 
 impl Logger {
-    fn start(dir: &Path, ns: &Namespace, extra: &[&str]) -> Logger {
+    fn start(dir: &Path, domain: &Domain, extra: &[&str]) -> Logger {
         let mut child = Command::new(env!("CARGO_BIN_EXE_exo-logger"))
             .args(["record", "--dir"])
             .arg(dir)
-            .args(["--prefix", ns.prefix(), "--exod-config", "/dev/null"])
+            .args(["--prefix", domain.ns().prefix(), "--exod-config", "/dev/null"])
+            .arg("--runtime-dir")
+            .arg(domain.runtime_dir())
             .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -118,24 +121,26 @@ fn wait_published(fake: &FakeDaemon, n: u64) {
 
 #[test]
 fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
-    let ns = Namespace::isolated("logger_10s");
+    let domain = Domain::isolated("logger_10s");
     let dir = test_dir("10s");
-    let logger = Logger::start(&dir, &ns, &[]);
+    let logger = Logger::start(&dir, &domain, &[]);
     const N: u64 = 10_000;
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(N), ..FakeOptions::default() });
+    let fake =
+        FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, max_samples: Some(N), ..FakeOptions::default() });
 
     // Another client attaches and detaches all the time: each connect/disconnect costs the
     // publisher shared-memory setup in its send().
     let done = Arc::new(AtomicBool::new(false));
     let churn = {
         let done = Arc::clone(&done);
-        let ns = ns.clone();
+        let domain = domain.clone();
         std::thread::spawn(move || {
-            let node = bus::create_node("churn").unwrap();
+            let node = bus::create_node("churn", &domain).unwrap();
+            let ns = domain.ns();
             let mut cycles = 0u64;
             while !done.load(Ordering::SeqCst) {
                 let sub =
-                    bus::open_state_subscriber(&node, &ns, if cycles.is_multiple_of(2) { 4096 } else { 8 }).unwrap();
+                    bus::open_state_subscriber(&node, ns, if cycles.is_multiple_of(2) { 4096 } else { 8 }).unwrap();
                 std::thread::sleep(Duration::from_millis(20));
                 while let Ok(Some(_)) = sub.receive() {}
                 drop(sub);
@@ -168,7 +173,7 @@ fn ten_seconds_at_1khz_lose_nothing_while_other_subscribers_come_and_go() {
     assert!(c.states[0].log_time > 1_600_000_000_000_000_000, "log time = wall-clock receipt time");
     let meta = &c.metadata["exo-logger"];
     assert_eq!(meta["ipc_protocol_version"], exo_ipc_types::PROTOCOL_VERSION.to_string());
-    assert_eq!(meta["prefix"], ns.prefix());
+    assert_eq!(meta["prefix"], domain.ns().prefix());
     assert!(meta.contains_key("start_time_utc") && meta.contains_key("logger_version"));
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -332,10 +337,10 @@ fn assert_foxglove_loads(c: &verify::Contents) {
 /// messages, which the reference Python reader decodes whole, every channel.
 #[test]
 fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
-    let ns = Namespace::isolated("logger_kill");
+    let domain = Domain::isolated("logger_kill");
     let dir = test_dir("kill");
-    let mut logger = Logger::start(&dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    let mut logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 1500);
     // A pause longer than the discontinuity timeout: a record on exo/gaps too.
     fake.pause();
@@ -410,10 +415,10 @@ fn after_sigkill_every_closed_chunk_survives_and_recover_completes_the_file() {
 
 #[test]
 fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
-    let ns = Namespace::isolated("logger_restart");
+    let domain = Domain::isolated("logger_restart");
     let dir = test_dir("restart");
-    let mut logger = Logger::start(&dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(500), ..FakeOptions::default() });
+    let mut logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(500), ..FakeOptions::default() });
     wait_published(&fake, 500);
     logger.wait_for_line("exod stopped or restarting");
     fake.restart();
@@ -439,12 +444,45 @@ fn exod_restart_is_a_new_session_and_its_silence_a_discontinuity() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Samples whose session is not the one of the exod holding the prefix lock (a forged or
+/// stray publisher) are not recorded as state; the file says how many were rejected, and
+/// `verify` does not pass it silently.
+#[test]
+fn samples_of_a_foreign_session_are_rejected_and_verify_reports_them() {
+    let domain = Domain::isolated("logger_foreign");
+    let dir = test_dir("foreign");
+    let logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(1000), ..FakeOptions::default() });
+    fake.set_mutator(|s| {
+        if (401..=500).contains(&s.sequence) {
+            s.session = 0x0bad_5e55_1017;
+        }
+    });
+    wait_published(&fake, 1000);
+    let (status, lines) = logger.stop();
+    assert!(status.success());
+    assert!(lines.iter().any(|l| l.contains("REJECTING samples of session 00000bad5e551017")), "{lines:?}");
+
+    let files = mcap_files(&dir);
+    let c = verify::read(&files[0]).unwrap();
+    assert_eq!(c.states.len(), 900, "the 100 foreign samples are not in exo/state");
+    assert!(c.states.iter().all(|s| s.state.session == format!("{:016x}", fake.session())));
+    let r = verify::report(&c);
+    assert_eq!(r.foreign, 100, "{:?}", c.gaps);
+    assert!(r.has_foreign());
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-logger")).arg("verify").arg(&files[0]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    assert!(text.contains("FOREIGN: 100 samples/events not from the exod holding the prefix lock"), "{text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
-    let ns = Namespace::isolated("logger_rotate");
+    let domain = Domain::isolated("logger_rotate");
     let dir = test_dir("rotate");
-    let logger = Logger::start(&dir, &ns, &["--rotate-s", "1"]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
+    let logger = Logger::start(&dir, &domain, &["--rotate-s", "1"]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { max_samples: Some(3000), ..FakeOptions::default() });
     wait_published(&fake, 3000);
     let (status, _) = logger.stop();
     assert!(status.success());
@@ -463,11 +501,11 @@ fn rotation_by_time_splits_the_stream_without_losing_a_sample() {
 
 #[test]
 fn export_writes_one_csv_row_per_sample_and_python_mcap_decodes_the_file() {
-    let ns = Namespace::isolated("logger_export");
+    let domain = Domain::isolated("logger_export");
     let dir = test_dir("export");
-    let logger = Logger::start(&dir, &ns, &[]);
+    let logger = Logger::start(&dir, &domain, &[]);
     let fake =
-        FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
+        FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, max_samples: Some(1000), ..FakeOptions::default() });
     wait_published(&fake, 1000);
     let (status, _) = logger.stop();
     assert!(status.success());
@@ -646,10 +684,10 @@ fn power_cut(image: &Path, dir: &Path) -> PathBuf {
 fn a_power_cut_keeps_every_sample_reported_durable() {
     let (dir, image, disk) = ext4_disk("powercut");
     let log_dir = dir.join("disk/log");
-    let ns = Namespace::isolated("logger_powercut");
-    let status = StatusWatch::new(&ns);
-    let logger = Logger::start(&log_dir, &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    let domain = Domain::isolated("logger_powercut");
+    let status = StatusWatch::new(&domain);
+    let logger = Logger::start(&log_dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     wait_published(&fake, 3000);
     let durable = status.wait("with samples on the disk", |s| s.durable_sequence > 2000).durable_sequence;
     logger.signal(Signal::SIGKILL);
@@ -691,8 +729,8 @@ fn a_power_cut_keeps_every_sample_reported_durable() {
 fn a_new_file_is_on_the_disk_at_once() {
     let (dir, image, disk) = ext4_disk("newfile");
     let log_dir = dir.join("disk/log");
-    let ns = Namespace::isolated("logger_newfile");
-    let logger = Logger::start(&log_dir, &ns, &["--fsync", "off"]);
+    let domain = Domain::isolated("logger_newfile");
+    let logger = Logger::start(&log_dir, &domain, &["--fsync", "off"]);
     let cut_image = power_cut(&image, &dir);
     let (_, lines) = logger.stop();
     let files = written_files(&lines);
@@ -719,9 +757,9 @@ struct StatusWatch {
 }
 
 impl StatusWatch {
-    fn new(ns: &Namespace) -> StatusWatch {
-        let node = bus::create_node("status-watch").unwrap();
-        let (sub, _) = bus::open_logger_status_subscriber(&node, ns).unwrap();
+    fn new(domain: &Domain) -> StatusWatch {
+        let node = bus::create_node("status-watch", domain).unwrap();
+        let (sub, _) = bus::open_logger_status_subscriber(&node, domain.ns()).unwrap();
         StatusWatch { _node: node, sub }
     }
 
@@ -773,18 +811,17 @@ fn written_files(lines: &[String]) -> Vec<PathBuf> {
 fn a_full_disk_degrades_the_logger_and_it_recovers_when_space_returns() {
     let (dir, fs, mounted) = small_tmpfs("full", "8m");
     let filler = fill(&fs, 600 << 10);
-    let ns = Namespace::isolated("logger_full");
-    let status = StatusWatch::new(&ns);
-    let mut logger = Logger::start(&fs.join("log"), &ns, &[]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions { joint_count: 2, ..FakeOptions::default() });
+    let domain = Domain::isolated("logger_full");
+    let status = StatusWatch::new(&domain);
+    let mut logger = Logger::start(&fs.join("log"), &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions { joint_count: 2, ..FakeOptions::default() });
     logger.wait_for_line("DEGRADED");
     let degraded = status.wait("degraded, dropping", |s| !s.is_healthy() && s.samples_dropped > 500);
     assert!(degraded.reason().contains("No space left on device"), "{:?}", degraded.reason());
     assert!(degraded.samples_written > 0 && degraded.bytes_free < 4 << 20, "{degraded:?}");
     assert!(logger.child.try_wait().unwrap().is_none(), "the logger keeps running on a full disk");
     // An event while the log cannot be written: kept, and written once there is room.
-    let client = exo_client_common::connect::Bus::new("full-test", ns.clone()).unwrap();
-    let mut sender = exo_client_common::command::CommandSender::new(&client, "full-test").unwrap();
+    let mut sender = exo_client_common::command::CommandSender::new(&domain, "full-test");
     let mut gains = exo_ipc_types::Command::new(exo_ipc_types::CommandKind::SetGains).with_joint(0);
     gains.push_gain(exo_ipc_types::GainId::K1, 18.0).unwrap();
     assert!(sender.send_and_wait(gains, GENEROUS).unwrap().is_accepted());
@@ -838,9 +875,9 @@ fn a_logger_stopped_while_it_cannot_write_exits_1() {
     let (dir, fs, mounted) = small_tmpfs("nospace", "1m");
     std::fs::create_dir_all(fs.join("log")).unwrap();
     let _filler = fill(&fs, 0);
-    let ns = Namespace::isolated("logger_nospace");
-    let status = StatusWatch::new(&ns);
-    let logger = Logger::start(&fs.join("log"), &ns, &[]);
+    let domain = Domain::isolated("logger_nospace");
+    let status = StatusWatch::new(&domain);
+    let logger = Logger::start(&fs.join("log"), &domain, &[]);
     assert!(logger.seen.iter().any(|l| l.contains("DEGRADED")), "{:?}", logger.seen);
     let s = status.wait("degraded", |s| !s.is_healthy());
     assert!(s.reason().contains("No space left on device"), "{:?}", s.reason());
@@ -882,10 +919,10 @@ fn retention_deletes_the_oldest_logs_first_and_keeps_the_total() {
     let oldest = old_log(&dir, "exo-20200101T000000Z.mcap", 700 << 10, Duration::from_secs(3000));
     let older = old_log(&dir, "exo-20200101T010000Z.mcap", 700 << 10, Duration::from_secs(2000));
     let notes = old_log(&dir, "notes.txt", 4 << 20, Duration::from_secs(4000));
-    let ns = Namespace::isolated("logger_retain");
-    let status = StatusWatch::new(&ns);
-    let mut logger = Logger::start(&dir, &ns, &["--max-total-mb", "1", "--rotate-s", "1"]);
-    let fake = FakeDaemon::spawn(&ns, FakeOptions::default());
+    let domain = Domain::isolated("logger_retain");
+    let status = StatusWatch::new(&domain);
+    let mut logger = Logger::start(&dir, &domain, &["--max-total-mb", "1", "--rotate-s", "1"]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions::default());
     // Four rotations, and the status agreeing with the deletions logged so far (it counts them
     // after logging them, so it catches up).
     let t = Instant::now();
@@ -946,8 +983,8 @@ fn retention_keeps_the_free_space_floor() {
     }
     let free = exo_logger::retention::free_bytes(&fs).unwrap();
     assert!(free < 3 << 20, "{free} bytes free");
-    let ns = Namespace::isolated("logger_floor");
-    let logger = Logger::start(&fs, &ns, &["--min-free-mb", "3"]);
+    let domain = Domain::isolated("logger_floor");
+    let logger = Logger::start(&fs, &domain, &["--min-free-mb", "3"]);
     let (exit, lines) = logger.stop();
     assert!(exit.success());
     let deleted = deletions(&lines);

@@ -1,20 +1,25 @@
-//! The bus thread: owns the iceoryx2 node and ports, publishes what the control thread handed
-//! over, passes commands through the [`CommandDesk`], answers requests, watches the supervisor's
-//! heartbeat ([`SupervisorWatch`]: the status each sample carries, the gate on motion, the stop
-//! when it is lost), turns the logger's status into events and prints the status line. Ordinary
-//! scheduling: it may allocate and block briefly, the control thread never waits for it.
+//! The bus thread: owns the iceoryx2 node and ports and the command socket, publishes what the
+//! control thread handed over (stamped with this exod's session id), passes commands through
+//! the [`CommandPort`] (the sender's role, the [`CommandDesk`], the supervisor gate) and answers
+//! them, watches the supervisor's heartbeat ([`SupervisorWatch`]: the status each sample
+//! carries, the gate on motion, the stop when it is lost), turns the logger's status into
+//! events and prints the status line. Ordinary scheduling: it may allocate, never waits for a
+//! client, and the control thread never waits for it.
 
+use super::command_port::CommandPort;
 use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
-use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest};
-use crate::desk::{CommandDesk, Commit, Decision};
+use crate::auth::Roles;
+use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest, Sender};
+use crate::desk::CommandDesk;
 use crate::rt::os;
 use crate::supervision::SupervisorWatch;
-use anyhow::Result;
-use exo_ipc_types::bus::{self, Namespace};
-use exo_ipc_types::{self as ipc, CommandReply, DaemonMode, Event, ReasonCode, StateSample};
+use anyhow::{Context, Result};
+use exo_ipc_types::bus;
+use exo_ipc_types::control::Server;
+use exo_ipc_types::domain::Domain;
+use exo_ipc_types::{self as ipc, DaemonMode, Event, Role, StateSample};
 use rtrb::{Consumer, Producer};
-use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -67,9 +72,16 @@ impl Status {
     }
 }
 
+/// Who this exod is on the bus: its domain, the session id in its lock, its roles.
+pub(super) struct Identity {
+    pub domain: Domain,
+    pub session: u64,
+    pub roles: Roles,
+}
+
 #[allow(clippy::too_many_arguments)]
 pub(super) fn bus_thread(
-    ns: Namespace,
+    identity: Identity,
     mut watch: SupervisorWatch,
     mut desk: CommandDesk,
     no_rt: bool,
@@ -79,20 +91,34 @@ pub(super) fn bus_thread(
     mut requests: Producer<RtRequest>,
     mut replies: Consumer<RtReply>,
 ) -> Result<()> {
-    let node = bus::create_node("exod")?;
-    let state_pub = bus::open_state_publisher(&node, &ns)?;
-    let events_pub = bus::open_events_publisher(&node, &ns)?;
-    let server = bus::open_command_server(&node, &ns)?;
-    let heartbeat = bus::open_heartbeat_subscriber(&node, &ns)?;
-    let mut logger = LoggerWatch::open(&node, &ns)?;
+    let Identity { domain, session, roles } = identity;
+    let ns = domain.ns();
+    let node = bus::create_node("exod", &domain)?;
+    let state_pub = bus::open_state_publisher(&node, ns)?;
+    let events_pub = bus::open_events_publisher(&node, ns)?;
+    let heartbeat = bus::open_heartbeat_subscriber(&node, ns)?;
+    let mut logger = LoggerWatch::open(&node, ns)?;
+    // Every page of exod's segments now, so that no later first touch can meet a full file
+    // system (a SIGBUS would end the process, control thread included).
+    bus::reserve_segments(&domain)?;
+    let socket = domain.socket_path();
+    let server = Server::bind(&socket).with_context(|| format!("cannot listen on {}", socket.display()))?;
+    let mut port = CommandPort::new(server, roles);
     let mut numbers = EventNumbers::default();
     shared.bus_ready.store(true, Ordering::Release);
+    let exod_uid = ipc::domain::effective_uid();
+    // What exod did by itself carries its own uid; every event and sample its session.
+    let stamp = |e: &mut Event| {
+        e.session = session;
+        if e.role == Role::Exod.to_raw() {
+            e.sender_uid = exod_uid;
+        }
+    };
     let mut exod_sequence = 0u64;
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
+    stamp(&mut started);
     let _ = events_pub.send_copy(started);
-    let mut pending: HashMap<u64, (bus::ActiveCommand, Option<Commit>)> = HashMap::new();
-    let mut next_id = 1u64;
     let mut status = Status::default();
     let start = Instant::now();
     let mut faults_seen = 0u64;
@@ -129,18 +155,27 @@ pub(super) fn bus_thread(
                         fault::name(fault::SUPERVISOR_LOST)
                     );
                     let origin = origin_bytes("exod-bus");
-                    if requests.push(RtRequest { id: 0, command: RtCommand::SupervisorLost, origin }).is_err() {
+                    let lost = RtRequest { id: 0, command: RtCommand::SupervisorLost, origin, sender: Sender::EXOD };
+                    if requests.push(lost).is_err() {
                         watch.loss_not_delivered();
                     }
                 }
                 shared.supervision_holds.store(watch.holds(driving, now), Ordering::Release);
+                let stamp_state = |p: &mut StateSample| {
+                    p.set_supervisor(watch.status(now));
+                    p.supervisor_age_ns = watch.age_ns(now);
+                    p.timing.minor_faults_in_loop = faults_seen;
+                    p.session = session;
+                };
                 if let Ok(loan) = state_pub.loan_uninit() {
                     let mut sample = loan.write_payload(*s);
-                    let published = sample.payload_mut();
-                    published.set_supervisor(watch.status(now));
-                    published.supervisor_age_ns = watch.age_ns(now);
-                    published.timing.minor_faults_in_loop = faults_seen;
+                    stamp_state(sample.payload_mut());
+                    port.publish_state(sample.payload());
                     let _ = sample.send();
+                } else {
+                    let mut copy = *s;
+                    stamp_state(&mut copy);
+                    port.publish_state(&copy);
                 }
                 status.take(s, no_rt, start);
             }
@@ -149,67 +184,23 @@ pub(super) fn bus_thread(
         while let Ok(mut e) = events.pop() {
             busy = true;
             numbers.control(&mut e);
+            stamp(&mut e);
             let _ = events_pub.send_copy(e);
+            port.publish_event(&e);
         }
-        if let Some(mut e) = logger.poll(os::now_ns()) {
+        if let Some(mut e) = logger.poll(os::now_ns(), |l| port.publish_logger_status(l)) {
             numbers.own(&mut e);
+            stamp(&mut e);
             let _ = events_pub.send_copy(e);
+            port.publish_event(&e);
         }
-        while let Some(request) = server.receive()? {
-            busy = true;
-            let cmd: ipc::Command = *request;
-            let now = os::now_ns();
-            let decision = match desk.decide(&cmd, now) {
-                Decision::Forward(command, commit) => match watch.refusal(&command, now) {
-                    Some(text) => Decision::Reject(ReasonCode::SupervisorMissing, text),
-                    None => Decision::Forward(command, commit),
-                },
-                refused => refused,
-            };
-            match decision {
-                Decision::Reject(reason, text) => {
-                    let _ = request.send_copy(CommandReply::reject(cmd.request_id, reason, &text));
-                }
-                Decision::Forward(command, commit) => {
-                    let id = next_id;
-                    next_id += 1;
-                    let mut origin = [0u8; ipc::ORIGIN_LEN];
-                    origin.copy_from_slice(&cmd.origin);
-                    if requests.push(RtRequest { id, command, origin }).is_err() {
-                        let _ = request.send_copy(CommandReply::reject(
-                            cmd.request_id,
-                            ReasonCode::Busy,
-                            "command queue full",
-                        ));
-                    } else {
-                        pending.insert(id, (request, commit));
-                    }
-                }
-            }
-        }
+        busy |= port.poll(&mut desk, &watch, &mut requests) > 0;
         while let Ok(r) = replies.pop() {
             busy = true;
-            if let Some((request, commit)) = pending.remove(&r.id) {
-                let client_id = request.request_id;
-                let reply = if r.reason == ReasonCode::Ok {
-                    if let Some(commit) = commit {
-                        desk.commit(commit);
-                    }
-                    let mut ok = CommandReply::accept(client_id);
-                    ok.set_reason_text(r.text);
-                    ok
-                } else {
-                    CommandReply::reject(client_id, r.reason, r.text)
-                };
-                let _ = request.send_copy(reply);
-            }
+            port.on_reply(&r, &mut desk);
         }
         if shared.rt_done.load(Ordering::Acquire) && !busy {
-            // Anything still pending will never be answered by the control thread.
-            for (_, (request, _)) in pending.drain() {
-                let id = request.request_id;
-                let _ = request.send_copy(CommandReply::reject(id, ReasonCode::WrongMode, "exod is shutting down"));
-            }
+            port.shut_down();
             return Ok(());
         }
         if !busy {

@@ -1,7 +1,9 @@
 //! exo-logger's health as exod's events. The logger cannot publish on `exo/events` (exod is its
 //! one writer), so it publishes a [`LoggerStatus`] on `exo/logger-status`; the bus thread turns a
 //! change of its health into a `logger_degraded` / `logger_recovered` event and a line in exod's
-//! log. exod keeps driving either way: the black box is not part of the safety function.
+//! log, and hands every status on to the command socket's watchers (exoctl status, exo-monitor:
+//! they need no iceoryx2). exod keeps driving either way: the black box is not part of the
+//! safety function.
 
 use exo_ipc_types::bus::{self, BusNode, Namespace};
 use exo_ipc_types::{Event, EventKind, LoggerStatus};
@@ -22,12 +24,13 @@ impl LoggerWatch {
         Ok(LoggerWatch { sub, degraded: false })
     }
 
-    /// Reads the statuses received up to the next change of health; its event, if there was
-    /// one (the caller numbers and publishes it, and polls again next loop: a degraded period
-    /// shorter than one loop still gives both events). A receive error is treated as "nothing
-    /// new": the logger's status must never disturb the bus thread.
-    pub(super) fn poll(&mut self, now_ns: u64) -> Option<Event> {
+    /// Reads the statuses received up to the next change of health, showing each to `seen`; its
+    /// event, if there was one (the caller numbers and publishes it, and polls again next loop:
+    /// a degraded period shorter than one loop still gives both events). A receive error is
+    /// treated as "nothing new": the logger's status must never disturb the bus thread.
+    pub(super) fn poll(&mut self, now_ns: u64, mut seen: impl FnMut(&LoggerStatus)) -> Option<Event> {
         while let Ok(Some(status)) = self.sub.receive() {
+            seen(&status);
             if let Some(e) = transition(&mut self.degraded, &status, now_ns) {
                 return Some(e);
             }
@@ -126,15 +129,20 @@ mod tests {
     /// A degraded status and a healthy one read in the same loop: both events, in order.
     #[test]
     fn a_short_degraded_period_still_gives_both_events() {
-        let ns = Namespace::isolated("logger_watch");
-        let node = bus::create_node("logger-watch-test").unwrap();
-        let mut watch = LoggerWatch::open(&node, &ns).unwrap();
-        let logger = bus::open_logger_status_publisher(&node, &ns).unwrap();
+        let domain = exo_ipc_types::domain::Domain::isolated("logger_watch");
+        let ns = domain.ns();
+        let node = bus::create_node("logger-watch-test", &domain).unwrap();
+        let mut watch = LoggerWatch::open(&node, ns).unwrap();
+        let logger = bus::open_logger_status_publisher(&node, ns).unwrap();
         for s in [status(LoggerHealth::Degraded, 3), status(LoggerHealth::Healthy, 40)] {
             logger.send_copy(s).unwrap();
         }
-        let events: Vec<_> = std::iter::from_fn(|| watch.poll(1)).map(|e| (e.kind(), e.old_value)).collect();
+        let mut seen = Vec::new();
+        let events: Vec<_> = std::iter::from_fn(|| watch.poll(1, |s| seen.push(s.samples_dropped)))
+            .map(|e| (e.kind(), e.old_value))
+            .collect();
         assert_eq!(events, [(Ok(EventKind::LoggerDegraded), 3.0), (Ok(EventKind::LoggerRecovered), 40.0)]);
+        assert_eq!(seen, [3, 40], "every status is handed on");
     }
 
     #[test]

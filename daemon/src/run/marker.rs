@@ -103,7 +103,7 @@ mod tests {
         assert_eq!(state_dir(&paths, env(&all[2..])).unwrap(), Path::new("/h/.local/state/exo"));
         let e = state_dir(&paths, env(&[("HOME", "")])).unwrap_err().to_string();
         assert!(e.contains("paths.state_dir") && e.contains("[paths] state_dir"), "{e}");
-        let given = PathsConfig { state_dir: Some("/etc/given".into()) };
+        let given = PathsConfig { state_dir: Some("/etc/given".into()), ..PathsConfig::default() };
         assert_eq!(state_dir(&given, env(&all)).unwrap(), Path::new("/etc/given"));
     }
 

@@ -1,9 +1,12 @@
-//! What the tests of a whole `exod run` process share: a config on its own iceoryx2 prefix and
-//! state directory, the child, the state stream, the command round trip (the one place that
-//! knows the command transport), and a supervisor heartbeat under the test's control.
+//! What the tests of a whole `exod run` process share: a config in its own domain (runtime
+//! directory and prefix) and state directory, the child, the state stream, the command round
+//! trip over exod's command socket (the one place that knows the command transport), and a
+//! supervisor heartbeat under the test's control.
 #![allow(dead_code)] // each test file uses its part
 
 use exo_ipc_types::bus::{self, Namespace};
+use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
+use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, CommandReply, ReasonCode, StateSample, SupervisorHeartbeat};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -13,31 +16,59 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// A test's own exod: its config file, prefix and state directory.
+/// A test's own exod: its config file, domain and state directory.
 pub struct Setup {
     /// The config file.
     pub config: PathBuf,
+    /// Its runtime directory and prefix.
+    pub domain: Domain,
     /// Its prefix.
     pub ns: Namespace,
     /// Its `paths.state_dir`.
     pub state_dir: PathBuf,
 }
 
-/// The shipped config on its own prefix and state directory, the overrun stop out of the way
-/// (a loaded test machine misses periods; the stop has its own tests), then `edit`.
+/// The overrun limit of tests about something else. A stall counts every period it lasts, so on
+/// a loaded test machine (parallel tests, builds, a VM's stolen time) ten missed periods in a
+/// row happen without real-time guarantees, and the consecutive-overrun stop would latch a fault
+/// in the middle of a test of commands or heartbeats. The stop itself is tested on its own, with
+/// the limit put back (`overrun_stop_at` in run.rs).
+pub const LOAD_TOLERANT_OVERRUN_LIMIT: &str = "overrun_limit = 1000000";
+
+/// The name of this process's primary group: the tests' commands hold the operator and
+/// engineer roles through it.
+pub fn my_group() -> String {
+    nix::unistd::Group::from_gid(nix::unistd::getgid()).unwrap().expect("the test user's group").name
+}
+
+/// The shipped config in its own domain (runtime directory and prefix) and state directory,
+/// the operator and engineer roles granted to this process's group, the overrun stop out of the
+/// way (a loaded test machine misses periods; the stop has its own tests), then `edit`.
 pub fn setup(label: &str, edit: impl Fn(String) -> String) -> Setup {
-    let prefix = format!("exotest_{}_{label}", std::process::id());
+    let domain = Domain::isolated(label);
     let dir = std::env::temp_dir().join(format!("exod-test-{}-{label}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let state_dir = dir.join("state");
-    let text = exo_daemon::config::DEFAULT_CONFIG
-        .replace("prefix = \"exo\"", &format!("prefix = \"{prefix}\""))
-        .replace("overrun_limit = 10", "overrun_limit = 1000000")
-        .replace("[paths]\n", &format!("[paths]\nstate_dir = {:?}\n", state_dir.display().to_string()));
+    let g = my_group();
+    let paths = format!(
+        "[paths]\nruntime_dir = {:?}\nstate_dir = {:?}\n",
+        domain.runtime_dir().display().to_string(),
+        state_dir.display().to_string()
+    );
+    let text = exo_daemon::config::DEFAULT_CONFIG;
+    for shipped in ["prefix = \"exo\"", "overrun_limit = 10", "[paths]\n", "operator = [", "engineer = ["] {
+        assert!(text.contains(shipped), "the shipped config has {shipped:?}");
+    }
+    let text = text
+        .replace("prefix = \"exo\"", &format!("prefix = \"{}\"", domain.ns().prefix()))
+        .replace("overrun_limit = 10", LOAD_TOLERANT_OVERRUN_LIMIT)
+        .replace("operator = [\"exo-operator\"]", &format!("operator = [\"{g}\"]"))
+        .replace("engineer = [\"exo-engineer\"]", &format!("engineer = [\"{g}\"]"))
+        .replace("[paths]\n", &paths);
     let config = dir.join("exod.toml");
     std::fs::write(&config, edit(text)).unwrap();
-    Setup { config, ns: Namespace::new(prefix).unwrap(), state_dir }
+    Setup { config, ns: domain.ns().clone(), domain, state_dir }
 }
 
 /// The supervisor's timeout in the tests: a loaded 2-core machine stalls the test's 10 ms beat
@@ -148,34 +179,53 @@ pub fn sample_where(
     None
 }
 
-/// Sends `cmd` (stamped now unless the caller stamped it) and waits for exod's reply: the one
-/// place a test sends commands.
-pub fn send(client: &bus::CommandClient, cmd: Command) -> CommandReply {
+/// A connection to exod's command socket, once exod listens.
+pub fn connect(domain: &Domain) -> Socket {
+    let start = Instant::now();
+    loop {
+        match Socket::connect(&domain.socket_path()) {
+            Ok(s) => return s,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("exod's command socket never appeared: {e}"),
+        }
+    }
+}
+
+/// Sends `cmd` (stamped now unless the caller stamped it) on exod's command socket and waits
+/// for its reply (other packets skipped): the one place a test sends commands.
+pub fn send(client: &Socket, cmd: Command) -> CommandReply {
     let cmd = if cmd.issued_ns == 0 { cmd.with_issued_ns(now_ns()) } else { cmd };
-    let pending = client.send_copy(cmd).expect("send command");
+    assert!(client.send(&cmd).expect("send command"), "exod's queue is full");
+    let mut buf = [0u8; MAX_PACKET];
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(5) {
-        if let Some(r) = pending.receive().expect("receive reply") {
-            return *r;
+        match client.recv(&mut buf).expect("receive reply") {
+            Received::Packet(n) => match FromExod::decode(&buf[..n]) {
+                Some(FromExod::Reply(r)) if r.request_id == cmd.request_id => return r,
+                _ => {}
+            },
+            Received::Nothing => {
+                let _ = client.wait_readable(Duration::from_millis(10));
+            }
+            Received::Closed => panic!("exod closed the connection"),
         }
-        std::thread::sleep(Duration::from_millis(1));
     }
     panic!("no reply to {:?} within 5 s", cmd.kind());
 }
 
 /// Sends `kind` from "exod-test" with request id `id` and waits for the reply.
-pub fn wait_reply(client: &bus::CommandClient, kind: CommandKind, id: u64) -> CommandReply {
+pub fn wait_reply(client: &Socket, kind: CommandKind, id: u64) -> CommandReply {
     send(client, Command::new(kind).with_origin("exod-test").with_request_id(id))
 }
 
 /// `kind` is accepted.
-pub fn accepted(client: &bus::CommandClient, kind: CommandKind, id: u64) {
+pub fn accepted(client: &Socket, kind: CommandKind, id: u64) {
     let r = wait_reply(client, kind, id);
     assert!(r.is_accepted(), "{kind}: {} ({:?})", r.reason_text(), r.reason_code());
 }
 
 /// `kind` is refused with `reason`; returns exod's text.
-pub fn refused(client: &bus::CommandClient, kind: CommandKind, id: u64, reason: ReasonCode) -> String {
+pub fn refused(client: &Socket, kind: CommandKind, id: u64, reason: ReasonCode) -> String {
     let r = wait_reply(client, kind, id);
     assert!(!r.is_accepted(), "{kind} accepted, expected {reason}");
     assert_eq!(r.reason_code(), Ok(reason), "{kind}: {}", r.reason_text());
@@ -211,15 +261,15 @@ pub struct Beater {
 
 impl Beater {
     /// Starts silent.
-    pub fn start(ns: &Namespace) -> Beater {
+    pub fn start(domain: &Domain) -> Beater {
         let (mode, stop) = (Arc::new(AtomicU8::new(Beat::Silent as u8)), Arc::new(AtomicU8::new(0)));
         let thread = {
-            let (mode, stop, ns) = (mode.clone(), stop.clone(), ns.clone());
+            let (mode, stop, domain) = (mode.clone(), stop.clone(), domain.clone());
             std::thread::spawn(move || {
                 // iceoryx2 ports live in the thread that uses them.
-                let node = bus::create_node("exod-test-beater").unwrap();
-                let states = open_state(&node, &ns);
-                let publisher = bus::open_heartbeat_publisher(&node, &ns).unwrap();
+                let node = bus::create_node("exod-test-beater", &domain).unwrap();
+                let states = open_state(&node, domain.ns());
+                let publisher = bus::open_heartbeat_publisher(&node, domain.ns()).unwrap();
                 let mut hb = SupervisorHeartbeat::new();
                 let (mut first, mut latest) = (None, 0u64);
                 while stop.load(Ordering::Relaxed) == 0 {

@@ -51,6 +51,9 @@ exod_write_config() {
             -e "s/^supervisor_timeout_s = .*/supervisor_timeout_s = $VM_SUPERVISOR_S/" "$cfg"
         printf '\n[supervisor]\ndeadline_ms = %d\n' "$((VM_SUPERVISOR_S * 1000))" >>"$cfg"
     fi
+    # The cases' exoctl runs as root, whose only group is root: give it the operator and engineer
+    # roles (the shipped groups exo-operator/exo-engineer do not exist in the guest).
+    sed -i -e 's/^operator = .*/operator = ["root"]/' -e 's/^engineer = .*/engineer = ["root"]/' "$cfg"
     # Motion on hardware needs an explicit enable: auto_start is false on a CAN rig.
     sed -e 's/^kind = "can"$/kind = "can"\nauto_start = false/' "$VCAN_OUT/rig.toml" >>"$cfg"
 }
