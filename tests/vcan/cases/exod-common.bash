@@ -188,11 +188,13 @@ PY_PID="" REC_PID=""
 # control step stays 1 ms).
 PY_VM_PERIOD=0.1
 # py_start ARGS...: the independent Python drive and encoder (canopen_drive.py) with candump
-# recording every frame into $VCAN_OUT/bus.log; waits until both are listening.
+# recording every frame into $VCAN_OUT/bus.log; waits until both are listening. Its encoder has
+# the rig config's resolution (without it, its 17-bit default read as 14 bits showed the knee 8×
+# off: encoder disagreement and over-speed at the first cycles of case 18).
 py_start() {
     rm -f "$VCAN_OUT/py.ready"
     "$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
-        --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" "$@" >"$VCAN_OUT/py.out" 2>&1 &
+        --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" --encoder-counts "$CAN_ENCODER_COUNTS" "$@" >"$VCAN_OUT/py.out" 2>&1 &
     PY_PID=$!
     vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
     local before; before="$(vcan_rx_count "$VCAN_IF")"
