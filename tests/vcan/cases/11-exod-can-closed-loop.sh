@@ -6,8 +6,20 @@
 # matched` on the same config and samples (natively; see below for TCG); the capture shows one
 # SYNC per cycle on exod's schedule at the configured period and exactly one RPDO1 after each.
 source "$(dirname "$0")/exod-common.bash"
+# This case compares the CAN transport and timing with simulate, so it runs both on a joint
+# encoder whose error is smooth: 17 bits (on the wire too), no noise (both runs read this
+# config). On the shipped 14-bit encoder with noise the error is the noise and the rounding: the
+# noise is drawn every plant step, and the CAN rig's plant runs from power-on and starts its
+# trajectory some cycles after the enable, so the two runs see different draws (a run compared
+# at 0.906); without the noise the rounding limit-cycles (simulate: 0.223° RMS against 0.142°
+# with the noise, 0.049° at 17 bits).
+CAN_ENCODER_COUNTS=131072
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
+sed -i -e 's/^joint_counts_per_rev = .*/joint_counts_per_rev = 131072.0/' \
+    -e 's/^joint_noise_counts = .*/joint_noise_counts = 0.0/' -e 's/^motor_noise_counts = .*/motor_noise_counts = 0.0/' "$cfg"
+[ "$(grep -c '^joint_counts_per_rev = 131072.0$\|^joint_noise_counts = 0.0$\|^motor_noise_counts = 0.0$' "$cfg")" -eq 3 ] ||
+    vcan_fail "no encoder keys in $cfg to set"
 can_start_sim --mode lockstep --scenario matched --plant-config "$cfg"
 exod_start "$cfg"
 # The trajectory starts as soon as exod takes it after the enable, as in `exod simulate` where
