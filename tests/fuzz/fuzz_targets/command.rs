@@ -81,6 +81,7 @@ fuzz_target!(|data: &[u8]| {
             FromExod::Reply(_) => core::mem::size_of::<CommandReply>(),
             FromExod::State(_) => core::mem::size_of::<exo_ipc_types::StateSample>(),
             FromExod::Event(_) => core::mem::size_of::<exo_ipc_types::Event>(),
+            FromExod::Logger(_) => core::mem::size_of::<exo_ipc_types::LoggerStatus>(),
         };
         assert_eq!(data.len(), len, "decoded a packet of another length");
         let _ = format!("{p:?}");

@@ -56,7 +56,7 @@ fn base(table: Table) -> Base {
 }
 
 /// The shipped config, and the same on the CAN rig (auto_start off, [rig.can] from the
-/// drivers' example).
+/// drivers' example, the supervisor required as a CAN rig must).
 fn bases() -> &'static [Base; 2] {
     static BASES: OnceLock<[Base; 2]> = OnceLock::new();
     BASES.get_or_init(|| {
@@ -67,6 +67,9 @@ fn bases() -> &'static [Base; 2] {
         rig.insert("kind".into(), Value::String("can".into()));
         rig.insert("auto_start".into(), Value::Boolean(false));
         rig.insert("can".into(), example["rig"]["can"].clone());
+        if let Some(ipc) = can.get_mut("ipc").and_then(Value::as_table_mut) {
+            ipc.insert("require_supervisor".into(), Value::Boolean(true));
+        }
         let text = toml::to_string(&can).expect("serialises");
         Config::parse(&text, "can-base.toml").expect("the CAN base config is valid");
         [base(sim), base(can)]
