@@ -329,6 +329,11 @@ fn fastest_root_bound(g: &ObserverGains) -> f64 {
     g.lambda[4]
 }
 
+/// The torque a law's discontinuous term can ask for, `torque` N·m, within the drive's `limit`.
+fn torque_condition(what: &'static str, torque: f64, limit: f64) -> Condition {
+    Condition::new("torque", what, torque.is_finite() && torque <= limit, torque, limit)
+}
+
 fn surface_condition(c: &crate::surface::SurfaceGains) -> Condition {
     Condition::new(
         "eq. 11",
@@ -374,12 +379,9 @@ pub fn check_sosmcc(g: &SosmccGains, b: &CheckBounds, plant: &CheckPlant) -> Gai
     ));
     r.push(surface_condition(&g.surface));
     let NominalModel { inertia_motor: j, b1, .. } = g.model;
-    let sta_torque = j * st.k1 * libm::sqrt(b.s_max) / b1;
-    r.push(Condition::new(
-        "torque",
+    r.push(torque_condition(
         "super-twisting torque J k1 sqrt(s_max) / b1 within the torque limit",
-        sta_torque.is_finite() && sta_torque <= plant.torque_limit,
-        sta_torque,
+        j * st.k1 * libm::sqrt(b.s_max) / b1,
         plant.torque_limit,
     ));
     r
@@ -451,14 +453,7 @@ pub fn check_smc(g: &SmcGains, plant: &CheckPlant) -> GainReport {
     );
     r.push(surface_condition(&g.surface));
     let NominalModel { inertia_motor: j, b1, .. } = g.model;
-    let switching = j * g.k_s / b1;
-    r.push(Condition::new(
-        "torque",
-        "switching torque J k_s / b1 within the torque limit",
-        switching.is_finite() && switching <= plant.torque_limit,
-        switching,
-        plant.torque_limit,
-    ));
+    r.push(torque_condition("switching torque J k_s / b1 within the torque limit", j * g.k_s / b1, plant.torque_limit));
     if r.all_hold() {
         let layer = g.boundary_layer > 0.0;
         let mut linear = *g;
