@@ -121,6 +121,8 @@ inside_main() {
         mkdir -p "$out/$name"
         t0="$(now)"
         echo "inside: running $name (timeout ${VCAN_CASE_TIMEOUT}s)" >>"$ilog"
+        # timeout (without --foreground) makes itself a process group, here with the subshell's
+        # pid: everything the case starts is in it, whatever the case's own traps do.
         (
             cd "$out/$name" || exit 99
             export VCAN_OUT="$out/$name"
@@ -129,10 +131,13 @@ inside_main() {
                 exec timeout -k 10 "$VCAN_CASE_TIMEOUT" bash -c 'PS4="+ [\${EPOCHREALTIME}] "; set -x; source "$0"' "$case_file"
             fi
             exec timeout -k 10 "$VCAN_CASE_TIMEOUT" bash "$case_file"
-        ) >"$out/$name.log" 2>&1 </dev/null
+        ) >"$out/$name.log" 2>&1 </dev/null &
+        local group=$!
+        wait "$group"
         rc=$?
         dur="$(elapsed "$t0")"
         [ "$rc" -eq 124 ] && echo "vcan harness: case timed out after ${VCAN_CASE_TIMEOUT}s" >>"$out/$name.log"
+        end_case_group "$group" >>"$out/$name.log" 2>&1
         printf '%s\t%s\t%s\t%s\n' "$name" "$(status_of "$rc")" "$rc" "$dur" >>"$out/results.tsv"
         echo "inside: $name rc=$rc ${dur}s" >>"$ilog"
         # A case must not leave the interface down for the next one.
@@ -144,6 +149,37 @@ inside_main() {
     sync
     echo 0 >"$out/inside.rc"
     return 0
+}
+
+# end_case_group PGID: the next case starts on a clean rig. A case that ends early (a failed
+# check) may leave its exod, drive or clients running; a leftover exod holds the prefix's lock
+# and the next case's exod rightly refuses to start as a second master (seen in CI: case 13 after
+# a failed case 12). What is left of the group gets SIGTERM (exod's controlled stop, which can
+# take its stop ramp), then SIGKILL if it is still there after VCAN_END_GRACE_S (scaled), and the
+# harness waits until the group is empty.
+end_case_group() {
+    local group="$1" left
+    left="$(group_members "$group")"
+    [ -n "$left" ] || return 0
+    echo "vcan harness: the case left these running; ending them:"
+    echo "$left"
+    kill -TERM -- "-$group" 2>/dev/null
+    local grace deadline killed=0
+    grace="$(awk -v s="${VCAN_END_GRACE_S:-20}" -v k="${VCAN_TIME_SCALE:-1}" 'BEGIN { printf "%d", s * k + 1 }')"
+    deadline=$((SECONDS + grace))
+    while [ -n "$(group_members "$group")" ]; do
+        if [ "$killed" = 0 ] && [ "$SECONDS" -ge "$deadline" ]; then
+            echo "vcan harness: still running after ${grace}s: SIGKILL"
+            kill -KILL -- "-$group" 2>/dev/null
+            killed=1
+        fi
+        sleep 0.2
+    done
+    echo "vcan harness: the case's processes are gone"
+}
+# group_members PGID: the live processes of the group (zombies awaiting their reaper are gone).
+group_members() {
+    ps -e -o pgid=,stat=,pid=,args= | awk -v g="$1" '$1 == g && $2 !~ /^Z/ { $1 = ""; $2 = ""; print }'
 }
 
 CASE_FILTERS=()

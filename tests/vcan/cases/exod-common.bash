@@ -107,14 +107,17 @@ exod_start() {
 }
 exod_supervisor_is() { [ "$(exod_field 's["supervisor"]["state"]')" = "$1" ]; }
 
-# exod_supervisor_back CFG: what the operator does after a fault the supervisor latched on too.
-# Without a latch file its latch lives in the process, which stops (ending its heartbeat): a new
-# exo-supervisor is started, and motion waits until exod sees it fresh. A supervisor still
-# running is left alone.
+# exod_supervisor_back CFG: what the operator does after a fault, before enabling again. A
+# supervisor that latched on the fault too (the knee's reading jumps when the PDOs come back, the
+# unpowered knee swings out of its envelope) keeps running and reports unhealthy for good: its
+# latch lives in the process (no latch file here), so the operator restarts it, as `systemctl
+# restart exo-supervisor` would. One that exod sees fresh is left alone. Motion waits until exod
+# sees the new one fresh.
 exod_supervisor_back() {
-    kill -0 "$SUP_PID" 2>/dev/null && return 0
-    wait "$SUP_PID" 2>/dev/null
-    echo "exo-supervisor ended ($(tail -n 1 "$VCAN_OUT/supervisor.out")): starting a new one"
+    if exod_supervisor_is fresh; then return 0; fi
+    echo "exod sees the supervisor $(exod_field 's["supervisor"]["status"]') (its last words: $(grep -v '^$' "$VCAN_OUT/supervisor.out" | tail -n 1)): restarting it"
+    kill -TERM "$SUP_PID" 2>/dev/null
+    wait "$SUP_PID"
     "${RT[@]}" "$SUPERVISOR" run --config "$1" --prefix "$EXOD_PREFIX" >>"$VCAN_OUT/supervisor.out" 2>&1 &
     SUP_PID=$!
     vcan_wait_for 60 exod_supervisor_is fresh ||
