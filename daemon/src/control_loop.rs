@@ -151,6 +151,11 @@ struct Joint {
     hold_law: AnyController,
     /// While the hold law is in charge: the law it replaced, back in charge at reset-fault.
     resume: Option<AnyController>,
+    /// Enabled, not yet taken over: the next cycle's reading sets the hold angle, anchors a
+    /// trajectory started meanwhile and starts the law from it.
+    take_over: bool,
+    /// A trajectory started, not yet anchored to a reading (it anchors at the next cycle's).
+    anchor_pending: bool,
 }
 
 /// What produces the torque this cycle.
@@ -489,13 +494,13 @@ impl<R: Rig> ControlLoop<R> {
                 if self.rig.set_enabled(true).is_err() {
                     return no(ReasonCode::Busy, "the rig refused to enable");
                 }
-                for i in 0..self.joints.len() {
-                    let m = self.measurement(i);
-                    let j = &mut self.joints[i];
-                    j.hold = m.q;
+                // The laws start from the next cycle's reading (take_over in `cycle`), not from
+                // this one: before the first cycle there is none (auto_start enables then), and
+                // a law started from zeros while the knee hangs at an angle sees a step of that
+                // angle in its first period (its observers peak, its derivative filters spike).
+                for j in &mut self.joints {
                     j.trajectory_active = false;
-                    let r = RefSample { d: [m.q, 0.0, 0.0, 0.0, 0.0] };
-                    j.controller.reset(&Measurement { torque_applied: 0.0, ..m }, &r);
+                    j.take_over = true;
                 }
                 self.drive = Drive::Law;
                 self.set_mode(sink, DaemonMode::Enabled, &req.origin);
@@ -549,6 +554,8 @@ impl<R: Rig> ControlLoop<R> {
                     let j = &mut self.joints[i];
                     if !j.trajectory_active {
                         j.trajectory = if j.anchored { j.template.starting_at(q) } else { j.template };
+                        // Enabled in the same breath: no reading of the enabled joint yet.
+                        j.anchor_pending = j.anchored && j.take_over;
                         j.trajectory_start = t;
                         j.trajectory_active = true;
                         self.event(sink, EventKind::TrajectoryChanged, i as u8, 0, (0.0, 1.0), &req.origin, "");
@@ -653,6 +660,7 @@ impl<R: Rig> ControlLoop<R> {
         if let Err(f) = self.rig.read(&mut self.readings) {
             self.rig_fault(sink, f);
         }
+        self.take_over();
         // Limits first, on what the encoders show, so that the reaction shapes this cycle's
         // torque. The sensor checks run in every mode; the motion checks wherever the drive can
         // produce torque (following error only where the law tracks a reference), on readings
@@ -725,6 +733,25 @@ impl<R: Rig> ControlLoop<R> {
             }
         }
         self.fill(now_ns, sample);
+    }
+
+    /// The first cycle after enable: each joint holds the angle it reads now, a trajectory
+    /// started since anchors there, and the law starts from this reading and the torque the
+    /// drive reports (what the law must continue from: zero at enable).
+    fn take_over(&mut self) {
+        for i in 0..self.joints.len() {
+            if !std::mem::replace(&mut self.joints[i].take_over, false) {
+                continue;
+            }
+            let m = self.measurement(i);
+            let j = &mut self.joints[i];
+            j.hold = m.q;
+            if std::mem::replace(&mut j.anchor_pending, false) {
+                j.trajectory = j.template.starting_at(m.q);
+            }
+            let r = self.reference(i);
+            self.joints[i].controller.reset(&m, &r);
+        }
     }
 
     /// React to this cycle's breaches: each limit newly breached is latched with its reaction,
@@ -816,6 +843,8 @@ impl Joint {
             smoothed_torque: 0.0,
             hold_law: j.build(ControllerKind::Pd, dt),
             resume: None,
+            take_over: false,
+            anchor_pending: false,
         }
     }
 }

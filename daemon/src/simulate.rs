@@ -29,7 +29,8 @@ pub enum Scenario {
     Matched,
     /// The paper's reference with the knee starting this many degrees above it.
     Offset(f64),
-    /// A gait-like knee trajectory (0–60°, one cycle per `[experiments] gait_cycle_s`).
+    /// A gait-like knee trajectory (0–60°, one cycle per `[experiments] gait_cycle_s`), started
+    /// from rest: its first cycle blends in from the standing knee ([`gait_reference`]).
     Gait,
     /// A push on the shank the law's torque limit cannot match: the limit acts.
     Saturation,
@@ -205,8 +206,18 @@ pub const GAIT_KNEE_DEG: (f64, [(f64, f64); 6]) = (
     [(19.8233, -3.103), (14.4787, -1.193), (3.994, -0.1961), (0.8164, -1.769), (0.5305, -0.9718), (0.174, -1.7023)],
 );
 
-/// The gait-like reference with a cycle of `cycle_s` seconds.
+/// The gait-like reference with a cycle of `cycle_s` seconds, started from rest: the knee
+/// stands at the curve's initial-contact angle, and over the first cycle the reference blends
+/// from standing still into the gait ([`Reference::from_rest`]; its speed stays under the
+/// gait's own peak). The curve itself starts at 21°/s: taken as it is, it asks a knee at rest
+/// for a speed it does not have, and every law answers the first period with a torque
+/// transient (the knee is strapped in: a gait starts from standing).
 pub fn gait_reference(cycle_s: f64) -> Reference {
+    gait_cycle(cycle_s).from_rest(cycle_s)
+}
+
+/// The gait curve itself, periodic from t = 0.
+fn gait_cycle(cycle_s: f64) -> Reference {
     let (mean, h) = GAIT_KNEE_DEG;
     let w = core::f64::consts::TAU / cycle_s;
     let sines: Vec<(f64, f64, f64)> = h.iter().enumerate().map(|(k, &(a, p))| (a, w * (k + 1) as f64, p)).collect();
@@ -258,7 +269,7 @@ pub fn run(config: &Config, spec: &RunSpec) -> Run {
         joint.limits.following_error_floor_deg += offset;
     }
     if spec.scenario == Scenario::Gait {
-        let peak = peak_speed(&reference, exp.gait_cycle_s) * DEG;
+        let peak = peak_speed(&gait_cycle(exp.gait_cycle_s), exp.gait_cycle_s) * DEG;
         joint.limits.max_velocity_deg_s = joint.limits.max_velocity_deg_s.max(1.5 * peak);
     }
     if spec.scenario == Scenario::Saturation {

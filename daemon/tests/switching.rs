@@ -60,16 +60,20 @@ fn steady_max_step(cfg: &Config, kind: ControllerKind) -> f64 {
     worst
 }
 
-/// The switches that still run the knee away (over-speed within 30-110 ms): into SOSMCC from
-/// any baseline, and from the conventional SMC to the boundary-layer one. Unfinished (issue 12
-/// §4): SOSMCC taken over mid-trajectory drives the knee to ~110°/s within 0.1 s whether or not
-/// its integrator takes the torque difference; see the report.
-const NOT_YET_BUMPLESS: [(ControllerKind, ControllerKind); 4] = [
-    (ControllerKind::Pd, ControllerKind::Sosmcc),
-    (ControllerKind::Smc, ControllerKind::Sosmcc),
-    (ControllerKind::SmcBl, ControllerKind::Sosmcc),
-    (ControllerKind::Smc, ControllerKind::SmcBl),
-];
+/// The switches into SOSMCC: it takes over the background observers (warm), restarts its
+/// super-twisting integral and carries the torque difference in its matched-disturbance
+/// estimate η̂0, which observer 2 removes in tens of ms (`Sosmcc::absorb`).
+const INTO_SOSMCC: [(ControllerKind, ControllerKind); 2] =
+    [(ControllerKind::Pd, ControllerKind::Sosmcc), (ControllerKind::SmcBl, ControllerKind::Sosmcc)];
+
+/// The switches out of the conventional SMC into the laws with a fast surface: not bumpless
+/// (over-speed within 30 ms). The SMC's bang-bang torque leaves the motor side swinging
+/// (θ̇ − q̇ ≈ ±17 rad/s, the spring ±5 N·m at ~100 Hz), so the new law's surface starts at
+/// |s| ≈ 2·10⁴ (SOSMCC) or 7·10⁴ (SMC-BL) from real motion, not from a stale state; neither
+/// reaching law (the STA's k1 |s|^½, k_s·sat(s/φ)) brings s down before the joint's error
+/// follows it. No initialisation of the new law's states removes that motion.
+const FROM_CHATTERING_SMC: [(ControllerKind, ControllerKind); 2] =
+    [(ControllerKind::Smc, ControllerKind::Sosmcc), (ControllerKind::Smc, ControllerKind::SmcBl)];
 
 /// Each of `pairs` (from, to), switched 3 s into the trajectory (the knee moving at ~7°/s): no
 /// fault for 2 s after, and no torque step of the law output at the switch or after it exceeds
@@ -120,25 +124,33 @@ fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
     failures
 }
 
-/// Every ordered pair of the four laws but [`NOT_YET_BUMPLESS`] switches bumplessly.
+/// Every ordered pair of the four laws but the ones into SOSMCC and [`FROM_CHATTERING_SMC`]
+/// switches bumplessly.
 #[test]
 fn switches_between_laws_are_bumpless() {
     let pairs: Vec<_> = ControllerKind::ALL
         .into_iter()
         .flat_map(|to| ControllerKind::ALL.into_iter().filter(move |&from| from != to).map(move |from| (from, to)))
-        .filter(|p| !NOT_YET_BUMPLESS.contains(p))
+        .filter(|p| !INTO_SOSMCC.contains(p) && !FROM_CHATTERING_SMC.contains(p))
         .collect();
     assert_eq!(pairs.len(), 8);
     let failures = switch_failures(&pairs);
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-/// The switches that are not bumpless yet, run as the others are: fails today (issue 12 §4,
-/// unfinished); `cargo test -- --ignored` shows how.
+/// Switching into SOSMCC from PD and from the boundary-layer SMC is bumpless.
 #[test]
-#[ignore = "issue 12 §4 unfinished: switching into SOSMCC (and SMC -> boundary-layer SMC) mid-trajectory trips over-speed"]
 fn switches_into_sosmcc_are_bumpless() {
-    let failures = switch_failures(&NOT_YET_BUMPLESS);
+    let failures = switch_failures(&INTO_SOSMCC);
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// The two switches that are not bumpless, run as the others are: fails (over-speed within
+/// 30 ms, see [`FROM_CHATTERING_SMC`]); `cargo test -- --ignored` shows how.
+#[test]
+#[ignore = "not bumpless: the conventional SMC's chatter leaves the motor side swinging; see FROM_CHATTERING_SMC"]
+fn switches_out_of_the_chattering_smc_into_a_fast_surface_are_bumpless() {
+    let failures = switch_failures(&FROM_CHATTERING_SMC);
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 

@@ -281,7 +281,9 @@ impl JointController {
     pub fn switch_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) {
         let running = match (&law, &self.background) {
             (AnyController::Sosmcc(_), Some(b)) if self.law.kind() != ControllerKind::Sosmcc => {
-                AnyController::Sosmcc(*b)
+                let mut b = *b;
+                b.take_over();
+                AnyController::Sosmcc(b)
             }
             _ => self.law,
         };

@@ -22,12 +22,16 @@ pub struct Sine {
     pub phase: f64,
 }
 
-/// q_r(t) = offset + Σ aᵢ sin(ωᵢ t + φᵢ), with analytic derivatives.
+/// q_r(t) = offset + Σ aᵢ sin(ωᵢ t + φᵢ), with analytic derivatives; optionally started from
+/// rest ([`Reference::from_rest`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reference {
     offset: f64,
     sines: [Sine; MAX_SINES],
     count: usize,
+    /// The start from rest: its duration, s (0: none), and the angle it starts at, rad.
+    rest_s: f64,
+    rest_q: f64,
 }
 
 /// Why a reference could not be built.
@@ -49,7 +53,13 @@ impl Reference {
 
     /// A constant reference (holding a posture), rad.
     pub fn constant(q: f64) -> Self {
-        Self { offset: if q.is_finite() { q } else { 0.0 }, sines: [Sine::default(); MAX_SINES], count: 0 }
+        Self {
+            offset: if q.is_finite() { q } else { 0.0 },
+            sines: [Sine::default(); MAX_SINES],
+            count: 0,
+            rest_s: 0.0,
+            rest_q: 0.0,
+        }
     }
 
     /// A sum of sines given at the edge in degrees: `offset_deg + Σ amp_deg sin(ω t + φ)`,
@@ -79,12 +89,51 @@ impl Reference {
         let now = self.sample(0.0).d[0];
         if q0.is_finite() {
             self.offset += q0 - now;
+            self.rest_q += q0 - now;
+        }
+        self
+    }
+
+    /// The same trajectory, started from rest: over the first `duration` s it blends from its
+    /// starting angle, held still, into itself, q_r = g(0) + w(t/T)·(g(t) − g(0)) with the
+    /// smoothstep w(u) = 126u⁵ − 420u⁶ + 540u⁷ − 315u⁸ + 70u⁹, whose derivatives up to the 4th
+    /// vanish at both ends. So q_r..q_r⁽⁴⁾ (what eqs. 11 and 13 feed forward) start at zero,
+    /// where a knee at rest is, and join the trajectory without a step. A trajectory that
+    /// starts moving asks a resting knee for a velocity it does not have: every law then
+    /// answers the jump in ė and ë with a torque transient at enable. A non-positive or
+    /// non-finite `duration` leaves the trajectory as it is.
+    pub fn from_rest(mut self, duration: f64) -> Self {
+        if duration.is_finite() && duration > 0.0 {
+            self.rest_q = self.sines_at(0.0).d[0];
+            self.rest_s = duration;
         }
         self
     }
 
     /// q_r and its first four derivatives at time `t`, s.
     pub fn sample(&self, t: f64) -> RefSample {
+        let g = self.sines_at(t);
+        if !(self.rest_s > 0.0 && t < self.rest_s) {
+            return g;
+        }
+        // Leibniz: (w·h)⁽ⁿ⁾ = Σ C(n,k) w⁽ᵏ⁾ h⁽ⁿ⁻ᵏ⁾ with h = g − g(0).
+        let w = smoothstep_c4(t.max(0.0) / self.rest_s, self.rest_s);
+        let mut h = g.d;
+        h[0] -= self.rest_q;
+        const C: [[f64; 5]; 5] = [
+            [1.0, 0.0, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0, 0.0, 0.0],
+            [1.0, 2.0, 1.0, 0.0, 0.0],
+            [1.0, 3.0, 3.0, 1.0, 0.0],
+            [1.0, 4.0, 6.0, 4.0, 1.0],
+        ];
+        let mut d: [f64; 5] = core::array::from_fn(|n| (0..=n).map(|k| C[n][k] * w[k] * h[n - k]).sum());
+        d[0] += self.rest_q;
+        RefSample { d }
+    }
+
+    /// The sum of sines and its derivatives at `t`.
+    fn sines_at(&self, t: f64) -> RefSample {
         let mut d = [self.offset, 0.0, 0.0, 0.0, 0.0];
         for s in &self.sines[..self.count] {
             let (sn, cs) = libm::sincos(s.omega * t + s.phase);
@@ -98,6 +147,27 @@ impl Reference {
         }
         RefSample { d }
     }
+}
+
+/// w(u) = 126u⁵ − 420u⁶ + 540u⁷ − 315u⁸ + 70u⁹ on u = t/T ∈ [0, 1] and its derivatives with
+/// respect to t up to the 4th (w⁽ᵏ⁾(u)/Tᵏ).
+fn smoothstep_c4(u: f64, t_total: f64) -> [f64; 5] {
+    let u = u.clamp(0.0, 1.0);
+    let mut c = [0.0, 0.0, 0.0, 0.0, 0.0, 126.0, -420.0, 540.0, -315.0, 70.0];
+    let mut out = [0.0; 5];
+    let mut scale = 1.0;
+    for (k, slot) in out.iter_mut().enumerate() {
+        *slot = c.iter().rev().fold(0.0, |acc, &ci| acc * u + ci) / scale;
+        // Differentiate in place: c_i ← (i + 1)·c_{i+1}.
+        for i in 0..c.len() - 1 {
+            c[i] = (i + 1) as f64 * c[i + 1];
+        }
+        c[c.len() - 1] = 0.0;
+        if k < 4 {
+            scale *= t_total;
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -124,6 +194,39 @@ mod tests {
                 assert!((fd - m.d[k + 1]).abs() < 1e-6, "k={k} t={t}");
             }
         }
+    }
+
+    /// Started from rest, the reference and its derivatives 1..4 are zero at t = 0 (where a
+    /// knee at rest is), it joins the trajectory exactly at the end of the blend, and its
+    /// derivatives agree with finite differences throughout (no step anywhere).
+    #[test]
+    fn a_reference_started_from_rest_starts_still_and_joins_smoothly() {
+        let moving = Reference::from_degrees(20.0, &[(15.0, 6.0, 0.3), (5.0, 12.0, -1.0)]).unwrap();
+        assert!(moving.sample(0.0).d[1].abs() > 1.0, "the test needs a trajectory that starts moving");
+        let r = moving.from_rest(1.0);
+        let s0 = r.sample(0.0);
+        assert!((s0.d[0] - moving.sample(0.0).d[0]).abs() < 1e-12);
+        for k in 1..5 {
+            assert!(s0.d[k].abs() < 1e-9, "q_r^({k})(0) = {}", s0.d[k]);
+        }
+        for t in [1.0, 1.3, 4.0] {
+            assert_eq!(r.sample(t), moving.sample(t));
+        }
+        let h = 1e-6;
+        for t in [1e-3, 0.2, 0.5, 0.77, 1.0 - 2e-6] {
+            let (a, b, m) = (r.sample(t - h), r.sample(t + h), r.sample(t));
+            for k in 0..4 {
+                let fd = (b.d[k] - a.d[k]) / (2.0 * h);
+                assert!(
+                    (fd - m.d[k + 1]).abs() < 1e-4 * (1.0 + m.d[k + 1].abs()),
+                    "k={k} t={t}: {fd} vs {}",
+                    m.d[k + 1]
+                );
+            }
+        }
+        // Shifted to start elsewhere, it still starts there at rest.
+        let shifted = r.starting_at(0.5);
+        assert!((shifted.sample(0.0).d[0] - 0.5).abs() < 1e-12 && shifted.sample(0.0).d[1].abs() < 1e-9);
     }
 
     /// Bad edge input is rejected, not silently used.
