@@ -111,9 +111,7 @@ fn started(cfg: &Config, r: Injecting) -> (ControlLoop<Injecting>, Events) {
 }
 
 /// Live switches while tracking, out of SOSMCC into each baseline: no fault, small error.
-/// (Switching into SOSMCC while the knee is driven by a baseline is a known limit: SOSMCC's
-/// high-gain surface meets a motor side the baseline left far from its model and excites the
-/// motor mode until the safety layer stops it; see docs/safety.md, "known limits".)
+/// (Every ordered pair of laws: daemon/tests/switching.rs.)
 #[test]
 fn tracks_and_switches_laws_without_faults() {
     let cfg = Config::default_config();

@@ -39,10 +39,11 @@ fn every_law_runs_the_paper_scenarios_without_a_fault() {
 
 /// The laws start from what is measured at enable: SOSMCC's first torques started 5° and 10°
 /// off the reference and at the start of the gait are within 1 N·m of the zero torque in use
-/// (no slam at the slew limit from observers started at zero), and it converges from 5° within
-/// 0.6 s and from 10° without a fault. The gait, started from rest, runs without a fault under
-/// every law. PD and the boundary-layer SMC do fault from an offset (their gains' answer to a
-/// 5° error: docs/tuning.md).
+/// (no slam at the slew limit from observers started at zero); it converges from 5° within
+/// 0.6 s, and from 5° and 10° it runs without a fault, as the conventional SMC does. The gait,
+/// started from rest, runs without a fault under every law. PD and the boundary-layer SMC do
+/// fault from an offset (their gains' answer to a 5° error, docs/tuning.md: interaction torque
+/// and over-speed).
 #[test]
 fn offsets_and_the_gait_start_from_what_is_measured() {
     let cfg = Config::default_config();
@@ -52,11 +53,20 @@ fn offsets_and_the_gait_start_from_what_is_measured() {
         let first = r.samples[..10].iter().map(|s| s.torque.abs()).fold(0.0, f64::max);
         assert!(first < 1.0, "{scenario:?}: the first 10 ms reach {first} N·m");
     }
+    for offset in [5.0, 10.0] {
+        let r = run(&cfg, &spec(&cfg, Scenario::Offset(offset), ControllerKind::Smc, 3.0));
+        assert_eq!(r.summary.safety_fault, None, "SMC from {offset}°: {:?}", r.summary);
+    }
     let from_5 = run(&cfg, &spec(&cfg, Scenario::Offset(5.0), ControllerKind::Sosmcc, 3.0)).summary;
     assert!(from_5.convergence_s.is_some_and(|t| t <= 0.6), "{from_5:?}");
     for kind in ControllerKind::ALL {
         let r = run(&cfg, &spec(&cfg, Scenario::Gait, kind, 3.0));
         assert_eq!(r.summary.safety_fault, None, "{kind:?} on the gait: {:?}", r.summary);
+    }
+    // What docs/tuning.md says of the two that cannot, at their tuning.
+    for (kind, fault) in [(ControllerKind::Pd, "interaction_torque"), (ControllerKind::SmcBl, "over_speed")] {
+        let r = run(&cfg, &spec(&cfg, Scenario::Offset(5.0), kind, 1.0));
+        assert_eq!(r.summary.safety_fault.as_deref(), Some(fault), "{kind:?} from 5°: {:?}", r.summary);
     }
 }
 

@@ -199,9 +199,11 @@ pub const TRANSFER_SMOOTHING_S: f64 = 0.02;
 /// decays would wind the spring; for a smooth law the average is its last value). The new law
 /// starts from the estimates in use: SOSMCC from the observers that kept running in the
 /// background (or, for new gains, from its own), a baseline with new gains from its own
-/// filters. SOSMCC takes the difference between that torque and its own first torque into its
-/// integrator z_m, so that the super-twisting law carries it on by its own dynamics; the laws
-/// without an integrator carry it as an offset that decays with time constant
+/// filters; SOSMCC taken over from the background restarts its super-twisting integral z_m
+/// (it integrated a surface the other law did not keep). SOSMCC takes the difference between
+/// that torque and its own first torque into its matched-disturbance estimate η̂0, which its
+/// observer then removes at its own speed ([`Sosmcc`]'s `absorb`: eqs. 9, 13, 14); the
+/// baselines, without such a state, carry it as an offset that decays with time constant
 /// `transfer_tau`.
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
@@ -345,8 +347,8 @@ impl JointController {
         let mut raw = raw;
         if self.pending_transfer {
             // Start from the torque in use: the old law's 20 ms average. The law's own torque
-            // from now on is `target` if its integrator took the difference (from the next
-            // period its state carries it), else its raw torque plus a decaying offset.
+            // from now on is `target` if its state took the difference (from the next period
+            // its state carries it), else its raw torque plus a decaying offset.
             let target = self.smoothed;
             if self.law.absorb(target - raw) {
                 raw = target;

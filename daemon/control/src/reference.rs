@@ -212,6 +212,10 @@ mod tests {
         for t in [1.0, 1.3, 4.0] {
             assert_eq!(r.sample(t), moving.sample(t));
         }
+        let (end, join) = (r.sample(1.0 - 1e-9), moving.sample(1.0));
+        for k in 0..5 {
+            assert!((end.d[k] - join.d[k]).abs() < 1e-5 * (1.0 + join.d[k].abs()), "q_r^({k}) steps at the join");
+        }
         let h = 1e-6;
         for t in [1e-3, 0.2, 0.5, 0.77, 1.0 - 2e-6] {
             let (a, b, m) = (r.sample(t - h), r.sample(t + h), r.sample(t));
