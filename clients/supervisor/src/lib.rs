@@ -1,7 +1,7 @@
 //! exo-supervisor: an independent watch over exod, in its own process.
 //!
 //! It subscribes to exod's state, checks every sample against a safety envelope
-//! ([`envelope::check`]: range of motion, joint velocity from consecutive samples, motor
+//! ([`envelope::check`]: range of motion, joint velocity between fresh readings, motor
 //! torque, interaction torque K·(θ−q), encoder plausibility |θ−q|), and watches the stream's
 //! deadline. On a breach, or when samples stop while torque may be on, it latches a fault,
 //! sends `Stop` (origin `exo-supervisor`) until exod accepts it, and reports unhealthy. It

@@ -29,7 +29,7 @@ use exo_ipc_types::domain::{Domain, DomainError};
 use exo_ipc_types::{Command, CommandKind, DaemonMode, StateSample, SupervisorHeartbeat};
 
 use crate::config::SupervisorConfig;
-use crate::envelope::{check, Envelope, Violation};
+use crate::envelope::{check, Envelope, LastReadings, Violation};
 
 /// Origin written into the supervisor's commands.
 pub const ORIGIN: &str = "exo-supervisor";
@@ -70,6 +70,7 @@ pub struct Watch {
     envelopes: Vec<Envelope>,
     deadline: Duration,
     prev: Option<StateSample>,
+    readings: LastReadings,
     last_rx: Option<Instant>,
     silent: bool,
     latch: Option<String>,
@@ -78,7 +79,15 @@ pub struct Watch {
 impl Watch {
     /// A watch with `envelopes` and `deadline`, latched from the start if `latch` is given.
     pub fn new(envelopes: Vec<Envelope>, deadline: Duration, latch: Option<String>) -> Watch {
-        Watch { envelopes, deadline, prev: None, last_rx: None, silent: false, latch }
+        Watch {
+            envelopes,
+            deadline,
+            prev: None,
+            readings: LastReadings::default(),
+            last_rx: None,
+            silent: false,
+            latch,
+        }
     }
 
     /// Feeds one sample received at `now`.
@@ -93,8 +102,8 @@ impl Watch {
             self.silent = false;
             out.push(Finding::Resumed);
         }
-        let prev = self.prev.as_ref().filter(|p| s.sequence > p.sequence);
-        let violations = check(&self.envelopes, prev, s);
+        let violations = check(&self.envelopes, &self.readings, s);
+        self.readings.record(s);
         if !violations.is_empty() {
             if self.latch.is_none() {
                 let more =
