@@ -8,8 +8,15 @@
 //! CLOCK_MONOTONIC of the same host) at most `ipc.supervisor_timeout_s` ago and not in exod's
 //! future, and its `last_seen_exod_sequence` is not ahead of exod's latest sample (it watched
 //! another exod session) nor behind it by more than the cycles of `ipc.supervisor_timeout_s`. A
-//! heartbeat that fails any of this replaces a fresh one: an unhealthy supervisor is no
-//! supervisor.
+//! heartbeat that fails any of this replaces a fresh one: motion needs a fresh one.
+//!
+//! Losing the supervisor depends on what drives the knee ([`Driven`]). Under the laws it is lost
+//! once no fresh heartbeat came for `ipc.supervisor_timeout_s`, an unhealthy one included: a
+//! supervisor that latched sends its stop at once, and the timeout is its stop's time to land
+//! (the backstop if it does not). After a fault (a hold, transparency, a ramp) a supervisor that
+//! still beats and watches, healthy or latched, is there: the hold its own protective stop asked
+//! for goes on under its watch; only one that is gone (silent, stamped too old, lagging, of
+//! another protocol) is lost.
 
 use crate::control_loop::RtCommand;
 use crate::desk::FUTURE_TOLERANCE_NS;
@@ -23,6 +30,20 @@ struct Newest {
     problem: Option<SupervisorStatus>,
     last_seen: u64,
     exod_sequence: u64,
+    /// Of this protocol, not from the future, and it has seen exod's recent state: the
+    /// supervisor watches this exod, healthy or latched.
+    watching: bool,
+}
+
+/// What drives the knee in a published sample, for the supervisor-lost decision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Driven {
+    /// Nothing: the torque is off.
+    No,
+    /// A law's motion: mode enabled or stopping (or not readable).
+    ByLaw,
+    /// What a fault left driving: a hold, transparency, a fault's ramp.
+    AfterFault,
 }
 
 /// The supervisor as exod sees it.
@@ -32,6 +53,8 @@ pub struct SupervisorWatch {
     timeout_ns: u64,
     max_lag: u64,
     newest: Option<Newest>,
+    /// The stamp of the newest heartbeat that was fresh when it arrived.
+    last_fresh_ns: Option<u64>,
     armed: bool,
     loss_reported: bool,
 }
@@ -44,6 +67,7 @@ impl SupervisorWatch {
             timeout_ns: (timeout_s * 1e9) as u64,
             max_lag: (timeout_s / period_s).ceil() as u64,
             newest: None,
+            last_fresh_ns: None,
             armed: false,
             loss_reported: false,
         }
@@ -53,16 +77,22 @@ impl SupervisorWatch {
     /// `exod_sequence`.
     pub fn on_heartbeat(&mut self, hb: &SupervisorHeartbeat, now_ns: u64, exod_sequence: u64) {
         let last_seen = hb.last_seen_exod_sequence;
-        let problem = if !hb.has_current_protocol() || hb.monotonic_ns > now_ns.saturating_add(FUTURE_TOLERANCE_NS) {
+        let invalid = !hb.has_current_protocol() || hb.monotonic_ns > now_ns.saturating_add(FUTURE_TOLERANCE_NS);
+        let lagging = last_seen > exod_sequence || exod_sequence - last_seen > self.max_lag;
+        let problem = if invalid {
             Some(SupervisorStatus::Invalid)
         } else if !hb.is_healthy() {
             Some(SupervisorStatus::Unhealthy)
-        } else if last_seen > exod_sequence || exod_sequence - last_seen > self.max_lag {
+        } else if lagging {
             Some(SupervisorStatus::Lagging)
         } else {
             None
         };
-        self.newest = Some(Newest { stamp_ns: hb.monotonic_ns, problem, last_seen, exod_sequence });
+        let watching = !invalid && !lagging;
+        self.newest = Some(Newest { stamp_ns: hb.monotonic_ns, problem, last_seen, exod_sequence, watching });
+        if problem.is_none() {
+            self.last_fresh_ns = Some(hb.monotonic_ns);
+        }
     }
 
     /// The status at `now_ns`.
@@ -106,19 +136,29 @@ impl SupervisorWatch {
         Some(format!("no fresh supervisor heartbeat: {why}"))
     }
 
-    /// Called for every published sample: whether the supervisor-lost stop is due now. `driving`:
-    /// the drive may produce torque (mode enabled or stopping, or a torque on any joint). Loss is
+    /// Whether the supervisor watches what drives the knee at `now_ns` (see the module docs):
+    /// under a law, a fresh heartbeat within the timeout; after a fault, a heartbeat within the
+    /// timeout from a supervisor that watches exod's state, healthy or latched.
+    fn watches(&self, driven: Driven, now_ns: u64) -> bool {
+        let within = |stamp: u64| now_ns.saturating_sub(stamp) <= self.timeout_ns;
+        match driven {
+            Driven::No => true,
+            Driven::ByLaw => self.last_fresh_ns.is_some_and(within),
+            Driven::AfterFault => self.newest.is_some_and(|n| n.watching && within(n.stamp_ns)),
+        }
+    }
+
+    /// Called for every published sample: whether the supervisor-lost stop is due now. Loss is
     /// watched from every start of driving when the supervisor is required, else from the first
     /// fresh heartbeat while driving; it is reported once per driving episode.
-    pub fn loss_due(&mut self, driving: bool, now_ns: u64) -> bool {
-        if !driving {
+    pub fn loss_due(&mut self, driven: Driven, now_ns: u64) -> bool {
+        if driven == Driven::No {
             self.armed = false;
             self.loss_reported = false;
             return false;
         }
-        let fresh = self.status(now_ns).is_fresh();
-        self.armed |= self.required || fresh;
-        if self.armed && !fresh && !self.loss_reported {
+        self.armed |= self.required || self.status(now_ns).is_fresh();
+        if self.armed && !self.watches(driven, now_ns) && !self.loss_reported {
             self.loss_reported = true;
             return true;
         }
@@ -132,9 +172,9 @@ impl SupervisorWatch {
     }
 
     /// Whether the supervision the configuration asks for holds (for the systemd watchdog):
-    /// nothing is required, nothing is driven, or the supervisor is fresh.
-    pub fn holds(&self, driving: bool, now_ns: u64) -> bool {
-        !self.required || !driving || self.status(now_ns).is_fresh()
+    /// nothing is required, or the supervisor watches what drives the knee.
+    pub fn holds(&self, driven: Driven, now_ns: u64) -> bool {
+        !self.required || self.watches(driven, now_ns)
     }
 }
 
@@ -208,43 +248,84 @@ mod tests {
         assert!(free.refusal(&RtCommand::Enable, NOW).is_none());
     }
 
+    use Driven::{AfterFault, ByLaw, No};
+
     #[test]
     fn loss_is_armed_at_every_enable_and_reported_once() {
         let mut w = watch();
         w.on_heartbeat(&beat(NOW, 1), NOW, 1);
-        assert!(!w.loss_due(true, NOW), "fresh while driving");
-        assert!(w.loss_due(true, NOW + 300 * MS), "stale while driving");
-        assert!(!w.loss_due(true, NOW + 301 * MS), "once");
-        assert!(!w.loss_due(false, NOW + 302 * MS), "not driving (the stop latched)");
+        assert!(!w.loss_due(ByLaw, NOW), "fresh while driving");
+        assert!(w.loss_due(ByLaw, NOW + 300 * MS), "stale while driving");
+        assert!(!w.loss_due(ByLaw, NOW + 301 * MS), "once");
+        assert!(!w.loss_due(No, NOW + 302 * MS), "not driving (the stop latched)");
         // A fresh supervisor, a new enable, lost again: reported again.
         w.on_heartbeat(&beat(NOW + 400 * MS, 1), NOW + 400 * MS, 1);
-        assert!(!w.loss_due(true, NOW + 400 * MS));
-        assert!(w.loss_due(true, NOW + 700 * MS));
+        assert!(!w.loss_due(ByLaw, NOW + 400 * MS));
+        assert!(w.loss_due(ByLaw, NOW + 700 * MS));
         // Armed at the enable even if no heartbeat ever came (the gate makes that a race).
         let mut w = watch();
-        assert!(w.loss_due(true, NOW));
+        assert!(w.loss_due(ByLaw, NOW));
         // A handover that failed is reported again.
         w.loss_not_delivered();
-        assert!(w.loss_due(true, NOW));
+        assert!(w.loss_due(ByLaw, NOW));
+    }
+
+    /// A supervisor that latches beats unhealthy and sends its stop. Under a law it is lost
+    /// once its last fresh beat is older than the timeout (its stop's time to land); in the
+    /// hold its stop asked for it is there while it beats and watches; gone, it is lost.
+    #[test]
+    fn a_latched_supervisor_still_watches_a_hold_and_is_lost_under_a_law() {
+        let unhealthy = |stamp: u64, seen: u64| {
+            let mut hb = beat(stamp, seen);
+            hb.set_healthy(false);
+            hb
+        };
+        let mut w = watch();
+        w.on_heartbeat(&beat(NOW, 1000), NOW, 1000);
+        w.on_heartbeat(&unhealthy(NOW + 10 * MS, 1010), NOW + 10 * MS, 1010);
+        assert!(!w.loss_due(ByLaw, NOW + 150 * MS), "its stop may still be landing");
+        assert!(w.loss_due(ByLaw, NOW + 201 * MS), "no stop landed within the timeout: lost");
+
+        let mut w = watch();
+        w.on_heartbeat(&beat(NOW, 1000), NOW, 1000);
+        w.on_heartbeat(&unhealthy(NOW + 10 * MS, 1010), NOW + 10 * MS, 1010);
+        assert!(!w.loss_due(ByLaw, NOW + 20 * MS));
+        for k in 3..300 {
+            let t = NOW + k * 10 * MS;
+            w.on_heartbeat(&unhealthy(t, 1000 + k * 10), t, 1000 + k * 10);
+            assert!(!w.loss_due(AfterFault, t + 5 * MS), "the hold under a latched supervisor, {k}0 ms");
+            assert!(w.holds(AfterFault, t + 5 * MS), "and the watchdog is fed");
+        }
+        let last = NOW + 2990 * MS;
+        assert!(!w.holds(ByLaw, last), "a law is never driven under an unhealthy supervisor");
+        assert!(w.loss_due(AfterFault, last + 201 * MS), "it fell silent during the hold");
+        assert!(!w.holds(AfterFault, last + 201 * MS));
+
+        // A latched supervisor that no longer sees exod's state (it saw 700, exod is at 1000)
+        // does not watch the hold.
+        let mut w = watch();
+        w.on_heartbeat(&unhealthy(NOW, 700), NOW, 1000);
+        assert!(w.loss_due(AfterFault, NOW));
     }
 
     #[test]
     fn not_required_watches_a_supervisor_once_seen_while_driving() {
         let mut w = SupervisorWatch::new(false, 0.2, 0.001);
-        assert!(!w.loss_due(true, NOW), "no supervisor: the simulated rig runs alone");
+        assert!(!w.loss_due(ByLaw, NOW), "no supervisor: the simulated rig runs alone");
         w.on_heartbeat(&beat(NOW, 1), NOW, 1);
-        assert!(!w.loss_due(true, NOW));
-        assert!(w.loss_due(true, NOW + 300 * MS), "seen, then lost");
-        assert!(w.holds(true, NOW + 300 * MS), "nothing required: the watchdog does not care");
+        assert!(!w.loss_due(ByLaw, NOW));
+        assert!(w.loss_due(ByLaw, NOW + 300 * MS), "seen, then lost");
+        assert!(w.holds(ByLaw, NOW + 300 * MS), "nothing required: the watchdog does not care");
     }
 
     #[test]
     fn supervision_holds_for_the_watchdog() {
         let mut w = watch();
-        assert!(w.holds(false, NOW), "torque off");
-        assert!(!w.holds(true, NOW), "driving without a supervisor");
+        assert!(w.holds(No, NOW), "torque off");
+        assert!(!w.holds(ByLaw, NOW), "driving without a supervisor");
+        assert!(!w.holds(AfterFault, NOW), "a hold without a supervisor");
         w.on_heartbeat(&beat(NOW, 1), NOW, 1);
-        assert!(w.holds(true, NOW));
-        assert!(!w.holds(true, NOW + 300 * MS));
+        assert!(w.holds(ByLaw, NOW));
+        assert!(!w.holds(ByLaw, NOW + 300 * MS));
     }
 }

@@ -13,7 +13,7 @@ use crate::auth::Roles;
 use crate::control_loop::{fault, origin_bytes, RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::CommandDesk;
 use crate::rt::os;
-use crate::supervision::SupervisorWatch;
+use crate::supervision::{Driven, SupervisorWatch};
 use anyhow::{Context, Result};
 use exo_ipc_types::bus;
 use exo_ipc_types::control::Server;
@@ -144,9 +144,14 @@ pub(super) fn bus_thread(
             for s in first.iter().chain(second) {
                 exod_sequence = s.sequence;
                 let now = os::now_ns();
-                let driving = matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_))
-                    || s.joints().iter().any(|j| j.torque_command != 0.0);
-                if watch.loss_due(driving, now) {
+                let driven = if matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_)) {
+                    Driven::ByLaw
+                } else if s.joints().iter().any(|j| j.torque_command != 0.0) {
+                    Driven::AfterFault
+                } else {
+                    Driven::No
+                };
+                if watch.loss_due(driven, now) {
                     eprintln!(
                         "exod: the supervisor is not fresh while the drive is driven ({}, newest heartbeat {:.0} ms old): \
                          stopping (fault {})",
@@ -160,7 +165,7 @@ pub(super) fn bus_thread(
                         watch.loss_not_delivered();
                     }
                 }
-                shared.supervision_holds.store(watch.holds(driving, now), Ordering::Release);
+                shared.supervision_holds.store(watch.holds(driven, now), Ordering::Release);
                 let stamp_state = |p: &mut StateSample| {
                     p.set_supervisor(watch.status(now));
                     p.supervisor_age_ns = watch.age_ns(now);
