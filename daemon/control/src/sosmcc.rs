@@ -85,10 +85,6 @@ pub struct Sosmcc {
     limited: bool,
     x3_prev: f64,
     x3_measured_prev: f64,
-    /// The surface's shift after a takeover from another law, s(0)·e^(−c3·t) (0 otherwise).
-    s_offset: f64,
-    /// Taken over: the next step captures s(0) into `s_offset`.
-    capture_s: bool,
 }
 
 impl Sosmcc {
@@ -106,8 +102,6 @@ impl Sosmcc {
             limited: false,
             x3_prev: 0.0,
             x3_measured_prev: 0.0,
-            s_offset: 0.0,
-            capture_s: false,
         }
     }
 
@@ -134,26 +128,12 @@ impl Sosmcc {
     }
 
     /// Take over from the background (the observers ran while another law drove the joint):
-    /// keep the observers, restart the super-twisting integral z_m of eq. 10 at 0, and reach
-    /// the surface of eq. 11 from where the other law left it in ~1/c3.
-    ///
-    /// While another law drove the joint, z_m integrated sign(s) of a surface that law did not
-    /// keep, and its u_m was never applied: it estimates no perturbation of eq. 14. And s
-    /// itself starts where that law left the motion: after the conventional SMC's chatter the
-    /// motor side swings (θ̇ − q̇ ≈ ±17 rad/s) and |s| ≈ 2·10⁴. Under eq. 13, ṡ = u_m: with the
-    /// shipped k1 the super-twisting law brings s down over ~0.3 s, and meanwhile the joint's
-    /// error follows s through the surface's poles (e1 → s/c1 ≈ 1 rad: over-speed within
-    /// 30 ms). So the step after a takeover measures σ = s − s_off with s_off(0) = s(0), and
-    /// s_off = s(0)·e^(−c3·t) is fed forward (−ṡ_off = c3·s_off in eq. 13's bracket): σ starts
-    /// at 0, ṡ = u_m − c3·s_off, and s reaches the surface in ~1/c3 (c3 = z + 2ω_p, the sum of
-    /// the surface's roots: faster than its fastest pole, 9.6 ms shipped), a torque of
-    /// J·c3·s(0)/b1 (≈ 4 N·m for |s| = 2·10⁴) that stops the motor side's motion instead of
-    /// turning it into joint error. Enabling does not shift: it starts at rest, where s is the
-    /// offset's c1·e1, and reaching it is the convergence `exod simulate` measures.
+    /// keep the observers, restart the super-twisting integral z_m of eq. 10 at 0. While
+    /// another law drove the joint, z_m integrated sign(s) of a surface that law did not keep,
+    /// and its u_m was never applied: it estimates no perturbation of eq. 14.
     pub fn take_over(&mut self) {
         self.st = SuperTwisting::default();
         self.limited = false;
-        self.capture_s = true;
     }
 
     /// The unmatched-disturbance observer (eq. 8).
@@ -216,8 +196,6 @@ impl Controller for Sosmcc {
         self.limited = false;
         self.x3_prev = x3;
         self.x3_measured_prev = x3;
-        self.s_offset = 0.0;
-        self.capture_s = false;
     }
 
     /// One period of eqs. 8–13, with x2 and x4 replaced by the observers' x̂2 and x̂4, x3 by
@@ -249,13 +227,7 @@ impl Controller for Sosmcc {
 
         // Eq. 11 with the unmatched estimate.
         let e = [r.d[0] - x1, r.d[1] - x2, r.d[2] - b1 * x3 - z0, r.d[3] - b1 * x4 - z1];
-        let s_measured = g.surface.s(&e);
-        if core::mem::replace(&mut self.capture_s, false) && s_measured.is_finite() {
-            self.s_offset = s_measured;
-        }
-        let s = s_measured - self.s_offset;
-        let reach = g.surface.c3 * self.s_offset;
-        self.s_offset *= libm::exp(-g.surface.c3 * self.dt);
+        let s = g.surface.s(&e);
         // Eq. 10 (or the ablation's linear feedback).
         let u_m = match g.ablation {
             Ablation::ObserversLinear { k_lin } => -k_lin * s,
@@ -263,7 +235,7 @@ impl Controller for Sosmcc {
         };
         // Eq. 13.
         let sta_torque = -j * u_m / b1;
-        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4] + reach) / b1 + a3 * x3 - eta0) + sta_torque;
+        let torque = j * ((g.surface.s_dot_known(&e) + r.d[4]) / b1 + a3 * x3 - eta0) + sta_torque;
 
         // Anti-windup keyed to the saturation that happened: the drive's report against the
         // report the request that produced it should give (delay, torque grid and current
@@ -286,7 +258,7 @@ impl Controller for Sosmcc {
 
         let terms = Terms {
             e1: e[0],
-            s: s_measured,
+            s,
             u_m,
             z_m: self.st.z_m,
             x2_hat: x2,
