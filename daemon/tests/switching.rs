@@ -67,15 +67,23 @@ const INTO_SOSMCC: [(ControllerKind, ControllerKind); 2] =
     [(ControllerKind::Pd, ControllerKind::Sosmcc), (ControllerKind::SmcBl, ControllerKind::Sosmcc)];
 
 /// The switches out of the conventional SMC into the laws with a fast surface: not bumpless
-/// (over-speed within 30 ms). The SMC's bang-bang torque leaves the motor side swinging
-/// (θ̇ − q̇ ≈ ±17 rad/s, the spring ±5 N·m at ~100 Hz), so the new law's surface starts at
-/// |s| ≈ 2·10⁴ (SOSMCC) or 7·10⁴ (SMC-BL) from real motion, not from a stale state; neither
-/// reaching law (the STA's k1 |s|^½, k_s·sat(s/φ)) brings s down before the joint's error
-/// follows it. No initialisation of the new law's states removes that motion.
+/// (over-speed or interaction torque 20-90 ms after: into SOSMCC at each of [`SWITCH_AT_S`],
+/// into SMC-BL at three). The SMC's
+/// bang-bang torque leaves the motor side swinging (θ̇ − q̇ ≈ ±17 rad/s, the spring ±5 N·m at
+/// ~100 Hz), so the new law's surface starts at |s| ≈ 2·10⁴ (SOSMCC) or 7·10⁴ (SMC-BL) from
+/// real motion, not from a stale state; neither reaching law (the STA's k1 |s|^½,
+/// k_s·sat(s/φ)) brings s down before the joint's error follows it. No initialisation of the
+/// new law's states removes that motion.
 const FROM_CHATTERING_SMC: [(ControllerKind, ControllerKind); 2] =
     [(ControllerKind::Smc, ControllerKind::Sosmcc), (ControllerKind::Smc, ControllerKind::SmcBl)];
 
-/// Each of `pairs` (from, to), switched 3 s into the trajectory (the knee moving at ~7°/s): no
+/// When a switch comes, s into the trajectory: rising slowly (1 s, ~5°/s), fast (3 s, ~7°/s),
+/// at the top (6.2 s) and falling (9.3 s). A switch that is bumpless at one instant can fault
+/// at another (the state the old law leaves varies along the trajectory and within its own
+/// limit cycle): every pair is tried at each.
+const SWITCH_AT_S: [f64; 4] = [1.0, 3.0, 6.2, 9.3];
+
+/// Each of `pairs` (from, to), switched at each of [`SWITCH_AT_S`]: no
 /// fault for 2 s after, and no torque step of the law output at the switch or after it exceeds
 /// the slew limit, or, where a law chatters by design (the conventional SMC), the largest step
 /// the old or the new law takes on its own when no switch happens (30 % margin: its extremes
@@ -88,9 +96,9 @@ fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
     let own: Vec<f64> = ControllerKind::ALL.iter().map(|&k| steady_max_step(&cfg, k)).collect();
     let own_of = |k: ControllerKind| own[ControllerKind::ALL.iter().position(|&x| x == k).unwrap()];
     let mut failures = Vec::new();
-    for &(from, to) in pairs {
+    for (&(from, to), at) in pairs.iter().flat_map(|p| SWITCH_AT_S.iter().map(move |at| (p, *at))) {
         let max_step = slew.max(1.3 * own_of(from).max(own_of(to)));
-        let (mut lp, mut ev) = tracking(&cfg, from, 3.0);
+        let (mut lp, mut ev) = tracking(&cfg, from, at);
         let before = lp.law_output(0).unwrap().torque;
         let law = cfg.joints[0].build(to, dt);
         let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() }), &mut ev);
@@ -106,19 +114,18 @@ fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
                 // the quantised encoders every period).
                 let step = (out - before).abs();
                 if step > own_of(from) + 0.01 {
-                    failures.push(format!("{from:?} -> {to:?}: {before} then {out}"));
+                    failures.push(format!("{from:?} -> {to:?} at {at} s: {before} then {out}"));
                 }
             }
             worst = worst.max((out - prev).abs());
             prev = out;
             if s.fault_bits != 0 {
-                failures.push(format!("{from:?} -> {to:?}: fault {:#x} {k} cycles after the switch", s.fault_bits));
+                failures.push(format!("{from:?} -> {to:?} at {at} s: fault {:#x} {k} cycles after", s.fault_bits));
                 break;
             }
         }
         if worst > max_step {
-            failures
-                .push(format!("{from:?} -> {to:?}: a torque step of {worst} N·m in one period (allowed {max_step})"));
+            failures.push(format!("{from:?} -> {to:?} at {at} s: a torque step of {worst} N·m (allowed {max_step})"));
         }
     }
     failures
@@ -145,8 +152,8 @@ fn switches_into_sosmcc_are_bumpless() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-/// The two switches that are not bumpless, run as the others are: fails (over-speed within
-/// 30 ms, see [`FROM_CHATTERING_SMC`]); `cargo test -- --ignored` shows how.
+/// The two switches that are not bumpless, run as the others are: fails (see
+/// [`FROM_CHATTERING_SMC`]); `cargo test -- --ignored` shows how.
 #[test]
 #[ignore = "not bumpless: the conventional SMC's chatter leaves the motor side swinging; see FROM_CHATTERING_SMC"]
 fn switches_out_of_the_chattering_smc_into_a_fast_surface_are_bumpless() {
