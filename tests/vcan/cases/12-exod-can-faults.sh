@@ -21,11 +21,16 @@ can_start_sim --mode lockstep --plant-config "$cfg" \
     --inject slip-encoder:node=2:enable=3:at=2.0:deg=15
 exod_start "$cfg"
 
-# drive: enable, wait for enabled, start the trajectory.
+# drive: enable, wait for enabled, start the trajectory. The injection counts from the enable:
+# an operator slower than its 2 simulated s (20 s of wall time in the VM; seen under host load 9)
+# finds exod already in the fault. It is detected all the same, on the law holding the knee at
+# the trajectory's start, so the run goes on (the checks judge it as any other).
 drive() {
     exoctl_ enable || vcan_fail "enable refused"
     exod_wait_mode enabled 30 || vcan_fail "exod did not reach enabled"
-    exoctl_ start-trajectory || vcan_fail "start-trajectory refused"
+    exoctl_ start-trajectory && return 0
+    exod_mode_is fault || vcan_fail "start-trajectory refused"
+    echo "the injected fault came before the trajectory start (a slow operator): $(exod_field 's["faults"]')"
 }
 drive
 for fault in "drive fault" "sensor timeout"; do
