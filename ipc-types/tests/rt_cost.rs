@@ -214,7 +214,7 @@ fn marker(name: &str) {
 
 /// Run under strace (see the module docs) to see which syscalls the steady-state calls make.
 #[test]
-#[ignore = "diagnostic; run under strace"]
+#[ignore = "a probe for a person, not a check: prints the calls to read under strace, asserts nothing"]
 fn syscall_probe() {
     let domain = Domain::isolated("syscall_probe");
     let ns = domain.ns().clone();
@@ -256,7 +256,7 @@ fn thread_minor_faults() -> u64 {
 /// an untouched page, that page faults in. Without mlockall this happens inside send() during
 /// the first seconds (until every slot in use has been touched once).
 #[test]
-#[ignore = "diagnostic"]
+#[ignore = "a probe for a person, not a check: prints when pages fault in without mlockall, asserts nothing (exod's own page-fault count is asserted in daemon/tests/run.rs)"]
 fn page_fault_probe() {
     let domain = Domain::isolated("pagefault_probe");
     let ns = domain.ns().clone();
@@ -313,7 +313,7 @@ fn iceoryx2_leaves_sigint_and_sigterm_alone() {
 /// Rough wall-clock cost of the calls (run with `--release --ignored --nocapture`). Not an RT
 /// measurement (no SCHED_FIFO, no isolation): only orders of magnitude.
 #[test]
-#[ignore = "diagnostic"]
+#[ignore = "a probe for a person, not a check: rough wall-clock costs, asserts nothing (timings belong in bench/: exo-bench ipc)"]
 fn latency_probe() {
     use std::time::Instant;
     let domain = Domain::isolated("latency_probe");
