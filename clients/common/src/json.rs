@@ -19,9 +19,9 @@ use serde::de::{self, Visitor};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use serde_json::Value;
 
-use exo_ipc_types::{Event, JointState, LoopTiming, Percentiles, StateSample};
+use exo_ipc_types::{Event, EventKind, JointState, LoopTiming, Percentiles, StateSample};
 
-use crate::format::{controller_name, event_kind_name, joint_mode_name, mode_name};
+use crate::format::{controller_name, event_kind_name, event_line, joint_mode_name, mode_name};
 
 /// MCAP topic of state samples.
 pub const STATE_TOPIC: &str = "exo/state";
@@ -36,6 +36,8 @@ pub const STATE_SCHEMA_NAME: &str = "exo.StateSample";
 pub const EVENT_SCHEMA_NAME: &str = "exo.Event";
 /// Schema name of [`GapJson`].
 pub const GAP_SCHEMA_NAME: &str = "exo.Gap";
+/// Schema name of [`LogJson`]: Foxglove's own log message, which its Log panel shows.
+pub const LOG_SCHEMA_NAME: &str = "foxglove.Log";
 
 /// An `f64` that survives JSON: finite values as numbers, NaN/±∞ as `"NaN"`, `"inf"`,
 /// `"-inf"` (`null` is read as NaN). In the log's messages a non-finite `Num` is left out
@@ -435,6 +437,120 @@ pub struct GapJson {
     pub silent_ms: Option<u64>,
 }
 
+/// The severity of a [`LogJson`], as `foxglove.LogLevel` numbers it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[allow(missing_docs)]
+pub enum LogLevel {
+    Unknown = 0,
+    Debug = 1,
+    Info = 2,
+    Warning = 3,
+    Error = 4,
+    Fatal = 5,
+}
+
+impl LogLevel {
+    /// Every level, in `foxglove.LogLevel`'s order.
+    pub const ALL: [LogLevel; 6] =
+        [LogLevel::Unknown, LogLevel::Debug, LogLevel::Info, LogLevel::Warning, LogLevel::Error, LogLevel::Fatal];
+}
+
+impl Serialize for LogLevel {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_u8(*self as u8)
+    }
+}
+
+impl<'de> Deserialize<'de> for LogLevel {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let raw = u8::deserialize(d)?;
+        LogLevel::ALL
+            .into_iter()
+            .find(|l| *l as u8 == raw)
+            .ok_or_else(|| de::Error::invalid_value(de::Unexpected::Unsigned(raw.into()), &"a log level 0..=5"))
+    }
+}
+
+/// `foxglove.LogLevel`'s schema: a `oneOf` of numeric constants (which Foxglove's loader takes).
+impl JsonSchema for LogLevel {
+    fn schema_name() -> String {
+        "LogLevel".to_owned()
+    }
+
+    fn is_referenceable() -> bool {
+        false
+    }
+
+    fn json_schema(_: &mut schemars::gen::SchemaGenerator) -> Schema {
+        let names = ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"];
+        let alternatives = LogLevel::ALL
+            .iter()
+            .zip(names)
+            .map(|(l, name)| {
+                let mut alt = SchemaObject { const_value: Some((*l as u8).into()), ..Default::default() };
+                alt.metadata().title = Some(name.to_owned());
+                alt.into()
+            })
+            .collect();
+        let mut level = SchemaObject::default();
+        level.metadata().title = Some("foxglove.LogLevel".to_owned());
+        level.subschemas().one_of = Some(alternatives);
+        level.into()
+    }
+}
+
+/// A `foxglove.Log` timestamp: seconds and nanoseconds since the Unix epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[allow(missing_docs)]
+pub struct LogTime {
+    pub sec: u32,
+    pub nsec: u32,
+}
+
+impl LogTime {
+    /// The time `unix_ns` ns after the Unix epoch.
+    pub fn from_unix_ns(unix_ns: u64) -> LogTime {
+        LogTime { sec: (unix_ns / 1_000_000_000) as u32, nsec: (unix_ns % 1_000_000_000) as u32 }
+    }
+}
+
+/// Foxglove's `foxglove.Log` message (its Log panel lists them, filtered by level).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct LogJson {
+    /// When it happened.
+    pub timestamp: LogTime,
+    /// How severe.
+    pub level: LogLevel,
+    /// The text.
+    pub message: String,
+    /// Who said it.
+    pub name: String,
+    /// Source file (empty: not from source).
+    pub file: String,
+    /// Source line (0: not from source).
+    pub line: u32,
+}
+
+impl LogJson {
+    /// The log line of a fault event (`fault_raised`: error, `fault_cleared`: info), stamped
+    /// `unix_ns`; `None` for any other event.
+    pub fn of_fault(e: &Event, unix_ns: u64) -> Option<LogJson> {
+        let level = match e.kind() {
+            Ok(EventKind::FaultRaised) => LogLevel::Error,
+            Ok(EventKind::FaultCleared) => LogLevel::Info,
+            _ => return None,
+        };
+        Some(LogJson {
+            timestamp: LogTime::from_unix_ns(unix_ns),
+            level,
+            message: event_line(e),
+            name: "exod".to_owned(),
+            file: String::new(),
+            line: 0,
+        })
+    }
+}
+
 /// The JSON schema of `T`, titled `title`: generated from the type, every subschema inline, no
 /// `null` for an `Option` (it is left out instead), so that Foxglove's loader takes it.
 fn schema_of<T: JsonSchema>(title: &str) -> Value {
@@ -461,6 +577,11 @@ pub fn event_schema() -> Value {
 /// The JSON schema of [`GapJson`].
 pub fn gap_schema() -> Value {
     schema_of::<GapJson>(GAP_SCHEMA_NAME)
+}
+
+/// The JSON schema of [`LogJson`] (`foxglove.Log`).
+pub fn log_schema() -> Value {
+    schema_of::<LogJson>(LOG_SCHEMA_NAME)
 }
 
 /// What Foxglove's JSON-Schema loader (`parseJsonSchema` of its open-source `mcap-support`)
@@ -598,6 +719,7 @@ mod tests {
             (state_schema(), STATE_SCHEMA_NAME, serde_json::to_value(StateJson::from(&s)).unwrap()),
             (event_schema(), EVENT_SCHEMA_NAME, serde_json::to_value(EventJson::from(&e)).unwrap()),
             (gap_schema(), GAP_SCHEMA_NAME, serde_json::to_value(gap).unwrap()),
+            (log_schema(), LOG_SCHEMA_NAME, serde_json::to_value(LogJson::of_fault(&e, 1).unwrap()).unwrap()),
         ];
         for (schema, name, value) in cases {
             assert_eq!(foxglove_schema_errors(&schema), Vec::<String>::new(), "{name}");
@@ -608,6 +730,28 @@ mod tests {
         }
         let joint = &state_schema()["properties"]["joints"]["items"]["properties"];
         assert_eq!(joint.as_object().unwrap().len(), 22, "every JointJson field: {joint}");
+    }
+
+    #[test]
+    fn a_fault_event_is_a_foxglove_log_line_and_other_events_are_not() {
+        let mut e = Event::new(EventKind::FaultRaised);
+        e.joint = 0;
+        e.code = exo_ipc_types::Fault::InteractionTorque.bit_index();
+        let log = LogJson::of_fault(&e, 1_700_000_000_250_000_000).unwrap();
+        assert_eq!(log.level, LogLevel::Error);
+        assert_eq!(log.timestamp, LogTime { sec: 1_700_000_000, nsec: 250_000_000 });
+        assert!(log.message.contains("fault_raised") && log.message.contains("interaction_torque"), "{log:?}");
+        let v = serde_json::to_value(&log).unwrap();
+        assert_eq!(v["level"], 4, "foxglove.LogLevel ERROR");
+        assert_eq!(serde_json::from_value::<LogJson>(v).unwrap(), log);
+        e.kind = EventKind::FaultCleared.to_raw();
+        assert_eq!(LogJson::of_fault(&e, 0).unwrap().level, LogLevel::Info);
+        e.kind = EventKind::ModeChanged.to_raw();
+        assert!(LogJson::of_fault(&e, 0).is_none());
+        let level = &log_schema()["properties"]["level"]["oneOf"];
+        let consts: Vec<_> = level.as_array().unwrap().iter().map(|a| a["const"].as_u64().unwrap()).collect();
+        assert_eq!(consts, [0, 1, 2, 3, 4, 5]);
+        assert_eq!(level[4]["title"], "ERROR");
     }
 
     #[test]
