@@ -234,6 +234,15 @@ fn json_bytes<T: serde::Serialize>(v: &T) -> Arc<[u8]> {
     serde_json::to_vec(v).unwrap_or_default().into()
 }
 
+/// The default port: Foxglove's own default for a WebSocket connection.
+pub const DEFAULT_PORT: u16 = 8765;
+
+/// What to listen on: `--listen ADDR:PORT` if given, else `--port PORT` (default
+/// [`DEFAULT_PORT`]) on 127.0.0.1, the loopback: the view has no authentication.
+pub fn listen_addr(listen: Option<SocketAddr>, port: Option<u16>) -> SocketAddr {
+    listen.unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], port.unwrap_or(DEFAULT_PORT))))
+}
+
 /// Binds `listen` and returns the listener and the address bound (the port chosen for port 0).
 pub fn bind(listen: SocketAddr) -> Result<(TcpListener, SocketAddr), BridgeError> {
     let listener = TcpListener::bind(listen).map_err(BridgeError::Listen)?;
@@ -319,6 +328,13 @@ pub fn run(cfg: &Config, listener: TcpListener, stop: &Arc<AtomicBool>) -> Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_is_the_loopback_at_8765() {
+        assert_eq!(listen_addr(None, None), "127.0.0.1:8765".parse().unwrap());
+        assert_eq!(listen_addr(None, Some(9000)), "127.0.0.1:9000".parse().unwrap());
+        assert_eq!(listen_addr(Some("0.0.0.0:1".parse().unwrap()), None), "0.0.0.0:1".parse().unwrap());
+    }
 
     #[test]
     fn at_100_hz_every_tenth_millisecond_sample_is_due_and_at_0_every_one() {

@@ -12,9 +12,6 @@ use exo_client_common::signals::termination_flag;
 use exo_foxglove::bridge::{self, Config};
 use exo_ipc_types::bus::Namespace;
 
-/// The default port, Foxglove's own default for a WebSocket connection.
-const DEFAULT_PORT: u16 = 8765;
-
 #[derive(Parser)]
 #[command(
     name = "exo-foxglove",
@@ -58,7 +55,7 @@ fn main() -> ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     quiet_iceoryx2_logs();
-    let listen = cli.listen.unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], cli.port.unwrap_or(DEFAULT_PORT))));
+    let listen = bridge::listen_addr(cli.listen, cli.port);
     let domain = match domain(cli.runtime_dir, cli.prefix) {
         Ok(d) => d,
         Err(e) => {

@@ -239,6 +239,12 @@ mod tests {
             assert_eq!(foxglove_schema_errors(&schema), Vec::<String>::new(), "{}", c.topic());
             assert_eq!(Channel::from_id(u64::from(c.id())), Some(*c));
         }
+        // The log's topics and schemas: the layout of docs/foxglove-layout.json reads both.
+        let by_topic = |t: &str| channels.iter().find(|c| c["topic"] == t).unwrap();
+        for (topic, schema) in [("exo/state", state_schema()), ("exo/events", event_schema())] {
+            assert_eq!(serde_json::from_str::<Value>(by_topic(topic)["schema"].as_str().unwrap()).unwrap(), schema);
+        }
+        assert_eq!(by_topic("exo/faults")["schemaName"], "foxglove.Log");
         assert_eq!(Channel::from_id(0), None);
     }
 

@@ -207,13 +207,17 @@ fn listening_addr(foxglove: &Running) -> SocketAddr {
 
 /// A Foxglove client: connects offering the subprotocol, checks that the server selected it.
 fn connect(addr: SocketAddr) -> Ws {
+    try_connect(addr).expect("the handshake")
+}
+
+fn try_connect(addr: SocketAddr) -> Result<Ws, String> {
     let mut request = format!("ws://{addr}").into_client_request().unwrap();
     request.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
     let stream = TcpStream::connect(addr).unwrap();
     stream.set_read_timeout(Some(GENEROUS)).unwrap();
-    let (ws, response) = tungstenite::client(request, MaybeTlsStream::Plain(stream)).expect("the handshake");
+    let (ws, response) = tungstenite::client(request, MaybeTlsStream::Plain(stream)).map_err(|e| e.to_string())?;
     assert_eq!(response.headers()["Sec-WebSocket-Protocol"], "foxglove.websocket.v1");
-    ws
+    Ok(ws)
 }
 
 fn next(ws: &mut Ws) -> Message {
@@ -221,7 +225,9 @@ fn next(ws: &mut Ws) -> Message {
 }
 
 fn next_json(ws: &mut Ws) -> Value {
+    let deadline = Instant::now() + GENEROUS;
     loop {
+        assert!(Instant::now() < deadline, "no text message");
         match next(ws) {
             Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
             Message::Binary(_) => continue,
@@ -301,7 +307,9 @@ fn full_rate_state_is_contiguous_for_a_second_and_a_fault_reaches_events_and_the
     let reply = sender.send_and_wait(Command::new(CommandKind::Stop), GENEROUS).expect("exod answers");
     assert!(reply.is_accepted(), "{reply:?}");
     let (mut event, mut log) = (None, None);
+    let deadline = Instant::now() + GENEROUS;
     while event.is_none() || log.is_none() {
+        assert!(Instant::now() < deadline, "no fault_raised on exo/events ({event:?}) or exo/faults ({log:?})");
         let m = next(&mut ws);
         match message_data(&m) {
             Some((11, _, v)) => {
@@ -356,7 +364,9 @@ fn state_is_decimated_to_max_rate_hz_for_each_client() {
 
 /// Waits for a status message, skipping data.
 fn status(ws: &mut Ws) -> Value {
+    let deadline = Instant::now() + GENEROUS;
     loop {
+        assert!(Instant::now() < deadline, "no status message");
         let v = next_json(ws);
         if v["op"] == "status" {
             return v;
@@ -412,7 +422,9 @@ fn bad_and_hostile_client_messages_get_an_error_status_and_never_a_crash() {
     // be parsed).
     ws.send(Message::text("x".repeat(200 * 1024))).unwrap();
     assert_error(&mut ws, "message too big");
+    let deadline = Instant::now() + GENEROUS;
     let close = loop {
+        assert!(Instant::now() < deadline, "no close frame");
         match ws.read() {
             Ok(Message::Close(c)) => break c,
             Ok(_) => continue,
@@ -436,8 +448,22 @@ fn bad_and_hostile_client_messages_get_an_error_status_and_never_a_crash() {
     drop(raw);
     drop(TcpStream::connect(rig.addr).unwrap());
 
-    // The server is alive and serves a new client.
-    let mut again = connect(rig.addr);
+    // At most MAX_CLIENTS connections at once (16), handshaking ones included: one more is
+    // closed at once, and a place that frees up is taken again.
+    let held: Vec<TcpStream> = (0..16).map(|_| TcpStream::connect(rig.addr).unwrap()).collect();
+    assert!(try_connect(rig.addr).is_err(), "a 17th connection is refused");
+    rig.foxglove.stderr.wait_for(|l| l.contains("refused: too many clients")).expect("the refusal is logged");
+    drop(held);
+
+    // The server is alive and serves a new client once the places are free.
+    let deadline = Instant::now() + GENEROUS;
+    let mut again = loop {
+        match try_connect(rig.addr) {
+            Ok(ws) => break ws,
+            Err(e) => assert!(Instant::now() < deadline, "never served again: {e}"),
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
     let ids = greeting(&mut again);
     send(&mut again, json!({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": ids["exo/state"]}]}));
     while message_data(&next(&mut again)).is_none() {}
