@@ -338,6 +338,8 @@ fn full_rate_state_is_contiguous_for_a_second_and_a_fault_reaches_events_and_the
 #[test]
 fn state_is_decimated_to_max_rate_hz_for_each_client() {
     let rig = start("fg-decimated", &[]); // the default, 100 Hz
+    let line = rig.foxglove.stdout.as_ref().unwrap().find(|l| l.contains("listening on")).unwrap();
+    assert!(line.ends_with("/state at most 100 Hz per client)"), "{line}");
     let mut clients: Vec<Ws> = (0..2).map(|_| connect(rig.addr)).collect();
     for ws in &mut clients {
         let ids = greeting(ws);
