@@ -17,10 +17,12 @@ use std::time::Duration;
 use exo_client_common::clock::{monotonic_ns, realtime_ns};
 use exo_client_common::connect::{retry, Bus};
 use exo_client_common::json::{EventJson, LogJson, StateJson};
-use exo_client_common::session::SessionGate;
-use exo_ipc_types::bus::qos;
+use exo_client_common::session::{Admission, SessionGate};
+use exo_ipc_types::bus::{qos, Ipc};
 use exo_ipc_types::domain::{Domain, DomainError};
 use exo_ipc_types::{Event, StateSample};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::ZeroCopySend;
 
 use crate::connection::{self, Connection, Outgoing, Shared, CLIENT_QUEUE};
 use crate::protocol::{self, Channel};
@@ -182,6 +184,11 @@ struct Fanout {
 }
 
 impl Fanout {
+    /// Whether a message of `session` comes from the exod holding the prefix lock.
+    fn admits(&mut self, session: u64) -> bool {
+        self.gate.admit(session) != Admission::Foreign
+    }
+
     fn wants(&self, channel: Channel) -> bool {
         self.clients.iter().any(|c| c.shared.subscribed(channel))
     }
@@ -230,6 +237,20 @@ impl Fanout {
     }
 }
 
+/// Hands every sample `subscriber` holds now to `f`.
+fn drain<T: std::fmt::Debug + ZeroCopySend>(subscriber: &Subscriber<Ipc, T, ()>, what: &str, mut f: impl FnMut(&T)) {
+    loop {
+        match subscriber.receive() {
+            Ok(Some(sample)) => f(&sample),
+            Ok(None) => break,
+            Err(e) => {
+                tracing::warn!(error = ?e, "receiving {what}");
+                break;
+            }
+        }
+    }
+}
+
 fn json_bytes<T: serde::Serialize>(v: &T) -> Arc<[u8]> {
     serde_json::to_vec(v).unwrap_or_default().into()
 }
@@ -261,8 +282,11 @@ pub fn run(cfg: &Config, listener: TcpListener, stop: &Arc<AtomicBool>) -> Resul
     let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
         return Ok(());
     };
-    // Drained every millisecond: 256 samples is a stall of a quarter second before one is lost.
-    let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || bus.state_subscriber(256)) else {
+    // Drained every millisecond; the logger's buffer (~4 s at 1 kHz): a stall of this thread
+    // loses nothing that short.
+    let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || {
+        bus.state_subscriber(qos::STATE_SUBSCRIBER_MAX_BUFFER)
+    }) else {
         return Ok(());
     };
     let Some(events) = retry(WHO, "open events subscriber", retry_every, &give_up, || {
@@ -288,34 +312,16 @@ pub fn run(cfg: &Config, listener: TcpListener, stop: &Arc<AtomicBool>) -> Resul
         while let Ok((shared, queue)) = registered.try_recv() {
             f.clients.push(Client { shared, queue, state_due_ns: 0, stalled: false });
         }
-        loop {
-            match states.receive() {
-                Ok(Some(sample)) => {
-                    if f.gate.admit(sample.session) != exo_client_common::session::Admission::Foreign {
-                        f.state(&sample);
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "receiving state");
-                    break;
-                }
+        drain(&states, "state", |sample| {
+            if f.admits(sample.session) {
+                f.state(sample);
             }
-        }
-        loop {
-            match events.receive() {
-                Ok(Some(event)) => {
-                    if f.gate.admit(event.session) != exo_client_common::session::Admission::Foreign {
-                        f.event(&event);
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "receiving events");
-                    break;
-                }
+        });
+        drain(&events, "events", |event| {
+            if f.admits(event.session) {
+                f.event(event);
             }
-        }
+        });
         f.clients.retain(|c| !c.shared.is_closed());
         std::thread::sleep(Duration::from_millis(1));
     }
