@@ -95,19 +95,8 @@ pub fn client(a: &ClientArgs) -> Result<()> {
     Ok(())
 }
 
-fn exod_run(c: &Common, a: &Args, label: &str, churn: bool) -> Result<(ExodStats, Vec<String>)> {
-    let dir = c.scratch("churn")?;
-    let domain = bench_domain(&format!("churn-{label}"));
-    let cfg = dir.join(format!("{label}.toml"));
-    write_config(&c.base_config, &ConfigEdit::in_domain(&domain), &cfg)?;
-    let run = ExodRun {
-        bin: c.exod.clone(),
-        config: cfg,
-        duration_s: a.seconds,
-        stats: dir.join(format!("{label}.stats.json")),
-        log: dir.join(format!("{label}.exod.log")),
-        no_rt: !have_rt(),
-    };
+fn exod_run(c: &Common, a: &Args, label: &str, churn: bool) -> Result<Served> {
+    let (run, domain, dir) = alternation_run(c, "churn", label, a.seconds)?;
     let exod = run.spawn()?;
     let mut clients = Vec::new();
     if churn {
@@ -146,21 +135,60 @@ fn exod_run(c: &Common, a: &Args, label: &str, churn: bool) -> Result<(ExodStats
     Ok((stats?, reports))
 }
 
-/// Run the comparison and write `<out>/churn.json`.
-pub fn run(c: &Common, a: &Args) -> Result<()> {
-    let goal = Some("<= 1.05");
-    let mut env = Environment::capture(None);
-    let mut out = HarnessOutput::new("churn", &env);
-    let mut runs = Vec::new();
-    let mut errors = Vec::new();
-    let (mut off, mut on) = (Vec::new(), Vec::new());
-    for r in 0..a.rounds.max(1) {
-        for churn in [false, true] {
-            let label = format!("{}{}", if churn { "on" } else { "off" }, r + 1);
-            match exod_run(c, a, &label, churn) {
+/// What one exod run of an alternation gives: its statistics and the lines its clients printed.
+pub type Served = (ExodStats, Vec<String>);
+
+/// The runs of an alternation and their p99.9 wake-up latencies, ns.
+pub struct Alternation {
+    /// The quiet runs' p99.9.
+    pub off: Vec<f64>,
+    /// The runs with the clients.
+    pub on: Vec<f64>,
+    /// Every run: label, whether served, statistics, the clients' lines.
+    pub runs: Vec<serde_json::Value>,
+    /// The runs that failed.
+    pub errors: Vec<String>,
+}
+
+impl Alternation {
+    /// The geometric mean of the runs with clients' p99.9 over the quiet runs', against `goal`
+    /// (null with the failures if there is no complete pair).
+    pub fn ratio_metric(&self, goal: Option<&str>) -> Metric {
+        let r = ratio(geomean(&self.on), geomean(&self.off)).map(round3);
+        let why = if self.errors.is_empty() { "no complete pair of runs".to_owned() } else { self.errors.join("; ") };
+        Metric::maybe(r, "ratio", goal, &why)
+    }
+}
+
+/// One exod run of harness `harness` in a domain of its own (keep the domain while it runs),
+/// its files in `<out>/<harness>/<label>.*`: the run, the domain, that directory.
+pub fn alternation_run(c: &Common, harness: &str, label: &str, seconds: f64) -> Result<(ExodRun, Domain, PathBuf)> {
+    let dir = c.scratch(harness)?;
+    let domain = bench_domain(&format!("{harness}-{label}"));
+    let cfg = dir.join(format!("{label}.toml"));
+    write_config(&c.base_config, &ConfigEdit::in_domain(&domain), &cfg)?;
+    let run = ExodRun {
+        bin: c.exod.clone(),
+        config: cfg,
+        duration_s: seconds,
+        stats: dir.join(format!("{label}.stats.json")),
+        log: dir.join(format!("{label}.exod.log")),
+        no_rt: !have_rt(),
+    };
+    Ok((run, domain, dir))
+}
+
+/// `rounds` pairs of exod runs, quiet then with clients (`run_one(label, with_clients)`), so
+/// that a drift of the machine's load does not land on one side; each printed as `{name}: ...`.
+pub fn alternate(name: &str, rounds: usize, mut run_one: impl FnMut(&str, bool) -> Result<Served>) -> Alternation {
+    let mut alt = Alternation { off: Vec::new(), on: Vec::new(), runs: Vec::new(), errors: Vec::new() };
+    for r in 0..rounds.max(1) {
+        for on in [false, true] {
+            let label = format!("{}{}", if on { "on" } else { "off" }, r + 1);
+            match run_one(&label, on) {
                 Ok((s, clients)) => {
                     println!(
-                        "churn: {label:<5} wake p50/p99/p99.9/max {}/{}/{}/{} ns, overruns {}, allocations {}, minor faults {}",
+                        "{name}: {label:<5} wake p50/p99/p99.9/max {}/{}/{}/{} ns, overruns {}, allocations {}, minor faults {}",
                         s.wake_latency_ns.p50,
                         s.wake_latency_ns.p99,
                         s.wake_latency_ns.p999,
@@ -170,18 +198,28 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
                         s.minor_faults_in_loop
                     );
                     for line in &clients {
-                        println!("churn:         {line}");
+                        println!("{name}:         {line}");
                     }
-                    (if churn { &mut on } else { &mut off }).push(s.wake_latency_ns.p999 as f64);
-                    runs.push(json!({ "label": label, "churn": churn, "stats": s, "clients": clients }));
+                    (if on { &mut alt.on } else { &mut alt.off }).push(s.wake_latency_ns.p999 as f64);
+                    alt.runs.push(json!({ "label": label, "clients_on": on, "stats": s, "clients": clients }));
                 }
                 Err(e) => {
-                    println!("churn: {label}: failed: {e:#}");
-                    errors.push(format!("{label}: {e:#}"));
+                    println!("{name}: {label}: failed: {e:#}");
+                    alt.errors.push(format!("{label}: {e:#}"));
                 }
             }
         }
     }
+    alt
+}
+
+/// Run the comparison and write `<out>/churn.json`.
+pub fn run(c: &Common, a: &Args) -> Result<()> {
+    let goal = Some("<= 1.05");
+    let mut env = Environment::capture(None);
+    let mut out = HarnessOutput::new("churn", &env);
+    let Alternation { off, on, runs, errors } =
+        alternate("churn", a.rounds, |label, churn| exod_run(c, a, label, churn));
     env.finish();
     out.env = serde_json::to_value(&env)?;
     let r = ratio(geomean(&on), geomean(&off)).map(round3);

@@ -2,6 +2,7 @@
 
 pub mod can;
 pub mod churn;
+pub mod foxglove;
 pub mod ipc;
 pub mod logger;
 pub mod report;

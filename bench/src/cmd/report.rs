@@ -20,8 +20,19 @@ pub struct Args {
     pub publish: bool,
 }
 
-const HARNESSES: &[&str] =
-    &["wake", "wake-calibration", "step", "ipc", "churn", "can", "scale", "simulate", "logger", "logger-fsync"];
+const HARNESSES: &[&str] = &[
+    "wake",
+    "wake-calibration",
+    "step",
+    "ipc",
+    "churn",
+    "foxglove",
+    "can",
+    "scale",
+    "simulate",
+    "logger",
+    "logger-fsync",
+];
 
 /// Merge, write and print.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
