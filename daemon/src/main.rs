@@ -61,8 +61,24 @@ static ALLOCATOR: exo_daemon::rt::alloc_count::CountingAllocator = exo_daemon::r
 #[derive(Parser)]
 #[command(name = "exod", version, about = "exo: real-time SOSMCC control of a series-elastic knee exoskeleton")]
 struct Cli {
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info). Under systemd the lines go to the
+    /// journal with their priority.
+    #[arg(long, global = true, value_name = "FILTER")]
+    log_level: Option<String>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// When `exod run` prints its 1 Hz status line.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum StatusLine {
+    /// On a terminal, not under systemd (stderr is the journal).
+    Auto,
+    /// Always.
+    Always,
+    /// Never.
+    Never,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -111,6 +127,9 @@ enum Command {
         /// Development only: run without SCHED_FIFO and mlockall (no real-time guarantees).
         #[arg(long)]
         no_rt: bool,
+        /// The 1 Hz status line on stdout (q, q_r, RMS error, wake latency, mode, faults).
+        #[arg(long, value_enum, default_value = "auto")]
+        status_line: StatusLine,
     },
     /// The paper's experiments and the ones that test its claims, offline on the simulated knee
     /// (virtual clock): summary.json (runs and claims), report.md, a CSV and an SVG per run.
@@ -213,36 +232,53 @@ fn main() -> ExitCode {
     // SAFETY: setting a signal disposition to the default before any thread exists.
     let _ =
         unsafe { nix::sys::signal::signal(nix::sys::signal::Signal::SIGPIPE, nix::sys::signal::SigHandler::SigDfl) };
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    let sink = match exo_log::init("exod", cli.log_level.as_deref()) {
+        Ok(sink) => sink,
+        Err(e) => {
+            exo_log::fatal("exod", exo_log::current_sink(), &e.to_string());
+            return ExitCode::from(EX_USAGE);
+        }
+    };
+    match run(cli, sink) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            if std::env::var("RUST_LIB_BACKTRACE").as_deref() == Ok("1") {
-                eprintln!("exod: {e:?}");
+            let text = if std::env::var("RUST_LIB_BACKTRACE").as_deref() == Ok("1") {
+                format!("{e:?}")
             } else {
-                eprintln!("exod: {e:#}");
-            }
+                format!("{e:#}")
+            };
+            exo_log::fatal("exod", sink, &text);
             ExitCode::from(exit_status(&e))
         }
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
     match cli.command {
-        Command::Run { config, duration, stats_json, no_rt } => {
+        Command::Run { config, duration, stats_json, no_rt, status_line } => {
             if let Some(d) = duration {
                 if !(d.is_finite() && d > 0.0) {
                     return Err(Usage(format!("--duration must be a positive number of seconds, got {d}")).into());
                 }
             }
-            let config = load_config(&config)?;
+            let config_path = config;
+            let config = load_config(&config_path)?;
+            let status_line = match status_line {
+                StatusLine::Auto => sink == exo_log::Sink::Terminal,
+                StatusLine::Always => true,
+                StatusLine::Never => false,
+            };
             let stats = exo_daemon::run::run(exo_daemon::run::RunOptions {
                 config,
+                config_path,
+                status_line,
                 duration,
                 stats_json: stats_json.clone(),
                 no_rt,
             })?;
-            println!(
-                "exod: {} cycles, {} overruns, wake latency p99.9 {} µs max {} µs, allocations in loop {}, minor faults in loop {}",
+            tracing::info!(
+                "{} cycles, {} overruns, wake latency p99.9 {} µs max {} µs, allocations in loop {}, minor faults in loop {}",
                 stats.cycles,
                 stats.overruns,
                 stats.wake_latency_ns.p999 / 1000,

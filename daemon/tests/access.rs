@@ -916,7 +916,7 @@ fn a_developers_exod_runs_in_its_xdg_runtime_dir_or_says_why_not() {
     std::os::unix::fs::chown(&home, Some(ids.reader), Some(ids.users)).unwrap();
     let out = developers_exod(&ids, &cfg).env("XDG_RUNTIME_DIR", &xdg).env("HOME", &home).output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
-    assert!(text(&out.stdout).contains(&format!("in {}", xdg.join("exo").display())), "{}", text(&out.stdout));
+    assert!(text(&out.stderr).contains(&format!("in {}", xdg.join("exo").display())), "{}", text(&out.stderr));
 
     let out = developers_exod(&ids, &cfg).env_remove("XDG_RUNTIME_DIR").env("HOME", &home).output().unwrap();
     let err = text(&out.stderr);
@@ -952,7 +952,7 @@ fn a_root_exod_creates_the_system_runtime_dir() {
         .unwrap();
     let (stdout, stderr) = (text(&out.stdout), text(&out.stderr));
     assert!(out.status.success(), "{stderr}");
-    assert!(stdout.contains("in /run/exo"), "{stdout}");
+    assert!(stderr.contains("in /run/exo"), "{stderr}");
     assert!(
         stdout.contains("/run/exo 750 0 directory") && stdout.contains("/run/exo/iceoryx2 700 0 directory"),
         "{stdout}"

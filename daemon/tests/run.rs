@@ -299,7 +299,7 @@ fn restart_after_sigkill_cleans_up_and_starts_torque_off() {
     // Who removed the dead node's files (this exod, or iceoryx2 inside the test's own service
     // calls) depends on timing; that the restarted exod could open its services at all is the
     // point.
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = String::from_utf8_lossy(&out.stderr);
     eprintln!("cleanup reported by exod: {}", text.contains("dead iceoryx2 node"));
 }
 

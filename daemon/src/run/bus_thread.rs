@@ -3,10 +3,12 @@
 //! the [`CommandPort`] (the sender's role, the [`CommandDesk`], the supervisor gate) and answers
 //! them, watches the supervisor's heartbeat ([`SupervisorWatch`]: the status each sample
 //! carries, the gate on motion, the stop when it is lost), turns the logger's status into
-//! events and prints the status line. Ordinary scheduling: it may allocate, never waits for a
+//! events, logs every event the control thread posts ([`super::journal`]) and prints the status
+//! line. Ordinary scheduling: it may allocate, never waits for a
 //! client, and the control thread never waits for it.
 
 use super::command_port::CommandPort;
+use super::journal;
 use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
 use crate::auth::Roles;
@@ -31,16 +33,26 @@ fn minor_faults_of(tid: i32) -> Option<u64> {
     stat.rsplit_once(')')?.1.split_whitespace().nth(7)?.parse().ok()
 }
 
-/// Per-second status line, accumulated from the samples the bus thread publishes.
-#[derive(Default)]
-struct Status {
+/// Per-second status line on stdout, accumulated from the samples the bus thread publishes: a
+/// display for a terminal (`exod run --status-line`), not a log.
+pub(super) struct Status {
+    /// Whether to print it at all.
+    enabled: bool,
+    no_rt: bool,
     squared_error: f64,
     n: u64,
     last_print: Option<Instant>,
 }
 
 impl Status {
-    fn take(&mut self, s: &StateSample, no_rt: bool, start: Instant) {
+    pub(super) fn new(enabled: bool, no_rt: bool) -> Self {
+        Status { enabled, no_rt, squared_error: 0.0, n: 0, last_print: None }
+    }
+
+    fn take(&mut self, s: &StateSample, start: Instant) {
+        if !self.enabled {
+            return;
+        }
         if let Some(j) = s.joints().first() {
             if j.is_trajectory_active() {
                 self.squared_error += j.e1 * j.e1;
@@ -58,7 +70,7 @@ impl Status {
         let faults: Vec<&str> = (0..64).filter(|b| s.fault_bits & (1 << b) != 0).map(fault::name).collect();
         println!(
             "{}t={:7.1}s  q={:7.3}°  q_r={:7.3}°  rms(1s)={:.4}°  wake max={:.0}µs p99.9={:.0}µs  overruns={}  mode={}  faults={}",
-            if no_rt { "[NO-RT] " } else { "" },
+            if self.no_rt { "[NO-RT] " } else { "" },
             start.elapsed().as_secs_f64(),
             j.q.to_degrees(),
             j.q_r[0].to_degrees(),
@@ -84,7 +96,7 @@ pub(super) fn bus_thread(
     identity: Identity,
     mut watch: SupervisorWatch,
     mut desk: CommandDesk,
-    no_rt: bool,
+    mut status: Status,
     shared: &Shared,
     mut states: Consumer<StateSample>,
     mut events: Consumer<Event>,
@@ -118,8 +130,8 @@ pub(super) fn bus_thread(
     let mut started = Event::new(ipc::EventKind::DaemonStarted);
     started.code = ipc::PROTOCOL_VERSION;
     stamp(&mut started);
+    journal::log_event(&started);
     let _ = events_pub.send_copy(started);
-    let mut status = Status::default();
     let start = Instant::now();
     let mut faults_seen = 0u64;
     let mut last_fault_read = Instant::now();
@@ -147,12 +159,12 @@ pub(super) fn bus_thread(
                 let driving = matches!(s.mode(), Ok(DaemonMode::Enabled | DaemonMode::Stopping) | Err(_))
                     || s.joints().iter().any(|j| j.torque_command != 0.0);
                 if watch.loss_due(driving, now) {
-                    eprintln!(
-                        "exod: the supervisor is not fresh while the drive is driven ({}, newest heartbeat {:.0} ms old): \
-                         stopping (fault {})",
-                        watch.status(now).name(),
-                        watch.age_ns(now) as f64 / 1e6,
-                        fault::name(fault::SUPERVISOR_LOST)
+                    let (supervisor, age_ms) = (watch.status(now).name(), watch.age_ns(now) as f64 / 1e6);
+                    tracing::warn!(
+                        supervisor,
+                        age_ms = age_ms.round(),
+                        fault = fault::name(fault::SUPERVISOR_LOST),
+                        "the supervisor is not fresh while the drive is driven: stopping"
                     );
                     let origin = origin_bytes("exod-bus");
                     let lost = RtRequest { id: 0, command: RtCommand::SupervisorLost, origin, sender: Sender::EXOD };
@@ -177,7 +189,7 @@ pub(super) fn bus_thread(
                     stamp_state(&mut copy);
                     port.publish_state(&copy);
                 }
-                status.take(s, no_rt, start);
+                status.take(s, start);
             }
             chunk.commit_all();
         }
@@ -185,12 +197,14 @@ pub(super) fn bus_thread(
             busy = true;
             numbers.control(&mut e);
             stamp(&mut e);
+            journal::log_event(&e);
             let _ = events_pub.send_copy(e);
             port.publish_event(&e);
         }
         if let Some(mut e) = logger.poll(os::now_ns(), |l| port.publish_logger_status(l)) {
             numbers.own(&mut e);
             stamp(&mut e);
+            journal::log_event(&e);
             let _ = events_pub.send_copy(e);
             port.publish_event(&e);
         }

@@ -7,6 +7,10 @@
 //! connection whose command waits for the control thread is not read until its reply is out
 //! ([`Server::hold`]), so a later command answered at once cannot overtake it.
 //!
+//! Every verdict is logged with the sender (uid, pid, the role it held, the origin label), the
+//! command and the reason: a refusal as a warning, an acceptance as info (watch requests at
+//! debug: every `exoctl status` sends one).
+//!
 //! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
 //! number of packets per connection, and a client whose queue is full loses packets
 //! (`exo_ipc_types::control::Server`).
@@ -27,6 +31,30 @@ struct Pending {
     conn: ConnId,
     client_id: u64,
     commit: Option<Commit>,
+    who: Who,
+}
+
+/// A command and its sender, as the log names them.
+struct Who {
+    command: &'static str,
+    uid: u32,
+    pid: u32,
+    role: &'static str,
+    origin: String,
+    joint: u8,
+}
+
+impl Who {
+    fn refused(&self, reason: ReasonCode, text: &str) {
+        let Who { command, uid, pid, role, ref origin, joint } = *self;
+        let reason = reason.name();
+        tracing::warn!(command, uid, pid, role, origin, joint, reason, text, "command refused");
+    }
+
+    fn accepted(&self, text: &str) {
+        let Who { command, uid, pid, role, ref origin, joint } = *self;
+        tracing::info!(command, uid, pid, role, origin, joint, text, "command accepted");
+    }
 }
 
 /// The command socket with its authorization and the commands in flight.
@@ -57,18 +85,31 @@ impl CommandPort {
         let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
         let logger = (*logger).filter(|(_, at)| at.elapsed() < fresh).map(|(l, _)| l);
         server.poll(|server, conn, cmd| {
-            let reject = |server: &mut Server, reason, text: &str| {
+            let Some(peer) = server.peer(conn).cloned() else { return };
+            let mut who = Who {
+                command: "unknown",
+                uid: peer.uid,
+                pid: peer.pid,
+                role: "none",
+                origin: cmd.origin_lossy().into_owned(),
+                joint: cmd.joint,
+            };
+            let reject = |server: &mut Server, who: &Who, reason, text: &str| {
+                who.refused(reason, text);
                 server.reply(conn, &CommandReply::reject(cmd.request_id, reason, text));
             };
-            let Some(peer) = server.peer(conn).cloned() else { return };
             let Ok(kind) = cmd.kind() else {
-                return reject(server, ReasonCode::UnknownCommand, &format!("unknown command kind {}", cmd.kind));
+                let text = format!("unknown command kind {}", cmd.kind);
+                return reject(server, &who, ReasonCode::UnknownCommand, &text);
             };
+            who.command = kind.name();
             let role = match roles.authorize(&peer, kind) {
                 Ok(role) => role,
-                Err(text) => return reject(server, ReasonCode::NotAuthorized, &text),
+                Err(text) => return reject(server, &who, ReasonCode::NotAuthorized, &text),
             };
+            who.role = role.name();
             if kind == CommandKind::Watch {
+                tracing::debug!(uid = peer.uid, pid = peer.pid, role = who.role, "watching");
                 server.watch(conn);
                 server.reply(conn, &CommandReply::accept(cmd.request_id));
                 if let Some(l) = &logger {
@@ -85,7 +126,7 @@ impl CommandPort {
                 refused => refused,
             };
             match decision {
-                Decision::Reject(reason, text) => reject(server, reason, &text),
+                Decision::Reject(reason, text) => reject(server, &who, reason, &text),
                 Decision::Forward(command, commit) => {
                     // The supervisor's stop, recognised by its role: a latched protective stop.
                     let command = match command {
@@ -96,12 +137,12 @@ impl CommandPort {
                     *next_id += 1;
                     let sender = Sender { uid: peer.uid, role };
                     if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
-                        reject(server, ReasonCode::Busy, "command queue full");
+                        reject(server, &who, ReasonCode::Busy, "command queue full");
                     } else {
                         // Its reply comes later: the connection's next command, which may be
                         // answered at once, must not overtake it.
                         server.hold(conn);
-                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit });
+                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who });
                     }
                 }
             }
@@ -117,8 +158,10 @@ impl CommandPort {
             }
             let mut ok = CommandReply::accept(p.client_id);
             ok.set_reason_text(r.text);
+            p.who.accepted(r.text);
             ok
         } else {
+            p.who.refused(r.reason, r.text);
             CommandReply::reject(p.client_id, r.reason, r.text)
         };
         self.server.reply(p.conn, &reply);
@@ -144,6 +187,7 @@ impl CommandPort {
     /// exod is going: whatever is still pending will never be answered by the control thread.
     pub(super) fn shut_down(&mut self) {
         for (_, p) in self.pending.drain() {
+            p.who.refused(ReasonCode::WrongMode, "exod is shutting down");
             self.server
                 .reply(p.conn, &CommandReply::reject(p.client_id, ReasonCode::WrongMode, "exod is shutting down"));
         }

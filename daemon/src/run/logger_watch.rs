@@ -54,15 +54,8 @@ fn transition(degraded: &mut bool, s: &LoggerStatus, now_ns: u64) -> Option<Even
     e.old_value = s.samples_dropped as f64;
     if *degraded {
         e.reason = s.reason;
-        println!(
-            "exod: exo-logger is DEGRADED, the log drops what it receives: {} ({} samples dropped so far, {:.1} MiB free)",
-            s.reason_lossy(),
-            s.samples_dropped,
-            s.bytes_free as f64 / 1048576.0
-        );
     } else {
         e.set_reason("recording again");
-        println!("exod: exo-logger records again ({} samples dropped in all)", s.samples_dropped);
     }
     Some(e)
 }

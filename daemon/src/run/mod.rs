@@ -22,6 +22,7 @@
 mod bus_thread;
 mod command_port;
 mod control_thread;
+mod journal;
 mod logger_watch;
 pub mod marker;
 mod rig;
@@ -49,6 +50,10 @@ use std::time::{Duration, Instant};
 pub struct RunOptions {
     /// The configuration.
     pub config: Config,
+    /// Where it was read from (`None`: the built-in one), for the log.
+    pub config_path: Option<PathBuf>,
+    /// Print the 1 Hz status line on stdout (a display for a terminal).
+    pub status_line: bool,
     /// Stop (controlled) after this many seconds.
     pub duration: Option<f64>,
     /// Write the loop's statistics here at exit.
@@ -186,6 +191,10 @@ fn take_locks(cfg: &Config, domain: &Domain, holder: &Holder) -> Result<Vec<Lock
 /// Run the daemon until a signal, `--duration`, or a fatal error.
 pub fn run(opts: RunOptions) -> Result<RunStats> {
     let cfg = &opts.config;
+    match &opts.config_path {
+        Some(path) => tracing::info!(path = %path.display(), "configuration"),
+        None => tracing::info!(path = "built-in (= config/exod.toml)", "configuration"),
+    }
     let lc = cfg.control_loop;
     let placement = os::Placement::new(lc.cpu, lc.housekeeping_cpus.as_ref().map(|h| h.as_slice()), os::online_cpus())
         .map_err(anyhow::Error::msg)?;
@@ -198,7 +207,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         }
         os::lock_memory().map_err(anyhow::Error::msg)?;
     } else {
-        eprintln!("exod: --no-rt: ordinary scheduling, no memory locking; timing figures are not real-time");
+        tracing::warn!("--no-rt: ordinary scheduling, no memory locking; timing figures are not real-time");
     }
     install_signal_handlers()?;
     bus::init_logging();
@@ -211,8 +220,8 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     let state_dir = marker::state_dir(&cfg.paths, |k| std::env::var(k).ok())?;
     let (run_marker, previous) = marker::RunMarker::start(&state_dir, &cfg.ipc.prefix)?;
     if let Some(previous) = &previous {
-        eprintln!(
-            "exod: the previous exod on prefix {:?} did not end cleanly ({previous}; a crash, the watchdog or \
+        tracing::warn!(
+            "the previous exod on prefix {:?} did not end cleanly ({previous}; a crash, the watchdog or \
              SIGKILL): starting with fault \"{}\" latched, reset-fault before enable",
             cfg.ipc.prefix,
             fault::name(fault::UNCLEAN_RESTART)
@@ -220,19 +229,19 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     }
     let (roles, warnings) = Roles::resolve(&cfg.roles, domain::effective_uid(), group_id);
     for w in warnings {
-        eprintln!("exod: {w}");
+        tracing::warn!("{w}");
     }
     let cleaned = bus::cleanup_dead_nodes(&domain)?;
     if cleaned.cleaned > 0 {
-        println!(
-            "exod: removed the resources of {} dead iceoryx2 node(s) (a previous exod was killed?)",
+        tracing::info!(
+            "removed the resources of {} dead iceoryx2 node(s) (a previous exod was killed?)",
             cleaned.cleaned
         );
     }
 
     bus::check_space(&domain, bus::REQUIRED_FREE_BYTES)?;
-    println!(
-        "exod: prefix {:?} in {} (session {session:016x}; commands on {})",
+    tracing::info!(
+        "prefix {:?} in {} (session {session:016x}; commands on {})",
         domain.ns().prefix(),
         domain.runtime_dir().display(),
         domain.socket_path().display()
@@ -263,10 +272,10 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     shared.supervision_holds.store(true, Ordering::Release);
     let bus = {
         let shared = shared.clone();
-        let no_rt = opts.no_rt;
+        let status = bus_thread::Status::new(opts.status_line, opts.no_rt);
         std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
             let identity = bus_thread::Identity { domain, session, roles };
-            bus_thread::bus_thread(identity, watch, desk, no_rt, &shared, state_rx, event_rx, req_tx, reply_rx)
+            bus_thread::bus_thread(identity, watch, desk, status, &shared, state_rx, event_rx, req_tx, reply_rx)
         })?
     };
     while !shared.bus_ready.load(Ordering::Acquire) {
@@ -332,7 +341,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         if !bus_ended && bus.is_finished() {
             // Nobody serves commands or watches the supervisor any more: stop the drives.
             bus_ended = true;
-            eprintln!("exod: the IPC thread ended: stopping the drives");
+            tracing::error!("the IPC thread ended: stopping the drives");
             shared.stop.store(true, Ordering::Relaxed);
         }
         if let Some(interval) = watchdog {
@@ -358,15 +367,15 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
     let sd = stats.shutdown;
     if sd.all_confirmed() {
-        println!(
-            "exod: {} of {} drive(s) confirmed disabled after {:.1} ms",
+        tracing::info!(
+            "{} of {} drive(s) confirmed disabled after {:.1} ms",
             sd.confirmed,
             sd.drives,
             sd.wait_ns as f64 / 1e6
         );
     } else {
-        eprintln!(
-            "exod: WARNING: only {} of {} drive(s) confirmed Disable voltage within {:.1} ms",
+        tracing::error!(
+            "only {} of {} drive(s) confirmed Disable voltage within {:.1} ms",
             sd.confirmed,
             sd.drives,
             sd.wait_ns as f64 / 1e6

@@ -57,12 +57,13 @@ pub fn build_rig(config: &Config) -> Result<AnyRig> {
     match (config.rig.kind, &config.rig.can) {
         (RigKind::Sim, _) => {
             let plants = config.joints.iter().map(|_| Plant::new(config.plant, LoadParams::default(), 0.0)).collect();
+            tracing::info!(rig = "sim", joints = config.joints.len(), "rig up");
             Ok(AnyRig::Sim(SimRig::new(plants, period, config.plant.actuation_delay_periods as usize)))
         }
         (RigKind::Can, Some(can)) => {
             let rig = CanRig::bring_up(can, Duration::from_secs_f64(period))
                 .with_context(|| format!("bringing up the CAN rig on {}", can.interface))?;
-            println!("exod: CAN rig on {} brought up: drives disabled, torque zero", can.interface);
+            tracing::info!(rig = "can", interface = can.interface, "CAN rig brought up: drives disabled, torque zero");
             Ok(AnyRig::Can(Box::new(rig)))
         }
         (RigKind::Can, None) => bail!("rig.kind = \"can\" without [rig.can]"),
