@@ -7,7 +7,7 @@
 //! | anyone | every peer that could connect | `stop` |
 //! | read | `roles.read` groups, root, exod's own user, and every holder of another role | `watch` (state, events) |
 //! | operator | `roles.operator` groups | enable, disable, start/stop trajectory, reset fault |
-//! | engineer | `roles.engineer` groups | set gains, set controller |
+//! | engineer | `roles.engineer` groups | set gains, set controller, save gains |
 //! | supervisor | `roles.supervisor` groups | its `stop` is a protective stop (latched) |
 //!
 //! Root is not special beyond reading: `sudo exoctl enable` needs root in an operator group.

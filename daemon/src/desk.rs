@@ -29,10 +29,31 @@ pub fn gain_owner(id: GainId, active: ControllerKind) -> ControllerKind {
     }
 }
 
+/// The gains of law `kind` that a command (and the gains file) addresses, in wire order.
+pub fn law_gains(kind: ControllerKind) -> &'static [GainId] {
+    use GainId::*;
+    match kind {
+        ControllerKind::Sosmcc => &[K1, K2, K3, SurfaceZ, SurfaceOmegaP, ObserverBandwidth1, ObserverBandwidth2],
+        ControllerKind::Pd => &[Kp1, Kd1, Kp2, Kd2],
+        ControllerKind::Smc => &[SurfaceZ, SurfaceOmegaP, Ks],
+        ControllerKind::SmcBl => &[SurfaceZ, SurfaceOmegaP, Ks, BoundaryLayer],
+    }
+}
+
+/// Law `owner`'s value of gain `id` in a joint's configuration.
+pub fn gain(j: &JointConfig, id: GainId, owner: ControllerKind) -> f64 {
+    *gain_slot(&mut j.clone(), id, owner)
+}
+
 /// Apply `id = value` to law `owner`'s gains in a joint's configuration; returns the old value.
-fn set_gain(j: &mut JointConfig, id: GainId, owner: ControllerKind, value: f64) -> f64 {
+pub fn set_gain(j: &mut JointConfig, id: GainId, owner: ControllerKind, value: f64) -> f64 {
+    std::mem::replace(gain_slot(j, id, owner), value)
+}
+
+/// Where law `owner`'s gain `id` lives in a joint's configuration.
+fn gain_slot(j: &mut JointConfig, id: GainId, owner: ControllerKind) -> &mut f64 {
     let smc = if owner == ControllerKind::SmcBl { &mut j.smc_bl } else { &mut j.smc };
-    let slot = match id {
+    match id {
         GainId::K1 => &mut j.sosmcc.k1,
         GainId::K2 => &mut j.sosmcc.k2,
         GainId::K3 => &mut j.sosmcc.k3,
@@ -47,9 +68,8 @@ fn set_gain(j: &mut JointConfig, id: GainId, owner: ControllerKind, value: f64) 
         GainId::Kp2 => &mut j.pd.kp2,
         GainId::Kd2 => &mut j.pd.kd2,
         GainId::Ks => &mut smc.k_s,
-        GainId::BoundaryLayer => &mut j.smc_bl.boundary_layer,
-    };
-    std::mem::replace(slot, value)
+        GainId::BoundaryLayer => &mut smc.boundary_layer,
+    }
 }
 
 /// A command (or a supervisor heartbeat) stamped this far in the future of exod's
@@ -161,6 +181,8 @@ pub enum Decision {
     Forward(RtCommand, Option<Commit>),
     /// Refused: the reply's reason code and text.
     Reject(ReasonCode, String),
+    /// Valid save-gains: write [`CommandDesk::joints`] to the gains file.
+    Save,
 }
 
 /// What the desk records once the control thread accepted a law change: joint, its new
@@ -176,6 +198,11 @@ impl CommandDesk {
             period: config.control_loop.control_dt(),
             freshness: Freshness::new(config.ipc.command_max_age_s),
         }
+    }
+
+    /// Every joint's configuration as the accepted commands left it (the gains file's content).
+    pub fn joints(&self) -> &[JointConfig] {
+        &self.joints
     }
 
     /// Record a law change the control thread accepted: the joint's configuration and active
@@ -249,6 +276,7 @@ impl CommandDesk {
             CommandKind::StopTrajectory => self.every_joint(cmd).and(forward(RtCommand::StopTrajectory)),
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
+            CommandKind::SaveGains => Ok(Decision::Save),
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {
@@ -341,7 +369,7 @@ mod tests {
 
     fn reason(d: Decision) -> Option<(ReasonCode, String)> {
         match d {
-            Decision::Forward(..) => None,
+            Decision::Forward(..) | Decision::Save => None,
             Decision::Reject(r, t) => Some((r, t)),
         }
     }
@@ -630,6 +658,23 @@ mod tests {
         let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp1, 4.0), (GainId::K2, 1e5)])).unwrap();
         assert_eq!(r, ReasonCode::OutOfBounds);
         assert!(text.contains("one law per command"), "{text}");
+    }
+
+    /// Every gain a law lists is one `gain_owner` gives that law when it is active: the gains
+    /// file and set-gains address the same slots.
+    #[test]
+    fn each_law_lists_the_gains_a_command_sets_on_it() {
+        for kind in ControllerKind::ALL {
+            for &id in law_gains(kind) {
+                assert_eq!(gain_owner(id, kind), kind, "{} of {}", id.name(), kind.name());
+            }
+        }
+        let listed: usize = ControllerKind::ALL.iter().map(|&k| law_gains(k).len()).sum();
+        assert_eq!(listed, 18, "7 SOSMCC, 4 PD, 3 SMC, 4 SMC-BL");
+        let mut j = Config::default_config().joints[0].clone();
+        set_gain(&mut j, GainId::SurfaceZ, ControllerKind::SmcBl, 0.5);
+        assert_eq!(gain(&j, GainId::SurfaceZ, ControllerKind::SmcBl), 0.5);
+        assert_ne!(gain(&j, GainId::SurfaceZ, ControllerKind::Smc), 0.5, "SMC's surface is its own");
     }
 
     /// The surface and reaching gains belong to the active sliding-mode law.

@@ -6,6 +6,7 @@ pub mod config;
 pub mod control_loop;
 pub mod design;
 pub mod desk;
+pub mod gains_file;
 pub mod report;
 pub mod rt;
 pub mod run;

@@ -224,6 +224,9 @@ wire_enum! {
         /// Stream state samples (every [`crate::control::WATCH_PERIOD_MS`]) and events to this
         /// connection of the command socket. Moves nothing.
         Watch = 9 => "watch",
+        /// Write the gains accepted so far (every law's, every joint's) to exod's gains file in
+        /// its state directory, loaded at the next start. Moves nothing.
+        SaveGains = 10 => "save_gains",
     }
 }
 
@@ -239,7 +242,7 @@ impl CommandKind {
             | CommandKind::StartTrajectory
             | CommandKind::StopTrajectory
             | CommandKind::ResetFault => Role::Operator,
-            CommandKind::SetGains | CommandKind::SetController => Role::Engineer,
+            CommandKind::SetGains | CommandKind::SetController | CommandKind::SaveGains => Role::Engineer,
         }
     }
 }
@@ -348,6 +351,9 @@ wire_enum! {
         NotAuthorized = 13 => "not_authorized",
         /// The command contradicts itself (e.g. the same gain twice in one `set_gains`).
         Malformed = 14 => "malformed",
+        /// exod could not write what the command asked it to keep (the gains file): the text
+        /// says why.
+        StorageFailed = 15 => "storage_failed",
     }
 }
 

@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 4);
+    assert_eq!(PROTOCOL_VERSION, 5);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -273,10 +273,10 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v4"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v4"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v4"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v4"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v5"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v5"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v5"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v5"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -285,8 +285,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v4");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v4");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v5");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v5");
 }
 
 #[test]
@@ -352,6 +352,7 @@ fn code_values_are_pinned() {
             (7, "reset_fault"),
             (8, "stop"),
             (9, "watch"),
+            (10, "save_gains"),
         ]
     );
 
@@ -371,6 +372,7 @@ fn code_values_are_pinned() {
             ("reset_fault", "operator"),
             ("stop", "anyone"),
             ("watch", "read"),
+            ("save_gains", "engineer"),
         ]
     );
 
@@ -413,6 +415,7 @@ fn code_values_are_pinned() {
             (12, "supervisor_missing"),
             (13, "not_authorized"),
             (14, "malformed"),
+            (15, "storage_failed"),
         ]
     );
 
@@ -475,9 +478,9 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=9).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 14);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15);
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

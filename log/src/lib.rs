@@ -18,6 +18,8 @@
 //! (and a journal to test against); the priority prefix on stderr costs no dependency beyond
 //! tracing-subscriber's formatter and is tested by reading stderr.
 
+pub mod utc;
+
 use std::fmt;
 use std::str::FromStr;
 

@@ -103,10 +103,9 @@ pub fn quiet_iceoryx2_logs() {
 }
 
 /// Calls `attempt` until it succeeds or `give_up()` returns true, sleeping `interval` between
-/// attempts and logging failures to stderr as `"{who}: {what}: {error}, retrying"` (the first
-/// one, then every 30 s). Returns `None` if it gave up.
+/// attempts and logging failures as warnings, `"{what}: {error}, retrying"` (the first one,
+/// then every 30 s). Returns `None` if it gave up.
 pub fn retry<T, E: std::fmt::Display>(
-    who: &str,
     what: &str,
     interval: Duration,
     give_up: &dyn Fn() -> bool,
@@ -121,14 +120,14 @@ pub fn retry<T, E: std::fmt::Display>(
         match attempt() {
             Ok(v) => {
                 if failures > 0 {
-                    eprintln!("{who}: {what}: succeeded after {failures} failed attempts");
+                    tracing::info!("{what}: succeeded after {failures} failed attempts");
                 }
                 return Some(v);
             }
             Err(e) => {
                 failures += 1;
                 if last_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) {
-                    eprintln!("{who}: {what}: {e}, retrying every {} ms", interval.as_millis());
+                    tracing::warn!("{what}: {e}, retrying every {} ms", interval.as_millis());
                     last_log = Some(Instant::now());
                 }
             }
@@ -154,7 +153,7 @@ mod tests {
     #[test]
     fn retry_stops_on_success_or_when_told_to_give_up() {
         let calls = Cell::new(0);
-        let got = retry("t", "open", Duration::from_millis(1), &|| false, || {
+        let got = retry("open", Duration::from_millis(1), &|| false, || {
             calls.set(calls.get() + 1);
             if calls.get() < 3 {
                 Err(BusError::NodeList("transient".into()))
@@ -166,7 +165,7 @@ mod tests {
         assert_eq!(calls.get(), 3);
 
         let got: Option<()> =
-            retry("t", "open", Duration::from_millis(1), &|| true, || Err::<(), _>(BusError::NodeList("x".into())));
+            retry("open", Duration::from_millis(1), &|| true, || Err::<(), _>(BusError::NodeList("x".into())));
         assert_eq!(got, None);
     }
 }

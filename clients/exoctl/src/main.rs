@@ -31,6 +31,10 @@ exoctl talks to exod over its command socket only: it works as any member of the
 as root; exod decides what the user may do from the kernel's word on who it is."
 )]
 struct Cli {
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info); to the journal under systemd.
+    #[arg(long, global = true, value_name = "FILTER")]
+    log_level: Option<String>,
     /// Service-name prefix of the exod to talk to.
     #[arg(long, global = true, default_value = "exo", value_parser = parse_prefix)]
     prefix: Namespace,
@@ -100,6 +104,10 @@ enum Cmd {
     },
     /// Clear latched faults whose cause is gone.
     ResetFault,
+    /// Keep the gains accepted so far across restarts: exod writes every law's gains to the
+    /// gains file in its state directory (/var/lib/exo/gains.toml on the rig), loaded over the
+    /// configuration's at its next start. Role engineer.
+    SaveGains,
 }
 
 fn parse_controller(s: &str) -> Result<Controller, String> {
@@ -135,23 +143,28 @@ fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
         Cmd::StartTrajectory { joint } => Command::new(CommandKind::StartTrajectory).with_joint(*joint),
         Cmd::StopTrajectory { joint } => Command::new(CommandKind::StopTrajectory).with_joint(*joint),
         Cmd::ResetFault => Command::new(CommandKind::ResetFault).with_joint(ALL_JOINTS),
+        Cmd::SaveGains => Command::new(CommandKind::SaveGains),
     }))
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Err(e) = exo_log::init("exoctl", cli.log_level.as_deref()) {
+        exo_log::fatal("exoctl", exo_log::current_sink(), &e.to_string());
+        return ExitCode::from(EXIT_USAGE);
+    }
     // Everything is checked before exod is contacted.
     let command = match build(&cli.command) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("exoctl: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(EXIT_USAGE);
         }
     };
     let domain = match domain(cli.runtime_dir.clone(), cli.prefix.clone()) {
         Ok(d) => d,
         Err(e) => {
-            eprintln!("exoctl: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(EXIT_IPC);
         }
     };
@@ -164,7 +177,7 @@ fn main() -> ExitCode {
 }
 
 fn failure(e: &CommandError) -> ExitCode {
-    eprintln!("exoctl: {e}");
+    tracing::error!("{e}");
     ExitCode::from(if e.is_not_running() { EXIT_NOT_RUNNING } else { EXIT_IPC })
 }
 
@@ -209,7 +222,7 @@ fn status_cmd(sender: &mut CommandSender, domain: &Domain, json: bool, timeout: 
                     timeout.as_secs_f64()
                 )
             };
-            eprintln!("exoctl: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(EXIT_NOT_RUNNING);
         }
         sender.wait(Duration::from_millis(5));

@@ -25,6 +25,10 @@ const DEFAULT_EXOD_CONFIG: &str = "/etc/exo/exod.toml";
     about = "Record exod's state and events to MCAP files; verify and export them."
 )]
 struct Cli {
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info); to the journal under systemd.
+    #[arg(long, global = true, value_name = "FILTER")]
+    log_level: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -112,6 +116,10 @@ fn normalise_args(mut args: Vec<String>) -> Vec<String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse_from(normalise_args(std::env::args().collect()));
+    if let Err(e) = exo_log::init("exo-logger", cli.log_level.as_deref()) {
+        exo_log::fatal("exo-logger", exo_log::current_sink(), &e.to_string());
+        return ExitCode::from(2);
+    }
     match cli.command {
         Command::Record(a) => record_cmd(a),
         Command::Verify { file } => verify_cmd(&file),
@@ -126,7 +134,7 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
         Some(path) => match std::fs::read_to_string(path) {
             Ok(text) => Some((path.clone(), text)),
             Err(e) => {
-                eprintln!("exo-logger: cannot read --exod-config {}: {e}", path.display());
+                tracing::error!("cannot read --exod-config {}: {e}", path.display());
                 return ExitCode::from(2);
             }
         },
@@ -135,14 +143,14 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
     let stop = match exo_client_common::signals::termination_flag() {
         Ok(f) => f,
         Err(e) => {
-            eprintln!("exo-logger: cannot install signal handlers: {e}");
+            tracing::error!("cannot install signal handlers: {e}");
             return ExitCode::from(1);
         }
     };
     let domain = match domain(a.runtime_dir, a.prefix) {
         Ok(d) => d,
         Err(e) => {
-            eprintln!("exo-logger: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(2);
         }
     };
@@ -157,13 +165,13 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
     let o = match record::run(&cfg, &stop) {
         Ok(o) => o,
         Err(e) => {
-            eprintln!("exo-logger: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(2);
         }
     };
     let s = o.stats;
-    eprintln!(
-        "exo-logger: stopped: {} samples, {} events, {} gaps, {} lost, {} dropped, {} exod restarts, {} discontinuities, {} foreign rejected in {} file(s)",
+    tracing::info!(
+        "stopped: {} samples, {} events, {} gaps, {} lost, {} dropped, {} exod restarts, {} discontinuities, {} foreign rejected in {} file(s)",
         s.samples,
         o.events,
         s.gaps,
@@ -174,8 +182,8 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
         o.foreign,
         o.files.len()
     );
-    eprintln!(
-        "exo-logger: fsync {}: {} fdatasyncs, mean {:.2} ms, max {:.2} ms; {} degraded period(s), {} records dropped, {} files deleted by retention",
+    tracing::info!(
+        "fsync {}: {} fdatasyncs, mean {:.2} ms, max {:.2} ms; {} degraded period(s), {} records dropped, {} files deleted by retention",
         cfg.sync,
         o.sync.count,
         o.sync.mean().as_secs_f64() * 1e3,
@@ -185,12 +193,12 @@ fn record_cmd(a: RecordArgs) -> ExitCode {
         o.deleted
     );
     for f in &o.files {
-        eprintln!("exo-logger: wrote {}", f.display());
+        tracing::info!("wrote {}", f.display());
     }
     match &o.unfinished {
         None => ExitCode::SUCCESS,
         Some(why) => {
-            eprintln!("exo-logger: the recording is incomplete: {why}");
+            tracing::error!("the recording is incomplete: {why}");
             ExitCode::from(1)
         }
     }
@@ -216,17 +224,17 @@ fn recover_cmd(file: &std::path::Path, out: Option<PathBuf>) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e @ (recover::RecoverError::Read { .. } | recover::RecoverError::NotMcap(_))) => {
-            eprintln!("exo-logger: {e}");
+            tracing::error!("{e}");
             ExitCode::from(2)
         }
         Err(ref e @ recover::RecoverError::Write { ref source, .. })
             if source.kind() == std::io::ErrorKind::AlreadyExists =>
         {
-            eprintln!("exo-logger: {e} (recover never overwrites)");
+            tracing::error!("{e} (recover never overwrites)");
             ExitCode::from(2)
         }
         Err(e) => {
-            eprintln!("exo-logger: recovery failed: {e}");
+            tracing::error!("recovery failed: {e}");
             ExitCode::from(1)
         }
     }
@@ -244,7 +252,7 @@ fn verify_cmd(file: &std::path::Path) -> ExitCode {
             }
         }
         Err(e) => {
-            eprintln!("exo-logger: {e}");
+            tracing::error!("{e}");
             ExitCode::from(2)
         }
     }
@@ -254,13 +262,13 @@ fn export_cmd(file: &std::path::Path, csv: &std::path::Path) -> ExitCode {
     let c = match verify::read(file) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("exo-logger: {e}");
+            tracing::error!("{e}");
             return ExitCode::from(2);
         }
     };
     if !c.complete {
-        eprintln!(
-            "exo-logger: warning: {} is truncated or damaged; exporting what was recovered ({})",
+        tracing::warn!(
+            "warning: {} is truncated or damaged; exporting what was recovered ({})",
             file.display(),
             c.damage.as_deref().unwrap_or("no footer")
         );
@@ -276,7 +284,7 @@ fn export_cmd(file: &std::path::Path, csv: &std::path::Path) -> ExitCode {
                 export::write_csv(&c, &mut w).and_then(|n| w.flush().map(|_| n))
             }
             Err(e) => {
-                eprintln!("exo-logger: cannot create {}: {e}", csv.display());
+                tracing::error!("cannot create {}: {e}", csv.display());
                 return ExitCode::from(2);
             }
         }
@@ -284,12 +292,12 @@ fn export_cmd(file: &std::path::Path, csv: &std::path::Path) -> ExitCode {
     match result {
         Ok(rows) => {
             if csv.as_os_str() != "-" {
-                eprintln!("exo-logger: wrote {rows} rows to {}", csv.display());
+                tracing::info!("wrote {rows} rows to {}", csv.display());
             }
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("exo-logger: writing {}: {e}", csv.display());
+            tracing::error!("writing {}: {e}", csv.display());
             ExitCode::from(1)
         }
     }

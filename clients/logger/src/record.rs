@@ -194,7 +194,7 @@ const WHO: &str = "exo-logger";
 impl Recorder<'_> {
     fn say(&self, line: impl AsRef<str>) {
         if self.cfg.verbose {
-            eprintln!("{WHO}: {}", line.as_ref());
+            tracing::info!("{}", line.as_ref());
         }
     }
 
@@ -362,7 +362,7 @@ impl Recorder<'_> {
                 d.reason = e.cause();
                 if d.last_log.elapsed() >= Duration::from_secs(30) {
                     d.last_log = Instant::now();
-                    eprintln!("{WHO}: still DEGRADED: {e}: {} samples dropped so far", d.dropped);
+                    tracing::warn!("still DEGRADED: {e}: {} samples dropped so far", d.dropped);
                 }
             }
             return;
@@ -434,15 +434,10 @@ impl Recorder<'_> {
         let current = self.file.as_ref().map(|f| f.path().to_owned());
         let (deleted, errors) = retention::enforce(&self.cfg.dir, current.as_deref(), &self.cfg.retention);
         for d in &deleted {
-            eprintln!(
-                "{WHO}: retention: deleted {} ({:.1} MiB): {}",
-                d.path.display(),
-                d.size as f64 / 1048576.0,
-                d.why
-            );
+            tracing::info!("retention: deleted {} ({:.1} MiB): {}", d.path.display(), d.size as f64 / 1048576.0, d.why);
         }
         for e in &errors {
-            eprintln!("{WHO}: retention: {e}");
+            tracing::warn!("retention: {e}");
         }
         self.out.deleted += deleted.len() as u64;
     }
@@ -559,21 +554,21 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
     if let Err(e @ DomainError::WrongUser { .. }) = cfg.domain.check_iceoryx2_access() {
         return Err(RecordError::Access(e));
     }
-    let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
+    let Some(bus) = retry("create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
         return Ok(Outcome::default());
     };
-    let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || {
+    let Some(states) = retry("open state subscriber", retry_every, &give_up, || {
         bus.state_subscriber(qos::STATE_SUBSCRIBER_MAX_BUFFER)
     }) else {
         return Ok(Outcome::default());
     };
-    let Some(events) = retry(WHO, "open events subscriber", retry_every, &give_up, || {
+    let Some(events) = retry("open events subscriber", retry_every, &give_up, || {
         bus.events_subscriber(qos::EVENTS_SUBSCRIBER_MAX_BUFFER)
     }) else {
         return Ok(Outcome::default());
     };
     let Some(status_pub) =
-        retry(WHO, "open logger-status publisher", retry_every, &give_up, || bus.logger_status_publisher())
+        retry("open logger-status publisher", retry_every, &give_up, || bus.logger_status_publisher())
     else {
         return Ok(Outcome::default());
     };
@@ -622,7 +617,7 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
     let mut last_error_log: Option<Instant> = None;
     let mut log_error = |what: &str, e: String| {
         if last_error_log.is_none_or(|t| t.elapsed() >= Duration::from_secs(10)) {
-            eprintln!("{WHO}: {what}: {e}");
+            tracing::warn!("{what}: {e}");
             last_error_log = Some(Instant::now());
         }
     };

@@ -20,6 +20,10 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(name = "exo-monitor", version, about = "Live view of exod: plots, loop timing, mode, faults. s = stop.")]
 struct Cli {
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info); to the journal under systemd.
+    #[arg(long, global = true, value_name = "FILTER")]
+    log_level: Option<String>,
     /// Allow e/d (enable/disable) and 1/2/3/4 (controller: pd, smc, sosmcc, smc_bl); without it only s (stop) sends.
     #[arg(long)]
     control: bool,
@@ -34,14 +38,18 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Err(e) = exo_log::init("exo-monitor", cli.log_level.as_deref()) {
+        exo_log::fatal("exo-monitor", exo_log::current_sink(), &e.to_string());
+        return ExitCode::from(2);
+    }
     if !std::io::stdout().is_terminal() {
-        eprintln!("exo-monitor: standard output is not a terminal; use exoctl status for scripts");
+        tracing::error!("standard output is not a terminal; use exoctl status for scripts");
         return ExitCode::from(2);
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("exo-monitor: {e:#}");
+            tracing::error!("{e:#}");
             ExitCode::from(1)
         }
     }

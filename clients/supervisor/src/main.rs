@@ -16,6 +16,10 @@ use exo_supervisor::config;
     about = "Watch exod against a safety envelope; stop it on a breach; publish the supervisor heartbeat."
 )]
 struct Cli {
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info); to the journal under systemd.
+    #[arg(long, global = true, value_name = "FILTER")]
+    log_level: Option<String>,
     #[command(subcommand)]
     command: Cmd,
 }
@@ -58,7 +62,7 @@ enum Cmd {
 /// The configuration, its latch file defaulting into systemd's state directory.
 fn load(path: Option<&std::path::Path>) -> Result<config::SupervisorConfig, ExitCode> {
     let mut c = config::load(path).map_err(|e| {
-        eprintln!("exo-supervisor: invalid configuration: {e}");
+        tracing::error!("invalid configuration: {e}");
         ExitCode::from(2)
     })?;
     if c.latch_file.is_none() {
@@ -68,7 +72,12 @@ fn load(path: Option<&std::path::Path>) -> Result<config::SupervisorConfig, Exit
 }
 
 fn main() -> ExitCode {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    if let Err(e) = exo_log::init("exo-supervisor", cli.log_level.as_deref()) {
+        exo_log::fatal("exo-supervisor", exo_log::current_sink(), &e.to_string());
+        return ExitCode::from(2);
+    }
+    match cli.command {
         Cmd::Run { config, prefix, runtime_dir, latch_file } => {
             let mut cfg = match load(config.as_deref()) {
                 Ok(c) => c,
@@ -81,21 +90,21 @@ fn main() -> ExitCode {
             let domain = match domain(runtime_dir.or_else(|| cfg.runtime_dir.clone()), prefix) {
                 Ok(d) => d,
                 Err(e) => {
-                    eprintln!("exo-supervisor: {e}");
+                    tracing::error!("{e}");
                     return ExitCode::from(2);
                 }
             };
             let stop = match exo_client_common::signals::termination_flag() {
                 Ok(f) => f,
                 Err(e) => {
-                    eprintln!("exo-supervisor: cannot install signal handlers: {e}");
+                    tracing::error!("cannot install signal handlers: {e}");
                     return ExitCode::from(1);
                 }
             };
             match exo_supervisor::run::run(&cfg, &domain, &stop) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
-                    eprintln!("exo-supervisor: {e}");
+                    tracing::error!("{e}");
                     ExitCode::from(1)
                 }
             }
@@ -135,8 +144,8 @@ fn main() -> ExitCode {
                     Ok(c) => match c.latch_file {
                         Some(p) => p,
                         None => {
-                            eprintln!(
-                                "exo-supervisor: no latch_file configured: the latch lives in the running process; \
+                            tracing::warn!(
+                                "no latch_file configured: the latch lives in the running process; \
                                  restarting exo-supervisor clears it"
                             );
                             return ExitCode::from(2);
@@ -155,7 +164,7 @@ fn main() -> ExitCode {
                     ExitCode::SUCCESS
                 }
                 Err(e) => {
-                    eprintln!("exo-supervisor: cannot remove {}: {e}", path.display());
+                    tracing::error!("cannot remove {}: {e}", path.display());
                     ExitCode::from(1)
                 }
             }

@@ -235,7 +235,7 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
         None => None,
     };
     if let Some(l) = &latch {
-        eprintln!("{who}: starting LATCHED: {l}");
+        tracing::warn!("starting LATCHED: {l}");
     }
     let give_up = || stop.load(Ordering::SeqCst);
     let every = Duration::from_millis(500);
@@ -243,27 +243,25 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
     if let Err(e @ DomainError::WrongUser { .. }) = domain.check_iceoryx2_access() {
         return Err(RunError::Access(e));
     }
-    let Some(bus) = retry(who, "create iceoryx2 node", every, &give_up, || Bus::new(who, domain)) else {
+    let Some(bus) = retry("create iceoryx2 node", every, &give_up, || Bus::new(who, domain)) else {
         return Ok(());
     };
-    let Some(states) = retry(who, "open state subscriber", every, &give_up, || bus.state_subscriber(STATE_BUFFER))
-    else {
+    let Some(states) = retry("open state subscriber", every, &give_up, || bus.state_subscriber(STATE_BUFFER)) else {
         return Ok(());
     };
-    let Some(heartbeats) = retry(who, "open heartbeat publisher", every, &give_up, || bus.heartbeat_publisher()) else {
+    let Some(heartbeats) = retry("open heartbeat publisher", every, &give_up, || bus.heartbeat_publisher()) else {
         return Ok(());
     };
     let mut sender = CommandSender::new(domain, ORIGIN);
     let mut gate = SessionGate::new(domain);
     let mut foreign_log = Throttle::new(Duration::from_secs(10));
-    let Some((logger, _)) =
-        retry(who, "open logger-status subscriber", every, &give_up, || bus.logger_status_subscriber())
+    let Some((logger, _)) = retry("open logger-status subscriber", every, &give_up, || bus.logger_status_subscriber())
     else {
         return Ok(());
     };
     let mut logger_notice: Option<String> = None;
-    eprintln!(
-        "{who}: watching {} (deadline {} ms, heartbeat every {} ms, config {})",
+    tracing::info!(
+        "watching {} (deadline {} ms, heartbeat every {} ms, config {})",
         ns.full_name("state"),
         cfg.deadline.as_millis(),
         cfg.heartbeat_period.as_millis(),
@@ -292,7 +290,7 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                 Ok(None) => break,
                 Err(e) => {
                     if let Some(more) = receive_log.ready() {
-                        eprintln!("{who}: receiving state failed: {e:?}{more}");
+                        tracing::warn!("receiving state failed: {e:?}{more}");
                     }
                     break;
                 }
@@ -301,23 +299,23 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                 Admission::Foreign => {
                     // Not from the exod holding the lock: never judged, never counted as alive.
                     if let Some(more) = foreign_log.ready() {
-                        eprintln!(
-                            "{who}: IGNORING samples of session {:016x}: not the exod holding {}{more}",
+                        tracing::warn!(
+                            "IGNORING samples of session {:016x}: not the exod holding {}{more}",
                             sample.session,
                             domain.lock_path().display()
                         );
                     }
                     continue;
                 }
-                Admission::NewSession => eprintln!("{who}: watching exod session {:016x}", sample.session),
+                Admission::NewSession => tracing::info!("watching exod session {:016x}", sample.session),
                 Admission::Admitted => {}
             }
             let now = Instant::now();
             for f in watch.on_sample(&sample, now) {
                 match f {
                     Finding::Connected => {
-                        eprintln!(
-                            "{who}: exod connected (sequence {}, mode {})",
+                        tracing::info!(
+                            "exod connected (sequence {}, mode {})",
                             sample.sequence,
                             mode_name(sample.mode)
                         );
@@ -327,13 +325,13 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                         }
                     }
                     Finding::Restarted { after } => {
-                        eprintln!("{who}: exod restarted (sequence {after} → {})", sample.sequence)
+                        tracing::warn!("exod restarted (sequence {after} → {})", sample.sequence)
                     }
-                    Finding::Resumed => eprintln!("{who}: exod's samples are back (sequence {})", sample.sequence),
+                    Finding::Resumed => tracing::info!("exod's samples are back (sequence {})", sample.sequence),
                     Finding::Breach { sequence, violations } => {
                         if let Some(more) = breach_log.ready() {
                             let all: Vec<String> = violations.iter().map(ToString::to_string).collect();
-                            eprintln!("{who}: BREACH at sequence {sequence}: {}{more}", all.join("; "));
+                            tracing::error!("BREACH at sequence {sequence}: {}{more}", all.join("; "));
                         }
                     }
                     Finding::DeadlineMissed { .. } => {}
@@ -343,14 +341,14 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                 && sample.mode == DaemonMode::Enabled.to_raw()
                 && stop_accepted_at.is_some_and(|t| t.elapsed() >= cfg.stop_retry)
             {
-                eprintln!("{who}: exod is enabled again while the supervisor is latched: stopping it again");
+                tracing::warn!("exod is enabled again while the supervisor is latched: stopping it again");
                 stop_accepted_at = None;
             }
         }
         let now = Instant::now();
         if let Some(Finding::DeadlineMissed { silent, torque_possible }) = watch.on_tick(now) {
-            eprintln!(
-                "{who}: DEADLINE MISSED: no state sample for {} ms (deadline {} ms){}",
+            tracing::error!(
+                "DEADLINE MISSED: no state sample for {} ms (deadline {} ms){}",
                 silent.as_millis(),
                 cfg.deadline.as_millis(),
                 if torque_possible { "; latching" } else { "; exod was not driving torque, not latching" }
@@ -359,12 +357,12 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
         }
         if !was_latched {
             if let Some(reason) = watch.latch() {
-                eprintln!("{who}: LATCHED: {reason}; sending Stop");
+                tracing::error!("LATCHED: {reason}; sending Stop");
                 stop_accepted_at = None;
                 last_attempt = None;
                 if let Some(p) = &cfg.latch_file {
                     if let Err(e) = write_latch(p, reason) {
-                        eprintln!("{who}: cannot write the latch file {}: {e}", p.display());
+                        tracing::error!("cannot write the latch file {}: {e}", p.display());
                     }
                 }
             }
@@ -374,7 +372,7 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
         if let Some(f) = &mut inflight {
             match sender.poll(f) {
                 Ok(Some(reply)) => {
-                    eprintln!("{who}: Stop (request {:#x}): {}", f.request_id(), reply_text(&reply));
+                    tracing::info!("Stop (request {:#x}): {}", f.request_id(), reply_text(&reply));
                     if reply.is_accepted() && watch.latch().is_some() {
                         stop_accepted_at = Some(Instant::now());
                     }
@@ -382,14 +380,14 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                 }
                 Ok(None) if f.elapsed() >= stop_timeout => {
                     if let Some(more) = stop_log.ready() {
-                        eprintln!("{who}: Stop: {}{more}", sender.timeout_error(f, stop_timeout));
+                        tracing::warn!("Stop: {}{more}", sender.timeout_error(f, stop_timeout));
                     }
                     inflight = None;
                 }
                 Ok(None) => {}
                 Err(e) => {
                     if let Some(more) = stop_log.ready() {
-                        eprintln!("{who}: Stop: {e}{more}");
+                        tracing::warn!("Stop: {e}{more}");
                     }
                     inflight = None;
                 }
@@ -403,7 +401,7 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
                 Ok(f) => inflight = Some(f),
                 Err(e) => {
                     if let Some(more) = stop_log.ready() {
-                        eprintln!("{who}: cannot send Stop: {e}{more}");
+                        tracing::error!("cannot send Stop: {e}{more}");
                     }
                 }
             }
@@ -413,10 +411,10 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
         while let Ok(Some(l)) = logger.receive() {
             match (&logger_notice, l.is_healthy()) {
                 (None, false) => {
-                    eprintln!("{who}: NOTICE: {}; exod keeps driving without a black box", logger_status_line(&l))
+                    tracing::warn!("NOTICE: {}; exod keeps driving without a black box", logger_status_line(&l))
                 }
                 (Some(_), true) => {
-                    eprintln!("{who}: exo-logger records again ({} samples dropped in all)", l.samples_dropped)
+                    tracing::info!("exo-logger records again ({} samples dropped in all)", l.samples_dropped)
                 }
                 _ => {}
             }
@@ -450,7 +448,7 @@ pub fn run(cfg: &SupervisorConfig, domain: &Domain, stop: &AtomicBool) -> Result
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    eprintln!("{who}: stopping (heartbeat ends; exod treats that as a missing supervisor)");
+    tracing::info!("stopping (heartbeat ends; exod treats that as a missing supervisor)");
     Ok(())
 }
 

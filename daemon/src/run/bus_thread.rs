@@ -7,7 +7,7 @@
 //! line. Ordinary scheduling: it may allocate, never waits for a
 //! client, and the control thread never waits for it.
 
-use super::command_port::CommandPort;
+use super::command_port::{CommandPort, GainsStore};
 use super::journal;
 use super::logger_watch::{EventNumbers, LoggerWatch};
 use super::Shared;
@@ -84,11 +84,13 @@ impl Status {
     }
 }
 
-/// Who this exod is on the bus: its domain, the session id in its lock, its roles.
+/// Who this exod is on the bus: its domain, the session id in its lock, its roles, and where it
+/// keeps the gains it accepts.
 pub(super) struct Identity {
     pub domain: Domain,
     pub session: u64,
     pub roles: Roles,
+    pub gains: GainsStore,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -103,7 +105,7 @@ pub(super) fn bus_thread(
     mut requests: Producer<RtRequest>,
     mut replies: Consumer<RtReply>,
 ) -> Result<()> {
-    let Identity { domain, session, roles } = identity;
+    let Identity { domain, session, roles, gains } = identity;
     let ns = domain.ns();
     let node = bus::create_node("exod", &domain)?;
     let state_pub = bus::open_state_publisher(&node, ns)?;
@@ -115,7 +117,7 @@ pub(super) fn bus_thread(
     bus::reserve_segments(&domain)?;
     let socket = domain.socket_path();
     let server = Server::bind(&socket).with_context(|| format!("cannot listen on {}", socket.display()))?;
-    let mut port = CommandPort::new(server, roles);
+    let mut port = CommandPort::new(server, roles, gains);
     let mut numbers = EventNumbers::default();
     shared.bus_ready.store(true, Ordering::Release);
     let exod_uid = ipc::domain::effective_uid();

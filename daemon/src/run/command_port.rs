@@ -16,14 +16,18 @@
 //! (`exo_ipc_types::control::Server`).
 
 use crate::auth::Roles;
+use crate::control_loop::GainChanges;
 use crate::control_loop::{RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::{CommandDesk, Commit, Decision};
+use crate::gains_file;
 use crate::rt::os;
 use crate::supervision::SupervisorWatch;
+use exo_control::ControllerKind;
 use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
 use exo_ipc_types::{CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, Role, StateSample};
 use rtrb::Producer;
 use std::collections::HashMap;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// A command forwarded to the control thread, waiting for its reply.
@@ -32,6 +36,8 @@ struct Pending {
     client_id: u64,
     commit: Option<Commit>,
     who: Who,
+    /// A gain change: its joint, law and gains, for the audit trail once accepted.
+    audit: Option<(u8, ControllerKind, GainChanges)>,
 }
 
 /// A command and its sender, as the log names them.
@@ -42,6 +48,54 @@ struct Who {
     role: &'static str,
     origin: String,
     joint: u8,
+}
+
+/// Where exod keeps the gains: the gains file and its audit trail.
+pub(super) struct GainsStore {
+    /// `state_dir/gains.toml`.
+    pub file: PathBuf,
+    /// `state_dir/gains-audit.log`.
+    pub audit: PathBuf,
+}
+
+impl GainsStore {
+    /// Writes the desk's gains to the gains file; the reply's text or the refusal.
+    fn save(&self, desk: &CommandDesk, who: &Who) -> Result<String, String> {
+        let header = format!(
+            "exod's gains, saved by uid {} (role {}, {}) at {}.\nLoaded over the configuration's at every \
+             start and checked like it; remove this file to return to the configuration's gains.",
+            who.uid,
+            who.role,
+            who.origin,
+            exo_log::utc::now_rfc3339()
+        );
+        let text = gains_file::render(desk.joints(), &header);
+        match gains_file::write_atomically(&self.file, &text) {
+            Ok(()) => Ok(format!("saved to {}", self.file.display())),
+            Err(e) => Err(format!("cannot write {}: {e}", self.file.display())),
+        }
+    }
+
+    /// Appends one line per accepted gain change to the audit trail.
+    fn audit(&self, who: &Who, (joint, law, gains): &(u8, ControllerKind, GainChanges)) {
+        let at = exo_log::utc::now_rfc3339();
+        let mut lines = String::new();
+        for g in gains.as_slice() {
+            let name = exo_ipc_types::GainId::from_raw(g.id).map_or("?", |id| id.name());
+            lines += &format!(
+                "{at} uid={} role={} origin={:?} joint={joint} law={} {name} {:?} -> {:?}\n",
+                who.uid,
+                who.role,
+                who.origin,
+                law.name(),
+                g.old,
+                g.new
+            );
+        }
+        if let Err(e) = gains_file::append_audit(&self.audit, &lines) {
+            tracing::error!(path = %self.audit.display(), "cannot append to the gains audit trail: {e}");
+        }
+    }
 }
 
 impl Who {
@@ -60,6 +114,7 @@ impl Who {
 /// The command socket with its authorization and the commands in flight.
 pub(super) struct CommandPort {
     server: Server,
+    store: GainsStore,
     roles: Roles,
     pending: HashMap<u64, Pending>,
     next_id: u64,
@@ -68,8 +123,8 @@ pub(super) struct CommandPort {
 }
 
 impl CommandPort {
-    pub(super) fn new(server: Server, roles: Roles) -> Self {
-        CommandPort { server, roles, pending: HashMap::new(), next_id: 1, logger: None }
+    pub(super) fn new(server: Server, roles: Roles, store: GainsStore) -> Self {
+        CommandPort { server, store, roles, pending: HashMap::new(), next_id: 1, logger: None }
     }
 
     /// Takes what clients sent: authorizes each command, lets the desk decide and the supervisor
@@ -81,7 +136,7 @@ impl CommandPort {
         supervisor: &SupervisorWatch,
         requests: &mut Producer<RtRequest>,
     ) -> usize {
-        let CommandPort { server, roles, pending, next_id, logger } = self;
+        let CommandPort { server, store, roles, pending, next_id, logger } = self;
         let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
         let logger = (*logger).filter(|(_, at)| at.elapsed() < fresh).map(|(l, _)| l);
         server.poll(|server, conn, cmd| {
@@ -127,6 +182,15 @@ impl CommandPort {
             };
             match decision {
                 Decision::Reject(reason, text) => reject(server, &who, reason, &text),
+                Decision::Save => match store.save(desk, &who) {
+                    Ok(text) => {
+                        who.accepted(&text);
+                        let mut ok = CommandReply::accept(cmd.request_id);
+                        ok.set_reason_text(&text);
+                        server.reply(conn, &ok);
+                    }
+                    Err(text) => reject(server, &who, ReasonCode::StorageFailed, &text),
+                },
                 Decision::Forward(command, commit) => {
                     // The supervisor's stop, recognised by its role: a latched protective stop.
                     let command = match command {
@@ -136,13 +200,19 @@ impl CommandPort {
                     let id = *next_id;
                     *next_id += 1;
                     let sender = Sender { uid: peer.uid, role };
+                    let audit = match &command {
+                        RtCommand::SetLaw { joint, law, gains } if !gains.as_slice().is_empty() => {
+                            Some((*joint, law.kind(), *gains))
+                        }
+                        _ => None,
+                    };
                     if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
                         reject(server, &who, ReasonCode::Busy, "command queue full");
                     } else {
                         // Its reply comes later: the connection's next command, which may be
                         // answered at once, must not overtake it.
                         server.hold(conn);
-                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who });
+                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who, audit });
                     }
                 }
             }
@@ -155,6 +225,9 @@ impl CommandPort {
         let reply = if r.reason == ReasonCode::Ok {
             if let Some(commit) = p.commit {
                 desk.commit(commit);
+            }
+            if let Some(audit) = &p.audit {
+                self.store.audit(&p.who, audit);
             }
             let mut ok = CommandReply::accept(p.client_id);
             ok.set_reason_text(r.text);

@@ -31,11 +31,13 @@ use crate::auth::{group_id, Roles};
 use crate::config::Config;
 use crate::control_loop::{origin_bytes, ControlLoop, RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::CommandDesk;
+use crate::gains_file::{self, AUDIT_FILE, GAINS_FILE};
 use crate::rt::histogram::Summary;
 use crate::rt::os;
 use crate::safety::fault;
 use crate::supervision::SupervisorWatch;
 use anyhow::{bail, Context, Result};
+use command_port::GainsStore;
 use exo_ipc_types::bus::{self, Namespace};
 use exo_ipc_types::domain::{self, Domain, DomainError, Holder, Lock};
 use exo_ipc_types::{Event, StateSample};
@@ -218,6 +220,14 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     // The run marker only once this exod is the one master of the prefix: a second exod, refused
     // by the lock, must not touch the first one's marker.
     let state_dir = marker::state_dir(&cfg.paths, |k| std::env::var(k).ok())?;
+    // The gains saved by save-gains, over the configuration's, checked like it (exit 78), before
+    // the marker: a bad file is a configuration error, not an unclean end.
+    let gains = GainsStore { file: state_dir.join(GAINS_FILE), audit: state_dir.join(AUDIT_FILE) };
+    let (saved, found) = gains_file::apply(cfg, &gains.file)?;
+    if found {
+        tracing::info!(path = %gains.file.display(), "saved gains loaded over the configuration's");
+    }
+    let cfg = &saved;
     let (run_marker, previous) = marker::RunMarker::start(&state_dir, &cfg.ipc.prefix)?;
     if let Some(previous) = &previous {
         tracing::warn!(
@@ -274,7 +284,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
         let shared = shared.clone();
         let status = bus_thread::Status::new(opts.status_line, opts.no_rt);
         std::thread::Builder::new().name("exod-bus".into()).spawn(move || {
-            let identity = bus_thread::Identity { domain, session, roles };
+            let identity = bus_thread::Identity { domain, session, roles, gains };
             bus_thread::bus_thread(identity, watch, desk, status, &shared, state_rx, event_rx, req_tx, reply_rx)
         })?
     };
