@@ -51,7 +51,11 @@ pub fn render(joints: &[JointConfig], header: &str) -> String {
 pub fn apply(config: &Config, file: &Path) -> Result<(Config, bool), ConfigError> {
     let text = match std::fs::read_to_string(file) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((config.clone(), false)),
+        // No state directory yet, or one that is not a directory: no gains saved (the run
+        // marker, next, creates the directory or names the problem as paths.state_dir's).
+        Err(e) if matches!(e.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory) => {
+            return Ok((config.clone(), false))
+        }
         Err(source) => return Err(ConfigError::Read { file: file.display().to_string(), source }),
     };
     let table: toml::Table = text.parse().map_err(|e: toml::de::Error| ConfigError::Parse {
