@@ -279,17 +279,17 @@ pub fn run(cfg: &Config, listener: TcpListener, stop: &Arc<AtomicBool>) -> Resul
     }
     let give_up = || stop.load(Ordering::SeqCst);
     let retry_every = Duration::from_millis(500);
-    let Some(bus) = retry(WHO, "create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
+    let Some(bus) = retry("create iceoryx2 node", retry_every, &give_up, || Bus::new(WHO, &cfg.domain)) else {
         return Ok(());
     };
     // Drained every millisecond; the logger's buffer (~4 s at 1 kHz): a stall of this thread
     // loses nothing that short.
-    let Some(states) = retry(WHO, "open state subscriber", retry_every, &give_up, || {
+    let Some(states) = retry("open state subscriber", retry_every, &give_up, || {
         bus.state_subscriber(qos::STATE_SUBSCRIBER_MAX_BUFFER)
     }) else {
         return Ok(());
     };
-    let Some(events) = retry(WHO, "open events subscriber", retry_every, &give_up, || {
+    let Some(events) = retry("open events subscriber", retry_every, &give_up, || {
         bus.events_subscriber(qos::EVENTS_SUBSCRIBER_MAX_BUFFER)
     }) else {
         return Ok(());

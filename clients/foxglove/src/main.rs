@@ -1,7 +1,6 @@
 //! `exo-foxglove`: serves exod's state, events and faults to Foxglove over the Foxglove
 //! WebSocket protocol. See the crate documentation of `exo_foxglove` and docs/foxglove.md.
 
-use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -35,6 +34,10 @@ struct Cli {
     /// $XDG_RUNTIME_DIR/exo).
     #[arg(long, value_name = "DIR")]
     runtime_dir: Option<PathBuf>,
+    /// Log filter: a level (error, warn, info, debug, trace) and/or TARGET=LEVEL pairs,
+    /// comma-separated (default: $RUST_LOG, else info); to the journal under systemd.
+    #[arg(long, value_name = "FILTER")]
+    log_level: Option<String>,
 }
 
 fn parse_rate(s: &str) -> Result<f64, String> {
@@ -46,14 +49,10 @@ fn parse_rate(s: &str) -> Result<f64, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+    if let Err(e) = exo_log::init("exo-foxglove", cli.log_level.as_deref()) {
+        exo_log::fatal("exo-foxglove", exo_log::current_sink(), &e.to_string());
+        return ExitCode::from(2);
+    }
     quiet_iceoryx2_logs();
     let listen = bridge::listen_addr(cli.listen, cli.port);
     let domain = match domain(cli.runtime_dir, cli.prefix) {

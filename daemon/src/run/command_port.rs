@@ -7,19 +7,27 @@
 //! connection whose command waits for the control thread is not read until its reply is out
 //! ([`Server::hold`]), so a later command answered at once cannot overtake it.
 //!
+//! Every verdict is logged with the sender (uid, pid, the role it held, the origin label), the
+//! command and the reason: a refusal as a warning, an acceptance as info (watch requests at
+//! debug: every `exoctl status` sends one).
+//!
 //! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
 //! number of packets per connection, and a client whose queue is full loses packets
 //! (`exo_ipc_types::control::Server`).
 
 use crate::auth::Roles;
+use crate::control_loop::GainChanges;
 use crate::control_loop::{RtCommand, RtReply, RtRequest, Sender};
 use crate::desk::{CommandDesk, Commit, Decision};
+use crate::gains_file;
 use crate::rt::os;
 use crate::supervision::SupervisorWatch;
+use exo_control::ControllerKind;
 use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
 use exo_ipc_types::{CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, Role, StateSample};
 use rtrb::Producer;
 use std::collections::HashMap;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// A command forwarded to the control thread, waiting for its reply.
@@ -27,11 +35,86 @@ struct Pending {
     conn: ConnId,
     client_id: u64,
     commit: Option<Commit>,
+    who: Who,
+    /// A gain change: its joint, law and gains, for the audit trail once accepted.
+    audit: Option<(u8, ControllerKind, GainChanges)>,
+}
+
+/// A command and its sender, as the log names them.
+struct Who {
+    command: &'static str,
+    uid: u32,
+    pid: u32,
+    role: &'static str,
+    origin: String,
+    joint: u8,
+}
+
+/// Where exod keeps the gains: the gains file and its audit trail.
+pub(super) struct GainsStore {
+    /// `state_dir/gains.toml`.
+    pub file: PathBuf,
+    /// `state_dir/gains-audit.log`.
+    pub audit: PathBuf,
+}
+
+impl GainsStore {
+    /// Writes the desk's gains to the gains file; the reply's text or the refusal.
+    fn save(&self, desk: &CommandDesk, who: &Who) -> Result<String, String> {
+        let header = format!(
+            "exod's gains, saved by uid {} (role {}, {}) at {}.\nLoaded over the configuration's at every \
+             start and checked like it; remove this file to return to the configuration's gains.",
+            who.uid,
+            who.role,
+            who.origin,
+            exo_log::utc::now_rfc3339()
+        );
+        let text = gains_file::render(desk.joints(), &header);
+        match gains_file::write_atomically(&self.file, &text) {
+            Ok(()) => Ok(format!("saved to {}", self.file.display())),
+            Err(e) => Err(format!("cannot write {}: {e}", self.file.display())),
+        }
+    }
+
+    /// Appends one line per accepted gain change to the audit trail.
+    fn audit(&self, who: &Who, (joint, law, gains): &(u8, ControllerKind, GainChanges)) {
+        let at = exo_log::utc::now_rfc3339();
+        let mut lines = String::new();
+        for g in gains.as_slice() {
+            let name = exo_ipc_types::GainId::from_raw(g.id).map_or("?", |id| id.name());
+            lines += &format!(
+                "{at} uid={} role={} origin={:?} joint={joint} law={} {name} {:?} -> {:?}\n",
+                who.uid,
+                who.role,
+                who.origin,
+                law.name(),
+                g.old,
+                g.new
+            );
+        }
+        if let Err(e) = gains_file::append_audit(&self.audit, &lines) {
+            tracing::error!(path = %self.audit.display(), "cannot append to the gains audit trail: {e}");
+        }
+    }
+}
+
+impl Who {
+    fn refused(&self, reason: ReasonCode, text: &str) {
+        let Who { command, uid, pid, role, ref origin, joint } = *self;
+        let reason = reason.name();
+        tracing::warn!(command, uid, pid, role, origin, joint, reason, text, "command refused");
+    }
+
+    fn accepted(&self, text: &str) {
+        let Who { command, uid, pid, role, ref origin, joint } = *self;
+        tracing::info!(command, uid, pid, role, origin, joint, text, "command accepted");
+    }
 }
 
 /// The command socket with its authorization and the commands in flight.
 pub(super) struct CommandPort {
     server: Server,
+    store: GainsStore,
     roles: Roles,
     pending: HashMap<u64, Pending>,
     next_id: u64,
@@ -40,8 +123,8 @@ pub(super) struct CommandPort {
 }
 
 impl CommandPort {
-    pub(super) fn new(server: Server, roles: Roles) -> Self {
-        CommandPort { server, roles, pending: HashMap::new(), next_id: 1, logger: None }
+    pub(super) fn new(server: Server, roles: Roles, store: GainsStore) -> Self {
+        CommandPort { server, store, roles, pending: HashMap::new(), next_id: 1, logger: None }
     }
 
     /// Takes what clients sent: authorizes each command, lets the desk decide and the supervisor
@@ -53,22 +136,35 @@ impl CommandPort {
         supervisor: &SupervisorWatch,
         requests: &mut Producer<RtRequest>,
     ) -> usize {
-        let CommandPort { server, roles, pending, next_id, logger } = self;
+        let CommandPort { server, store, roles, pending, next_id, logger } = self;
         let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
         let logger = (*logger).filter(|(_, at)| at.elapsed() < fresh).map(|(l, _)| l);
         server.poll(|server, conn, cmd| {
-            let reject = |server: &mut Server, reason, text: &str| {
+            let Some(peer) = server.peer(conn).cloned() else { return };
+            let mut who = Who {
+                command: "unknown",
+                uid: peer.uid,
+                pid: peer.pid,
+                role: "none",
+                origin: cmd.origin_lossy().into_owned(),
+                joint: cmd.joint,
+            };
+            let reject = |server: &mut Server, who: &Who, reason, text: &str| {
+                who.refused(reason, text);
                 server.reply(conn, &CommandReply::reject(cmd.request_id, reason, text));
             };
-            let Some(peer) = server.peer(conn).cloned() else { return };
             let Ok(kind) = cmd.kind() else {
-                return reject(server, ReasonCode::UnknownCommand, &format!("unknown command kind {}", cmd.kind));
+                let text = format!("unknown command kind {}", cmd.kind);
+                return reject(server, &who, ReasonCode::UnknownCommand, &text);
             };
+            who.command = kind.name();
             let role = match roles.authorize(&peer, kind) {
                 Ok(role) => role,
-                Err(text) => return reject(server, ReasonCode::NotAuthorized, &text),
+                Err(text) => return reject(server, &who, ReasonCode::NotAuthorized, &text),
             };
+            who.role = role.name();
             if kind == CommandKind::Watch {
+                tracing::debug!(uid = peer.uid, pid = peer.pid, role = who.role, "watching");
                 server.watch(conn);
                 server.reply(conn, &CommandReply::accept(cmd.request_id));
                 if let Some(l) = &logger {
@@ -85,7 +181,16 @@ impl CommandPort {
                 refused => refused,
             };
             match decision {
-                Decision::Reject(reason, text) => reject(server, reason, &text),
+                Decision::Reject(reason, text) => reject(server, &who, reason, &text),
+                Decision::Save => match store.save(desk, &who) {
+                    Ok(text) => {
+                        who.accepted(&text);
+                        let mut ok = CommandReply::accept(cmd.request_id);
+                        ok.set_reason_text(&text);
+                        server.reply(conn, &ok);
+                    }
+                    Err(text) => reject(server, &who, ReasonCode::StorageFailed, &text),
+                },
                 Decision::Forward(command, commit) => {
                     // The supervisor's stop, recognised by its role: a latched protective stop.
                     let command = match command {
@@ -95,13 +200,19 @@ impl CommandPort {
                     let id = *next_id;
                     *next_id += 1;
                     let sender = Sender { uid: peer.uid, role };
+                    let audit = match &command {
+                        RtCommand::SetLaw { joint, law, gains } if !gains.as_slice().is_empty() => {
+                            Some((*joint, law.kind(), *gains))
+                        }
+                        _ => None,
+                    };
                     if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
-                        reject(server, ReasonCode::Busy, "command queue full");
+                        reject(server, &who, ReasonCode::Busy, "command queue full");
                     } else {
                         // Its reply comes later: the connection's next command, which may be
                         // answered at once, must not overtake it.
                         server.hold(conn);
-                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit });
+                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who, audit });
                     }
                 }
             }
@@ -115,10 +226,15 @@ impl CommandPort {
             if let Some(commit) = p.commit {
                 desk.commit(commit);
             }
+            if let Some(audit) = &p.audit {
+                self.store.audit(&p.who, audit);
+            }
             let mut ok = CommandReply::accept(p.client_id);
             ok.set_reason_text(r.text);
+            p.who.accepted(r.text);
             ok
         } else {
+            p.who.refused(r.reason, r.text);
             CommandReply::reject(p.client_id, r.reason, r.text)
         };
         self.server.reply(p.conn, &reply);
@@ -144,6 +260,7 @@ impl CommandPort {
     /// exod is going: whatever is still pending will never be answered by the control thread.
     pub(super) fn shut_down(&mut self) {
         for (_, p) in self.pending.drain() {
+            p.who.refused(ReasonCode::WrongMode, "exod is shutting down");
             self.server
                 .reply(p.conn, &CommandReply::reject(p.client_id, ReasonCode::WrongMode, "exod is shutting down"));
         }
