@@ -3,6 +3,11 @@
 Python stdlib only (socket.AF_CAN). Frames alternate standard and extended ids, lengths 0..8, and
 carry a sequence number so that loss, duplication and reordering are all detected. The RX socket
 enables SO_RXQ_OVFL so a kernel-side drop is reported even if the sequence check would pass.
+
+The sender keeps at most WINDOW frames in flight (sent, not yet read): the check is the bus's
+delivery, not how long a reader may stall. Unpaced, 1000 frames go out in ~0.3 s, and a reader
+stalled by a TCG guest on a loaded host overflowed its socket (the kernel caps SO_RCVBUF at
+net.core.rmem_max: 12 frames dropped, seen in a full run).
 """
 
 import argparse
@@ -16,6 +21,7 @@ import time
 CAN_EFF_FLAG = 0x80000000
 SO_RXQ_OVFL = 40  # include/uapi/asm-generic/socket.h
 FRAME = struct.Struct("=IB3x8s")  # struct can_frame
+WINDOW = 64  # frames in flight: well inside the default receive buffer
 
 
 def frame_for(i):
@@ -67,6 +73,8 @@ def main():
     t0 = time.monotonic()
     sent = 0
     for i in range(a.count):
+        while sent - len(received) >= WINDOW and t.is_alive():
+            time.sleep(0.0005)
         can_id, length, data = frame_for(i)
         while True:
             try:
