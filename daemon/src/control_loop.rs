@@ -154,8 +154,6 @@ struct Joint {
     /// Enabled, not yet taken over: the next cycle's reading sets the hold angle, anchors a
     /// trajectory started meanwhile and starts the law from it.
     take_over: bool,
-    /// A trajectory started, not yet anchored to a reading (it anchors at the next cycle's).
-    anchor_pending: bool,
 }
 
 /// What produces the torque this cycle.
@@ -553,9 +551,9 @@ impl<R: Rig> ControlLoop<R> {
                     let q = self.readings[i].q;
                     let j = &mut self.joints[i];
                     if !j.trajectory_active {
+                        // Enabled in the same breath (take_over pending): anchored again at
+                        // the first reading of the enabled joint.
                         j.trajectory = if j.anchored { j.template.starting_at(q) } else { j.template };
-                        // Enabled in the same breath: no reading of the enabled joint yet.
-                        j.anchor_pending = j.anchored && j.take_over;
                         j.trajectory_start = t;
                         j.trajectory_active = true;
                         self.event(sink, EventKind::TrajectoryChanged, i as u8, 0, (0.0, 1.0), &req.origin, "");
@@ -746,7 +744,9 @@ impl<R: Rig> ControlLoop<R> {
             let m = self.measurement(i);
             let j = &mut self.joints[i];
             j.hold = m.q;
-            if std::mem::replace(&mut j.anchor_pending, false) {
+            // Enable stops any trajectory: one running now was started since, on no reading of
+            // the enabled joint.
+            if j.trajectory_active && j.anchored {
                 j.trajectory = j.template.starting_at(m.q);
             }
             let r = self.reference(i);
@@ -844,7 +844,6 @@ impl Joint {
             hold_law: j.build(ControllerKind::Pd, dt),
             resume: None,
             take_over: false,
-            anchor_pending: false,
         }
     }
 }
