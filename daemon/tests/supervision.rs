@@ -9,10 +9,68 @@ use common::{
 };
 use exo_daemon::safety::fault;
 use exo_ipc_types::bus;
+use exo_ipc_types::control::Socket;
+use exo_ipc_types::StateSample;
 use exo_ipc_types::{CommandKind, DaemonMode, ReasonCode, SupervisorStatus};
+use std::cell::Cell;
 use std::time::Duration;
 
 const WAIT: Duration = Duration::from_secs(10);
+
+/// exod on `setup`'s config, its state stream, its command socket, a heartbeat the test
+/// controls and the ids of the test's commands. Fields drop in order: the beater first, exod's
+/// subscriber before its node.
+struct Supervised {
+    beater: Beater,
+    client: Socket,
+    states: bus::StateSubscriber,
+    _node: bus::BusNode,
+    exod: Running,
+    id: Cell<u64>,
+}
+
+impl Supervised {
+    fn start(s: &common::Setup, label: &str) -> Supervised {
+        let exod = Running::spawn(common::exod_run(&[], &s.config));
+        let node = bus::create_node(&format!("exod-test-{label}"), &s.domain).unwrap();
+        let states = open_state(&node, &s.ns);
+        let client = common::connect(&s.domain);
+        let beater = Beater::start(&s.domain);
+        Supervised { beater, client, states, _node: node, exod, id: Cell::new(0) }
+    }
+
+    /// The next command's request id.
+    fn next(&self) -> u64 {
+        self.id.set(self.id.get() + 1);
+        self.id.get()
+    }
+
+    /// The first sample satisfying `done` (none within `WAIT`: None).
+    fn sample_where(&self, done: impl Fn(&StateSample) -> bool) -> Option<StateSample> {
+        sample_where(&self.states, WAIT, done)
+    }
+
+    /// A fresh heartbeat, then enable and start the trajectory; returns the first sample that
+    /// showed the supervisor fresh.
+    fn drive(&self) -> StateSample {
+        self.beater.set(Beat::Fresh);
+        let fresh = self.sample_where(|x| x.supervisor() == Ok(SupervisorStatus::Fresh)).expect("fresh");
+        accepted(&self.client, CommandKind::Enable, self.next());
+        accepted(&self.client, CommandKind::StartTrajectory, self.next());
+        self.sample_where(|x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].is_trajectory_active())
+            .expect("tracking");
+        fresh
+    }
+
+    /// The beater stops, exod gets SIGTERM and must end cleanly.
+    fn finish(self) {
+        let Supervised { beater, exod, .. } = self;
+        drop(beater);
+        exod.signal(nix::sys::signal::Signal::SIGTERM);
+        let (code, err) = exod.finish();
+        assert_eq!(code, Some(0), "{err}");
+    }
+}
 
 /// Without a fresh, healthy supervisor that has seen recent state, `enable` and
 /// `start-trajectory` are refused with `supervisor_missing` and the state says why; with one,
@@ -21,18 +79,10 @@ const WAIT: Duration = Duration::from_secs(10);
 #[test]
 fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
     let s = setup("gate", supervised);
-    let exod = Running::spawn(common::exod_run(&[], &s.config));
-    let node = bus::create_node("exod-test-gate", &s.domain).unwrap();
-    let states = open_state(&node, &s.ns);
-    let client = common::connect(&s.domain);
-    let beater = Beater::start(&s.domain);
-    let mut id = 0;
-    let mut next = || {
-        id += 1;
-        id
-    };
+    let rig = Supervised::start(&s, "gate");
+    let (client, beater, next) = (&rig.client, &rig.beater, || rig.next());
     let status_is = |want: SupervisorStatus| {
-        sample_where(&states, WAIT, |x| x.supervisor() == Ok(want))
+        rig.sample_where(|x| x.supervisor() == Ok(want))
             .unwrap_or_else(|| panic!("exod never published supervisor status {want}"))
     };
 
@@ -54,21 +104,17 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
         let text = refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
         assert!(text.contains(says), "{beat:?}: {text}");
     }
-    let x = sample_where(&states, WAIT, |x| x.supervisor() == Ok(SupervisorStatus::Unhealthy)).unwrap();
+    let x = rig.sample_where(|x| x.supervisor() == Ok(SupervisorStatus::Unhealthy)).unwrap();
     assert_eq!((x.mode(), x.fault_bits), (Ok(DaemonMode::Disabled), 0), "nothing was enabled");
 
     for round in 0..2 {
-        beater.set(Beat::Fresh);
-        let x = status_is(SupervisorStatus::Fresh);
+        let x = rig.drive();
         assert!(x.supervisor_age_ns <= (SUPERVISOR_TIMEOUT_S * 1e9) as u64, "age {} ns", x.supervisor_age_ns);
-        accepted(&client, CommandKind::Enable, next());
-        accepted(&client, CommandKind::StartTrajectory, next());
-        sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].is_trajectory_active())
-            .expect("tracking");
         // The supervisor dies.
         let silent_at = common::now_ns();
         beater.set(Beat::Silent);
-        let x = sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST))
+        let x = rig
+            .sample_where(|x| x.has_fault(fault::SUPERVISOR_LOST))
             .unwrap_or_else(|| panic!("round {round}: no supervisor-lost fault"));
         assert_eq!(x.supervisor(), Ok(SupervisorStatus::Old), "round {round}");
         eprintln!(
@@ -78,13 +124,10 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
             x.supervisor_age_ns as f64 / 1e6
         );
         accepted(&client, CommandKind::ResetFault, next());
-        sample_where(&states, WAIT, |x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
+        rig.sample_where(|x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
         refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
     }
-    drop(beater);
-    exod.signal(nix::sys::signal::Signal::SIGTERM);
-    let (code, err) = exod.finish();
-    assert_eq!(code, Some(0), "{err}");
+    rig.finish();
 }
 
 /// The supervisor's protective stop is a hold (stop category 2, docs/safety.md) that lasts under
@@ -101,43 +144,26 @@ fn a_protective_stop_holds_under_the_latched_supervisor_and_ramps_when_it_falls_
         // This process's stops are the supervisor's (protective).
         supervised(t).replace(shipped, &format!("supervisor = [\"{g}\"]"))
     });
-    let exod = Running::spawn(common::exod_run(&[], &s.config));
-    let node = bus::create_node("exod-test-hold", &s.domain).unwrap();
-    let states = open_state(&node, &s.ns);
-    let client = common::connect(&s.domain);
-    let beater = Beater::start(&s.domain);
-    let mut id = 0;
-    let mut next = || {
-        id += 1;
-        id
-    };
-    let drive = |id1: u64, id2: u64| {
-        beater.set(Beat::Fresh);
-        sample_where(&states, WAIT, |x| x.supervisor() == Ok(SupervisorStatus::Fresh)).expect("fresh");
-        accepted(&client, CommandKind::Enable, id1);
-        accepted(&client, CommandKind::StartTrajectory, id2);
-        sample_where(&states, WAIT, |x| x.mode() == Ok(DaemonMode::Enabled) && x.joints()[0].is_trajectory_active())
-            .expect("tracking");
-    };
+    let rig = Supervised::start(&s, "hold");
+    let (client, beater, next) = (&rig.client, &rig.beater, || rig.next());
     let cycles = |seconds: f64| (seconds / 0.001) as u64;
 
     // Under a law: latched, but its stop never lands.
-    drive(next(), next());
+    rig.drive();
     beater.set(Beat::Unhealthy);
-    let x = sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST)).expect("lost under the law");
+    let x = rig.sample_where(|x| x.has_fault(fault::SUPERVISOR_LOST)).expect("lost under the law");
     assert!(!x.has_fault(fault::PROTECTIVE_STOP));
     accepted(&client, CommandKind::ResetFault, next());
-    sample_where(&states, WAIT, |x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
+    rig.sample_where(|x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
 
     // The supervisor latches and sends its stop: the hold lasts under it.
-    drive(next(), next());
+    rig.drive();
     beater.set(Beat::Unhealthy);
     accepted(&client, CommandKind::Stop, next());
-    let held = sample_where(&states, WAIT, |x| x.has_fault(fault::PROTECTIVE_STOP)).expect("protective stop");
+    let held = rig.sample_where(|x| x.has_fault(fault::PROTECTIVE_STOP)).expect("protective stop");
     let q0 = held.joints()[0].q;
     let until = held.sequence + cycles(4.0 * SUPERVISOR_TIMEOUT_S);
-    let mut seen = 0;
-    let last = sample_where(&states, WAIT * 2, |x| {
+    let last = sample_where(&rig.states, WAIT * 2, |x| {
         let j = x.joints()[0];
         assert!(
             !x.has_fault(fault::SUPERVISOR_LOST) && x.has_fault(fault::PROTECTIVE_STOP),
@@ -150,15 +176,12 @@ fn a_protective_stop_holds_under_the_latched_supervisor_and_ramps_when_it_falls_
         x.sequence >= until
     })
     .expect("4 timeouts of the hold");
-    seen += last.sequence - held.sequence;
+    let held_cycles = last.sequence - held.sequence;
     assert_eq!(last.supervisor(), Ok(SupervisorStatus::Unhealthy));
     // It falls silent: lost, the hold ramps down to zero torque.
     beater.set(Beat::Silent);
-    sample_where(&states, WAIT, |x| x.has_fault(fault::SUPERVISOR_LOST)).expect("lost during the hold");
-    sample_where(&states, WAIT, |x| x.joints()[0].torque_command == 0.0).expect("the ramp ends");
-    eprintln!("held for {seen} cycles under the latched supervisor, ramped once it fell silent");
-    drop(beater);
-    exod.signal(nix::sys::signal::Signal::SIGTERM);
-    let (code, err) = exod.finish();
-    assert_eq!(code, Some(0), "{err}");
+    rig.sample_where(|x| x.has_fault(fault::SUPERVISOR_LOST)).expect("lost during the hold");
+    rig.sample_where(|x| x.joints()[0].torque_command == 0.0).expect("the ramp ends");
+    eprintln!("held for {held_cycles} cycles under the latched supervisor, ramped once it fell silent");
+    rig.finish();
 }
