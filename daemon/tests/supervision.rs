@@ -88,9 +88,9 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
 
     let x = status_is(SupervisorStatus::Absent);
     assert_eq!((x.mode(), x.supervisor_age_ns), (Ok(DaemonMode::Disabled), 0));
-    let text = refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
+    let text = refused(client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
     assert!(text.contains("no fresh supervisor heartbeat") && text.contains("no heartbeat received"), "{text}");
-    refused(&client, CommandKind::StartTrajectory, next(), ReasonCode::SupervisorMissing);
+    refused(client, CommandKind::StartTrajectory, next(), ReasonCode::SupervisorMissing);
 
     for (beat, status, says) in [
         (Beat::OldStamp, SupervisorStatus::Old, "ms old"),
@@ -101,7 +101,7 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
     ] {
         beater.set(beat);
         status_is(status);
-        let text = refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
+        let text = refused(client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
         assert!(text.contains(says), "{beat:?}: {text}");
     }
     let x = rig.sample_where(|x| x.supervisor() == Ok(SupervisorStatus::Unhealthy)).unwrap();
@@ -123,9 +123,9 @@ fn motion_needs_a_fresh_supervisor_and_its_loss_is_watched_from_every_enable() {
             x.monotonic_ns.saturating_sub(silent_at) as f64 / 1e6,
             x.supervisor_age_ns as f64 / 1e6
         );
-        accepted(&client, CommandKind::ResetFault, next());
+        accepted(client, CommandKind::ResetFault, next());
         rig.sample_where(|x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
-        refused(&client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
+        refused(client, CommandKind::Enable, next(), ReasonCode::SupervisorMissing);
     }
     rig.finish();
 }
@@ -153,13 +153,13 @@ fn a_protective_stop_holds_under_the_latched_supervisor_and_ramps_when_it_falls_
     beater.set(Beat::Unhealthy);
     let x = rig.sample_where(|x| x.has_fault(fault::SUPERVISOR_LOST)).expect("lost under the law");
     assert!(!x.has_fault(fault::PROTECTIVE_STOP));
-    accepted(&client, CommandKind::ResetFault, next());
+    accepted(client, CommandKind::ResetFault, next());
     rig.sample_where(|x| x.fault_bits == 0 && x.mode() == Ok(DaemonMode::Disabled)).expect("reset");
 
     // The supervisor latches and sends its stop: the hold lasts under it.
     rig.drive();
     beater.set(Beat::Unhealthy);
-    accepted(&client, CommandKind::Stop, next());
+    accepted(client, CommandKind::Stop, next());
     let held = rig.sample_where(|x| x.has_fault(fault::PROTECTIVE_STOP)).expect("protective stop");
     let q0 = held.joints()[0].q;
     let until = held.sequence + cycles(4.0 * SUPERVISOR_TIMEOUT_S);
