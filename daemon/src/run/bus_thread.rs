@@ -204,16 +204,12 @@ pub(super) fn bus_thread(
             busy = true;
             numbers.control(&mut e);
             stamp(&mut e);
-            journal::log_event(&e);
-            let _ = events_pub.send_copy(e);
-            port.publish_event(&e);
+            emit(&e, &events_pub, &mut port);
         }
         if let Some(mut e) = logger.poll(os::now_ns(), |l| port.publish_logger_status(l)) {
             numbers.own(&mut e);
             stamp(&mut e);
-            journal::log_event(&e);
-            let _ = events_pub.send_copy(e);
-            port.publish_event(&e);
+            emit(&e, &events_pub, &mut port);
         }
         busy |= port.poll(&mut desk, &watch, &mut requests) > 0;
         while let Ok(r) = replies.pop() {
@@ -228,4 +224,11 @@ pub(super) fn bus_thread(
             std::thread::sleep(Duration::from_micros(200));
         }
     }
+}
+
+/// One event out: to the journal, to `exo/events`, to the command socket's subscribers.
+fn emit(e: &Event, events_pub: &bus::EventPublisher, port: &mut CommandPort) {
+    journal::log_event(e);
+    let _ = events_pub.send_copy(*e);
+    port.publish_event(e);
 }
