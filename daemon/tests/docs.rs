@@ -44,3 +44,48 @@ fn the_reactions_table_gives_each_reaction_its_stop_category() {
         assert_eq!(row[1], category, "{}", r.name());
     }
 }
+
+/// Every `.rs` file under `dir`, recursively, but `skip`.
+fn sources(dir: &std::path::Path, skip: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.starts_with(skip) {
+            continue;
+        }
+        if p.is_dir() {
+            sources(&p, skip, out);
+        } else if p.extension().is_some_and(|x| x == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// ARCHITECTURE.md: of the libraries only exo-daemon knows threads, priorities, signals and
+/// systemd. Their code (comments aside) names none of the calls that would.
+#[test]
+fn the_libraries_know_no_threads_priorities_signals_or_systemd() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut files = Vec::new();
+    for lib in ["daemon/control/src", "drivers/src", "ipc-types/src", "log/src"] {
+        sources(&root.join(lib), &root.join("drivers/src/bin"), &mut files);
+    }
+    assert!(files.len() > 20, "the libraries' sources: {files:?}");
+    const CALLS: [&str; 8] = [
+        "thread::spawn",
+        "thread::Builder",
+        "thread_priority",
+        "sched_setscheduler",
+        "sigaction",
+        "signal_hook",
+        "sd_notify",
+        "NOTIFY_SOCKET",
+    ];
+    let mut found = Vec::new();
+    for f in &files {
+        for (n, line) in std::fs::read_to_string(f).unwrap().lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            found.extend(CALLS.iter().filter(|c| code.contains(*c)).map(|c| format!("{}:{}: {c}", f.display(), n + 1)));
+        }
+    }
+    assert!(found.is_empty(), "{found:#?}");
+}
