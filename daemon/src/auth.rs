@@ -5,7 +5,7 @@
 //! | role | held by | may |
 //! |---|---|---|
 //! | anyone | every peer that could connect | `stop` |
-//! | read | `roles.read` groups, root, exod's own user, and every holder of another role | `watch` (state, events) |
+//! | read | `roles.read` groups, root, exod's own user, and every holder of another role | `watch` (state, events), `get_gains` |
 //! | operator | `roles.operator` groups | enable, disable, start/stop trajectory, reset fault |
 //! | engineer | `roles.engineer` groups | set gains, set controller, save gains |
 //! | supervisor | `roles.supervisor` groups | its `stop` is a protective stop (latched) |

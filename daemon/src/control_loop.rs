@@ -850,11 +850,16 @@ impl Joint {
 
 /// The wire code of a law.
 pub fn wire(k: ControllerKind) -> u8 {
+    wire_controller(k).to_raw()
+}
+
+/// A law as the wire names it.
+pub fn wire_controller(k: ControllerKind) -> ipc::Controller {
     match k {
-        ControllerKind::Pd => ipc::Controller::Pd.to_raw(),
-        ControllerKind::Smc => ipc::Controller::Smc.to_raw(),
-        ControllerKind::SmcBl => ipc::Controller::SmcBl.to_raw(),
-        ControllerKind::Sosmcc => ipc::Controller::Sosmcc.to_raw(),
+        ControllerKind::Pd => ipc::Controller::Pd,
+        ControllerKind::Smc => ipc::Controller::Smc,
+        ControllerKind::SmcBl => ipc::Controller::SmcBl,
+        ControllerKind::Sosmcc => ipc::Controller::Sosmcc,
     }
 }
 

@@ -4,7 +4,7 @@
 //! checker, and the law built off the real-time thread so that applying it is a copy.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::{GainChange, GainChanges, RtCommand};
+use crate::control_loop::{wire_controller, GainChange, GainChanges, RtCommand};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
@@ -31,13 +31,7 @@ pub fn gain_owner(id: GainId, active: ControllerKind) -> ControllerKind {
 
 /// The gains of law `kind` that a command (and the gains file) addresses, in wire order.
 pub fn law_gains(kind: ControllerKind) -> &'static [GainId] {
-    use GainId::*;
-    match kind {
-        ControllerKind::Sosmcc => &[K1, K2, K3, SurfaceZ, SurfaceOmegaP, ObserverBandwidth1, ObserverBandwidth2],
-        ControllerKind::Pd => &[Kp1, Kd1, Kp2, Kd2],
-        ControllerKind::Smc => &[SurfaceZ, SurfaceOmegaP, Ks],
-        ControllerKind::SmcBl => &[SurfaceZ, SurfaceOmegaP, Ks, BoundaryLayer],
-    }
+    wire_controller(kind).gains()
 }
 
 /// Law `owner`'s value of gain `id` in a joint's configuration.
@@ -183,6 +177,8 @@ pub enum Decision {
     Reject(ReasonCode, String),
     /// Valid save-gains: write [`CommandDesk::joints`] to the gains file.
     Save,
+    /// Valid get-gains: send these (one per joint asked for), then accept.
+    Gains(Vec<ipc::JointGains>),
 }
 
 /// What the desk records once the control thread accepted a law change: joint, its new
@@ -203,6 +199,21 @@ impl CommandDesk {
     /// Every joint's configuration as the accepted commands left it (the gains file's content).
     pub fn joints(&self) -> &[JointConfig] {
         &self.joints
+    }
+
+    /// Joint `j`'s gains of every law as the accepted commands left them, and its active law:
+    /// the answer to a get-gains `request_id` among `joint_count` joints.
+    fn joint_gains(&self, j: usize, joint_count: u8, request_id: u64) -> ipc::JointGains {
+        let mut out = ipc::JointGains::new(request_id, j as u8, joint_count, wire_controller(self.active[j]));
+        let mut laws = ControllerKind::ALL;
+        laws.sort_by_key(|&k| wire_controller(k).to_raw());
+        for law in laws {
+            for &id in law_gains(law) {
+                // 18 gains in 20 slots (`every_law_s_gains_fit_one_packet`).
+                let _ = out.push(wire_controller(law), id, gain(&self.joints[j], id, law));
+            }
+        }
+        out
     }
 
     /// Record a law change the control thread accepted: the joint's configuration and active
@@ -277,6 +288,13 @@ impl CommandDesk {
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
             CommandKind::SaveGains => Ok(Decision::Save),
+            CommandKind::GetGains => {
+                let n = self.joints.len();
+                let asked =
+                    if cmd.joint == ipc::ALL_JOINTS { 0..n } else { self.law_joint(cmd)?..usize::from(cmd.joint) + 1 };
+                let count = asked.len() as u8;
+                Ok(Decision::Gains(asked.map(|j| self.joint_gains(j, count, cmd.request_id)).collect()))
+            }
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {
@@ -369,7 +387,7 @@ mod tests {
 
     fn reason(d: Decision) -> Option<(ReasonCode, String)> {
         match d {
-            Decision::Forward(..) | Decision::Save => None,
+            Decision::Forward(..) | Decision::Save | Decision::Gains(_) => None,
             Decision::Reject(r, t) => Some((r, t)),
         }
     }
@@ -675,6 +693,73 @@ mod tests {
         set_gain(&mut j, GainId::SurfaceZ, ControllerKind::SmcBl, 0.5);
         assert_eq!(gain(&j, GainId::SurfaceZ, ControllerKind::SmcBl), 0.5);
         assert_ne!(gain(&j, GainId::SurfaceZ, ControllerKind::Smc), 0.5, "SMC's surface is its own");
+    }
+
+    /// get-gains answers every law's gains of a joint as accepted commands left them (not the
+    /// configuration's), with the active law; `all` answers every joint, a joint that does not
+    /// exist is refused.
+    #[test]
+    fn get_gains_answers_every_law_s_accepted_gains_and_the_active_law() {
+        let mut d = desk();
+        let get = |d: &mut CommandDesk, id: u64, joint: u8| {
+            d.decide(&cmd(CommandKind::GetGains, "exoctl", id, NOW).with_joint(joint), NOW)
+        };
+        let Decision::Gains(before) = get(&mut d, 1, 0) else { panic!("get-gains 0 is answered") };
+        assert_eq!(before.len(), 1);
+        let g = before[0];
+        assert_eq!((g.joint, g.joint_count, g.request_id, g.active()), (0, 1, 1, Ok(ipc::Controller::Sosmcc)));
+        assert_eq!(g.gains().len(), 18, "every law's gains: 4 PD, 3 SMC, 7 SOSMCC, 4 SMC-BL");
+        let cfg = &Config::default_config().joints[0];
+        for law in ControllerKind::ALL {
+            for &id in law_gains(law) {
+                assert_eq!(g.value(wire_controller(law), id), Some(gain(cfg, id, law)), "{} {}", law.name(), id.name());
+            }
+        }
+        let Decision::Forward(_, Some(commit)) = set_gains(&mut d, 2, &[(GainId::Kp1, 33.0)]) else { panic!() };
+        let Decision::Gains(pending) = get(&mut d, 3, 0) else { panic!() };
+        assert_eq!(pending[0].value(ipc::Controller::Pd, GainId::Kp1), Some(cfg.pd.kp1), "not accepted yet");
+        d.commit(commit);
+        let pd = cmd(CommandKind::SetController, "exoctl", 7 << 32 | 9, NOW)
+            .with_joint(0)
+            .with_controller(ipc::Controller::Pd);
+        let Decision::Forward(_, Some(switch)) = d.decide(&pd, NOW) else { panic!("set-controller pd is forwarded") };
+        d.commit(switch);
+        let Decision::Gains(after) = get(&mut d, 4, ipc::ALL_JOINTS) else { panic!("get-gains all is answered") };
+        assert_eq!(after[0].value(ipc::Controller::Pd, GainId::Kp1), Some(33.0));
+        assert_eq!(after[0].active(), Ok(ipc::Controller::Pd));
+        let (r, text) = reason(get(&mut d, 5, 3)).unwrap();
+        assert_eq!(r, ReasonCode::BadJoint, "{text}");
+        // Two joints: `all` is one packet each, each saying how many there are.
+        let mut cfg = Config::default_config();
+        cfg.joints.push(cfg.joints[0].clone());
+        let mut two = CommandDesk::new(&cfg);
+        let Decision::Gains(both) = get(&mut two, 6, ipc::ALL_JOINTS) else { panic!() };
+        assert_eq!(both.iter().map(|g| (g.joint, g.joint_count)).collect::<Vec<_>>(), [(0, 2), (1, 2)]);
+        let Decision::Gains(second) = get(&mut two, 7, 1) else { panic!() };
+        assert_eq!((second.len(), second[0].joint, second[0].joint_count), (1, 1, 1));
+    }
+
+    /// Every gain a command sets enters at least one row of its law's bounds table (what
+    /// `exoctl params` shows), and an out-of-bounds value of a gain that is a row itself is
+    /// refused as such.
+    #[test]
+    fn every_gain_has_its_bounds_in_the_checker_s_table() {
+        for law in ControllerKind::ALL {
+            for &id in law_gains(law) {
+                assert!(exo_control::gains::bounds_of(law, id.name()).next().is_some(), "{} {}", law.name(), id.name());
+            }
+        }
+        let mut d = desk();
+        let kp2 = exo_control::gains::bounds_of(ControllerKind::Pd, "kp2").next().unwrap();
+        let (r, text) = reason(set_gains(&mut d, 1, &[(GainId::Kp2, kp2.max * 1.01)])).unwrap();
+        assert_eq!(r, ReasonCode::OutOfBounds, "{text}");
+    }
+
+    /// Every law's gains of a joint fit one packet.
+    #[test]
+    fn every_law_s_gains_fit_one_packet() {
+        let listed: usize = ControllerKind::ALL.iter().map(|&k| law_gains(k).len()).sum();
+        assert!(listed <= ipc::MAX_JOINT_GAINS, "{listed}");
     }
 
     /// The surface and reaching gains belong to the active sliding-mode law.

@@ -1,11 +1,12 @@
-//! Gains that survive a restart, with their audit trail (docs/tuning.md "Keep gains"):
+//! Gains that survive a restart, with their audit trail (docs/tuning.md "Keep gains"), and
+//! `exoctl get-gains` showing the gains exod has (the accepted ones, not the configuration's):
 //! `save-gains` writes the gains accepted so far to `state_dir/gains.toml`, the next exod starts
 //! from them, every accepted change is a line of `state_dir/gains-audit.log` that only grows,
 //! and a gains file exod would refuse ends it with status 78, naming the file and the key.
 
 mod common;
 
-use common::{connect, exod_run, send, setup, Running};
+use common::{connect, exoctl, exod_run, send, setup, Running};
 use exo_daemon::config::Config;
 use exo_daemon::gains_file::{AUDIT_FILE, GAINS_FILE};
 use exo_ipc_types::{Command, CommandKind, CommandReply, GainId};
@@ -35,6 +36,23 @@ fn saved_gains_survive_a_restart_and_every_change_is_audited() {
         let r = set_kp1(&client, id, v);
         assert!(r.is_accepted(), "{}", r.reason_text());
     }
+    // exoctl get-gains: what exod has now, the accepted change included, the active law marked.
+    let out = exoctl(&s.domain, &["get-gains", "0", "--json"]);
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let laws = v["joints"][0]["laws"].as_array().unwrap();
+    let law = |name: &str| laws.iter().find(|l| l["law"] == name).unwrap_or_else(|| panic!("{name} in {v}"));
+    assert_eq!(law("pd")["gains"]["kp1"].as_f64(), Some(b), "{v}");
+    let cfg = Config::default_config().joints[0].clone();
+    assert_eq!(law("sosmcc")["gains"]["k1"].as_f64(), Some(cfg.sosmcc.k1), "{v}");
+    assert_eq!(laws.len(), 4, "every law: {v}");
+    assert_eq!((&law("sosmcc")["active"], &law("pd")["active"]), (&true.into(), &false.into()));
+    let text = exoctl(&s.domain, &["get-gains"]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("joint 0: sosmcc active") && text.contains("sosmcc (active)"), "{text}");
+    let missing = exoctl(&s.domain, &["get-gains", "3"]);
+    assert_eq!(missing.status.code(), Some(1), "{}", String::from_utf8_lossy(&missing.stdout));
+    assert!(String::from_utf8_lossy(&missing.stdout).contains("bad_joint"));
     let r = save(&client, 3);
     assert!(r.is_accepted(), "{}", r.reason_text());
     assert!(r.reason_text().contains(GAINS_FILE), "{}", r.reason_text());
@@ -57,6 +75,10 @@ fn saved_gains_survive_a_restart_and_every_change_is_audited() {
     // The next exod starts from the saved gains: its first change starts from b.
     let exod = Running::spawn(exod_run(&[], &s.config));
     let client = connect(&s.domain);
+    let out = exoctl(&s.domain, &["get-gains", "0", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let pd = v["joints"][0]["laws"].as_array().unwrap().iter().find(|l| l["law"] == "pd").unwrap().clone();
+    assert_eq!(pd["gains"]["kp1"].as_f64(), Some(b), "the saved gain, not the configuration's: {v}");
     assert!(set_kp1(&client, 1, kp1).is_accepted());
     exod.signal(Signal::SIGTERM);
     let (code, err) = exod.finish();

@@ -154,6 +154,20 @@ wire_enum! {
     }
 }
 
+impl Controller {
+    /// The gains of this law that a `set_gains` addresses (and exod's gains file keeps), in
+    /// wire order. The surface's and k_s are the active sliding-mode law's (see [`GainId`]).
+    pub const fn gains(self) -> &'static [GainId] {
+        use GainId::*;
+        match self {
+            Controller::Sosmcc => &[K1, K2, K3, SurfaceZ, SurfaceOmegaP, ObserverBandwidth1, ObserverBandwidth2],
+            Controller::Pd => &[Kp1, Kd1, Kp2, Kd2],
+            Controller::Smc => &[SurfaceZ, SurfaceOmegaP, Ks],
+            Controller::SmcBl => &[SurfaceZ, SurfaceOmegaP, Ks, BoundaryLayer],
+        }
+    }
+}
+
 wire_enum! {
     /// Mode of one joint ([`crate::JointState::mode`]).
     pub enum JointMode: u8 {
@@ -227,6 +241,10 @@ wire_enum! {
         /// Write the gains accepted so far (every law's, every joint's) to exod's gains file in
         /// its state directory, loaded at the next start. Moves nothing.
         SaveGains = 10 => "save_gains",
+        /// Every law's gains of the addressed joint ([`crate::ALL_JOINTS`]: of every joint) as
+        /// exod has them now, and the law driving it: one [`crate::JointGains`] per joint on
+        /// this connection, then the reply. Moves nothing.
+        GetGains = 11 => "get_gains",
     }
 }
 
@@ -236,7 +254,7 @@ impl CommandKind {
     pub const fn required_role(self) -> Role {
         match self {
             CommandKind::Stop => Role::Anyone,
-            CommandKind::Watch => Role::Read,
+            CommandKind::Watch | CommandKind::GetGains => Role::Read,
             CommandKind::Enable
             | CommandKind::Disable
             | CommandKind::StartTrajectory
@@ -255,7 +273,7 @@ wire_enum! {
         Exod = 0 => "exod",
         /// Any connected peer: what `stop` needs.
         Anyone = 1 => "anyone",
-        /// Read state and events (`watch`, `exoctl status`).
+        /// Read state, events and gains (`watch`, `get_gains`: `exoctl status`, `exoctl get-gains`).
         Read = 2 => "read",
         /// Run the rig: enable, disable, start/stop the trajectory, reset a fault.
         Operator = 3 => "operator",
@@ -311,6 +329,48 @@ wire_enum! {
         Ks = 12 => "ks",
         /// Width φ of the boundary-layer SMC's layer, in units of s (rad/s³).
         BoundaryLayer = 13 => "boundary_layer",
+    }
+}
+
+impl GainId {
+    /// What the gain is, for people (`exoctl params`): the law it belongs to and the paper's
+    /// equation.
+    pub const fn meaning(self) -> &'static str {
+        match self {
+            GainId::K1 => "super-twisting gain k1 on |s|^1/2 sign(s) (SOSMCC, eq. 10)",
+            GainId::K2 => "super-twisting gain k2 on the integral of sign(s) (SOSMCC, eq. 10)",
+            GainId::K3 => "super-twisting leak k3 of the integral state z_m (SOSMCC, eq. 10)",
+            GainId::SurfaceZ => "real pole z of the sliding surface (eq. 11) of the active sliding-mode law",
+            GainId::SurfaceOmegaP => {
+                "double pole omega_p of the sliding surface (eq. 11) of the active sliding-mode law"
+            }
+            GainId::ObserverBandwidth1 => "bandwidth scaling of observer 1, the unmatched disturbance's (eq. 8)",
+            GainId::ObserverBandwidth2 => "bandwidth scaling of observer 2, the matched disturbance's (eq. 9)",
+            GainId::Kp1 => "cascade PD: outer (joint angle) proportional gain",
+            GainId::Kd1 => "cascade PD: outer derivative gain",
+            GainId::Kp2 => "cascade PD: inner (motor angle) proportional gain",
+            GainId::Kd2 => "cascade PD: inner derivative gain",
+            GainId::Ks => "reaching-law gain k_s of the active SMC (conventional or boundary-layer)",
+            GainId::BoundaryLayer => "width phi of the boundary-layer SMC's layer (0: sign(s))",
+        }
+    }
+
+    /// Its SI unit.
+    pub const fn unit(self) -> &'static str {
+        match self {
+            GainId::K1 => "(rad/s^3)^1/2/s",
+            GainId::K2 => "rad/s^5",
+            GainId::K3 => "1/s",
+            GainId::SurfaceZ | GainId::SurfaceOmegaP | GainId::ObserverBandwidth1 | GainId::ObserverBandwidth2 => {
+                "rad/s"
+            }
+            GainId::Kp1 => "rad/rad",
+            GainId::Kd1 => "s",
+            GainId::Kp2 => "N·m/rad",
+            GainId::Kd2 => "N·m·s/rad",
+            GainId::Ks => "rad/s^4",
+            GainId::BoundaryLayer => "rad/s^3",
+        }
     }
 }
 

@@ -9,6 +9,7 @@
 //! |---|---|---|
 //! | client → exod | [`Command`] (192 B) | any time; [`CommandKind::Watch`](crate::CommandKind::Watch) subscribes this connection |
 //! | exod → client | [`CommandReply`] (112 B) | one per command, in order |
+//! | exod → client | [`JointGains`] (336 B) | one per joint asked for, before the reply that accepts a [`CommandKind::GetGains`](crate::CommandKind::GetGains) |
 //! | exod → client | [`StateSample`] (1024 B) | every [`WATCH_PERIOD_MS`] after `watch` |
 //! | exod → client | [`Event`] (152 B) | every event after `watch` |
 //! | exod → client | [`LoggerStatus`] (136 B) | after `watch` exo-logger's latest (if one came in the last [`LOGGER_STATUS_FRESH_MS`]), then each one exod receives |
@@ -24,7 +25,7 @@ use std::os::unix::ffi::OsStrExt;
 use std::path::Path;
 use std::time::Duration;
 
-use crate::{Command, CommandReply, Event, LoggerStatus, StateSample};
+use crate::{Command, CommandReply, Event, JointGains, LoggerStatus, StateSample};
 
 /// Period of the state samples exod streams to a watching connection (100 Hz: a display's
 /// rate; the 1 kHz stream is iceoryx2's `state` service).
@@ -59,7 +60,7 @@ pub unsafe trait Packet: Copy {
     }
 }
 
-// SAFETY: all five are repr(C), integers/floats/byte arrays only, no implicit padding
+// SAFETY: all six are repr(C), integers/floats/byte arrays only, no implicit padding
 // (compile-time size pins in lib.rs, offsets in tests/layout.rs).
 unsafe impl Packet for Command {}
 // SAFETY: as above.
@@ -70,6 +71,8 @@ unsafe impl Packet for StateSample {}
 unsafe impl Packet for Event {}
 // SAFETY: as above.
 unsafe impl Packet for LoggerStatus {}
+// SAFETY: as above.
+unsafe impl Packet for JointGains {}
 
 /// What a client received from exod.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -83,6 +86,8 @@ pub enum FromExod {
     Event(Event),
     /// exo-logger's status, as exod received it (watching connections).
     Logger(LoggerStatus),
+    /// One joint's gains (the answer to a `get_gains`, before its reply).
+    Gains(JointGains),
 }
 
 impl FromExod {
@@ -94,6 +99,7 @@ impl FromExod {
             n if n == core::mem::size_of::<StateSample>() => StateSample::from_bytes(bytes).map(FromExod::State),
             n if n == core::mem::size_of::<Event>() => Event::from_bytes(bytes).map(FromExod::Event),
             n if n == core::mem::size_of::<LoggerStatus>() => LoggerStatus::from_bytes(bytes).map(FromExod::Logger),
+            n if n == core::mem::size_of::<JointGains>() => JointGains::from_bytes(bytes).map(FromExod::Gains),
             _ => None,
         }
     }
@@ -506,6 +512,13 @@ impl Server {
                     let _ = socket.send(&CommandReply::reject(0, crate::ReasonCode::Busy, &text));
                 }
             }
+        }
+    }
+
+    /// Sends one joint's gains on connection `id` (before the reply to its `get_gains`).
+    pub fn send_gains(&mut self, id: ConnId, gains: &JointGains) {
+        if self.conn(id).is_some() {
+            self.send_to(id.slot, gains);
         }
     }
 

@@ -8,7 +8,7 @@ use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v5")]
+#[type_name("exo::Percentiles::v6")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -23,7 +23,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v5")]
+#[type_name("exo::LoopTiming::v6")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -67,7 +67,7 @@ pub const JOINT_FLAG_HELD: u8 = 1 << 2;
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v5")]
+#[type_name("exo::JointState::v6")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -186,7 +186,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v5")]
+#[type_name("exo::StateSample::v6")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -226,7 +226,7 @@ pub struct StateSample {
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v5";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v6";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {

@@ -78,6 +78,10 @@ fn command_and_reply_round_trip_with_the_kernels_identity_of_the_sender() {
     logger.samples_dropped = 17;
     assert!(server.send(&logger).unwrap());
     assert_eq!(FromExod::decode(&recv(&client)), Some(FromExod::Logger(logger)));
+    let mut gains = JointGains::new(41, 0, 1, Controller::Sosmcc);
+    gains.push(Controller::Pd, GainId::Kp2, 120.0).unwrap();
+    assert!(server.send(&gains).unwrap());
+    assert_eq!(FromExod::decode(&recv(&client)), Some(FromExod::Gains(gains)));
     // Anything else is not a packet of this protocol.
     assert_eq!(FromExod::decode(&[0u8; 7]), None);
     assert_eq!(FromExod::decode(cmd.as_bytes()), None);

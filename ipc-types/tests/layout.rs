@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 5);
+    assert_eq!(PROTOCOL_VERSION, 6);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -42,6 +42,7 @@ fn protocol_constants() {
         size_of::<StateSample>(),
         size_of::<Event>(),
         size_of::<LoggerStatus>(),
+        size_of::<JointGains>(),
     ];
     lengths.sort();
     assert!(lengths.windows(2).all(|w| w[0] < w[1]), "{lengths:?}");
@@ -221,6 +222,43 @@ fn command_layout() {
 }
 
 #[test]
+fn joint_gains_layout() {
+    assert_layout!(
+        LawGain,
+        size = 16,
+        align = 8,
+        [(controller, 0, 1), (reserved, 1, 1), (id, 2, 2), (reserved2, 4, 4), (value, 8, 8),]
+    );
+    assert_layout!(
+        JointGains,
+        size = 336,
+        align = 8,
+        [
+            (protocol_version, 0, 4),
+            (joint, 4, 1),
+            (joint_count, 5, 1),
+            (active, 6, 1),
+            (gain_count, 7, 1),
+            (request_id, 8, 8),
+            (gains, 16, 16 * MAX_JOINT_GAINS),
+        ]
+    );
+    assert_eq!(MAX_JOINT_GAINS, 20);
+    assert_eq!(JointGains::TYPE_NAME, "exo::JointGains::v6");
+    let mut g = JointGains::new(7, 0, 1, Controller::Sosmcc);
+    assert!(g.has_current_protocol());
+    g.push(Controller::Pd, GainId::Kp1, 33.0).unwrap();
+    assert_eq!((g.value(Controller::Pd, GainId::Kp1), g.value(Controller::Smc, GainId::Kp1)), (Some(33.0), None));
+    for _ in 1..MAX_JOINT_GAINS {
+        g.push(Controller::Pd, GainId::Kd1, 0.1).unwrap();
+    }
+    assert_eq!(g.push(Controller::Pd, GainId::Kd2, 1.0), Err(JointGainsFull));
+    g.gain_count = 255;
+    assert_eq!(g.gains().len(), MAX_JOINT_GAINS, "a corrupt count is clamped");
+    assert_eq!(LawGain { controller: 9, ..LawGain::EMPTY }.controller().unwrap_err().value, 9);
+}
+
+#[test]
 fn heartbeat_layout() {
     assert_layout!(
         SupervisorHeartbeat,
@@ -273,10 +311,10 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v5"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v5"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v5"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v5"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v6"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v6"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v6"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v6"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -285,8 +323,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v5");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v5");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v6");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v6");
 }
 
 #[test]
@@ -353,6 +391,7 @@ fn code_values_are_pinned() {
             (8, "stop"),
             (9, "watch"),
             (10, "save_gains"),
+            (11, "get_gains"),
         ]
     );
 
@@ -373,6 +412,7 @@ fn code_values_are_pinned() {
             ("stop", "anyone"),
             ("watch", "read"),
             ("save_gains", "engineer"),
+            ("get_gains", "read"),
         ]
     );
 
@@ -478,7 +518,7 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=11).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15);
     }

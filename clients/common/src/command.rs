@@ -30,7 +30,7 @@ use std::time::{Duration, Instant};
 
 use exo_ipc_types::control::{FromExod, Received, Socket, MAX_PACKET};
 use exo_ipc_types::domain::{effective_uid, user_name, Domain, DomainError};
-use exo_ipc_types::{Command, CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, StateSample};
+use exo_ipc_types::{Command, CommandKind, CommandReply, Event, JointGains, LoggerStatus, ReasonCode, StateSample};
 
 use crate::clock::monotonic_ns;
 
@@ -44,6 +44,8 @@ pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(2);
 const STREAM_QUEUE: usize = 512;
 /// Replies kept until their command is polled.
 const MAX_KEPT_REPLIES: usize = 64;
+/// Joint gains kept until their get-gains is answered (every joint, twice).
+const MAX_KEPT_GAINS: usize = 2 * exo_ipc_types::MAX_JOINTS;
 
 /// Why no reply was obtained.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +101,16 @@ pub enum CommandError {
         /// Why.
         source: std::io::Error,
     },
+    /// exod accepted a get-gains but not every joint's gains arrived.
+    #[error(
+        "exod answered with {got} of {expected} joints' gains (its queue for this connection overflowed); ask again"
+    )]
+    Incomplete {
+        /// Joints received.
+        got: usize,
+        /// Joints exod answered for.
+        expected: usize,
+    },
     /// exod refused this connection (too many clients): its reason.
     #[error("exod refused the connection: {0}")]
     Refused(String),
@@ -136,6 +148,8 @@ pub struct CommandSender {
     last_connect: Option<Instant>,
     /// Replies that arrived, by request id, and requests whose connection broke.
     replies: Vec<(u64, Result<CommandReply, ()>)>,
+    /// Joint gains that arrived (before the reply to their get-gains), by request id.
+    gains: Vec<JointGains>,
     stream: VecDeque<Watched>,
     watch_wanted: bool,
     refused: Option<String>,
@@ -155,6 +169,7 @@ impl CommandSender {
             conn: None,
             last_connect: None,
             replies: Vec::new(),
+            gains: Vec::new(),
             stream: VecDeque::new(),
             watch_wanted: false,
             refused: None,
@@ -279,6 +294,13 @@ impl CommandSender {
                     Some(FromExod::State(s)) => self.queue(Watched::State(Box::new(s))),
                     Some(FromExod::Event(e)) => self.queue(Watched::Event(e)),
                     Some(FromExod::Logger(l)) => self.queue(Watched::Logger(l)),
+                    Some(FromExod::Gains(g)) => {
+                        // Only a get-gains' answers are kept, and not without bound.
+                        if self.gains.len() >= MAX_KEPT_GAINS {
+                            let _ = self.gains.remove(0);
+                        }
+                        self.gains.push(g);
+                    }
                     None => {}
                 },
                 Ok(Received::Nothing) => return Ok(()),
@@ -334,6 +356,31 @@ impl CommandSender {
             }
             self.wait(Duration::from_millis(5));
         }
+    }
+
+    /// Asks exod for every law's gains of `joint` ([`exo_ipc_types::ALL_JOINTS`]: of every
+    /// joint) as it has them now, and waits up to `timeout`. `Ok` holds exod's reply and, if it
+    /// accepted, one [`JointGains`] per joint in joint order; [`CommandError::Incomplete`] if
+    /// some did not arrive (the connection's queue overflowed).
+    pub fn get_gains(&mut self, joint: u8, timeout: Duration) -> Result<(CommandReply, Vec<JointGains>), CommandError> {
+        let reply = self.send_and_wait(Command::new(CommandKind::GetGains).with_joint(joint), timeout)?;
+        let mut got: Vec<JointGains> = Vec::new();
+        self.gains.retain(|g| {
+            let ours = g.request_id == reply.request_id;
+            if ours {
+                got.push(*g);
+            }
+            !ours
+        });
+        if !reply.is_accepted() {
+            return Ok((reply, Vec::new()));
+        }
+        got.sort_by_key(|g| g.joint);
+        let expected = got.first().map_or(1, |g| usize::from(g.joint_count));
+        if got.len() != expected || got.iter().any(|g| !g.has_current_protocol()) {
+            return Err(CommandError::Incomplete { got: got.len(), expected });
+        }
+        Ok((reply, got))
     }
 
     /// The error to report when giving up on `inflight` after `timeout`.

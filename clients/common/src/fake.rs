@@ -496,6 +496,8 @@ impl Model {
                 CommandReply::accept(id)
             }
             CommandKind::Watch | CommandKind::SaveGains => CommandReply::accept(id),
+            // Gains are exod's (the desk's); a fake has none to tell.
+            CommandKind::GetGains => reject(ReasonCode::UnknownCommand, "the fake exod keeps no gains"),
             CommandKind::ResetFault => {
                 self.sample.fault_bits = 0;
                 if self.sample.mode == DaemonMode::Fault.to_raw() {

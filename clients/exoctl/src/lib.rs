@@ -7,4 +7,5 @@
 //! parsers and the status rendering, so they can be tested without a daemon.
 
 pub mod args;
+pub mod gains;
 pub mod status;

@@ -12,7 +12,7 @@ use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
 use exoctl::args::{check_gains, parse_gain, parse_joint, parse_one_joint, parse_timeout};
-use exoctl::status;
+use exoctl::{gains, status};
 use std::path::PathBuf;
 
 const EXIT_REJECTED: u8 = 1;
@@ -108,6 +108,23 @@ enum Cmd {
     /// gains file in its state directory (/var/lib/exo/gains.toml on the rig), loaded over the
     /// configuration's at its next start. Role engineer.
     SaveGains,
+    /// Show every law's gains of a joint as exod has them now (the configuration's or the saved
+    /// file's, with every accepted set-gains), the active law marked. Role read.
+    GetGains {
+        /// Joint index or `all` (default).
+        #[arg(default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+        /// Print a JSON object (SI units) instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Show what each gain means, its unit and the bounds exod's gain checker holds it to (from
+    /// the checker's own table; needs no exod).
+    Params {
+        /// Print a JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn parse_controller(s: &str) -> Result<Controller, String> {
@@ -125,7 +142,7 @@ fn origin() -> String {
 
 fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
     Ok(Some(match cmd {
-        Cmd::Status { .. } => return Ok(None),
+        Cmd::Status { .. } | Cmd::GetGains { .. } | Cmd::Params { .. } => return Ok(None),
         Cmd::Enable { joint } => Command::new(CommandKind::Enable).with_joint(*joint),
         Cmd::Disable { joint } => Command::new(CommandKind::Disable).with_joint(*joint),
         Cmd::Stop => Command::new(CommandKind::Stop).with_joint(ALL_JOINTS),
@@ -161,6 +178,10 @@ fn main() -> ExitCode {
             return ExitCode::from(EXIT_USAGE);
         }
     };
+    if let Cmd::Params { json } = cli.command {
+        print!("{}", if json { gains::params_json() + "\n" } else { gains::params_text() });
+        return ExitCode::SUCCESS;
+    }
     let domain = match domain(cli.runtime_dir.clone(), cli.prefix.clone()) {
         Ok(d) => d,
         Err(e) => {
@@ -171,6 +192,7 @@ fn main() -> ExitCode {
     let mut sender = CommandSender::new(&domain, &origin());
     match (&cli.command, command) {
         (Cmd::Status { json }, _) => status_cmd(&mut sender, &domain, *json, cli.timeout),
+        (Cmd::GetGains { joint, json }, _) => get_gains_cmd(&mut sender, *joint, *json, cli.timeout),
         (_, Some(cmd)) => command_cmd(&mut sender, cmd, cli.timeout),
         (_, None) => ExitCode::from(EXIT_USAGE),
     }
@@ -226,6 +248,25 @@ fn status_cmd(sender: &mut CommandSender, domain: &Domain, json: bool, timeout: 
             return ExitCode::from(EXIT_NOT_RUNNING);
         }
         sender.wait(Duration::from_millis(5));
+    }
+}
+
+/// exod's gains, asked for over the command socket (role read).
+fn get_gains_cmd(sender: &mut CommandSender, joint: u8, json: bool, timeout: Duration) -> ExitCode {
+    match sender.get_gains(joint, timeout) {
+        Ok((reply, _)) if !reply.is_accepted() => {
+            println!("{}", reply_text(&reply));
+            ExitCode::from(EXIT_REJECTED)
+        }
+        Ok((_, joints)) => {
+            if json {
+                println!("{}", gains::gains_json(&joints));
+            } else {
+                print!("{}", gains::gains_text(&joints));
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => failure(&e),
     }
 }
 

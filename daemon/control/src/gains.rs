@@ -23,7 +23,7 @@
 //! no bounded torque meets; the rescaled form asks k1 > 1.41·√k2, the classical
 //! super-twisting proportion.
 
-use crate::controller::{Controller, Measurement};
+use crate::controller::{Controller, ControllerKind, Measurement};
 use crate::model::{ActuatorModel, NominalModel};
 use crate::observer::ObserverGains;
 use crate::pd::{CascadePd, PdGains};
@@ -215,6 +215,27 @@ pub const SOSMCC_BOUNDS: [Bound; 6] = [
     bound("c1", 1e-6, 1e12, "rad/s³, the product of the surface's poles"),
     bound("observer l5", 1e-3, 1e5, "rad/s, the sum of an observer's root magnitudes; also below π/dt"),
 ];
+
+/// Law `law`'s table of gain ranges (what its check starts with).
+pub const fn bounds_table(law: ControllerKind) -> &'static [Bound] {
+    match law {
+        ControllerKind::Pd => &PD_BOUNDS,
+        ControllerKind::Smc | ControllerKind::SmcBl => &SMC_BOUNDS,
+        ControllerKind::Sosmcc => &SOSMCC_BOUNDS,
+    }
+}
+
+/// The rows of law `law`'s bounds table that its tunable gain `gain` (by its wire name,
+/// `exo_ipc_types::GainId::name`) enters: most gains are a row themselves; a surface pole
+/// through c3 = z + 2ω_p and c1 = z·ω_p² (eq. 11), an observer's bandwidth through its l5.
+pub fn bounds_of(law: ControllerKind, gain: &str) -> impl Iterator<Item = &'static Bound> + '_ {
+    bounds_table(law).iter().filter(move |b| match gain {
+        "surface_z" | "surface_omega_p" => matches!(b.name, "c3" | "c1"),
+        "observer_bandwidth1" | "observer_bandwidth2" => b.name == "observer l5",
+        "ks" => b.name == "k_s",
+        g => b.name == g,
+    })
+}
 
 fn check_bound(report: &mut GainReport, b: &Bound, value: f64) {
     report.push(Condition::new(

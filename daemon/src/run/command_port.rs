@@ -8,8 +8,10 @@
 //! ([`Server::hold`]), so a later command answered at once cannot overtake it.
 //!
 //! Every verdict is logged with the sender (uid, pid, the role it held, the origin label), the
-//! command and the reason: a refusal as a warning, an acceptance as info (watch requests at
-//! debug: every `exoctl status` sends one).
+//! command and the reason: a refusal as a warning, an acceptance as info (watch and get-gains
+//! requests at debug: every `exoctl status` and `exoctl get-gains` sends one). A get-gains is
+//! answered at once from the desk, which holds what the control thread accepted: one
+//! `JointGains` per joint asked for, then the reply.
 //!
 //! Nothing here waits for a client: the socket is non-blocking, each poll takes a bounded
 //! number of packets per connection, and a client whose queue is full loses packets
@@ -182,6 +184,14 @@ impl CommandPort {
             };
             match decision {
                 Decision::Reject(reason, text) => reject(server, &who, reason, &text),
+                Decision::Gains(joints) => {
+                    // Read access, asked for by every `exoctl get-gains`: debug, like watch.
+                    tracing::debug!(uid = peer.uid, pid = peer.pid, role = who.role, joint = cmd.joint, "gains read");
+                    for g in &joints {
+                        server.send_gains(conn, g);
+                    }
+                    server.reply(conn, &CommandReply::accept(cmd.request_id));
+                }
                 Decision::Save => match store.save(desk, &who) {
                     Ok(text) => {
                         who.accepted(&text);

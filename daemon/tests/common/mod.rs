@@ -179,6 +179,25 @@ pub fn sample_where(
     None
 }
 
+/// `exoctl` talking to the exod of `domain` with `args`: the workspace's binary beside this
+/// test's (`cargo test --workspace` builds it; alone, `cargo build --profile ci -p exoctl`
+/// first). A missing exoctl fails the test, it never skips it.
+pub fn exoctl(domain: &Domain, args: &[&str]) -> std::process::Output {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe.parent().and_then(|deps| deps.parent()).unwrap().join("exoctl");
+    assert!(
+        bin.is_file(),
+        "{} is not built: `cargo test --workspace` builds it, or `cargo build -p exoctl`",
+        bin.display()
+    );
+    Process::new(bin)
+        .args(["--prefix", domain.ns().prefix(), "--runtime-dir"])
+        .arg(domain.runtime_dir())
+        .args(args)
+        .output()
+        .expect("exoctl runs")
+}
+
 /// A connection to exod's command socket, once exod listens.
 pub fn connect(domain: &Domain) -> Socket {
     let start = Instant::now();
