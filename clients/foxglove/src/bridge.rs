@@ -15,16 +15,18 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use exo_client_common::clock::{monotonic_ns, realtime_ns};
+use exo_client_common::command::CommandSender;
 use exo_client_common::connect::{retry, Bus};
+use exo_client_common::format::reply_text;
 use exo_client_common::json::{EventJson, LogJson, StateJson};
 use exo_client_common::session::{Admission, SessionGate};
 use exo_ipc_types::bus::{qos, Ipc};
 use exo_ipc_types::domain::{Domain, DomainError};
-use exo_ipc_types::{Event, StateSample};
+use exo_ipc_types::{Event, JointGains, StateSample, ALL_JOINTS};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::connection::{self, Connection, Outgoing, Shared, CLIENT_QUEUE};
+use crate::connection::{self, Connection, GainsSource, Outgoing, Shared, CLIENT_QUEUE};
 use crate::protocol::{self, Channel};
 
 const WHO: &str = "exo-foxglove";
@@ -115,8 +117,13 @@ fn accept_loop(
     listener: TcpListener,
     register: Sender<(Arc<Shared>, SyncSender<Outgoing>)>,
     stop: Arc<AtomicBool>,
-    prefix: String,
+    domain: Domain,
 ) {
+    let prefix = domain.ns().prefix().to_owned();
+    // One connection to exod for every client's getParameters (its request ids are this
+    // process's: a second sender would repeat them, and exod refuses a replay).
+    let exod = std::sync::Mutex::new(CommandSender::new(&domain, WHO));
+    let gains: GainsSource = Arc::new(move || exod_gains(&mut exod.lock().unwrap_or_else(|e| e.into_inner())));
     let session_id = realtime_ns().to_string();
     let server_info = Arc::<str>::from(protocol::server_info(&prefix, &session_id));
     let advertise = Arc::<str>::from(protocol::advertise());
@@ -142,9 +149,9 @@ fn accept_loop(
         let _ = stream.set_nonblocking(false);
         live.fetch_add(1, Ordering::SeqCst);
         let (register, stop, live) = (register.clone(), stop.clone(), live.clone());
-        let (server_info, advertise) = (server_info.clone(), advertise.clone());
+        let (server_info, advertise, gains) = (server_info.clone(), advertise.clone(), gains.clone());
         let spawned = std::thread::Builder::new().name("foxglove-client".into()).spawn(move || {
-            serve_client(stream, peer, &server_info, &advertise, &register, &stop);
+            serve_client(stream, peer, (&server_info, &advertise), gains, &register, &stop);
             live.fetch_sub(1, Ordering::SeqCst);
         });
         if let Err(e) = spawned {
@@ -153,11 +160,24 @@ fn accept_loop(
     }
 }
 
+/// How long a `getParameters` waits for exod's answer.
+const GAINS_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Every joint's gains as exod has them now (`get_gains` on its command socket, role read: the
+/// source of `exoctl get-gains`), or why not.
+fn exod_gains(exod: &mut CommandSender) -> Result<Vec<JointGains>, String> {
+    match exod.get_gains(ALL_JOINTS, GAINS_TIMEOUT) {
+        Ok((reply, joints)) if reply.is_accepted() => Ok(joints),
+        Ok((reply, _)) => Err(reply_text(&reply)),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 fn serve_client(
     stream: std::net::TcpStream,
     peer: SocketAddr,
-    server_info: &str,
-    advertise: &str,
+    (server_info, advertise): (&str, &str),
+    gains: GainsSource,
     register: &Sender<(Arc<Shared>, SyncSender<Outgoing>)>,
     stop: &AtomicBool,
 ) {
@@ -171,7 +191,7 @@ fn serve_client(
         return;
     }
     tracing::info!(%peer, "client connected");
-    let mut conn = Connection::new(ws, shared.clone());
+    let mut conn = Connection::new(ws, shared.clone(), gains);
     let end = conn.run(&rx, stop);
     tracing::info!(%peer, sent = conn.sent, dropped = shared.dropped.load(Ordering::Relaxed), "client gone: {end}");
 }
@@ -297,10 +317,10 @@ pub fn run(cfg: &Config, listener: TcpListener, stop: &Arc<AtomicBool>) -> Resul
 
     let (register, registered): (Sender<_>, Receiver<_>) = mpsc::channel();
     let acceptor = {
-        let (stop, prefix) = (stop.clone(), cfg.domain.ns().prefix().to_owned());
+        let (stop, domain) = (stop.clone(), cfg.domain.clone());
         std::thread::Builder::new()
             .name("foxglove-accept".into())
-            .spawn(move || accept_loop(listener, register, stop, prefix))
+            .spawn(move || accept_loop(listener, register, stop, domain))
             .map_err(BridgeError::Listen)?
     };
     let mut f = Fanout {

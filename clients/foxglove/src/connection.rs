@@ -20,6 +20,8 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Error as WsError, Message, WebSocket};
 
+use exo_ipc_types::JointGains;
+
 use crate::protocol::{self, Channel, ClientError, ClientOp, Level, SUBPROTOCOL};
 
 /// Messages queued for one client: ~1 s of exod's state at full rate.
@@ -120,10 +122,15 @@ pub fn handshake(stream: TcpStream, server_info: &str, advertise: &str) -> Resul
     Ok(ws)
 }
 
+/// Where a connection reads the parameters: exod's gains, or why not (one call per
+/// `getParameters`, on the client's own thread).
+pub type GainsSource = Arc<dyn Fn() -> Result<Vec<JointGains>, String> + Send + Sync>;
+
 /// A connected client.
 pub struct Connection {
     ws: WebSocket<TcpStream>,
     shared: Arc<Shared>,
+    gains: GainsSource,
     /// The client's subscription id per channel.
     subscriptions: [Option<u32>; 3],
     /// Written to the socket but not yet taken by it.
@@ -137,9 +144,9 @@ fn would_block(e: &WsError) -> bool {
 }
 
 impl Connection {
-    /// A client that completed the [`handshake`].
-    pub fn new(ws: WebSocket<TcpStream>, shared: Arc<Shared>) -> Connection {
-        Connection { ws, shared, subscriptions: [None; 3], pending: false, sent: 0 }
+    /// A client that completed the [`handshake`], its parameters read from `gains`.
+    pub fn new(ws: WebSocket<TcpStream>, shared: Arc<Shared>, gains: GainsSource) -> Connection {
+        Connection { ws, shared, gains, subscriptions: [None; 3], pending: false, sent: 0 }
     }
 
     /// Serves the client until it goes, the bus thread drops its queue, or `stop`; returns why
@@ -233,6 +240,22 @@ impl Connection {
                     self.unsubscribe(id);
                 }
             }
+            // Asked of exod each time: the values are what exod has now, never a copy kept here.
+            Ok(ClientOp::GetParameters { names, id }) => match (self.gains)() {
+                Ok(joints) => {
+                    self.send_text(protocol::parameter_values(&protocol::parameters(&joints), &names, id.as_deref()))
+                }
+                Err(e) => self.send_text(protocol::status_for(
+                    Level::Error,
+                    &format!("cannot read exod's parameters: {e}"),
+                    id.as_deref(),
+                )),
+            },
+            Ok(ClientOp::SetParameters { id }) => self.send_text(protocol::status_for(
+                Level::Error,
+                "parameters are read-only here: set gains with `exoctl set-gains` (role engineer), which exod checks",
+                id.as_deref(),
+            )),
             Err(e) => self.refuse(&e),
         }
     }
@@ -267,7 +290,12 @@ impl Connection {
 
     /// Queues a `status`; a socket that does not take it now gets it with the next flush.
     fn status(&mut self, level: Level, message: &str) {
-        match self.ws.send(Message::text(protocol::status(level, message))) {
+        self.send_text(protocol::status(level, message));
+    }
+
+    /// Queues a text message; a socket that does not take it now gets it with the next flush.
+    fn send_text(&mut self, text: String) {
+        match self.ws.send(Message::text(text)) {
             Err(e) if would_block(&e) => self.pending = true,
             _ => {}
         }

@@ -15,7 +15,7 @@ use exo_ipc_types::bus::Namespace;
 #[command(
     name = "exo-foxglove",
     version,
-    about = "Serve exod's state, events and faults to Foxglove (Foxglove WebSocket protocol)."
+    about = "Serve exod's state, events, faults and gains (read-only parameters) to Foxglove (Foxglove WebSocket protocol)."
 )]
 struct Cli {
     /// Address and port to listen on (default 127.0.0.1:8765; port 0 picks a free one).

@@ -1,7 +1,13 @@
 //! The Foxglove WebSocket protocol (`foxglove.websocket.v1`) as far as exo-foxglove speaks it:
-//! what the server sends (`serverInfo`, `advertise`, `status`, binary Message Data) and the
-//! client operations it takes (`subscribe`, `unsubscribe`). Anything else a client sends is a
-//! [`ClientError`], which the connection answers with an error `status`.
+//! what the server sends (`serverInfo`, `advertise`, `status`, `parameterValues`, binary Message
+//! Data) and the client operations it takes (`subscribe`, `unsubscribe`, `getParameters`, and
+//! `setParameters`, which is refused: the `parameters` capability is read-only). Anything else
+//! a client sends is a [`ClientError`], which the connection answers with an error `status`.
+//!
+//! The parameters are exod's gains as `exoctl get-gains` shows them (exod's answer to a
+//! `get_gains`, never the configuration file): `joint0.active` (the law driving joint 0, a
+//! string) and `joint0.<law>.<gain>` (a number, SI) for every law's gains, e.g.
+//! `joint0.pd.kp1`.
 //!
 //! The channels are fixed: exod's state and events as the log writes them (the schemas of
 //! [`exo_client_common::json`], one source for the log and the live view) and its faults as
@@ -9,6 +15,8 @@
 
 use serde::Deserialize;
 use serde_json::{json, Value};
+
+use exo_ipc_types::{Controller, GainId, JointGains};
 
 use exo_client_common::json::{
     event_schema, log_schema, state_schema, EVENTS_TOPIC, EVENT_SCHEMA_NAME, LOG_SCHEMA_NAME, STATE_SCHEMA_NAME,
@@ -95,13 +103,13 @@ impl Channel {
     }
 }
 
-/// The `serverInfo` message: no optional capability (no client publishing, parameters,
-/// services or time), so a client has nothing to send but `subscribe` and `unsubscribe`.
+/// The `serverInfo` message: one optional capability, `parameters` (read: exod's gains; a
+/// `setParameters` is refused), and no client publishing, services or time.
 pub fn server_info(prefix: &str, session_id: &str) -> String {
     json!({
         "op": "serverInfo",
         "name": "exo-foxglove",
-        "capabilities": [],
+        "capabilities": ["parameters"],
         "metadata": {"prefix": prefix, "state_type": exo_ipc_types::StateSample::TYPE_NAME},
         "sessionId": session_id,
     })
@@ -129,6 +137,49 @@ pub fn advertise() -> String {
 /// A `status` message.
 pub fn status(level: Level, message: &str) -> String {
     json!({"op": "status", "level": level as u8, "message": message}).to_string()
+}
+
+/// A `status` message answering the request `id` (a `getParameters` or `setParameters` that
+/// named one).
+pub fn status_for(level: Level, message: &str, id: Option<&str>) -> String {
+    let mut v = json!({"op": "status", "level": level as u8, "message": message});
+    if let Some(id) = id {
+        v["id"] = id.into();
+    }
+    v.to_string()
+}
+
+/// exod's gains as Foxglove parameters, in exod's order: per joint `jointN.active` (a string),
+/// then `jointN.<law>.<gain>` (a number) for every law's gains.
+pub fn parameters(joints: &[JointGains]) -> Vec<(String, Value)> {
+    let name = |v: Result<&'static str, exo_ipc_types::UnknownValue>| {
+        v.map_or_else(|e| format!("unknown{}", e.value), str::to_owned)
+    };
+    let mut out = Vec::new();
+    for j in joints {
+        out.push((format!("joint{}.active", j.joint), Value::from(name(j.active().map(Controller::name)))));
+        for g in j.gains() {
+            let law = name(g.controller().map(Controller::name));
+            let gain = name(g.id().map(GainId::name));
+            out.push((format!("joint{}.{law}.{gain}", j.joint), Value::from(g.value)));
+        }
+    }
+    out
+}
+
+/// The `parameterValues` answer to a `getParameters` for `names` (empty: all) with `id`: the
+/// named parameters exod has (a name it has not is left out).
+pub fn parameter_values(params: &[(String, Value)], names: &[String], id: Option<&str>) -> String {
+    let parameters: Vec<Value> = params
+        .iter()
+        .filter(|(n, _)| names.is_empty() || names.contains(n))
+        .map(|(n, v)| json!({"name": n, "value": v}))
+        .collect();
+    let mut v = json!({"op": "parameterValues", "parameters": parameters});
+    if let Some(id) = id {
+        v["id"] = id.into();
+    }
+    v.to_string()
 }
 
 /// A binary Message Data frame: opcode, subscription id (u32 LE), receive time (u64 LE, ns),
@@ -159,6 +210,18 @@ pub enum ClientOp {
     Subscribe(Vec<Subscription>),
     /// `unsubscribe`.
     Unsubscribe(Vec<u32>),
+    /// `getParameters`: these names (empty: all), answered with this id.
+    GetParameters {
+        /// The names asked for.
+        names: Vec<String>,
+        /// The request's id, if it gave one.
+        id: Option<String>,
+    },
+    /// `setParameters`: refused (read-only), answered with this id.
+    SetParameters {
+        /// The request's id, if it gave one.
+        id: Option<String>,
+    },
 }
 
 /// Why a client's message was refused (the text of the error `status` it gets).
@@ -167,8 +230,11 @@ pub enum ClientError {
     /// Not JSON, or not an object with a string `op`.
     #[error("not a JSON object with a string \"op\": {0}")]
     NotJson(String),
-    /// An op this server does not support (it declares no capability).
-    #[error("unsupported op {0:?}: this server takes only \"subscribe\" and \"unsubscribe\"")]
+    /// An op this server does not support (of the optional capabilities it declares only
+    /// `parameters`).
+    #[error(
+        "unsupported op {0:?}: this server takes only \"subscribe\", \"unsubscribe\", \"getParameters\" and \"setParameters\" (refused: read-only)"
+    )]
     UnknownOp(String),
     /// A known op with fields of the wrong shape.
     #[error("malformed {op:?}: {reason}")]
@@ -204,6 +270,19 @@ pub fn parse_client(text: &str) -> Result<ClientOp, ClientError> {
     struct Unsubscribe {
         subscription_ids: Vec<u32>,
     }
+    #[derive(Deserialize)]
+    #[serde(rename_all = "camelCase")]
+    struct GetParameters {
+        parameter_names: Vec<String>,
+        id: Option<String>,
+    }
+    #[derive(Deserialize)]
+    struct SetParameters {
+        // Checked for its shape only: nothing is set.
+        #[serde(rename = "parameters")]
+        _parameters: Vec<Value>,
+        id: Option<String>,
+    }
     let value: Value = serde_json::from_str(text).map_err(|e| ClientError::NotJson(e.to_string()))?;
     let op = Op::deserialize(&value).map_err(|e| ClientError::NotJson(e.to_string()))?.op;
     let malformed = |op: &'static str| move |e: serde_json::Error| ClientError::Malformed { op, reason: e.to_string() };
@@ -214,6 +293,15 @@ pub fn parse_client(text: &str) -> Result<ClientOp, ClientError> {
         "unsubscribe" => Ok(ClientOp::Unsubscribe(
             Unsubscribe::deserialize(&value).map_err(malformed("unsubscribe"))?.subscription_ids,
         )),
+        "getParameters" => {
+            let GetParameters { parameter_names, id } =
+                GetParameters::deserialize(&value).map_err(malformed("getParameters"))?;
+            Ok(ClientOp::GetParameters { names: parameter_names, id })
+        }
+        "setParameters" => {
+            let SetParameters { id, .. } = SetParameters::deserialize(&value).map_err(malformed("setParameters"))?;
+            Ok(ClientOp::SetParameters { id })
+        }
         _ => Err(ClientError::UnknownOp(op)),
     }
 }
@@ -249,10 +337,10 @@ mod tests {
     }
 
     #[test]
-    fn server_info_declares_no_capability() {
+    fn server_info_declares_the_parameters_capability_only() {
         let info: Value = serde_json::from_str(&server_info("lab/exo", "7")).unwrap();
         assert_eq!(info["op"], "serverInfo");
-        assert_eq!(info["capabilities"], json!([]));
+        assert_eq!(info["capabilities"], json!(["parameters"]));
         assert_eq!(info["metadata"]["prefix"], "lab/exo");
         assert_eq!(info["sessionId"], "7");
     }
@@ -277,16 +365,47 @@ mod tests {
             assert!(matches!(parse_client(garbage), Err(ClientError::NotJson(_))), "{garbage:?}");
         }
         assert_eq!(
-            parse_client(r#"{"op":"getParameters","parameterNames":[]}"#),
-            Err(ClientError::UnknownOp("getParameters".into()))
+            parse_client(r#"{"op":"getParameters","parameterNames":[],"id":"a"}"#),
+            Ok(ClientOp::GetParameters { names: vec![], id: Some("a".into()) })
+        );
+        assert_eq!(
+            parse_client(r#"{"op":"setParameters","parameters":[{"name":"joint0.pd.kp1","value":1}]}"#),
+            Ok(ClientOp::SetParameters { id: None })
+        );
+        assert_eq!(
+            parse_client(r#"{"op":"subscribeParameterUpdates","parameterNames":[]}"#),
+            Err(ClientError::UnknownOp("subscribeParameterUpdates".into()))
         );
         for bad in [
             r#"{"op":"subscribe"}"#,
             r#"{"op":"subscribe","subscriptions":[{"id":-1,"channelId":1}]}"#,
             r#"{"op":"subscribe","subscriptions":[{"id":1}]}"#,
             r#"{"op":"unsubscribe","subscriptionIds":"all"}"#,
+            r#"{"op":"getParameters","parameterNames":"all"}"#,
+            r#"{"op":"setParameters"}"#,
         ] {
             assert!(matches!(parse_client(bad), Err(ClientError::Malformed { .. })), "{bad}");
         }
+    }
+
+    #[test]
+    fn parameters_are_every_law_s_gains_per_joint_and_the_active_law() {
+        let mut g = JointGains::new(1, 0, 1, Controller::Sosmcc);
+        g.push(Controller::Pd, GainId::Kp1, 30.0).unwrap();
+        g.push(Controller::Sosmcc, GainId::K1, 18.0).unwrap();
+        let p = parameters(&[g]);
+        let names: Vec<&str> = p.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["joint0.active", "joint0.pd.kp1", "joint0.sosmcc.k1"]);
+        let all: Value = serde_json::from_str(&parameter_values(&p, &[], Some("q"))).unwrap();
+        assert_eq!(all["op"], "parameterValues");
+        assert_eq!(all["id"], "q");
+        assert_eq!(all["parameters"][0], json!({"name": "joint0.active", "value": "sosmcc"}));
+        assert_eq!(all["parameters"].as_array().unwrap().len(), 3);
+        let one: Value =
+            serde_json::from_str(&parameter_values(&p, &["joint0.pd.kp1".into(), "nope".into()], None)).unwrap();
+        assert_eq!(one["parameters"], json!([{"name": "joint0.pd.kp1", "value": 30.0}]));
+        assert!(one.get("id").is_none());
+        let refused: Value = serde_json::from_str(&status_for(Level::Error, "read-only", Some("s"))).unwrap();
+        assert_eq!((&refused["level"], &refused["id"]), (&json!(2), &json!("s")));
     }
 }

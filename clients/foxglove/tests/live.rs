@@ -129,8 +129,8 @@ fn exod_bin() -> PathBuf {
 }
 
 /// The shipped config in `domain`, with this user's group as the supervisor (so the test's
-/// `stop` is the supervisor's protective stop: a fault) and the overrun stop out of the way (a
-/// loaded test machine misses periods).
+/// `stop` is the supervisor's protective stop: a fault) and the engineer (its set-gains), and
+/// the overrun stop out of the way (a loaded test machine misses periods).
 fn exod_config(domain: &Domain, dir: &std::path::Path) -> PathBuf {
     let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/exod.toml")).unwrap();
     let group = nix::unistd::Group::from_gid(nix::unistd::getgid()).unwrap().unwrap().name;
@@ -138,6 +138,7 @@ fn exod_config(domain: &Domain, dir: &std::path::Path) -> PathBuf {
         ("prefix = \"exo\"", format!("prefix = \"{}\"", domain.ns().prefix())),
         ("overrun_limit = 10", "overrun_limit = 1000000".to_owned()),
         ("supervisor = [\"exo-supervisor\"]", format!("supervisor = [\"{group}\"]")),
+        ("engineer = [\"exo-engineer\"]", format!("engineer = [\"{group}\"]")),
         (
             "[paths]\n",
             format!(
@@ -249,6 +250,7 @@ fn message_data(m: &Message) -> Option<(u32, u64, Value)> {
 fn greeting(ws: &mut Ws) -> std::collections::HashMap<String, u64> {
     let info = next_json(ws);
     assert_eq!(info["op"], "serverInfo", "{info}");
+    assert_eq!(info["capabilities"], json!(["parameters"]), "{info}");
     let adv = next_json(ws);
     assert_eq!(adv["op"], "advertise", "{adv}");
     let mut ids = std::collections::HashMap::new();
@@ -382,6 +384,57 @@ fn assert_error(ws: &mut Ws, contains: &str) {
     assert!(s["message"].as_str().unwrap().contains(contains), "{s} should say {contains:?}");
 }
 
+/// The answer to a getParameters for `names` with `id`: name → value.
+fn get_parameters(ws: &mut Ws, names: &[&str], id: &str) -> serde_json::Map<String, Value> {
+    send(ws, json!({"op": "getParameters", "parameterNames": names, "id": id}));
+    let v = next_json(ws);
+    assert_eq!((&v["op"], &v["id"]), (&json!("parameterValues"), &json!(id)), "{v}");
+    v["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["name"].as_str().unwrap().to_owned(), p["value"].clone()))
+        .collect()
+}
+
+/// exod's parameters, read-only: getParameters answers what `exoctl get-gains` shows (exod's
+/// get_gains, every law's gains and the active law), an accepted set-gains included;
+/// setParameters is refused with an error status and changes nothing.
+#[test]
+fn parameters_are_exod_s_gains_read_only() {
+    let rig = start("fg-params", &[]);
+    let mut ws = connect(rig.addr);
+    greeting(&mut ws);
+    let mut exod = CommandSender::new(&rig.domain, "exo-foxglove-test");
+    let (reply, joints) = exod.get_gains(exo_ipc_types::ALL_JOINTS, GENEROUS).expect("exod answers");
+    assert!(reply.is_accepted(), "{reply:?}");
+    let all = get_parameters(&mut ws, &[], "all");
+    assert_eq!(all["joint0.active"], "sosmcc");
+    let gains = joints[0].gains();
+    assert_eq!(all.len(), 1 + gains.len(), "{all:?}");
+    for g in gains {
+        let name = format!("joint0.{}.{}", g.controller().unwrap().name(), g.id().unwrap().name());
+        assert_eq!(all[&name].as_f64(), Some(g.value), "{name}");
+    }
+    let kp1 = all["joint0.pd.kp1"].as_f64().unwrap();
+
+    let mut set = Command::new(CommandKind::SetGains).with_joint(0);
+    set.push_gain(exo_ipc_types::GainId::Kp1, kp1 * 1.1).unwrap();
+    let reply = exod.send_and_wait(set, GENEROUS).expect("exod answers");
+    assert!(reply.is_accepted(), "{reply:?}");
+    let one = get_parameters(&mut ws, &["joint0.pd.kp1"], "after");
+    assert_eq!(one.len(), 1, "{one:?}");
+    assert_eq!(one["joint0.pd.kp1"].as_f64(), Some(kp1 * 1.1), "the accepted set-gains");
+
+    send(&mut ws, json!({"op": "setParameters", "parameters": [{"name": "joint0.pd.kp1", "value": 1.0}], "id": "s"}));
+    let s = status(&mut ws);
+    assert_eq!((&s["level"], &s["id"]), (&json!(2), &json!("s")), "{s}");
+    assert!(s["message"].as_str().unwrap().contains("read-only"), "{s}");
+    let after = get_parameters(&mut ws, &["joint0.pd.kp1"], "unchanged");
+    assert_eq!(after["joint0.pd.kp1"].as_f64(), Some(kp1 * 1.1), "setParameters changed nothing");
+    drop(rig);
+}
+
 #[test]
 fn bad_and_hostile_client_messages_get_an_error_status_and_never_a_crash() {
     let mut rig = start("fg-hostile", &[]);
@@ -393,8 +446,10 @@ fn bad_and_hostile_client_messages_get_an_error_status_and_never_a_crash() {
     assert_error(&mut ws, "not a JSON object");
     ws.send(Message::text("[1,2,3]")).unwrap();
     assert_error(&mut ws, "not a JSON object");
-    send(&mut ws, json!({"op": "getParameters", "parameterNames": []}));
-    assert_error(&mut ws, "unsupported op \"getParameters\"");
+    send(&mut ws, json!({"op": "getParameters", "parameterNames": "all"}));
+    assert_error(&mut ws, "malformed \"getParameters\"");
+    send(&mut ws, json!({"op": "subscribeParameterUpdates", "parameterNames": []}));
+    assert_error(&mut ws, "unsupported op \"subscribeParameterUpdates\"");
     send(&mut ws, json!({"op": "advertise", "channels": []}));
     assert_error(&mut ws, "unsupported op \"advertise\"");
     send(&mut ws, json!({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 999}]}));
