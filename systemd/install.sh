@@ -17,9 +17,10 @@
 #                  /etc/exo (configuration), /var/log/exo (MCAP logs) and the exo user.
 #
 # What goes where (all idempotent; a file whose content is unchanged is not rewritten):
-#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim}
+#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim,exo-foxglove}
 #                                   -> /usr/local/bin/ (binaries not built yet are skipped)
-#   systemd/*.service, exo.target   -> /usr/local/lib/systemd/system/
+#   systemd/*.service, exo.target   -> /usr/local/lib/systemd/system/ (exo-foxglove.service is
+#                                      off until `systemctl enable exo-foxglove`)
 #   systemd/dropins/exod-*.conf     -> /etc/systemd/system/exod.service.d/10-can.conf
 #   systemd/exo.sysusers            -> /usr/lib/sysusers.d/exo.conf   (+ systemd-sysusers)
 #   systemd/exo.tmpfiles            -> /usr/lib/tmpfiles.d/exo.conf   (+ systemd-tmpfiles --create: /run/exo)
@@ -37,9 +38,9 @@ REPO="$(cd "$SELF_DIR/.." && pwd)"
 TARGET_DIR="${CARGO_TARGET_DIR:-$REPO/target}"
 case "$TARGET_DIR" in /*) ;; *) TARGET_DIR="$REPO/$TARGET_DIR" ;; esac
 
-BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim)
-UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo.target)
-SERVICE_UNITS=(exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
+BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim exo-foxglove)
+UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo-foxglove.service exo.target)
+SERVICE_UNITS=(exo-foxglove.service exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
 
 BUILD=1
 ROOT=""
@@ -161,6 +162,13 @@ do_uninstall() {
         else systemctl_quiet disable exo.target; fi
         rm -f "$ROOT/etc/systemd/system/multi-user.target.wants/exo.target"
         log "disabled  exo.target"
+    fi
+    if [ -L "$ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service" ]; then
+        if [ "$ROOT_MODE" -eq 1 ]; then systemctl_quiet --root="$ROOT" disable exo-foxglove.service
+        else systemctl_quiet disable exo-foxglove.service; fi
+        rm -f "$ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service"
+        rmdir "$ROOT/etc/systemd/system/exo.target.wants" 2>/dev/null || true
+        log "disabled  exo-foxglove.service"
     fi
     local u b f
     for u in "${UNITS[@]}"; do remove_file "$UNIT_DIR/$u"; done
@@ -298,6 +306,7 @@ do_install() {
     if [ "$ROOT_MODE" -eq 0 ]; then
         [ -n "$CAN" ] && log "next: systemctl enable --now systemd-networkd   (configures $CAN)"
         log "next: systemctl enable --now exo.target      (see docs/deploy.md)"
+        log "      (the live Foxglove view: systemctl enable --now exo-foxglove)"
         log "      (already running? systemctl restart exo.target picks up new binaries)"
     fi
 }

@@ -17,7 +17,8 @@
 #      exits 0 on unknown keys and unparsable values (it only warns), so ANY output is a failure;
 #      two self-tests prove that a bogus key in a unit and in a drop-in is caught.
 #   4. `systemd-analyze security --offline=true --root` on exod.service: prints the exposure
-#      score, fails above 3.0 (and with --threshold=30). Scores of the other services are printed.
+#      score, fails above 3.0 (and with --threshold=30); on exo-foxglove.service, fails above 1.0.
+#      Scores of the other services are printed.
 #   5. content checks of the units (Type=notify, WatchdogSec=, LimitRTPRIO=, ... AF_CAN only in
 #      exod and exo-rig-sim), the networkd files (every Section.Key must be known to this
 #      machine's systemd-networkd) and the sysusers/tmpfiles results.
@@ -85,7 +86,7 @@ check "systemd-analyze, systemd-sysusers and systemd-tmpfiles are installed" \
 # Stub binaries: everything except exo-monitor.
 STUB_TARGET="$WORK/target"
 mkdir -p "$STUB_TARGET/release"
-for b in exod exo-supervisor exo-logger exoctl exo-rig-sim; do
+for b in exod exo-supervisor exo-logger exoctl exo-rig-sim exo-foxglove; do
     printf '#!/bin/sh\necho "stub %s from tests/systemd/verify.sh"\n' "$b" >"$STUB_TARGET/release/$b"
     chmod 0755 "$STUB_TARGET/release/$b"
 done
@@ -111,7 +112,7 @@ cp "$OUT" "$WORK/install1.out"
 check "a binary that is not built yet is skipped with a warning" \
     grep -q 'WARNING: exo-monitor not built yet' "$WORK/install1.out"
 check "no systemctl call in --root mode" bash -c "! grep -qi 'daemon-reload' '$WORK/install1.out'"
-for b in exod exo-supervisor exo-logger exoctl exo-rig-sim; do
+for b in exod exo-supervisor exo-logger exoctl exo-rig-sim exo-foxglove; do
     check "binary /usr/local/bin/$b installed 0755" test "$(stat -c %a "$CAN_ROOT/usr/local/bin/$b" 2>/dev/null)" = 755
 done
 UNIT_FILES=()
@@ -207,6 +208,10 @@ check "exod.service passes --threshold=30" \
 for u in exo-supervisor.service exo-logger.service exo-rig-sim.service; do
     echo "exposure (informational): $u -> $(exposure "$CAN_ROOT" "$u")"
 done
+FOX_SCORE="$(exposure "$CAN_ROOT" exo-foxglove.service)"
+echo "exposure: exo-foxglove.service -> ${FOX_SCORE:-?}"
+check "exo-foxglove.service exposure ${FOX_SCORE:-?} <= 1.0 (docs/deploy.md: 0.9)" \
+    awk -v s="${FOX_SCORE:-99}" 'BEGIN { exit !(s != "" && s + 0 <= 1.0) }'
 
 # ---------------------------------------------------------------------------------------------
 say "unit contents"
@@ -239,7 +244,7 @@ check "exod: PartOf=exo.target" has_line "$X" "PartOf=exo.target"
 check "exod: ExecStart runs 'exod run --config /etc/exo/exod.toml'" \
     test "$(unit_value "$X" ExecStart)" = "/usr/local/bin/exod run --config /etc/exo/exod.toml"
 
-for name in exo-logger exo-supervisor; do
+for name in exo-logger exo-supervisor exo-foxglove; do
     X="$SD/$name.service"
     check "$name: RestrictAddressFamilies= excludes AF_CAN" \
         bash -c "v='$(unit_values "$X" RestrictAddressFamilies | tr '\n' ' ')'; [ -n \"\$v\" ] && if [[ \"\$v\" == '~'* ]]; then [[ \" \$v \" == *AF_CAN* ]]; else [[ \" \$v \" != *AF_CAN* ]]; fi"
@@ -266,6 +271,18 @@ check "exo-logger: ExecStart records into the LogsDirectory with rotation and re
     bash -c "v='$(unit_value "$X" ExecStart)'; [[ \"\$v\" == '/usr/local/bin/exo-logger record --dir /var/log/exo '* ]] && for o in --rotate-mb --max-total-mb --min-free-mb; do [[ \" \$v \" == *\" \$o \"[0-9]* ]] || exit 1; done"
 check "exo-logger: TimeoutStopSec >= 15s (time to close the MCAP file)" \
     bash -c "us=\$(systemd-analyze timespan '$(unit_value "$X" TimeoutStopSec)' | sed -n 's/.*μs: *//p'); [ \"\${us:-0}\" -ge 15000000 ]"
+X="$SD/exo-foxglove.service"
+check "exo-foxglove: off by default (exo.target does not want it; [Install] WantedBy=exo.target)" \
+    bash -c "! grep -Eq '^(Wants|Requires)=.*exo-foxglove' '$SD/exo.target' && test '$(unit_value "$X" WantedBy)' = exo.target"
+check "exo-foxglove: offline 'systemctl enable exo-foxglove' adds it to exo.target, disable removes it" \
+    bash -c "systemctl --root='$CAN_ROOT' enable exo-foxglove.service && test -L '$CAN_ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service' && systemctl --root='$CAN_ROOT' disable exo-foxglove.service && ! test -e '$CAN_ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service'"
+check "exo-foxglove: TCP on the loopback only (IPAddressDeny=any, IPAddressAllow=localhost, no PrivateNetwork)" \
+    bash -c "test '$(unit_value "$X" IPAddressDeny)' = any && test '$(unit_value "$X" IPAddressAllow)' = localhost && ! grep -Eq '^PrivateNetwork=(yes|true|1)' '$X'"
+check "exo-foxglove: AF_UNIX and AF_INET/AF_INET6 only" \
+    test "$(unit_value "$X" RestrictAddressFamilies)" = "AF_UNIX AF_INET AF_INET6"
+check "exo-foxglove: RestrictRealtime=yes" test "$(unit_value "$X" RestrictRealtime)" = yes
+check "exo-foxglove: ExecStart serves 127.0.0.1:8765" \
+    test "$(unit_value "$X" ExecStart)" = "/usr/local/bin/exo-foxglove --listen 127.0.0.1:8765"
 X="$SD/exo-rig-sim.service"
 check "exo-rig-sim: AF_CAN allowed, bound to vcan0" \
     bash -c "grep -Eq '^RestrictAddressFamilies=.*AF_CAN' '$X' && grep -qx 'BindsTo=sys-subsystem-net-devices-vcan0.device' '$X'"
@@ -324,9 +341,11 @@ check "  ... keeps the simulation config and puts the CAN template beside it as 
     bash -c "cmp '$REPO/config/exod.toml' '$SIM_ROOT/etc/exo/exod.toml' && cmp '$REPO/config/exod-can.toml' '$SIM_ROOT/etc/exo/exod.toml.new'"
 check "  ... installs 80-can0.network and removes the vcan0 networkd files" \
     bash -c "cmp '$SD/80-can0.network' '$SIM_ROOT/etc/systemd/network/80-can0.network' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.netdev' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.network'"
+check "an enabled exo-foxglove on the simulation rig (to be disabled by --uninstall)" \
+    systemctl --root="$SIM_ROOT" enable exo-foxglove.service
 check "install.sh --uninstall --root succeeds" "$INSTALL" --uninstall --root "$SIM_ROOT"
 check "  ... removes units, drop-in, binaries, sysusers/tmpfiles entries, networkd files" \
-    bash -c "cd '$SIM_ROOT' && for p in usr/local/lib/systemd/system/exod.service usr/local/lib/systemd/system/exo.target etc/systemd/system/exod.service.d usr/local/bin/exod usr/local/bin/exo-rig-sim usr/lib/sysusers.d/exo.conf usr/lib/tmpfiles.d/exo.conf etc/systemd/network/80-can0.network; do if [ -e \"\$p\" ]; then echo \"still there: \$p\"; exit 1; fi; done"
+    bash -c "cd '$SIM_ROOT' && for p in usr/local/lib/systemd/system/exod.service usr/local/lib/systemd/system/exo-foxglove.service usr/local/bin/exo-foxglove etc/systemd/system/exo.target.wants/exo-foxglove.service usr/local/lib/systemd/system/exo.target etc/systemd/system/exod.service.d usr/local/bin/exod usr/local/bin/exo-rig-sim usr/lib/sysusers.d/exo.conf usr/lib/tmpfiles.d/exo.conf etc/systemd/network/80-can0.network; do if [ -e \"\$p\" ] || [ -L \"\$p\" ]; then echo \"still there: \$p\"; exit 1; fi; done"
 check "  ... keeps /etc/exo/exod.toml" test -f "$SIM_ROOT/etc/exo/exod.toml"
 check "second --uninstall is a no-op" bash -c "'$INSTALL' --uninstall --root '$SIM_ROOT' | grep -q 'done: 0 changed'"
 
