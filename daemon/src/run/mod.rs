@@ -340,41 +340,7 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     };
 
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
-    let watchdog = sd_notify::watchdog_enabled();
-    let mut before = Progress::of(&shared);
-    let mut last_check = Instant::now();
-    let mut bus_ended = false;
-    while !rt.is_finished() {
-        if SIGNALLED.load(Ordering::Relaxed) && !shared.stop.swap(true, Ordering::Relaxed) {
-            let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-        }
-        if !bus_ended && bus.is_finished() {
-            // Nobody serves commands or watches the supervisor any more: stop the drives.
-            bus_ended = true;
-            tracing::error!("the IPC thread ended: stopping the drives");
-            shared.stop.store(true, Ordering::Relaxed);
-        }
-        if let Some(interval) = watchdog {
-            if last_check.elapsed() >= interval / 4 {
-                let now = Progress::of(&shared);
-                let ok = alive(
-                    before,
-                    now,
-                    shared.consecutive_overruns.load(Ordering::Acquire),
-                    overrun_limit,
-                    shared.supervision_holds.load(Ordering::Acquire),
-                );
-                if ok {
-                    let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
-                }
-                (before, last_check) = (now, Instant::now());
-            }
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let stats = rt.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?.map_err(anyhow::Error::msg)?;
-    shared.rt_done.store(true, Ordering::Release);
-    bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
+    let stats = watch_threads(rt, bus, &shared, sd_notify::watchdog_enabled(), overrun_limit)?;
     let sd = stats.shutdown;
     if sd.all_confirmed() {
         tracing::info!(
@@ -395,6 +361,54 @@ pub fn run(opts: RunOptions) -> Result<RunStats> {
     Ok(stats)
 }
 
+/// The main thread while the loop runs: forwards a signal as a stop, stops the drives when the
+/// bus thread ends (an error, a panic: nobody serves commands or watches the supervisor any
+/// more), feeds the systemd watchdog while [`alive`] holds, and once the control thread has
+/// finished (its shutdown done) joins both threads. Either thread's error or panic is exod's
+/// error: a bus thread that ended makes exod exit with an error after the drives' stop.
+fn watch_threads<T>(
+    rt: std::thread::JoinHandle<Result<T, String>>,
+    bus: std::thread::JoinHandle<Result<()>>,
+    shared: &Shared,
+    watchdog: Option<Duration>,
+    overrun_limit: u32,
+) -> Result<T> {
+    let mut before = Progress::of(shared);
+    let mut last_check = Instant::now();
+    let mut bus_ended = false;
+    while !rt.is_finished() {
+        if SIGNALLED.load(Ordering::Relaxed) && !shared.stop.swap(true, Ordering::Relaxed) {
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+        }
+        if !bus_ended && bus.is_finished() {
+            bus_ended = true;
+            tracing::error!("the IPC thread ended: stopping the drives");
+            shared.stop.store(true, Ordering::Relaxed);
+        }
+        if let Some(interval) = watchdog {
+            if last_check.elapsed() >= interval / 4 {
+                let now = Progress::of(shared);
+                let ok = alive(
+                    before,
+                    now,
+                    shared.consecutive_overruns.load(Ordering::Acquire),
+                    overrun_limit,
+                    shared.supervision_holds.load(Ordering::Acquire),
+                );
+                if ok {
+                    let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                }
+                (before, last_check) = (now, Instant::now());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let stats = rt.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?.map_err(anyhow::Error::msg)?;
+    shared.rt_done.store(true, Ordering::Release);
+    bus.join().map_err(|_| anyhow::anyhow!("the IPC thread panicked"))??;
+    Ok(stats)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -409,5 +423,42 @@ mod tests {
         assert!(!alive(before, Progress { rt_cycles: 100, ..now }, 0, 10, true), "the control thread stands");
         assert!(!alive(before, Progress { bus_rounds: 50, ..now }, 0, 10, true), "the bus thread stands");
         assert!(!alive(before, now, 0, 10, false), "driven without the supervisor required");
+    }
+
+    /// A stand-in for the control thread: runs until the main thread asks it to stop (as the
+    /// real one then ramps down and disables the drives, the SIGTERM tests' path), or gives
+    /// up after a minute, which turns a missing stop into a failure instead of a hang.
+    fn control_thread_until_stopped(shared: &Arc<Shared>) -> std::thread::JoinHandle<Result<(), String>> {
+        let shared = shared.clone();
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            while !shared.stop.load(Ordering::Relaxed) {
+                if start.elapsed() > Duration::from_secs(60) {
+                    return Err("the control thread was never asked to stop".into());
+                }
+                shared.rt_cycles.fetch_add(1, Ordering::Release);
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            Ok(())
+        })
+    }
+
+    #[test]
+    fn a_bus_thread_that_ends_stops_the_drives_and_exod_exits_with_its_error() {
+        let shared = Arc::new(Shared::default());
+        let rt = control_thread_until_stopped(&shared);
+        let bus = std::thread::spawn(|| -> Result<()> { bail!("the heartbeat subscriber failed") });
+        let err = watch_threads(rt, bus, &shared, None, 10).expect_err("exod must exit with an error");
+        assert_eq!(err.to_string(), "the heartbeat subscriber failed");
+        assert!(shared.rt_done.load(Ordering::Acquire));
+    }
+
+    #[test]
+    fn a_bus_thread_that_panics_stops_the_drives_and_exod_exits_with_an_error() {
+        let shared = Arc::new(Shared::default());
+        let rt = control_thread_until_stopped(&shared);
+        let bus = std::thread::spawn(|| -> Result<()> { panic!("a bug on the bus thread") });
+        let err = watch_threads(rt, bus, &shared, None, 10).expect_err("exod must exit with an error");
+        assert_eq!(err.to_string(), "the IPC thread panicked");
     }
 }
