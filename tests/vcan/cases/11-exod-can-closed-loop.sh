@@ -20,6 +20,9 @@ sed -i -e 's/^joint_counts_per_rev = .*/joint_counts_per_rev = 131072.0/' \
     -e 's/^joint_noise_counts = .*/joint_noise_counts = 0.0/' -e 's/^motor_noise_counts = .*/motor_noise_counts = 0.0/' "$cfg"
 [ "$(grep -c '^joint_counts_per_rev = 131072.0$\|^joint_noise_counts = 0.0$\|^motor_noise_counts = 0.0$' "$cfg")" -eq 3 ] ||
     vcan_fail "no encoder keys in $cfg to set"
+# The controlled stop at the end is not scored (the ramp is case 12's and the daemon tests'):
+# its 2 s ramp at the 10 ms period took 20 of the case's 157 s.
+exod_short_stop_ramp "$cfg"
 can_start_sim --mode lockstep --scenario matched --plant-config "$cfg"
 exod_start "$cfg"
 # The trajectory starts as soon as exod takes it after the enable, as in `exod simulate` where

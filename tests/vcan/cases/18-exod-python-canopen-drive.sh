@@ -11,6 +11,9 @@ source "$(dirname "$0")/exod-common.bash"
 if [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD="$PY_VM_PERIOD"; else CAN_PERIOD=0.005; fi
 cfg="$VCAN_OUT/exod.toml"
 exod_write_config "$cfg"
+# The controlled stop at the end is not scored (the ramp is case 12's and the daemon tests'):
+# at the Python drive's 100 ms period its 2 s ramp took 200 of the case's 350 s.
+exod_short_stop_ramp "$cfg"
 py_start
 exod_start "$cfg"
 exod_drive
