@@ -212,6 +212,7 @@ mod tests {
             let laws = g["bounds"].as_object().unwrap();
             assert!(!laws.is_empty(), "{} has bounds", id.name());
             for (law, rows) in laws {
+                assert!(!rows.as_array().unwrap().is_empty(), "{} of {law} has bounds", id.name());
                 let kind = ControllerKind::ALL.into_iter().find(|k| k.name() == law).unwrap();
                 let table = bounds_table(kind);
                 for row in rows.as_array().unwrap() {
