@@ -165,6 +165,8 @@ mod tests {
         let engineer = peer(1002, ENGINEER, &[]); // the primary group counts too
         let stranger = peer(1003, 1003, &[]);
         assert_eq!(r.authorize(&reader, CommandKind::Watch), Ok(Role::Read));
+        assert_eq!(r.authorize(&reader, CommandKind::GetGains), Ok(Role::Read), "reading gains is reading");
+        assert!(r.authorize(&stranger, CommandKind::GetGains).is_err());
         assert_eq!(r.authorize(&operator, CommandKind::Enable), Ok(Role::Operator));
         assert_eq!(r.authorize(&operator, CommandKind::ResetFault), Ok(Role::Operator));
         assert_eq!(r.authorize(&engineer, CommandKind::SetGains), Ok(Role::Engineer));
@@ -194,6 +196,7 @@ mod tests {
         let r = roles();
         for p in [peer(0, 0, &[]), peer(999, 999, &[])] {
             assert_eq!(r.authorize(&p, CommandKind::Watch), Ok(Role::Read));
+            assert_eq!(r.authorize(&p, CommandKind::GetGains), Ok(Role::Read), "exo-foxglove's parameters");
             assert!(r.authorize(&p, CommandKind::Enable).is_err());
             assert_eq!(r.authorize(&p, CommandKind::Stop), Ok(Role::Anyone));
         }
