@@ -269,3 +269,35 @@ fn a_faulted_run_is_measured_before_its_fault() {
     assert!(s.sta_torque_share.is_none_or(|v| v > 0.0), "{s:?}");
     assert_eq!(s.convergence_s, None, "the hold's convergence: {s:?}");
 }
+
+/// Why SOSMCC tracks the gait worst (docs/tuning.md, "The gait"): eq. 13 computes the torque
+/// that makes ṡ = u_m now, and the drive applies it one period later through its current
+/// loop. At the gait's torque rates (~165 N·m/s RMS) that difference is the largest
+/// perturbation of ṡ, and the super-twisting term the search chose on the paper's slow
+/// trajectory (k2 = 10⁵) answers it only at |s| ≈ (w/k1)²: the knee then follows s through
+/// the surface's poles. With an ideal drive (no latch, no current loop) the same gains track
+/// it several times better; with k2 = 10⁷ (k1 by the same rule, a point of the search's grid)
+/// SOSMCC tracks the gait better than PD, and every run with the load faults.
+#[test]
+fn sosmcc_s_gait_error_is_the_drive_s_delay_against_its_gains() {
+    let cfg = Config::default_config();
+    let on = |c: &Config, s, kind| run(c, &spec(c, s, kind, 10.0)).summary;
+    let configured = on(&cfg, Scenario::Gait, ControllerKind::Sosmcc);
+    let mut ideal = cfg.clone();
+    ideal.plant.actuation_delay_periods = 0;
+    ideal.plant.drive.torque_lag_s = 0.0;
+    (ideal.joints[0].actuator.delay_periods, ideal.joints[0].actuator.torque_lag_s) = (0, 0.0);
+    let ideal = on(&ideal, Scenario::Gait, ControllerKind::Sosmcc);
+    assert!(
+        configured.rms_error_deg > 2.0 && ideal.rms_error_deg < 0.3 * configured.rms_error_deg,
+        "configured drive {configured:?}, ideal drive {ideal:?}"
+    );
+    let mut fast = cfg.clone();
+    fast.joints[0].sosmcc.k2 = 1e7;
+    fast.joints[0].sosmcc.k1 = exo_daemon::tune::k1_for(1e7);
+    let pd = on(&cfg, Scenario::Gait, ControllerKind::Pd);
+    let gait = on(&fast, Scenario::Gait, ControllerKind::Sosmcc);
+    assert!(gait.safety_fault.is_none() && gait.rms_error_deg < pd.rms_error_deg, "k2 = 1e7 {gait:?}, PD {pd:?}");
+    let load = on(&fast, Scenario::Load, ControllerKind::Sosmcc);
+    assert!(load.safety_fault.is_some(), "k2 = 1e7 with the load: {load:?}");
+}
