@@ -14,7 +14,7 @@ use exo_drivers::{JointReading, Rig};
 pub fn joint_controller(config: &Config, kind: ControllerKind) -> JointController {
     let dt = config.control_loop.period_s;
     let j = &config.joints[0];
-    JointController::new(j.build(kind, dt), j.torque_limit_nm, dt, j.transfer_tau_s)
+    JointController::new(j.build(kind, dt), j.torque_limit_nm, dt, j.transfer_s)
 }
 
 /// `cycles` consecutive (measurement, reference) pairs of joint 0 under `kind` in closed loop

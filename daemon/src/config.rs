@@ -2,7 +2,7 @@
 //! and what is wrong. The default (the paper's knee on the simulated rig) is embedded in the
 //! binary and shipped as `config/exod.toml`.
 
-use exo_control::controller::AnyController;
+use exo_control::controller::{AnyController, TRANSFER_S_RANGE};
 use exo_control::gains::{check_pd, check_smc, check_sosmcc, CheckBounds, CheckPlant, GainReport};
 use exo_control::model::{ActuatorModel, NominalModel};
 use exo_control::observer::{Exponents, ObserverGains};
@@ -324,8 +324,9 @@ pub struct JointConfig {
     pub controller: ControllerName,
     /// Output limit of the control law, N·m.
     pub torque_limit_nm: f64,
-    /// Time constant of the bumpless transfer at a live switch, s.
-    pub transfer_tau_s: f64,
+    /// Time a live switch's transfer from the outgoing to the incoming law takes, s, within
+    /// [`exo_control::controller::TRANSFER_S_RANGE`].
+    pub transfer_s: f64,
     /// What the controller believes about the plant.
     pub model: ModelConfig,
     /// What the controller believes about the drive.
@@ -814,7 +815,10 @@ impl JointConfig {
     /// exod accepts them: `Err((key, problem))`, the key relative to the joint.
     pub fn validate(&self, dt: f64) -> Result<(), (String, String)> {
         positive("torque_limit_nm", self.torque_limit_nm)?;
-        non_negative("transfer_tau_s", self.transfer_tau_s)?;
+        let (lo, hi) = TRANSFER_S_RANGE;
+        if !(lo..=hi).contains(&self.transfer_s) {
+            return Err(("transfer_s".into(), format!("must be in [{lo}, {hi}] s (got {})", self.transfer_s)));
+        }
         let l = &self.limits;
         for (k, v) in [
             ("limits.max_velocity_deg_s", l.max_velocity_deg_s),
@@ -1274,6 +1278,9 @@ mod tests {
             ("joint_noise_counts = 0.25", "joint_noise_counts = -1.0", "plant.encoders.joint_noise_counts"),
             ("\ndelay_periods = 1", "\ndelay_periods = 99", "joint[0].actuator.delay_periods"),
             ("boundary_layer = 1.0e4", "boundary_layer = 0.0", "joint[0].smc_bl.boundary_layer"),
+            ("transfer_s = 0.1", "transfer_s = 0.04", "joint[0].transfer_s"),
+            ("transfer_s = 0.1", "transfer_s = 0.6", "joint[0].transfer_s"),
+            ("transfer_s = 0.1", "transfer_s = nan", "joint[0].transfer_s"),
             ("design = { phi_max = 2.8e9", "design = { phi_max = 0.0", "joint[0].sosmcc"),
             ("mismatch = 0.3", "mismatch = 2.0", "experiments.mismatch"),
             ("gait_cycle_s = 1.0", "gait_cycle_s = 0.0", "experiments.gait_cycle_s"),

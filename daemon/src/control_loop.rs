@@ -830,8 +830,7 @@ impl Joint {
     fn new(j: &JointConfig, dt: f64) -> Self {
         let law = j.build(j.controller.into(), dt);
         Self {
-            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s)
-                .with_observers(j.observers(dt)),
+            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_s).with_observers(j.observers(dt)),
             template: Reference::paper_knee(),
             anchored: true,
             trajectory: Reference::paper_knee(),

@@ -2,6 +2,7 @@
 //! (issue 12 §4): the daemon's control loop with the simulated knee, as daemon/tests/control_loop.rs
 //! runs it; and what a gain change for a law that is not active answers.
 
+use exo_control::controller::TRANSFER_S_RANGE;
 use exo_control::ControllerKind;
 use exo_daemon::config::Config;
 use exo_daemon::control_loop::{origin_bytes, ControlLoop, GainChange, GainChanges, RtCommand, RtRequest, Sender};
@@ -60,23 +61,6 @@ fn steady_max_step(cfg: &Config, kind: ControllerKind) -> f64 {
     worst
 }
 
-/// The switches into SOSMCC: it takes over the background observers (warm), restarts its
-/// super-twisting integral and carries the torque difference in its matched-disturbance
-/// estimate η̂0, which observer 2 removes in tens of ms (`Sosmcc::absorb`).
-const INTO_SOSMCC: [(ControllerKind, ControllerKind); 2] =
-    [(ControllerKind::Pd, ControllerKind::Sosmcc), (ControllerKind::SmcBl, ControllerKind::Sosmcc)];
-
-/// The switches out of the conventional SMC into the laws with a fast surface: not bumpless
-/// (over-speed or interaction torque 20-90 ms after: into SOSMCC at each of [`SWITCH_AT_S`],
-/// into SMC-BL at three). The SMC's
-/// bang-bang torque leaves the motor side swinging (θ̇ − q̇ ≈ ±17 rad/s, the spring ±5 N·m at
-/// ~100 Hz), so the new law's surface starts at |s| ≈ 2·10⁴ (SOSMCC) or 7·10⁴ (SMC-BL) from
-/// real motion, not from a stale state; neither reaching law (the STA's k1 |s|^½,
-/// k_s·sat(s/φ)) brings s down before the joint's error follows it. No initialisation of the
-/// new law's states removes that motion.
-const FROM_CHATTERING_SMC: [(ControllerKind, ControllerKind); 2] =
-    [(ControllerKind::Smc, ControllerKind::Sosmcc), (ControllerKind::Smc, ControllerKind::SmcBl)];
-
 /// When a switch comes, s into the trajectory: rising slowly (1 s, ~5°/s), fast (3 s, ~7°/s),
 /// at the top (6.2 s) and falling (9.3 s). A switch that is bumpless at one instant can fault
 /// at another (the state the old law leaves varies along the trajectory and within its own
@@ -89,16 +73,15 @@ const SWITCH_AT_S: [f64; 4] = [1.0, 3.0, 6.2, 9.3];
 /// the old or the new law takes on its own when no switch happens (30 % margin: its extremes
 /// vary from window to window); the step at the switch itself is no bigger than one the old
 /// law takes by itself. Returns what failed.
-fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
-    let cfg = Config::default_config();
+fn switch_failures(cfg: &Config, pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
     let dt = cfg.control_loop.period_s;
     let slew = cfg.joints[0].limits.max_torque_rate_nm_s * dt;
-    let own: Vec<f64> = ControllerKind::ALL.iter().map(|&k| steady_max_step(&cfg, k)).collect();
+    let own: Vec<f64> = ControllerKind::ALL.iter().map(|&k| steady_max_step(cfg, k)).collect();
     let own_of = |k: ControllerKind| own[ControllerKind::ALL.iter().position(|&x| x == k).unwrap()];
     let mut failures = Vec::new();
     for (&(from, to), at) in pairs.iter().flat_map(|p| SWITCH_AT_S.iter().map(move |at| (p, *at))) {
         let max_step = slew.max(1.3 * own_of(from).max(own_of(to)));
-        let (mut lp, mut ev) = tracking(&cfg, from, at);
+        let (mut lp, mut ev) = tracking(cfg, from, at);
         let before = lp.law_output(0).unwrap().torque;
         let law = cfg.joints[0].build(to, dt);
         let reply = lp.apply(&request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() }), &mut ev);
@@ -131,33 +114,37 @@ fn switch_failures(pairs: &[(ControllerKind, ControllerKind)]) -> Vec<String> {
     failures
 }
 
-/// Every ordered pair of the four laws but the ones into SOSMCC and [`FROM_CHATTERING_SMC`]
-/// switches bumplessly.
-#[test]
-fn switches_between_laws_are_bumpless() {
+/// Every ordered pair of the four laws.
+fn all_pairs() -> Vec<(ControllerKind, ControllerKind)> {
     let pairs: Vec<_> = ControllerKind::ALL
         .into_iter()
         .flat_map(|to| ControllerKind::ALL.into_iter().filter(move |&from| from != to).map(move |from| (from, to)))
-        .filter(|p| !INTO_SOSMCC.contains(p) && !FROM_CHATTERING_SMC.contains(p))
         .collect();
-    assert_eq!(pairs.len(), 8);
-    let failures = switch_failures(&pairs);
+    assert_eq!(pairs.len(), 12);
+    pairs
+}
+
+/// Every ordered pair of the four laws switches bumplessly with the shipped transfer time,
+/// also out of the conventional SMC, whose chatter leaves the motor side swinging (the spring
+/// ±5 N·m at ~100 Hz): it keeps switching while its share of the torque fades
+/// (`JointController`'s transfer); held at its average instead, the knee sags past the
+/// following limit or the interaction torque trips.
+#[test]
+fn switches_between_laws_are_bumpless() {
+    let failures = switch_failures(&Config::default_config(), &all_pairs());
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-/// Switching into SOSMCC from PD and from the boundary-layer SMC is bumpless.
+/// Every ordered pair switches bumplessly at both ends of the transfer time exod accepts
+/// (`joint.transfer_s`, [`TRANSFER_S_RANGE`]).
 #[test]
-fn switches_into_sosmcc_are_bumpless() {
-    let failures = switch_failures(&INTO_SOSMCC);
-    assert!(failures.is_empty(), "{}", failures.join("\n"));
-}
-
-/// The two switches that are not bumpless, run as the others are: fails (see
-/// [`FROM_CHATTERING_SMC`]); `cargo test -- --ignored` shows how.
-#[test]
-#[ignore = "not bumpless: the conventional SMC's chatter leaves the motor side swinging; see FROM_CHATTERING_SMC"]
-fn switches_out_of_the_chattering_smc_into_a_fast_surface_are_bumpless() {
-    let failures = switch_failures(&FROM_CHATTERING_SMC);
+fn switches_are_bumpless_over_the_accepted_transfer_times() {
+    let mut failures = Vec::new();
+    for t in [TRANSFER_S_RANGE.0, TRANSFER_S_RANGE.1] {
+        let mut cfg = Config::default_config();
+        cfg.joints[0].transfer_s = t;
+        failures.extend(switch_failures(&cfg, &all_pairs()).into_iter().map(|f| format!("transfer_s = {t}: {f}")));
+    }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 

@@ -66,15 +66,10 @@ pub trait Controller {
     /// One control period: the raw torque law and its terms (may be non-finite or unbounded;
     /// [`JointController`] guards the output).
     fn step(&mut self, m: &Measurement, r: &RefSample) -> (f64, Terms);
-    /// The torque that was finally asked of the drive for this period (the law's own plus any
-    /// transfer offset, before the torque limit), for laws that compare it with what the
-    /// drive delivered.
+    /// The torque that was finally asked of the drive for this period (during a transfer the
+    /// blend of the outgoing and the incoming law, before the torque limit), for laws that
+    /// compare it with what the drive delivered.
     fn requested(&mut self, _torque: f64) {}
-    /// Move the law's internal state so that its torque is `dtau` higher from now on (a
-    /// switch starts from the torque in use); false if the law has no state that can.
-    fn absorb(&mut self, _dtau: f64) -> bool {
-        false
-    }
 }
 
 /// Which law a joint runs.
@@ -148,6 +143,17 @@ impl AnyController {
 }
 
 impl AnyController {
+    /// Whether the law's torque is discontinuous: the conventional SMC's reaching term
+    /// k_s sign(s) (eq. 13 with u_m = −k_s sign(s)) switches every few periods, so its torque
+    /// has no instantaneous value to hold, only the average of its switching (its equivalent
+    /// control), which exists only while it goes on switching.
+    fn chatters(&self) -> bool {
+        match self {
+            AnyController::Smc(c) | AnyController::SmcBl(c) => c.gains().boundary_layer <= 0.0,
+            AnyController::Pd(_) | AnyController::Sosmcc(_) => false,
+        }
+    }
+
     /// After a reset, start the baselines' velocity filters from SOSMCC's estimates of q̇ and
     /// θ̇ − q̇ instead of from rest (the joint is moving when a switch comes).
     fn seed_rates(&mut self, m: &Measurement, r: &RefSample, x2: f64, x4: f64) {
@@ -179,32 +185,38 @@ impl Controller for AnyController {
             c.requested(torque)
         }
     }
-    fn absorb(&mut self, dtau: f64) -> bool {
-        match self {
-            AnyController::Sosmcc(c) => c.absorb(dtau),
-            _ => false,
-        }
-    }
 }
 
-/// Time constant of the torque average a live switch starts from, s.
+/// Time constant of the average of the applied torque a transfer from a continuous law holds, s.
 pub const TRANSFER_SMOOTHING_S: f64 = 0.02;
+
+/// The range of the transfer time a switch takes (`transfer_s` of exod.toml), s. Shorter than
+/// 0.05 s, the incoming law has its full authority before the motor-side swing the outgoing
+/// law left has decayed (the motor on the spring rings at ~36 Hz, damped over ~2J/B ≈ 22 ms):
+/// into the cascade PD the interaction torque trips at 0.02 and 0.03 s. Longer than 0.5 s, a
+/// held torque has the joint for longer than the reference's own changes of torque take; every
+/// ordered pair is bumpless at both ends (daemon/tests/switching.rs).
+pub const TRANSFER_S_RANGE: (f64, f64) = (0.05, 0.5);
 
 /// One joint's controller as the loop runs it: the active law, its torque limit, SOSMCC's
 /// observers kept running while another law is active, and the bumpless transfer.
 ///
-/// A switch between laws (or to new gains) is bumpless: the torque right after it is the
-/// torque the old law was giving, on average over the last 20 ms (a chattering law has no
-/// meaningful instantaneous value: starting from one of its peaks and holding it while it
-/// decays would wind the spring; for a smooth law the average is its last value). The new law
-/// starts from the estimates in use: SOSMCC from the observers that kept running in the
-/// background (or, for new gains, from its own), a baseline with new gains from its own
-/// filters; SOSMCC taken over from the background restarts its super-twisting integral z_m
-/// (it integrated a surface the other law did not keep). SOSMCC takes the difference between
-/// that torque and its own first torque into its matched-disturbance estimate η̂0, which its
-/// observer then removes at its own speed ([`Sosmcc`]'s `absorb`: eqs. 9, 13, 14); the
-/// baselines, without such a state, carry it as an offset that decays with time constant
-/// `transfer_tau`.
+/// A switch between laws (or to new gains) is a transfer of bounded time T (`transfer_s`):
+/// the torque is (1 − w)·τ_out + w·τ_in, the incoming law's share w rising from 0 to 1 as
+/// 3x² − 2x³ (x = t/T: no step in the torque or its rate at either end), both laws running
+/// from the measured state. τ_out, the outgoing law's part, is its torque in use, held (the
+/// 20 ms average of the applied torque: a continuous law's last value), unless the outgoing law
+/// chatters (the conventional SMC): then it keeps running, and its part is its own switching
+/// torque, its chatter fading with its share. Held instead, its average loses the support the
+/// switching gave (the cable's friction averages differently when the motor stops swinging)
+/// and the knee sags out of the following limit; running a continuous outgoing law instead
+/// would mix two feedback loops, and a blend of two stabilising laws need not stabilise (the
+/// cascade PD blended with a running SOSMCC oscillates into the interaction limit). The
+/// incoming law starts from the estimates in use: SOSMCC from the observers that kept running
+/// in the background (or, for new gains, from its own), restarting its super-twisting integral
+/// z_m (it integrated a surface the other law did not keep); a baseline from SOSMCC's
+/// estimates of the rates, or, for new gains, from its own filters. A switch during a transfer
+/// starts a new one from the torque in use then.
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
     law: AnyController,
@@ -212,33 +224,47 @@ pub struct JointController {
     /// joint, so that a switch to it starts from warm estimates.
     background: Option<Sosmcc>,
     torque_limit: f64,
-    transfer_decay: f64,
-    offset: f64,
-    pending_transfer: bool,
+    /// Periods a transfer lasts.
+    transfer_periods: u32,
+    /// The transfer in progress, if any.
+    transfer: Option<Transfer>,
     restart: bool,
-    /// The output torque low-passed over ~20 ms: where a transfer starts from.
+    /// The applied torque low-passed over [`TRANSFER_SMOOTHING_S`]: what a transfer holds.
     smoothed: f64,
     smoothing: f64,
-    /// The last output torque (where the 20 ms average restarts from).
-    last: f64,
+}
+
+/// A transfer in progress.
+#[derive(Clone, Copy, Debug)]
+struct Transfer {
+    /// The outgoing law, still running, if it chatters; else its part is `held`.
+    outgoing: Option<AnyController>,
+    /// The torque in use when the transfer began.
+    held: f64,
+    /// Periods done.
+    done: u32,
+}
+
+/// The incoming law's share of the torque `x` of the way through a transfer: 3x² − 2x³, which
+/// starts and ends with zero rate (the torque's rate has no step at either end).
+fn blend_weight(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    x * x * (3.0 - 2.0 * x)
 }
 
 impl JointController {
     /// A joint running `law`, with output limited to ±`torque_limit` N·m, period `dt` and
-    /// bumpless transfer time constant `transfer_tau` s.
-    pub fn new(law: AnyController, torque_limit: f64, dt: f64, transfer_tau: f64) -> Self {
-        let transfer_decay = if transfer_tau > 0.0 { libm::exp(-dt / transfer_tau) } else { 0.0 };
+    /// transfers of `transfer_s` s (at least one period).
+    pub fn new(law: AnyController, torque_limit: f64, dt: f64, transfer_s: f64) -> Self {
         Self {
             law,
             background: None,
             torque_limit,
-            transfer_decay,
-            offset: 0.0,
-            pending_transfer: false,
+            transfer_periods: (libm::round(transfer_s / dt) as u32).max(1),
+            transfer: None,
             restart: false,
             smoothed: 0.0,
             smoothing: libm::exp(-dt / TRANSFER_SMOOTHING_S),
-            last: 0.0,
         }
     }
 
@@ -264,22 +290,20 @@ impl JointController {
         }
     }
 
-    /// Restart the active law (and the background observers) from the measurement with no
-    /// offset (e.g. when enabling).
+    /// Restart the active law (and the background observers) from the measurement, ending any
+    /// transfer (e.g. when enabling).
     pub fn reset(&mut self, m: &Measurement, r: &RefSample) {
         self.law.reset(m, r);
         if let Some(b) = self.background.as_mut() {
             b.reset(m, r);
         }
-        self.offset = 0.0;
-        self.pending_transfer = false;
+        self.transfer = None;
         self.restart = false;
         self.smoothed = m.torque_applied;
-        self.last = m.torque_applied;
     }
 
-    /// Switch to `law` (another law, or the same law with new gains) at the next step,
-    /// bumplessly with respect to the torque this controller has been giving.
+    /// Switch to `law` (another law, or the same law with new gains) at the next step: a
+    /// transfer from the law in charge now (see [`JointController`]).
     pub fn switch_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) {
         let running = match (&law, &self.background) {
             (AnyController::Sosmcc(_), Some(b)) if self.law.kind() != ControllerKind::Sosmcc => {
@@ -300,12 +324,13 @@ impl JointController {
             }
         }
         let old = core::mem::replace(&mut self.law, law);
+        let outgoing = old.chatters().then_some(old);
         self.background = match (old, law.kind()) {
             (_, ControllerKind::Sosmcc) => None,
             (AnyController::Sosmcc(s), _) => Some(s),
             _ => self.background,
         };
-        self.pending_transfer = true;
+        self.transfer = Some(Transfer { outgoing, held: self.smoothed, done: 0 });
     }
 
     /// New gains for a law that is not active: SOSMCC's go to the background observers at
@@ -329,39 +354,34 @@ impl JointController {
             && r.d.iter().all(|v| v.is_finite()))
         {
             self.restart = true;
-            self.last = 0.0;
             return zero;
         }
         if self.restart {
             self.reset(m, r);
         }
+        self.smoothed = self.smoothing * self.smoothed + (1.0 - self.smoothing) * m.torque_applied;
         let (raw, terms) = self.law.step(m, r);
         if let Some(b) = self.background.as_mut() {
             let _ = b.step(m, r);
         }
         if !raw.is_finite() {
             self.restart = true;
-            self.last = 0.0;
             return zero;
         }
-        let mut raw = raw;
-        if self.pending_transfer {
-            // Start from the torque in use: the old law's 20 ms average. The law's own torque
-            // from now on is `target` if its state took the difference (from the next period
-            // its state carries it), else its raw torque plus a decaying offset.
-            let target = self.smoothed;
-            if self.law.absorb(target - raw) {
-                raw = target;
+        let wanted = match self.transfer.as_mut() {
+            Some(t) => {
+                t.done += 1;
+                let w = blend_weight(f64::from(t.done) / f64::from(self.transfer_periods));
+                let outgoing = t.outgoing.as_mut().map_or(t.held, |o| o.step(m, r).0);
+                if t.done >= self.transfer_periods {
+                    self.transfer = None;
+                }
+                (1.0 - w) * outgoing + w * raw
             }
-            self.offset = target - raw;
-            self.pending_transfer = false;
-        } else {
-            self.offset *= self.transfer_decay;
-        }
-        let wanted = raw + self.offset;
+            None => raw,
+        };
         if !wanted.is_finite() {
             self.restart = true;
-            self.last = 0.0;
             return zero;
         }
         self.law.requested(wanted);
@@ -369,8 +389,6 @@ impl JointController {
             b.requested(wanted);
         }
         let torque = clamp_sym(wanted, self.torque_limit);
-        self.smoothed = self.smoothing * self.smoothed + (1.0 - self.smoothing) * torque;
-        self.last = torque;
         Output { torque, non_finite: false, saturated: torque != wanted, terms }
     }
 }

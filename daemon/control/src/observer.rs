@@ -116,16 +116,6 @@ impl FiniteTimeObserver {
         self.y_prev = y;
     }
 
-    /// Move the disturbance estimate (φ̂0: ẑ0 of eq. 8, η̂0 of eq. 9) by `delta`, the rest of the
-    /// state kept: a takeover that makes the law's first torque the torque in use starts the
-    /// observer with that much initial estimation error, which its own dynamics (Lemma 2)
-    /// remove. A non-finite `delta` changes nothing.
-    pub fn shift_disturbance(&mut self, delta: f64) {
-        if delta.is_finite() {
-            self.state[2] += delta;
-        }
-    }
-
     /// Advance one control period `dt` (eqs. 8, 9) from the previous sample to the new
     /// measurement `y`, with the known input of the second row going linearly from `u0` to
     /// `u1` over the period. Afterwards the state estimates the instant of `y`.

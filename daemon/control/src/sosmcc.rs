@@ -274,37 +274,4 @@ impl Controller for Sosmcc {
     fn requested(&mut self, torque: f64) {
         self.requests[0] = torque;
     }
-
-    /// Make the torque `dtau` higher from now on (a switch starts from the torque in use), by
-    /// moving the matched-disturbance estimate: τ moves by −J Δη̂0 (eq. 13), so
-    /// Δη̂0 = −dtau / J. The difference then enters ṡ as the estimation error η̂0 − d2 of
-    /// eq. 14, which observer 2 removes at its own speed (Lemma 2, eq. 9: tens of ms) while
-    /// the super-twisting law sees a perturbation it is designed for.
-    ///
-    /// Not z_m, the integral of eq. 10: it moves the torque by J k2/b1 per second (a fraction
-    /// of a N·m/s on the physical normalisation, b1 = K/M), so the z_m that makes up a few
-    /// tenths of a N·m is a u_m of ~1e5 rad/s⁴. That u_m is what ṡ then follows: |s| runs to
-    /// (z_m/k1)² before the integral has unwound (seconds), and the surface's error follows s
-    /// (over-speed within 0.1 s, daemon/tests/switching.rs). Only the STA-only ablation, which
-    /// has no η̂0 in its torque, carries the difference in z_m.
-    fn absorb(&mut self, dtau: f64) -> bool {
-        let NominalModel { inertia_motor: j, b1, .. } = self.gains.model;
-        match self.gains.ablation {
-            Ablation::StaOnly => {
-                let dz = -b1 * dtau / j;
-                if !dz.is_finite() {
-                    return false;
-                }
-                self.st.z_m += dz;
-            }
-            _ => {
-                let d_eta = -dtau / j;
-                if !d_eta.is_finite() {
-                    return false;
-                }
-                self.matched.shift_disturbance(d_eta);
-            }
-        }
-        true
-    }
 }

@@ -144,8 +144,8 @@ fn step_allocates_nothing() {
 }
 
 /// Switching laws live is bumpless: the torque right after the switch equals the torque the
-/// old law was giving (steady, so its 20 ms average equals its last value), and the offset
-/// decays.
+/// old law was giving (steady and applied, so the 20 ms average of the applied torque the
+/// transfer holds equals its last value), and the transfer's output stays finite.
 #[test]
 fn live_switch_is_bumpless() {
     let r = Reference::paper_knee();
@@ -155,7 +155,7 @@ fn live_switch_is_bumpless() {
     c.reset(&m, &r.sample(0.0));
     let mut before = 0.0;
     for _ in 0..500 {
-        before = c.step(&m, &r.sample(0.0)).torque;
+        before = c.step(&Measurement { torque_applied: before, ..m }, &r.sample(0.0)).torque;
     }
     let m = Measurement { torque_applied: before, ..m };
     c.switch_to(sos, &m, &r.sample(0.002));

@@ -219,7 +219,8 @@ fn check_config(c: &Config) {
     assert!((1..=6).contains(&c.joints.len()));
     for j in &c.joints {
         finite_pos("torque_limit_nm", j.torque_limit_nm);
-        finite_non_neg("transfer_tau_s", j.transfer_tau_s);
+        let (lo, hi) = exo_control::controller::TRANSFER_S_RANGE;
+        assert!((lo..=hi).contains(&j.transfer_s), "transfer_s {}", j.transfer_s);
         let l = &j.limits;
         for (k, v) in [
             ("max_velocity_deg_s", l.max_velocity_deg_s),
