@@ -113,11 +113,13 @@ fn non_finite_measurement_gives_zero_torque() {
     }
 }
 
-/// A controller step (every law, plus the reference) allocates nothing on the heap.
+/// A controller step (every law, plus the reference) allocates nothing on the heap, nor does a
+/// switch and the transfer it starts (every 500 steps each joint switches to the next law).
 #[test]
 fn step_allocates_nothing() {
     let r = Reference::paper_knee();
-    let mut cs: Vec<JointController> = laws().into_iter().map(|l| JointController::new(l, 15.0, DT, 0.2)).collect();
+    let all = laws();
+    let mut cs: Vec<JointController> = all.iter().map(|&l| JointController::new(l, 15.0, DT, 0.2)).collect();
     for c in &mut cs {
         c.reset(&Measurement::default(), &r.sample(0.0));
     }
@@ -127,7 +129,10 @@ fn step_allocates_nothing() {
     for k in 0..5000 {
         let t = k as f64 * DT;
         let m = Measurement { q: 0.01 * t.sin(), theta: 0.012 * t.sin(), torque_applied: 0.1 };
-        for c in &mut cs {
+        for (i, c) in cs.iter_mut().enumerate() {
+            if k % 500 == 250 {
+                c.switch_to(all[(i + k / 500 + 1) % all.len()], &m, &r.sample(t));
+            }
             sink += c.step(&m, &r.sample(t)).torque;
         }
     }
