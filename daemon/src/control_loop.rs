@@ -423,7 +423,7 @@ impl<R: Rig> ControlLoop<R> {
             if j.resume.is_none() {
                 j.resume = Some(*j.controller.law());
             }
-            j.controller.switch_to(j.hold_law, &m, &r);
+            j.controller.hold_with(j.hold_law, &m, &r);
         }
         self.drive = Drive::Hold;
     }

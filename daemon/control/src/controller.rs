@@ -217,6 +217,10 @@ pub const TRANSFER_S_RANGE: (f64, f64) = (0.05, 0.5);
 /// z_m (it integrated a surface the other law did not keep); a baseline from SOSMCC's
 /// estimates of the rates, or, for new gains, from its own filters. A switch during a transfer
 /// starts a new one from the torque in use then.
+///
+/// The hold after a fault (stop category 2, [`JointController::hold_with`]) is not a blend: the
+/// safe law has its full authority from its first period and only the constant difference from
+/// the torque in use fades over T (see [`Handover::Offset`]).
 #[derive(Clone, Copy, Debug)]
 pub struct JointController {
     law: AnyController,
@@ -237,12 +241,25 @@ pub struct JointController {
 /// A transfer in progress.
 #[derive(Clone, Copy, Debug)]
 struct Transfer {
-    /// The outgoing law, still running, if it chatters; else its part is `held`.
-    outgoing: Option<AnyController>,
+    handover: Handover,
     /// The torque in use when the transfer began.
     held: f64,
     /// Periods done.
     done: u32,
+}
+
+/// How a transfer hands the torque over, the incoming law's share w rising as [`blend_weight`].
+#[derive(Clone, Copy, Debug)]
+enum Handover {
+    /// (1 − w)·τ_out + w·τ_in: a switch asked for while tracking. `outgoing` is the outgoing
+    /// law, still running, if it chatters; else its part is the held torque.
+    Blend { outgoing: Option<AnyController> },
+    /// τ_in + (1 − w)·(τ_held − τ_in,first): the hold after a fault. Blended, the safe law
+    /// would brake the motion that faulted with a fraction of its authority for the first
+    /// tens of ms (a knee caught at 40°/s ran on into the interaction limit); here it has all
+    /// of it from its first period, the faulted law does not run on, and only the constant
+    /// difference from the torque in use fades (no step in the torque).
+    Offset { offset: Option<f64> },
 }
 
 /// The incoming law's share of the torque `x` of the way through a transfer: 3x² − 2x³, which
@@ -304,7 +321,23 @@ impl JointController {
 
     /// Switch to `law` (another law, or the same law with new gains) at the next step: a
     /// transfer from the law in charge now (see [`JointController`]).
-    pub fn switch_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) {
+    pub fn switch_to(&mut self, law: AnyController, m: &Measurement, r: &RefSample) {
+        let old = self.hand_to(law, m, r);
+        let outgoing = old.chatters().then_some(old);
+        self.transfer = Some(Transfer { handover: Handover::Blend { outgoing }, held: self.smoothed, done: 0 });
+    }
+
+    /// Hand the joint to the safe `law` after a fault (a category-2 hold): full authority from
+    /// the next step, the torque in use fading out as an offset over the transfer time
+    /// ([`Handover::Offset`]).
+    pub fn hold_with(&mut self, law: AnyController, m: &Measurement, r: &RefSample) {
+        self.hand_to(law, m, r);
+        self.transfer = Some(Transfer { handover: Handover::Offset { offset: None }, held: self.smoothed, done: 0 });
+    }
+
+    /// Makes `law` the active one, started from the estimates in use (see [`JointController`]);
+    /// returns the law it replaced.
+    fn hand_to(&mut self, mut law: AnyController, m: &Measurement, r: &RefSample) -> AnyController {
         let running = match (&law, &self.background) {
             (AnyController::Sosmcc(_), Some(b)) if self.law.kind() != ControllerKind::Sosmcc => {
                 let mut b = *b;
@@ -324,13 +357,12 @@ impl JointController {
             }
         }
         let old = core::mem::replace(&mut self.law, law);
-        let outgoing = old.chatters().then_some(old);
         self.background = match (old, law.kind()) {
             (_, ControllerKind::Sosmcc) => None,
             (AnyController::Sosmcc(s), _) => Some(s),
             _ => self.background,
         };
-        self.transfer = Some(Transfer { outgoing, held: self.smoothed, done: 0 });
+        old
     }
 
     /// New gains for a law that is not active: SOSMCC's go to the background observers at
@@ -372,11 +404,17 @@ impl JointController {
             Some(t) => {
                 t.done += 1;
                 let w = blend_weight(f64::from(t.done) / f64::from(self.transfer_periods));
-                let outgoing = t.outgoing.as_mut().map_or(t.held, |o| o.step(m, r).0);
+                let wanted = match &mut t.handover {
+                    Handover::Blend { outgoing } => {
+                        let outgoing = outgoing.as_mut().map_or(t.held, |o| o.step(m, r).0);
+                        (1.0 - w) * outgoing + w * raw
+                    }
+                    Handover::Offset { offset } => raw + (1.0 - w) * *offset.get_or_insert(t.held - raw),
+                };
                 if t.done >= self.transfer_periods {
                     self.transfer = None;
                 }
-                (1.0 - w) * outgoing + w * raw
+                wanted
             }
             None => raw,
         };
