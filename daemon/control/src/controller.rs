@@ -249,6 +249,8 @@ struct Transfer {
 }
 
 /// How a transfer hands the torque over, the incoming law's share w rising as [`blend_weight`].
+// Inline, not boxed: exo-control has no heap; the transfer was as large before (the outgoing law).
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Copy, Debug)]
 enum Handover {
     /// (1 − w)·τ_out + w·τ_in: a switch asked for while tracking. `outgoing` is the outgoing
