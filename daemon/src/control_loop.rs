@@ -5,6 +5,7 @@
 
 use crate::config::{Config, JointConfig};
 use exo_control::controller::{AnyController, JointController, Measurement, Output};
+use exo_control::excitation::{Excitation, ExcitationOutput};
 use exo_control::{ControllerKind, RefSample, Reference};
 use exo_drivers::{JointReading, Rig, RigFault};
 use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, Fault, JointMode, JointState, ReasonCode, StateSample};
@@ -46,6 +47,16 @@ pub enum RtCommand {
     SupervisorLost,
     /// The previous exod ended uncleanly: latch [`fault::UNCLEAN_RESTART`].
     UncleanRestart,
+    /// Run the identification experiment (docs/identify.md) on joint `joint`, enabled and
+    /// holding: its low-gain hold at the current angle plus the excitation, built and bounded
+    /// off the real-time thread. It ends when done, or at once when anything but the laws
+    /// takes over the torque (a fault's reaction, a stop, disable).
+    StartIdentification {
+        /// Joint index.
+        joint: u8,
+        /// The experiment, not started.
+        excitation: Excitation,
+    },
 }
 
 /// One gain a command set: the raw [`ipc::GainId`], the value before and the value after (SI).
@@ -154,6 +165,11 @@ struct Joint {
     /// Enabled, not yet taken over: the next cycle's reading sets the hold angle, anchors a
     /// trajectory started meanwhile and starts the law from it.
     take_over: bool,
+    /// The identification experiment driving the joint instead of its law (the law steps on
+    /// in the background and takes over bumplessly when the experiment ends).
+    experiment: Option<Excitation>,
+    /// The experiment's output this cycle.
+    excited: ExcitationOutput,
 }
 
 /// What produces the torque this cycle.
@@ -441,6 +457,41 @@ impl<R: Rig> ControlLoop<R> {
         }
     }
 
+    /// Joint `i`'s experiment ends where it is (if one runs): its law restarts from this
+    /// cycle's reading and the torque the drive applies, holding the angle the experiment
+    /// began at. `resume`: the law takes over bumplessly (the experiment is done); otherwise
+    /// whatever took over the torque (a reaction, a stop) has already switched what it needs.
+    fn end_experiment(&mut self, i: usize, resume: bool) {
+        if self.joints[i].experiment.is_none() {
+            return;
+        }
+        let m = Measurement { torque_applied: self.joints[i].torque, ..self.measurement(i) };
+        let r = self.reference(i);
+        let j = &mut self.joints[i];
+        j.experiment = None;
+        j.excited = ExcitationOutput::default();
+        let law = *j.controller.law();
+        j.controller.reset(&m, &r);
+        if resume {
+            j.controller.switch_to(law, &m, &r);
+        }
+    }
+
+    /// Every experiment ends unless the laws still drive the torque (an experiment only runs
+    /// on top of them: a reaction, a stop or disable ends it in the cycle it takes over).
+    fn end_experiments_unless_driven(&mut self) {
+        if self.drive != Drive::Law {
+            for i in 0..self.joints.len() {
+                self.end_experiment(i, false);
+            }
+        }
+    }
+
+    /// Whether an identification experiment runs on any joint.
+    pub fn identifying(&self) -> bool {
+        self.joints.iter().any(|j| j.experiment.is_some())
+    }
+
     fn rig_fault(&mut self, sink: &mut impl EventSink, f: RigFault) {
         let bit = match f {
             RigFault::SensorTimeout { .. } => fault::SENSOR_TIMEOUT,
@@ -470,6 +521,7 @@ impl<R: Rig> ControlLoop<R> {
     pub fn apply(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
         self.sender = req.sender;
         let reply = self.apply_request(req, sink);
+        self.end_experiments_unless_driven();
         self.sender = Sender::EXOD;
         reply
     }
@@ -545,6 +597,9 @@ impl<R: Rig> ControlLoop<R> {
             RtCommand::StartTrajectory => {
                 if self.mode != DaemonMode::Enabled {
                     return no(ReasonCode::WrongMode, "enable first");
+                }
+                if self.identifying() {
+                    return no(ReasonCode::WrongMode, "an identification experiment is running: wait for it or stop");
                 }
                 let t = self.time();
                 for i in 0..self.joints.len() {
@@ -624,6 +679,31 @@ impl<R: Rig> ControlLoop<R> {
                 self.raise_fault(sink, fault::UNCLEAN_RESTART, &req.origin);
                 ok("latched: the previous run ended uncleanly")
             }
+            RtCommand::StartIdentification { joint, mut excitation } => {
+                let i = joint as usize;
+                if i >= self.joints.len() {
+                    return no(ReasonCode::BadJoint, "no such joint");
+                }
+                if self.mode != DaemonMode::Enabled || self.drive != Drive::Law || self.joints[i].take_over {
+                    return no(ReasonCode::WrongMode, "enable first: the experiment starts from a hold");
+                }
+                if self.joints[i].trajectory_active {
+                    return no(
+                        ReasonCode::WrongMode,
+                        "stop the trajectory first: the experiment holds where the knee is",
+                    );
+                }
+                if self.identifying() {
+                    return no(ReasonCode::WrongMode, "an identification experiment is already running");
+                }
+                let m = self.measurement(i);
+                let j = &mut self.joints[i];
+                // The law's reference (and the following-error limit's) is where the knee is now.
+                j.hold = m.q;
+                excitation.start(&m, j.smoothed_torque);
+                j.experiment = Some(excitation);
+                ok("identification started")
+            }
         }
     }
 
@@ -680,13 +760,18 @@ impl<R: Rig> ControlLoop<R> {
             }
         }
         self.react_to(sink, breached);
+        self.end_experiments_unless_driven();
         let mut non_finite = false;
         for i in 0..self.joints.len() {
             let m = self.measurement(i);
             let r = self.reference(i);
             let out = self.joints[i].controller.step(&m, &r);
             non_finite |= out.non_finite;
-            self.joints[i].last = out;
+            let j = &mut self.joints[i];
+            j.last = out;
+            if let Some(x) = j.experiment.as_mut() {
+                j.excited = x.step(&m);
+            }
         }
         if non_finite && matches!(self.drive, Drive::Law | Drive::Hold) {
             self.raise_fault(sink, fault::NON_FINITE, &origin_bytes("safety"));
@@ -703,7 +788,9 @@ impl<R: Rig> ControlLoop<R> {
             let torque = match self.drive {
                 Drive::Off => 0.0,
                 Drive::Law | Drive::Hold => {
-                    slew(previous, self.joints[i].last.torque.clamp(-limit, limit), l.max_torque_rate, dt)
+                    let j = &self.joints[i];
+                    let wanted = if j.experiment.is_some() { j.excited.torque } else { j.last.torque };
+                    slew(previous, wanted.clamp(-limit, limit), l.max_torque_rate, dt)
                 }
                 Drive::Ramp { .. } => self.ramp_from[i] * ramp.unwrap_or(0.0),
                 Drive::Transparent => {
@@ -721,6 +808,11 @@ impl<R: Rig> ControlLoop<R> {
         }
         if let Err(f) = self.rig.write(&self.torques) {
             self.rig_fault(sink, f);
+        }
+        for i in 0..self.joints.len() {
+            if self.joints[i].experiment.is_some_and(|x| x.done()) {
+                self.end_experiment(i, true);
+            }
         }
         if ramp == Some(0.0) && matches!(self.drive, Drive::Ramp { .. }) {
             // The ramp has reached zero torque (just written): now disable.
@@ -807,7 +899,8 @@ impl<R: Rig> ControlLoop<R> {
                 trajectory_active: u8::from(j.trajectory_active),
                 flags: (u8::from(j.last.saturated) * ipc::JOINT_FLAG_SATURATED)
                     | (u8::from(j.last.non_finite) * ipc::JOINT_FLAG_NON_FINITE)
-                    | (u8::from(!r.fresh) * ipc::JOINT_FLAG_HELD),
+                    | (u8::from(!r.fresh) * ipc::JOINT_FLAG_HELD)
+                    | (u8::from(j.experiment.is_some()) * ipc::JOINT_FLAG_EXCITED),
                 reserved: [0; 4],
             };
         }
@@ -844,6 +937,8 @@ impl Joint {
             hold_law: j.build(ControllerKind::Pd, dt),
             resume: None,
             take_over: false,
+            experiment: None,
+            excited: ExcitationOutput::default(),
         }
     }
 }

@@ -5,6 +5,7 @@
 
 use crate::config::{Config, JointConfig};
 use crate::control_loop::{GainChange, GainChanges, RtCommand};
+use exo_control::excitation::{self, Excitation, ExcitationParams};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
@@ -277,6 +278,13 @@ impl CommandDesk {
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
             CommandKind::SaveGains => Ok(Decision::Save),
+            CommandKind::StartIdentification => {
+                let j = self.law_joint(cmd)?;
+                let p = identification_params(&self.joints[j], cmd.excitation_amplitude_nm, cmd.excitation_duration_s)
+                    .map_err(|text| (ReasonCode::OutOfBounds, text))?;
+                let excitation = Excitation::new(p, self.period);
+                forward(RtCommand::StartIdentification { joint: j as u8, excitation })
+            }
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {
@@ -350,6 +358,32 @@ impl CommandDesk {
             }
         }
     }
+}
+
+/// The identification experiment `exoctl start-identification` asks for on joint `j`: the
+/// chirp's amplitude `amplitude_nm` (0: [`excitation::DEFAULT_AMPLITUDE_NM`]), at most a
+/// [`excitation::MAX_AMPLITUDE_FRACTION`] of the joint's torque limit (the rest is the hold's),
+/// over `duration_s` (0: [`excitation::DEFAULT_DURATION_S`]), at most
+/// [`excitation::MAX_DURATION_S`]; the band and the hold are exo-control's
+/// ([`ExcitationParams::standard`]).
+pub fn identification_params(j: &JointConfig, amplitude_nm: f64, duration_s: f64) -> Result<ExcitationParams, String> {
+    let amplitude = if amplitude_nm == 0.0 { excitation::DEFAULT_AMPLITUDE_NM } else { amplitude_nm };
+    let duration = if duration_s == 0.0 { excitation::DEFAULT_DURATION_S } else { duration_s };
+    let max_amplitude = excitation::MAX_AMPLITUDE_FRACTION * j.torque_limit_nm;
+    if !(amplitude > 0.0 && amplitude <= max_amplitude) {
+        return Err(format!(
+            "amplitude {amplitude} N·m: must be > 0 and at most {max_amplitude} N·m ({} of the joint's torque limit)",
+            excitation::MAX_AMPLITUDE_FRACTION
+        ));
+    }
+    let shortest = 2.0 * excitation::FADE_S;
+    if !(duration > shortest && duration <= excitation::MAX_DURATION_S) {
+        return Err(format!(
+            "duration {duration} s: must be more than {shortest} s (the fades) and at most {} s",
+            excitation::MAX_DURATION_S
+        ));
+    }
+    Ok(ExcitationParams::standard(amplitude, duration))
 }
 
 #[cfg(test)]

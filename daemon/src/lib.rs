@@ -7,6 +7,7 @@ pub mod control_loop;
 pub mod design;
 pub mod desk;
 pub mod gains_file;
+pub mod identify;
 pub mod report;
 pub mod rt;
 pub mod run;

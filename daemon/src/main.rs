@@ -175,6 +175,27 @@ enum Command {
         #[arg(long)]
         measure: bool,
     },
+    /// Fit eq. 1 to an identification experiment (`exoctl start-identification`) recorded by
+    /// exo-logger: each parameter with its standard error, the fit's residual, and the
+    /// `[joint.model]` section it gives, validated as exod validates its config
+    /// (docs/identify.md). Exit 3 if exod would refuse that model.
+    Identify {
+        /// The exo-logger MCAP file holding the experiment.
+        log: PathBuf,
+        /// Joint index.
+        #[arg(long, default_value_t = 0)]
+        joint: usize,
+        /// exod's configuration at the experiment (default: the one the logger recorded in the
+        /// file's metadata): the period, the actuator model, the friction's smoothing speed.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the `[joint.model]` section (and the plant's values) here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write the parameters as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Equal-effort grid search of one law's gains (~250 points, worst RMS over the paper's
     /// scenarios, nominal, ±30 % and with the noisy encoder).
     Tune {
@@ -409,6 +430,7 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
                 Ok(())
             }
         }
+        Command::Identify { log, joint, config, out, json } => identify(&log, joint, config.as_deref(), out, json),
         Command::Tune { controller, duration, top, config } => {
             let cfg = load_config(&config)?;
             for k in kinds(controller) {
@@ -430,6 +452,68 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
                 }
             }
             Ok(())
+        }
+    }
+}
+
+/// `exod identify`: read the log, fit, report, write.
+fn identify(
+    log: &std::path::Path,
+    joint: usize,
+    config: Option<&std::path::Path>,
+    out: Option<PathBuf>,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    use exo_daemon::identify;
+    let contents = exo_logger::verify::read(log)?;
+    let cfg = match config {
+        Some(p) => Config::load(p)?,
+        None => {
+            let recorded = contents.metadata.get("exod-config").and_then(|m| m.get("toml")).with_context(|| {
+                format!("{} holds no exod config (exo-logger --exod-config): give --config", log.display())
+            })?;
+            Config::parse(recorded, &format!("{} (exod-config)", log.display()))?
+        }
+    };
+    let Some(jc) = cfg.joints.get(joint) else {
+        anyhow::bail!("joint {joint} does not exist in the config (0..{})", cfg.joints.len());
+    };
+    let states: Vec<_> = contents.states.into_iter().map(|r| r.state).collect();
+    let (series, first_cycle) = identify::excited_series(&states, joint, cfg.control_loop.control_dt());
+    if series.q.is_empty() {
+        anyhow::bail!(
+            "{} holds no identification experiment on joint {joint} (exoctl start-identification)",
+            log.display()
+        );
+    }
+    let id = identify::fit(&series, &jc.actuator_model(), cfg.plant.cable.friction_smoothing)
+        .with_context(|| format!("fitting the experiment from cycle {first_cycle}"))?;
+    println!("identified from {} cycles from cycle {first_cycle} (joint {joint}):", id.samples);
+    for (name, e) in id.parameters() {
+        println!("  {name:<8} {:>12.6e} ± {:.2e}", e.value, e.std_err);
+    }
+    println!(
+        "  rms residual {:.4} N·m (motor side {:.4}, link side {:.4})",
+        id.rms_residual(),
+        id.rms_motor,
+        id.rms_link
+    );
+    if let Some(path) = &json {
+        std::fs::write(path, serde_json::to_string_pretty(&identify::json(&id))? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &out {
+        std::fs::write(path, identify::model_toml(&id, &log.display().to_string()))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    match identify::apply_model(&cfg, joint, &id) {
+        Ok(_) => {
+            println!("exod accepts this [joint.model]: every law's gains pass the checker against it");
+            Ok(())
+        }
+        Err((key, problem)) => {
+            println!("exod would refuse this [joint.model]: joint.{key}: {problem}");
+            std::process::exit(3)
         }
     }
 }

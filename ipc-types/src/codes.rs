@@ -227,6 +227,10 @@ wire_enum! {
         /// Write the gains accepted so far (every law's, every joint's) to exod's gains file in
         /// its state directory, loaded at the next start. Moves nothing.
         SaveGains = 10 => "save_gains",
+        /// Run the identification experiment on the addressed joint (enabled, holding, no
+        /// trajectory): a low-gain hold at its angle plus a chirp of `excitation_amplitude_nm`
+        /// over `excitation_duration_s` (0: exod's defaults), under every limit (docs/identify.md).
+        StartIdentification = 12 => "start_identification",
     }
 }
 
@@ -241,7 +245,8 @@ impl CommandKind {
             | CommandKind::Disable
             | CommandKind::StartTrajectory
             | CommandKind::StopTrajectory
-            | CommandKind::ResetFault => Role::Operator,
+            | CommandKind::ResetFault
+            | CommandKind::StartIdentification => Role::Operator,
             CommandKind::SetGains | CommandKind::SetController | CommandKind::SaveGains => Role::Engineer,
         }
     }

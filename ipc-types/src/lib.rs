@@ -15,7 +15,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v5"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v6"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -48,15 +48,16 @@ pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
 pub use state::{
-    JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED,
+    JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_EXCITED, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE,
+    JOINT_FLAG_SATURATED,
 };
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v5`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v6`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;
@@ -117,7 +118,7 @@ const _: () = {
     assert!(size_of::<StateSample>() == 1024);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
-    assert!(size_of::<Command>() == 192);
+    assert!(size_of::<Command>() == 208);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
     assert!(size_of::<LoggerStatus>() == 136);

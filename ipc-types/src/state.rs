@@ -8,7 +8,7 @@ use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v5")]
+#[type_name("exo::Percentiles::v6")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -23,7 +23,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v5")]
+#[type_name("exo::LoopTiming::v6")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -62,12 +62,16 @@ pub const JOINT_FLAG_NON_FINITE: u8 = 1 << 1;
 /// Bit in [`JointState::flags`]: the reading this cycle's law stepped on was held, not measured
 /// in this cycle (on CAN: the drive's or the encoder's TPDO missed the cycle's receive deadline).
 pub const JOINT_FLAG_HELD: u8 = 1 << 2;
+/// Bit in [`JointState::flags`]: the identification experiment's excitation drove the joint's
+/// torque this cycle ([`crate::CommandKind::StartIdentification`]; `exod identify` fits these
+/// cycles).
+pub const JOINT_FLAG_EXCITED: u8 = 1 << 3;
 
 /// State of one joint in one cycle. All `f64` are SI (rad, rad/s, N·m, ...); terms a controller
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v5")]
+#[type_name("exo::JointState::v6")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -171,6 +175,11 @@ impl JointState {
         self.flags & JOINT_FLAG_NON_FINITE != 0
     }
 
+    /// Whether the identification experiment drove the torque this cycle.
+    pub const fn is_excited(&self) -> bool {
+        self.flags & JOINT_FLAG_EXCITED != 0
+    }
+
     /// Whether the reading this cycle's law stepped on was held from an earlier cycle.
     pub const fn is_held(&self) -> bool {
         self.flags & JOINT_FLAG_HELD != 0
@@ -186,7 +195,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v5")]
+#[type_name("exo::StateSample::v6")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -226,7 +235,7 @@ pub struct StateSample {
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v5";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v6";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {

@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 5);
+    assert_eq!(PROTOCOL_VERSION, 6);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -190,7 +190,7 @@ fn command_layout() {
     assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
     assert_layout!(
         Command,
-        size = 192,
+        size = 208,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -203,6 +203,8 @@ fn command_layout() {
             (gain_count, 56, 1),
             (reserved, 57, 7),
             (gains, 64, 16 * MAX_GAINS_PER_COMMAND),
+            (excitation_amplitude_nm, 192, 8),
+            (excitation_duration_s, 200, 8),
         ]
     );
     assert_layout!(
@@ -273,10 +275,10 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v5"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v5"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v5"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v5"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v6"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v6"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v6"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v6"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -285,8 +287,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v5");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v5");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v6");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v6");
 }
 
 #[test]
@@ -353,6 +355,7 @@ fn code_values_are_pinned() {
             (8, "stop"),
             (9, "watch"),
             (10, "save_gains"),
+            (12, "start_identification"),
         ]
     );
 
@@ -373,6 +376,7 @@ fn code_values_are_pinned() {
             ("stop", "anyone"),
             ("watch", "read"),
             ("save_gains", "engineer"),
+            ("start_identification", "operator"),
         ]
     );
 
@@ -478,7 +482,7 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw) || raw == 12);
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15);
     }

@@ -495,7 +495,7 @@ impl Model {
                 }
                 CommandReply::accept(id)
             }
-            CommandKind::Watch | CommandKind::SaveGains => CommandReply::accept(id),
+            CommandKind::Watch | CommandKind::SaveGains | CommandKind::StartIdentification => CommandReply::accept(id),
             CommandKind::ResetFault => {
                 self.sample.fault_bits = 0;
                 if self.sample.mode == DaemonMode::Fault.to_raw() {

@@ -108,6 +108,29 @@ enum Cmd {
     /// gains file in its state directory (/var/lib/exo/gains.toml on the rig), loaded over the
     /// configuration's at its next start. Role engineer.
     SaveGains,
+    /// Run the identification experiment on a joint (enabled, holding, no trajectory): a chirp
+    /// torque on a low-gain hold at its angle, under every limit, ended by any stop or fault;
+    /// record it with exo-logger and fit it with `exod identify` (docs/identify.md). Role
+    /// operator.
+    StartIdentification {
+        /// Joint index.
+        #[arg(value_parser = parse_one_joint)]
+        joint: u8,
+        /// The chirp's amplitude, N·m (exod's default 1 N·m; at most a quarter of the joint's
+        /// torque limit).
+        #[arg(long, value_parser = parse_positive)]
+        amplitude_nm: Option<f64>,
+        /// The experiment's length, s (exod's default 10 s; at most 60 s).
+        #[arg(long, value_parser = parse_positive)]
+        seconds: Option<f64>,
+    },
+}
+
+fn parse_positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("must be a finite number > 0, got {s:?}")),
+    }
 }
 
 fn parse_controller(s: &str) -> Result<Controller, String> {
@@ -144,6 +167,12 @@ fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
         Cmd::StopTrajectory { joint } => Command::new(CommandKind::StopTrajectory).with_joint(*joint),
         Cmd::ResetFault => Command::new(CommandKind::ResetFault).with_joint(ALL_JOINTS),
         Cmd::SaveGains => Command::new(CommandKind::SaveGains),
+        Cmd::StartIdentification { joint, amplitude_nm, seconds } => {
+            let mut c = Command::new(CommandKind::StartIdentification).with_joint(*joint);
+            c.excitation_amplitude_nm = amplitude_nm.unwrap_or(0.0);
+            c.excitation_duration_s = seconds.unwrap_or(0.0);
+            c
+        }
     }))
 }
 
