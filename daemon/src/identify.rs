@@ -345,6 +345,11 @@ pub fn model_toml(id: &Identified, source: &str) -> String {
         fc = e(&id.coulomb),
         fce = id.coulomb.std_err,
     )
+    .lines()
+    .map(str::trim_start)
+    .collect::<Vec<_>>()
+    .join("\n")
+        + "\n"
 }
 
 /// The JSON report: `{"parameters": {"J": {"value": v, "std_err": e}, ...}, "rms_residual": r,

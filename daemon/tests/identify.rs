@@ -139,11 +139,11 @@ fn the_default_plant_is_recovered_end_to_end() {
     assert!(bad.is_empty(), "{bad:#?}");
     // The section written is one exod takes: the shipped config with it in place of its own.
     let section = std::fs::read_to_string(&toml).unwrap();
-    let model = section.split("[joint.model]").nth(1).unwrap().split("\n\n").next().unwrap();
+    let model = section.split("\n[joint.model]\n").nth(1).unwrap().split("\n\n").next().unwrap();
     let shipped = exo_daemon::config::DEFAULT_CONFIG;
     let start = shipped.find("\n[joint.model]\n").unwrap() + 1;
     let end = start + shipped[start..].find("\n\n").unwrap();
-    let text = format!("{}[joint.model]{model}{}", &shipped[..start], &shipped[end..]);
+    let text = format!("{}[joint.model]\n{model}{}", &shipped[..start], &shipped[end..]);
     let cfg = exo_daemon::config::Config::parse(&text, "identified").expect("exod accepts the identified model");
     let m = &cfg.joints[0].model;
     let j = json["parameters"]["J"]["value"].as_f64().unwrap();
