@@ -245,6 +245,10 @@ wire_enum! {
         /// exod has them now, and the law driving it: one [`crate::JointGains`] per joint on
         /// this connection, then the reply. Moves nothing.
         GetGains = 11 => "get_gains",
+        /// Run the identification experiment on the addressed joint (enabled, holding, no
+        /// trajectory): a low-gain hold at its angle plus a chirp of `excitation_amplitude_nm`
+        /// over `excitation_duration_s` (0: exod's defaults), under every limit (docs/identify.md).
+        StartIdentification = 12 => "start_identification",
     }
 }
 
@@ -259,7 +263,8 @@ impl CommandKind {
             | CommandKind::Disable
             | CommandKind::StartTrajectory
             | CommandKind::StopTrajectory
-            | CommandKind::ResetFault => Role::Operator,
+            | CommandKind::ResetFault
+            | CommandKind::StartIdentification => Role::Operator,
             CommandKind::SetGains | CommandKind::SetController | CommandKind::SaveGains => Role::Engineer,
         }
     }

@@ -51,6 +51,7 @@ pub struct GainsFull;
 /// | `Enable`, `Disable`, `StartTrajectory`, `StopTrajectory`, `ResetFault`, `Stop` | `joint` |
 /// | `SetController`   | `joint`, `controller`                  |
 /// | `SetGains`        | `joint`, `gain_count`, `gains`         |
+/// | `StartIdentification` | `joint`, `excitation_amplitude_nm`, `excitation_duration_s` |
 ///
 /// Every command carries the sender's `CLOCK_MONOTONIC` time of issue (`issued_ns`; same host,
 /// so comparable across processes). exod rejects a command older than `ipc.command_max_age_s`
@@ -96,6 +97,10 @@ pub struct Command {
     pub reserved: [u8; 7],
     /// Gain settings for [`CommandKind::SetGains`]; entries at and after `gain_count` are empty.
     pub gains: [GainSetting; MAX_GAINS_PER_COMMAND],
+    /// [`CommandKind::StartIdentification`]: the chirp's amplitude, N·m (0: exod's default).
+    pub excitation_amplitude_nm: f64,
+    /// [`CommandKind::StartIdentification`]: the experiment's length, s (0: exod's default).
+    pub excitation_duration_s: f64,
 }
 
 impl Command {
@@ -117,6 +122,8 @@ impl Command {
             gain_count: 0,
             reserved: [0; 7],
             gains: [GainSetting::EMPTY; MAX_GAINS_PER_COMMAND],
+            excitation_amplitude_nm: 0.0,
+            excitation_duration_s: 0.0,
         }
     }
 

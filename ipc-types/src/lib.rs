@@ -50,7 +50,8 @@ pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
 pub use params::{JointGains, JointGainsFull, LawGain, MAX_JOINT_GAINS};
 pub use state::{
-    JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED,
+    JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_EXCITED, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE,
+    JOINT_FLAG_SATURATED,
 };
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
@@ -119,7 +120,7 @@ const _: () = {
     assert!(size_of::<StateSample>() == 1024);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
-    assert!(size_of::<Command>() == 192);
+    assert!(size_of::<Command>() == 208);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<LawGain>() == 16);
     assert!(size_of::<JointGains>() == 336);

@@ -62,6 +62,10 @@ pub const JOINT_FLAG_NON_FINITE: u8 = 1 << 1;
 /// Bit in [`JointState::flags`]: the reading this cycle's law stepped on was held, not measured
 /// in this cycle (on CAN: the drive's or the encoder's TPDO missed the cycle's receive deadline).
 pub const JOINT_FLAG_HELD: u8 = 1 << 2;
+/// Bit in [`JointState::flags`]: the identification experiment's excitation drove the joint's
+/// torque this cycle ([`crate::CommandKind::StartIdentification`]; `exod identify` fits these
+/// cycles).
+pub const JOINT_FLAG_EXCITED: u8 = 1 << 3;
 
 /// State of one joint in one cycle. All `f64` are SI (rad, rad/s, N·m, ...); terms a controller
 /// does not have are 0.
@@ -169,6 +173,11 @@ impl JointState {
     /// Whether the control law produced a non-finite value this cycle.
     pub const fn is_non_finite(&self) -> bool {
         self.flags & JOINT_FLAG_NON_FINITE != 0
+    }
+
+    /// Whether the identification experiment drove the torque this cycle.
+    pub const fn is_excited(&self) -> bool {
+        self.flags & JOINT_FLAG_EXCITED != 0
     }
 
     /// Whether the reading this cycle's law stepped on was held from an earlier cycle.

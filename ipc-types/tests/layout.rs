@@ -191,7 +191,7 @@ fn command_layout() {
     assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
     assert_layout!(
         Command,
-        size = 192,
+        size = 208,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -204,6 +204,8 @@ fn command_layout() {
             (gain_count, 56, 1),
             (reserved, 57, 7),
             (gains, 64, 16 * MAX_GAINS_PER_COMMAND),
+            (excitation_amplitude_nm, 192, 8),
+            (excitation_duration_s, 200, 8),
         ]
     );
     assert_layout!(
@@ -392,6 +394,7 @@ fn code_values_are_pinned() {
             (9, "watch"),
             (10, "save_gains"),
             (11, "get_gains"),
+            (12, "start_identification"),
         ]
     );
 
@@ -413,6 +416,7 @@ fn code_values_are_pinned() {
             ("watch", "read"),
             ("save_gains", "engineer"),
             ("get_gains", "read"),
+            ("start_identification", "operator"),
         ]
     );
 
@@ -518,7 +522,7 @@ fn decoders_never_panic_and_round_trip() {
     }
     for raw in 0..=u16::MAX {
         assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=11).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=12).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15);
     }

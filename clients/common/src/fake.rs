@@ -495,7 +495,7 @@ impl Model {
                 }
                 CommandReply::accept(id)
             }
-            CommandKind::Watch | CommandKind::SaveGains => CommandReply::accept(id),
+            CommandKind::Watch | CommandKind::SaveGains | CommandKind::StartIdentification => CommandReply::accept(id),
             // Gains are exod's (the desk's); a fake has none to tell.
             CommandKind::GetGains => reject(ReasonCode::UnknownCommand, "the fake exod keeps no gains"),
             CommandKind::ResetFault => {
