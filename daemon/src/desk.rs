@@ -277,6 +277,12 @@ impl CommandDesk {
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
             CommandKind::SaveGains => Ok(Decision::Save),
+            CommandKind::StartExercise
+            | CommandKind::PauseExercise
+            | CommandKind::ResumeExercise
+            | CommandKind::StopExercise => {
+                Err((ReasonCode::UnknownCommand, "exercises are not implemented by this exod yet".into()))
+            }
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {

@@ -198,6 +198,12 @@ wire_enum! {
         /// A joint's reference trajectory started (`old_value` 0, `new_value` 1) or stopped, the
         /// joint holding where the reference was (1 → 0): one event per joint that changed.
         TrajectoryChanged = 10 => "trajectory_changed",
+        /// The exercise on `joint` changed state: `old_value`/`new_value` hold the raw
+        /// [`ExerciseState`] before and after (started: → running; paused; resumed: paused →
+        /// running; stopped; completed; aborted by a stop, a disable or a fault), `code` the
+        /// repetitions done at the change, `reason` what happened (`started`, `paused`,
+        /// `resumed`, `stopped`, `completed`, `aborted`).
+        ExerciseChanged = 11 => "exercise_changed",
     }
 }
 
@@ -227,6 +233,19 @@ wire_enum! {
         /// Write the gains accepted so far (every law's, every joint's) to exod's gains file in
         /// its state directory, loaded at the next start. Moves nothing.
         SaveGains = 10 => "save_gains",
+        /// Start the exercise in [`crate::Command::exercise`] on the addressed joint (one joint,
+        /// not [`crate::ALL_JOINTS`]), validated by exod against the patient envelope it carries
+        /// and against the rig's `[joint.limits]`; the envelope is then enforced by exod's
+        /// safety checks until the joint is disabled (docs/exercise.md).
+        StartExercise = 13 => "start_exercise",
+        /// Pause the running exercise: the reference stops where it is (smoothly) and the law
+        /// holds that angle.
+        PauseExercise = 14 => "pause_exercise",
+        /// Resume the paused exercise from where it paused, with no step in the reference.
+        ResumeExercise = 15 => "resume_exercise",
+        /// End the exercise (running or paused) and hold where the reference is; the patient
+        /// envelope stays enforced until the joint is disabled.
+        StopExercise = 16 => "stop_exercise",
     }
 }
 
@@ -241,7 +260,11 @@ impl CommandKind {
             | CommandKind::Disable
             | CommandKind::StartTrajectory
             | CommandKind::StopTrajectory
-            | CommandKind::ResetFault => Role::Operator,
+            | CommandKind::ResetFault
+            | CommandKind::StartExercise
+            | CommandKind::PauseExercise
+            | CommandKind::ResumeExercise
+            | CommandKind::StopExercise => Role::Operator,
             CommandKind::SetGains | CommandKind::SetController | CommandKind::SaveGains => Role::Engineer,
         }
     }
@@ -257,7 +280,8 @@ wire_enum! {
         Anyone = 1 => "anyone",
         /// Read state and events (`watch`, `exoctl status`).
         Read = 2 => "read",
-        /// Run the rig: enable, disable, start/stop the trajectory, reset a fault.
+        /// Run the rig: enable, disable, start/stop the trajectory, run an exercise, reset a
+        /// fault.
         Operator = 3 => "operator",
         /// Change how the knee moves: gains, controller.
         Engineer = 4 => "engineer",
@@ -354,6 +378,67 @@ wire_enum! {
         /// exod could not write what the command asked it to keep (the gains file): the text
         /// says why.
         StorageFailed = 15 => "storage_failed",
+        /// The exercise leaves the patient envelope it carries: a target outside the envelope's
+        /// range of motion, a peak speed above its maximum, or the knee now outside its range.
+        OutsideEnvelope = 20 => "outside_envelope",
+        /// The patient envelope is not within the rig's `[joint.limits]` (range of motion
+        /// beyond `rom_soft_deg`, speed above `max_velocity_deg_s`, torque above
+        /// `max_interaction_torque_nm`) or is empty / not positive.
+        EnvelopeOutsideLimits = 21 => "envelope_outside_limits",
+        /// No exercise in the state the command needs: nothing running to pause, nothing paused
+        /// to resume, nothing running or paused to stop.
+        NoExercise = 22 => "no_exercise",
+        /// An exercise is running or paused: another exercise or the configured trajectory
+        /// cannot start until it is stopped.
+        ExerciseActive = 23 => "exercise_active",
+    }
+}
+
+wire_enum! {
+    /// The shape of each movement of an exercise between its two targets ([`crate::ExerciseSpec`]).
+    pub enum ExerciseProfile: u8 {
+        /// Minimum jerk (Flash & Hogan 1985): s(τ) = 10τ³ − 15τ⁴ + 6τ⁵; zero speed and
+        /// acceleration at both ends, peak speed 1.875·D/t.
+        MinimumJerk = 1 => "minimum_jerk",
+        /// Cosine (half a period of a raised cosine): s(τ) = (1 − cos πτ)/2; zero speed at both
+        /// ends, peak speed π/2·D/t.
+        Cosine = 2 => "cosine",
+    }
+}
+
+wire_enum! {
+    /// Where an exercise is ([`crate::ExerciseProgress::state`]). Zero means none.
+    pub enum ExerciseState: u8 {
+        /// No exercise since the joint was last enabled.
+        None = 0 => "none",
+        /// Moving through its repetitions.
+        Running = 1 => "running",
+        /// Paused: the law holds the angle where the reference came to rest.
+        Paused = 2 => "paused",
+        /// Every repetition done; holding at the start target.
+        Completed = 3 => "completed",
+        /// Ended by `stop_exercise`; holding where the reference was.
+        Stopped = 4 => "stopped",
+        /// Ended by a stop, a disable or a fault while running or paused.
+        Aborted = 5 => "aborted",
+    }
+}
+
+wire_enum! {
+    /// Which part of a repetition the reference is in ([`crate::ExerciseProgress::phase`]).
+    pub enum ExercisePhase: u8 {
+        /// Not running (no exercise, or it ended).
+        None = 0 => "none",
+        /// From where the joint was at start to the first target `from`.
+        Approach = 1 => "approach",
+        /// Moving from `from` to `to`.
+        Outbound = 2 => "outbound",
+        /// Holding at `to` (`hold_s`).
+        HoldTo = 3 => "hold_to",
+        /// Moving from `to` back to `from`.
+        Return = 4 => "return",
+        /// Holding at `from` (`hold_s`) before the next repetition.
+        HoldFrom = 5 => "hold_from",
     }
 }
 

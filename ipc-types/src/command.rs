@@ -6,13 +6,14 @@ use std::borrow::Cow;
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{CommandKind, Controller, GainId, ReasonCode, UnknownValue};
+use crate::exercise::ExerciseSpec;
 use crate::text::{read_text, read_text_lossy, write_text};
 use crate::{ALL_JOINTS, MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REPLY_REASON_LEN};
 
 /// One `(gain, value)` pair of a [`CommandKind::SetGains`] command.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::GainSetting::v5")]
+#[type_name("exo::GainSetting::v6")]
 pub struct GainSetting {
     /// Raw [`GainId`]; read with [`GainSetting::id`]. 0 marks an unused slot.
     pub id: u16,
@@ -51,6 +52,8 @@ pub struct GainsFull;
 /// | `Enable`, `Disable`, `StartTrajectory`, `StopTrajectory`, `ResetFault`, `Stop` | `joint` |
 /// | `SetController`   | `joint`, `controller`                  |
 /// | `SetGains`        | `joint`, `gain_count`, `gains`         |
+/// | `StartExercise`   | `joint`, `exercise`                    |
+/// | `PauseExercise`, `ResumeExercise`, `StopExercise` | `joint` |
 ///
 /// Every command carries the sender's `CLOCK_MONOTONIC` time of issue (`issued_ns`; same host,
 /// so comparable across processes). exod rejects a command older than `ipc.command_max_age_s`
@@ -69,7 +72,7 @@ pub struct GainsFull;
 /// ```
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::Command::v5")]
+#[type_name("exo::Command::v6")]
 pub struct Command {
     /// [`PROTOCOL_VERSION`] of the sender; exod rejects other versions with
     /// [`ReasonCode::ProtocolMismatch`].
@@ -96,11 +99,14 @@ pub struct Command {
     pub reserved: [u8; 7],
     /// Gain settings for [`CommandKind::SetGains`]; entries at and after `gain_count` are empty.
     pub gains: [GainSetting; MAX_GAINS_PER_COMMAND],
+    /// The exercise and patient envelope of [`CommandKind::StartExercise`] (SI); zero for every
+    /// other kind.
+    pub exercise: ExerciseSpec,
 }
 
 impl Command {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::Command::v5";
+    pub const TYPE_NAME: &'static str = "exo::Command::v6";
 
     /// A command of `kind` with the current [`PROTOCOL_VERSION`], addressed to [`ALL_JOINTS`],
     /// request id 0, controller PD, no gains, empty origin, not stamped (`issued_ns` 0: stamp
@@ -117,7 +123,14 @@ impl Command {
             gain_count: 0,
             reserved: [0; 7],
             gains: [GainSetting::EMPTY; MAX_GAINS_PER_COMMAND],
+            exercise: ExerciseSpec::NONE,
         }
+    }
+
+    /// Returns the command with `exercise` set (for [`CommandKind::StartExercise`]).
+    pub const fn with_exercise(mut self, exercise: ExerciseSpec) -> Self {
+        self.exercise = exercise;
+        self
     }
 
     /// Returns the command addressed to `joint`.
@@ -208,7 +221,7 @@ impl Command {
 /// exod's answer to one [`Command`].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("exo::CommandReply::v5")]
+#[type_name("exo::CommandReply::v6")]
 pub struct CommandReply {
     /// [`PROTOCOL_VERSION`] of the daemon.
     pub protocol_version: u32,
@@ -226,7 +239,7 @@ pub struct CommandReply {
 
 impl CommandReply {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::CommandReply::v5";
+    pub const TYPE_NAME: &'static str = "exo::CommandReply::v6";
 
     /// An acceptance of request `request_id` ([`ReasonCode::Ok`], empty text).
     pub const fn accept(request_id: u64) -> Self {

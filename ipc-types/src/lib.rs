@@ -2,7 +2,8 @@
 //!
 //! Everything `exod` publishes over iceoryx2 or exchanges over its command socket is declared
 //! here: the fixed-layout payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`],
-//! [`SupervisorHeartbeat`], [`LoggerStatus`]), the wire codes inside them (small
+//! [`SupervisorHeartbeat`], [`LoggerStatus`]; an exercise and its progress inside a command and
+//! a sample: [`ExerciseSpec`], [`ExerciseProgress`]), the wire codes inside them (small
 //! `#[repr(u8/u16)]` enums with never-panicking decoders, [`Role`]), the service names, in
 //! [`bus`] the one set of QoS settings with which every process opens the iceoryx2 services, in
 //! [`control`] the command socket, and in [`domain`] where they all live (the runtime
@@ -15,7 +16,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v5"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v6"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -31,6 +32,7 @@ mod command;
 pub mod control;
 pub mod domain;
 mod event;
+mod exercise;
 mod fault;
 mod flavour;
 mod heartbeat;
@@ -39,11 +41,12 @@ mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, Role,
-    SupervisorStatus, UnknownName, UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, ExercisePhase, ExerciseProfile, ExerciseState, Fault, GainId,
+    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
+pub use exercise::{ExerciseProgress, ExerciseSpec, PatientEnvelope};
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
@@ -52,11 +55,11 @@ pub use state::{
 };
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v5`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v6`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;
@@ -114,10 +117,13 @@ const _: () = {
     assert!(size_of::<Percentiles>() == 32);
     assert!(size_of::<LoopTiming>() == 104);
     assert!(size_of::<JointState>() == 144);
-    assert!(size_of::<StateSample>() == 1024);
+    assert!(size_of::<StateSample>() == 1072);
+    assert!(size_of::<PatientEnvelope>() == 32);
+    assert!(size_of::<ExerciseSpec>() == 72);
+    assert!(size_of::<ExerciseProgress>() == 48);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
-    assert!(size_of::<Command>() == 192);
+    assert!(size_of::<Command>() == 264);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
     assert!(size_of::<LoggerStatus>() == 136);

@@ -3,12 +3,13 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{Controller, DaemonMode, JointMode, SupervisorStatus, UnknownValue};
+use crate::exercise::ExerciseProgress;
 use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v5")]
+#[type_name("exo::Percentiles::v6")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -23,7 +24,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v5")]
+#[type_name("exo::LoopTiming::v6")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -67,7 +68,7 @@ pub const JOINT_FLAG_HELD: u8 = 1 << 2;
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v5")]
+#[type_name("exo::JointState::v6")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -186,7 +187,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v5")]
+#[type_name("exo::StateSample::v6")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -222,11 +223,13 @@ pub struct StateSample {
     /// CLOCK_MONOTONIC minus the heartbeat's `monotonic_ns`, ns (0 while
     /// [`SupervisorStatus::Absent`]).
     pub supervisor_age_ns: u64,
+    /// The exercise's progress and the patient envelope in force (zero: none).
+    pub exercise: ExerciseProgress,
 }
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v5";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v6";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {
@@ -244,6 +247,7 @@ impl StateSample {
             timing: LoopTiming::ZERO,
             joints: [JointState::ZERO; MAX_JOINTS],
             supervisor_age_ns: 0,
+            exercise: ExerciseProgress::NONE,
         }
     }
 

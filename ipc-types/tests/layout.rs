@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 5);
+    assert_eq!(PROTOCOL_VERSION, 6);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -141,7 +141,7 @@ fn joint_state_layout() {
 fn state_sample_layout() {
     assert_layout!(
         StateSample,
-        size = 1024,
+        size = 1072,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -157,8 +157,55 @@ fn state_sample_layout() {
             (timing, 48, 104),
             (joints, 152, 144 * MAX_JOINTS),
             (supervisor_age_ns, 1016, 8),
+            (exercise, 1024, 48),
         ]
     );
+}
+
+#[test]
+fn exercise_layout() {
+    assert_layout!(
+        PatientEnvelope,
+        size = 32,
+        align = 8,
+        [(rom_min_rad, 0, 8), (rom_max_rad, 8, 8), (max_speed_rad_s, 16, 8), (max_interaction_torque_nm, 24, 8),]
+    );
+    assert_layout!(
+        ExerciseSpec,
+        size = 72,
+        align = 8,
+        [
+            (repetitions, 0, 4),
+            (profile, 4, 1),
+            (reserved, 5, 3),
+            (from_rad, 8, 8),
+            (to_rad, 16, 8),
+            (period_s, 24, 8),
+            (hold_s, 32, 8),
+            (envelope, 40, 32),
+        ]
+    );
+    assert_layout!(
+        ExerciseProgress,
+        size = 48,
+        align = 8,
+        [
+            (state, 0, 1),
+            (phase, 1, 1),
+            (joint, 2, 1),
+            (envelope_active, 3, 1),
+            (repetitions_done, 4, 4),
+            (repetitions_total, 8, 4),
+            (profile, 12, 1),
+            (reserved, 13, 3),
+            (envelope, 16, 32),
+        ]
+    );
+    let c = Command::new(CommandKind::Stop);
+    assert_eq!(c.exercise, ExerciseSpec::NONE, "a command without an exercise carries zeros");
+    assert!(c.exercise.profile().is_err(), "a zeroed profile is no profile");
+    assert_eq!(StateSample::new().exercise, ExerciseProgress::NONE);
+    assert_eq!(StateSample::new().exercise.state(), Ok(ExerciseState::None));
 }
 
 #[test]
@@ -190,7 +237,7 @@ fn command_layout() {
     assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
     assert_layout!(
         Command,
-        size = 192,
+        size = 264,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -203,6 +250,7 @@ fn command_layout() {
             (gain_count, 56, 1),
             (reserved, 57, 7),
             (gains, 64, 16 * MAX_GAINS_PER_COMMAND),
+            (exercise, 192, 72),
         ]
     );
     assert_layout!(
@@ -273,10 +321,13 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v5"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v5"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v5"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v5"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v6"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v6"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v6"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v6"),
+            (<PatientEnvelope as ZeroCopySend>::type_name(), "exo::PatientEnvelope::v6"),
+            (<ExerciseSpec as ZeroCopySend>::type_name(), "exo::ExerciseSpec::v6"),
+            (<ExerciseProgress as ZeroCopySend>::type_name(), "exo::ExerciseProgress::v6"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -285,8 +336,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v5");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v5");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v6");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v6");
 }
 
 #[test]
@@ -333,6 +384,7 @@ fn code_values_are_pinned() {
             (8, "logger_degraded"),
             (9, "logger_recovered"),
             (10, "trajectory_changed"),
+            (11, "exercise_changed"),
         ]
     );
 
@@ -353,6 +405,10 @@ fn code_values_are_pinned() {
             (8, "stop"),
             (9, "watch"),
             (10, "save_gains"),
+            (13, "start_exercise"),
+            (14, "pause_exercise"),
+            (15, "resume_exercise"),
+            (16, "stop_exercise"),
         ]
     );
 
@@ -373,6 +429,10 @@ fn code_values_are_pinned() {
             ("stop", "anyone"),
             ("watch", "read"),
             ("save_gains", "engineer"),
+            ("start_exercise", "operator"),
+            ("pause_exercise", "operator"),
+            ("resume_exercise", "operator"),
+            ("stop_exercise", "operator"),
         ]
     );
 
@@ -416,7 +476,21 @@ fn code_values_are_pinned() {
             (13, "not_authorized"),
             (14, "malformed"),
             (15, "storage_failed"),
+            (20, "outside_envelope"),
+            (21, "envelope_outside_limits"),
+            (22, "no_exercise"),
+            (23, "exercise_active"),
         ]
+    );
+
+    let profiles: Vec<(u8, &str)> = ExerciseProfile::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(profiles, [(1, "minimum_jerk"), (2, "cosine")]);
+    let states: Vec<(u8, &str)> = ExerciseState::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(states, [(0, "none"), (1, "running"), (2, "paused"), (3, "completed"), (4, "stopped"), (5, "aborted")]);
+    let phases: Vec<(u8, &str)> = ExercisePhase::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
+    assert_eq!(
+        phases,
+        [(0, "none"), (1, "approach"), (2, "outbound"), (3, "hold_to"), (4, "return"), (5, "hold_from")]
     );
 
     let sup: Vec<(u8, &str, &str)> =
@@ -472,15 +546,18 @@ fn decoders_never_panic_and_round_trip() {
             (LoggerHealth::try_from(raw).is_ok(), (1..=2).contains(&raw)),
             (SupervisorStatus::try_from(raw).is_ok(), SupervisorStatus::ALL.iter().any(|v| v.to_raw() == raw)),
             (Fault::try_from(raw).is_ok(), raw <= 17),
+            (ExerciseProfile::try_from(raw).is_ok(), (1..=2).contains(&raw)),
+            (ExerciseState::try_from(raw).is_ok(), raw <= 5),
+            (ExercisePhase::try_from(raw).is_ok(), raw <= 5),
         ] {
             assert_eq!(ok, known, "raw {raw}");
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
-        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=11).contains(&raw));
+        assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=10).contains(&raw) || (13..=16).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
-        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15);
+        assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15 || (20..=23).contains(&raw));
     }
     let err = Controller::try_from(7u8).unwrap_err();
     assert_eq!(err, UnknownValue { type_name: "Controller", value: 7 });

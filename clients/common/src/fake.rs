@@ -15,8 +15,9 @@
 //! value is rejected with `not_finite`, with no gains with `out_of_bounds`; `enable` while the
 //! mode is `fault` is rejected with `fault_active`; everything else is accepted. `enable` →
 //! mode enabled, joints tracking; `disable`/`stop` → disabled; `reset_fault` clears
-//! `fault_bits`; `set_controller` switches the joint. Every command, accepted or not, is
-//! recorded.
+//! `fault_bits`; `set_controller` switches the joint; `start_exercise` sets the sample's
+//! exercise running (no motion, no validation), `pause`/`resume`/`stop_exercise` move its state
+//! (refused with `no_exercise` from the wrong one). Every command, accepted or not, is recorded.
 //!
 //! [`FakeLogger`] plays exo-logger's status publisher on `exo/logger-status`.
 
@@ -29,8 +30,8 @@ use exo_ipc_types::bus::{self, UpdateConnections};
 use exo_ipc_types::control::Server;
 use exo_ipc_types::domain::{new_session_id, Domain, Holder};
 use exo_ipc_types::{
-    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, JointMode, LoggerStatus, ReasonCode,
-    StateSample, SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
+    Command, CommandKind, CommandReply, Controller, DaemonMode, Event, EventKind, ExerciseState, JointMode,
+    LoggerStatus, ReasonCode, StateSample, SupervisorHeartbeat, ALL_JOINTS, MAX_JOINTS, NO_JOINT, PROTOCOL_VERSION,
 };
 
 use crate::clock::monotonic_ns;
@@ -496,6 +497,32 @@ impl Model {
                 CommandReply::accept(id)
             }
             CommandKind::Watch | CommandKind::SaveGains => CommandReply::accept(id),
+            CommandKind::StartExercise => {
+                let x = &mut self.sample.exercise;
+                x.state = ExerciseState::Running.to_raw();
+                x.joint = cmd.joint;
+                x.envelope_active = 1;
+                x.repetitions_done = 0;
+                x.repetitions_total = cmd.exercise.repetitions;
+                x.profile = cmd.exercise.profile;
+                x.envelope = cmd.exercise.envelope;
+                CommandReply::accept(id)
+            }
+            CommandKind::PauseExercise | CommandKind::ResumeExercise | CommandKind::StopExercise => {
+                let (from, to) = match kind {
+                    CommandKind::PauseExercise => (ExerciseState::Running, ExerciseState::Paused),
+                    CommandKind::ResumeExercise => (ExerciseState::Paused, ExerciseState::Running),
+                    _ if self.sample.exercise.state == ExerciseState::Paused.to_raw() => {
+                        (ExerciseState::Paused, ExerciseState::Stopped)
+                    }
+                    _ => (ExerciseState::Running, ExerciseState::Stopped),
+                };
+                if self.sample.exercise.state != from.to_raw() {
+                    return reject(ReasonCode::NoExercise, &format!("no exercise {}", from.name()));
+                }
+                self.sample.exercise.state = to.to_raw();
+                CommandReply::accept(id)
+            }
             CommandKind::ResetFault => {
                 self.sample.fault_bits = 0;
                 if self.sample.mode == DaemonMode::Fault.to_raw() {

@@ -3,11 +3,12 @@
 //! who caused it (the kernel's uid, the role it was accepted under, the origin label).
 //!
 //! Levels: a fault raised is a warning (`journalctl -p warning` lists them); a fault cleared, a
-//! mode change, a law or gain change, a trajectory start or stop are info; exo-logger degraded
+//! mode change, a law or gain change, a trajectory start or stop, an exercise's start, pause,
+//! resume, stop, completion or abort are info; exo-logger degraded
 //! is a warning, recovered info.
 
 use crate::safety::fault;
-use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, GainId};
+use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, ExerciseState, GainId};
 use tracing::{info, warn};
 
 fn mode_name(raw: f64) -> &'static str {
@@ -57,6 +58,11 @@ pub(super) fn log_event(e: &Event) {
             } else {
                 info!(joint, uid, role, origin, "trajectory stopped, holding");
             }
+        }
+        EventKind::ExerciseChanged => {
+            let state = |raw: f64| ExerciseState::from_raw(raw as u8).map_or("?", ExerciseState::name);
+            let (from, to, repetitions_done) = (state(e.old_value), state(e.new_value), e.code);
+            info!(joint, from, to, repetitions_done, %reason, uid, role, origin, "exercise changed");
         }
         EventKind::CommandRejected => warn!(code = e.code, %reason, uid, role, origin, "command rejected"),
         EventKind::DaemonStarted => info!(protocol = e.code, session = %format_args!("{:016x}", e.session), "started"),
