@@ -9,10 +9,12 @@
 //! * [`live`]: the bus thread: exod's streams in, one bounded queue per browser out.
 //! * [`http`]: the small HTTP/1.1 server (one request per connection) and the WebSocket upgrade.
 //! * [`server`]: the routes.
+//! * [`exercise`]: exercises from a profile, and the session summary.
 //! * [`rig`]: what exo-hmi takes from exod's config (spring stiffness, the rig's limits).
 
 pub mod audit;
 pub mod auth;
+pub mod exercise;
 pub mod http;
 pub mod live;
 pub mod profiles;

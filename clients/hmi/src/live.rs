@@ -18,11 +18,12 @@ use exo_client_common::format::{event_line, mode_name, supervisor_text};
 use exo_client_common::session::{Admission, SessionGate};
 use exo_ipc_types::bus::{qos, Ipc};
 use exo_ipc_types::domain::Domain;
-use exo_ipc_types::{Event, Fault, StateSample};
+use exo_ipc_types::{Event, ExerciseState, Fault, StateSample};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::ZeroCopySend;
 use serde_json::{json, Value};
 
+use crate::exercise::Summary;
 use crate::rig::Rig;
 
 /// State messages per second to each browser.
@@ -84,6 +85,7 @@ pub fn state_json(s: &StateSample, rig: &Rig) -> Value {
         "reference_angle_deg": finite(j.q_r[0].to_degrees()),
         "interaction_torque_nm": finite(rig.stiffness * (j.theta - j.q)),
         "faults": faults_json(s.fault_bits),
+        "exercise": crate::exercise::progress_json(s),
     })
 }
 
@@ -150,6 +152,10 @@ pub struct Live {
     latest: Mutex<Option<Arc<str>>>,
     /// State samples admitted.
     pub samples: AtomicU64,
+    /// The profile of the exercise exo-hmi started last (the summary's label).
+    pub exercise_profile: Mutex<String>,
+    /// The summary of the current or last exercise.
+    pub summary: Mutex<Option<Summary>>,
 }
 
 impl Live {
@@ -165,6 +171,23 @@ impl Live {
     pub fn browsers_json(&self) -> Value {
         let list = self.browsers.lock().unwrap_or_else(|p| p.into_inner());
         Value::Array(list.iter().map(|b| json!({"peer": b.peer, "sent": b.sent(), "dropped": b.dropped()})).collect())
+    }
+
+    /// Folds `s` into the exercise summary: a new one when an exercise starts running, every
+    /// sample while it runs or is paused, and the one that ends it.
+    fn track(&self, s: &StateSample, was_active: &mut bool, stiffness: f64) {
+        let active = matches!(s.exercise.state(), Ok(ExerciseState::Running | ExerciseState::Paused));
+        if active || *was_active {
+            let mut sum = self.summary.lock().unwrap_or_else(|p| p.into_inner());
+            if active && !*was_active {
+                let profile = self.exercise_profile.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                *sum = Some(Summary::new(profile));
+            }
+            if let Some(sum) = sum.as_mut() {
+                sum.add(s, stiffness);
+            }
+        }
+        *was_active = active;
     }
 
     fn fan(&self, m: Arc<str>) {
@@ -209,12 +232,14 @@ pub fn run(domain: &Domain, rig: &Rig, live: &Live, stop: &AtomicBool) {
     let mut gate = SessionGate::new(domain);
     let period = 1_000_000_000 / PAGE_RATE_HZ;
     let mut due = 0u64;
+    let mut exercising = false;
     while !stop.load(Ordering::SeqCst) {
         drain(&states, "state", |s: &StateSample| {
             if gate.admit(s.session) == Admission::Foreign {
                 return;
             }
             live.samples.fetch_add(1, Ordering::Relaxed);
+            live.track(s, &mut exercising, rig.stiffness);
             // A restarted exod's clock may be behind the last due time.
             if s.monotonic_ns < due && due - s.monotonic_ns <= period {
                 return;

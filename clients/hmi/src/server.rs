@@ -10,6 +10,9 @@
 //! | `POST /api/login`, `/api/logout` | anyone (same origin) | a session cookie |
 //! | `GET /api/rig` | anyone | the rig's limits |
 //! | `GET /api/profiles`, `POST /api/profiles` | therapist, engineer | patient profiles |
+//! | `POST /api/exercise` | therapist, engineer | `start_exercise` from a profile; exod's reply |
+//! | `POST /api/command` | therapist, engineer | `enable`, `disable`, `reset_fault`, `pause_exercise`, `resume_exercise`, `stop_exercise` |
+//! | `GET /api/summary`, `/api/summary.csv` | therapist, engineer | the last exercise's summary |
 //!
 //! Every `POST` and the WebSocket handshake must come from this site's own page (`Origin`,
 //! [`Request::same_origin`]) and every `POST` must be `application/json`: with the
@@ -30,6 +33,7 @@ use tungstenite::{Message, WebSocket};
 
 use crate::audit::Audit;
 use crate::auth::{LoginLimiter, Role, Session, Sessions, Users};
+use crate::exercise::ExerciseRequest;
 use crate::http::{accept_websocket, read_request, ReadError, Request, Response};
 use crate::live::{Browser, Live};
 use crate::profiles::{Profile, ProfileError, Store};
@@ -70,6 +74,8 @@ pub struct Hmi {
     pub secure_cookie: bool,
     /// The stop's own connection to exod: a stop never queues behind another command.
     stop_lane: Mutex<CommandSender>,
+    /// Every other command's connection.
+    command_lane: Mutex<CommandSender>,
 }
 
 impl Hmi {
@@ -77,6 +83,7 @@ impl Hmi {
     #[allow(clippy::too_many_arguments)]
     pub fn new(domain: Domain, rig: Rig, users: Users, audit: Audit, profiles: Store, secure_cookie: bool) -> Hmi {
         let stop_lane = Mutex::new(CommandSender::new(&domain, "exo-hmi"));
+        let command_lane = Mutex::new(CommandSender::new(&domain, "exo-hmi"));
         Hmi {
             domain,
             rig,
@@ -88,6 +95,7 @@ impl Hmi {
             live: Live::default(),
             secure_cookie,
             stop_lane,
+            command_lane,
         }
     }
 
@@ -109,6 +117,21 @@ impl Hmi {
             Err(e) => (502, json!({"accepted": false, "reply": e.to_string()}), e.to_string()),
         };
         self.audit.record(user, role, peer, "stop", via, &outcome);
+        Response::json(status, &body)
+    }
+}
+
+impl Hmi {
+    /// Sends `cmd` on the command lane for `s` and audits it; exod's verdict for the page.
+    fn command(&self, cmd: Command, s: &Session, peer: &str, detail: &str) -> Response {
+        let action = CommandKind::from_raw(cmd.kind).map(|k| k.name()).unwrap_or("command");
+        let result = self.command_lane.lock().unwrap_or_else(|p| p.into_inner()).send_and_wait(cmd, DEFAULT_TIMEOUT);
+        let (status, body, outcome) = match result {
+            Ok(r) if r.is_accepted() => (200, json!({"accepted": true, "reply": reply_text(&r)}), "ok".to_owned()),
+            Ok(r) => (409, json!({"accepted": false, "reply": reply_text(&r)}), reply_text(&r)),
+            Err(e) => (502, json!({"accepted": false, "reply": e.to_string()}), e.to_string()),
+        };
+        self.audit.record(&s.user, s.role.name(), peer, action, detail, &outcome);
         Response::json(status, &body)
     }
 }
@@ -219,10 +242,27 @@ pub fn route(hmi: &Hmi, req: &Request) -> Response {
             Err(r) => r,
             Ok(s) => save_profile(hmi, req, s, &peer),
         },
+        ("POST", "/api/exercise") => match therapist(&session) {
+            Err(r) => r,
+            Ok(s) => start_exercise(hmi, req, s, &peer),
+        },
+        ("POST", "/api/command") => match therapist(&session) {
+            Err(r) => r,
+            Ok(s) => operate(hmi, req, s, &peer),
+        },
+        ("GET", "/api/summary" | "/api/summary.csv") => match therapist(&session) {
+            Err(r) => r,
+            Ok(_) => match hmi.live.summary.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+                None => Response::error(404, "no exercise has run since exo-hmi started"),
+                Some(sum) if req.path.ends_with(".csv") => Response::file("text/csv; charset=utf-8", &sum.csv())
+                    .with("Content-Disposition", format!("attachment; filename=\"exercise-{}.csv\"", sum.profile)),
+                Some(sum) => Response::file("text/html; charset=utf-8", &sum.html()),
+            },
+        },
         (
             _,
             "/" | "/app.js" | "/style.css" | "/api/me" | "/api/status" | "/api/rig" | "/api/stop" | "/api/login"
-            | "/api/logout" | "/api/profiles",
+            | "/api/logout" | "/api/profiles" | "/api/exercise" | "/api/command" | "/api/summary" | "/api/summary.csv",
         ) => Response::error(405, "method not allowed"),
         _ => Response::error(404, "no such page"),
     }
@@ -286,6 +326,47 @@ fn save_profile(hmi: &Hmi, req: &Request, s: &Session, peer: &str) -> Response {
     } else {
         Response::error(status, &outcome)
     }
+}
+
+fn start_exercise(hmi: &Hmi, req: &Request, s: &Session, peer: &str) -> Response {
+    let r: ExerciseRequest = match serde_json::from_slice(&req.body) {
+        Ok(r) => r,
+        Err(e) => return Response::error(400, &format!("not an exercise: {e}")),
+    };
+    let profile = match hmi.profiles.get(&r.profile) {
+        Ok(p) => p,
+        Err(e) => return Response::error(404, &e.to_string()),
+    };
+    let spec = match r.spec(&profile) {
+        Ok(x) => x,
+        Err(e) => return Response::error(422, &e),
+    };
+    *hmi.live.exercise_profile.lock().unwrap_or_else(|p| p.into_inner()) = profile.id.clone();
+    let detail = format!("{}: {} x {}..{} deg, {} s", profile.id, r.repetitions, r.from_deg, r.to_deg, r.period_s);
+    hmi.command(Command::new(CommandKind::StartExercise).with_joint(0).with_exercise(spec), s, peer, &detail)
+}
+
+/// The commands `POST /api/command` sends, by name.
+const OPERATIONS: [CommandKind; 6] = [
+    CommandKind::Enable,
+    CommandKind::Disable,
+    CommandKind::ResetFault,
+    CommandKind::PauseExercise,
+    CommandKind::ResumeExercise,
+    CommandKind::StopExercise,
+];
+
+fn operate(hmi: &Hmi, req: &Request, s: &Session, peer: &str) -> Response {
+    let v = match body_json(req) {
+        Ok(v) => v,
+        Err(r) => return r,
+    };
+    let name = v["kind"].as_str().unwrap_or("");
+    let Some(kind) = OPERATIONS.iter().copied().find(|k| k.name() == name) else {
+        let names: Vec<&str> = OPERATIONS.iter().map(|k| k.name()).collect();
+        return Response::error(400, &format!("kind {name:?}: one of {}", names.join(", ")));
+    };
+    hmi.command(Command::new(kind).with_joint(0), s, peer, "")
 }
 
 /// The reply to a browser's WebSocket message: only `stop` and `ping` are understood, anything

@@ -55,7 +55,10 @@ function onState(s) {
     li.append(b, ` — ${x.meaning}. ${x.advice}`);
     f.append(li);
   }
-  if (s.exercise) $("exercise-progress").textContent = s.exercise;
+  if (s.exercise) {
+    $("exercise-progress").textContent = `${s.exercise.done}/${s.exercise.total}`;
+    $("exercise-state").textContent = `${s.exercise.state}, ${s.exercise.phase}`;
+  }
   if (stopPending && s.mode === "stopping") {
     $("stop-status").textContent = "exod is stopping";
   }
@@ -181,6 +184,27 @@ $("profile-form").addEventListener("submit", async (e) => {
   st.className = r.ok ? "msg ok" : "msg";
   if (r.ok) loadProfiles();
 });
+
+// ---- exercises -----------------------------------------------------------------------------
+function showVerdict(r) {
+  const st = $("exercise-status");
+  st.textContent = r.body.reply || r.body.error || "";
+  st.className = r.ok ? "msg ok" : "msg";
+}
+$("exercise-form").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const f = new FormData(e.target);
+  const profile = $("profile-form").id.value;
+  const r = await api("POST", "/api/exercise", {
+    profile, from_deg: Number(f.get("from_deg")), to_deg: Number(f.get("to_deg")),
+    repetitions: Number(f.get("repetitions")), period_s: Number(f.get("period_s")),
+    hold_s: Number(f.get("hold_s")), shape: f.get("shape"),
+  });
+  showVerdict(r);
+});
+for (const b of document.querySelectorAll("button[data-kind]")) {
+  b.addEventListener("click", async () => showVerdict(await api("POST", "/api/command", { kind: b.dataset.kind })));
+}
 
 api("GET", "/api/me").then((r) => showUser(r.body));
 connect();
