@@ -17,7 +17,7 @@
 #                  /etc/exo (configuration), /var/log/exo (MCAP logs) and the exo user.
 #
 # What goes where (all idempotent; a file whose content is unchanged is not rewritten):
-#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim}
+#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim,exo-hmi}
 #                                   -> /usr/local/bin/ (binaries not built yet are skipped)
 #   systemd/*.service, exo.target   -> /usr/local/lib/systemd/system/
 #   systemd/dropins/exod-*.conf     -> /etc/systemd/system/exod.service.d/10-can.conf
@@ -37,9 +37,9 @@ REPO="$(cd "$SELF_DIR/.." && pwd)"
 TARGET_DIR="${CARGO_TARGET_DIR:-$REPO/target}"
 case "$TARGET_DIR" in /*) ;; *) TARGET_DIR="$REPO/$TARGET_DIR" ;; esac
 
-BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim)
-UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo.target)
-SERVICE_UNITS=(exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
+BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim exo-hmi)
+UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo-hmi.service exo.target)
+SERVICE_UNITS=(exo-hmi.service exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
 
 BUILD=1
 ROOT=""

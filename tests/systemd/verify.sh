@@ -85,7 +85,7 @@ check "systemd-analyze, systemd-sysusers and systemd-tmpfiles are installed" \
 # Stub binaries: everything except exo-monitor.
 STUB_TARGET="$WORK/target"
 mkdir -p "$STUB_TARGET/release"
-for b in exod exo-supervisor exo-logger exoctl exo-rig-sim; do
+for b in exod exo-supervisor exo-logger exoctl exo-rig-sim exo-hmi; do
     printf '#!/bin/sh\necho "stub %s from tests/systemd/verify.sh"\n' "$b" >"$STUB_TARGET/release/$b"
     chmod 0755 "$STUB_TARGET/release/$b"
 done
@@ -111,7 +111,7 @@ cp "$OUT" "$WORK/install1.out"
 check "a binary that is not built yet is skipped with a warning" \
     grep -q 'WARNING: exo-monitor not built yet' "$WORK/install1.out"
 check "no systemctl call in --root mode" bash -c "! grep -qi 'daemon-reload' '$WORK/install1.out'"
-for b in exod exo-supervisor exo-logger exoctl exo-rig-sim; do
+for b in exod exo-supervisor exo-logger exoctl exo-rig-sim exo-hmi; do
     check "binary /usr/local/bin/$b installed 0755" test "$(stat -c %a "$CAN_ROOT/usr/local/bin/$b" 2>/dev/null)" = 755
 done
 UNIT_FILES=()
@@ -204,7 +204,7 @@ check "exod.service exposure ${SCORE:-?} <= $MAX_EXPOSURE" \
     awk -v s="${SCORE:-99}" -v m="$MAX_EXPOSURE" 'BEGIN { exit !(s != "" && s + 0 <= m + 0) }'
 check "exod.service passes --threshold=30" \
     systemd-analyze security --offline=true --root="$CAN_ROOT" --threshold=30 --no-pager exod.service
-for u in exo-supervisor.service exo-logger.service exo-rig-sim.service; do
+for u in exo-supervisor.service exo-logger.service exo-rig-sim.service exo-hmi.service; do
     echo "exposure (informational): $u -> $(exposure "$CAN_ROOT" "$u")"
 done
 
@@ -239,7 +239,7 @@ check "exod: PartOf=exo.target" has_line "$X" "PartOf=exo.target"
 check "exod: ExecStart runs 'exod run --config /etc/exo/exod.toml'" \
     test "$(unit_value "$X" ExecStart)" = "/usr/local/bin/exod run --config /etc/exo/exod.toml"
 
-for name in exo-logger exo-supervisor; do
+for name in exo-logger exo-supervisor exo-hmi; do
     X="$SD/$name.service"
     check "$name: RestrictAddressFamilies= excludes AF_CAN" \
         bash -c "v='$(unit_values "$X" RestrictAddressFamilies | tr '\n' ' ')'; [ -n \"\$v\" ] && if [[ \"\$v\" == '~'* ]]; then [[ \" \$v \" == *AF_CAN* ]]; else [[ \" \$v \" != *AF_CAN* ]]; fi"
@@ -253,6 +253,19 @@ for name in exo-logger exo-supervisor; do
         bash -c "! grep -Eq '^DynamicUser=(yes|true|1)' '$X'"
     check "$name: ReadWritePaths= includes /run/exo" bash -c "grep -Eq '^ReadWritePaths=(.* )?-?/run/exo/?( |\$)' '$X'"
 done
+X="$SD/exo-hmi.service"
+check "exo-hmi: SupplementaryGroups=exo-operator only (operator at exod, never engineer or supervisor)" \
+    test "$(unit_values "$X" SupplementaryGroups | tr '\n' ' ')" = "exo-operator "
+check "exo-hmi: no PrivateUsers=yes (it would not map the operator group)" \
+    bash -c "! grep -Eq '^PrivateUsers=(yes|true|1|self|identity)' '$X'"
+check "exo-hmi: listens on the loopback, and IPAddressAllow=localhost / IPAddressDeny=any enforce it" \
+    bash -c "[[ '$(unit_value "$X" ExecStart)' == *' --listen 127.0.0.1:'* ]] && [ '$(unit_value "$X" IPAddressAllow)' = localhost ] && [ '$(unit_value "$X" IPAddressDeny)' = any ]"
+check "exo-hmi: --secure-cookie (browsers come through the TLS proxy)" \
+    bash -c "[[ ' $(unit_value "$X" ExecStart) ' == *' --secure-cookie '* ]]"
+check "exo-hmi: profiles in its StateDirectory, audit in its LogsDirectory" \
+    bash -c "v='$(unit_value "$X" ExecStart)'; [ '$(unit_value "$X" StateDirectory)' = exo/patients ] && [ '$(unit_value "$X" LogsDirectory)' = exo ] && [[ \"\$v\" == *' --data-dir /var/lib/exo/patients '* ]] && [[ \"\$v\" == *' --audit /var/log/exo/hmi-audit.log '* ]]"
+check "exo-hmi: not wanted by exo.target (a web server is opt-in)" \
+    bash -c "! grep -Eq '^Wants=.*exo-hmi' '$SD/exo.target'"
 X="$SD/exo-supervisor.service"
 check "exo-supervisor: SupplementaryGroups=exo-supervisor (its stop is a protective stop by this group)" \
     test "$(unit_value "$X" SupplementaryGroups)" = exo-supervisor

@@ -51,10 +51,10 @@ struct Serve {
     #[arg(long, value_name = "DIR", default_value = "/var/lib/exo/patients")]
     data_dir: PathBuf,
     /// The users file (`exo-hmi add-user` writes it); missing: no logins, the viewer's page only.
-    #[arg(long, value_name = "FILE", default_value = "/etc/exo/hmi-users")]
+    #[arg(long, value_name = "FILE", default_value = "/var/lib/exo/hmi-users")]
     users: PathBuf,
     /// The audit file, appended to.
-    #[arg(long, value_name = "FILE", default_value = "/var/lib/exo/hmi-audit.log")]
+    #[arg(long, value_name = "FILE", default_value = "/var/log/exo/hmi-audit.log")]
     audit: PathBuf,
     /// Mark the session cookie `Secure` (when browsers reach exo-hmi through a TLS proxy).
     #[arg(long)]
@@ -70,7 +70,7 @@ enum Cmd {
     /// Add or replace a user in the users file; the password is the first line of stdin.
     AddUser {
         /// The users file.
-        #[arg(long, value_name = "FILE", default_value = "/etc/exo/hmi-users")]
+        #[arg(long, value_name = "FILE", default_value = "/var/lib/exo/hmi-users")]
         users: PathBuf,
         /// `therapist` or `engineer` (a viewer needs no account).
         #[arg(long, value_parser = Role::parse)]
