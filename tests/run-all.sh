@@ -12,8 +12,11 @@ export EXO_PROFILE=ci
 need_apt=()
 # libfuzzer-sys (the fuzz targets) compiles libFuzzer's C++.
 command -v c++ >/dev/null 2>&1 || need_apt+=(g++)
+# exo-hmi's browser test drives Debian's headless Chromium through its chromedriver.
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need_apt+=(chromium-driver)
 if [ ${#need_apt[@]} -gt 0 ] && [ "$(id -u)" = 0 ]; then
-  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need_apt[@]}"
 fi
 rustup component list --installed 2>/dev/null | grep -q '^clippy' || rustup component add clippy rustfmt
 # The logger's files are checked with an MCAP reader and a JSON-Schema validator that are not ours.
@@ -30,6 +33,12 @@ if [ "$(id -u)" = 0 ]; then
   cargo test --profile "$EXO_PROFILE" -p exo-logger --test logger -- --ignored
 else
   echo "SKIP  the logger's root-only tests: not root (cargo test lists them as ignored)"
+fi
+echo "== exo-hmi in a real browser (headless Chromium; screenshots in target/hmi-screenshots)"
+if command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; then
+  cargo test --profile "$EXO_PROFILE" -p exo-hmi --test browser -- --ignored
+else
+  echo "SKIP  exo-hmi's browser test: chromium or chromium-driver is not installed (run as root to install them)"
 fi
 echo "== systemd units"
 bash tests/systemd/verify.sh

@@ -270,3 +270,33 @@ fn add_user_refuses_short_passwords_and_bad_names_and_bad_arguments_exit_2() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_exercise_goes_to_exod_with_the_profiles_envelope_and_its_verdict_comes_back_audited() {
+    let rig = start("hmi-exercise");
+    let cookie = login(rig.addr, "ann", PASSWORD).unwrap();
+    let p = json!({"id": "P-7", "rom_deg": [10.0, 60.0], "max_speed_deg_s": 30.0, "max_interaction_torque_nm": 8.0});
+    assert_eq!(post(rig.addr, "/api/profiles", &p.to_string(), Some(&cookie)).status, 200);
+    let ex = json!({"profile": "P-7", "from_deg": 20.0, "to_deg": 50.0, "repetitions": 3, "period_s": 4.0});
+    assert_eq!(post(rig.addr, "/api/exercise", &ex.to_string(), None).status, 401, "a viewer cannot");
+    let mut unknown = ex.clone();
+    unknown["profile"] = json!("P-8");
+    assert_eq!(post(rig.addr, "/api/exercise", &unknown.to_string(), Some(&cookie)).status, 404);
+    let mut square = ex.clone();
+    square["shape"] = json!("square");
+    assert_eq!(post(rig.addr, "/api/exercise", &square.to_string(), Some(&cookie)).status, 422);
+
+    // exod answers (accepts, or says why not): the reply is its own.
+    let r = post(rig.addr, "/api/exercise", &ex.to_string(), Some(&cookie));
+    assert!(r.status == 200 || r.status == 409, "{r:?}");
+    let reply = r.json()["reply"].as_str().unwrap().to_owned();
+    assert!(reply == "accepted" || reply.starts_with("rejected: "), "{reply}");
+    let bad = post(rig.addr, "/api/command", &json!({"kind": "set_gains"}).to_string(), Some(&cookie));
+    assert_eq!(bad.status, 400, "only the operator's commands: {bad:?}");
+    let a = audit(&rig);
+    assert!(
+        a.iter().any(|e| e["action"] == "start_exercise" && e["user"] == "ann" && e["detail"].as_str().unwrap().starts_with("P-7: 3 x 20..50")),
+        "{a:?}"
+    );
+    assert!(rig.exod.stderr.text().contains("start_exercise"), "exod logged the command: {}", rig.exod.stderr.text());
+}
