@@ -8,7 +8,7 @@ use std::net::{SocketAddr, TcpStream};
 use std::time::Instant;
 
 use serde_json::{json, Value};
-use support::{login, post, start, Rig, GENEROUS, PASSWORD};
+use support::{login, post, start, start_with, Rig, GENEROUS, PASSWORD};
 use tungstenite::client::IntoClientRequest;
 use tungstenite::{Message, WebSocket};
 
@@ -117,6 +117,10 @@ fn stop_needs_no_login_puts_exod_in_stopping_and_is_audited_but_not_from_another
     assert_eq!(r.status, 200, "{r:?}");
     assert_eq!(r.json()["accepted"], true, "{r:?}");
     state_until(&mut w, |v| v["mode"] == "stopping");
+    // The page's fallback: the stop over the WebSocket.
+    w.send(Message::text("{\"type\": \"stop\"}")).unwrap();
+    assert_eq!(next_of(&mut w, "stop_reply")["accepted"], true);
+    assert_eq!(audit(&rig).iter().filter(|e| e["action"] == "stop" && e["outcome"] == "ok").count(), 2);
     let a = audit(&rig);
     assert!(a.iter().any(|e| e["action"] == "stop" && e["user"] == "-" && e["outcome"] == "ok"), "{a:?}");
     assert!(a.iter().any(|e| e["action"] == "/api/stop" && e["outcome"].as_str().unwrap().contains("cross-origin")));
@@ -157,6 +161,8 @@ fn logins_are_checked_rate_limited_and_give_a_strict_httponly_cookie() {
     let limited = login(rig.addr, "eve", PASSWORD).unwrap_err();
     assert_eq!(limited.status, 429, "{limited:?}");
     assert!(limited.json()["error"].as_str().unwrap().contains("too many failed logins"));
+    let wait: u64 = limited.header("retry-after").unwrap().parse().unwrap();
+    assert!((1..=60).contains(&wait), "{wait}");
 
     let a = audit(&rig);
     assert!(a.iter().any(|e| e["action"] == "login" && e["user"] == "ann" && e["outcome"] == "ok"));
@@ -192,8 +198,13 @@ fn a_therapist_saves_profiles_within_the_rig_and_another_site_cannot() {
     assert_eq!(foreign.status, 403);
     assert_eq!(post(rig.addr, "/api/profiles", &p.to_string(), None).status, 401);
 
+    // An engineer may what a therapist may.
+    let eve = login(rig.addr, "eve", PASSWORD).unwrap();
+    let mut q = p.clone();
+    q["id"] = json!("P-0044");
+    assert_eq!(post(rig.addr, "/api/profiles", &q.to_string(), Some(&eve)).status, 200);
     let list = support::http(rig.addr, "GET", "/api/profiles", &[format!("Cookie: {cookie}")], None).json();
-    assert_eq!(list, json!([p]));
+    assert_eq!(list, json!([p, q]));
     assert!(rig.dir.join("patients/P-0042.json").is_file());
     let a = audit(&rig);
     assert!(a.iter().any(|e| e["action"] == "save_profile" && e["user"] == "ann" && e["detail"] == "P-0042"));
@@ -263,8 +274,18 @@ fn add_user_refuses_short_passwords_and_bad_names_and_bad_arguments_exit_2() {
     assert_eq!(support::add_user(&users, "therapist", "ann", "short").0, Some(2));
     assert_eq!(support::add_user(&users, "therapist", "a b", PASSWORD).0, Some(2));
     assert_eq!(support::add_user(&users, "viewer", "ann", PASSWORD).0, Some(2));
-    assert!(!users.exists());
-    for args in [&["--listen", "localhost"][..], &["--prefix", "a//b"], &["--exod-config", "/nonexistent"]] {
+    assert!(!users.exists(), "nothing written for a refused user");
+    std::fs::write(&users, "ann therapist not-a-hash\n").unwrap();
+    let users_arg = users.display().to_string();
+    let audit_arg = dir.join("no/such/dir/audit.log").display().to_string();
+    let exod_config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/exod.toml");
+    for args in [
+        &["--listen", "localhost"][..],
+        &["--prefix", "a//b"],
+        &["--exod-config", "/nonexistent"],
+        &["--exod-config", exod_config, "--users", &users_arg],
+        &["--exod-config", exod_config, "--users", "/nonexistent", "--audit", &audit_arg],
+    ] {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-hmi")).args(args).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
     }
@@ -275,6 +296,8 @@ fn add_user_refuses_short_passwords_and_bad_names_and_bad_arguments_exit_2() {
 fn an_exercise_goes_to_exod_with_the_profiles_envelope_and_its_verdict_comes_back_audited() {
     let rig = start("hmi-exercise");
     let cookie = login(rig.addr, "ann", PASSWORD).unwrap();
+    let none = support::http(rig.addr, "GET", "/api/summary.csv", &[format!("Cookie: {cookie}")], None);
+    assert_eq!(none.status, 404, "no summary before an exercise ran");
     let p = json!({"id": "P-7", "rom_deg": [10.0, 60.0], "max_speed_deg_s": 30.0, "max_interaction_torque_nm": 8.0});
     assert_eq!(post(rig.addr, "/api/profiles", &p.to_string(), Some(&cookie)).status, 200);
     let ex = json!({"profile": "P-7", "from_deg": 20.0, "to_deg": 50.0, "repetitions": 3, "period_s": 4.0});
@@ -295,8 +318,38 @@ fn an_exercise_goes_to_exod_with_the_profiles_envelope_and_its_verdict_comes_bac
     assert_eq!(bad.status, 400, "only the operator's commands: {bad:?}");
     let a = audit(&rig);
     assert!(
-        a.iter().any(|e| e["action"] == "start_exercise" && e["user"] == "ann" && e["detail"].as_str().unwrap().starts_with("P-7: 3 x 20..50")),
+        a.iter().any(|e| e["action"] == "start_exercise"
+            && e["user"] == "ann"
+            && e["detail"].as_str().unwrap().starts_with("P-7: 3 x 20..50")),
         "{a:?}"
     );
     assert!(rig.exod.stderr.text().contains("start_exercise"), "exod logged the command: {}", rig.exod.stderr.text());
+}
+
+#[test]
+fn behind_the_tls_proxy_the_cookie_is_secure() {
+    let rig = start_with("hmi-secure", &["--secure-cookie"]);
+    let r = post(rig.addr, "/api/login", &json!({"user": "ann", "password": PASSWORD}).to_string(), None);
+    assert!(r.header("set-cookie").unwrap().contains("; Secure"), "{r:?}");
+}
+
+#[test]
+fn an_active_fault_is_shown_by_name_with_what_exod_does_and_what_to_do() {
+    // This user's group as the supervisor's: exo-hmi's stop (its user is the test's) becomes a
+    // protective stop, a latched fault.
+    let group = nix::unistd::Group::from_gid(nix::unistd::getgid()).unwrap().unwrap().name;
+    let rig = support::start_full(
+        "hmi-fault",
+        &[],
+        &[("supervisor = [\"exo-supervisor\"]", format!("supervisor = [\"{group}\"]"))],
+    );
+    let mut w = ws(rig.addr);
+    state_until(&mut w, |v| v["mode"] == "enabled");
+    assert_eq!(post(rig.addr, "/api/stop", "{}", None).status, 200);
+    let s = state_until(&mut w, |v| !v["faults"].as_array().unwrap().is_empty());
+    let f = &s["faults"][0];
+    assert_eq!(f["name"], "protective_stop", "{s}");
+    assert_eq!(f["meaning"], exo_ipc_types::Fault::ProtectiveStop.meaning());
+    assert_eq!(f["reaction"], "hold");
+    assert!(f["advice"].as_str().unwrap().contains("supervisor"), "{f}");
 }

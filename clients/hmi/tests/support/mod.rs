@@ -144,6 +144,16 @@ pub fn add_user(users: &Path, role: &str, name: &str, password: &str) -> (Option
 /// the test's own; the overrun stop out of the way: a loaded test machine misses periods) and
 /// exo-hmi in front of it, with a therapist `ann` and an engineer `eve`.
 pub fn start(label: &str) -> Rig {
+    start_with(label, &[])
+}
+
+/// [`start`] with more arguments for exo-hmi.
+pub fn start_with(label: &str, hmi_args: &[&str]) -> Rig {
+    start_full(label, hmi_args, &[])
+}
+
+/// [`start_with`] with more (from, to) edits of exod's config.
+pub fn start_full(label: &str, hmi_args: &[&str], exod_edits: &[(&str, String)]) -> Rig {
     let domain = Domain::isolated(label);
     let dir = std::env::temp_dir().join(format!("exo-hmi-test-{}-{label}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -162,7 +172,7 @@ pub fn start(label: &str) -> Rig {
         ),
     ];
     let mut text = shipped;
-    for (from, to) in edits {
+    for (from, to) in edits.iter().map(|(f, t)| (*f, t.clone())).chain(exod_edits.iter().cloned()) {
         assert!(text.contains(from), "the shipped config has {from:?}");
         text = text.replace(from, &to);
     }
@@ -188,7 +198,8 @@ pub fn start(label: &str) -> Rig {
         .arg("--users")
         .arg(&users)
         .arg("--audit")
-        .arg(&audit);
+        .arg(&audit)
+        .args(hmi_args);
     let hmi = Running::spawn(p);
     let line = hmi
         .stdout
