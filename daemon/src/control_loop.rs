@@ -5,12 +5,16 @@
 
 use crate::config::{Config, JointConfig};
 use exo_control::controller::{AnyController, JointController, Measurement, Output};
+use exo_control::exercise::{Exercise, Phase, Plan};
 use exo_control::{ControllerKind, RefSample, Reference};
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{self as ipc, DaemonMode, Event, EventKind, Fault, JointMode, JointState, ReasonCode, StateSample};
+use exo_ipc_types::{
+    self as ipc, DaemonMode, Event, EventKind, ExercisePhase, ExerciseState, Fault, JointMode, JointState, ReasonCode,
+    StateSample,
+};
 
 pub use crate::safety::fault;
-use crate::safety::{cause_present, reaction, slew, Limits, Monitor, Reaction, CUT_WHILE_STOPPING};
+use crate::safety::{cause_present, reaction, slew, Envelope, Limits, Monitor, Reaction, CUT_WHILE_STOPPING};
 
 /// A command as the real-time thread takes it: already validated and, for gains and laws,
 /// already built off the real-time thread, so applying it is a copy.
@@ -46,6 +50,30 @@ pub enum RtCommand {
     SupervisorLost,
     /// The previous exod ended uncleanly: latch [`fault::UNCLEAN_RESTART`].
     UncleanRestart,
+    /// Start an exercise on `joint` (validated against the envelope and the rig's limits off
+    /// the real-time thread; the position and torque now are checked here).
+    StartExercise(ExerciseRequest),
+    /// Pause the running exercise (its speed ramps to rest; the law holds there).
+    PauseExercise,
+    /// Resume the paused exercise from where it rests.
+    ResumeExercise,
+    /// End the exercise: its speed ramps to rest, the law holds there, the envelope stays.
+    StopExercise,
+}
+
+/// What a start-exercise command carries to the real-time thread, built by the desk.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExerciseRequest {
+    /// Joint index.
+    pub joint: u8,
+    /// The trajectory's parameters (SI).
+    pub plan: Plan,
+    /// The patient envelope in SI.
+    pub envelope: Envelope,
+    /// The joint's limits with the envelope on top (the stricter of each).
+    pub limits: Limits,
+    /// The command's exercise as sent (the state sample reports it).
+    pub wire: ipc::ExerciseSpec,
 }
 
 /// One gain a command set: the raw [`ipc::GainId`], the value before and the value after (SI).
@@ -156,6 +184,19 @@ struct Joint {
     take_over: bool,
 }
 
+/// The exercise of this session (one at a time), and whether its reference drives its joint.
+#[derive(Clone, Copy, Debug)]
+struct ExerciseRun {
+    joint: usize,
+    exercise: Exercise,
+    state: ExerciseState,
+    /// Its reference is the joint's (from the start until another reference takes over).
+    drives: bool,
+    repetitions_done: u32,
+    phase: ExercisePhase,
+    wire: ipc::ExerciseSpec,
+}
+
 /// What produces the torque this cycle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Drive {
@@ -202,7 +243,14 @@ pub struct ControlLoop<R: Rig> {
     drive: Drive,
     /// The torques a ramp starts from.
     ramp_from: Vec<f64>,
+    /// The rig's limits of each joint (`[joint.limits]`).
     limits: Vec<Limits>,
+    /// The limits checked: the rig's, with the patient's envelope on top while one is enforced.
+    active_limits: Vec<Limits>,
+    /// The envelope enforced (from an exercise's start until the drive is off): its joint and
+    /// the envelope as sent.
+    envelope: Option<(usize, ipc::PatientEnvelope)>,
+    exercise: Option<ExerciseRun>,
     monitors: Vec<Monitor>,
     fault_bits: u64,
     cycle: u64,
@@ -239,6 +287,9 @@ impl<R: Rig> ControlLoop<R> {
             drive: Drive::Off,
             ramp_from: vec![0.0; n],
             limits: config.joints.iter().map(|j| Limits::from_config(&j.limits, j.model.stiffness)).collect(),
+            active_limits: config.joints.iter().map(|j| Limits::from_config(&j.limits, j.model.stiffness)).collect(),
+            envelope: None,
+            exercise: None,
             monitors: vec![Monitor::default(); n],
             fault_bits: 0,
             cycle: 0,
@@ -374,6 +425,7 @@ impl<R: Rig> ControlLoop<R> {
             let meaning = Fault::from_bit(bit).map_or("unknown fault", Fault::meaning);
             self.event(sink, EventKind::FaultRaised, ipc::NO_JOINT, bit, (0.0, 1.0), origin, meaning);
         }
+        self.abort_exercise(sink, origin);
         if self.drive.reaction().is_none_or(|current| wanted > current) {
             let enabled = self.rig.is_enabled();
             match wanted {
@@ -413,6 +465,9 @@ impl<R: Rig> ControlLoop<R> {
     /// Stop category 2: every joint holds the angle it is at with its hold law, taking over
     /// bumplessly from the torque its law was giving.
     fn start_hold(&mut self) {
+        if let Some(x) = &mut self.exercise {
+            x.drives = false;
+        }
         for i in 0..self.joints.len() {
             let m = self.measurement(i);
             let j = &mut self.joints[i];
@@ -459,7 +514,9 @@ impl<R: Rig> ControlLoop<R> {
 
     fn reference(&self, i: usize) -> RefSample {
         let j = &self.joints[i];
-        if j.trajectory_active {
+        if let Some(x) = self.exercise.filter(|x| x.drives && x.joint == i) {
+            x.exercise.sample(self.time())
+        } else if j.trajectory_active {
             j.trajectory.sample(self.time() - j.trajectory_start)
         } else {
             RefSample { d: [j.hold, 0.0, 0.0, 0.0, 0.0] }
@@ -500,11 +557,15 @@ impl<R: Rig> ControlLoop<R> {
                     j.trajectory_active = false;
                     j.take_over = true;
                 }
+                // A new session: no exercise yet (the last one's outcome was in the samples
+                // until now), no envelope (it ended with the drive).
+                self.exercise = None;
                 self.drive = Drive::Law;
                 self.set_mode(sink, DaemonMode::Enabled, &req.origin);
                 ok("enabled")
             }
             RtCommand::Disable => {
+                self.abort_exercise(sink, &req.origin);
                 self.cut();
                 if !faulted {
                     self.set_mode(sink, DaemonMode::Disabled, &req.origin);
@@ -546,6 +607,13 @@ impl<R: Rig> ControlLoop<R> {
                 if self.mode != DaemonMode::Enabled {
                     return no(ReasonCode::WrongMode, "enable first");
                 }
+                if self.exercise_in_progress() {
+                    return no(ReasonCode::ExerciseActive, "an exercise is running or paused: stop-exercise first");
+                }
+                if self.exercise_moving() {
+                    return no(ReasonCode::Busy, "the exercise is still coming to rest: try again");
+                }
+                self.release_exercise_reference();
                 let t = self.time();
                 for i in 0..self.joints.len() {
                     let q = self.readings[i].q;
@@ -562,6 +630,9 @@ impl<R: Rig> ControlLoop<R> {
                 ok("trajectory started")
             }
             RtCommand::StopTrajectory => {
+                // Whatever moves the reference stops: an exercise ends here as stopped.
+                self.end_exercise(sink, ExerciseState::Stopped, "stopped", &req.origin);
+                self.release_exercise_reference();
                 for i in 0..self.joints.len() {
                     let r = self.reference(i);
                     let j = &mut self.joints[i];
@@ -624,6 +695,175 @@ impl<R: Rig> ControlLoop<R> {
                 self.raise_fault(sink, fault::UNCLEAN_RESTART, &req.origin);
                 ok("latched: the previous run ended uncleanly")
             }
+            RtCommand::StartExercise(x) => self.start_exercise(&x, sink, &req.origin).map_or_else(
+                |(reason, text)| no(reason, text),
+                |()| ok("exercise started; the patient envelope is enforced until the drive is disabled"),
+            ),
+            RtCommand::PauseExercise | RtCommand::ResumeExercise | RtCommand::StopExercise => {
+                let t = self.time();
+                let (from, to, rate, text): (&[ExerciseState], _, _, _) = match req.command {
+                    RtCommand::PauseExercise => (&[ExerciseState::Running], ExerciseState::Paused, 0.0, "paused"),
+                    RtCommand::ResumeExercise => (&[ExerciseState::Paused], ExerciseState::Running, 1.0, "resumed"),
+                    _ => (&[ExerciseState::Running, ExerciseState::Paused], ExerciseState::Stopped, 0.0, "stopped"),
+                };
+                let Some(x) = self.exercise.as_mut().filter(|x| from.contains(&x.state)) else {
+                    return no(
+                        ReasonCode::NoExercise,
+                        match to {
+                            ExerciseState::Paused => "no exercise running to pause",
+                            ExerciseState::Running => "no exercise paused to resume",
+                            _ => "no exercise running or paused to stop",
+                        },
+                    );
+                };
+                if to == ExerciseState::Running && (self.mode != DaemonMode::Enabled || !x.drives) {
+                    return no(ReasonCode::WrongMode, "the exercise no longer drives the knee");
+                }
+                x.exercise.set_rate(t, rate);
+                self.set_exercise_state(sink, to, text, &req.origin);
+                ok(text)
+            }
+        }
+    }
+
+    /// Start exercise `x` at the current reference of its joint, after the checks only the
+    /// real-time thread can make (mode, what drives the reference, where the knee is now).
+    fn start_exercise(
+        &mut self,
+        x: &ExerciseRequest,
+        sink: &mut impl EventSink,
+        origin: &[u8; ipc::ORIGIN_LEN],
+    ) -> Result<(), (ReasonCode, &'static str)> {
+        let i = x.joint as usize;
+        if i >= self.joints.len() {
+            return Err((ReasonCode::BadJoint, "no such joint"));
+        }
+        match self.mode {
+            DaemonMode::Enabled if self.drive == Drive::Law => {}
+            DaemonMode::Fault => return Err((ReasonCode::FaultActive, "a fault is latched: reset-fault, enable")),
+            _ => return Err((ReasonCode::WrongMode, "enable first")),
+        }
+        if self.joints[i].take_over {
+            return Err((ReasonCode::Busy, "enabling: the law takes over at the next cycle, try again"));
+        }
+        if self.exercise_in_progress() {
+            return Err((ReasonCode::ExerciseActive, "an exercise is running or paused: stop-exercise first"));
+        }
+        if self.exercise_moving() {
+            return Err((ReasonCode::Busy, "the last exercise is still coming to rest: try again"));
+        }
+        if self.joints.iter().any(|j| j.trajectory_active) {
+            return Err((ReasonCode::WrongMode, "the configured trajectory is running: stop-trajectory first"));
+        }
+        let r = &self.readings[i];
+        let e = &x.envelope;
+        if !(r.q >= e.rom.0 && r.q <= e.rom.1) {
+            return Err((ReasonCode::OutsideEnvelope, "the knee is outside the envelope's range of motion now"));
+        }
+        if (self.limits[i].stiffness * (r.theta - r.q)).abs() > e.max_interaction_torque {
+            return Err((ReasonCode::OutsideEnvelope, "the interaction torque now is above the envelope's"));
+        }
+        let start = self.reference(i).d[0];
+        self.release_exercise_reference();
+        self.exercise = Some(ExerciseRun {
+            joint: i,
+            exercise: Exercise::start(x.plan, start, self.time()),
+            state: ExerciseState::None,
+            drives: true,
+            repetitions_done: 0,
+            phase: ExercisePhase::Approach,
+            wire: x.wire,
+        });
+        self.active_limits[i] = x.limits;
+        self.envelope = Some((i, x.wire.envelope));
+        self.set_exercise_state(sink, ExerciseState::Running, "started", origin);
+        Ok(())
+    }
+
+    /// Whether an exercise is running or paused.
+    fn exercise_in_progress(&self) -> bool {
+        self.exercise.is_some_and(|x| matches!(x.state, ExerciseState::Running | ExerciseState::Paused))
+    }
+
+    /// Whether an exercise's reference still drives its joint and is not at rest (a stop's
+    /// deceleration).
+    fn exercise_moving(&self) -> bool {
+        self.exercise.is_some_and(|x| x.drives && !x.exercise.is_still(self.time()))
+    }
+
+    /// Another reference takes over from the exercise's: its joint holds where it is.
+    fn release_exercise_reference(&mut self) {
+        if let Some(x) = self.exercise.filter(|x| x.drives) {
+            let q = x.exercise.sample(self.time()).d[0];
+            self.joints[x.joint].hold = q;
+            if let Some(x) = &mut self.exercise {
+                x.drives = false;
+            }
+        }
+    }
+
+    /// The exercise goes to `state`, with its event (`old`/`new`: the raw states, `code`: the
+    /// repetitions done).
+    fn set_exercise_state(
+        &mut self,
+        sink: &mut impl EventSink,
+        state: ExerciseState,
+        reason: &str,
+        origin: &[u8; ipc::ORIGIN_LEN],
+    ) {
+        let Some(x) = &mut self.exercise else { return };
+        let (old, joint, done) = (x.state, x.joint as u8, x.repetitions_done);
+        x.state = state;
+        if !matches!(state, ExerciseState::Running | ExerciseState::Paused) {
+            x.phase = ExercisePhase::None;
+        }
+        let values = (f64::from(old.to_raw()), f64::from(state.to_raw()));
+        self.event(sink, EventKind::ExerciseChanged, joint, done, values, origin, reason);
+    }
+
+    /// A running or paused exercise ends with `state` (a stop, a fault, a disable: aborted;
+    /// stop-trajectory: stopped).
+    fn end_exercise(
+        &mut self,
+        sink: &mut impl EventSink,
+        state: ExerciseState,
+        reason: &str,
+        origin: &[u8; ipc::ORIGIN_LEN],
+    ) {
+        if self.exercise_in_progress() {
+            self.set_exercise_state(sink, state, reason, origin);
+        }
+    }
+
+    /// A running or paused exercise is aborted (a stop, a fault, a disable) and its joint holds
+    /// where its reference was: what drives the knee now is not the exercise.
+    fn abort_exercise(&mut self, sink: &mut impl EventSink, origin: &[u8; ipc::ORIGIN_LEN]) {
+        if self.exercise_in_progress() {
+            self.end_exercise(sink, ExerciseState::Aborted, "aborted", origin);
+            self.release_exercise_reference();
+        }
+    }
+
+    /// Once a cycle: the exercise's repetitions and phase, its completion; the envelope
+    /// dropped with the drive (the session ends when nothing drives the knee).
+    fn advance_exercise(&mut self, sink: &mut impl EventSink) {
+        let t = self.time();
+        if let Some(x) = &mut self.exercise {
+            if matches!(x.state, ExerciseState::Running | ExerciseState::Paused) {
+                let p = x.exercise.progress(t);
+                x.repetitions_done = p.repetitions_done;
+                x.phase = wire_phase(p.phase);
+                if p.phase == Phase::Done && x.state == ExerciseState::Running {
+                    self.set_exercise_state(sink, ExerciseState::Completed, "completed", &origin_bytes("exercise"));
+                }
+            }
+        }
+        if self.drive == Drive::Off {
+            if let Some((i, _)) = self.envelope.take() {
+                self.abort_exercise(sink, &origin_bytes("exercise"));
+                self.release_exercise_reference();
+                self.active_limits[i] = self.limits[i];
+            }
         }
     }
 
@@ -631,6 +871,7 @@ impl<R: Rig> ControlLoop<R> {
     /// time, then the rig is disabled. Out of the laws the mode is `stopping`; out of a hold or
     /// transparency (a fault) it stays `fault`. A ramp or a disabled drive is left as it is.
     pub fn begin_stop(&mut self, sink: &mut impl EventSink, origin: &[u8; ipc::ORIGIN_LEN]) {
+        self.abort_exercise(sink, origin);
         match self.drive {
             Drive::Law => {
                 self.start_ramp();
@@ -671,12 +912,13 @@ impl<R: Rig> ControlLoop<R> {
             if let Some(bit) = m.check_sensors(&self.limits[i], r.q, r.theta, r.fresh, dt) {
                 breached |= 1 << bit;
             }
+            m.track(r.q, dt);
         }
         if self.drive != Drive::Off && breached == 0 {
             for i in 0..self.joints.len() {
                 let r = &self.readings[i];
                 let reference = (self.drive == Drive::Law).then(|| self.reference(i)).map(|s| (s.d[0], s.d[1]));
-                breached |= self.monitors[i].check_motion(&self.limits[i], r.q, r.theta, reference);
+                breached |= self.monitors[i].check_motion(&self.active_limits[i], r.q, r.theta, reference);
             }
         }
         self.react_to(sink, breached);
@@ -730,6 +972,7 @@ impl<R: Rig> ControlLoop<R> {
                 self.set_mode(sink, DaemonMode::Disabled, &origin_bytes("stop"));
             }
         }
+        self.advance_exercise(sink);
         self.fill(now_ns, sample);
     }
 
@@ -779,12 +1022,15 @@ impl<R: Rig> ControlLoop<R> {
         s.mode = self.mode.to_raw();
         s.fault_bits = self.fault_bits;
         s.joint_count = self.joints.len() as u8;
+        s.exercise = self.progress();
         for (i, (j, slot)) in self.joints.iter().zip(s.joints.iter_mut()).enumerate() {
             let r = &self.readings[i];
             let t = &j.last.terms;
+            let exercising =
+                self.exercise.is_some_and(|x| x.joint == i && x.drives && x.state == ExerciseState::Running);
             let mode = match self.mode {
                 DaemonMode::Fault => JointMode::Fault,
-                DaemonMode::Enabled | DaemonMode::Stopping if j.trajectory_active => JointMode::Tracking,
+                DaemonMode::Enabled | DaemonMode::Stopping if j.trajectory_active || exercising => JointMode::Tracking,
                 DaemonMode::Enabled | DaemonMode::Stopping => JointMode::Holding,
                 DaemonMode::Disabled => JointMode::Disabled,
             };
@@ -811,6 +1057,39 @@ impl<R: Rig> ControlLoop<R> {
                 reserved: [0; 4],
             };
         }
+    }
+}
+
+impl<R: Rig> ControlLoop<R> {
+    /// The exercise's progress and the envelope in force, as the state sample carries them.
+    pub fn progress(&self) -> ipc::ExerciseProgress {
+        let mut p = ipc::ExerciseProgress::NONE;
+        if let Some(x) = &self.exercise {
+            p.state = x.state.to_raw();
+            p.phase = x.phase.to_raw();
+            p.joint = x.joint as u8;
+            p.repetitions_done = x.repetitions_done;
+            p.repetitions_total = x.wire.repetitions;
+            p.profile = x.wire.profile;
+        }
+        if let Some((i, e)) = self.envelope {
+            p.joint = i as u8;
+            p.envelope_active = 1;
+            p.envelope = e;
+        }
+        p
+    }
+}
+
+/// The wire code of an exercise phase.
+fn wire_phase(p: Phase) -> ExercisePhase {
+    match p {
+        Phase::Approach => ExercisePhase::Approach,
+        Phase::Outbound => ExercisePhase::Outbound,
+        Phase::HoldTo => ExercisePhase::HoldTo,
+        Phase::Return => ExercisePhase::Return,
+        Phase::HoldFrom => ExercisePhase::HoldFrom,
+        Phase::Done => ExercisePhase::None,
     }
 }
 

@@ -4,7 +4,9 @@
 //! checker, and the law built off the real-time thread so that applying it is a copy.
 
 use crate::config::{Config, JointConfig};
-use crate::control_loop::{GainChange, GainChanges, RtCommand};
+use crate::control_loop::{ExerciseRequest, GainChange, GainChanges, RtCommand};
+use crate::safety::{Envelope, Limits};
+use exo_control::exercise::{Plan, Profile};
 use exo_control::ControllerKind;
 use exo_ipc_types::{self as ipc, CommandKind, GainId, ReasonCode};
 use std::collections::HashMap;
@@ -71,6 +73,24 @@ fn gain_slot(j: &mut JointConfig, id: GainId, owner: ControllerKind) -> &mut f64
         GainId::BoundaryLayer => &mut smc.boundary_layer,
     }
 }
+
+/// How far inside the envelope's range of motion an exercise's targets must be, degrees: the
+/// knee follows the reference within a fraction of a degree on the simulated rig
+/// (daemon/tests/exercise.rs bounds it), and a target on the envelope's edge would trip the
+/// patient's range at every overshoot.
+pub const EXERCISE_TARGET_MARGIN_DEG: f64 = 1.0;
+/// The share of the envelope's speed an exercise's peak reference speed may use: the rest is
+/// for the knee's overshoot of the reference and the speed measurement's noise.
+pub const EXERCISE_SPEED_SHARE: f64 = 0.9;
+/// Most repetitions of one exercise.
+pub const EXERCISE_MAX_REPETITIONS: u32 = 1000;
+/// Shortest period of an exercise, s (the speed limit is the real bound; this one refuses a
+/// typo before it gets that far).
+pub const EXERCISE_MIN_PERIOD_S: f64 = 0.5;
+/// Longest period and hold of an exercise, s.
+pub const EXERCISE_MAX_TIME_S: f64 = 600.0;
+/// Smallest distance between an exercise's targets, degrees.
+pub const EXERCISE_MIN_SPAN_DEG: f64 = 1.0;
 
 /// A command (or a supervisor heartbeat) stamped this far in the future of exod's
 /// CLOCK_MONOTONIC is rejected. Sender and exod read the same clock on the same host, so a
@@ -242,6 +262,99 @@ impl CommandDesk {
         }
     }
 
+    /// A start-exercise command checked against its patient envelope and the joint's
+    /// `[joint.limits]` (docs/exercise.md): the envelope within the rig's limits, the targets
+    /// [`EXERCISE_TARGET_MARGIN_DEG`] inside the envelope's range, the peak speed within
+    /// [`EXERCISE_SPEED_SHARE`] of its maximum; the parameters in bounds. Where the knee is now
+    /// is the control thread's to check.
+    fn exercise(&self, cmd: &ipc::Command) -> Result<ExerciseRequest, (ReasonCode, String)> {
+        let n = self.joints.len();
+        let i = match cmd.joint {
+            ipc::ALL_JOINTS if n == 1 => 0,
+            j if usize::from(j) < n => usize::from(j),
+            j => return Err((ReasonCode::BadJoint, format!("an exercise runs on one joint: {j} is none of 0..{n}"))),
+        };
+        let x = &cmd.exercise;
+        let w = &x.envelope;
+        let values = [x.from_rad, x.to_rad, x.period_s, x.hold_s];
+        if !values
+            .iter()
+            .chain(&[w.rom_min_rad, w.rom_max_rad, w.max_speed_rad_s, w.max_interaction_torque_nm])
+            .all(|v| v.is_finite())
+        {
+            return Err((ReasonCode::NotFinite, "an exercise or envelope value is not a finite number".into()));
+        }
+        let profile = match x.profile() {
+            Ok(ipc::ExerciseProfile::MinimumJerk) => Profile::MinimumJerk,
+            Ok(ipc::ExerciseProfile::Cosine) => Profile::Cosine,
+            Err(e) => return Err((ReasonCode::UnknownCommand, format!("profile: {e}"))),
+        };
+        let bound = |ok: bool, text: String| if ok { Ok(()) } else { Err((ReasonCode::OutOfBounds, text)) };
+        bound(
+            (1..=EXERCISE_MAX_REPETITIONS).contains(&x.repetitions),
+            format!("repetitions {} outside 1..={EXERCISE_MAX_REPETITIONS}", x.repetitions),
+        )?;
+        bound(
+            (EXERCISE_MIN_PERIOD_S..=EXERCISE_MAX_TIME_S).contains(&x.period_s),
+            format!("period {} s outside {EXERCISE_MIN_PERIOD_S}..={EXERCISE_MAX_TIME_S} s", x.period_s),
+        )?;
+        bound(
+            (0.0..=EXERCISE_MAX_TIME_S).contains(&x.hold_s),
+            format!("hold {} s outside 0..={EXERCISE_MAX_TIME_S} s", x.hold_s),
+        )?;
+        let deg = f64::to_degrees;
+        bound(
+            deg((x.to_rad - x.from_rad).abs()) >= EXERCISE_MIN_SPAN_DEG,
+            format!("the targets are less than {EXERCISE_MIN_SPAN_DEG}° apart"),
+        )?;
+        let j = &self.joints[i];
+        let rig = Limits::from_config(&j.limits, j.model.stiffness);
+        let envelope = Envelope {
+            rom: (w.rom_min_rad, w.rom_max_rad),
+            max_speed: w.max_speed_rad_s,
+            max_interaction_torque: w.max_interaction_torque_nm,
+        };
+        if let Some(text) = rig.envelope_refusal(&envelope) {
+            return Err((ReasonCode::EnvelopeOutsideLimits, text));
+        }
+        let margin = EXERCISE_TARGET_MARGIN_DEG.to_radians();
+        let (lo, hi) = (envelope.rom.0 + margin, envelope.rom.1 - margin);
+        for (name, q) in [("from", x.from_rad), ("to", x.to_rad)] {
+            if !(lo..=hi).contains(&q) {
+                return Err((
+                    ReasonCode::OutsideEnvelope,
+                    format!(
+                        "{name} {:.1}° outside the envelope's {:.1}..{:.1}° less {EXERCISE_TARGET_MARGIN_DEG}° each side",
+                        deg(q),
+                        deg(envelope.rom.0),
+                        deg(envelope.rom.1)
+                    ),
+                ));
+            }
+        }
+        let plan = Plan {
+            from: x.from_rad,
+            to: x.to_rad,
+            period: x.period_s,
+            hold: x.hold_s,
+            repetitions: x.repetitions,
+            profile,
+        };
+        let allowed = EXERCISE_SPEED_SHARE * envelope.max_speed;
+        if plan.peak_speed() > allowed {
+            return Err((
+                ReasonCode::OutsideEnvelope,
+                format!(
+                    "peak speed {:.1}°/s above {:.0} % of the envelope's {:.1}°/s: a longer period",
+                    deg(plan.peak_speed()),
+                    EXERCISE_SPEED_SHARE * 100.0,
+                    deg(envelope.max_speed)
+                ),
+            ));
+        }
+        Ok(ExerciseRequest { joint: i as u8, plan, envelope, limits: rig.with_envelope(&envelope), wire: *x })
+    }
+
     /// Validate `cmd`, taken at exod's monotonic `now_ns`.
     pub fn decide(&mut self, cmd: &ipc::Command, now_ns: u64) -> Decision {
         match self.check(cmd, now_ns) {
@@ -277,12 +390,12 @@ impl CommandDesk {
             CommandKind::ResetFault => self.every_joint(cmd).and(forward(RtCommand::ResetFault)),
             CommandKind::Watch => Err((ReasonCode::UnknownCommand, "watch is answered by the command socket".into())),
             CommandKind::SaveGains => Ok(Decision::Save),
-            CommandKind::StartExercise
-            | CommandKind::PauseExercise
-            | CommandKind::ResumeExercise
-            | CommandKind::StopExercise => {
-                Err((ReasonCode::UnknownCommand, "exercises are not implemented by this exod yet".into()))
+            CommandKind::StartExercise => {
+                self.exercise(cmd).map(|x| Decision::Forward(RtCommand::StartExercise(x), None))
             }
+            CommandKind::PauseExercise => self.every_joint(cmd).and(forward(RtCommand::PauseExercise)),
+            CommandKind::ResumeExercise => self.every_joint(cmd).and(forward(RtCommand::ResumeExercise)),
+            CommandKind::StopExercise => self.every_joint(cmd).and(forward(RtCommand::StopExercise)),
             CommandKind::SetController => {
                 let j = self.law_joint(cmd)?;
                 let kind = match cmd.controller() {

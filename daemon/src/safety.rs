@@ -96,6 +96,25 @@ pub struct Limits {
     pub stiffness: f64,
     /// Coulomb friction to compensate in transparent mode, N·m.
     pub friction_compensation: f64,
+    /// The patient's largest knee speed, rad/s (infinite without a patient envelope), checked
+    /// against the speed over [`SPEED_WINDOW`] cycles: a one-cycle difference of the 14-bit
+    /// joint encoder moves in steps of 22°/s, which would trip a patient's 30°/s on noise; over
+    /// 20 ms the step is 1.1°/s. The one-cycle check against `max_velocity` (the runaway) stays.
+    pub max_patient_speed: f64,
+}
+
+/// Cycles over which the patient's speed is measured (see [`Limits::max_patient_speed`]).
+pub const SPEED_WINDOW: usize = 20;
+
+/// A patient envelope in SI, as exod enforces it (the wire's [`exo_ipc_types::PatientEnvelope`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Envelope {
+    /// Range of motion (min, max), rad.
+    pub rom: (f64, f64),
+    /// Largest knee speed, rad/s.
+    pub max_speed: f64,
+    /// Largest interaction torque, N·m.
+    pub max_interaction_torque: f64,
 }
 
 impl Limits {
@@ -116,6 +135,54 @@ impl Limits {
             freeze_motion: r(c.encoder_freeze_motion_deg),
             stiffness,
             friction_compensation: c.friction_compensation_nm,
+            max_patient_speed: f64::INFINITY,
+        }
+    }
+
+    /// These limits with a patient's envelope on top, the stricter of the two on each: the soft
+    /// range of motion narrowed to the patient's (its breach is `rom_soft`, transparent, like
+    /// the rig's), the interaction torque the smaller (`interaction_torque`, a ramp), the
+    /// patient's speed checked over [`SPEED_WINDOW`] cycles (`over_speed`, a cut). The hard
+    /// range and the one-cycle over-speed stay the rig's.
+    pub fn with_envelope(&self, e: &Envelope) -> Self {
+        Self {
+            rom_soft: (self.rom_soft.0.max(e.rom.0), self.rom_soft.1.min(e.rom.1)),
+            max_interaction_torque: self.max_interaction_torque.min(e.max_interaction_torque),
+            max_patient_speed: self.max_patient_speed.min(e.max_speed),
+            ..*self
+        }
+    }
+
+    /// Why `e` is not within these limits, if it is not (or is empty, not positive, not
+    /// finite).
+    pub fn envelope_refusal(&self, e: &Envelope) -> Option<String> {
+        let deg = f64::to_degrees;
+        let finite = [e.rom.0, e.rom.1, e.max_speed, e.max_interaction_torque].iter().all(|v| v.is_finite());
+        if !finite {
+            Some("the envelope holds a value that is not a finite number".into())
+        } else if e.rom.0 >= e.rom.1 || e.max_speed <= 0.0 || e.max_interaction_torque <= 0.0 {
+            Some("the envelope is empty: its range of motion, speed and torque must be positive".into())
+        } else if e.rom.0 < self.rom_soft.0 - 1e-9 || e.rom.1 > self.rom_soft.1 + 1e-9 {
+            Some(format!(
+                "envelope range {:.1}..{:.1}° beyond the rig's rom_soft_deg {:.1}..{:.1}°",
+                deg(e.rom.0),
+                deg(e.rom.1),
+                deg(self.rom_soft.0),
+                deg(self.rom_soft.1)
+            ))
+        } else if e.max_speed > self.max_velocity + 1e-9 {
+            Some(format!(
+                "envelope speed {:.1}°/s above the rig's max_velocity_deg_s {:.1}",
+                deg(e.max_speed),
+                deg(self.max_velocity)
+            ))
+        } else if e.max_interaction_torque > self.max_interaction_torque + 1e-9 {
+            Some(format!(
+                "envelope torque {:.2} N·m above the rig's max_interaction_torque_nm {:.2}",
+                e.max_interaction_torque, self.max_interaction_torque
+            ))
+        } else {
+            None
         }
     }
 }
@@ -133,6 +200,12 @@ pub struct Monitor {
     pub velocity: f64,
     /// Motor speed from the encoder, rad/s.
     pub motor_velocity: f64,
+    /// The last [`SPEED_WINDOW`] joint readings (a ring), for the patient's speed.
+    window: [f64; SPEED_WINDOW],
+    window_at: usize,
+    window_len: usize,
+    /// Joint speed over the window, rad/s (0 until it is full).
+    pub window_velocity: f64,
 }
 
 impl Monitor {
@@ -181,6 +254,22 @@ impl Monitor {
         None
     }
 
+    /// Record this cycle's joint reading (every cycle, held or fresh: the window spans
+    /// [`SPEED_WINDOW`] periods of time either way) and update the speed over the window.
+    pub fn track(&mut self, q: f64, dt: f64) {
+        if !q.is_finite() {
+            return;
+        }
+        let oldest = self.window[self.window_at];
+        self.window[self.window_at] = q;
+        self.window_at = (self.window_at + 1) % SPEED_WINDOW;
+        if self.window_len == SPEED_WINDOW {
+            self.window_velocity = (q - oldest) / (SPEED_WINDOW as f64 * dt);
+        } else {
+            self.window_len += 1;
+        }
+    }
+
     /// Motion checks, every cycle in which the drive can produce torque: hard and soft range
     /// of motion, speed, interaction torque, and, given a reference `(q_r, q̇_r)` the knee is
     /// meant to follow, the speed-scaled following error. Returns the mask of every breached
@@ -189,7 +278,7 @@ impl Monitor {
         let mut breached = 0u64;
         let mut flag = |bit: u32, breach: bool| breached |= u64::from(breach) << bit;
         flag(fault::ROM_HARD, q < l.rom_hard.0 || q > l.rom_hard.1);
-        flag(fault::VELOCITY, self.velocity.abs() > l.max_velocity);
+        flag(fault::VELOCITY, self.velocity.abs() > l.max_velocity || self.window_velocity.abs() > l.max_patient_speed);
         flag(fault::INTERACTION, (l.stiffness * (theta - q)).abs() > l.max_interaction_torque);
         if let Some((q_r, dq_r)) = reference {
             flag(fault::FOLLOWING, (q_r - q).abs() > l.following_floor + l.following_per_speed * dq_r.abs());
@@ -245,7 +334,45 @@ mod tests {
             freeze_motion: 0.01,
             stiffness: 114.59,
             friction_compensation: 0.3,
+            max_patient_speed: f64::INFINITY,
         }
+    }
+
+    /// A patient's envelope narrows the limits where it is stricter and never widens them; the
+    /// patient's speed is measured over the window, not from one noisy difference; an envelope
+    /// beyond the rig's limits is refused.
+    #[test]
+    fn the_stricter_of_patient_and_rig_applies() {
+        let l = limits();
+        let bit = |b: u32| 1u64 << b;
+        let e = Envelope { rom: (0.2, 1.0), max_speed: 0.5, max_interaction_torque: 5.0 };
+        let p = l.with_envelope(&e);
+        assert_eq!(p.rom_soft, (0.2, 1.0));
+        assert_eq!((p.max_interaction_torque, p.max_patient_speed), (5.0, 0.5));
+        assert_eq!((p.rom_hard, p.max_velocity), (l.rom_hard, l.max_velocity));
+        let wide = Envelope { rom: (-1.0, 3.0), max_speed: 9.0, max_interaction_torque: 99.0 };
+        assert_eq!(l.with_envelope(&wide).rom_soft, l.rom_soft, "never wider than the rig's");
+        assert_eq!(l.with_envelope(&wide).max_interaction_torque, l.max_interaction_torque);
+        assert!(l.envelope_refusal(&wide).unwrap().contains("rom_soft_deg"));
+        assert!(l.envelope_refusal(&Envelope { max_speed: 9.0, ..e }).unwrap().contains("max_velocity_deg_s"));
+        assert!(l.envelope_refusal(&Envelope { max_interaction_torque: 21.0, ..e }).unwrap().contains("torque"));
+        assert!(l.envelope_refusal(&Envelope { rom: (1.0, 0.2), ..e }).unwrap().contains("empty"));
+        assert!(l.envelope_refusal(&Envelope { max_speed: f64::NAN, ..e }).unwrap().contains("finite"));
+        assert_eq!(l.envelope_refusal(&e), None);
+
+        let m = Monitor::default();
+        assert_eq!(m.check_motion(&p, 0.5, 0.52, None), 0);
+        assert_eq!(m.check_motion(&p, 1.05, 1.07, None), bit(fault::ROM_SOFT), "outside the patient's range");
+        assert_eq!(m.check_motion(&l, 1.05, 1.07, None), 0, "inside the rig's");
+        assert_eq!(m.check_motion(&p, 0.5, 0.55, None), bit(fault::INTERACTION), "5.7 N·m > the patient's 5");
+        // 0.6 rad/s over the window: above the patient's 0.5, far below the rig's 3.
+        let mut m = Monitor::default();
+        for k in 0..=SPEED_WINDOW {
+            m.track(0.5 + 0.6e-3 * k as f64, 1e-3);
+        }
+        assert!((m.window_velocity - 0.6).abs() < 1e-9, "{}", m.window_velocity);
+        assert_eq!(m.check_motion(&p, 0.5, 0.5, None), bit(fault::VELOCITY));
+        assert_eq!(m.check_motion(&l, 0.5, 0.5, None), 0);
     }
 
     /// Held readings are no measurement: the fresh reading after them is compared with the

@@ -113,7 +113,11 @@ impl SupervisorWatch {
     /// Why `command` is refused at `now_ns`, if it is: motion needs a fresh supervisor when one
     /// is required.
     pub fn refusal(&self, command: &RtCommand, now_ns: u64) -> Option<String> {
-        if !self.required || !matches!(command, RtCommand::Enable | RtCommand::StartTrajectory) {
+        let motion = matches!(
+            command,
+            RtCommand::Enable | RtCommand::StartTrajectory | RtCommand::StartExercise(_) | RtCommand::ResumeExercise
+        );
+        if !self.required || !motion {
             return None;
         }
         let ms = |ns: u64| ns as f64 / 1e6;
@@ -237,6 +241,8 @@ mod tests {
         let text = w.refusal(&RtCommand::Enable, NOW).unwrap();
         assert!(text.contains("no heartbeat"), "{text}");
         assert!(w.refusal(&RtCommand::StartTrajectory, NOW).is_some());
+        assert!(w.refusal(&RtCommand::ResumeExercise, NOW).is_some(), "resuming an exercise is motion");
+        assert!(w.refusal(&RtCommand::PauseExercise, NOW).is_none());
         assert!(w.refusal(&RtCommand::Disable, NOW).is_none(), "only motion is gated");
         assert!(w.refusal(&RtCommand::Stop, NOW).is_none());
         w.on_heartbeat(&beat(NOW, 10), NOW, 10);

@@ -40,6 +40,14 @@ pub fn parse_gain(s: &str) -> Result<(GainId, f64), String> {
     Ok((id, v))
 }
 
+/// A finite number (`f64` syntax): NaN, infinities and overflowing literals are rejected.
+pub fn parse_finite(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        _ => Err(format!("{s:?} is not a finite number")),
+    }
+}
+
 /// Checks a whole gain list: 1..=8 entries, no gain twice.
 pub fn check_gains(gains: &[(GainId, f64)]) -> Result<(), String> {
     if gains.is_empty() {

@@ -10,8 +10,10 @@ use exo_client_common::connect::{domain, parse_prefix};
 use exo_client_common::format::reply_text;
 use exo_ipc_types::bus::Namespace;
 use exo_ipc_types::domain::Domain;
-use exo_ipc_types::{Command, CommandKind, Controller, GainId, ALL_JOINTS};
-use exoctl::args::{check_gains, parse_gain, parse_joint, parse_one_joint, parse_timeout};
+use exo_ipc_types::{
+    Command, CommandKind, Controller, ExerciseProfile, ExerciseSpec, GainId, PatientEnvelope, ALL_JOINTS,
+};
+use exoctl::args::{check_gains, parse_finite, parse_gain, parse_joint, parse_one_joint, parse_timeout};
 use exoctl::status;
 use std::path::PathBuf;
 
@@ -108,6 +110,62 @@ enum Cmd {
     /// gains file in its state directory (/var/lib/exo/gains.toml on the rig), loaded over the
     /// configuration's at its next start. Role engineer.
     SaveGains,
+    /// A passive range-of-motion exercise (docs/exercise.md). Role operator.
+    #[command(subcommand)]
+    Exercise(ExerciseCmd),
+}
+
+#[derive(Subcommand)]
+enum ExerciseCmd {
+    /// Start an exercise with the patient's envelope, e.g. `exercise start --from 10 --to 60
+    /// --repetitions 3 --period 4 --rom-min 0 --rom-max 70 --max-speed 60 --max-torque 8`.
+    /// exod checks it against the envelope and the rig's limits, and enforces the envelope
+    /// until the drive is disabled.
+    Start {
+        /// Joint index, or `all` on a one-joint rig.
+        #[arg(long, default_value = "all", value_parser = parse_joint)]
+        joint: u8,
+        /// First target a (where each repetition starts and ends), degrees.
+        #[arg(long, value_parser = parse_finite, value_name = "DEG")]
+        from: f64,
+        /// Second target b, degrees.
+        #[arg(long, value_parser = parse_finite, value_name = "DEG")]
+        to: f64,
+        /// Repetitions a -> b -> a.
+        #[arg(long, value_name = "N")]
+        repetitions: u32,
+        /// Duration of one a -> b -> a movement without the holds, s.
+        #[arg(long, value_parser = parse_finite, value_name = "S")]
+        period: f64,
+        /// Hold at each end, s.
+        #[arg(long, default_value_t = 0.0, value_parser = parse_finite, value_name = "S")]
+        hold: f64,
+        /// minimum-jerk or cosine.
+        #[arg(long, default_value = "minimum-jerk", value_parser = parse_profile)]
+        profile: ExerciseProfile,
+        /// The patient's smallest knee angle, degrees.
+        #[arg(long, value_parser = parse_finite, value_name = "DEG")]
+        rom_min: f64,
+        /// The patient's largest knee angle, degrees.
+        #[arg(long, value_parser = parse_finite, value_name = "DEG")]
+        rom_max: f64,
+        /// The patient's largest knee speed, degrees/s.
+        #[arg(long, value_parser = parse_finite, value_name = "DEG_PER_S")]
+        max_speed: f64,
+        /// The patient's largest interaction torque, N·m.
+        #[arg(long, value_parser = parse_finite, value_name = "NM")]
+        max_torque: f64,
+    },
+    /// Pause the running exercise: the knee comes to rest and is held there.
+    Pause,
+    /// Resume the paused exercise from where it rests.
+    Resume,
+    /// End the exercise and hold (the envelope stays enforced until disable).
+    Stop,
+}
+
+fn parse_profile(s: &str) -> Result<ExerciseProfile, String> {
+    ExerciseProfile::from_name(s).map_err(|_| format!("profile must be minimum-jerk or cosine, got {s:?}"))
 }
 
 fn parse_controller(s: &str) -> Result<Controller, String> {
@@ -144,6 +202,40 @@ fn build(cmd: &Cmd) -> Result<Option<Command>, String> {
         Cmd::StopTrajectory { joint } => Command::new(CommandKind::StopTrajectory).with_joint(*joint),
         Cmd::ResetFault => Command::new(CommandKind::ResetFault).with_joint(ALL_JOINTS),
         Cmd::SaveGains => Command::new(CommandKind::SaveGains),
+        Cmd::Exercise(ExerciseCmd::Start {
+            joint,
+            from,
+            to,
+            repetitions,
+            period,
+            hold,
+            profile,
+            rom_min,
+            rom_max,
+            max_speed,
+            max_torque,
+        }) => {
+            let r = f64::to_radians;
+            let spec = ExerciseSpec {
+                repetitions: *repetitions,
+                profile: profile.to_raw(),
+                from_rad: r(*from),
+                to_rad: r(*to),
+                period_s: *period,
+                hold_s: *hold,
+                envelope: PatientEnvelope {
+                    rom_min_rad: r(*rom_min),
+                    rom_max_rad: r(*rom_max),
+                    max_speed_rad_s: r(*max_speed),
+                    max_interaction_torque_nm: *max_torque,
+                },
+                ..ExerciseSpec::NONE
+            };
+            Command::new(CommandKind::StartExercise).with_joint(*joint).with_exercise(spec)
+        }
+        Cmd::Exercise(ExerciseCmd::Pause) => Command::new(CommandKind::PauseExercise),
+        Cmd::Exercise(ExerciseCmd::Resume) => Command::new(CommandKind::ResumeExercise),
+        Cmd::Exercise(ExerciseCmd::Stop) => Command::new(CommandKind::StopExercise),
     }))
 }
 
@@ -275,5 +367,30 @@ mod tests {
         assert!(parse(&["set-controller", "0", "lqr"]).is_err());
         let dup = parse(&["set-gains", "0", "k1=1", "k1=2"]).unwrap();
         assert!(build(&dup.command).unwrap_err().contains("twice"));
+
+        // Degrees at this edge, SI on the wire.
+        let start = "exercise start --from 10 --to 60 --repetitions 3 --period 4 --hold 0.5 --profile cosine \
+                     --rom-min 0 --rom-max 70 --max-speed 60 --max-torque 8";
+        let c = parse(&start.split_whitespace().collect::<Vec<_>>()).unwrap();
+        let cmd = build(&c.command).unwrap().unwrap();
+        assert_eq!((cmd.kind(), cmd.joint), (Ok(CommandKind::StartExercise), ALL_JOINTS));
+        let x = cmd.exercise;
+        assert_eq!((x.repetitions, x.profile(), x.period_s, x.hold_s), (3, Ok(ExerciseProfile::Cosine), 4.0, 0.5));
+        assert_eq!((x.from_rad, x.to_rad), (10f64.to_radians(), 60f64.to_radians()));
+        let e = x.envelope;
+        assert_eq!((e.rom_min_rad, e.rom_max_rad), (0.0, 70f64.to_radians()));
+        assert_eq!((e.max_speed_rad_s, e.max_interaction_torque_nm), (60f64.to_radians(), 8.0));
+        let min_jerk = parse(&start.replace(" --profile cosine", "").split_whitespace().collect::<Vec<_>>()).unwrap();
+        assert_eq!(build(&min_jerk.command).unwrap().unwrap().exercise.profile(), Ok(ExerciseProfile::MinimumJerk));
+        assert!(parse(&start.replace("cosine", "square").split_whitespace().collect::<Vec<_>>()).is_err());
+        assert!(parse(&start.replace("--to 60", "--to nan").split_whitespace().collect::<Vec<_>>()).is_err());
+        assert!(parse(&start.replace("--max-torque 8", "").split_whitespace().collect::<Vec<_>>()).is_err());
+        for (arg, kind) in [
+            ("pause", CommandKind::PauseExercise),
+            ("resume", CommandKind::ResumeExercise),
+            ("stop", CommandKind::StopExercise),
+        ] {
+            assert_eq!(build(&parse(&["exercise", arg]).unwrap().command).unwrap().unwrap().kind(), Ok(kind));
+        }
     }
 }

@@ -14,6 +14,7 @@
 #![cfg_attr(not(feature = "std"), no_std)]
 
 pub mod controller;
+pub mod exercise;
 pub mod gains;
 pub mod math;
 pub mod model;
