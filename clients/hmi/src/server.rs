@@ -11,7 +11,7 @@
 //! | `GET /api/rig` | anyone | the rig's limits |
 //! | `GET /api/profiles`, `POST /api/profiles` | therapist, engineer | patient profiles |
 //! | `POST /api/exercise` | therapist, engineer | `start_exercise` from a profile; exod's reply |
-//! | `POST /api/command` | therapist, engineer | `enable`, `disable`, `reset_fault`, `pause_exercise`, `resume_exercise`, `stop_exercise` |
+//! | `POST /api/command` | therapist, engineer | `enable`, `disable`, `stop_trajectory`, `reset_fault`, `pause_exercise`, `resume_exercise`, `stop_exercise` |
 //! | `GET /api/summary`, `/api/summary.csv` | therapist, engineer | the last exercise's summary |
 //!
 //! Every `POST` and the WebSocket handshake must come from this site's own page (`Origin`,
@@ -347,9 +347,10 @@ fn start_exercise(hmi: &Hmi, req: &Request, s: &Session, peer: &str) -> Response
 }
 
 /// The commands `POST /api/command` sends, by name.
-const OPERATIONS: [CommandKind; 6] = [
+const OPERATIONS: [CommandKind; 7] = [
     CommandKind::Enable,
     CommandKind::Disable,
+    CommandKind::StopTrajectory,
     CommandKind::ResetFault,
     CommandKind::PauseExercise,
     CommandKind::ResumeExercise,

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use base64ct::{Base64, Encoding};
 use serde_json::{json, Value};
-use support::{start, GENEROUS, PASSWORD};
+use support::{GENEROUS, PASSWORD};
 
 /// One WebDriver call: method, path, body; the `value` of the answer (or its error).
 fn wd(driver: SocketAddr, method: &str, path: &str, body: Option<Value>) -> Result<Value, String> {
@@ -107,6 +107,8 @@ impl Browser {
         let shots = std::env::var_os("EXO_HMI_SCREENSHOTS")
             .map(PathBuf::from)
             .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../target/hmi-screenshots")));
+        // Only this run's screenshots.
+        let _ = std::fs::remove_dir_all(&shots);
         std::fs::create_dir_all(&shots).unwrap();
         Browser { driver, session, shots, step: 0, _chromedriver: cd, _profile: profile }
     }
@@ -186,19 +188,27 @@ fn number(s: &str) -> Option<f64> {
 
 #[test]
 #[ignore = "needs chromium + chromium-driver: tests/run-all.sh installs them and runs it with --ignored"]
-fn a_therapist_at_the_page_in_chromium() {
-    let rig = start("hmi-browser");
+fn a_therapist_runs_a_session_in_chromium() {
+    // exod starts disabled (no configured trajectory): the therapist enables it from the page.
+    // exo-hmi runs as the test's user, whose group is made the operator's, as exo-hmi's unit
+    // does with exo-operator (docs/hmi.md).
+    let group = nix::unistd::Group::from_gid(nix::unistd::getgid()).unwrap().unwrap().name;
+    let rig = support::start_full(
+        "hmi-browser",
+        &[],
+        &[
+            ("auto_start = true", "auto_start = false".to_owned()),
+            ("operator = [\"exo-operator\"]", format!("operator = [\"{group}\"]")),
+        ],
+    );
     let mut b = Browser::open();
-    let url = format!("http://{}/", rig.addr);
-    b.go(&url);
+    b.go(&format!("http://{}/", rig.addr));
 
-    // 1. The page is live: the numbers hold just a number, and they change.
-    let first = number(&b.wait_text("knee-angle-deg", |t| number(t).is_some())).unwrap();
-    b.wait_text("knee-angle-deg", |t| number(t).is_some_and(|v| (v - first).abs() > 0.5));
-    for id in ["reference-angle-deg", "interaction-torque-nm"] {
+    // 1. The page is live: the numbers hold just a number.
+    for id in ["knee-angle-deg", "reference-angle-deg", "interaction-torque-nm"] {
         b.wait_text(id, |t| number(t).is_some());
     }
-    assert_eq!(b.wait_text("mode", |t| t != "—"), "enabled");
+    assert_eq!(b.wait_text("mode", |t| t != "—"), "disabled");
     assert!(b.text("supervisor").starts_with("absent"));
     assert_eq!(b.text("faults"), "none");
     // The plot redraws every animation frame; frames/s counts them over each second.
@@ -219,10 +229,10 @@ fn a_therapist_at_the_page_in_chromium() {
     assert_eq!(b.wait_text("user", |t| !t.is_empty()), "ann");
     for (id, v) in [
         ("profile-id", "P-0042"),
-        ("profile-rom-min", "0"),
+        ("profile-rom-min", "-3"),
         ("profile-rom-max", "120"),
-        ("profile-max-speed", "40"),
-        ("profile-max-torque", "8"),
+        ("profile-max-speed", "90"),
+        ("profile-max-torque", "12"),
     ] {
         b.fill(id, v);
     }
@@ -235,27 +245,65 @@ fn a_therapist_at_the_page_in_chromium() {
     b.wait_text("profile-status", |t| t == "saved P-0042");
     b.screenshot("profile-saved");
 
-    // 4. Malformed WebSocket messages get an error; nothing moves.
+    // 4. An exercise outside the profile's range of motion is refused by exod, with its
+    // reason on screen; then a 3-repetition one runs to the end, its progress on the page.
+    b.click("cmd-enable");
+    assert_eq!(b.wait_text("exercise-status", |t| !t.is_empty()), "accepted");
+    b.wait_text("mode", |t| t == "enabled");
+    let rest = number(&b.text("knee-angle-deg")).unwrap();
+    for (id, v) in
+        [("exercise-from", "10"), ("exercise-to", "70"), ("exercise-repetitions", "3"), ("exercise-period", "2")]
+    {
+        b.fill(id, v);
+    }
+    b.click("exercise-start");
+    b.wait_text("exercise-status", |t| t.starts_with("rejected") && t.contains("outside_envelope"));
+    b.screenshot("exercise-outside-rom");
+    b.fill("exercise-to", "40");
+    b.click("exercise-start");
+    b.wait_text("exercise-status", |t| t == "accepted");
+    b.wait_text("exercise-progress", |t| t == "1/3");
+    b.wait_text("knee-angle-deg", |t| number(t).is_some_and(|v| (v - rest).abs() > 5.0));
+    b.screenshot("exercise-running");
+    b.wait_text("exercise-progress", |t| t == "3/3");
+    b.wait_text("exercise-state", |t| t.starts_with("completed"));
+    b.screenshot("exercise-completed");
+    b.go(&format!("http://{}/api/summary", rig.addr));
+    assert_eq!(b.wait_text("summary-repetitions", |t| !t.is_empty()), "3 of 3");
+    assert_eq!(b.text("summary-outcome"), "completed");
+    let rms = number(&b.text("summary-rms-error-deg")).unwrap();
+    assert!(rms > 0.0 && rms < 5.0, "RMS error {rms}°");
+    assert!(number(&b.text("summary-peak-torque-nm")).unwrap() > 0.0);
+    b.screenshot("summary");
+    b.go(&format!("http://{}/", rig.addr));
+    b.wait_text("mode", |t| t == "enabled");
+
+    // 5. Malformed WebSocket messages get an error; nothing moves.
     let replies = b.script(
         "const done = arguments[arguments.length - 1];
          const ws = new WebSocket(`ws://${location.host}/ws`);
          const got = [];
          ws.onmessage = (m) => { const v = JSON.parse(m.data);
            if (v.type === 'error') { got.push(v.message); if (got.length === 3) { ws.close(); done(got); } } };
-         ws.onopen = () => { ws.send('{{{'); ws.send('{\"type\": \"enable\"}'); ws.send('42'); };",
+         ws.onopen = () => { ws.send('{{{'); ws.send('{\"type\": \"start_exercise\"}'); ws.send('42'); };",
     );
     let replies: Vec<String> = serde_json::from_value(replies).unwrap();
     assert!(replies[0].contains("not JSON"), "{replies:?}");
     assert!(replies[1].contains("unknown message type"), "{replies:?}");
     assert_eq!(b.text("mode"), "enabled", "nothing moved");
+    b.wait_text("exercise-state", |t| t.starts_with("completed"));
+    assert_eq!(b.text("exercise-progress"), "3/3", "no exercise started from the WebSocket");
     b.screenshot("malformed-websocket");
 
-    // 5. STOP (on every view, no login needed) puts exod in stopping; the page says exod
+    // 6. STOP (on every view, no login needed) puts exod in stopping; the page says exod
     // confirmed it.
     b.click("stop-button");
     b.wait_text("stop-status", |t| t.contains("exod confirmed the stop") || t.contains("exod is stopping"));
     b.wait_text("mode", |t| t == "stopping" || t == "disabled");
     b.screenshot("stopped");
     let audit = std::fs::read_to_string(&rig.audit).unwrap();
-    assert!(audit.lines().any(|l| l.contains("\"action\":\"stop\"") && l.contains("\"user\":\"ann\"")), "{audit}");
+    for action in ["enable", "start_exercise", "stop"] {
+        let tag = format!("\"action\":\"{action}\"");
+        assert!(audit.lines().any(|l| l.contains(&tag) && l.contains("\"user\":\"ann\"")), "{action}: {audit}");
+    }
 }
