@@ -314,6 +314,17 @@ fn an_exercise_goes_to_exod_with_the_profiles_envelope_and_its_verdict_comes_bac
     assert!(r.status == 200 || r.status == 409, "{r:?}");
     let reply = r.json()["reply"].as_str().unwrap().to_owned();
     assert!(reply == "accepted" || reply.starts_with("rejected: "), "{reply}");
+    // exod decides from exo-hmi's user's groups: without the operator's group, enable is
+    // refused and the reason comes back.
+    let operator = nix::unistd::Group::from_name("exo-operator").unwrap().map(|g| g.gid);
+    let member = operator.is_some_and(|g| nix::unistd::getgroups().unwrap().contains(&g));
+    let enable = post(rig.addr, "/api/command", &json!({"kind": "enable"}).to_string(), Some(&cookie));
+    if member {
+        assert_eq!(enable.status, 200, "{enable:?}");
+    } else {
+        assert_eq!(enable.status, 409, "{enable:?}");
+        assert!(enable.json()["reply"].as_str().unwrap().contains("enable needs role operator"), "{enable:?}");
+    }
     let bad = post(rig.addr, "/api/command", &json!({"kind": "set_gains"}).to_string(), Some(&cookie));
     assert_eq!(bad.status, 400, "only the operator's commands: {bad:?}");
     let a = audit(&rig);
