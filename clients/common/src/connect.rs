@@ -136,6 +136,25 @@ pub fn retry<T, E: std::fmt::Display>(
     }
 }
 
+/// Hands every sample `subscriber` holds now to `f` (a receive error is logged and ends the
+/// drain): the long-running subscribers' (exo-foxglove, exo-hmi) loop body.
+pub fn drain<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    subscriber: &iceoryx2::port::subscriber::Subscriber<bus::Ipc, T, ()>,
+    what: &str,
+    mut f: impl FnMut(&T),
+) {
+    loop {
+        match subscriber.receive() {
+            Ok(Some(sample)) => f(&sample),
+            Ok(None) => break,
+            Err(e) => {
+                tracing::warn!(error = ?e, "receiving {what}");
+                break;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

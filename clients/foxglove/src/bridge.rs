@@ -15,14 +15,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use exo_client_common::clock::{monotonic_ns, realtime_ns};
-use exo_client_common::connect::{retry, Bus};
+use exo_client_common::connect::{drain, retry, Bus};
 use exo_client_common::json::{EventJson, LogJson, StateJson};
 use exo_client_common::session::{Admission, SessionGate};
-use exo_ipc_types::bus::{qos, Ipc};
+use exo_ipc_types::bus::qos;
 use exo_ipc_types::domain::{Domain, DomainError};
 use exo_ipc_types::{Event, StateSample};
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::ZeroCopySend;
 
 use crate::connection::{self, Connection, Outgoing, Shared, CLIENT_QUEUE};
 use crate::protocol::{self, Channel};
@@ -232,20 +230,6 @@ impl Fanout {
         for c in &mut self.clients {
             if c.shared.subscribed(m.channel) {
                 c.offer(m);
-            }
-        }
-    }
-}
-
-/// Hands every sample `subscriber` holds now to `f`.
-fn drain<T: std::fmt::Debug + ZeroCopySend>(subscriber: &Subscriber<Ipc, T, ()>, what: &str, mut f: impl FnMut(&T)) {
-    loop {
-        match subscriber.receive() {
-            Ok(Some(sample)) => f(&sample),
-            Ok(None) => break,
-            Err(e) => {
-                tracing::warn!(error = ?e, "receiving {what}");
-                break;
             }
         }
     }

@@ -13,14 +13,12 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use exo_client_common::connect::{retry, Bus};
+use exo_client_common::connect::{drain, retry, Bus};
 use exo_client_common::format::{event_line, mode_name, supervisor_text};
 use exo_client_common::session::{Admission, SessionGate};
-use exo_ipc_types::bus::{qos, Ipc};
+use exo_ipc_types::bus::qos;
 use exo_ipc_types::domain::Domain;
 use exo_ipc_types::{Event, ExerciseState, Fault, StateSample};
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::ZeroCopySend;
 use serde_json::{json, Value};
 
 use crate::exercise::Summary;
@@ -195,19 +193,6 @@ impl Live {
         list.retain(|b| !b.closed.load(Ordering::Relaxed));
         for b in list.iter() {
             b.offer(&m);
-        }
-    }
-}
-
-fn drain<T: std::fmt::Debug + ZeroCopySend>(subscriber: &Subscriber<Ipc, T, ()>, what: &str, mut f: impl FnMut(&T)) {
-    loop {
-        match subscriber.receive() {
-            Ok(Some(sample)) => f(&sample),
-            Ok(None) => break,
-            Err(e) => {
-                tracing::warn!(error = ?e, "receiving {what}");
-                break;
-            }
         }
     }
 }

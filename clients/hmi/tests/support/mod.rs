@@ -134,7 +134,8 @@ pub fn add_user(users: &Path, role: &str, name: &str, password: &str) -> (Option
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child.stdin.take().unwrap().write_all(format!("{password}\n").as_bytes()).unwrap();
+    // A refused argument exits before it reads stdin: a broken pipe here is that, not an error.
+    let _ = child.stdin.take().unwrap().write_all(format!("{password}\n").as_bytes());
     let out = child.wait_with_output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     (out.status.code(), text)
