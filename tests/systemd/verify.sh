@@ -266,6 +266,8 @@ check "exo-hmi: profiles in its StateDirectory, audit in its LogsDirectory" \
     bash -c "v='$(unit_value "$X" ExecStart)'; [ '$(unit_value "$X" StateDirectory)' = exo/patients ] && [ '$(unit_value "$X" LogsDirectory)' = exo ] && [[ \"\$v\" == *' --data-dir /var/lib/exo/patients '* ]] && [[ \"\$v\" == *' --audit /var/log/exo/hmi-audit.log '* ]]"
 check "exo-hmi: not wanted by exo.target (a web server is opt-in)" \
     bash -c "! grep -Eq '^Wants=.*exo-hmi' '$SD/exo.target'"
+check "exo-hmi: WantedBy=exo.target (so \`systemctl enable exo-hmi\` works and adds it to the stack)" \
+    test "$(unit_value "$X" WantedBy)" = exo.target
 X="$SD/exo-supervisor.service"
 check "exo-supervisor: SupplementaryGroups=exo-supervisor (its stop is a protective stop by this group)" \
     test "$(unit_value "$X" SupplementaryGroups)" = exo-supervisor
