@@ -478,7 +478,7 @@ impl<R: Rig> ControlLoop<R> {
             if j.resume.is_none() {
                 j.resume = Some(*j.controller.law());
             }
-            j.controller.switch_to(j.hold_law, &m, &r);
+            j.controller.hold_with(j.hold_law, &m, &r);
         }
         self.drive = Drive::Hold;
     }
@@ -1109,8 +1109,7 @@ impl Joint {
     fn new(j: &JointConfig, dt: f64) -> Self {
         let law = j.build(j.controller.into(), dt);
         Self {
-            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s)
-                .with_observers(j.observers(dt)),
+            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_s).with_observers(j.observers(dt)),
             template: Reference::paper_knee(),
             anchored: true,
             trajectory: Reference::paper_knee(),

@@ -113,11 +113,13 @@ fn non_finite_measurement_gives_zero_torque() {
     }
 }
 
-/// A controller step (every law, plus the reference) allocates nothing on the heap.
+/// A controller step (every law, plus the reference) allocates nothing on the heap, nor does a
+/// switch and the transfer it starts (every 500 steps each joint switches to the next law).
 #[test]
 fn step_allocates_nothing() {
     let r = Reference::paper_knee();
-    let mut cs: Vec<JointController> = laws().into_iter().map(|l| JointController::new(l, 15.0, DT, 0.2)).collect();
+    let all = laws();
+    let mut cs: Vec<JointController> = all.iter().map(|&l| JointController::new(l, 15.0, DT, 0.2)).collect();
     for c in &mut cs {
         c.reset(&Measurement::default(), &r.sample(0.0));
     }
@@ -127,7 +129,10 @@ fn step_allocates_nothing() {
     for k in 0..5000 {
         let t = k as f64 * DT;
         let m = Measurement { q: 0.01 * t.sin(), theta: 0.012 * t.sin(), torque_applied: 0.1 };
-        for c in &mut cs {
+        for (i, c) in cs.iter_mut().enumerate() {
+            if k % 500 == 250 {
+                c.switch_to(all[(i + k / 500 + 1) % all.len()], &m, &r.sample(t));
+            }
             sink += c.step(&m, &r.sample(t)).torque;
         }
     }
@@ -144,8 +149,8 @@ fn step_allocates_nothing() {
 }
 
 /// Switching laws live is bumpless: the torque right after the switch equals the torque the
-/// old law was giving (steady, so its 20 ms average equals its last value), and the offset
-/// decays.
+/// old law was giving (steady and applied, so the 20 ms average of the applied torque the
+/// transfer holds equals its last value), and the transfer's output stays finite.
 #[test]
 fn live_switch_is_bumpless() {
     let r = Reference::paper_knee();
@@ -155,7 +160,7 @@ fn live_switch_is_bumpless() {
     c.reset(&m, &r.sample(0.0));
     let mut before = 0.0;
     for _ in 0..500 {
-        before = c.step(&m, &r.sample(0.0)).torque;
+        before = c.step(&Measurement { torque_applied: before, ..m }, &r.sample(0.0)).torque;
     }
     let m = Measurement { torque_applied: before, ..m };
     c.switch_to(sos, &m, &r.sample(0.002));
