@@ -17,7 +17,7 @@
 #                  /etc/exo (configuration), /var/log/exo (MCAP logs) and the exo user.
 #
 # What goes where (all idempotent; a file whose content is unchanged is not rewritten):
-#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim,exo-foxglove}
+#   target/release/{exod,exo-supervisor,exo-logger,exo-monitor,exoctl,exo-rig-sim,exo-foxglove,exo-hmi}
 #                                   -> /usr/local/bin/ (binaries not built yet are skipped)
 #   systemd/*.service, exo.target   -> /usr/local/lib/systemd/system/ (exo-foxglove.service is
 #                                      off until `systemctl enable exo-foxglove`)
@@ -38,9 +38,9 @@ REPO="$(cd "$SELF_DIR/.." && pwd)"
 TARGET_DIR="${CARGO_TARGET_DIR:-$REPO/target}"
 case "$TARGET_DIR" in /*) ;; *) TARGET_DIR="$REPO/$TARGET_DIR" ;; esac
 
-BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim exo-foxglove)
-UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo-foxglove.service exo.target)
-SERVICE_UNITS=(exo-foxglove.service exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
+BINARIES=(exod exo-supervisor exo-logger exo-monitor exoctl exo-rig-sim exo-foxglove exo-hmi)
+UNITS=(exod.service exo-supervisor.service exo-logger.service exo-rig-sim.service exo-foxglove.service exo-hmi.service exo.target)
+SERVICE_UNITS=(exo-foxglove.service exo-hmi.service exo-logger.service exo-supervisor.service exod.service exo-rig-sim.service)
 
 BUILD=1
 ROOT=""

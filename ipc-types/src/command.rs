@@ -6,6 +6,7 @@ use std::borrow::Cow;
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{CommandKind, Controller, GainId, ReasonCode, UnknownValue};
+use crate::exercise::ExerciseSpec;
 use crate::text::{read_text, read_text_lossy, write_text};
 use crate::{ALL_JOINTS, MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REPLY_REASON_LEN};
 
@@ -52,6 +53,8 @@ pub struct GainsFull;
 /// | `SetController`   | `joint`, `controller`                  |
 /// | `SetGains`        | `joint`, `gain_count`, `gains`         |
 /// | `StartIdentification` | `joint`, `excitation_amplitude_nm`, `excitation_duration_s` |
+/// | `StartExercise`   | `joint`, `exercise`                    |
+/// | `PauseExercise`, `ResumeExercise`, `StopExercise` | `joint` |
 ///
 /// Every command carries the sender's `CLOCK_MONOTONIC` time of issue (`issued_ns`; same host,
 /// so comparable across processes). exod rejects a command older than `ipc.command_max_age_s`
@@ -101,6 +104,9 @@ pub struct Command {
     pub excitation_amplitude_nm: f64,
     /// [`CommandKind::StartIdentification`]: the experiment's length, s (0: exod's default).
     pub excitation_duration_s: f64,
+    /// The exercise and patient envelope of [`CommandKind::StartExercise`] (SI); zero for every
+    /// other kind.
+    pub exercise: ExerciseSpec,
 }
 
 impl Command {
@@ -124,7 +130,14 @@ impl Command {
             gains: [GainSetting::EMPTY; MAX_GAINS_PER_COMMAND],
             excitation_amplitude_nm: 0.0,
             excitation_duration_s: 0.0,
+            exercise: ExerciseSpec::NONE,
         }
+    }
+
+    /// Returns the command with `exercise` set (for [`CommandKind::StartExercise`]).
+    pub const fn with_exercise(mut self, exercise: ExerciseSpec) -> Self {
+        self.exercise = exercise;
+        self
     }
 
     /// Returns the command addressed to `joint`.

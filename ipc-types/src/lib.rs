@@ -2,7 +2,8 @@
 //!
 //! Everything `exod` publishes over iceoryx2 or exchanges over its command socket is declared
 //! here: the fixed-layout payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`],
-//! [`JointGains`], [`SupervisorHeartbeat`], [`LoggerStatus`]), the wire codes inside them (small
+//! [`JointGains`], [`SupervisorHeartbeat`], [`LoggerStatus`]; an exercise and its progress inside a
+//! command and a sample: [`ExerciseSpec`], [`ExerciseProgress`]), the wire codes inside them (small
 //! `#[repr(u8/u16)]` enums with never-panicking decoders, [`Role`]), the service names, in
 //! [`bus`] the one set of QoS settings with which every process opens the iceoryx2 services, in
 //! [`control`] the command socket, and in [`domain`] where they all live (the runtime
@@ -31,6 +32,7 @@ mod command;
 pub mod control;
 pub mod domain;
 mod event;
+mod exercise;
 mod fault;
 mod flavour;
 mod heartbeat;
@@ -40,11 +42,12 @@ mod state;
 pub mod text;
 
 pub use codes::{
-    CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, JointMode, LoggerHealth, ReasonCode, Role,
-    SupervisorStatus, UnknownName, UnknownValue,
+    CommandKind, Controller, DaemonMode, EventKind, ExercisePhase, ExerciseProfile, ExerciseState, Fault, GainId,
+    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
+pub use exercise::{ExerciseProgress, ExerciseSpec, PatientEnvelope};
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
@@ -117,10 +120,13 @@ const _: () = {
     assert!(size_of::<Percentiles>() == 32);
     assert!(size_of::<LoopTiming>() == 104);
     assert!(size_of::<JointState>() == 144);
-    assert!(size_of::<StateSample>() == 1024);
+    assert!(size_of::<StateSample>() == 1072);
+    assert!(size_of::<PatientEnvelope>() == 32);
+    assert!(size_of::<ExerciseSpec>() == 72);
+    assert!(size_of::<ExerciseProgress>() == 48);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
-    assert!(size_of::<Command>() == 208);
+    assert!(size_of::<Command>() == 280);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<LawGain>() == 16);
     assert!(size_of::<JointGains>() == 336);

@@ -3,6 +3,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{Controller, DaemonMode, JointMode, SupervisorStatus, UnknownValue};
+use crate::exercise::ExerciseProgress;
 use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 
 /// Four order statistics of a latency distribution, in nanoseconds.
@@ -231,6 +232,8 @@ pub struct StateSample {
     /// CLOCK_MONOTONIC minus the heartbeat's `monotonic_ns`, ns (0 while
     /// [`SupervisorStatus::Absent`]).
     pub supervisor_age_ns: u64,
+    /// The exercise's progress and the patient envelope in force (zero: none).
+    pub exercise: ExerciseProgress,
 }
 
 impl StateSample {
@@ -253,6 +256,7 @@ impl StateSample {
             timing: LoopTiming::ZERO,
             joints: [JointState::ZERO; MAX_JOINTS],
             supervisor_age_ns: 0,
+            exercise: ExerciseProgress::NONE,
         }
     }
 

@@ -15,6 +15,7 @@
 
 pub mod controller;
 pub mod excitation;
+pub mod exercise;
 pub mod gains;
 pub mod math;
 pub mod model;
