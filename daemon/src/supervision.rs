@@ -242,6 +242,25 @@ mod tests {
         assert!(text.contains("no heartbeat"), "{text}");
         assert!(w.refusal(&RtCommand::StartTrajectory, NOW).is_some());
         assert!(w.refusal(&RtCommand::ResumeExercise, NOW).is_some(), "resuming an exercise is motion");
+        let cfg = crate::config::Config::default_config();
+        let limits = crate::safety::Limits::from_config(&cfg.joints[0].limits, 1.0);
+        let envelope = crate::safety::Envelope { rom: (0.0, 1.0), max_speed: 1.0, max_interaction_torque: 1.0 };
+        let plan = exo_control::exercise::Plan {
+            from: 0.1,
+            to: 0.5,
+            period: 4.0,
+            hold: 0.0,
+            repetitions: 1,
+            profile: exo_control::exercise::Profile::Cosine,
+        };
+        let start = crate::control_loop::ExerciseRequest {
+            joint: 0,
+            plan,
+            envelope,
+            limits,
+            wire: exo_ipc_types::ExerciseSpec::NONE,
+        };
+        assert!(w.refusal(&RtCommand::StartExercise(start), NOW).is_some(), "starting an exercise is motion");
         assert!(w.refusal(&RtCommand::PauseExercise, NOW).is_none());
         assert!(w.refusal(&RtCommand::Disable, NOW).is_none(), "only motion is gated");
         assert!(w.refusal(&RtCommand::Stop, NOW).is_none());

@@ -64,7 +64,13 @@ struct Rig {
 
 impl Rig {
     fn start(label: &str) -> Rig {
-        let s = setup(label, |t| t.replace("auto_start = true", "auto_start = false"));
+        // The freshness gate has its own tests: on a loaded machine the bus thread may read a
+        // command later than the shipped 0.25 s (377 ms seen): the most the config allows.
+        let s = setup(label, |t| {
+            assert!(t.contains("command_max_age_s = 0.25"));
+            t.replace("auto_start = true", "auto_start = false")
+                .replace("command_max_age_s = 0.25", "command_max_age_s = 2.0")
+        });
         let exod = Running::spawn(common::exod_run(&[], &s.config));
         let node = bus::create_node(&format!("exod-test-{label}"), &s.domain).unwrap();
         let states = open_state(&node, &s.ns);
@@ -242,6 +248,7 @@ fn a_three_repetition_exercise_completes_counting_one_two_three_and_the_knee_fol
 fn an_exercise_outside_the_envelope_is_refused_with_the_reason() {
     let mut rig = Rig::start("exercise-refused");
     let start = |x: ExerciseSpec| Command::new(CommandKind::StartExercise).with_joint(0).with_exercise(x);
+    // 70°/s at its peak; the cases that move a target slow it down to stay below 81°/s.
     let good = spec(10.0, 40.0, 3, 1.6, 0.0);
     let text = rig.refused(start(good), ReasonCode::WrongMode);
     assert!(text.contains("enable"), "{text}");
@@ -252,8 +259,18 @@ fn an_exercise_outside_the_envelope_is_refused_with_the_reason() {
         start(x)
     };
     let cases: [(&str, Command, ReasonCode, &str); 9] = [
-        ("target past the range", with(&|x| x.to_rad = rad(59.5)), ReasonCode::OutsideEnvelope, "to 59.5°"),
-        ("target below the range", with(&|x| x.from_rad = rad(-2.5)), ReasonCode::OutsideEnvelope, "from -2.5°"),
+        (
+            "target past the range",
+            with(&|x| (x.to_rad, x.period_s) = (rad(59.5), 3.0)),
+            ReasonCode::OutsideEnvelope,
+            "to 59.5°",
+        ),
+        (
+            "target below the range",
+            with(&|x| (x.from_rad, x.period_s) = (rad(-2.5), 3.0)),
+            ReasonCode::OutsideEnvelope,
+            "from -2.5°",
+        ),
         // 1.875·30°/0.4 s = 141°/s > 90 % of 90°/s.
         ("too fast", with(&|x| x.period_s = 0.8), ReasonCode::OutsideEnvelope, "peak speed"),
         (
@@ -306,10 +323,26 @@ fn an_exercise_outside_the_envelope_is_refused_with_the_reason() {
     rig.finish();
 }
 
+/// Per cycle, q_r moves by at most the peak speed (70°/s · 1 ms) and q̇_r by at most the
+/// reference's acceleration (270°/s² for the movement plus 7.5·70°/s² for the speed ramp, in
+/// 1 ms): a reference that froze or started at once would step q̇_r by up to 70°/s.
+fn continuous(seen: &[StateSample]) {
+    let (mut dq, mut ddq) = (0.0f64, 0.0f64);
+    for (n, a, b) in pairs(seen) {
+        let (a, b) = (&a.joints()[0], &b.joints()[0]);
+        dq = dq.max((b.q_r[0] - a.q_r[0]).abs().to_degrees() / n);
+        ddq = ddq.max((b.q_r[1] - a.q_r[1]).abs().to_degrees() / n);
+    }
+    println!("reference_step_deg_per_cycle {dq:.4} speed_step_deg_s_per_cycle {ddq:.4}");
+    assert!(dq < 0.071, "q_r stepped {dq:.3}° in one cycle");
+    assert!(ddq < 0.8, "q̇_r stepped {ddq:.3}°/s in one cycle: the reference jumped");
+}
+
 /// Pause decelerates the reference along its path and holds it; resume accelerates from the
 /// same point: q_r and q̇_r continuous throughout (an instant freeze would step q̇_r by the
-/// exercise's speed, up to 70°/s here). Stop ends the exercise and holds; the envelope stays
-/// enforced; pause, resume and a second stop are refused.
+/// exercise's speed, up to 70°/s here). While paused nothing else may start; stop ends the
+/// exercise and holds; the envelope stays enforced; pause, resume and a second stop are refused;
+/// a disable aborts a running exercise and drops the envelope; enable starts afresh.
 #[test]
 fn pause_and_resume_keep_the_reference_continuous_and_stop_holds() {
     let mut rig = Rig::start("exercise-pause");
@@ -327,6 +360,11 @@ fn pause_and_resume_keep_the_reference_continuous_and_stop_holds() {
     let held: Vec<&StateSample> = seen.iter().filter(|s| s.cycle > paused.cycle + 300).collect();
     assert!(held.iter().all(|s| s.joints()[0].q_r[0] == rest.q_r[0]), "held at one angle");
     assert!(held.iter().all(|s| (s.joints()[0].q - rest.q_r[0]).abs() < rad(FOLLOW_BOUND_DEG)));
+    continuous(&seen);
+    // Paused is in progress: nothing else may take the reference.
+    rig.refused(Command::new(CommandKind::StartTrajectory), ReasonCode::ExerciseActive);
+    let again = Command::new(CommandKind::StartExercise).with_joint(0).with_exercise(spec(10.0, 40.0, 1, 3.0, 0.0));
+    rig.refused(again, ReasonCode::ExerciseActive);
     let reps = seen.last().unwrap().exercise.repetitions_done;
     rig.ok(Command::new(CommandKind::ResumeExercise));
     let resumed = rig.collect_until(|s| s.exercise.state() == Ok(ExerciseState::Running));
@@ -335,17 +373,7 @@ fn pause_and_resume_keep_the_reference_continuous_and_stop_holds() {
     seen.extend(rig.collect_until(|s| s.cycle > back + 1500));
     assert!(seen.last().unwrap().exercise.repetitions_done >= reps, "it counts on from where it paused");
 
-    // Per cycle, q_r moves by at most the peak speed (70°/s · 1 ms) and q̇_r by at most the
-    // reference's acceleration (270°/s² for the movement plus 7.5·70°/s² for the speed ramp).
-    let (mut dq, mut ddq) = (0.0f64, 0.0f64);
-    for (n, a, b) in pairs(&seen) {
-        let (a, b) = (&a.joints()[0], &b.joints()[0]);
-        dq = dq.max((b.q_r[0] - a.q_r[0]).abs().to_degrees() / n);
-        ddq = ddq.max((b.q_r[1] - a.q_r[1]).abs().to_degrees() / n);
-    }
-    println!("reference_step_deg_per_cycle {dq:.4} speed_step_deg_s_per_cycle {ddq:.4}");
-    assert!(dq < 0.071, "q_r stepped {dq:.3}° in one cycle");
-    assert!(ddq < 0.8, "q̇_r stepped {ddq:.3}°/s in one cycle: the reference jumped");
+    continuous(&seen);
 
     rig.ok(Command::new(CommandKind::StopExercise));
     let stopped = rig.sample_where(|s| s.exercise.state() == Ok(ExerciseState::Stopped));
@@ -357,12 +385,28 @@ fn pause_and_resume_keep_the_reference_continuous_and_stop_holds() {
     for kind in [CommandKind::PauseExercise, CommandKind::ResumeExercise, CommandKind::StopExercise] {
         rig.refused(Command::new(kind), ReasonCode::NoExercise);
     }
+    // A new one from where the last one rests, then a disable: aborted, the envelope dropped.
+    rig.start_exercise(spec(10.0, 40.0, 1, 3.0, 0.0));
+    rig.sample_where(|s| s.exercise.state() == Ok(ExerciseState::Running));
+    rig.ok(Command::new(CommandKind::Disable));
+    let off = rig.sample_where(|s| s.exercise.state() == Ok(ExerciseState::Aborted));
+    assert!(!off.exercise.is_envelope_active());
+    rig.ok(Command::new(CommandKind::Enable));
+    let on = rig.sample_where(|s| s.mode() == Ok(DaemonMode::Enabled));
+    assert_eq!(on.exercise.state(), Ok(ExerciseState::None), "a new session at enable");
     let ev: Vec<(ExerciseState, String)> = rig.exercise_events().into_iter().map(|(_, to, _, why)| (to, why)).collect();
     use ExerciseState::*;
     assert_eq!(
         ev,
-        [(Running, "started"), (Paused, "paused"), (Running, "resumed"), (Stopped, "stopped")]
-            .map(|(s, w)| (s, w.to_string()))
+        [
+            (Running, "started"),
+            (Paused, "paused"),
+            (Running, "resumed"),
+            (Stopped, "stopped"),
+            (Running, "started"),
+            (Aborted, "aborted")
+        ]
+        .map(|(s, w)| (s, w.to_string()))
     );
     rig.finish();
 }
