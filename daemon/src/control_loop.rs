@@ -1109,8 +1109,7 @@ impl Joint {
     fn new(j: &JointConfig, dt: f64) -> Self {
         let law = j.build(j.controller.into(), dt);
         Self {
-            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_tau_s)
-                .with_observers(j.observers(dt)),
+            controller: JointController::new(law, j.torque_limit_nm, dt, j.transfer_s).with_observers(j.observers(dt)),
             template: Reference::paper_knee(),
             anchored: true,
             trajectory: Reference::paper_knee(),
@@ -1129,11 +1128,16 @@ impl Joint {
 
 /// The wire code of a law.
 pub fn wire(k: ControllerKind) -> u8 {
+    wire_controller(k).to_raw()
+}
+
+/// A law as the wire names it.
+pub fn wire_controller(k: ControllerKind) -> ipc::Controller {
     match k {
-        ControllerKind::Pd => ipc::Controller::Pd.to_raw(),
-        ControllerKind::Smc => ipc::Controller::Smc.to_raw(),
-        ControllerKind::SmcBl => ipc::Controller::SmcBl.to_raw(),
-        ControllerKind::Sosmcc => ipc::Controller::Sosmcc.to_raw(),
+        ControllerKind::Pd => ipc::Controller::Pd,
+        ControllerKind::Smc => ipc::Controller::Smc,
+        ControllerKind::SmcBl => ipc::Controller::SmcBl,
+        ControllerKind::Sosmcc => ipc::Controller::Sosmcc,
     }
 }
 

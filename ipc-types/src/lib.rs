@@ -2,8 +2,9 @@
 //!
 //! Everything `exod` publishes over iceoryx2 or exchanges over its command socket is declared
 //! here: the fixed-layout payloads ([`StateSample`], [`Event`], [`Command`], [`CommandReply`],
-//! [`SupervisorHeartbeat`], [`LoggerStatus`]; an exercise and its progress inside a command and
-//! a sample: [`ExerciseSpec`], [`ExerciseProgress`]), the wire codes inside them (small
+//! [`JointGains`], [`SupervisorHeartbeat`], [`LoggerStatus`]; an exercise and its progress
+//! inside a command and a sample: [`ExerciseSpec`], [`ExerciseProgress`]), the wire codes inside
+//! them (small
 //! `#[repr(u8/u16)]` enums with never-panicking decoders, [`Role`]), the service names, in
 //! [`bus`] the one set of QoS settings with which every process opens the iceoryx2 services, in
 //! [`control`] the command socket, and in [`domain`] where they all live (the runtime
@@ -37,6 +38,7 @@ mod fault;
 mod flavour;
 mod heartbeat;
 mod logger;
+mod params;
 mod state;
 pub mod text;
 
@@ -50,6 +52,7 @@ pub use exercise::{ExerciseProgress, ExerciseSpec, PatientEnvelope};
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
+pub use params::{JointGains, JointGainsFull, LawGain, MAX_JOINT_GAINS};
 pub use state::{
     JointState, LoopTiming, Percentiles, StateSample, JOINT_FLAG_HELD, JOINT_FLAG_NON_FINITE, JOINT_FLAG_SATURATED,
 };
@@ -125,12 +128,15 @@ const _: () = {
     assert!(size_of::<GainSetting>() == 16);
     assert!(size_of::<Command>() == 264);
     assert!(size_of::<CommandReply>() == 112);
+    assert!(size_of::<LawGain>() == 16);
+    assert!(size_of::<JointGains>() == 336);
     assert!(size_of::<SupervisorHeartbeat>() == 32);
     assert!(size_of::<LoggerStatus>() == 136);
     assert!(align_of::<StateSample>() == 8);
     assert!(align_of::<Event>() == 8);
     assert!(align_of::<Command>() == 8);
     assert!(align_of::<CommandReply>() == 8);
+    assert!(align_of::<JointGains>() == 8);
     assert!(align_of::<SupervisorHeartbeat>() == 8);
     assert!(align_of::<LoggerStatus>() == 8);
 };

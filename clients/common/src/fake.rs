@@ -497,6 +497,8 @@ impl Model {
                 CommandReply::accept(id)
             }
             CommandKind::Watch | CommandKind::SaveGains => CommandReply::accept(id),
+            // Gains are exod's (the desk's); a fake has none to tell.
+            CommandKind::GetGains => reject(ReasonCode::UnknownCommand, "the fake exod keeps no gains"),
             CommandKind::StartExercise => {
                 let x = &mut self.sample.exercise;
                 x.state = ExerciseState::Running.to_raw();
