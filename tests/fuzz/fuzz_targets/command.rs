@@ -17,8 +17,8 @@ use arbitrary::{Arbitrary, Unstructured};
 use exo_ipc_types::control::FromExod;
 use exo_ipc_types::text::{read_text, read_text_lossy, text_bytes, write_text};
 use exo_ipc_types::{
-    Command, CommandKind, CommandReply, Controller, GainId, GainSetting, GainsFull, ReasonCode, ALL_JOINTS,
-    MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REPLY_REASON_LEN,
+    Command, CommandKind, CommandReply, Controller, ExerciseSpec, GainId, GainSetting, GainsFull, PatientEnvelope,
+    ReasonCode, ALL_JOINTS, MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REPLY_REASON_LEN,
 };
 use libfuzzer_sys::fuzz_target;
 
@@ -29,7 +29,7 @@ fn command(u: &mut Unstructured<'_>) -> arbitrary::Result<Command> {
     }
     Ok(Command {
         protocol_version: if bool::arbitrary(u)? { PROTOCOL_VERSION } else { u32::arbitrary(u)? },
-        kind: u16::arbitrary(u)? % 12,
+        kind: u16::arbitrary(u)? % 18,
         joint: u8::arbitrary(u)?,
         controller: u8::arbitrary(u)? % 6,
         request_id: u64::arbitrary(u)?,
@@ -38,6 +38,21 @@ fn command(u: &mut Unstructured<'_>) -> arbitrary::Result<Command> {
         gain_count: u8::arbitrary(u)?,
         reserved: <[u8; 7]>::arbitrary(u)?,
         gains,
+        exercise: ExerciseSpec {
+            repetitions: u32::arbitrary(u)?,
+            profile: u8::arbitrary(u)? % 4,
+            reserved: <[u8; 3]>::arbitrary(u)?,
+            from_rad: f64::arbitrary(u)?,
+            to_rad: f64::arbitrary(u)?,
+            period_s: f64::arbitrary(u)?,
+            hold_s: f64::arbitrary(u)?,
+            envelope: PatientEnvelope {
+                rom_min_rad: f64::arbitrary(u)?,
+                rom_max_rad: f64::arbitrary(u)?,
+                max_speed_rad_s: f64::arbitrary(u)?,
+                max_interaction_torque_nm: f64::arbitrary(u)?,
+            },
+        },
     })
 }
 
@@ -82,6 +97,7 @@ fuzz_target!(|data: &[u8]| {
             FromExod::State(_) => core::mem::size_of::<exo_ipc_types::StateSample>(),
             FromExod::Event(_) => core::mem::size_of::<exo_ipc_types::Event>(),
             FromExod::Logger(_) => core::mem::size_of::<exo_ipc_types::LoggerStatus>(),
+            FromExod::Gains(_) => core::mem::size_of::<exo_ipc_types::JointGains>(),
         };
         assert_eq!(data.len(), len, "decoded a packet of another length");
         let _ = format!("{p:?}");
