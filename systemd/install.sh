@@ -163,13 +163,16 @@ do_uninstall() {
         rm -f "$ROOT/etc/systemd/system/multi-user.target.wants/exo.target"
         log "disabled  exo.target"
     fi
-    if [ -L "$ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service" ]; then
-        if [ "$ROOT_MODE" -eq 1 ]; then systemctl_quiet --root="$ROOT" disable exo-foxglove.service
-        else systemctl_quiet disable exo-foxglove.service; fi
-        rm -f "$ROOT/etc/systemd/system/exo.target.wants/exo-foxglove.service"
-        rmdir "$ROOT/etc/systemd/system/exo.target.wants" 2>/dev/null || true
-        log "disabled  exo-foxglove.service"
-    fi
+    # The optional clients (off until `systemctl enable`): an enabled one's wants link goes too.
+    local opt
+    for opt in exo-foxglove.service exo-hmi.service; do
+        [ -L "$ROOT/etc/systemd/system/exo.target.wants/$opt" ] || continue
+        if [ "$ROOT_MODE" -eq 1 ]; then systemctl_quiet --root="$ROOT" disable "$opt"
+        else systemctl_quiet disable "$opt"; fi
+        rm -f "$ROOT/etc/systemd/system/exo.target.wants/$opt"
+        log "disabled  $opt"
+    done
+    rmdir "$ROOT/etc/systemd/system/exo.target.wants" 2>/dev/null || true
     local u b f
     for u in "${UNITS[@]}"; do remove_file "$UNIT_DIR/$u"; done
     remove_file "$DROPIN"

@@ -356,11 +356,11 @@ check "  ... keeps the simulation config and puts the CAN template beside it as 
     bash -c "cmp '$REPO/config/exod.toml' '$SIM_ROOT/etc/exo/exod.toml' && cmp '$REPO/config/exod-can.toml' '$SIM_ROOT/etc/exo/exod.toml.new'"
 check "  ... installs 80-can0.network and removes the vcan0 networkd files" \
     bash -c "cmp '$SD/80-can0.network' '$SIM_ROOT/etc/systemd/network/80-can0.network' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.netdev' && ! test -e '$SIM_ROOT/etc/systemd/network/80-vcan0.network'"
-check "an enabled exo-foxglove on the simulation rig (to be disabled by --uninstall)" \
-    systemctl --root="$SIM_ROOT" enable exo-foxglove.service
+check "an enabled exo-foxglove and exo-hmi on the simulation rig (to be disabled by --uninstall)" \
+    systemctl --root="$SIM_ROOT" enable exo-foxglove.service exo-hmi.service
 check "install.sh --uninstall --root succeeds" "$INSTALL" --uninstall --root "$SIM_ROOT"
 check "  ... removes units, drop-in, binaries, sysusers/tmpfiles entries, networkd files" \
-    bash -c "cd '$SIM_ROOT' && for p in usr/local/lib/systemd/system/exod.service usr/local/lib/systemd/system/exo-foxglove.service usr/local/bin/exo-foxglove etc/systemd/system/exo.target.wants/exo-foxglove.service usr/local/lib/systemd/system/exo.target etc/systemd/system/exod.service.d usr/local/bin/exod usr/local/bin/exo-rig-sim usr/lib/sysusers.d/exo.conf usr/lib/tmpfiles.d/exo.conf etc/systemd/network/80-can0.network; do if [ -e \"\$p\" ] || [ -L \"\$p\" ]; then echo \"still there: \$p\"; exit 1; fi; done"
+    bash -c "cd '$SIM_ROOT' && for p in usr/local/lib/systemd/system/exod.service usr/local/lib/systemd/system/exo-foxglove.service usr/local/bin/exo-foxglove etc/systemd/system/exo.target.wants/exo-foxglove.service usr/local/lib/systemd/system/exo-hmi.service usr/local/bin/exo-hmi etc/systemd/system/exo.target.wants/exo-hmi.service usr/local/lib/systemd/system/exo.target etc/systemd/system/exod.service.d usr/local/bin/exod usr/local/bin/exo-rig-sim usr/lib/sysusers.d/exo.conf usr/lib/tmpfiles.d/exo.conf etc/systemd/network/80-can0.network; do if [ -e \"\$p\" ] || [ -L \"\$p\" ]; then echo \"still there: \$p\"; exit 1; fi; done"
 check "  ... keeps /etc/exo/exod.toml" test -f "$SIM_ROOT/etc/exo/exod.toml"
 check "second --uninstall is a no-op" bash -c "'$INSTALL' --uninstall --root '$SIM_ROOT' | grep -q 'done: 0 changed'"
 
