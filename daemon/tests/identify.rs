@@ -60,6 +60,11 @@ fn identify_run(
     sample_where(&state, GENEROUS, excited).expect("the experiment runs");
     let done = sample_where(&state, GENEROUS, |x| !excited(x)).expect("the experiment ends by itself");
     assert_eq!(done.mode().unwrap(), exo_ipc_types::DaemonMode::Enabled, "no limit tripped: {:#x}", done.fault_bits);
+    // The experiment runs on the control thread as any motion does: nothing allocated there
+    // (exod counts only as root, where it runs real-time).
+    if common::is_root() {
+        assert_eq!(done.timing.allocations_in_loop, 0, "the control thread allocated during the experiment");
+    }
     // The logger has what exod published up to now once exod has moved on a little.
     sample_where(&state, GENEROUS, |x| x.cycle > done.cycle + 300).unwrap();
     std::thread::sleep(Duration::from_millis(300)); // the recorder drains every 1 ms; 300 ms of slack

@@ -38,6 +38,8 @@ fn command(u: &mut Unstructured<'_>) -> arbitrary::Result<Command> {
         gain_count: u8::arbitrary(u)?,
         reserved: <[u8; 7]>::arbitrary(u)?,
         gains,
+        excitation_amplitude_nm: f64::arbitrary(u)?,
+        excitation_duration_s: f64::arbitrary(u)?,
         exercise: ExerciseSpec {
             repetitions: u32::arbitrary(u)?,
             profile: u8::arbitrary(u)? % 4,
