@@ -497,3 +497,63 @@ fn the_loop_enforces_the_patient_range_and_speed() {
     let (bits, _, state) = in_loop(4, 40.0, 1.6, Some((60.0, 40.0)));
     assert_eq!((bits, state), (1 << fault::VELOCITY, ExerciseState::Aborted), "speed");
 }
+
+/// An exercise moves the joint's reference and the identification experiment adds its torque
+/// to a hold of the joint: while one of them runs the other is refused, with the reason.
+#[test]
+fn an_exercise_and_the_identification_experiment_refuse_each_other() {
+    let cfg = Config::default_config();
+    let mut desk = CommandDesk::new(&cfg);
+    let rig = SimRig::new(
+        vec![Plant::new(cfg.plant, LoadParams::default(), 0.0)],
+        cfg.control_loop.period_s,
+        cfg.plant.actuation_delay_periods as usize,
+    );
+    let mut lp = ControlLoop::new(rig, &cfg);
+    let (mut ev, mut s) = (Events::default(), StateSample::new());
+    let req = |command| RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD };
+    let identification = || {
+        let p = exo_daemon::desk::identification_params(&cfg.joints[0], 0.5, 2.0).expect("valid parameters");
+        RtCommand::StartIdentification {
+            joint: 0,
+            excitation: exo_control::excitation::Excitation::new(p, cfg.control_loop.control_dt()),
+        }
+    };
+    let mut exercise = |id: u64| {
+        let now = id * 1_000_000_000;
+        let cmd = Command::new(CommandKind::StartExercise)
+            .with_joint(0)
+            .with_exercise(spec(10.0, 40.0, 1, 3.0, 0.0))
+            .with_request_id(id)
+            .with_issued_ns(now);
+        let Decision::Forward(command @ RtCommand::StartExercise(_), _) = desk.decide(&cmd, now) else {
+            panic!("the desk refused a valid exercise");
+        };
+        command
+    };
+    for _ in 0..5 {
+        lp.cycle(0, &mut ev, &mut s);
+    }
+    assert_eq!(lp.apply(&req(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
+    for _ in 0..200 {
+        lp.cycle(0, &mut ev, &mut s);
+    }
+
+    assert_eq!(lp.apply(&req(exercise(1)), &mut ev).reason, ReasonCode::Ok);
+    lp.cycle(0, &mut ev, &mut s);
+    let r = lp.apply(&req(identification()), &mut ev);
+    assert_eq!(r.reason, ReasonCode::ExerciseActive, "identification during an exercise: {}", r.text);
+    assert_eq!(lp.apply(&req(RtCommand::StopExercise), &mut ev).reason, ReasonCode::Ok);
+    for _ in 0..1000 {
+        lp.cycle(0, &mut ev, &mut s);
+    }
+
+    let r = lp.apply(&req(identification()), &mut ev);
+    assert_eq!(r.reason, ReasonCode::Ok, "identification once the exercise has stopped: {}", r.text);
+    lp.cycle(0, &mut ev, &mut s);
+    assert!(s.joints[0].is_excited(), "the experiment runs");
+    let r = lp.apply(&req(exercise(2)), &mut ev);
+    assert_eq!(r.reason, ReasonCode::WrongMode, "an exercise during the experiment: {}", r.text);
+    lp.cycle(0, &mut ev, &mut s);
+    assert!(s.joints[0].is_excited(), "the experiment goes on");
+}
