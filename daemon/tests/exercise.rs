@@ -435,6 +435,27 @@ fn a_breach_of_the_patient_envelope_during_a_session_faults() {
     rig.finish();
 }
 
+/// The control loop in process on the simulated knee of `cfg`, enabled and settled for 200
+/// cycles.
+fn enabled_loop(cfg: &Config) -> (ControlLoop<SimRig>, Events, StateSample) {
+    let rig = SimRig::new(
+        vec![Plant::new(cfg.plant, LoadParams::default(), 0.0)],
+        cfg.control_loop.period_s,
+        cfg.plant.actuation_delay_periods as usize,
+    );
+    let mut lp = ControlLoop::new(rig, cfg);
+    let (mut ev, mut s) = (Events::default(), StateSample::new());
+    for _ in 0..5 {
+        lp.cycle(0, &mut ev, &mut s);
+    }
+    let enable = RtRequest { id: 0, command: RtCommand::Enable, origin: origin_bytes("test"), sender: Sender::EXOD };
+    assert_eq!(lp.apply(&enable, &mut ev).reason, ReasonCode::Ok);
+    for _ in 0..200 {
+        lp.cycle(0, &mut ev, &mut s);
+    }
+    (lp, ev, s)
+}
+
 /// The control loop in process on the simulated knee, an exercise the desk accepted, then its
 /// envelope tightened under it (the desk refuses what would cross it, so the loop is handed one
 /// that does), and the same exercise without the tightening as the control: past the patient's
@@ -445,21 +466,8 @@ fn a_breach_of_the_patient_envelope_during_a_session_faults() {
 fn in_loop(id: u64, to: f64, period: f64, tighten: Option<(f64, f64)>) -> (u64, f64, ExerciseState) {
     let cfg = Config::default_config();
     let mut desk = CommandDesk::new(&cfg);
-    let rig = SimRig::new(
-        vec![Plant::new(cfg.plant, LoadParams::default(), 0.0)],
-        cfg.control_loop.period_s,
-        cfg.plant.actuation_delay_periods as usize,
-    );
-    let mut lp = ControlLoop::new(rig, &cfg);
-    let (mut ev, mut s) = (Events::default(), StateSample::new());
+    let (mut lp, mut ev, mut s) = enabled_loop(&cfg);
     let req = |command| RtRequest { id, command, origin: origin_bytes("test"), sender: Sender::EXOD };
-    for _ in 0..5 {
-        lp.cycle(0, &mut ev, &mut s);
-    }
-    assert_eq!(lp.apply(&req(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
-    for _ in 0..200 {
-        lp.cycle(0, &mut ev, &mut s);
-    }
     const NOW: u64 = 1_000_000_000;
     let cmd = Command::new(CommandKind::StartExercise)
         .with_joint(0)
@@ -504,13 +512,7 @@ fn the_loop_enforces_the_patient_range_and_speed() {
 fn an_exercise_and_the_identification_experiment_refuse_each_other() {
     let cfg = Config::default_config();
     let mut desk = CommandDesk::new(&cfg);
-    let rig = SimRig::new(
-        vec![Plant::new(cfg.plant, LoadParams::default(), 0.0)],
-        cfg.control_loop.period_s,
-        cfg.plant.actuation_delay_periods as usize,
-    );
-    let mut lp = ControlLoop::new(rig, &cfg);
-    let (mut ev, mut s) = (Events::default(), StateSample::new());
+    let (mut lp, mut ev, mut s) = enabled_loop(&cfg);
     let req = |command| RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD };
     let identification = || {
         let p = exo_daemon::desk::identification_params(&cfg.joints[0], 0.5, 2.0).expect("valid parameters");
@@ -531,13 +533,6 @@ fn an_exercise_and_the_identification_experiment_refuse_each_other() {
         };
         command
     };
-    for _ in 0..5 {
-        lp.cycle(0, &mut ev, &mut s);
-    }
-    assert_eq!(lp.apply(&req(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
-    for _ in 0..200 {
-        lp.cycle(0, &mut ev, &mut s);
-    }
 
     assert_eq!(lp.apply(&req(exercise(1)), &mut ev).reason, ReasonCode::Ok);
     lp.cycle(0, &mut ev, &mut s);
