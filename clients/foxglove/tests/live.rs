@@ -6,12 +6,10 @@
 //! --workspace` builds it; alone, build it first (`cargo build --profile ci -p exo-daemon --bin
 //! exod`). A missing exod fails the test, it never skips it.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::Write;
 use std::net::{SocketAddr, TcpStream};
 use std::path::PathBuf;
-use std::process::{Child, Command as Process, Stdio};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
+use std::process::Command as Process;
 use std::time::{Duration, Instant};
 
 use exo_client_common::command::CommandSender;
@@ -24,109 +22,9 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::stream::MaybeTlsStream;
 use tungstenite::{Message, WebSocket};
 
-/// Only turns a hang into a failure; never a bound on how fast anything is.
-const GENEROUS: Duration = Duration::from_secs(60);
+use exo_test_support::{exod_bin, Running, GENEROUS};
 
 type Ws = WebSocket<MaybeTlsStream<TcpStream>>;
-
-/// A child's output lines, read to EOF by a thread joined at the end.
-struct Lines {
-    lines: Arc<(Mutex<Vec<String>>, Condvar)>,
-    reader: Option<JoinHandle<()>>,
-}
-
-impl Lines {
-    fn read(from: impl Read + Send + 'static) -> Lines {
-        let lines = Arc::new((Mutex::new(Vec::new()), Condvar::new()));
-        let sink = lines.clone();
-        let reader = std::thread::spawn(move || {
-            for line in BufReader::new(from).lines().map_while(Result::ok) {
-                sink.0.lock().unwrap().push(line);
-                sink.1.notify_all();
-            }
-        });
-        Lines { lines, reader: Some(reader) }
-    }
-
-    /// The first line for which `f` holds, waiting for it.
-    fn wait_for(&self, f: impl Fn(&str) -> bool) -> Option<String> {
-        let deadline = Instant::now() + GENEROUS;
-        let mut lines = self.lines.0.lock().unwrap();
-        loop {
-            if let Some(l) = lines.iter().find(|l| f(l)) {
-                return Some(l.clone());
-            }
-            let left = deadline.checked_duration_since(Instant::now())?;
-            lines = self.lines.1.wait_timeout(lines, left).unwrap().0;
-        }
-    }
-
-    fn find(&self, f: impl Fn(&str) -> bool) -> Option<String> {
-        self.lines.0.lock().unwrap().iter().find(|l| f(l)).cloned()
-    }
-
-    fn text(&self) -> String {
-        self.lines.0.lock().unwrap().join("\n")
-    }
-
-    /// All lines, once the child closed its end.
-    fn finish(mut self) -> String {
-        if let Some(r) = self.reader.take() {
-            r.join().unwrap();
-        }
-        self.text()
-    }
-}
-
-/// A child process, killed if the test ends before it does.
-struct Running {
-    child: Child,
-    stderr: Lines,
-    stdout: Option<Lines>,
-}
-
-impl Running {
-    fn spawn(mut p: Process) -> Running {
-        let mut child = p.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("the child starts");
-        let stderr = Lines::read(child.stderr.take().unwrap());
-        let stdout = Some(Lines::read(child.stdout.take().unwrap()));
-        Running { child, stderr, stdout }
-    }
-
-    fn is_running(&mut self) -> bool {
-        self.child.try_wait().unwrap().is_none()
-    }
-
-    /// SIGTERM, then its exit status and stderr.
-    fn stop(mut self) -> (Option<i32>, String) {
-        let _ = nix::sys::signal::kill(
-            nix::unistd::Pid::from_raw(self.child.id() as i32),
-            nix::sys::signal::Signal::SIGTERM,
-        );
-        let status = self.child.wait().unwrap();
-        let stderr = std::mem::replace(&mut self.stderr, Lines { lines: Default::default(), reader: None });
-        (status.code(), stderr.finish())
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// exod, built beside this test binary.
-fn exod_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe.parent().and_then(|deps| deps.parent()).unwrap().join("exod");
-    assert!(
-        bin.is_file(),
-        "{} is not built: `cargo test --workspace` builds it, or `cargo build --profile ci -p exo-daemon --bin exod`",
-        bin.display()
-    );
-    bin
-}
 
 /// The shipped config in `domain`, with this user's group as the supervisor (so the test's
 /// `stop` is the supervisor's protective stop: a fault) and the engineer (its set-gains), and
@@ -198,7 +96,7 @@ fn start(label: &str, foxglove_args: &[&str]) -> Rig {
 
 /// The address in exo-foxglove's `listening on ws://ADDR` line.
 fn listening_addr(foxglove: &Running) -> SocketAddr {
-    let stdout = foxglove.stdout.as_ref().unwrap();
+    let stdout = &foxglove.stdout;
     let line = stdout
         .wait_for(|l| l.contains("listening on ws://"))
         .unwrap_or_else(|| panic!("no listening line; stderr:\n{}", foxglove.stderr.text()));
@@ -337,7 +235,7 @@ fn full_rate_state_is_contiguous_for_a_second_and_a_fault_reaches_events_and_the
 #[test]
 fn state_is_decimated_to_max_rate_hz_for_each_client() {
     let rig = start("fg-decimated", &[]); // the default, 100 Hz
-    let line = rig.foxglove.stdout.as_ref().unwrap().find(|l| l.contains("listening on")).unwrap();
+    let line = rig.foxglove.stdout.find(|l| l.contains("listening on")).unwrap();
     assert!(line.ends_with("/state at most 100 Hz per client)"), "{line}");
     let mut clients: Vec<Ws> = (0..2).map(|_| connect(rig.addr)).collect();
     for ws in &mut clients {

@@ -4,94 +4,14 @@
 //! exod fails, never skips.
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command as Process, Stdio};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::process::{Command as Process, Stdio};
 
 use exo_ipc_types::domain::Domain;
 
-/// Only turns a hang into a failure; never a bound on how fast anything is.
-pub const GENEROUS: Duration = Duration::from_secs(60);
-
-/// A child's output lines, read to EOF by a thread joined at the end.
-pub struct Lines {
-    lines: Arc<(Mutex<Vec<String>>, Condvar)>,
-    reader: Option<JoinHandle<()>>,
-}
-
-impl Lines {
-    fn read(from: impl Read + Send + 'static) -> Lines {
-        let lines = Arc::new((Mutex::new(Vec::new()), Condvar::new()));
-        let sink = lines.clone();
-        let reader = std::thread::spawn(move || {
-            for line in BufReader::new(from).lines().map_while(Result::ok) {
-                sink.0.lock().unwrap().push(line);
-                sink.1.notify_all();
-            }
-        });
-        Lines { lines, reader: Some(reader) }
-    }
-
-    /// The first line for which `f` holds, waiting for it.
-    pub fn wait_for(&self, f: impl Fn(&str) -> bool) -> Option<String> {
-        let deadline = Instant::now() + GENEROUS;
-        let mut lines = self.lines.0.lock().unwrap();
-        loop {
-            if let Some(l) = lines.iter().find(|l| f(l)) {
-                return Some(l.clone());
-            }
-            let left = deadline.checked_duration_since(Instant::now())?;
-            lines = self.lines.1.wait_timeout(lines, left).unwrap().0;
-        }
-    }
-
-    /// Everything so far.
-    pub fn text(&self) -> String {
-        self.lines.0.lock().unwrap().join("\n")
-    }
-}
-
-/// A child process, killed if the test ends before it does.
-pub struct Running {
-    child: Child,
-    pub stderr: Lines,
-    pub stdout: Lines,
-}
-
-impl Running {
-    pub fn spawn(mut p: Process) -> Running {
-        let mut child = p.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("the child starts");
-        let stderr = Lines::read(child.stderr.take().unwrap());
-        let stdout = Lines::read(child.stdout.take().unwrap());
-        Running { child, stderr, stdout }
-    }
-
-    pub fn is_running(&mut self) -> bool {
-        self.child.try_wait().unwrap().is_none()
-    }
-
-    /// SIGTERM, then its exit status and all of its stderr.
-    pub fn stop(mut self) -> (Option<i32>, String) {
-        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-        let status = self.child.wait().unwrap();
-        if let Some(r) = self.stderr.reader.take() {
-            r.join().unwrap();
-        }
-        (status.code(), self.stderr.text())
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+pub use exo_test_support::{exod_bin, Running, GENEROUS};
 
 struct TempDir(PathBuf);
 
@@ -115,13 +35,6 @@ pub struct Rig {
 
 /// The therapist's password in every rig's users file.
 pub const PASSWORD: &str = "knee-rehab-2026";
-
-fn exod_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe.parent().and_then(|deps| deps.parent()).unwrap().join("exod");
-    assert!(bin.is_file(), "{} is not built: `cargo build --profile ci -p exo-daemon --bin exod`", bin.display());
-    bin
-}
 
 /// `exo-hmi add-user` with the password on stdin; its output and exit code.
 pub fn add_user(users: &Path, role: &str, name: &str, password: &str) -> (Option<i32>, String) {
