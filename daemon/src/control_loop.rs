@@ -158,6 +158,8 @@ pub struct RtReply {
     pub reason: ReasonCode,
     /// A short reason for people.
     pub text: &'static str,
+    /// The cycle that applied it: the first [`StateSample::cycle`] whose sample shows it.
+    pub cycle: u64,
 }
 
 /// Time constant of the torque average a ramp starts from, s. A chattering law (SMC, at the
@@ -584,8 +586,10 @@ impl<R: Rig> ControlLoop<R> {
     }
 
     fn apply_request(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
-        let ok = |text| RtReply { id: req.id, reason: ReasonCode::Ok, text };
-        let no = |reason, text| RtReply { id: req.id, reason, text };
+        // Requests are applied at the cycle boundary, before the next cycle counts itself.
+        let cycle = self.cycle + 1;
+        let ok = |text| RtReply { id: req.id, reason: ReasonCode::Ok, text, cycle };
+        let no = |reason, text| RtReply { id: req.id, reason, text, cycle };
         let faulted = self.mode == DaemonMode::Fault;
         match req.command {
             RtCommand::Enable => {

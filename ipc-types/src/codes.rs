@@ -218,6 +218,12 @@ wire_enum! {
         /// repetitions done at the change, `reason` what happened (`started`, `paused`,
         /// `resumed`, `stopped`, `completed`, `aborted`).
         ExerciseChanged = 11 => "exercise_changed",
+        /// exod's control thread took a `stop` (or a supervisor's protective stop): `code` is the
+        /// raw [`CommandKind`], `old_value` the cycle in progress when the command was queued
+        /// for the control thread (the loop's cycles done then, + 1), `new_value` the cycle that
+        /// applied it (the first [`crate::StateSample::cycle`] whose sample shows it). A stop is
+        /// taken within one cycle of its arrival: `new_value − old_value` ≤ 1.
+        StopTaken = 14 => "stop_taken",
     }
 }
 

@@ -16,6 +16,10 @@ use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
 use base64ct::{Base64, Encoding};
+use exo_client_common::connect::{drain, Bus};
+use exo_ipc_types::bus::qos;
+use exo_ipc_types::domain::Domain;
+use exo_ipc_types::{DaemonMode, Event, EventKind, StateSample};
 use serde_json::{json, Value};
 use support::{GENEROUS, PASSWORD};
 
@@ -182,6 +186,49 @@ impl Drop for Browser {
     }
 }
 
+/// exod's own record of a stop: every state sample's cycle and mode from before the stop until
+/// the cycle that applied it, and its `stop_taken` event.
+struct StopRecord {
+    modes: Vec<(u64, Result<DaemonMode, exo_ipc_types::UnknownValue>)>,
+    taken: Event,
+}
+
+/// Subscribes to exod's state and events (returns once the first sample came) and records
+/// until a `stop_taken` event and the sample of the cycle it names have been seen.
+fn record_stop(domain: &Domain) -> std::thread::JoinHandle<StopRecord> {
+    let domain = domain.clone();
+    let (ready_tx, ready) = std::sync::mpsc::channel();
+    let recorder = std::thread::spawn(move || {
+        let bus = Bus::new("hmi-browser-test", &domain).unwrap();
+        let states = bus.state_subscriber(qos::STATE_SUBSCRIBER_MAX_BUFFER).unwrap();
+        let events = bus.events_subscriber(qos::EVENTS_SUBSCRIBER_MAX_BUFFER).unwrap();
+        let (mut modes, mut taken, mut ready_tx) = (Vec::new(), None::<Event>, Some(ready_tx));
+        let deadline = Instant::now() + GENEROUS;
+        loop {
+            drain(&states, "state", |s: &StateSample| modes.push((s.cycle, s.mode())));
+            drain(&events, "events", |e: &Event| {
+                if e.kind() == Ok(EventKind::StopTaken) {
+                    taken = Some(*e);
+                }
+            });
+            if !modes.is_empty() {
+                if let Some(tx) = ready_tx.take() {
+                    tx.send(()).unwrap();
+                }
+            }
+            if let Some(t) = taken {
+                if modes.last().is_some_and(|(c, _)| *c as f64 >= t.new_value) {
+                    return StopRecord { modes, taken: t };
+                }
+            }
+            assert!(Instant::now() < deadline, "no stop_taken event and its cycle's sample");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    });
+    ready.recv_timeout(GENEROUS).expect("exod's state stream");
+    recorder
+}
+
 fn number(s: &str) -> Option<f64> {
     s.trim().parse().ok()
 }
@@ -295,12 +342,23 @@ fn a_therapist_runs_a_session_in_chromium() {
     assert_eq!(b.text("exercise-progress"), "3/3", "no exercise started from the WebSocket");
     b.screenshot("malformed-websocket");
 
-    // 6. STOP (on every view, no login needed) puts exod in stopping; the page says exod
-    // confirmed it.
+    // 6. STOP (on every view, no login needed) puts exod in stopping within one cycle of the
+    // command's arrival, by exod's own record: its stop_taken event names the cycle in
+    // progress when the stop was queued and the cycle that applied it; that cycle's sample
+    // is the first to show stopping. The page says exod confirmed it.
+    let recorder = record_stop(&rig.domain);
     b.click("stop-button");
     b.wait_text("stop-status", |t| t.contains("exod confirmed the stop") || t.contains("exod is stopping"));
     b.wait_text("mode", |t| t == "stopping" || t == "disabled");
     b.screenshot("stopped");
+    let StopRecord { modes, taken } = recorder.join().unwrap();
+    let (arrived, applied) = (taken.old_value as u64, taken.new_value as u64);
+    eprintln!("stop: queued in cycle {arrived}, applied in cycle {applied}");
+    assert!(applied <= arrived + 1, "the stop queued in cycle {arrived} was applied in cycle {applied}");
+    assert_eq!(taken.origin_lossy(), "exo-hmi");
+    let mode = |cycle| modes.iter().find(|(c, _)| *c == cycle).map(|(_, m)| *m);
+    assert_eq!(mode(applied), Some(Ok(DaemonMode::Stopping)), "the sample of cycle {applied}");
+    assert_eq!(mode(applied - 1), Some(Ok(DaemonMode::Enabled)), "the sample of cycle {}", applied - 1);
     let audit = std::fs::read_to_string(&rig.audit).unwrap();
     for action in ["enable", "start_exercise", "stop"] {
         let tag = format!("\"action\":\"{action}\"");

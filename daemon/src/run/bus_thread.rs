@@ -211,10 +211,14 @@ pub(super) fn bus_thread(
             stamp(&mut e);
             emit(&e, &events_pub, &mut port);
         }
-        busy |= port.poll(&mut desk, &watch, &mut requests) > 0;
+        busy |= port.poll(&mut desk, &watch, &mut requests, &shared.rt_cycles) > 0;
         while let Ok(r) = replies.pop() {
             busy = true;
-            port.on_reply(&r, &mut desk);
+            if let Some(mut e) = port.on_reply(&r, &mut desk) {
+                numbers.own(&mut e);
+                stamp(&mut e);
+                emit(&e, &events_pub, &mut port);
+            }
         }
         if shared.rt_done.load(Ordering::Acquire) && !busy {
             port.shut_down();

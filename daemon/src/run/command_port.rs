@@ -26,10 +26,11 @@ use crate::rt::os;
 use crate::supervision::SupervisorWatch;
 use exo_control::ControllerKind;
 use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
-use exo_ipc_types::{CommandKind, CommandReply, Event, LoggerStatus, ReasonCode, Role, StateSample};
+use exo_ipc_types::{CommandKind, CommandReply, Event, EventKind, LoggerStatus, ReasonCode, Role, StateSample};
 use rtrb::Producer;
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 /// A command forwarded to the control thread, waiting for its reply.
@@ -40,6 +41,8 @@ struct Pending {
     who: Who,
     /// A gain change: its joint, law and gains, for the audit trail once accepted.
     audit: Option<(u8, ControllerKind, GainChanges)>,
+    /// A stop: the cycle in progress when it was queued for the control thread, its sender.
+    stop: Option<(u64, Sender, [u8; exo_ipc_types::ORIGIN_LEN])>,
 }
 
 /// A command and its sender, as the log names them.
@@ -137,6 +140,7 @@ impl CommandPort {
         desk: &mut CommandDesk,
         supervisor: &SupervisorWatch,
         requests: &mut Producer<RtRequest>,
+        cycles_done: &AtomicU64,
     ) -> usize {
         let CommandPort { server, store, roles, pending, next_id, logger } = self;
         let fresh = Duration::from_millis(LOGGER_STATUS_FRESH_MS);
@@ -216,13 +220,17 @@ impl CommandPort {
                         }
                         _ => None,
                     };
+                    let is_stop = matches!(command, RtCommand::Stop | RtCommand::ProtectiveStop);
                     if requests.push(RtRequest { id, command, origin: cmd.origin, sender }).is_err() {
                         reject(server, &who, ReasonCode::Busy, "command queue full");
                     } else {
+                        // Read after the push: the cycle in progress (or next) when it was queued.
+                        let arrived = cycles_done.load(Ordering::Acquire) + 1;
+                        let stop = is_stop.then_some((arrived, sender, cmd.origin));
                         // Its reply comes later: the connection's next command, which may be
                         // answered at once, must not overtake it.
                         server.hold(conn);
-                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who, audit });
+                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who, audit, stop });
                     }
                 }
             }
@@ -230,8 +238,17 @@ impl CommandPort {
     }
 
     /// The control thread answered request `r`: commit the desk's change if accepted, reply.
-    pub(super) fn on_reply(&mut self, r: &RtReply, desk: &mut CommandDesk) {
-        let Some(p) = self.pending.remove(&r.id) else { return };
+    /// A stop's reply gives exod's record of it: the [`EventKind::StopTaken`] event to publish.
+    pub(super) fn on_reply(&mut self, r: &RtReply, desk: &mut CommandDesk) -> Option<Event> {
+        let p = self.pending.remove(&r.id)?;
+        let taken = p.stop.map(|(arrived, sender, origin)| {
+            let mut e = Event::new(EventKind::StopTaken);
+            e.code = u32::from(CommandKind::Stop.to_raw());
+            e.monotonic_ns = os::now_ns();
+            (e.old_value, e.new_value) = (arrived as f64, r.cycle as f64);
+            (e.role, e.sender_uid, e.origin) = (sender.role.to_raw(), sender.uid, origin);
+            e
+        });
         let reply = if r.reason == ReasonCode::Ok {
             if let Some(commit) = p.commit {
                 desk.commit(commit);
@@ -249,6 +266,7 @@ impl CommandPort {
         };
         self.server.reply(p.conn, &reply);
         self.server.release(p.conn);
+        taken
     }
 
     /// Streams `s` to the watchers that are due one.

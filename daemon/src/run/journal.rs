@@ -64,6 +64,10 @@ pub(super) fn log_event(e: &Event) {
             let (from, to, repetitions_done) = (state(e.old_value), state(e.new_value), e.code);
             info!(joint, from, to, repetitions_done, %reason, uid, role, origin, "exercise changed");
         }
+        EventKind::StopTaken => {
+            let (arrived_in_cycle, taken_in_cycle) = (e.old_value as u64, e.new_value as u64);
+            info!(arrived_in_cycle, taken_in_cycle, uid, role, origin, "stop taken");
+        }
         EventKind::CommandRejected => warn!(code = e.code, %reason, uid, role, origin, "command rejected"),
         EventKind::DaemonStarted => info!(protocol = e.code, session = %format_args!("{:016x}", e.session), "started"),
         EventKind::LoggerDegraded => {
