@@ -9,13 +9,13 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Largest request head.
 pub const MAX_HEAD: usize = 16 * 1024;
 /// Largest request body.
 pub const MAX_BODY: usize = 64 * 1024;
-/// How long a browser may take to send its request.
+/// How long a browser may take to send its request (all of it).
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// One request.
@@ -74,13 +74,22 @@ pub enum ReadError {
     Bad(u16, String),
 }
 
-/// Reads one request from `stream`.
-pub fn read_request(stream: &mut TcpStream, peer: SocketAddr) -> Result<Request, ReadError> {
-    stream.set_read_timeout(Some(REQUEST_TIMEOUT))?;
+/// Reads one request from `stream`, all of it within `within` (a client that trickles its
+/// bytes does not hold the connection longer).
+pub fn read_request(stream: &mut TcpStream, peer: SocketAddr, within: Duration) -> Result<Request, ReadError> {
+    let deadline = Instant::now() + within;
+    let read = |stream: &mut TcpStream, chunk: &mut [u8]| -> std::io::Result<usize> {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(std::io::ErrorKind::TimedOut.into());
+        }
+        stream.set_read_timeout(Some(left))?;
+        stream.read(chunk)
+    };
     let mut buf = Vec::with_capacity(2048);
     let mut chunk = [0u8; 4096];
     loop {
-        let n = stream.read(&mut chunk)?;
+        let n = read(stream, &mut chunk)?;
         if n == 0 {
             return Err(ReadError::Bad(400, "the connection closed inside the request".into()));
         }
@@ -111,7 +120,7 @@ pub fn read_request(stream: &mut TcpStream, peer: SocketAddr) -> Result<Request,
                 }
                 let mut body = buf.split_off(head_len);
                 while body.len() < len {
-                    let n = stream.read(&mut chunk)?;
+                    let n = read(stream, &mut chunk)?;
                     if n == 0 {
                         return Err(ReadError::Bad(400, "the connection closed inside the body".into()));
                     }
@@ -221,4 +230,40 @@ pub fn accept_websocket(req: &Request, stream: &mut TcpStream) -> Result<(), Str
         "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n"
     );
     stream.write_all(head.as_bytes()).map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::net::TcpListener;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    #[test]
+    fn a_request_trickled_byte_by_byte_is_cut_off_at_its_deadline() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let still_sending = Arc::new(AtomicBool::new(true));
+        let flag = still_sending.clone();
+        // One byte of a request head every 100 ms, for 60 s unless cut off: never a whole head.
+        let client = std::thread::spawn(move || {
+            let mut s = TcpStream::connect(addr).unwrap();
+            for _ in 0..600 {
+                if s.write_all(b"G").is_err() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            flag.store(false, Ordering::SeqCst);
+        });
+        let (mut stream, peer) = listener.accept().unwrap();
+        let r = read_request(&mut stream, peer, Duration::from_millis(500));
+        assert!(still_sending.load(Ordering::SeqCst), "the read waited for the client to give up");
+        assert!(
+            matches!(&r, Err(ReadError::Io(e)) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock)),
+            "{r:?}"
+        );
+        drop(stream);
+        client.join().unwrap();
+    }
 }

@@ -34,15 +34,19 @@ use tungstenite::{Message, WebSocket};
 use crate::audit::Audit;
 use crate::auth::{LoginLimiter, Role, Session, Sessions, Users};
 use crate::exercise::ExerciseRequest;
-use crate::http::{accept_websocket, read_request, ReadError, Request, Response};
+use crate::http::{accept_websocket, read_request, ReadError, Request, Response, REQUEST_TIMEOUT};
 use crate::live::{Browser, Live};
 use crate::profiles::{Profile, ProfileError, Store};
 use crate::rig::Rig;
 
 /// The session cookie's name.
 pub const COOKIE: &str = "exo_hmi_session";
-/// At most this many connections are served at once; more are refused.
+/// At most this many connections are served at once; more go to the stop lane.
 pub const MAX_CONNECTIONS: usize = 64;
+/// Connections beyond [`MAX_CONNECTIONS`] waiting for the stop lane; more are refused.
+pub const STOP_LANE_BACKLOG: usize = 8;
+/// How long a connection on the stop lane may take to send its request.
+pub const STOP_LANE_REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 /// The WebSocket's kernel send buffer, bytes (~1 s of the page's state).
 pub const SEND_BUFFER: usize = 32 * 1024;
 /// Longest WebSocket message a browser may send.
@@ -144,9 +148,21 @@ pub fn bind(listen: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)> {
     Ok((l, a))
 }
 
-/// Serves connections on `listener` until `stop`, one thread each.
+/// Serves connections on `listener` until `stop`, one thread each. Beyond
+/// [`MAX_CONNECTIONS`] (browsers' WebSockets hold theirs) the STOP must still work: those
+/// connections are taken one at a time by the stop lane, which serves `POST /api/stop` only.
 pub fn serve(hmi: &Arc<Hmi>, listener: TcpListener, stop: &Arc<AtomicBool>) {
     let live = Arc::new(AtomicUsize::new(0));
+    let (overflow, lane) = std::sync::mpsc::sync_channel::<(TcpStream, SocketAddr)>(STOP_LANE_BACKLOG);
+    let lane_hmi = hmi.clone();
+    let spawned = std::thread::Builder::new().name("hmi-stop-lane".into()).spawn(move || {
+        for (stream, peer) in lane {
+            stop_lane(&lane_hmi, stream, peer);
+        }
+    });
+    if let Err(e) = spawned {
+        tracing::error!(error = %e, "cannot start the stop lane: beyond {MAX_CONNECTIONS} connections a STOP is refused");
+    }
     while !stop.load(Ordering::SeqCst) {
         let (stream, peer) = match listener.accept() {
             Ok(c) => c,
@@ -159,7 +175,10 @@ pub fn serve(hmi: &Arc<Hmi>, listener: TcpListener, stop: &Arc<AtomicBool>) {
             }
         };
         if live.load(Ordering::SeqCst) >= MAX_CONNECTIONS {
-            tracing::warn!(%peer, max = MAX_CONNECTIONS, "refused: too many connections");
+            let _ = stream.set_nonblocking(false);
+            if overflow.try_send((stream, peer)).is_err() {
+                tracing::warn!(%peer, max = MAX_CONNECTIONS, "refused: too many connections, the stop lane is full");
+            }
             continue;
         }
         let _ = stream.set_nonblocking(false);
@@ -176,8 +195,23 @@ pub fn serve(hmi: &Arc<Hmi>, listener: TcpListener, stop: &Arc<AtomicBool>) {
     }
 }
 
+/// A connection beyond [`MAX_CONNECTIONS`]: a STOP is served (with every check of
+/// [`route`]), anything else is told to come back.
+fn stop_lane(hmi: &Hmi, mut stream: TcpStream, peer: SocketAddr) {
+    let resp = match read_request(&mut stream, peer, STOP_LANE_REQUEST_TIMEOUT) {
+        Ok(req) if req.method == "POST" && req.path == "/api/stop" => route(hmi, &req),
+        Ok(_) => {
+            tracing::warn!(%peer, max = MAX_CONNECTIONS, "refused: too many connections (only a STOP is served)");
+            Response::error(503, &format!("{MAX_CONNECTIONS} connections are open: only POST /api/stop is served"))
+        }
+        Err(ReadError::Bad(status, why)) => Response::error(status, &why),
+        Err(ReadError::Io(e)) => return tracing::debug!(%peer, error = %e, "reading a request on the stop lane"),
+    };
+    let _ = resp.write(&mut stream);
+}
+
 fn connection(hmi: &Hmi, mut stream: TcpStream, peer: SocketAddr, stop: &AtomicBool) {
-    let req = match read_request(&mut stream, peer) {
+    let req = match read_request(&mut stream, peer, REQUEST_TIMEOUT) {
         Ok(r) => r,
         Err(ReadError::Bad(status, why)) => {
             let _ = Response::error(status, &why).write(&mut stream);

@@ -128,6 +128,50 @@ fn stop_needs_no_login_puts_exod_in_stopping_and_is_audited_but_not_from_another
 }
 
 #[test]
+fn with_every_connection_taken_by_browsers_a_stop_still_reaches_exod() {
+    use exo_hmi::server::MAX_CONNECTIONS;
+    let rig = start("hmi-stop-lane");
+    // MAX_CONNECTIONS browsers, each read to the end on a thread of its own (a browser that
+    // does not read is dropped, which would free its slot); the first one's modes come here.
+    let (modes_tx, modes) = std::sync::mpsc::channel();
+    for i in 0..MAX_CONNECTIONS {
+        let mut w = ws(rig.addr);
+        let tx = (i == 0).then(|| modes_tx.clone());
+        std::thread::spawn(move || {
+            while let Ok(m) = w.read() {
+                if let (Some(tx), Message::Text(t)) = (&tx, m) {
+                    let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                    if v["type"] == "state" {
+                        let _ = tx.send(v["mode"].as_str().unwrap_or("").to_owned());
+                    }
+                }
+            }
+        });
+    }
+    let mode_until = |want: &str| {
+        let deadline = Instant::now() + GENEROUS;
+        while modes.recv_timeout(GENEROUS).expect("the first browser's stream") != want {
+            assert!(Instant::now() < deadline, "mode never {want}");
+        }
+    };
+    mode_until("enabled");
+    // The limit is reached: another browser, or the page itself, is turned away...
+    let refused = ws_with_origin(rig.addr, &format!("http://{}", rig.addr)).map(|_| ()).unwrap_err();
+    assert!(refused.contains("503"), "{refused}");
+    let page = support::http(rig.addr, "GET", "/", &[], None);
+    assert_eq!(page.status, 503, "{page:?}");
+    assert!(page.body.contains("only POST /api/stop is served"), "{page:?}");
+    // ...with the checks of every POST still made, and the STOP served: exod is stopping.
+    let foreign = support::http(rig.addr, "POST", "/api/stop", &["Origin: http://evil.example".into()], Some("{}"));
+    assert_eq!(foreign.status, 403, "{foreign:?}");
+    let r = post(rig.addr, "/api/stop", "{}", None);
+    assert_eq!(r.status, 200, "{r:?}");
+    assert_eq!(r.json()["accepted"], true, "{r:?}");
+    mode_until("stopping");
+    assert!(audit(&rig).iter().any(|e| e["action"] == "stop" && e["outcome"] == "ok"));
+}
+
+#[test]
 fn logins_are_checked_rate_limited_and_give_a_strict_httponly_cookie() {
     let rig = start("hmi-login");
     let me = support::http(rig.addr, "GET", "/api/me", &[], None).json();
