@@ -224,6 +224,12 @@ wire_enum! {
         /// applied it (the first [`crate::StateSample::cycle`] whose sample shows it). A stop is
         /// taken within one cycle of its arrival: `new_value − old_value` ≤ 1.
         StopTaken = 14 => "stop_taken",
+        /// exod accepted the exercise on `joint` (after its `exercise_changed` to running): what
+        /// a session record needs beyond the state samples' [`crate::ExerciseProgress`] (which
+        /// holds the profile, the repetitions and the envelope). `code` the repetitions,
+        /// `old_value`/`new_value` the targets a and b (rad), `reason` the patient's id, the
+        /// period and the hold ([`crate::exercise_session_reason`]).
+        ExerciseSession = 15 => "exercise_session",
     }
 }
 

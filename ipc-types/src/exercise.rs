@@ -7,6 +7,8 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{ExercisePhase, ExerciseProfile, ExerciseState, UnknownValue};
+use crate::text::{read_text_lossy, write_text};
+use crate::PATIENT_ID_LEN;
 
 /// What a patient may be put through, sent with the exercise and enforced by exod's safety
 /// checks until the joint is disabled: on each limit the stricter of this and the rig's
@@ -55,6 +57,10 @@ pub struct ExerciseSpec {
     pub hold_s: f64,
     /// The patient's envelope.
     pub envelope: PatientEnvelope,
+    /// The patient's pseudonymous id (never a name), NUL-padded UTF-8: recorded with the
+    /// session (the [`crate::EventKind::ExerciseSession`] event); use
+    /// [`ExerciseSpec::patient_lossy`] / [`ExerciseSpec::set_patient`].
+    pub patient: [u8; PATIENT_ID_LEN],
 }
 
 impl ExerciseSpec {
@@ -68,12 +74,38 @@ impl ExerciseSpec {
         period_s: 0.0,
         hold_s: 0.0,
         envelope: PatientEnvelope::NONE,
+        patient: [0; PATIENT_ID_LEN],
     };
+
+    /// The patient's id.
+    pub fn patient_lossy(&self) -> std::borrow::Cow<'_, str> {
+        read_text_lossy(&self.patient)
+    }
+
+    /// Stores the patient's id (truncated to [`PATIENT_ID_LEN`] bytes); the bytes stored.
+    pub fn set_patient(&mut self, id: &str) -> usize {
+        write_text(&mut self.patient, id)
+    }
 
     /// The movement profile.
     pub const fn profile(&self) -> Result<ExerciseProfile, UnknownValue> {
         ExerciseProfile::from_raw(self.profile)
     }
+}
+
+/// The `reason` of an [`crate::EventKind::ExerciseSession`] event for `spec`: `<patient>
+/// T=<period s> hold=<hold s>` (to the millisecond; at most 55 bytes of the 64).
+pub fn exercise_session_reason(spec: &ExerciseSpec) -> String {
+    let ms = |s: f64| (s * 1e3).round() / 1e3;
+    format!("{} T={} hold={}", spec.patient_lossy(), ms(spec.period_s), ms(spec.hold_s))
+}
+
+/// The patient's id, the period and the hold (s) from an [`exercise_session_reason`] text.
+pub fn parse_exercise_session_reason(text: &str) -> Option<(&str, f64, f64)> {
+    let mut parts = text.rsplitn(3, ' ');
+    let hold = parts.next()?.strip_prefix("hold=")?.parse().ok()?;
+    let period = parts.next()?.strip_prefix("T=")?.parse().ok()?;
+    Some((parts.next().unwrap_or(""), period, hold))
 }
 
 /// Where the exercise is, in every [`crate::StateSample`]. All zero: no exercise since the joint
@@ -130,5 +162,22 @@ impl ExerciseProgress {
     /// Whether the envelope is enforced.
     pub const fn is_envelope_active(&self) -> bool {
         self.envelope_active != 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_reason_fits_an_event_and_reads_back() {
+        let mut spec = ExerciseSpec { period_s: 123.4567, hold_s: 0.5, ..ExerciseSpec::NONE };
+        assert_eq!(spec.set_patient(&"P".repeat(40)), PATIENT_ID_LEN, "the id is cut to its field");
+        let text = exercise_session_reason(&spec);
+        assert!(text.len() <= crate::EVENT_REASON_LEN, "{text}");
+        assert_eq!(parse_exercise_session_reason(&text), Some(("P".repeat(32).as_str(), 123.457, 0.5)));
+        spec.set_patient("P-0042");
+        assert_eq!(exercise_session_reason(&spec), "P-0042 T=123.457 hold=0.5");
+        assert_eq!(parse_exercise_session_reason("P-0042 T=x hold=0"), None);
     }
 }

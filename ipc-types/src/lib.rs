@@ -47,7 +47,9 @@ pub use codes::{
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
-pub use exercise::{ExerciseProgress, ExerciseSpec, PatientEnvelope};
+pub use exercise::{
+    exercise_session_reason, parse_exercise_session_reason, ExerciseProgress, ExerciseSpec, PatientEnvelope,
+};
 pub use fault::Reaction;
 pub use heartbeat::SupervisorHeartbeat;
 pub use logger::LoggerStatus;
@@ -69,6 +71,8 @@ pub const MAX_JOINTS: usize = 6;
 
 /// Length in bytes of the `origin` text of [`Event`] and [`Command`].
 pub const ORIGIN_LEN: usize = 32;
+/// Bytes of [`ExerciseSpec::patient`], the patient's pseudonymous id.
+pub const PATIENT_ID_LEN: usize = 32;
 
 /// Length in bytes of the `reason` text of [`Event`].
 pub const EVENT_REASON_LEN: usize = 64;
@@ -122,11 +126,11 @@ const _: () = {
     assert!(size_of::<JointState>() == 144);
     assert!(size_of::<StateSample>() == 1072);
     assert!(size_of::<PatientEnvelope>() == 32);
-    assert!(size_of::<ExerciseSpec>() == 72);
+    assert!(size_of::<ExerciseSpec>() == 104);
     assert!(size_of::<ExerciseProgress>() == 48);
     assert!(size_of::<Event>() == 152);
     assert!(size_of::<GainSetting>() == 16);
-    assert!(size_of::<Command>() == 280);
+    assert!(size_of::<Command>() == 312);
     assert!(size_of::<CommandReply>() == 112);
     assert!(size_of::<LawGain>() == 16);
     assert!(size_of::<JointGains>() == 336);

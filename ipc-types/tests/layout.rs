@@ -49,6 +49,7 @@ fn protocol_constants() {
     assert_eq!(*lengths.last().unwrap(), control::MAX_PACKET);
     assert_eq!(MAX_JOINTS, 6);
     assert_eq!(ORIGIN_LEN, 32);
+    assert_eq!(PATIENT_ID_LEN, 32);
     assert_eq!(EVENT_REASON_LEN, 64);
     assert_eq!(REPLY_REASON_LEN, 96);
     assert_eq!(LOGGER_REASON_LEN, 64);
@@ -173,7 +174,7 @@ fn exercise_layout() {
     );
     assert_layout!(
         ExerciseSpec,
-        size = 72,
+        size = 104,
         align = 8,
         [
             (repetitions, 0, 4),
@@ -184,6 +185,7 @@ fn exercise_layout() {
             (period_s, 24, 8),
             (hold_s, 32, 8),
             (envelope, 40, 32),
+            (patient, 72, PATIENT_ID_LEN),
         ]
     );
     assert_layout!(
@@ -238,7 +240,7 @@ fn command_layout() {
     assert_layout!(GainSetting, size = 16, align = 8, [(id, 0, 2), (reserved, 2, 6), (value, 8, 8),]);
     assert_layout!(
         Command,
-        size = 280,
+        size = 312,
         align = 8,
         [
             (protocol_version, 0, 4),
@@ -253,7 +255,7 @@ fn command_layout() {
             (gains, 64, 16 * MAX_GAINS_PER_COMMAND),
             (excitation_amplitude_nm, 192, 8),
             (excitation_duration_s, 200, 8),
-            (exercise, 208, 72),
+            (exercise, 208, 104),
         ]
     );
     assert_layout!(
@@ -426,6 +428,7 @@ fn code_values_are_pinned() {
             (10, "trajectory_changed"),
             (11, "exercise_changed"),
             (14, "stop_taken"),
+            (15, "exercise_session"),
         ]
     );
 
@@ -599,7 +602,7 @@ fn decoders_never_panic_and_round_trip() {
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=11).contains(&raw) || raw == 14);
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=11).contains(&raw) || (14..=15).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=16).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15 || (20..=23).contains(&raw));

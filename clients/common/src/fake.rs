@@ -506,6 +506,21 @@ impl Model {
                 x.repetitions_total = cmd.exercise.repetitions;
                 x.profile = cmd.exercise.profile;
                 x.envelope = cmd.exercise.envelope;
+                // exod's record of it: the state change, then the session (patient, protocol).
+                let running = f64::from(ExerciseState::Running.to_raw());
+                let started = self.event(EventKind::ExerciseChanged, cmd.joint, 0, (0.0, running), &origin, "started");
+                events.push(started);
+                let x = &cmd.exercise;
+                let reason = exo_ipc_types::exercise_session_reason(x);
+                let session = self.event(
+                    EventKind::ExerciseSession,
+                    cmd.joint,
+                    x.repetitions,
+                    (x.from_rad, x.to_rad),
+                    &origin,
+                    &reason,
+                );
+                events.push(session);
                 CommandReply::accept(id)
             }
             CommandKind::PauseExercise | CommandKind::ResumeExercise | CommandKind::StopExercise => {
@@ -521,6 +536,14 @@ impl Model {
                     return reject(ReasonCode::NoExercise, &format!("no exercise {}", from.name()));
                 }
                 self.sample.exercise.state = to.to_raw();
+                let (x, values) = (self.sample.exercise, (f64::from(from.to_raw()), f64::from(to.to_raw())));
+                let reason = match to {
+                    ExerciseState::Paused => "paused",
+                    ExerciseState::Running => "resumed",
+                    _ => "stopped",
+                };
+                let e = self.event(EventKind::ExerciseChanged, x.joint, x.repetitions_done, values, &origin, reason);
+                events.push(e);
                 CommandReply::accept(id)
             }
             // Gains are exod's (the desk's); a fake has none to tell.

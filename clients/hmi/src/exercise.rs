@@ -58,16 +58,19 @@ impl ExerciseRequest {
             "cosine" => ExerciseProfile::Cosine,
             other => return Err(format!("shape {other:?}: minimum_jerk or cosine")),
         };
-        Ok(ExerciseSpec {
+        let mut spec = ExerciseSpec {
             repetitions: self.repetitions,
             profile: profile.to_raw(),
-            reserved: [0; 3],
             from_rad: self.from_deg.to_radians(),
             to_rad: self.to_deg.to_radians(),
             period_s: self.period_s,
             hold_s: self.hold_s,
             envelope: envelope(p),
-        })
+            ..ExerciseSpec::NONE
+        };
+        // The profile's pseudonymous id goes with the session into exod's record (exo-logger).
+        spec.set_patient(&p.id);
+        Ok(spec)
     }
 }
 

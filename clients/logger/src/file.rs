@@ -310,6 +310,16 @@ impl LogFile {
         self.write(self.state_channel, s.sequence as u32, log_time, s.monotonic_ns)
     }
 
+    /// Writes a metadata record `name` (an exercise session's) between chunks, and hands it to
+    /// the kernel like a chunk.
+    pub fn write_metadata(&mut self, name: &str, fields: &BTreeMap<String, String>) -> Result<(), FileError> {
+        self.flush_chunk()?;
+        let m = Metadata { name: name.to_owned(), metadata: fields.clone() };
+        let r = self.writer.write_metadata(&m);
+        r.map_err(|e| self.mcap_err(e))?;
+        self.flush_chunk()
+    }
+
     /// Writes an event or a gap record.
     pub fn write_record(&mut self, r: &Record) -> Result<(), FileError> {
         self.buf.clear();

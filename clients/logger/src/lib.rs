@@ -18,5 +18,6 @@ pub mod intact;
 pub mod record;
 pub mod recover;
 pub mod retention;
+pub mod session;
 pub mod tracker;
 pub mod verify;

@@ -20,7 +20,7 @@
 //! `exo/logger-status` at once and every second, for exod, the supervisor, `exoctl status` and
 //! exo-monitor.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -31,11 +31,12 @@ use exo_client_common::json::{GapJson, GapKind};
 use exo_client_common::session::{Admission, SessionGate};
 use exo_ipc_types::bus::{qos, LoggerStatusPublisher, UpdateConnections};
 use exo_ipc_types::domain::{Domain, DomainError};
-use exo_ipc_types::{LoggerHealth, LoggerStatus, StateSample};
+use exo_ipc_types::{Event, LoggerHealth, LoggerStatus, StateSample};
 
 use crate::durability::{SyncPolicy, SyncStats, Syncer};
 use crate::file::{Abandoned, FileError, FileMeta, LogFile, Record, Unfinished, CHUNK_SIZE};
 use crate::retention::{self, Retention};
+use crate::session::Sessions;
 use crate::tracker::{SequenceTracker, Stats};
 
 /// Free space a degraded logger waits for before it tries a new file: room for a few full
@@ -187,6 +188,9 @@ struct Recorder<'a> {
     status: LoggerStatus,
     next_status: Instant,
     out: Outcome,
+    /// Exercise sessions, and the records of those that ended not yet written.
+    sessions: Sessions,
+    ended_sessions: Vec<(String, BTreeMap<String, String>)>,
 }
 
 const WHO: &str = "exo-logger";
@@ -272,6 +276,7 @@ impl Recorder<'_> {
             self.record(Record::Gap { gap, log_time: rx, publish_time: sample.monotonic_ns });
         }
         self.last_publish_ns = sample.monotonic_ns;
+        self.sessions.state(sample);
         match &mut self.file {
             Some(f) => match f.write_state(sample, rx) {
                 Ok(()) => self.out.written += 1,
@@ -381,6 +386,7 @@ impl Recorder<'_> {
         while let Some(r) = self.pending.pop_front() {
             self.record(r);
         }
+        self.write_sessions();
         self.publish_status();
     }
 
@@ -504,9 +510,31 @@ impl Recorder<'_> {
         }
     }
 
+    /// An event for the exercise sessions: the record of one that ended is written.
+    fn session_event(&mut self, e: &Event, log_time: u64) {
+        if let Some(ended) = self.sessions.event(e, log_time) {
+            self.ended_sessions.push(ended);
+            self.write_sessions();
+        }
+    }
+
+    /// Writes the ended sessions' records to the open file (kept while there is none).
+    fn write_sessions(&mut self) {
+        while let (Some(f), Some((name, fields))) = (&mut self.file, self.ended_sessions.first()) {
+            match f.write_metadata(name, fields) {
+                Ok(()) => drop(self.ended_sessions.remove(0)),
+                Err(e) => return self.fail(e),
+            }
+        }
+    }
+
     /// After the last drain: the `dropped` record if samples never resumed, and the file finished.
     fn finish(mut self) -> Outcome {
         self.foreign_record(realtime_ns());
+        if let Some(unfinished) = self.sessions.finish() {
+            self.ended_sessions.push(unfinished);
+        }
+        self.write_sessions();
         if let Some((after, lost)) = self.dropped_record.take() {
             let gap =
                 GapJson { kind: GapKind::Dropped, after_sequence: after, lost, next_sequence: None, silent_ms: None };
@@ -597,6 +625,8 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
         status: LoggerStatus::new(),
         next_status: now,
         out: Outcome::default(),
+        sessions: Sessions::default(),
+        ended_sessions: Vec::new(),
     };
     // A restart into a full directory makes room before its first file.
     r.apply_retention();
@@ -639,7 +669,9 @@ pub fn run(cfg: &RecordConfig, stop: &AtomicBool) -> Result<Outcome, RecordError
                 Ok(Some(event)) => {
                     if r.admit(event.session) {
                         r.out.events += 1;
-                        r.record(Record::Event { event: *event, log_time: realtime_ns() });
+                        let log_time = realtime_ns();
+                        r.record(Record::Event { event: *event, log_time });
+                        r.session_event(&event, log_time);
                     }
                 }
                 Ok(None) => break,

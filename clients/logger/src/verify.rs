@@ -267,6 +267,12 @@ pub fn render(path: &Path, c: &Contents, r: &Report) -> String {
     if c.metadata.contains_key("exod-config") {
         line("exod config: embedded (metadata exod-config)".into());
     }
+    let sessions: Vec<_> =
+        c.metadata.iter().filter(|(name, _)| name.starts_with(crate::session::RECORD_PREFIX)).collect();
+    line(format!("exercise sessions: {}", sessions.len()));
+    for (name, m) in sessions {
+        line(format!("  {}", crate::session::summary_line(name, m)));
+    }
     line(format!("samples: {}", r.samples));
     line(format!("events: {}", r.events));
     match (r.publish_span, r.log_span) {

@@ -995,3 +995,83 @@ fn retention_keeps_the_free_space_floor() {
     drop(mounted);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Each exercise session exod reports is a metadata record of the file: the patient's id, the
+/// protocol, who started it, its start, stop and outcome; one still running when the recording
+/// ends is recorded as unfinished. `verify` lists them; the reference reader still decodes the file.
+#[test]
+fn exercise_sessions_are_metadata_records_with_patient_protocol_and_outcome() {
+    use exo_client_common::command::{CommandSender, DEFAULT_TIMEOUT};
+    use exo_ipc_types::{CommandKind, ExerciseProfile, ExerciseSpec, PatientEnvelope};
+    let domain = Domain::isolated("logger_sessions");
+    let dir = test_dir("sessions");
+    let logger = Logger::start(&dir, &domain, &[]);
+    let fake = FakeDaemon::spawn(&domain, FakeOptions::default());
+    wait_published(&fake, 100);
+    let mut exoctl = CommandSender::new(&domain, "exo-hmi");
+    let mut send = |cmd: exo_ipc_types::Command| {
+        let r = exoctl.send_and_wait(cmd.with_joint(0), DEFAULT_TIMEOUT).unwrap();
+        assert!(r.is_accepted(), "{r:?}");
+    };
+    let start = |patient: &str| {
+        let mut x = ExerciseSpec {
+            repetitions: 3,
+            profile: ExerciseProfile::Cosine.to_raw(),
+            from_rad: 10f64.to_radians(),
+            to_rad: 40f64.to_radians(),
+            period_s: 2.0,
+            hold_s: 0.5,
+            envelope: PatientEnvelope {
+                rom_min_rad: (-3f64).to_radians(),
+                rom_max_rad: 60f64.to_radians(),
+                max_speed_rad_s: 90f64.to_radians(),
+                max_interaction_torque_nm: 12.0,
+            },
+            ..ExerciseSpec::NONE
+        };
+        x.set_patient(patient);
+        exo_ipc_types::Command::new(CommandKind::StartExercise).with_exercise(x)
+    };
+    send(start("P-0042"));
+    wait_published(&fake, fake.published() + 100);
+    send(exo_ipc_types::Command::new(CommandKind::StopExercise));
+    send(start("P-0043"));
+    wait_published(&fake, fake.published() + 100);
+    let (status, _) = logger.stop();
+    assert!(status.success());
+
+    let files = mcap_files(&dir);
+    let c = verify::read(&files[0]).unwrap();
+    let first = &c.metadata["exercise-session-0001"];
+    let get = |m: &std::collections::BTreeMap<String, String>, k: &str| m.get(k).cloned().unwrap_or_default();
+    for (k, v) in [
+        ("patient", "P-0042"),
+        ("repetitions", "3"),
+        ("from_deg", "10.0"),
+        ("to_deg", "40.0"),
+        ("period_s", "2"),
+        ("hold_s", "0.5"),
+        ("profile", "cosine"),
+        ("envelope_rom_deg", "-3.0..60.0"),
+        ("outcome", "stopped"),
+        ("repetitions_done", "0"),
+    ] {
+        assert_eq!(get(first, k), v, "{k} in {first:?}");
+    }
+    assert!(get(first, "started_by").starts_with("exo-hmi"), "{first:?}");
+    let (t0, t1): (u64, u64) =
+        (get(first, "start_monotonic_ns").parse().unwrap(), get(first, "stop_monotonic_ns").parse().unwrap());
+    assert!(t1 > t0, "{first:?}");
+    let second = &c.metadata["exercise-session-0002"];
+    assert_eq!(
+        (get(second, "patient").as_str(), get(second, "outcome").as_str()),
+        ("P-0043", exo_logger::session::UNFINISHED)
+    );
+    let (code, text) = verify_cmd(&files[0]);
+    assert_eq!(code, Some(0), "{text}");
+    assert!(text.contains("exercise sessions: 2"), "{text}");
+    assert!(text.lines().any(|l| l.contains("patient P-0042") && l.contains("stopped (0/3 repetitions)")), "{text}");
+    let py = python_counts(&files[0], PyRead::Indexed);
+    assert_eq!(py["exo/state"].as_u64(), Some(c.states.len() as u64), "{py}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

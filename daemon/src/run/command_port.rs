@@ -26,7 +26,10 @@ use crate::rt::os;
 use crate::supervision::SupervisorWatch;
 use exo_control::ControllerKind;
 use exo_ipc_types::control::{ConnId, Server, LOGGER_STATUS_FRESH_MS};
-use exo_ipc_types::{CommandKind, CommandReply, Event, EventKind, LoggerStatus, ReasonCode, Role, StateSample};
+use exo_ipc_types::{
+    exercise_session_reason, CommandKind, CommandReply, Event, EventKind, ExerciseSpec, LoggerStatus, ReasonCode, Role,
+    StateSample, NO_JOINT,
+};
 use rtrb::Producer;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -41,8 +44,12 @@ struct Pending {
     who: Who,
     /// A gain change: its joint, law and gains, for the audit trail once accepted.
     audit: Option<(u8, ControllerKind, GainChanges)>,
-    /// A stop: the cycle in progress when it was queued for the control thread, its sender.
-    stop: Option<(u64, Sender, [u8; exo_ipc_types::ORIGIN_LEN])>,
+    /// A stop: the cycle in progress when it was queued for the control thread.
+    stop: Option<u64>,
+    /// An exercise: its joint and spec, for its session event once accepted.
+    exercise: Option<(u8, ExerciseSpec)>,
+    /// Who sent it, for the events recorded at its reply.
+    sender: (Sender, [u8; exo_ipc_types::ORIGIN_LEN]),
 }
 
 /// A command and its sender, as the log names them.
@@ -226,11 +233,14 @@ impl CommandPort {
                     } else {
                         // Read after the push: the cycle in progress (or next) when it was queued.
                         let arrived = cycles_done.load(Ordering::Acquire) + 1;
-                        let stop = is_stop.then_some((arrived, sender, cmd.origin));
+                        let stop = is_stop.then_some(arrived);
+                        let exercise = (kind == CommandKind::StartExercise).then_some((cmd.joint, cmd.exercise));
                         // Its reply comes later: the connection's next command, which may be
                         // answered at once, must not overtake it.
                         server.hold(conn);
-                        pending.insert(id, Pending { conn, client_id: cmd.request_id, commit, who, audit, stop });
+                        let sender = (sender, cmd.origin);
+                        let p = Pending { conn, client_id: cmd.request_id, commit, who, audit, stop, exercise, sender };
+                        pending.insert(id, p);
                     }
                 }
             }
@@ -238,15 +248,29 @@ impl CommandPort {
     }
 
     /// The control thread answered request `r`: commit the desk's change if accepted, reply.
-    /// A stop's reply gives exod's record of it: the [`EventKind::StopTaken`] event to publish.
+    /// A stop's reply, or an exercise's acceptance, gives exod's record of it: the
+    /// [`EventKind::StopTaken`] or [`EventKind::ExerciseSession`] event to publish.
     pub(super) fn on_reply(&mut self, r: &RtReply, desk: &mut CommandDesk) -> Option<Event> {
         let p = self.pending.remove(&r.id)?;
-        let taken = p.stop.map(|(arrived, sender, origin)| {
-            let mut e = Event::new(EventKind::StopTaken);
-            e.code = u32::from(CommandKind::Stop.to_raw());
-            e.monotonic_ns = os::now_ns();
-            (e.old_value, e.new_value) = (arrived as f64, r.cycle as f64);
+        let event = |kind, joint, code, values: (f64, f64)| {
+            let mut e = Event::new(kind);
+            (e.joint, e.code, e.monotonic_ns) = (joint, code, os::now_ns());
+            (e.old_value, e.new_value) = values;
+            let (sender, origin) = p.sender;
             (e.role, e.sender_uid, e.origin) = (sender.role.to_raw(), sender.uid, origin);
+            e
+        };
+        let stop = p.stop.map(|arrived| {
+            event(
+                EventKind::StopTaken,
+                NO_JOINT,
+                u32::from(CommandKind::Stop.to_raw()),
+                (arrived as f64, r.cycle as f64),
+            )
+        });
+        let session = p.exercise.filter(|_| r.reason == ReasonCode::Ok).map(|(joint, x)| {
+            let mut e = event(EventKind::ExerciseSession, joint, x.repetitions, (x.from_rad, x.to_rad));
+            e.set_reason(&exercise_session_reason(&x));
             e
         });
         let reply = if r.reason == ReasonCode::Ok {
@@ -266,7 +290,7 @@ impl CommandPort {
         };
         self.server.reply(p.conn, &reply);
         self.server.release(p.conn);
-        taken
+        stop.or(session)
     }
 
     /// Streams `s` to the watchers that are due one.

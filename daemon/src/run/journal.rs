@@ -68,6 +68,10 @@ pub(super) fn log_event(e: &Event) {
             let (arrived_in_cycle, taken_in_cycle) = (e.old_value as u64, e.new_value as u64);
             info!(arrived_in_cycle, taken_in_cycle, uid, role, origin, "stop taken");
         }
+        EventKind::ExerciseSession => {
+            let (from_deg, to_deg, repetitions) = (e.old_value.to_degrees(), e.new_value.to_degrees(), e.code);
+            info!(joint, from_deg, to_deg, repetitions, %reason, uid, role, origin, "exercise session");
+        }
         EventKind::CommandRejected => warn!(code = e.code, %reason, uid, role, origin, "command rejected"),
         EventKind::DaemonStarted => info!(protocol = e.code, session = %format_args!("{:016x}", e.session), "started"),
         EventKind::LoggerDegraded => {

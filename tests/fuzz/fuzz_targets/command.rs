@@ -54,6 +54,7 @@ fn command(u: &mut Unstructured<'_>) -> arbitrary::Result<Command> {
                 max_speed_rad_s: f64::arbitrary(u)?,
                 max_interaction_torque_nm: f64::arbitrary(u)?,
             },
+            patient: <[u8; 32]>::arbitrary(u)?,
         },
     })
 }
