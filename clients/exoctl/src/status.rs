@@ -7,7 +7,7 @@ use exo_client_common::format::{
     fault_bit_list, fault_name, joint_line, logger_status_line, sample_header, supervisor_text, timing_text,
 };
 use exo_client_common::json::StateJson;
-use exo_ipc_types::{LoggerStatus, StateSample, SupervisorStatus};
+use exo_ipc_types::{ExercisePhase, ExerciseProfile, ExerciseState, LoggerStatus, StateSample, SupervisorStatus};
 
 /// What exod knew of the supervisor, in `status --json`.
 #[derive(Debug, Serialize)]
@@ -58,6 +58,70 @@ pub struct Status {
     pub supervisor: SupervisorJson,
     /// exo-logger's latest status; `null` if no logger publishes one.
     pub logger: Option<LoggerJson>,
+    /// The exercise's progress and the patient envelope in force; `null` if there has been no
+    /// exercise since the joint was last enabled.
+    pub exercise: Option<ExerciseJson>,
+}
+
+/// The exercise in `status --json` (SI, like the sample).
+#[derive(Debug, Serialize)]
+pub struct ExerciseJson {
+    /// The joint it runs on.
+    pub joint: u8,
+    /// `running`, `paused`, `completed`, `stopped`, `aborted`.
+    pub state: String,
+    /// `approach`, `outbound`, `hold_to`, `return`, `hold_from`; `none` when not moving.
+    pub phase: String,
+    /// Repetitions completed.
+    pub repetitions_done: u32,
+    /// Repetitions asked for.
+    pub repetitions_total: u32,
+    /// `minimum_jerk` or `cosine`.
+    pub profile: String,
+    /// Whether exod enforces the envelope.
+    pub envelope_active: bool,
+    /// The patient envelope in force.
+    pub envelope: EnvelopeJson,
+}
+
+/// The patient envelope in `status --json` (SI).
+#[derive(Debug, Serialize)]
+pub struct EnvelopeJson {
+    /// Smallest knee angle, rad.
+    pub rom_min_rad: f64,
+    /// Largest knee angle, rad.
+    pub rom_max_rad: f64,
+    /// Largest knee speed, rad/s.
+    pub max_speed_rad_s: f64,
+    /// Largest interaction torque, N·m.
+    pub max_interaction_torque_nm: f64,
+}
+
+/// A code's name, or `unknown(N)`.
+fn code_name<T>(r: Result<T, exo_ipc_types::UnknownValue>, name: fn(T) -> &'static str) -> String {
+    r.map(name).map_or_else(|e| e.to_string(), str::to_owned)
+}
+
+impl ExerciseJson {
+    fn of(s: &StateSample) -> Option<ExerciseJson> {
+        let x = &s.exercise;
+        let e = &x.envelope;
+        (x.state().ok() != Some(ExerciseState::None) || x.is_envelope_active()).then(|| ExerciseJson {
+            joint: x.joint,
+            state: code_name(x.state(), ExerciseState::name),
+            phase: code_name(x.phase(), ExercisePhase::name),
+            repetitions_done: x.repetitions_done,
+            repetitions_total: x.repetitions_total,
+            profile: code_name(ExerciseProfile::from_raw(x.profile), ExerciseProfile::name),
+            envelope_active: x.is_envelope_active(),
+            envelope: EnvelopeJson {
+                rom_min_rad: e.rom_min_rad,
+                rom_max_rad: e.rom_max_rad,
+                max_speed_rad_s: e.max_speed_rad_s,
+                max_interaction_torque_nm: e.max_interaction_torque_nm,
+            },
+        })
+    }
 }
 
 /// exo-logger's status in `status --json`.
@@ -107,6 +171,7 @@ impl Status {
                 .collect(),
             supervisor: s.into(),
             logger: logger.map(LoggerJson::from),
+            exercise: ExerciseJson::of(s),
         }
     }
 }
@@ -175,7 +240,21 @@ mod tests {
             assert_eq!(&v[k], value, "{k} as in the log");
         }
         let extra: Vec<&String> = v.as_object().unwrap().keys().filter(|k| !logged.contains_key(*k)).collect();
-        assert_eq!(extra, ["faults", "logger", "supervisor"]);
+        assert_eq!(extra, ["exercise", "faults", "logger", "supervisor"]);
+        assert!(v["exercise"].is_null(), "no exercise since the enable");
+        let mut s = sample();
+        let x = &mut s.exercise;
+        (x.state, x.phase, x.envelope_active) = (ExerciseState::Running.to_raw(), ExercisePhase::Outbound.to_raw(), 1);
+        (x.repetitions_done, x.repetitions_total, x.profile) = (1, 3, ExerciseProfile::Cosine.to_raw());
+        x.envelope.rom_max_rad = 1.0;
+        let v: serde_json::Value = serde_json::from_str(&json(&s, None)).unwrap();
+        let x = &v["exercise"];
+        assert_eq!(
+            (&x["state"], &x["phase"], &x["profile"]),
+            (&"running".into(), &"outbound".into(), &"cosine".into())
+        );
+        assert_eq!((x["repetitions_done"].as_u64(), x["repetitions_total"].as_u64()), (Some(1), Some(3)));
+        assert_eq!((&x["envelope_active"], x["envelope"]["rom_max_rad"].as_f64()), (&true.into(), Some(1.0)));
         assert_eq!(j["controller"], "smc");
         assert!(v["logger"].is_null());
         let mut l = LoggerStatus::new();

@@ -16,12 +16,15 @@ use exo_hmi::profiles::Store;
 use exo_hmi::rig::Rig;
 use exo_hmi::server::{self, Hmi};
 use exo_ipc_types::bus::Namespace;
+use exo_ipc_types::domain::{Domain, DomainError};
 
 #[derive(Parser)]
 #[command(
     name = "exo-hmi",
     version,
     about = "The therapist's station: exod's live state, a STOP, patient profiles, in a web page.",
+    after_help = "Exit status: 0 stopped by SIGTERM/SIGINT, 1 cannot listen, 2 bad arguments or files, \
+                  3 this user cannot reach exod (its iceoryx2 domain or its command socket is another user's).",
     args_conflicts_with_subcommands = true
 )]
 struct Cli {
@@ -99,6 +102,24 @@ fn add_user(users: &std::path::Path, role: Role, name: &str) -> ExitCode {
     }
 }
 
+/// Whether this user can reach exod: its iceoryx2 domain is this user's and its command socket
+/// (if exod has made it) is writable. Not yet made is fine: exod may start later.
+fn reachable(domain: &Domain) -> Result<(), String> {
+    if let Err(e @ DomainError::WrongUser { .. }) = domain.check_iceoryx2_access() {
+        return Err(format!("cannot reach exod: {e}"));
+    }
+    let socket = domain.socket_path();
+    match nix::unistd::access(&socket, nix::unistd::AccessFlags::W_OK) {
+        Err(nix::errno::Errno::EACCES) => Err(format!(
+            "cannot reach exod's command socket {} as uid {}: it is for exod's group; run exo-hmi as exod's \
+             user (systemd/exo-hmi.service: User=exo)",
+            socket.display(),
+            nix::unistd::geteuid()
+        )),
+        _ => Ok(()),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if let Some(Cmd::AddUser { users, role, name }) = &cli.command {
@@ -118,6 +139,10 @@ fn main() -> ExitCode {
         Ok(d) => d,
         Err(e) => return fail(&e),
     };
+    if let Err(e) = reachable(&domain) {
+        eprintln!("exo-hmi: {e}");
+        return ExitCode::from(3);
+    }
     let rig = match Rig::load(&a.exod_config) {
         Ok(r) => r,
         Err(e) => return fail(&e),

@@ -336,6 +336,43 @@ fn add_user_refuses_short_passwords_and_bad_names_and_bad_arguments_exit_2() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A user that cannot reach exod is refused up front, before it listens: exit 3 and one line
+/// saying why. As root the domain is made another user's (root is refused like exo-logger);
+/// as anyone else exod's command socket is made unwritable (root would pass that check).
+#[test]
+fn a_user_that_cannot_reach_exod_is_refused_up_front_with_exit_3() {
+    use std::os::unix::fs::PermissionsExt;
+    let domain = exo_ipc_types::domain::Domain::isolated("hmi-unreachable");
+    std::fs::create_dir_all(domain.runtime_dir()).unwrap();
+    let why = if nix::unistd::geteuid().is_root() {
+        let root = domain.iceoryx2_root();
+        std::fs::create_dir_all(&root).unwrap();
+        nix::unistd::chown(&root, Some(nix::unistd::Uid::from_raw(65534)), None).unwrap();
+        "belongs to user"
+    } else {
+        domain.check_iceoryx2_access().unwrap();
+        let socket = domain.socket_path();
+        std::fs::write(&socket, "").unwrap();
+        std::fs::set_permissions(&socket, std::fs::Permissions::from_mode(0o000)).unwrap();
+        "cannot reach exod's command socket"
+    };
+    let mut p = std::process::Command::new(env!("CARGO_BIN_EXE_exo-hmi"));
+    p.args(["--listen", "127.0.0.1:0", "--prefix", domain.ns().prefix(), "--runtime-dir"])
+        .arg(domain.runtime_dir())
+        .args(["--exod-config", concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/exod.toml")]);
+    let mut hmi = support::Running::spawn(p);
+    let deadline = Instant::now() + GENEROUS;
+    while hmi.is_running() {
+        assert!(hmi.stdout.find(|l| l.contains("listening")).is_none(), "it listens: {}", hmi.stderr.text());
+        assert!(Instant::now() < deadline, "it neither exited nor listened");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let (code, err) = hmi.stop();
+    assert_eq!(code, Some(3), "{err}");
+    assert!(err.contains(why) && err.trim().lines().count() == 1, "{err}");
+    let _ = std::fs::remove_dir_all(domain.runtime_dir());
+}
+
 #[test]
 fn an_exercise_goes_to_exod_with_the_profiles_envelope_and_its_verdict_comes_back_audited() {
     let rig = start("hmi-exercise");
