@@ -14,7 +14,7 @@
 # BENCH_PUBLISH=1 also copies results.json to bench/results.json and regenerates the generated
 # part of bench/RESULTS.md from it (bench/tests/results_md.rs checks that the two agree).
 #
-# Harnesses (BENCH_ONLY picks some): wake ipc churn foxglove scale step simulate logger logger-fsync vcan
+# Harnesses (BENCH_ONLY picks some): wake ipc churn foxglove hmi scale step simulate logger logger-fsync vcan
 #
 # Tunables (environment), defaults in brackets:
 #   WAKE_CYCLES [15000 per phase]  WAKE_SWAP [1]  WAKE_STRESS ["--cpu 2 --io 1 --vm 1 --vm-bytes 128M"]
@@ -77,6 +77,11 @@ if [ "${BENCH_NO_BUILD:-0}" != 1 ]; then
         (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-foxglove --bins) >"$OUT/build-foxglove.log" 2>&1 ||
             log "exo-foxglove did not build (see $OUT/build-foxglove.log); the foxglove figure will be null"
     fi
+    if selected hmi; then
+        log "cargo build --profile $PROFILE -p exo-hmi (optional)"
+        (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-hmi --bins) >"$OUT/build-hmi.log" 2>&1 ||
+            log "exo-hmi did not build (see $OUT/build-hmi.log); the hmi figure will be null"
+    fi
     if selected vcan; then
         log "cargo build --profile $PROFILE -p exo-drivers --bins (exo-rig-sim, optional)"
         (cd "$ROOT" && cargo build --profile "$PROFILE" -p exo-drivers --bins) >"$OUT/build-drivers.log" 2>&1 ||
@@ -106,7 +111,7 @@ harness() {
 }
 
 # Forget the previous figures of the harnesses that run now (the others' stay for the report).
-for h in wake ipc churn foxglove scale step simulate logger logger-fsync vcan; do
+for h in wake ipc churn foxglove hmi scale step simulate logger logger-fsync vcan; do
     selected "$h" || continue
     case "$h" in
         wake) rm -f "$OUT/wake.json" "$OUT/wake-calibration.json" ;;
@@ -127,6 +132,7 @@ fi
 selected ipc && harness ipc "$EXOBENCH" ipc
 selected churn && harness churn "$EXOBENCH" churn
 selected foxglove && harness foxglove "$EXOBENCH" foxglove
+selected hmi && harness hmi "$EXOBENCH" hmi
 # 5. scale (its 1-joint run is also the in-loop figure of 2.)
 selected scale && harness scale "$EXOBENCH" scale
 # 2. the control step in isolation (divan), then set beside the in-loop figures

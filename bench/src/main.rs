@@ -40,6 +40,8 @@ enum Command {
     ChurnClient(cmd::churn::ClientArgs),
     /// exod's wake-up p99.9 with exo-foxglove serving a reading and a stalled client against none.
     Foxglove(cmd::foxglove::Args),
+    /// exod's wake-up p99.9 with exo-hmi serving a reading and a stalled browser against none.
+    Hmi(cmd::hmi::Args),
     /// SYNC→answer turnaround on a CAN interface (run where vcan exists, e.g. in the vcan VM).
     CanRtt(cmd::can::RttArgs),
     /// Summarise the CAN figures (reference turnaround from `can-rtt`, exod's when it exists)
@@ -77,6 +79,7 @@ fn main() -> Result<()> {
         Command::Churn(a) => cmd::churn::run(c, &a),
         Command::ChurnClient(a) => cmd::churn::client(&a),
         Command::Foxglove(a) => cmd::foxglove::run(c, &a),
+        Command::Hmi(a) => cmd::hmi::run(c, &a),
         Command::CanRtt(a) => cmd::can::rtt(&a),
         Command::Can(a) => cmd::can::run(c, &a),
         Command::ExodCanConfig(a) => cmd::can::exod_can_config(c, &a),

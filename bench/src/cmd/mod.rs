@@ -3,6 +3,7 @@
 pub mod can;
 pub mod churn;
 pub mod foxglove;
+pub mod hmi;
 pub mod ipc;
 pub mod logger;
 pub mod report;
