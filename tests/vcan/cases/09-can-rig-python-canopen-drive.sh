@@ -10,19 +10,7 @@
 source "$(dirname "$0")/can-rig-common.bash"
 if [ "${VCAN_MODE:-native}" = vm ]; then CAN_PERIOD=0.03; else CAN_PERIOD=0.005; fi
 can_write_config "$VCAN_OUT/rig.toml"
-rm -f "$VCAN_OUT/py.ready"
-"$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
-    --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" --encoder-counts "$CAN_ENCODER_COUNTS" >"$VCAN_OUT/py.out" 2>&1 &
-py=$!
-trap 'kill -TERM "$py" 2>/dev/null; [ -n "$rec" ] && kill -TERM "$rec" 2>/dev/null' EXIT
-vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
-before="$(vcan_rx_count "$VCAN_IF")"
-candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
-rec=$!
-vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
+py_start
 can_loop --cycles 900 --enable-at 50 --reference sine || { cat "$VCAN_OUT/py.out"; vcan_fail "can_closed_loop exited with $?"; }
-kill -TERM "$rec" "$py"
-wait "$py"
-echo "--- canopen_drive.py:"
-tail -n 3 "$VCAN_OUT/py.out"
+py_stop
 can_check python-drive "$VCAN_OUT"

@@ -102,7 +102,41 @@ can_stop_sim() {
     tail -n 5 "$VCAN_OUT/sim.err"
     [ "$rc" -eq 0 ] || vcan_fail "exo-rig-sim exited with $rc"
 }
-trap 'if [ -n "$SIM_PID" ]; then kill -TERM "$SIM_PID" 2>/dev/null; fi' EXIT
+PY_PID="" REC_PID=""
+py_ended() { ! kill -0 "$PY_PID" 2>/dev/null; }
+# py_start ARGS...: the independent Python drive and encoder (canopen_drive.py) with candump
+# recording every frame into $VCAN_OUT/bus.log; waits until both are listening. Its encoder has
+# the rig config's resolution (without it, its 17-bit default read as 14 bits showed the knee 8×
+# off: encoder disagreement and over-speed at the first cycles of case 18).
+py_start() {
+    rm -f "$VCAN_OUT/py.ready"
+    "$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
+        --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" --encoder-counts "$CAN_ENCODER_COUNTS" "$@" >"$VCAN_OUT/py.out" 2>&1 &
+    PY_PID=$!
+    vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
+    local before; before="$(vcan_rx_count "$VCAN_IF")"
+    candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
+    REC_PID=$!
+    vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
+}
+
+# py_stop: the Python drive (it writes py.json) and the recorder. A drive that does not end on
+# SIGTERM fails the case at once instead of holding it to the harness's timeout.
+py_stop() {
+    kill -TERM "$REC_PID" "$PY_PID" 2>/dev/null
+    if ! vcan_wait_for 60 py_ended; then
+        kill -KILL "$PY_PID" 2>/dev/null
+        wait "$PY_PID"
+        tail -n 5 "$VCAN_OUT/py.out"
+        vcan_fail "canopen_drive.py did not end within $(vcan_scale 60) s of SIGTERM"
+    fi
+    wait "$PY_PID"
+    wait "$REC_PID"
+    PY_PID="" REC_PID=""
+    echo "--- canopen_drive.py:"
+    tail -n 3 "$VCAN_OUT/py.out"
+}
+trap 'for p in $SIM_PID $PY_PID $REC_PID; do kill -TERM "$p" 2>/dev/null; done' EXIT
 
 # can_loop ARGS...: the closed-loop example with the config, period and control step.
 can_loop() {

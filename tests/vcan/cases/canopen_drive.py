@@ -374,9 +374,12 @@ def main():
     t0 = time.monotonic()
     import canopen
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    # The handlers only set a flag: a threading.Event's set() takes the lock its wait() holds in
+    # this same (main) thread, so a SIGTERM landing inside wait() deadlocked the drive for good
+    # (CI: case 18 hung 1800 s in py_stop; 1 of 200 SIGTERMs on a plain loop here).
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
+    signal.signal(signal.SIGINT, lambda *_: stopping.append(True))
     net = canopen.Network()
     net.connect(interface="socketcan", channel=a.ifname)
     try:
@@ -384,7 +387,8 @@ def main():
         print(f"canopen {canopen.__version__}: drive node 1, encoder node 2 on {a.ifname} ({time.monotonic() - t0:.1f} s)", flush=True)
         if a.ready:
             open(a.ready, "w").close()
-        while not stop.wait(0.005):
+        while not stopping:
+            time.sleep(0.005)
             rig.tick()
     finally:
         for node in (rig.drive, rig.encoder) if "rig" in dir() else ():

@@ -184,37 +184,11 @@ exod_rest_stop() {
     SUP_PID="" LOGGER_PID=""
 }
 
-PY_PID="" REC_PID=""
 # The wall-clock period with the Python drive in the VM: Python under TCG on a loaded host (load
 # 7-14 on 2 cores) answers a SYNC 20-110 ms later, so at 50 ms nearly every cycle missed the
 # TPDOs' deadline and the sensor timeout stopped the run before the trajectory started (the
 # control step stays 1 ms).
 PY_VM_PERIOD=0.1
-# py_start ARGS...: the independent Python drive and encoder (canopen_drive.py) with candump
-# recording every frame into $VCAN_OUT/bus.log; waits until both are listening. Its encoder has
-# the rig config's resolution (without it, its 17-bit default read as 14 bits showed the knee 8×
-# off: encoder disagreement and over-speed at the first cycles of case 18).
-py_start() {
-    rm -f "$VCAN_OUT/py.ready"
-    "$VCAN_PYTHON" "$CAN_CASES/canopen_drive.py" --if "$VCAN_IF" --ready "$VCAN_OUT/py.ready" \
-        --summary "$VCAN_OUT/py.json" --dt "$CAN_DT" --encoder-counts "$CAN_ENCODER_COUNTS" "$@" >"$VCAN_OUT/py.out" 2>&1 &
-    PY_PID=$!
-    vcan_wait_for 60 test -e "$VCAN_OUT/py.ready" || { cat "$VCAN_OUT/py.out"; vcan_fail "canopen_drive.py did not start"; }
-    local before; before="$(vcan_rx_count "$VCAN_IF")"
-    candump -L "$VCAN_IF" >"$VCAN_OUT/bus.log" 2>"$VCAN_OUT/candump.err" &
-    REC_PID=$!
-    vcan_wait_receivers "$VCAN_IF" "$before" 10 || vcan_fail "candump did not bind"
-}
-
-# py_stop: the Python drive (it writes py.json) and the recorder.
-py_stop() {
-    kill -TERM "$REC_PID" "$PY_PID" 2>/dev/null
-    wait "$PY_PID"
-    wait "$REC_PID"
-    PY_PID="" REC_PID=""
-    echo "--- canopen_drive.py:"
-    tail -n 3 "$VCAN_OUT/py.out"
-}
 # One case, several runs against the two drives: exod_run_prepare BACKEND NAME gives the run its
 # own directory $VCAN_OUT = $VCAN_BASE/NAME (config, captures, exod's state directory) and the
 # loop period for BACKEND (sim: exo-rig-sim, python: canopen_drive.py, slower under TCG), and
