@@ -58,6 +58,7 @@ pub fn measure_on_suite(config: &Config, threads: usize) -> Option<(f64, f64)> {
             variation,
             law: Law::of(ControllerKind::Sosmcc, joint),
             duration: config.experiments.duration_s,
+            start_after: 0.0,
         })
         .collect();
     measure_bounds(&simulate::run_all(config, &specs, threads), joint)

@@ -143,6 +143,11 @@ enum Command {
         /// Simulated seconds per run (default: `[experiments] duration_s`).
         #[arg(long)]
         duration: Option<f64>,
+        /// Start the trajectory this many seconds after the enable (default 0: both at t = 0);
+        /// the disturbances count from the enable, as on a rig whose operator starts the
+        /// trajectory after enabling. Within the run's duration.
+        #[arg(long, default_value_t = 0.0)]
+        start_after: f64,
         /// Configuration file (default: the built-in one, = config/exod.toml).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -151,8 +156,13 @@ enum Command {
         out: PathBuf,
         /// Also run PD and SMC with the paper's verbatim gains (SOSMCC's verbatim variants
         /// run with `--controller all` or `sosmcc`).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "nominal")]
         paper_baselines: bool,
+        /// Only the configured laws on the nominal plant: no ablations, no verbatim or proof
+        /// gains, no mismatched or noisy-encoder plants (one run per scenario and law, e.g. to
+        /// compare with a rig's log).
+        #[arg(long)]
+        nominal: bool,
     },
     /// Check every law's gains: the bounds, stability on the nominal model, and SOSMCC's
     /// eqs. 24, 25, 29 with the measured bounds they need. Exit 3 if exod would refuse them,
@@ -313,26 +323,40 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
             }
             Ok(())
         }
-        Command::Simulate { scenario, controller, duration, config, out, paper_baselines } => {
+        Command::Simulate { scenario, controller, duration, start_after, config, out, paper_baselines, nominal } => {
             let cfg = load_config(&config)?;
             let duration = duration.unwrap_or(cfg.experiments.duration_s);
             if !(duration.is_finite() && duration > 0.0 && duration <= 3600.0) {
                 return Err(Usage(format!("--duration must be in (0, 3600] s, got {duration}")).into());
             }
+            if !(start_after.is_finite() && (0.0..duration).contains(&start_after)) {
+                return Err(Usage(format!(
+                    "--start-after must be in [0, {duration}) s (the run's duration), got {start_after}"
+                ))
+                .into());
+            }
             let joint = &cfg.joints[0];
             let mut laws: Vec<Law> = kinds(controller).into_iter().map(|k| Law::of(k, joint)).collect();
-            if matches!(controller, ControllerArg::All | ControllerArg::Sosmcc) {
+            if !nominal && matches!(controller, ControllerArg::All | ControllerArg::Sosmcc) {
                 laws.extend(simulate::ablations(joint));
             }
             let mut specs = Vec::new();
-            for (s, v) in simulate::suite(&cfg).into_iter().filter(|(s, _)| wanted(scenario, s)) {
+            let cases = simulate::suite(&cfg)
+                .into_iter()
+                .filter(|(s, v)| wanted(scenario, s) && (!nominal || *v == simulate::Variation::Nominal));
+            for (s, v) in cases {
                 for law in &laws {
-                    specs.push(RunSpec { scenario: s, variation: v, law: law.clone(), duration });
+                    specs.push(RunSpec { scenario: s, variation: v, law: law.clone(), duration, start_after });
                 }
             }
             // The paper's verbatim gains, and the gains its proof asks for, on its own scenarios,
             // nominal.
-            for law in simulate::paper_variants(joint).into_iter().chain(simulate::proof_variants(joint)) {
+            let variants: Vec<Law> = if nominal {
+                Vec::new()
+            } else {
+                simulate::paper_variants(joint).into_iter().chain(simulate::proof_variants(joint)).collect()
+            };
+            for law in variants {
                 let ours = kinds(controller).contains(&law.kind);
                 if ours && (law.kind == ControllerKind::Sosmcc || paper_baselines) {
                     for s in Scenario::PAPER.into_iter().filter(|s| wanted(scenario, s)) {
@@ -341,6 +365,7 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
                             variation: simulate::Variation::Nominal,
                             law: law.clone(),
                             duration,
+                            start_after,
                         });
                     }
                 }

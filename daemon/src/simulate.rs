@@ -192,6 +192,11 @@ pub struct RunSpec {
     pub law: Law,
     /// Simulated duration, s.
     pub duration: f64,
+    /// How long after the enable the trajectory starts, s (0: both at t = 0, the paper's
+    /// experiment). The disturbances count from the enable, as the emulated drive's do on the
+    /// CAN rig, where the operator starts the trajectory a round trip after enabling: a run
+    /// compared sample by sample with a rig's log needs that rig's delay.
+    pub start_after: f64,
 }
 
 const DEG: f64 = 180.0 / core::f64::consts::PI;
@@ -245,7 +250,7 @@ impl EventSink for FirstFault {
 /// Run one experiment: joint 0 with `spec.law`, against the simulated knee of `config.plant`
 /// in `spec.scenario` and `spec.variation`. It is the daemon's own control loop
 /// ([`ControlLoop`]: the law, the limits and the safety monitor) on a virtual clock: enabled
-/// and started at t = 0, one cycle per period. A run that trips the safety monitor carries the
+/// at t = 0 and started `spec.start_after` later (0 by default), one cycle per period. A run that trips the safety monitor carries the
 /// fault in its summary, and the knee's motion after it (under the fault's reaction: a cut, a ramp or a hold).
 ///
 /// Limits that only make sense for the paper's slow trajectory follow the scenario: the
@@ -318,14 +323,17 @@ pub fn run(config: &Config, spec: &RunSpec) -> Run {
             &mut events,
         );
     }
-    for command in [RtCommand::Enable, RtCommand::StartTrajectory] {
-        lp.apply(&RtRequest { id: 0, command, origin, sender: Sender::EXOD }, &mut events);
-    }
     let steps = (spec.duration / dt).round() as usize;
+    let start_step = (spec.start_after / dt).round() as usize;
     let mut samples = Vec::with_capacity(steps);
     let mut state = StateSample::new();
     let mut limited_periods = 0;
+    lp.apply(&RtRequest { id: 0, command: RtCommand::Enable, origin, sender: Sender::EXOD }, &mut events);
     for k in 0..steps {
+        if k == start_step {
+            let command = RtCommand::StartTrajectory;
+            lp.apply(&RtRequest { id: 0, command, origin, sender: Sender::EXOD }, &mut events);
+        }
         let t = (k + 1) as f64 * dt;
         lp.cycle((t * 1e9) as u64, &mut events, &mut state);
         let truth = lp.rig().truth(0).unwrap_or_default();
@@ -615,6 +623,7 @@ pub fn band_scaling(config: &Config, threads: usize) -> Vec<BandPoint> {
                     variation: Variation::Nominal,
                     law: Law::of(kind, &c.joints[0]),
                     duration: 6.0,
+                    start_after: 0.0,
                 },
             ));
         }

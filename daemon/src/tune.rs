@@ -136,7 +136,7 @@ pub fn score(
     }
     let (mut worst, mut at, mut tv, mut refused) = (0.0f64, String::new(), 0.0f64, None);
     for (scenario, variation) in criterion_cases(config) {
-        let spec = RunSpec { scenario, variation, law: Law::of(kind, joint), duration };
+        let spec = RunSpec { scenario, variation, law: Law::of(kind, joint), duration, start_after: 0.0 };
         let r = run(config, &spec);
         tv = tv.max(r.summary.control_tv_nm_s);
         if refused.is_none() {

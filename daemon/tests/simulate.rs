@@ -10,7 +10,7 @@ fn exod() -> Command {
 }
 
 fn spec(cfg: &Config, scenario: Scenario, kind: ControllerKind, duration: f64) -> RunSpec {
-    RunSpec { scenario, variation: Variation::Nominal, law: Law::of(kind, &cfg.joints[0]), duration }
+    RunSpec { scenario, variation: Variation::Nominal, law: Law::of(kind, &cfg.joints[0]), duration, start_after: 0.0 }
 }
 
 /// The paper's verbatim gains (b1 = 1, unscaled λ, k1 = 15) do not track the SI plant: the
@@ -19,7 +19,10 @@ fn spec(cfg: &Config, scenario: Scenario, kind: ControllerKind, duration: f64) -
 fn paper_verbatim_gains_do_not_track_the_si_plant() {
     let cfg = Config::default_config();
     let law = exo_daemon::simulate::paper_variants(&cfg.joints[0]).remove(0);
-    let r = run(&cfg, &RunSpec { scenario: Scenario::NoLoad, variation: Variation::Nominal, law, duration: 10.0 });
+    let r = run(
+        &cfg,
+        &RunSpec { scenario: Scenario::NoLoad, variation: Variation::Nominal, law, duration: 10.0, start_after: 0.0 },
+    );
     assert!(r.summary.safety_fault.is_some() && r.summary.rms_error_deg > 1.0, "{:?}", r.summary);
 }
 
@@ -188,6 +191,10 @@ fn bad_arguments_are_rejected() {
         vec!["simulate", "--duration", "-1"],
         vec!["simulate", "--scenario", "moon"],
         vec!["simulate", "--controller", "lqr"],
+        vec!["simulate", "--duration", "2", "--start-after", "2"],
+        vec!["simulate", "--start-after", "-0.1"],
+        vec!["simulate", "--start-after", "NaN"],
+        vec!["simulate", "--nominal", "--paper-baselines"],
     ] {
         let out = exod().args(&args).output().expect("exod runs");
         assert!(!out.status.success(), "{args:?}");
@@ -202,6 +209,50 @@ fn bad_arguments_are_rejected() {
     let out = exod().args(["check-gains", "--config"]).arg(&f).output().expect("exod runs");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("loop.period_s") && err.contains("bad.toml"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--start-after D`: the trajectory starts D after the enable, the disturbances count from the
+/// enable. The reference holds until D, then runs D late (anchored, as always, where the knee is
+/// when it starts: a constant shift); the matched disturbance's step still comes at 5 s, so its
+/// error peak is where the undelayed run's is.
+#[test]
+fn a_delayed_start_delays_the_trajectory_not_the_disturbance() {
+    let cfg = Config::default_config();
+    let delay = 0.3;
+    let at =
+        |start_after| run(&cfg, &RunSpec { start_after, ..spec(&cfg, Scenario::Matched, ControllerKind::Sosmcc, 8.0) });
+    let (now, late) = (at(0.0), at(delay));
+    let steps = (delay / cfg.control_loop.control_dt()).round() as usize;
+    assert!(late.samples[..steps].iter().all(|s| s.q_r == late.samples[0].q_r), "the reference moved before the start");
+    let shift = late.samples[steps].q_r - now.samples[0].q_r;
+    for k in [steps + 10, 2000, 4000, 7000] {
+        let (a, b) = (now.samples[k - steps].q_r, late.samples[k].q_r);
+        assert!((b - a - shift).abs() < 1e-12, "q_r at step {k}: {b} against the undelayed {a} + {shift}");
+    }
+    let peak = |r: &exo_daemon::simulate::Run| {
+        let after = r.samples.iter().filter(|s| (4.5..5.5).contains(&s.t));
+        after.max_by(|a, b| (a.q_r - a.q).abs().total_cmp(&(b.q_r - b.q).abs())).map(|s| s.t).unwrap()
+    };
+    let (p0, p1) = (peak(&now), peak(&late));
+    assert!(p0 > 5.0 && (p1 - p0).abs() < 0.01, "the disturbance's error peak at {p0} s, delayed run {p1} s");
+}
+
+/// `--nominal` runs each law once per scenario, on the nominal plant: no ablation, no verbatim
+/// gains, no mismatched or noisy plant.
+#[test]
+fn nominal_runs_one_per_scenario_and_law() {
+    let dir = std::env::temp_dir().join(format!("exo-sim-nominal-{}", std::process::id()));
+    let out = exod()
+        .args(["simulate", "--nominal", "--scenario", "matched", "--controller", "sosmcc", "--duration", "1", "--out"])
+        .arg(&dir)
+        .output()
+        .expect("exod runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    let runs = summary["runs"].as_array().expect("runs");
+    let names: Vec<String> = runs.iter().map(|r| format!("{}/{}", r["scenario"], r["controller"])).collect();
+    assert_eq!(names, ["\"matched\"/\"sosmcc\""], "{names:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -243,6 +294,7 @@ fn runs_do_not_depend_on_the_threads_they_ran_on() {
             variation: Variation::Nominal,
             law: Law::of(kind, &cfg.joints[0]),
             duration: 0.5,
+            start_after: 0.0,
         })
         .collect();
     let key = |runs: &[exo_daemon::simulate::Run]| -> Vec<String> {
@@ -262,7 +314,16 @@ fn a_faulted_run_is_measured_before_its_fault() {
     let cfg = Config::default_config();
     let law =
         exo_daemon::simulate::ablations(&cfg.joints[0]).into_iter().find(|l| l.label == "sosmcc-sta-only").unwrap();
-    let r = run(&cfg, &RunSpec { scenario: Scenario::Load, variation: Variation::Mismatch(0.3), law, duration: 10.0 });
+    let r = run(
+        &cfg,
+        &RunSpec {
+            scenario: Scenario::Load,
+            variation: Variation::Mismatch(0.3),
+            law,
+            duration: 10.0,
+            start_after: 0.0,
+        },
+    );
     let s = &r.summary;
     assert!(s.safety_fault.is_some(), "{s:?}");
     assert!(s.s_abs_p50.is_none_or(|v| v > 0.0) && s.s_abs_p99.is_none_or(|v| v > 0.0), "{s:?}");
