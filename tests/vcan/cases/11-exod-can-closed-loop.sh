@@ -2,9 +2,10 @@
 # exod itself on the CAN rig: exod ↔ vcan0 ↔ exo-rig-sim (lockstep), the paper's matched
 # disturbance, SOSMCC, 10 s of the trajectory. exod brings the drive and encoder up, an operator
 # (exoctl) enables and starts the trajectory, exo-logger records. The RMS tracking error over
-# those 10 s, where the measurements were fresh, is within 5 % of `exod simulate --scenario
-# matched` on the same config and samples (natively; see below for TCG); the capture shows one
-# SYNC per cycle on exod's schedule at the configured period and exactly one RPDO1 after each.
+# those 10 s is within 5 % of `exod simulate --scenario matched` on the same config with the
+# trajectory started as long after the enable as on the rig (natively; see below for TCG); the
+# capture shows one SYNC per cycle on exod's schedule at the configured period and exactly one
+# RPDO1 after each.
 source "$(dirname "$0")/exod-common.bash"
 # This case compares the CAN transport and timing with simulate, so it runs both on a joint
 # encoder whose error is smooth: 17 bits (on the wire too), no noise (both runs read this
@@ -35,16 +36,24 @@ exod_wait_mode enabled 30 || vcan_fail "exod did not reach enabled"
 exod_track_cycles "$(awk -v dt="$CAN_DT" 'BEGIN { printf "%d", 10 / dt + 100 }')"
 exod_stop
 can_stop_sim
-"$EXOD" simulate --config "$cfg" --scenario matched --controller sosmcc --duration 10 --out "$VCAN_OUT/sim" |
-    grep -E '^matched' || vcan_fail "exod simulate failed"
-# The comparison with simulate is made where the two runs are the same experiment: over the
-# samples whose measurements were fresh for the 200 cycles before (exod_check.py, SETTLE_CYCLES).
-# Natively that is nearly every sample; in a TCG guest on a loaded host the stalls make TPDOs miss
-# their deadline in bursts (a run at load 7-14: 662 late periods in the window, every-sample ratio
-# 2.00, fresh-sample ratio 1.019 over 1072 samples), so the VM allows 10 % there; the every-sample
-# ratio is printed. With 10 % or more of the tracked periods late (a run at load 10-14 with
-# stress-ng beside: 39 %, and the law on held measurements ran into the over-speed cut) the VM run
-# is no comparison at all: the tracking part is SKIPPED (exit 77), the capture still checked. The SYNC period is checked against exod's own schedule of the same run (each
+# The emulated drive counts the disturbance from its enable, and the trajectory started an
+# operator's round trip later (49-196 cycles in TCG runs): simulate starts it as late, so the
+# disturbance's step at 5 s meets the same point of the trajectory (unaligned, its error spike,
+# the largest error of the run, fell 54 samples apart in the two). The error being hundredths of
+# a degree, a start a few steps off changes simulate's own RMS by up to 9 %: the rig's run is
+# compared with simulate's for starts ENSEMBLE_STEPS either side (exod_check.py).
+for start_after in $(exod_check start-after "$VCAN_OUT" "$CAN_DT"); do
+    "$EXOD" simulate --nominal --config "$cfg" --scenario matched --controller sosmcc \
+        --duration "$(awk -v s="$start_after" 'BEGIN { print 10 + s + 0.01 }')" --start-after "$start_after" \
+        --out "$VCAN_OUT/sim/$start_after" >/dev/null || vcan_fail "exod simulate --start-after $start_after failed"
+done
+# A late period (a stall made a TPDO miss its deadline: exod flags the held reading) kicks the
+# knee onto another of the trajectories an error that small can take, so the comparison is over
+# the whole window, not any part of it (1000-sample blocks of one run: 0.62-2.34 of simulate's).
+# The VM allows 10 % beyond simulate's range; a VM run with 2 % or more of its tracked periods
+# late is no comparison at all (at load 10-14 with stress-ng beside: 39 %, and the law on held
+# measurements ran into the over-speed cut): its tracking part is SKIPPED (exit 77), the capture
+# still checked. The SYNC period is checked against exod's own schedule of the same run (each
 # sample's deadline), never against a fixed wall-clock bound.
 if [ "${VCAN_MODE:-native}" = vm ]; then tolerance=0.10; else tolerance=0.05; fi
 exod_check closed-loop "$VCAN_OUT" "$CAN_PERIOD" 10 "$CAN_DT" "$tolerance"

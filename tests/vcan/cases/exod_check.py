@@ -1,6 +1,7 @@
 """Checks of the cases that run exod itself on the CAN rig (11-13). Python stdlib only.
 
     exod_check.py closed-loop DIR PERIOD_S SECONDS CONTROL_DT_S [TOLERANCE]
+    exod_check.py start-after DIR CONTROL_DT_S
     exod_check.py faults      DIR PERIOD_S FAULT_CODE...
     exod_check.py sigstop     DIR PERIOD_S STOPPED_NS CONSUMER_S WATCHDOG_S
     exod_check.py python-drive DIR PERIOD_S
@@ -99,36 +100,50 @@ def capture_checks(d, frames, period_s, stats, rows):
     return iv, median_us, f"{one}/{len(between)}", spread
 
 
-# Cycles after a late period (the law stepped on a held measurement: exod flagged the reading
-# held, or its RPDO1 went out before the cycle's TPDOs were in) until the run is the same experiment as `exod simulate` again: the error a
-# burst of held measurements causes takes the law more than 120 cycles to work off (a TCG run:
-# 1.21 times simulate's error 120 cycles after, 1.02 from 150 on).
-SETTLE_CYCLES = 200
-# Fewest such cycles the comparison needs (0.5 s of the trajectory).
-MIN_FRESH = 500
-# In the VM, a run with fewer than this share of its tracked samples fresh is not compared (SKIP):
-# the errors compared are hundredths of a degree and vary along the trajectory, so a small
-# scattered subset is not the experiment either. A TCG run with 156 late periods spread over
-# its window left 889 fresh samples, which compared at 1.50, while its whole window compared at
-# 0.999 and its 1000-sample blocks at 0.63-2.33; the quiet run before it had 7368 fresh, 1.021.
-MIN_FRESH_SHARE_VM = 0.5
-# In the VM, a run with this share of late periods in its tracked window is not compared (SKIP):
-# at host load 10-14 a run had 39 % and the law, stepping on held measurements, ran into the
-# over-speed limit (the safety layer cut, as it must).
-MAX_LATE_SHARE_VM = 0.10
+# In the VM, a run with this share of late periods in its tracked window is not compared (SKIP).
+# A late period (the law stepped on a held measurement) kicks the knee onto another of the
+# trajectories a tracking error of hundredths of a degree can take: blocks of 1000 samples of
+# one run compared with simulate at 0.62-2.34, while the whole window, in runs with 0.1-1.6 %
+# of their periods late, compared at 0.97-1.04. At host load 10-14 a run had 39 % late and the
+# law ran into the over-speed limit (the safety layer cut, as it must).
+MAX_LATE_SHARE_VM = 0.02
+
+
+# The ensemble of `exod simulate` runs the rig's run is compared with: starts this many control
+# steps either side of the rig's. At errors of hundredths of a degree the run is sensitive to
+# where the disturbance meets the trajectory: simulate's own RMS over the 10 s ranged over
+# 0.0449-0.0490° for starts 6 ms either side of a rig's (and 0.0488-0.0519° for another's).
+ENSEMBLE_STEPS = 4
+
+
+def trajectory_start(d):
+    """Control steps from the drive's first Operation enabled (the capture's SYNC n is exod's
+    cycle n) to exod's first tracking sample: the operator's round trip between `enable` and
+    `start-trajectory`. The emulated drive counts its disturbance from that enable."""
+    groups = frames_per_sync(loop_frames(d))
+    enabled = next((n for n, g in enumerate(groups, start=1) if any(operation_enabled(statusword(f)) for f in g)), None)
+    tracking = next((int(r["seq"]) for r in states(d) if r["j0_tracking"] == "1" and r["mode"] == "enabled"), None)
+    return None if enabled is None or tracking is None else tracking - enabled
+
+
+def cmd_start_after(d, control_dt_s):
+    """The `exod simulate --start-after` values of the ensemble, s, one per line."""
+    k = trajectory_start(d)
+    if k is None:
+        sys.exit(f"{d}: the drive never reported Operation enabled or exod never tracked: no trajectory start")
+    for i in range(max(0, k - ENSEMBLE_STEPS), k + ENSEMBLE_STEPS + 1):
+        print(f"{i * float(control_dt_s):.6f}")
 
 
 def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     """exod on the CAN rig tracks as `exod simulate` predicts: over the first SECONDS of the
-    trajectory (SECONDS / CONTROL_DT_S samples), the RMS error of the samples whose measurements
-    were fresh (no late period in the SETTLE_CYCLES before) within TOLERANCE (5 %) of
-    simulate's over the same samples. Natively that is nearly every sample; on a loaded host or
-    in a TCG guest, whose stalls make TPDOs miss their deadline, the late periods differ from run
-    to run and the run is only the same experiment where they are absent. The RMS over every
-    sample is printed, not checked. In the VM a run with MAX_LATE_SHARE_VM of its tracked periods
-    late is not that experiment at all: its tracking (samples, faults, comparison) is SKIPPED
-    (exit 77 if nothing else failed), the capture still checked; so is the comparison of a run
-    with fewer than MIN_FRESH_SHARE_VM of its samples fresh."""
+    trajectory (SECONDS / CONTROL_DT_S samples), its RMS error lies within the range of the RMS
+    errors of simulate's runs on the same config whose trajectory starts as long after the enable
+    as the rig's did, give or take ENSEMBLE_STEPS (sim/START/: the matched disturbance's step
+    at 5 s after the enable meets the same point of the trajectory), widened by TOLERANCE (5 %).
+    In the VM a run with MAX_LATE_SHARE_VM of its tracked periods late is not that experiment:
+    its tracking (samples, faults, comparison) is SKIPPED (exit 77 if nothing else failed), the
+    capture still checked."""
     period_s, seconds, dt, tol = float(period_s), float(seconds), float(control_dt_s), float(tolerance)
     stats = load(f"{d}/stats.json")
     rows = states(d)
@@ -143,54 +158,46 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     # The capture shows an RPDO1 sent before the TPDOs; exod itself knows every cycle whose law
     # stepped on a held reading (j0_held: its TPDOs missed the receive deadline), including those
     # whose TPDOs landed between that deadline and the RPDO1 (a TCG stall there), which the
-    # capture's order calls in time (a run with 41 such late periods and 358 overruns compared
-    # at 1.48 on the capture's count alone).
+    # capture's order calls in time.
     held = {int(r["seq"]) for r in rows if r.get("j0_held") == "1"}
     late_set, window_cycles = set(late) | held, set(seqs)
     late_share = len(late_set & window_cycles) / max(1, len(window))
     fault_bits = sorted({int(r["fault_bits"]) for r in rows} - {0})
     skipped = os.environ.get("VCAN_MODE") == "vm" and late_share >= MAX_LATE_SHARE_VM
-    fresh, rms_fresh, sim_fresh, ratio, rms_all, sim_all, can_e = [], 0.0, 0.0, float("nan"), 0.0, 0.0, [0.0]
+    rms = lambda e: math.sqrt(sum(x * x for x in e) / len(e)) if e else None  # noqa: E731
+    # The rig's own figures, measured whether or not they are compared.
+    can_e = [math.degrees(float(r["j0_e1"])) for r in window]
+    rms_all, start = rms(can_e), trajectory_start(d)
+    ratio, sim_all, ensemble = None, None, []
     if skipped:
-        print(f"SKIP: the tracking comparison: {late_share:.0%} of the {len(window)} tracked periods had their RPDO1 "
-              f"before the TPDOs (a comparison needs under {MAX_LATE_SHARE_VM:.0%}); fault bits {fault_bits}")
+        print(f"SKIP: the tracking comparison: {late_share:.1%} of the {len(window)} tracked periods were late "
+              f"(a comparison needs under {MAX_LATE_SHARE_VM:.0%}); fault bits {fault_bits}")
     else:
         check(len(tracking) >= n, f"only {len(tracking)} tracking samples recorded, need {n}")
         check(all(b == a + 1 for a, b in zip(seqs, seqs[1:])), "the recorded tracking samples are not contiguous")
         check(not fault_bits, f"a fault was raised: {fault_bits}")
-        summary = load(f"{d}/sim/summary.json")
-        runs = summary["runs"] if isinstance(summary, dict) and "runs" in summary else summary
-        sim = [r for r in runs if r["controller"] == "sosmcc" and r["scenario"] == "matched"]
-        check(len(sim) == 1, "no matched/sosmcc run in sim/summary.json")
-        with open(f"{d}/sim/matched_sosmcc.csv") as f:
-            sim_e = [float(r["e_deg"]) for r in csv.DictReader(f)]
-        check(len(sim_e) >= len(window), f"simulate wrote {len(sim_e)} samples, need {len(window)}")
-        since_late = SETTLE_CYCLES
-        for c in range(seqs[0] - SETTLE_CYCLES, seqs[-1] + 1) if seqs else ():
-            since_late = 0 if c in late_set else since_late + 1
-            if c in window_cycles and since_late >= SETTLE_CYCLES:
-                fresh.append(c - seqs[0])
-        rms = lambda e: math.sqrt(sum(x * x for x in e) / max(1, len(e)))  # noqa: E731
-        can_e = [math.degrees(float(r["j0_e1"])) for r in window] or [0.0]
-        rms_all, sim_all = rms(can_e), rms(sim_e[:len(window)])
-        rms_fresh, sim_fresh = rms([can_e[i] for i in fresh]), rms([sim_e[i] for i in fresh])
-        ratio = rms_fresh / sim_fresh if sim_fresh else float("nan")
-        if os.environ.get("VCAN_MODE") == "vm" and len(fresh) < MIN_FRESH_SHARE_VM * len(window):
-            skipped = True
-            print(f"SKIP: the tracking comparison: {len(fresh)} of the {len(window)} tracked samples had fresh "
-                  f"measurements for {SETTLE_CYCLES} cycles (a comparison needs {MIN_FRESH_SHARE_VM:.0%}); "
-                  f"{len(late_set & window_cycles)} late periods")
-        elif check(len(fresh) >= MIN_FRESH, f"only {len(fresh)} of {len(window)} samples with fresh measurements for "
-                   f"{SETTLE_CYCLES} cycles (need {MIN_FRESH}): too many late periods to compare with simulate"):
-            check(abs(ratio - 1.0) <= tol, f"RMS error {rms_fresh:.5f}° on the CAN rig vs {sim_fresh:.5f}° simulated "
-                  f"over the {len(fresh)} fresh samples (ratio {ratio:.3f}, allowed ±{tol:.0%})")
-    measured(rms_error_deg=round(rms_all, 5), simulate_rms_error_deg=round(sim_all, 5),
-             ratio_all=round(rms_all / sim_all, 4) if sim_all else None, fresh_samples=len(fresh),
-             rms_error_fresh_deg=round(rms_fresh, 5), simulate_rms_error_fresh_deg=round(sim_fresh, 5),
-             ratio=round(ratio, 4), tolerance=tol, samples=len(window), late_share=round(late_share, 3),
+        for run in sorted(os.listdir(f"{d}/sim")):
+            with open(f"{d}/sim/{run}/matched_sosmcc.csv") as f:
+                sim_e = [float(r["e_deg"]) for r in csv.DictReader(f)][round(float(run) / dt):]
+            check(len(sim_e) >= len(window), f"simulate --start-after {run} wrote {len(sim_e)} samples from the "
+                  f"trajectory's start, need {len(window)}")
+            ensemble.append(rms(sim_e[:len(window)]))
+        check(len(ensemble) >= ENSEMBLE_STEPS + 1, f"{len(ensemble)} simulate runs in {d}/sim")
+        if ensemble and rms_all is not None:
+            low, high = min(ensemble), max(ensemble)
+            sim_all = sum(ensemble) / len(ensemble)
+            ratio = rms_all / sim_all
+            check(low * (1 - tol) <= rms_all <= high * (1 + tol),
+                  f"RMS error {rms_all:.5f}° on the CAN rig, simulate's {low:.5f}-{high:.5f}° over the "
+                  f"{len(window)} tracked samples for starts {start}±{ENSEMBLE_STEPS} steps after the enable "
+                  f"(allowed ±{tol:.0%} beyond; ratio to their mean {ratio:.3f})")
+    r5 = lambda x, n=5: None if x is None else round(x, n)  # noqa: E731
+    measured(rms_error_deg=r5(rms_all), simulate_rms_error_deg=r5(sim_all), ratio=r5(ratio, 4),
+             simulate_rms_error_range_deg=[round(min(ensemble), 5), round(max(ensemble), 5)] if ensemble else None,
+             tolerance=tol, samples=len(window), trajectory_start_steps=start, late_share=round(late_share, 3),
              late_periods_in_window=len(late_set & window_cycles), held_in_window=len(held & window_cycles),
              late_rpdo1_in_window=len(set(late) & window_cycles), fault_bits=fault_bits,
-             max_abs_error_deg=round(max(abs(e) for e in can_e), 4), sync_interval=iv, sync_median_us=median_us,
+             max_abs_error_deg=r5(max((abs(e) for e in can_e), default=None), 4), sync_interval=iv, sync_median_us=median_us,
              sync_schedule_spread_ns=spread, one_rpdo1_per_sync=one, cycles=stats["cycles"],
              overruns=stats["overruns"], max_abs_torque_per_mille=max(abs(t) for t in torques) if torques else None)
     if skipped and not FAILED:
@@ -419,7 +426,7 @@ def cmd_lost_master(d, backend, kill_ns):
 
 
 def main():
-    cmds = {"closed-loop": cmd_closed_loop, "faults": cmd_faults, "sigstop": cmd_sigstop,
+    cmds = {"closed-loop": cmd_closed_loop, "start-after": cmd_start_after, "faults": cmd_faults, "sigstop": cmd_sigstop,
             "python-drive": cmd_python_drive, "clean-exit": cmd_clean_exit, "drive-limit": cmd_drive_limit,
             "lost-master": cmd_lost_master}
     run_commands(cmds, __doc__)
