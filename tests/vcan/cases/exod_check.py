@@ -332,11 +332,17 @@ def switch_on_disabled(sw):
     return sw is not None and sw & 0x4F == 0x40
 
 
+# How soon after exod's NMT a node must say pre-operational in its heartbeat: its heartbeat
+# period (0.1 s) natively; in the VM the Python nodes, slow under TCG, took up to 0.37 s.
+NMT_OBEY_S = 2.0 if os.environ.get("VCAN_MODE") == "vm" else 0.3
+
+
 def cmd_clean_exit(d, backend, signal_ns):
     """After SIGNAL_NS (SIGTERM or SIGINT): the drive was driven before it; exod's last frames are
     NMT Enter pre-operational to the drive and the encoder; the RPDO1s right before them are
     Disable voltage with zero torque, and the drive's statusword showed Switch on disabled after
-    the first of them; both nodes then report pre-operational; the drive ends disabled, not
+    the first of them; both nodes then report pre-operational (within NMT_OBEY_S) and stay so;
+    the drive ends disabled, not
     faulted; exod counted its shutdown cycles and every drive confirmed."""
     t_sig = int(signal_ns)
     stats = load(f"{d}/stats.json")
@@ -362,11 +368,20 @@ def cmd_clean_exit(d, backend, signal_ns):
     # What the nodes said after exod's last NMT command (to the drive, then the encoder).
     later = [f for f in frames if f.t > ours[-1].t] if ours else []
     check(bool(confirm), "no statusword showing Switch on disabled between the first Disable voltage and the NMT")
+    obeyed_ms = {}
     for node in (1, 2):
         hb = [f for f in later if f.id == 0x700 + node]
-        # One heartbeat may have been on its way when the NMT arrived (the Python drive sends it
-        # from another thread): from the node's second heartbeat on, every one says pre-operational.
-        check(len(hb) >= 2 and all(f.data == b"\x7f" for f in hb[1:]), f"node {node} does not report pre-operational after the NMT: {hb[:3]}")
+        # The node's heartbeats turn pre-operational once and stay so, within NMT_OBEY_S: a
+        # heartbeat may be on its way when the NMT arrives, and a node may take a while to act on
+        # it (the Python drive sends its heartbeats from another thread; at host load 8 it went
+        # on saying operational for 370 ms, three heartbeats).
+        first = next((i for i, f in enumerate(hb) if f.data == b"\x7f"), None)
+        check(first is not None and all(f.data == b"\x7f" for f in hb[first:]) and len(hb) - first >= 2,
+              f"node {node} does not report pre-operational after the NMT, and stay so: {hb[:3]} ... {hb[-2:]}")
+        if first is not None:
+            obeyed_ms[node] = round((hb[first].t - ours[-1].t) / 1e6, 1)
+            check(obeyed_ms[node] <= NMT_OBEY_S * 1e3, f"node {node} reported pre-operational {obeyed_ms[node]} ms after "
+                  f"the NMT (allowed {NMT_OBEY_S} s)")
     # A node that says pre-operational sends no PDO. (Its answer to exod's last SYNC may still
     # follow exod's NMT on the bus: exod sends the NMT once the drive's statusword confirms, and
     # a stalled node's remaining TPDOs of that SYNC can come after it.)
@@ -381,7 +396,8 @@ def cmd_clean_exit(d, backend, signal_ns):
     ramp = [rpdo(f)[1] for f in rpdos if t_sig <= f.t < t_disable]
     measured(backend=backend, shutdown=sd, rpdo1_after_signal=len(ramp) + len(tail), disable_voltage_rpdo1=len(tail),
              first_switch_on_disabled_ms_after_disable=round((confirm[0].t - t_disable) / 1e6, 2) if confirm else None,
-             nmt_ms_after_signal=round((t_nmt - t_sig) / 1e6, 1), final_state=state)
+             nmt_ms_after_signal=round((t_nmt - t_sig) / 1e6, 1), pre_operational_ms_after_nmt=obeyed_ms,
+             final_state=state)
     finish()
 
 
