@@ -11,6 +11,14 @@
 //! loop's lag); c_m is a constant offset: the cable's backlash shifts the spring's zero by half
 //! its slack, the same shift on both sides. The motor side gives J,
 //! B, K and F_c; with that K the link side gives M and m g l_c.
+//!
+//! The motor side is fitted in the form the readings hold exactly: the central second
+//! difference of θ is the mean of θ̈ over the two periods around the reading, weighted by a
+//! triangle, so τ_m and the friction enter with the same weights ([`hat_mean`]). Both change
+//! inside a period (τ_m follows each latched target through the current loop's lag; the
+//! friction switches when the motor reverses and takes any value in ±F_c while it sticks), and
+//! a value at the reading instead of the weighted mean biased J by +4 % (τ_m) and −3 % (the
+//! friction, even with the true speed): docs/identify.md.
 
 use exo_control::model::ActuatorModel;
 use nalgebra::{DMatrix, DVector};
@@ -18,9 +26,7 @@ use nalgebra::{DMatrix, DVector};
 /// Cut-off of the zero-phase low-pass applied to every motor-side signal before
 /// differentiation, Hz: well above the chirp's 40 Hz, so that the band the experiment excites
 /// passes nearly unattenuated (what it does attenuate, it attenuates alike in every column),
-/// below where the motor encoder's count steps dominate the second derivative. Chosen on the
-/// simulated rig's default plant (B came out −12 % at 60 Hz, −7 % at 80, −1 % at 100, +5 % at
-/// 120; J +4 % throughout): docs/identify.md.
+/// below where the motor encoder's count steps dominate the second derivative.
 pub const FILTER_CUTOFF_HZ: f64 = 100.0;
 
 /// Cut-off of the link side's zero-phase low-pass, Hz: the link's motion under the chirp
@@ -28,14 +34,24 @@ pub const FILTER_CUTOFF_HZ: f64 = 100.0;
 /// twice, would swamp q̈ above it.
 pub const LINK_CUTOFF_HZ: f64 = 15.0;
 
-/// Cut-off of the filter on θ whose speed decides the friction's sign, Hz: the friction
-/// switches with the speed at the reading, and the speed of θ filtered at
-/// [`FILTER_CUTOFF_HZ`] crosses zero late or not at all where the motor reverses fast (J came
-/// out 40 % high on the simulated rig with it); the motor encoder's counts allow this much.
+/// Cut-off of the filter on θ whose speed starts the friction's simulation inside each period
+/// ([`friction_means`]) and decides its sign in the first fit, Hz: the speed of θ filtered at
+/// [`FILTER_CUTOFF_HZ`] crosses zero late where the motor reverses fast; the motor encoder's
+/// counts allow this much.
 pub const SPEED_CUTOFF_HZ: f64 = 200.0;
 
 /// Samples dropped at each end of the experiment: the filter's start-up transients.
 pub const EDGE_SAMPLES: usize = 200;
+
+/// Steps per control period of the motor side's simulation that gives the friction inside a
+/// period ([`friction_means`]): the friction's slope F_c / v_s against J is a ~0.15 ms time
+/// constant on the shipped rig, and RK4 needs steps well below it.
+pub const FRICTION_STEPS: usize = 20;
+
+/// Fits of the motor side after the first: each takes the friction inside the periods from
+/// the previous fit's parameters. J moved +1.6 %, +0.7 %, +0.5 % from the truth on the
+/// simulated rig's default plant after one, two, three; a fourth changes it by < 0.1 %.
+pub const FRICTION_PASSES: usize = 3;
 
 /// One joint's logged experiment: contiguous cycles at the control period.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -127,6 +143,107 @@ pub fn delivered_torque(command: &[f64], a: &ActuatorModel, dt: f64) -> Vec<(f64
             let u = grid(if k > d { command[k - 1 - d] } else { first });
             x = u + (x - u) * decay;
             (x, u)
+        })
+        .collect()
+}
+
+/// Each reading's triangle-weighted mean of `x(t)` over the two periods around it (weight
+/// 1 − |t − t_k|/dt): the weights with which the central second difference
+/// (θ_{k+1} − 2θ_k + θ_{k−1})/dt² averages θ̈. `x(k, s)` is the signal `s` seconds into the
+/// period that ends at reading k; `steps` points per period (trapezoids). The first and the
+/// last reading keep their value at the reading.
+fn hat_mean(n: usize, steps: usize, x: impl Fn(usize, f64) -> f64, dt: f64) -> Vec<f64> {
+    let h = dt / steps as f64;
+    (0..n)
+        .map(|k| {
+            if k == 0 {
+                return x(1, 0.0);
+            }
+            if k + 1 >= n {
+                return x(k, dt);
+            }
+            let mut sum = 0.0;
+            for i in 0..=2 * steps {
+                let (w, v) = if i <= steps {
+                    (i as f64 / steps as f64, x(k, i as f64 * h))
+                } else {
+                    ((2 * steps - i) as f64 / steps as f64, x(k + 1, (i - steps) as f64 * h))
+                };
+                let trapezoid = if i == 0 || i == 2 * steps { 0.5 } else { 1.0 };
+                sum += trapezoid * w * v;
+            }
+            sum / steps as f64
+        })
+        .collect()
+}
+
+/// The delivered torque (from [`delivered_torque`]'s readings) `s` seconds into the period
+/// that ends at reading k: the current loop's lag from the torque at reading k − 1 towards the
+/// target held over the period.
+fn torque_inside(d: &[(f64, f64)], lag: f64, k: usize, s: f64) -> f64 {
+    let (x0, u) = (d[k - 1].0, d[k].1);
+    if lag > 0.0 {
+        u + (x0 - u) * (-s / lag).exp()
+    } else {
+        u
+    }
+}
+
+/// The motor side's parameters in the order the motor-side regression fits them.
+#[derive(Clone, Copy, Debug)]
+struct MotorModel {
+    j: f64,
+    b: f64,
+    k: f64,
+    coulomb: f64,
+    offset: f64,
+}
+
+/// The friction's shape tanh(θ̇/v_s) as [`hat_mean`] weighs it around each reading, with θ̇
+/// inside the periods simulated: the motor side of eq. 1 with the parameters `m`, from the
+/// reading before (θ as read, θ̇ from `speed`), under the delivered torque inside the periods
+/// and q interpolated linearly. The friction's own slope relaxes the start's speed error
+/// within a fraction of a millisecond near a reversal, where it matters; the simulation then
+/// sticks and slips as the motor does between the readings.
+fn friction_means(
+    theta: &[f64],
+    q: &[f64],
+    speed: &[f64],
+    d: &[(f64, f64)],
+    lag: f64,
+    dt: f64,
+    m: MotorModel,
+    v_s: f64,
+) -> Vec<f64> {
+    let n = theta.len();
+    let h = dt / FRICTION_STEPS as f64;
+    let shape = |w: f64| (w / v_s).tanh();
+    (0..n)
+        .map(|k| {
+            if k == 0 || k + 1 >= n {
+                return shape(speed[k]);
+            }
+            // t from reading k − 1, over two periods.
+            let accel = |t: f64, th: f64, w: f64| {
+                let (end, s) = if t < dt { (k, t) } else { (k + 1, t - dt) };
+                let qt = q[end - 1] + (q[end] - q[end - 1]) * s / dt;
+                (torque_inside(d, lag, end, s) - m.b * w - m.k * (th - qt) - m.offset - m.coulomb * shape(w)) / m.j
+            };
+            let (mut th, mut w) = (theta[k - 1], speed[k - 1]);
+            let mut sum = 0.0;
+            for i in 0..=2 * FRICTION_STEPS {
+                let weight = 1.0 - (i as f64 / FRICTION_STEPS as f64 - 1.0).abs();
+                let trapezoid = if i == 0 || i == 2 * FRICTION_STEPS { 0.5 } else { 1.0 };
+                sum += trapezoid * weight * shape(w);
+                let t = i as f64 * h;
+                let k1 = (w, accel(t, th, w));
+                let k2 = (w + 0.5 * h * k1.1, accel(t + 0.5 * h, th + 0.5 * h * k1.0, w + 0.5 * h * k1.1));
+                let k3 = (w + 0.5 * h * k2.1, accel(t + 0.5 * h, th + 0.5 * h * k2.0, w + 0.5 * h * k2.1));
+                let k4 = (w + h * k3.1, accel(t + h, th + h * k3.0, w + h * k3.1));
+                th += h / 6.0 * (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0);
+                w += h / 6.0 * (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1);
+            }
+            sum / FRICTION_STEPS as f64
         })
         .collect()
 }
@@ -227,28 +344,41 @@ pub fn fit(s: &Series, actuator: &ActuatorModel, friction_smoothing: f64) -> Res
         return Err(IdentifyError::NonFinite);
     }
     let dt = s.dt;
-    let tau: Vec<f64> = delivered_torque(&s.torque_command[..n], actuator, dt).iter().map(|d| d.0).collect();
     let (q_raw, theta_raw) = (&s.q[..n], &s.theta[..n]);
     let range = EDGE_SAMPLES..n - EDGE_SAMPLES;
     let rows = range.len();
-    // Motor side, every column filtered alike at FILTER_CUTOFF_HZ. The friction column is the
-    // filtered friction shape of the speed, not the shape of the filtered speed: the filter
-    // smooths the friction torque inside τ's column, and a column it did not smooth alike
-    // would leave the difference to B. The held motor often moves slower than the smoothing
-    // speed: a plain sign there would overstate the friction and leave the rest to B.
+    // Motor side, every column filtered alike at FILTER_CUTOFF_HZ: what the filter attenuates
+    // it attenuates in the whole equation. τ_m and the friction are the means the second
+    // difference of θ sees (hat_mean); θ̇ and θ − q change little inside a period.
     let lp = |x: &[f64]| zero_phase_lowpass(x, FILTER_CUTOFF_HZ, dt);
-    let (theta, tau) = (lp(theta_raw), lp(&tau));
+    let delivered = delivered_torque(&s.torque_command[..n], actuator, dt);
+    let lag = actuator.torque_lag;
+    let tau = lp(&hat_mean(n, FRICTION_STEPS, |k, s| torque_inside(&delivered, lag, k, s), dt));
+    let theta = lp(theta_raw);
     let (dtheta, ddtheta) = derivatives(&theta, dt);
     let deflection = lp(&theta_raw.iter().zip(q_raw).map(|(t, q)| t - q).collect::<Vec<_>>());
     let v_s = if friction_smoothing > 0.0 { friction_smoothing } else { f64::MIN_POSITIVE };
     let (speed, _) = derivatives(&zero_phase_lowpass(theta_raw, SPEED_CUTOFF_HZ, dt), dt);
-    let friction = lp(&speed.iter().map(|v| (v / v_s).tanh()).collect::<Vec<_>>());
-    let motor = DMatrix::from_fn(rows, 5, |r, c| {
-        let k = range.start + r;
-        [ddtheta[k], dtheta[k], deflection[k], friction[k], 1.0][c]
-    });
-    let y = DVector::from_fn(rows, |r, _| tau[range.start + r]);
-    let (pm, rms_motor) = least_squares(motor, y, "motor-side")?;
+    let solve = |friction_shape: &[f64]| {
+        let friction = lp(friction_shape);
+        let motor = DMatrix::from_fn(rows, 5, |r, c| {
+            let k = range.start + r;
+            [ddtheta[k], dtheta[k], deflection[k], friction[k], 1.0][c]
+        });
+        let y = DVector::from_fn(rows, |r, _| tau[range.start + r]);
+        least_squares(motor, y, "motor-side")
+    };
+    // The first fit takes the friction's shape at the readings' speed; each further one the
+    // friction inside the periods, simulated with the fit before.
+    let (mut pm, mut rms_motor) = solve(&speed.iter().map(|v| (v / v_s).tanh()).collect::<Vec<_>>())?;
+    for _ in 0..FRICTION_PASSES {
+        let m =
+            MotorModel { j: pm[0].value, b: pm[1].value, k: pm[2].value, coulomb: pm[3].value, offset: pm[4].value };
+        if !(m.j > 0.0 && m.j.is_finite()) {
+            return Err(IdentifyError::Degenerate("motor-side"));
+        }
+        (pm, rms_motor) = solve(&friction_means(theta_raw, q_raw, &speed, &delivered, lag, dt, m, v_s))?;
+    }
     let stiffness = pm[2].value;
     // Link side at LINK_CUTOFF_HZ: the joint encoder's counts are 8x coarser than the motor's,
     // and their steps, differentiated twice, would swamp q̈ above the link's own band.

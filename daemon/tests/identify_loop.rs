@@ -19,9 +19,16 @@ fn request(command: RtCommand) -> RtRequest {
     RtRequest { id: 1, command, origin: origin_bytes("test"), sender: Sender::EXOD }
 }
 
-/// The knee of `plant` with `load`, enabled, tracked to 20° and held there; then the standard
-/// experiment of `amplitude` N·m over `seconds`: the cycles it drove.
-fn experiment(cfg: &Config, plant: PlantParams, load: LoadParams, amplitude: f64, seconds: f64) -> Series {
+/// The knee of `plant` with `load`, enabled, tracked to `hold_deg` and held there; then the
+/// standard experiment of `amplitude` N·m over `seconds`: the cycles it drove.
+fn experiment(
+    cfg: &Config,
+    plant: PlantParams,
+    load: LoadParams,
+    hold_deg: f64,
+    amplitude: f64,
+    seconds: f64,
+) -> Series {
     let rig = SimRig::new(vec![Plant::new(plant, load, 0.0)], cfg.control_loop.period_s, 1);
     let mut lp = ControlLoop::new(rig, cfg);
     let mut ev = Events::default();
@@ -30,7 +37,7 @@ fn experiment(cfg: &Config, plant: PlantParams, load: LoadParams, amplitude: f64
     assert_eq!(lp.apply(&request(RtCommand::Enable), &mut ev).reason, ReasonCode::Ok);
     lp.cycle(0, &mut ev, &mut s);
     assert_eq!(lp.apply(&request(RtCommand::StartTrajectory), &mut ev).reason, ReasonCode::Ok);
-    while s.joints[0].q_r[0] < 20f64.to_radians() {
+    while s.joints[0].q_r[0] < hold_deg.to_radians() {
         lp.cycle(0, &mut ev, &mut s);
     }
     lp.apply(&request(RtCommand::StopTrajectory), &mut ev);
@@ -79,9 +86,29 @@ fn compare(id: &Identified, plant: &PlantParams, load: &LoadParams) -> Vec<Strin
 #[test]
 fn the_default_plant_is_recovered() {
     let cfg = Config::default_config();
-    let s = experiment(&cfg, cfg.plant, LoadParams::default(), 0.7, 6.0);
+    let s = experiment(&cfg, cfg.plant, LoadParams::default(), 20.0, 0.7, 6.0);
     let id = fit(&s, &cfg.joints[0].actuator_model(), cfg.plant.cable.friction_smoothing).unwrap();
     println!("{id:?}");
     let bad = compare(&id, &cfg.plant, &LoadParams::default());
+    assert!(bad.is_empty(), "{bad:?}");
+}
+
+/// The knee perturbed both ways (J and B 30 % up, K 30 % down, carrying the load case's ankle
+/// weight, held at 10° below the cable's pre-load; J and B 30 % down, K 30 % up, unloaded at
+/// 20°): the same fit, the same 5 %.
+#[test]
+fn perturbed_plants_are_recovered() {
+    let cfg = Config::default_config();
+    let ankle = LoadParams { mass: 1.0, distance: 0.40 };
+    let mut bad = Vec::new();
+    for (f, load, hold_deg) in [(1.3, ankle, 10.0), (0.7, LoadParams::default(), 20.0)] {
+        let mut plant = cfg.plant;
+        plant.motor.inertia *= f;
+        plant.motor.damping *= f;
+        plant.spring.stiffness *= 2.0 - f;
+        let s = experiment(&cfg, plant, load, hold_deg, 0.7, 6.0);
+        let id = fit(&s, &cfg.joints[0].actuator_model(), cfg.plant.cable.friction_smoothing).unwrap();
+        bad.extend(compare(&id, &plant, &load).into_iter().map(|b| format!("J×{f}: {b}")));
+    }
     assert!(bad.is_empty(), "{bad:?}");
 }
