@@ -1,19 +1,17 @@
-//! System identification end to end (docs/identify.md): `exod run` on the simulated rig, the
-//! knee tracked to an angle and held, the identification experiment started on exod's command
-//! socket (what `exoctl start-identification` sends), exo-logger's recorder writing the MCAP
-//! file, `exod identify` on it, and its JSON compared with the plant exod simulated.
+//! System identification end to end (docs/identify.md), as the issue has it: `exod run` on the
+//! simulated rig, the knee tracked to an angle and held (`exoctl stop-trajectory`), the
+//! experiment started by the real `exoctl start-identification`, a real exo-logger process
+//! recording, `exod identify` on its file, and its JSON compared with the plant exod simulated.
+//! Every wait is for a condition (exod's state, the logger's durable sequence, a process's exit).
 
-use exo_ipc_types::{Command, CommandKind, ReasonCode, JOINT_FLAG_EXCITED};
+use exo_ipc_types::{Command, CommandKind, ReasonCode, StateSample, JOINT_FLAG_EXCITED};
+use exo_test_support::GENEROUS;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::Duration;
+use std::process::Output;
+use std::time::Instant;
 
 mod common;
-use common::{connect, exod_run, open_state, sample_where, send, setup, Running};
-
-/// How long every wait may take before it is a failure (a loaded machine runs exod slowly).
-const GENEROUS: Duration = Duration::from_secs(60);
+use common::{connect, exoctl, exod_run, open_state, sample_where, send, setup, workspace_bin, Running};
 
 /// The experiment's length, s: the shortest that gives every parameter within 5 % on the
 /// default plant (docs/identify.md), to keep the suite short.
@@ -22,8 +20,23 @@ const SECONDS: f64 = 6.0;
 /// What the plant was and what `exod identify` said, per parameter: (name, true, identified).
 type Comparison = Vec<(&'static str, f64, f64)>;
 
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// exoctl's invocation, asserted accepted.
+fn exoctl_accepted(domain: &exo_ipc_types::domain::Domain, args: &[&str]) {
+    let out = exoctl(domain, args);
+    assert_eq!(out.status.code(), Some(0), "exoctl {args:?}: {}{}", text(&out.stdout), text(&out.stderr));
+    assert_eq!(text(&out.stdout).trim(), "accepted", "exoctl {args:?}");
+}
+
+fn excited(x: &StateSample) -> bool {
+    x.joints[0].flags & JOINT_FLAG_EXCITED != 0
+}
+
 /// Run the experiment on the knee `plant_edit` makes of the shipped one, held at `hold_deg`;
-/// returns exod identify's JSON and the path of the TOML it wrote.
+/// returns exod identify's JSON, the path of the TOML it wrote and its stdout.
 fn identify_run(
     label: &str,
     hold_deg: f64,
@@ -35,28 +48,22 @@ fn identify_run(
     let exod = Running::spawn(exod_run(&[], &s.config));
     let node = exo_ipc_types::bus::create_node("exod-test", &s.domain).unwrap();
     let state = open_state(&node, &s.ns);
-    // exo-logger's recorder, as `exo-logger --dir LOGS --exod-config CFG` runs it.
-    let stop = Arc::new(AtomicBool::new(false));
-    let logger = {
-        let mut cfg = exo_logger::record::RecordConfig::new(logs.clone(), s.domain.clone());
-        cfg.exod_config = Some((s.config.clone(), std::fs::read_to_string(&s.config).unwrap()));
-        cfg.verbose = false;
-        let stop = stop.clone();
-        std::thread::spawn(move || exo_logger::record::run(&cfg, &stop).map(|_| ()).map_err(|e| e.to_string()))
-    };
-    let client = connect(&s.domain);
+    let mut logger_cmd = std::process::Command::new(workspace_bin("exo-logger"));
+    logger_cmd.arg("--dir").arg(&logs).args(["--prefix", s.ns.prefix()]).arg("--runtime-dir");
+    logger_cmd.arg(s.domain.runtime_dir()).arg("--exod-config").arg(&s.config);
+    let logger = exo_test_support::Running::spawn(logger_cmd);
+    logger.stderr.wait_for(|l| l.contains("recording exod session")).expect("exo-logger records exod");
+    let (logger_status, _) = exo_ipc_types::bus::open_logger_status_subscriber(&node, &s.ns).unwrap();
     // The shipped config starts the paper's trajectory at start-up (0° → 40°): hold at the angle.
     sample_where(&state, GENEROUS, |x| x.joints[0].q_r[0] >= hold_deg.to_radians())
         .expect("the knee reaches the angle");
-    assert!(send(&client, Command::new(CommandKind::StopTrajectory).with_request_id(1)).is_accepted());
+    exoctl_accepted(&s.domain, &["stop-trajectory"]);
     let held = sample_where(&state, GENEROUS, |x| x.joints[0].trajectory_active == 0).unwrap().cycle;
     sample_where(&state, GENEROUS, |x| x.cycle > held + 1000).expect("the knee settles");
-    let mut cmd = Command::new(CommandKind::StartIdentification).with_joint(0).with_request_id(2);
-    cmd.excitation_amplitude_nm = 0.7;
-    cmd.excitation_duration_s = SECONDS;
-    let r = send(&client, cmd);
-    assert!(r.is_accepted(), "{} ({:?})", r.reason_text(), r.reason_code());
-    let excited = |x: &exo_ipc_types::StateSample| x.joints[0].flags & JOINT_FLAG_EXCITED != 0;
+    exoctl_accepted(
+        &s.domain,
+        &["start-identification", "0", "--amplitude-nm", "0.7", "--seconds", &SECONDS.to_string()],
+    );
     sample_where(&state, GENEROUS, excited).expect("the experiment runs");
     let done = sample_where(&state, GENEROUS, |x| !excited(x)).expect("the experiment ends by itself");
     assert_eq!(done.mode().unwrap(), exo_ipc_types::DaemonMode::Enabled, "no limit tripped: {:#x}", done.fault_bits);
@@ -65,12 +72,21 @@ fn identify_run(
     if common::is_root() {
         assert_eq!(done.timing.allocations_in_loop, 0, "the control thread allocated during the experiment");
     }
-    // The logger has what exod published up to now once exod has moved on a little.
-    sample_where(&state, GENEROUS, |x| x.cycle > done.cycle + 300).unwrap();
-    std::thread::sleep(Duration::from_millis(300)); // the recorder drains every 1 ms; 300 ms of slack
-    stop.store(true, Ordering::SeqCst);
-    logger.join().unwrap().expect("exo-logger recorded");
-    assert!(send(&client, Command::new(CommandKind::Stop).with_request_id(3)).is_accepted());
+    // The logger has the whole experiment on the disk once a completed fdatasync covers the
+    // first sample after it (its status says so); then its SIGTERM finishes the file.
+    let t0 = Instant::now();
+    'durable: loop {
+        while let Some(st) = logger_status.receive().unwrap() {
+            if st.durable_sequence > done.sequence {
+                break 'durable;
+            }
+        }
+        assert!(t0.elapsed() < GENEROUS, "exo-logger never reported sample {} durable", done.sequence);
+        std::thread::sleep(std::time::Duration::from_millis(5)); // polling a subscriber
+    }
+    let (code, stderr) = logger.stop();
+    assert_eq!(code, Some(0), "exo-logger: {stderr}");
+    exoctl_accepted(&s.domain, &["stop"]);
     exod.signal(nix::sys::signal::Signal::SIGTERM);
     let _ = exod.finish();
     let log = mcap_in(&logs);
@@ -84,11 +100,11 @@ fn identify_run(
         .arg(&toml)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    println!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = text(&out.stdout);
+    println!("{stdout}{}", text(&out.stderr));
     // Exit 3: identified, but exod would refuse the model with the configured gains.
     assert!(matches!(out.status.code(), Some(0 | 3)), "exod identify: {:?}", out.status);
-    (serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap(), toml, stdout.into_owned())
+    (serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap(), toml, stdout)
 }
 
 fn mcap_in(dir: &Path) -> PathBuf {
@@ -121,11 +137,8 @@ fn compare(json: &serde_json::Value, truth: &[(&'static str, f64, f64)]) -> (Com
     (rows, bad)
 }
 
-/// J's tolerance: it comes out 3–7 % high from run to run (the hold angle and the noise differ
-/// with the moment the test's commands land), not within the issue's 5 % (docs/identify.md,
-/// "What is recovered": the friction switches inside a period, the regressor only sees it at
-/// the readings).
-const J_TOLERANCE: f64 = 0.10;
+/// The issue's bound for every parameter and every plant.
+const TOLERANCE: f64 = 0.05;
 
 #[test]
 fn the_default_plant_is_recovered_end_to_end() {
@@ -133,12 +146,12 @@ fn the_default_plant_is_recovered_end_to_end() {
     let (json, toml, stdout) = identify_run("identify-default", 20.0, |t| t);
     assert!(stdout.contains("exod accepts this [joint.model]"), "{stdout}");
     let truth = [
-        ("J", 2.2e-3, J_TOLERANCE),
-        ("B", 0.2, 0.05),
-        ("K", 114.59, 0.05),
-        ("M", 2.0 * 0.22 * 0.22 + 0.012, 0.05),
-        ("m_g_lc", 2.0 * 0.22 * g, 0.05),
-        ("coulomb", exo_daemon::config::Config::default_config().plant.cable.coulomb(), 0.05),
+        ("J", 2.2e-3, TOLERANCE),
+        ("B", 0.2, TOLERANCE),
+        ("K", 114.59, TOLERANCE),
+        ("M", 2.0 * 0.22 * 0.22 + 0.012, TOLERANCE),
+        ("m_g_lc", 2.0 * 0.22 * g, TOLERANCE),
+        ("coulomb", exo_daemon::config::Config::default_config().plant.cable.coulomb(), TOLERANCE),
     ];
     let (_, bad) = compare(&json, &truth);
     assert!(bad.is_empty(), "{bad:#?}");
@@ -180,12 +193,12 @@ fn a_perturbed_loaded_plant_is_recovered_end_to_end() {
     };
     let (json, _, _) = identify_run("identify-perturbed", 10.0, edit);
     let truth = [
-        ("J", j, J_TOLERANCE),
-        ("B", b, 0.05),
-        ("K", k, 0.05),
-        ("M", 0.2688, 0.05),
-        ("m_g_lc", mass * lc * g, 0.05),
-        ("coulomb", exo_daemon::config::Config::default_config().plant.cable.coulomb(), 0.05),
+        ("J", j, TOLERANCE),
+        ("B", b, TOLERANCE),
+        ("K", k, TOLERANCE),
+        ("M", 0.2688, TOLERANCE),
+        ("m_g_lc", mass * lc * g, TOLERANCE),
+        ("coulomb", exo_daemon::config::Config::default_config().plant.cable.coulomb(), TOLERANCE),
     ];
     let (_, bad) = compare(&json, &truth);
     assert!(bad.is_empty(), "{bad:#?}");
@@ -215,6 +228,33 @@ fn the_experiment_is_bounded_and_any_stop_ends_it() {
     let mut bad_joint = Command::new(CommandKind::StartIdentification).with_joint(3).with_request_id(8);
     bad_joint.excitation_duration_s = 5.0;
     assert_eq!(send(&client, bad_joint).reason_code(), Ok(ReasonCode::BadJoint));
+    // The same through `exoctl start-identification`: what it can check alone it refuses before
+    // sending (exit 2, the argument named); the rest exod refuses and exoctl prints why (exit 1).
+    let start_id = |args: &[&str]| -> Output { exoctl(&s.domain, &[&["start-identification"][..], args].concat()) };
+    for (args, needle) in [
+        (&["0", "--amplitude-nm", "0"][..], "--amplitude-nm"),
+        (&["0", "--amplitude-nm=-1"], "must be a finite number > 0"),
+        (&["0", "--amplitude-nm", "nan"], "must be a finite number > 0"),
+        (&["0", "--seconds", "61"], "at most 60 s"),
+        (&["0", "--seconds", "1"], "more than 1 s (the two 0.5 s fades)"),
+        (&["all"], "one joint's law"),
+        (&["6"], "joint must be 0..5"),
+    ] {
+        let out = start_id(args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", text(&out.stderr));
+        assert!(text(&out.stderr).contains(needle), "{args:?}: {}", text(&out.stderr));
+    }
+    let most = exo_control::excitation::MAX_AMPLITUDE_FRACTION
+        * exo_daemon::config::Config::default_config().joints[0].torque_limit_nm;
+    let too_much = format!("amplitude 4 N·m: must be > 0 and at most {most} N·m (0.25 of the joint's torque limit)");
+    for (args, needle) in [
+        (&["0", "--amplitude-nm", "4"][..], format!("rejected: {too_much} (out_of_bounds)")),
+        (&["3", "--seconds", "5"], "(bad_joint)".to_owned()),
+    ] {
+        let out = start_id(args);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {}{}", text(&out.stdout), text(&out.stderr));
+        assert!(text(&out.stdout).contains(&needle), "{args:?}: {}", text(&out.stdout));
+    }
     sample_where(&state, GENEROUS, |x| x.joints[0].mode().is_ok_and(|m| m == exo_ipc_types::JointMode::Holding))
         .unwrap();
     assert!(start(9, 1.0, 30.0).is_accepted());

@@ -139,8 +139,9 @@ enum Cmd {
         /// torque limit).
         #[arg(long, value_parser = parse_positive)]
         amplitude_nm: Option<f64>,
-        /// The experiment's length, s (exod's default 10 s; at most 60 s).
-        #[arg(long, value_parser = parse_positive)]
+        /// The experiment's length, s (exod's default 10 s; more than its two 0.5 s fades, at
+        /// most 60 s).
+        #[arg(long, value_parser = parse_experiment_seconds)]
         seconds: Option<f64>,
     },
     /// A passive range-of-motion exercise (docs/exercise.md). Role operator.
@@ -205,6 +206,19 @@ fn parse_positive(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
         _ => Err(format!("must be a finite number > 0, got {s:?}")),
+    }
+}
+
+/// The identification experiment's length: exod's bounds (exo_control::excitation), checked
+/// before sending; the amplitude's bound depends on exod's config and exod checks it.
+fn parse_experiment_seconds(s: &str) -> Result<f64, String> {
+    use exo_control::excitation::{FADE_S, MAX_DURATION_S};
+    let shortest = 2.0 * FADE_S;
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > shortest && v <= MAX_DURATION_S => Ok(v),
+        _ => Err(format!(
+            "must be more than {shortest} s (the two {FADE_S} s fades) and at most {MAX_DURATION_S} s, got {s:?}"
+        )),
     }
 }
 

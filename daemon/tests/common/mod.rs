@@ -179,18 +179,24 @@ pub fn sample_where(
     None
 }
 
-/// `exoctl` talking to the exod of `domain` with `args`: the workspace's binary beside this
-/// test's (`cargo test --workspace` builds it; alone, `cargo build --profile ci -p exoctl`
-/// first). A missing exoctl fails the test, it never skips it.
-pub fn exoctl(domain: &Domain, args: &[&str]) -> std::process::Output {
+/// The workspace's binary `name` (exoctl, exo-logger) beside this test's: `cargo test
+/// --workspace` builds it; alone, `cargo build --profile ci -p PACKAGE` first. A missing binary
+/// fails the test, it never skips it.
+pub fn workspace_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap();
-    let bin = exe.parent().and_then(|deps| deps.parent()).unwrap().join("exoctl");
+    let bin = exe.parent().and_then(|deps| deps.parent()).unwrap().join(name);
     assert!(
         bin.is_file(),
-        "{} is not built: `cargo test --workspace` builds it, or `cargo build -p exoctl`",
+        "{} is not built: `cargo test --workspace` builds it, or `cargo build --profile ci -p {name}`",
         bin.display()
     );
-    Process::new(bin)
+    bin
+}
+
+/// `exoctl` talking to the exod of `domain` with `args`: the workspace's binary
+/// ([`workspace_bin`]).
+pub fn exoctl(domain: &Domain, args: &[&str]) -> std::process::Output {
+    Process::new(workspace_bin("exoctl"))
         .args(["--prefix", domain.ns().prefix(), "--runtime-dir"])
         .arg(domain.runtime_dir())
         .args(args)
