@@ -1,5 +1,6 @@
 //! System identification end to end (docs/identify.md), as the issue has it: `exod run` on the
-//! simulated rig, the knee tracked to an angle and held (`exoctl stop-trajectory`), the
+//! simulated rig, the knee tracked to an angle and held (stop-trajectory on exod's command
+//! socket, at once: exoctl's start-up would let the trajectory carry the knee on), the
 //! experiment started by the real `exoctl start-identification`, a real exo-logger process
 //! recording, `exod identify` on its file, and its JSON compared with the plant exod simulated.
 //! Every wait is for a condition (exod's state, the logger's durable sequence, a process's exit).
@@ -57,8 +58,11 @@ fn identify_run(
     // The shipped config starts the paper's trajectory at start-up (0° → 40°): hold at the angle.
     sample_where(&state, GENEROUS, |x| x.joints[0].q_r[0] >= hold_deg.to_radians())
         .expect("the knee reaches the angle");
-    exoctl_accepted(&s.domain, &["stop-trajectory"]);
-    let held = sample_where(&state, GENEROUS, |x| x.joints[0].trajectory_active == 0).unwrap().cycle;
+    let client = connect(&s.domain);
+    assert!(send(&client, Command::new(CommandKind::StopTrajectory).with_request_id(1)).is_accepted());
+    let held = sample_where(&state, GENEROUS, |x| x.joints[0].trajectory_active == 0).unwrap();
+    println!("held at q = {:.2}°", held.joints[0].q.to_degrees());
+    let held = held.cycle;
     sample_where(&state, GENEROUS, |x| x.cycle > held + 1000).expect("the knee settles");
     exoctl_accepted(
         &s.domain,
@@ -166,6 +170,25 @@ fn the_default_plant_is_recovered_end_to_end() {
     let m = &cfg.joints[0].model;
     let j = json["parameters"]["J"]["value"].as_f64().unwrap();
     assert!((m.motor_inertia - j).abs() < 1e-6 * j, "{} vs {j}", m.motor_inertia);
+    // The gain checker on the config with it (docs/identify.md): as on the shipped config,
+    // every law's gains are admitted and only the paper's proof (eq. 24, k2 > φ_max) fails
+    // (exit 4, daemon/tests/simulate.rs).
+    let with_model = toml.with_file_name("exod-identified.toml");
+    std::fs::write(&with_model, &text).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exod"))
+        .args(["check-gains", "--config"])
+        .arg(&with_model)
+        .output()
+        .unwrap();
+    let checked = String::from_utf8_lossy(&out.stdout).into_owned();
+    println!("exod check-gains --config {}:\n{checked}", with_model.display());
+    assert_eq!(out.status.code(), Some(4), "{checked}");
+    let fails: Vec<&str> = checked.lines().filter(|l| l.trim_start().starts_with("FAILS")).collect();
+    assert!(fails.len() == 1 && fails[0].contains("eq. 24") && fails[0].contains("(the paper's proof)"), "{checked}");
+    assert!(
+        checked.contains("the gains are admitted, but the paper's stability proof does not cover them"),
+        "{checked}"
+    );
 }
 
 /// The knee perturbed as issue 14's robustness runs perturb it (J and B 30 % up, K 30 % down)
@@ -191,7 +214,11 @@ fn a_perturbed_loaded_plant_is_recovered_end_to_end() {
             format!("mass = {mass}\ncom_distance = {lc}\ninertia_com = {ic}"),
         )
     };
-    let (json, _, _) = identify_run("identify-perturbed", 10.0, edit);
+    let (json, _, stdout) = identify_run("identify-perturbed", 10.0, edit);
+    // The loaded knee's inertia with the softer spring: the SMC's switching torque no longer fits
+    // the torque limit (docs/identify.md: retune before moving the model into the config).
+    let refusal = "exod would refuse this [joint.model]: joint.smc: torque fails: switching torque J k_s / b1 within the torque limit";
+    assert!(stdout.contains(refusal), "{stdout}");
     let truth = [
         ("J", j, TOLERANCE),
         ("B", b, TOLERANCE),
