@@ -69,7 +69,11 @@ fn within(name: &str, got: f64, truth: f64, tol: f64) -> Option<String> {
     (e.abs() > tol).then(|| format!("{name} {got} vs {truth}: {:+.2} %", 100.0 * e))
 }
 
+/// Each parameter within 5 % of the plant's, and the motor side's residual below 0.01 N·m
+/// (0.020 with τ_m and the friction at the readings, 0.006 averaged: docs/identify.md).
 fn compare(id: &Identified, plant: &PlantParams, load: &LoadParams) -> Vec<String> {
+    println!("rms residual: motor side {:.4} N·m", id.rms_motor);
+    let residual = (id.rms_motor >= 0.01).then(|| format!("motor-side residual {} N·m", id.rms_motor));
     [
         within("J", id.j.value, plant.motor.inertia, 0.05),
         within("B", id.b.value, plant.motor.damping, 0.05),
@@ -77,6 +81,7 @@ fn compare(id: &Identified, plant: &PlantParams, load: &LoadParams) -> Vec<Strin
         within("M", id.m.value, plant.link_inertia(load), 0.05),
         within("m_g_lc", id.mgl.value, plant.gravity_torque_max(load), 0.05),
         within("coulomb", id.coulomb.value, plant.cable.coulomb(), 0.05),
+        residual,
     ]
     .into_iter()
     .flatten()
