@@ -201,7 +201,7 @@ struct MotorModel {
 
 /// The friction's shape tanh(θ̇/v_s) as [`hat_mean`] weighs it around each reading, with θ̇
 /// inside the periods simulated: the motor side of eq. 1 with the parameters `m`, from the
-/// reading before (θ as read, θ̇ from `speed`), under the delivered torque inside the periods
+/// reading before (θ as read, θ̇ from `speed`), under `torque(k, s)`, the delivered torque `s` into the period ending at reading k,
 /// and q interpolated linearly. The friction's own slope relaxes the start's speed error
 /// within a fraction of a millisecond near a reversal, where it matters; the simulation then
 /// sticks and slips as the motor does between the readings.
@@ -209,8 +209,7 @@ fn friction_means(
     theta: &[f64],
     q: &[f64],
     speed: &[f64],
-    d: &[(f64, f64)],
-    lag: f64,
+    torque: impl Fn(usize, f64) -> f64,
     dt: f64,
     m: MotorModel,
     v_s: f64,
@@ -227,7 +226,7 @@ fn friction_means(
             let accel = |t: f64, th: f64, w: f64| {
                 let (end, s) = if t < dt { (k, t) } else { (k + 1, t - dt) };
                 let qt = q[end - 1] + (q[end] - q[end - 1]) * s / dt;
-                (torque_inside(d, lag, end, s) - m.b * w - m.k * (th - qt) - m.offset - m.coulomb * shape(w)) / m.j
+                (torque(end, s) - m.b * w - m.k * (th - qt) - m.offset - m.coulomb * shape(w)) / m.j
             };
             let (mut th, mut w) = (theta[k - 1], speed[k - 1]);
             let mut sum = 0.0;
@@ -377,7 +376,8 @@ pub fn fit(s: &Series, actuator: &ActuatorModel, friction_smoothing: f64) -> Res
         if !(m.j > 0.0 && m.j.is_finite()) {
             return Err(IdentifyError::Degenerate("motor-side"));
         }
-        (pm, rms_motor) = solve(&friction_means(theta_raw, q_raw, &speed, &delivered, lag, dt, m, v_s))?;
+        (pm, rms_motor) =
+            solve(&friction_means(theta_raw, q_raw, &speed, |k, s| torque_inside(&delivered, lag, k, s), dt, m, v_s))?;
     }
     let stiffness = pm[2].value;
     // Link side at LINK_CUTOFF_HZ: the joint encoder's counts are 8x coarser than the motor's,
