@@ -201,8 +201,8 @@ struct MotorModel {
 
 /// The friction's shape tanh(θ̇/v_s) as [`hat_mean`] weighs it around each reading, with θ̇
 /// inside the periods simulated: the motor side of eq. 1 with the parameters `m`, from the
-/// reading before (θ as read, θ̇ from `speed`), under `torque(k, s)`, the delivered torque `s` into the period ending at reading k,
-/// and q interpolated linearly. The friction's own slope relaxes the start's speed error
+/// reading before (θ as read, θ̇ from `speed`), under `torque(k, s)` (the delivered torque
+/// `s` seconds into the period ending at reading k) and q interpolated linearly. The friction's own slope relaxes the start's speed error
 /// within a fraction of a millisecond near a reversal, where it matters; the simulation then
 /// sticks and slips as the motor does between the readings.
 fn friction_means(
