@@ -530,6 +530,24 @@ mod tests {
         assert!((gain - 0.5).abs() < 0.01, "{gain}");
     }
 
+    /// The central second difference of θ is θ̈'s triangle-weighted mean over the two periods
+    /// around the reading: the weights hat_mean gives τ_m and the friction (a 40 Hz sine, where
+    /// the second difference is 0.5 % below θ̈ at the reading).
+    #[test]
+    fn the_second_difference_is_the_hat_mean_of_the_acceleration() {
+        let (dt, w) = (1e-3, core::f64::consts::TAU * 40.0);
+        let theta = |t: f64| (w * t).sin();
+        let n = 50;
+        let mean = hat_mean(n, FRICTION_STEPS, |k, s| -w * w * theta((k as f64 - 1.0) * dt + s), dt);
+        for k in 1..n - 1 {
+            let t = k as f64 * dt;
+            let second = (theta(t + dt) - 2.0 * theta(t) + theta(t - dt)) / (dt * dt);
+            assert!((mean[k] - second).abs() < 5e-4 * w * w, "{k}: {} vs {second}", mean[k]);
+        }
+        let at_reading = (1..n - 1).map(|k| (mean[k] + w * w * theta(k as f64 * dt)).abs()).fold(0.0, f64::max);
+        assert!(at_reading > 3e-3 * w * w, "the mean differs from the value at the reading: {at_reading}");
+    }
+
     /// The delivered torque is the command `delay + 1` cycles back through the lag: a step
     /// written at cycle 10 shows from reading 12 (delay 1) and reaches 1 − e^(−dt/T) there.
     #[test]
