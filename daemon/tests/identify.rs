@@ -68,7 +68,7 @@ fn identify_run(
         &s.domain,
         &["start-identification", "0", "--amplitude-nm", "0.7", "--seconds", &SECONDS.to_string()],
     );
-    sample_where(&state, GENEROUS, excited).expect("the experiment runs");
+    let first = sample_where(&state, GENEROUS, excited).expect("the experiment runs").cycle;
     let done = sample_where(&state, GENEROUS, |x| !excited(x)).expect("the experiment ends by itself");
     assert_eq!(done.mode().unwrap(), exo_ipc_types::DaemonMode::Enabled, "no limit tripped: {:#x}", done.fault_bits);
     // The experiment runs on the control thread as any motion does: nothing allocated there
@@ -108,6 +108,10 @@ fn identify_run(
     println!("{stdout}{}", text(&out.stderr));
     // Exit 3: identified, but exod would refuse the model with the configured gains.
     assert!(matches!(out.status.code(), Some(0 | 3)), "exod identify: {:?}", out.status);
+    // The logger's file holds the whole experiment: every cycle exod flagged, the filters'
+    // edges dropped.
+    let rows = done.cycle - first - 2 * exo_daemon::identify::EDGE_SAMPLES as u64;
+    assert!(stdout.contains(&format!("identified from {rows} cycles from cycle {first} ")), "{stdout}");
     (serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap(), toml, stdout)
 }
 
