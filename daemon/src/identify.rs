@@ -539,10 +539,10 @@ mod tests {
         let theta = |t: f64| (w * t).sin();
         let n = 50;
         let mean = hat_mean(n, FRICTION_STEPS, |k, s| -w * w * theta((k as f64 - 1.0) * dt + s), dt);
-        for k in 1..n - 1 {
+        for (k, m) in mean.iter().enumerate().take(n - 1).skip(1) {
             let t = k as f64 * dt;
             let second = (theta(t + dt) - 2.0 * theta(t) + theta(t - dt)) / (dt * dt);
-            assert!((mean[k] - second).abs() < 5e-4 * w * w, "{k}: {} vs {second}", mean[k]);
+            assert!((m - second).abs() < 5e-4 * w * w, "{k}: {m} vs {second}");
         }
         let at_reading = (1..n - 1).map(|k| (mean[k] + w * w * theta(k as f64 * dt)).abs()).fold(0.0, f64::max);
         assert!(at_reading > 3e-3 * w * w, "the mean differs from the value at the reading: {at_reading}");
