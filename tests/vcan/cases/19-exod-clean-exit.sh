@@ -21,7 +21,9 @@ for backend in sim python; do
             backend_start "$backend"
             exod_start "$cfg"
             exod_drive
-            exod_track_cycles 300
+            # Running, the drive in Operation enabled, when the signal comes (300 cycles took
+            # 30 s of each Python run in the VM; the exit, not the tracking, is the subject).
+            exod_track_cycles 100
             if exod_mode_is enabled || ! exod_abandon_run "$backend" "$attempt"; then break; fi
         done
         signal_ns="$(date +%s%N)"

@@ -13,6 +13,10 @@
 source "$(dirname "$0")/exod-common.bash"
 LIMIT_NM=0.2
 LIMIT_PM=26
+# exod_commands_above NM: exod's torque command on the knee exceeds NM now.
+exod_commands_above() {
+    [ "$(exod_field 'int(abs(s["joints"][0]["torque_command"]) > '"$1"')')" = 1 ]
+}
 # start_run: a run's config (the drive's limit, a short stop ramp: the stop at the end is not
 # this case's subject), the backend and exod.
 start_run() {
@@ -30,7 +34,11 @@ for backend in sim python; do
         if [ "$run" = limit ]; then
             start_run
             exod_drive
-            exod_track_cycles 1500
+            # Until exod asks for more than the drive may give (gravity needs it from 2.7°: in
+            # the VM within ~100-400 cycles of the bring-up), then long enough for the drive to
+            # answer in its torque actual: 1500 fixed cycles took 150 s of the Python run.
+            vcan_wait_for 300 exod_commands_above "$LIMIT_NM" || vcan_fail "exod never commanded more than $LIMIT_NM N·m"
+            exod_track_cycles 100
             exod_signal TERM
             [ "$EXOD_RC" -eq 0 ] || vcan_fail "exod exited with $EXOD_RC"
             exod_rest_stop
