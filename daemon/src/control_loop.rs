@@ -575,10 +575,14 @@ impl<R: Rig> ControlLoop<R> {
     }
 
     /// Apply one request at the cycle boundary; the events it causes record its sender.
+    /// Every request is recorded as applied after the cycle it follows (docs/replay.md).
     pub fn apply(&mut self, req: &RtRequest, sink: &mut impl EventSink) -> RtReply {
         self.sender = req.sender;
         let reply = self.apply_request(req, sink);
         self.end_experiments_unless_driven();
+        let (code, joint) = applied_code(&req.command);
+        let values = (self.cycle as f64, f64::from(reply.reason.to_raw()));
+        self.event(sink, EventKind::CommandApplied, joint, code, values, &req.origin, "");
         self.sender = Sender::EXOD;
         reply
     }
@@ -1153,7 +1157,7 @@ impl<R: Rig> ControlLoop<R> {
                     | (u8::from(j.last.non_finite) * ipc::JOINT_FLAG_NON_FINITE)
                     | (u8::from(!r.fresh) * ipc::JOINT_FLAG_HELD)
                     | (u8::from(j.experiment.is_some()) * ipc::JOINT_FLAG_EXCITED),
-                reserved: [0; 4],
+                torque_steps: r.torque_steps,
             };
         }
     }
@@ -1224,6 +1228,32 @@ impl Joint {
             experiment: None,
             excited: ExcitationOutput::default(),
         }
+    }
+}
+
+/// The code and joint of [`EventKind::CommandApplied`] for `c`.
+pub fn applied_code(c: &RtCommand) -> (u32, u8) {
+    use ipc::CommandKind as K;
+    let kind = |k: K| (u32::from(k.to_raw()), ipc::NO_JOINT);
+    match c {
+        RtCommand::Enable => kind(K::Enable),
+        RtCommand::Disable => kind(K::Disable),
+        RtCommand::SetLaw { joint, gains, .. } => {
+            let k = if gains.as_slice().is_empty() { K::SetController } else { K::SetGains };
+            (u32::from(k.to_raw()), *joint)
+        }
+        RtCommand::StartTrajectory => kind(K::StartTrajectory),
+        RtCommand::StopTrajectory => kind(K::StopTrajectory),
+        RtCommand::ResetFault => kind(K::ResetFault),
+        RtCommand::Stop => kind(K::Stop),
+        RtCommand::ProtectiveStop => (ipc::APPLIED_PROTECTIVE_STOP, ipc::NO_JOINT),
+        RtCommand::SupervisorLost => (ipc::APPLIED_SUPERVISOR_LOST, ipc::NO_JOINT),
+        RtCommand::UncleanRestart => (ipc::APPLIED_UNCLEAN_RESTART, ipc::NO_JOINT),
+        RtCommand::StartIdentification { joint, .. } => (u32::from(K::StartIdentification.to_raw()), *joint),
+        RtCommand::StartExercise(x) => (u32::from(K::StartExercise.to_raw()), x.joint),
+        RtCommand::PauseExercise => kind(K::PauseExercise),
+        RtCommand::ResumeExercise => kind(K::ResumeExercise),
+        RtCommand::StopExercise => kind(K::StopExercise),
     }
 }
 

@@ -390,6 +390,20 @@ impl CommandDesk {
         if !toward_safety {
             self.freshness.check(cmd, now_ns)?;
         }
+        self.build(kind, cmd)
+    }
+
+    /// A command the live desk admitted, again (`exod replay`): validated and built as
+    /// [`CommandDesk::decide`] does, without its protocol, age and replay checks, which were
+    /// the live command's and passed.
+    pub fn rebuild(&mut self, cmd: &ipc::Command) -> Decision {
+        let built =
+            cmd.kind().map_err(|e| (ReasonCode::UnknownCommand, e.to_string())).and_then(|k| self.build(k, cmd));
+        built.unwrap_or_else(|(reason, text)| Decision::Reject(reason, text))
+    }
+
+    /// What `cmd` of `kind` becomes: validated against the joints and bounds, laws built.
+    fn build(&mut self, kind: CommandKind, cmd: &ipc::Command) -> Result<Decision, (ReasonCode, String)> {
         let forward = |c| Ok(Decision::Forward(c, None));
         match kind {
             // Stop stops everything whatever its joint field says. A supervisor's stop is made a

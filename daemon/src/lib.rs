@@ -8,6 +8,7 @@ pub mod design;
 pub mod desk;
 pub mod gains_file;
 pub mod identify;
+pub mod replay;
 pub mod report;
 pub mod rt;
 pub mod run;

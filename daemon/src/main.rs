@@ -196,6 +196,26 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Run the control loop again on a session exo-logger recorded (docs/replay.md): the
+    /// daemon's own loop and laws, built from the config the log holds (or `--config`), on the
+    /// logged readings, with the logged commands at the cycles they took effect. Compares every
+    /// cycle with the log bit for bit: exit 0 if identical, 3 naming the first divergent cycle
+    /// and term. With `--out`, the what-if: the same CSV, SVG and summary as `exod simulate`
+    /// for the session under `--config`'s law, the loop open (the logged knee did not answer
+    /// the new torque).
+    Replay {
+        /// The exo-logger MCAP file.
+        log: PathBuf,
+        /// The config to replay on (default: the one the logger recorded in the file).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the what-if's report here (created if missing).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The joint the what-if reports.
+        #[arg(long, default_value_t = 0)]
+        joint: usize,
+    },
     /// Equal-effort grid search of one law's gains (~250 points, worst RMS over the paper's
     /// scenarios, nominal, ±30 % and with the noisy encoder).
     Tune {
@@ -431,6 +451,7 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
             }
         }
         Command::Identify { log, joint, config, out, json } => identify(&log, joint, config.as_deref(), out, json),
+        Command::Replay { log, config, out, joint } => replay(&log, config.as_deref(), out.as_deref(), joint),
         Command::Tune { controller, duration, top, config } => {
             let cfg = load_config(&config)?;
             for k in kinds(controller) {
@@ -456,6 +477,76 @@ fn run(cli: Cli, sink: exo_log::Sink) -> Result<()> {
     }
 }
 
+/// `config`, or else the exod config `log` holds (exo-logger's `--exod-config`).
+fn log_config(
+    log: &std::path::Path,
+    contents: &exo_logger::verify::Contents,
+    config: Option<&std::path::Path>,
+) -> Result<Config> {
+    Ok(match config {
+        Some(p) => Config::load(p)?,
+        None => {
+            let recorded = contents.metadata.get("exod-config").and_then(|m| m.get("toml")).with_context(|| {
+                format!("{} holds no exod config (exo-logger --exod-config): give --config", log.display())
+            })?;
+            Config::parse(recorded, &format!("{} (exod-config)", log.display()))?
+        }
+    })
+}
+
+/// `exod replay`: replay, compare, and with `out` write the what-if's report.
+fn replay(
+    log: &std::path::Path,
+    config: Option<&std::path::Path>,
+    out: Option<&std::path::Path>,
+    joint: usize,
+) -> Result<()> {
+    use exo_daemon::{replay, report};
+    let contents = exo_logger::verify::read(log)?;
+    let cfg = log_config(log, &contents, config)?;
+    let started = std::time::Instant::now();
+    let outcome = match out {
+        None => replay::replay(&contents, &cfg, true, |_| {})?,
+        Some(dir) => {
+            let (outcome, run) = replay::what_if(&contents, &cfg, joint)?;
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let stem = report::file_stem("replay", &run.summary.controller);
+            let csv = dir.join(format!("{stem}.csv"));
+            report::write_csv(&csv, &run).with_context(|| format!("writing {}", csv.display()))?;
+            let svg = dir.join(format!("{stem}.svg"));
+            report::write_svg(&svg, &run).with_context(|| format!("writing {}", svg.display()))?;
+            let json = dir.join("summary.json");
+            std::fs::write(&json, serde_json::to_string_pretty(&run.summary)? + "\n")
+                .with_context(|| format!("writing {}", json.display()))?;
+            let md = dir.join("report.md");
+            std::fs::write(&md, replay::what_if_report(&log.display().to_string(), joint, &outcome, &run))
+                .with_context(|| format!("writing {}", md.display()))?;
+            println!("what-if written to {} ({stem}.csv, {stem}.svg, summary.json, report.md)", dir.display());
+            outcome
+        }
+    };
+    println!(
+        "replayed {} cycles and {} commands in {:.3} s",
+        outcome.cycles,
+        outcome.commands,
+        started.elapsed().as_secs_f64()
+    );
+    match (&outcome.divergence, out) {
+        (None, _) => {
+            println!("bit-identical to the log in every cycle");
+            Ok(())
+        }
+        (Some(d), Some(_)) => {
+            println!("the what-if departs from the log at {d} (expected: another law or gains)");
+            Ok(())
+        }
+        (Some(d), None) => {
+            println!("DIVERGED at {d}");
+            std::process::exit(3)
+        }
+    }
+}
+
 /// `exod identify`: read the log, fit, report, write.
 fn identify(
     log: &std::path::Path,
@@ -466,15 +557,7 @@ fn identify(
 ) -> Result<()> {
     use exo_daemon::identify;
     let contents = exo_logger::verify::read(log)?;
-    let cfg = match config {
-        Some(p) => Config::load(p)?,
-        None => {
-            let recorded = contents.metadata.get("exod-config").and_then(|m| m.get("toml")).with_context(|| {
-                format!("{} holds no exod config (exo-logger --exod-config): give --config", log.display())
-            })?;
-            Config::parse(recorded, &format!("{} (exod-config)", log.display()))?
-        }
-    };
+    let cfg = log_config(log, &contents, config)?;
     let Some(jc) = cfg.joints.get(joint) else {
         anyhow::bail!("joint {joint} does not exist in the config (0..{})", cfg.joints.len());
     };

@@ -385,7 +385,7 @@ fn has_surface(k: ControllerKind) -> bool {
     k != ControllerKind::Pd
 }
 
-fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> RunSummary {
+pub(crate) fn summarise(spec: &RunSpec, offset: f64, samples: &[Sample], fault_at: f64) -> RunSummary {
     let err = |s: &Sample| (s.q_r - s.q) * DEG;
     // What the law did: the samples while it drove the knee, before a fault's reaction (a
     // category-2 hold converges by itself: that is not the law's convergence, nor its |s|).

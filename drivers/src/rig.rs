@@ -14,6 +14,10 @@ pub struct JointReading {
     pub theta: f64,
     /// Motor torque the drive reports, N·m (the commanded one on the simulated rig).
     pub torque_actual: f64,
+    /// The same report as the drive gave it, an integer on its torque grid (‰ of the rated
+    /// torque on CAN, 0x6077; steps of `torque_quantum_nm` on the simulated rig): what a log
+    /// records so that `torque_actual` can be rebuilt bit for bit (docs/replay.md).
+    pub torque_steps: i32,
     /// False when this cycle brought no new sample (q and theta then hold the last ones).
     pub fresh: bool,
 }

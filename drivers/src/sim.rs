@@ -48,6 +48,11 @@ impl SimRig {
     pub fn reported(&self, i: usize) -> f64 {
         self.plants.get(i).map_or(0.0, |p| quantise(p.motor_torque(), p.params().drive.torque_quantum_nm))
     }
+
+    /// [`SimRig::reported`] as steps of the drive's torque grid (0 without a grid).
+    fn reported_steps(&self, i: usize) -> i32 {
+        self.plants.get(i).map_or(0, |p| grid_steps(p.motor_torque(), p.params().drive.torque_quantum_nm))
+    }
 }
 
 impl Rig for SimRig {
@@ -67,7 +72,8 @@ impl Rig for SimRig {
     fn read(&mut self, readings: &mut [JointReading]) -> Result<(), RigFault> {
         for (i, (r, p)) in readings.iter_mut().zip(&self.plants).enumerate() {
             let (q, theta) = p.encoders();
-            *r = JointReading { q, theta, torque_actual: self.reported(i), fresh: true };
+            let (torque_actual, torque_steps) = (self.reported(i), self.reported_steps(i));
+            *r = JointReading { q, theta, torque_actual, torque_steps, fresh: true };
         }
         Ok(())
     }
@@ -103,8 +109,23 @@ impl Rig for SimRig {
 /// `x` on a grid of `quantum` (rounded to the nearest step; a zero quantum leaves it alone).
 fn quantise(x: f64, quantum: f64) -> f64 {
     if quantum > 0.0 {
-        (x / quantum).round() * quantum
+        on_grid(grid_steps(x, quantum), quantum)
     } else {
         x
     }
+}
+
+/// The step of a grid of `quantum` nearest to `x` (0 without a grid).
+fn grid_steps(x: f64, quantum: f64) -> i32 {
+    if quantum > 0.0 {
+        (x / quantum).round() as i32
+    } else {
+        0
+    }
+}
+
+/// The torque of `steps` on a grid of `quantum`: what the simulated drive reports for them,
+/// bit for bit (`exod replay` rebuilds the reported torque from the logged steps with it).
+pub fn on_grid(steps: i32, quantum: f64) -> f64 {
+    f64::from(steps) * quantum
 }

@@ -123,6 +123,13 @@ macro_rules! wire_enum {
     };
 }
 
+/// [`EventKind::CommandApplied`]'s `code` for a supervisor's stop (a protective stop).
+pub const APPLIED_PROTECTIVE_STOP: u32 = 0x100;
+/// [`EventKind::CommandApplied`]'s `code` for exod's stop when the supervisor's heartbeat is lost.
+pub const APPLIED_SUPERVISOR_LOST: u32 = 0x101;
+/// [`EventKind::CommandApplied`]'s `code` for the fault latched after an unclean restart.
+pub const APPLIED_UNCLEAN_RESTART: u32 = 0x102;
+
 wire_enum! {
     /// Operating mode of the daemon as a whole ([`crate::StateSample::mode`]).
     pub enum DaemonMode: u8 {
@@ -218,6 +225,15 @@ wire_enum! {
         /// repetitions done at the change, `reason` what happened (`started`, `paused`,
         /// `resumed`, `stopped`, `completed`, `aborted`).
         ExerciseChanged = 11 => "exercise_changed",
+        /// The control thread applied a command at a cycle boundary (accepted or refused there;
+        /// `exod replay` applies it again at the same boundary, docs/replay.md): `code` the raw
+        /// [`CommandKind`] it came as, or [`APPLIED_PROTECTIVE_STOP`],
+        /// [`APPLIED_SUPERVISOR_LOST`], [`APPLIED_UNCLEAN_RESTART`] for exod's own;
+        /// `old_value` the cycle after which it was applied (it acts from the next), `new_value`
+        /// the raw [`ReasonCode`] of its reply; `joint` the joint a law or experiment command
+        /// addresses. A law command's [`EventKind::ParameterChanged`] /
+        /// [`EventKind::ControllerChanged`] events come right before it.
+        CommandApplied = 12 => "command_applied",
     }
 }
 

@@ -13,7 +13,7 @@ use crate::{ALL_JOINTS, MAX_GAINS_PER_COMMAND, ORIGIN_LEN, PROTOCOL_VERSION, REP
 /// One `(gain, value)` pair of a [`CommandKind::SetGains`] command.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::GainSetting::v6")]
+#[type_name("exo::GainSetting::v7")]
 pub struct GainSetting {
     /// Raw [`GainId`]; read with [`GainSetting::id`]. 0 marks an unused slot.
     pub id: u16,
@@ -73,7 +73,7 @@ pub struct GainsFull;
 /// ```
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::Command::v6")]
+#[type_name("exo::Command::v7")]
 pub struct Command {
     /// [`PROTOCOL_VERSION`] of the sender; exod rejects other versions with
     /// [`ReasonCode::ProtocolMismatch`].
@@ -111,7 +111,7 @@ pub struct Command {
 
 impl Command {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::Command::v6";
+    pub const TYPE_NAME: &'static str = "exo::Command::v7";
 
     /// A command of `kind` with the current [`PROTOCOL_VERSION`], addressed to [`ALL_JOINTS`],
     /// request id 0, controller PD, no gains, empty origin, not stamped (`issued_ns` 0: stamp
@@ -228,7 +228,7 @@ impl Command {
 /// exod's answer to one [`Command`].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("exo::CommandReply::v6")]
+#[type_name("exo::CommandReply::v7")]
 pub struct CommandReply {
     /// [`PROTOCOL_VERSION`] of the daemon.
     pub protocol_version: u32,
@@ -246,7 +246,7 @@ pub struct CommandReply {
 
 impl CommandReply {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::CommandReply::v6";
+    pub const TYPE_NAME: &'static str = "exo::CommandReply::v7";
 
     /// An acceptance of request `request_id` ([`ReasonCode::Ok`], empty text).
     pub const fn accept(request_id: u64) -> Self {

@@ -11,7 +11,7 @@ use crate::{EVENT_REASON_LEN, NO_JOINT, ORIGIN_LEN, PROTOCOL_VERSION};
 /// Something that happened in exod, published on `exo/events` (rare, human-rate).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::Event::v6")]
+#[type_name("exo::Event::v7")]
 pub struct Event {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -47,7 +47,7 @@ pub struct Event {
 
 impl Event {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::Event::v6";
+    pub const TYPE_NAME: &'static str = "exo::Event::v7";
 
     /// An event of `kind` with the current [`PROTOCOL_VERSION`], no joint, zero values, empty
     /// texts.

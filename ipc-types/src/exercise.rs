@@ -13,7 +13,7 @@ use crate::codes::{ExercisePhase, ExerciseProfile, ExerciseState, UnknownValue};
 /// `[joint.limits]` applies. All zero: no envelope.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("exo::PatientEnvelope::v6")]
+#[type_name("exo::PatientEnvelope::v7")]
 pub struct PatientEnvelope {
     /// Smallest knee angle the patient may reach, rad.
     pub rom_min_rad: f64,
@@ -37,7 +37,7 @@ impl PatientEnvelope {
 /// to `from_rad`, at no more than the exercise's own peak speed.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::ExerciseSpec::v6")]
+#[type_name("exo::ExerciseSpec::v7")]
 pub struct ExerciseSpec {
     /// Number of repetitions, ≥ 1.
     pub repetitions: u32,
@@ -80,7 +80,7 @@ impl ExerciseSpec {
 /// was last enabled, no envelope.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("exo::ExerciseProgress::v6")]
+#[type_name("exo::ExerciseProgress::v7")]
 pub struct ExerciseProgress {
     /// Raw [`ExerciseState`]; read with [`ExerciseProgress::state`].
     pub state: u8,

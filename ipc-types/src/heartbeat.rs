@@ -8,7 +8,7 @@ use crate::PROTOCOL_VERSION;
 /// unhealthy heartbeat as a fault.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("exo::SupervisorHeartbeat::v6")]
+#[type_name("exo::SupervisorHeartbeat::v7")]
 pub struct SupervisorHeartbeat {
     /// [`PROTOCOL_VERSION`] of the supervisor.
     pub protocol_version: u32,
@@ -26,7 +26,7 @@ pub struct SupervisorHeartbeat {
 
 impl SupervisorHeartbeat {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::SupervisorHeartbeat::v6";
+    pub const TYPE_NAME: &'static str = "exo::SupervisorHeartbeat::v7";
 
     /// A zeroed, unhealthy heartbeat with the current [`PROTOCOL_VERSION`].
     pub const fn new() -> Self {

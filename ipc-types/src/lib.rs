@@ -16,7 +16,7 @@
 //! * Padding is explicit (`reserved*` fields, always written as zero), so the byte image of a
 //!   payload is fully defined.
 //! * Each top-level payload carries `protocol_version` as its first field and has an explicit,
-//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v6"`). iceoryx2 refuses to connect
+//!   versioned iceoryx2 type name (e.g. `"exo::StateSample::v7"`). iceoryx2 refuses to connect
 //!   ports whose type name, size or alignment differ, so a daemon and a client built from
 //!   different layouts fail loudly at `open` time instead of misreading bytes.
 //! * Sizes are pinned by compile-time assertions below and by `tests/layout.rs`: changing a
@@ -43,7 +43,8 @@ pub mod text;
 
 pub use codes::{
     CommandKind, Controller, DaemonMode, EventKind, ExercisePhase, ExerciseProfile, ExerciseState, Fault, GainId,
-    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue,
+    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue, APPLIED_PROTECTIVE_STOP,
+    APPLIED_SUPERVISOR_LOST, APPLIED_UNCLEAN_RESTART,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;
@@ -58,11 +59,11 @@ pub use state::{
 };
 
 /// Version of the wire protocol defined by this crate. Carried as the first field of every
-/// top-level payload and encoded in every iceoryx2 type name (`...::v6`).
+/// top-level payload and encoded in every iceoryx2 type name (`...::v7`).
 ///
 /// Bump it (and the `::vN` suffix of every `#[type_name]`) whenever any payload layout or the
 /// meaning of any field or code changes.
-pub const PROTOCOL_VERSION: u32 = 6;
+pub const PROTOCOL_VERSION: u32 = 7;
 
 /// Number of joint slots in a [`StateSample`]. Only the first `joint_count` are meaningful.
 pub const MAX_JOINTS: usize = 6;

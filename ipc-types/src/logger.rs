@@ -15,7 +15,7 @@ use crate::{LOGGER_REASON_LEN, PROTOCOL_VERSION};
 /// read it directly.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("exo::LoggerStatus::v6")]
+#[type_name("exo::LoggerStatus::v7")]
 pub struct LoggerStatus {
     /// [`PROTOCOL_VERSION`] of the logger.
     pub protocol_version: u32,
@@ -46,7 +46,7 @@ pub struct LoggerStatus {
 
 impl LoggerStatus {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::LoggerStatus::v6";
+    pub const TYPE_NAME: &'static str = "exo::LoggerStatus::v7";
 
     /// A healthy status with the current [`PROTOCOL_VERSION`] and zero counters.
     pub const fn new() -> Self {

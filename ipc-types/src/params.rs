@@ -75,7 +75,7 @@ pub struct JointGainsFull;
 
 impl JointGains {
     /// Type name of this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::JointGains::v6";
+    pub const TYPE_NAME: &'static str = "exo::JointGains::v7";
 
     /// Joint `joint` of `joint_count`, driven by `active`, answering `request_id`; no gains yet.
     pub const fn new(request_id: u64, joint: u8, joint_count: u8, active: Controller) -> Self {

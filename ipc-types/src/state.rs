@@ -9,7 +9,7 @@ use crate::{MAX_JOINTS, PROTOCOL_VERSION};
 /// Four order statistics of a latency distribution, in nanoseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::Percentiles::v6")]
+#[type_name("exo::Percentiles::v7")]
 pub struct Percentiles {
     /// Median, ns.
     pub p50: u64,
@@ -24,7 +24,7 @@ pub struct Percentiles {
 /// Timing health of the control loop, cumulative since the daemon started.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("exo::LoopTiming::v6")]
+#[type_name("exo::LoopTiming::v7")]
 pub struct LoopTiming {
     /// Control cycles executed.
     pub cycles: u64,
@@ -72,7 +72,7 @@ pub const JOINT_FLAG_EXCITED: u8 = 1 << 3;
 /// does not have are 0.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::JointState::v6")]
+#[type_name("exo::JointState::v7")]
 pub struct JointState {
     /// Measured joint angle q (= x1), rad.
     pub q: f64,
@@ -109,8 +109,12 @@ pub struct JointState {
     pub trajectory_active: u8,
     /// Bit set of `JOINT_FLAG_*` values.
     pub flags: u8,
-    /// Always zero.
-    pub reserved: [u8; 4],
+    /// The torque the drive reported for the law's input this cycle, as the drive gave it: an
+    /// integer on its torque grid (‰ of the rated torque on CAN; steps of the simulated
+    /// drive's `torque_quantum_nm`). With the config it rebuilds the reported torque bit for
+    /// bit, which `exod replay` feeds the law (docs/replay.md). Zero in logs of protocol 6
+    /// writers before replay (these bytes were reserved).
+    pub torque_steps: i32,
 }
 
 impl JointState {
@@ -133,7 +137,7 @@ impl JointState {
         mode: 0,
         trajectory_active: 0,
         flags: 0,
-        reserved: [0; 4],
+        torque_steps: 0,
     };
 
     /// The joint's controller.
@@ -196,7 +200,7 @@ impl Default for JointState {
 /// What exod publishes on `exo/state` once per 1 ms control cycle.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("exo::StateSample::v6")]
+#[type_name("exo::StateSample::v7")]
 pub struct StateSample {
     /// [`PROTOCOL_VERSION`] of the publisher.
     pub protocol_version: u32,
@@ -238,7 +242,7 @@ pub struct StateSample {
 
 impl StateSample {
     /// Type name under which iceoryx2 registers this payload; changes with every layout change.
-    pub const TYPE_NAME: &'static str = "exo::StateSample::v6";
+    pub const TYPE_NAME: &'static str = "exo::StateSample::v7";
 
     /// A zeroed sample with the current [`PROTOCOL_VERSION`], mode `Disabled`, no joints.
     pub const fn new() -> Self {

@@ -31,7 +31,7 @@ macro_rules! assert_layout {
 
 #[test]
 fn protocol_constants() {
-    assert_eq!(PROTOCOL_VERSION, 6);
+    assert_eq!(PROTOCOL_VERSION, 7);
     assert_eq!(control::WATCH_PERIOD_MS, 10);
     assert_eq!(control::MAX_PACKET, size_of::<StateSample>());
     assert_eq!(control::LOGGER_STATUS_FRESH_MS, 3000);
@@ -133,7 +133,7 @@ fn joint_state_layout() {
             (mode, 137, 1),
             (trajectory_active, 138, 1),
             (flags, 139, 1),
-            (reserved, 140, 4),
+            (torque_steps, 140, 4),
         ]
     );
 }
@@ -294,7 +294,7 @@ fn joint_gains_layout() {
         ]
     );
     assert_eq!(MAX_JOINT_GAINS, 20);
-    assert_eq!(JointGains::TYPE_NAME, "exo::JointGains::v6");
+    assert_eq!(JointGains::TYPE_NAME, "exo::JointGains::v7");
     let mut g = JointGains::new(7, 0, 1, Controller::Sosmcc);
     assert!(g.has_current_protocol());
     g.push(Controller::Pd, GainId::Kp1, 33.0).unwrap();
@@ -361,13 +361,13 @@ fn type_names_are_explicit_and_versioned() {
             (<CommandReply as ZeroCopySend>::type_name(), CommandReply::TYPE_NAME),
             (<SupervisorHeartbeat as ZeroCopySend>::type_name(), SupervisorHeartbeat::TYPE_NAME),
             (<LoggerStatus as ZeroCopySend>::type_name(), LoggerStatus::TYPE_NAME),
-            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v6"),
-            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v6"),
-            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v6"),
-            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v6"),
-            (<PatientEnvelope as ZeroCopySend>::type_name(), "exo::PatientEnvelope::v6"),
-            (<ExerciseSpec as ZeroCopySend>::type_name(), "exo::ExerciseSpec::v6"),
-            (<ExerciseProgress as ZeroCopySend>::type_name(), "exo::ExerciseProgress::v6"),
+            (<JointState as ZeroCopySend>::type_name(), "exo::JointState::v7"),
+            (<LoopTiming as ZeroCopySend>::type_name(), "exo::LoopTiming::v7"),
+            (<Percentiles as ZeroCopySend>::type_name(), "exo::Percentiles::v7"),
+            (<GainSetting as ZeroCopySend>::type_name(), "exo::GainSetting::v7"),
+            (<PatientEnvelope as ZeroCopySend>::type_name(), "exo::PatientEnvelope::v7"),
+            (<ExerciseSpec as ZeroCopySend>::type_name(), "exo::ExerciseSpec::v7"),
+            (<ExerciseProgress as ZeroCopySend>::type_name(), "exo::ExerciseProgress::v7"),
         ]
     };
     let suffix = format!("::v{PROTOCOL_VERSION}");
@@ -376,8 +376,8 @@ fn type_names_are_explicit_and_versioned() {
         assert!(derived.starts_with("exo::"), "{derived}");
         assert!(derived.ends_with(&suffix), "{derived} must end with {suffix}");
     }
-    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v6");
-    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v6");
+    assert_eq!(StateSample::TYPE_NAME, "exo::StateSample::v7");
+    assert_eq!(LoggerStatus::TYPE_NAME, "exo::LoggerStatus::v7");
 }
 
 #[test]
@@ -385,7 +385,7 @@ fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     let s = StateSample::new();
     assert!(s.has_current_protocol());
     assert_eq!(s.supervisor(), Ok(SupervisorStatus::Absent));
-    assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
+    assert!(s.joints.iter().all(|j| j.torque_steps == 0));
     assert_eq!(s, StateSample::default());
     assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
     assert!(Command::new(CommandKind::Stop).has_current_protocol());
@@ -425,8 +425,13 @@ fn code_values_are_pinned() {
             (9, "logger_recovered"),
             (10, "trajectory_changed"),
             (11, "exercise_changed"),
+            (12, "command_applied"),
         ]
     );
+
+    let applied = [APPLIED_PROTECTIVE_STOP, APPLIED_SUPERVISOR_LOST, APPLIED_UNCLEAN_RESTART];
+    assert_eq!(applied, [0x100, 0x101, 0x102]);
+    assert!(applied.iter().all(|&c| c > u32::from(u16::MAX) || CommandKind::try_from(c as u16).is_err()));
 
     let logger: Vec<(u8, &str)> = LoggerHealth::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(logger, [(1, "healthy"), (2, "degraded")]);
@@ -598,7 +603,7 @@ fn decoders_never_panic_and_round_trip() {
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=11).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=12).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=16).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15 || (20..=23).contains(&raw));

@@ -238,6 +238,10 @@ pub struct JointJson {
     /// `JOINT_FLAG_*` bits: bit 0 saturated, bit 1 non-finite, bit 2 held (the law stepped on a
     /// reading not measured in this cycle).
     pub flags: u8,
+    /// The drive's reported torque on its grid (exo_ipc_types::JointState::torque_steps): what
+    /// `exod replay` rebuilds the law's torque input from; 0 in files of log format 1.
+    #[serde(default)]
+    pub torque_steps: i32,
 }
 
 impl From<&JointState> for JointJson {
@@ -266,6 +270,7 @@ impl From<&JointState> for JointJson {
             mode: joint_mode_name(j.mode),
             trajectory_active: j.is_trajectory_active(),
             flags: j.flags,
+            torque_steps: j.torque_steps,
         }
     }
 }

@@ -30,6 +30,12 @@ use crate::durability::SyncRequest;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 
+/// The version of what a file records (`log_format` in its `exo-logger` metadata; files
+/// without it are version 1). 2: every state sample's joints carry the drive's reported torque
+/// on its grid (`torque_steps`) and the events include `command_applied`, the cycle at which
+/// each command took effect: what `exod replay` needs (docs/replay.md).
+pub const LOG_FORMAT: u32 = 2;
+
 /// Target uncompressed chunk size; chunks are also closed by time (see [`LogFile::flush_chunk`]).
 pub const CHUNK_SIZE: u64 = 1024 * 1024;
 
@@ -218,6 +224,7 @@ impl LogFile {
         let now_rt = exo_client_common::clock::realtime_ns();
         let mut info = BTreeMap::new();
         info.insert("logger_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned());
+        info.insert("log_format".to_owned(), LOG_FORMAT.to_string());
         info.insert("mcap_library".to_owned(), mcap::LIBRARY_IDENTIFIER.to_owned());
         info.insert("ipc_protocol_version".to_owned(), exo_ipc_types::PROTOCOL_VERSION.to_string());
         info.insert("state_type".to_owned(), StateSample::TYPE_NAME.to_owned());

@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use exo_client_common::json::{GapJson, GapKind, StateJson, EVENTS_TOPIC, GAPS_TOPIC, STATE_TOPIC};
+use exo_client_common::json::{EventJson, GapJson, GapKind, StateJson, EVENTS_TOPIC, GAPS_TOPIC, STATE_TOPIC};
 use mcap::read::Options;
 use mcap::records::Record;
 
@@ -53,11 +53,13 @@ pub struct Contents {
     pub states: Vec<StateRecord>,
     /// Gap / restart / discontinuity records.
     pub gaps: Vec<GapJson>,
-    /// Events (count only; `verify` does not interpret them).
+    /// Events on the events topic (`verify` counts them, does not interpret them).
     pub events: u64,
+    /// The events that decoded, in file order (`exod replay` applies their commands).
+    pub event_records: Vec<EventJson>,
     /// Messages on other topics.
     pub other_messages: u64,
-    /// State messages whose JSON did not decode.
+    /// State and event messages whose JSON did not decode.
     pub undecodable: u64,
     /// The schemas embedded in the file, by name (JSON; `null` if one is not JSON).
     pub schemas: BTreeMap<String, serde_json::Value>,
@@ -136,7 +138,13 @@ pub fn read_bytes(buf: &[u8]) -> Result<Contents, String> {
                         Ok(g) => c.gaps.push(g),
                         Err(_) => c.undecodable += 1,
                     },
-                    Some(EVENTS_TOPIC) => c.events += 1,
+                    Some(EVENTS_TOPIC) => {
+                        c.events += 1;
+                        match serde_json::from_slice::<EventJson>(&data) {
+                            Ok(e) => c.event_records.push(e),
+                            Err(_) => c.undecodable += 1,
+                        }
+                    }
                     _ => c.other_messages += 1,
                 }
             }

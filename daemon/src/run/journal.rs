@@ -5,11 +5,12 @@
 //! Levels: a fault raised is a warning (`journalctl -p warning` lists them); a fault cleared, a
 //! mode change, a law or gain change, a trajectory start or stop, an exercise's start, pause,
 //! resume, stop, completion or abort are info; exo-logger degraded
-//! is a warning, recovered info.
+//! is a warning, recovered info; a command applied at a cycle boundary (replay's record, the
+//! verdict is already logged by the command port) is debug.
 
 use crate::safety::fault;
 use exo_ipc_types::{Controller, DaemonMode, Event, EventKind, ExerciseState, GainId};
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 fn mode_name(raw: f64) -> &'static str {
     DaemonMode::from_raw(raw as u8).map_or("?", DaemonMode::name)
@@ -63,6 +64,10 @@ pub(super) fn log_event(e: &Event) {
             let state = |raw: f64| ExerciseState::from_raw(raw as u8).map_or("?", ExerciseState::name);
             let (from, to, repetitions_done) = (state(e.old_value), state(e.new_value), e.code);
             info!(joint, from, to, repetitions_done, %reason, uid, role, origin, "exercise changed");
+        }
+        EventKind::CommandApplied => {
+            let (cycle, reason_code) = (e.old_value as u64, e.new_value as u32);
+            debug!(code = e.code, joint, cycle, reason_code, uid, role, origin, "command applied");
         }
         EventKind::CommandRejected => warn!(code = e.code, %reason, uid, role, origin, "command rejected"),
         EventKind::DaemonStarted => info!(protocol = e.code, session = %format_args!("{:016x}", e.session), "started"),

@@ -93,6 +93,8 @@ pub(crate) struct JointRt {
     pub(crate) q: f64,
     pub(crate) theta: f64,
     pub(crate) torque: f64,
+    /// `torque` as the drive sent it, ‰ of the rated torque.
+    pub(crate) torque_steps: i16,
     pub(crate) got: u8,
     pub(crate) miss_row: [u32; 3],
     pub(crate) miss_total: [u64; 3],
@@ -257,6 +259,7 @@ impl<B: CanBus> CanRig<B> {
                 q: 0.0,
                 theta: 0.0,
                 torque: 0.0,
+                torque_steps: 0,
                 got: 0,
                 miss_row: [0; 3],
                 miss_total: [0; 3],
@@ -577,6 +580,7 @@ impl<B: CanBus> CanRig<B> {
             DRIVE_T2 => DriveTpdo2::decode(&rx.frame, j.drive).map(|p| {
                 j.velocity = j.scaling.joint_velocity_from_wire(p.velocity);
                 j.torque = j.scaling.joint_torque_from_per_mille(p.torque);
+                j.torque_steps = p.torque;
             }),
             _ => match EncoderTpdo1::decode(&rx.frame, j.encoder) {
                 Ok(p) => match j.scaling.q_from_encoder(p.position) {
@@ -734,6 +738,7 @@ impl<B: CanBus> Rig for CanRig<B> {
                         q: j.q,
                         theta: j.theta,
                         torque_actual: j.torque,
+                        torque_steps: i32::from(j.torque_steps),
                         fresh: j.got & (DRIVE_T1 | ENC_T1) == DRIVE_T1 | ENC_T1,
                     };
                 }
