@@ -332,6 +332,11 @@ impl<R: Rig> ControlLoop<R> {
         self.mode
     }
 
+    /// The cycles run so far (the last one's number).
+    pub fn cycles(&self) -> u64 {
+        self.cycle
+    }
+
     /// Latched faults.
     pub fn fault_bits(&self) -> u64 {
         self.fault_bits

@@ -148,14 +148,25 @@ struct Applied {
 }
 
 enum Recorded {
-    Exod(RtCommand),
-    Client(ipc::Command),
+    /// exod's own: the [`ipc::EventKind::CommandApplied`] code.
+    Exod(u32),
+    Client(Box<ipc::Command>),
+}
+
+/// exod's own command of `code` (one of the `APPLIED_*` codes).
+fn exod_command(code: u32) -> Option<RtCommand> {
+    match code {
+        ipc::APPLIED_PROTECTIVE_STOP => Some(RtCommand::ProtectiveStop),
+        ipc::APPLIED_SUPERVISOR_LOST => Some(RtCommand::SupervisorLost),
+        ipc::APPLIED_UNCLEAN_RESTART => Some(RtCommand::UncleanRestart),
+        _ => None,
+    }
 }
 
 impl Applied {
     fn label(&self) -> String {
         match &self.command {
-            Recorded::Exod(c) => format!("{c:?}"),
+            Recorded::Exod(c) => exod_command(*c).map_or("?".into(), |c| format!("{c:?}")),
             Recorded::Client(c) => c.kind().map_or("?", |k| k.name()).to_owned(),
         }
     }
@@ -196,9 +207,7 @@ fn commands(events: &[EventJson], session: &str) -> Result<Vec<Applied>, ReplayE
                 let joint = e.joint.unwrap_or(ipc::ALL_JOINTS);
                 let law = std::mem::take(&mut law_events);
                 let command = match e.code {
-                    ipc::APPLIED_PROTECTIVE_STOP => Recorded::Exod(RtCommand::ProtectiveStop),
-                    ipc::APPLIED_SUPERVISOR_LOST => Recorded::Exod(RtCommand::SupervisorLost),
-                    ipc::APPLIED_UNCLEAN_RESTART => Recorded::Exod(RtCommand::UncleanRestart),
+                    code if exod_command(code).is_some() => Recorded::Exod(code),
                     code => {
                         let kind =
                             u16::try_from(code).ok().and_then(|k| CommandKind::try_from(k).ok()).ok_or_else(|| {
@@ -206,7 +215,7 @@ fn commands(events: &[EventJson], session: &str) -> Result<Vec<Applied>, ReplayE
                                     "after cycle {after_cycle}: command_applied of unknown code {code}"
                                 ))
                             })?;
-                        Recorded::Client(wire_command(kind, joint, &law, after_cycle)?)
+                        Recorded::Client(Box::new(wire_command(kind, joint, &law, after_cycle)?))
                     }
                 };
                 let mut origin = [0u8; ipc::ORIGIN_LEN];
@@ -341,7 +350,10 @@ pub fn replay(
     for logged in states {
         while let Some(a) = next.next_if(|a| a.after_cycle < logged.cycle) {
             let (command, commit) = match &a.command {
-                Recorded::Exod(c) => (*c, None),
+                Recorded::Exod(code) => match exod_command(*code) {
+                    Some(c) => (c, None),
+                    None => continue,
+                },
                 Recorded::Client(cmd) => match desk.rebuild(cmd) {
                     Decision::Forward(c, commit) => (c, commit),
                     Decision::Reject(_, text) => {

@@ -8,7 +8,7 @@ use exo_daemon::control_loop::{
 use exo_drivers::plant::{LoadParams, Plant};
 use exo_drivers::sim::SimRig;
 use exo_drivers::{JointReading, Rig, RigFault};
-use exo_ipc_types::{Controller, DaemonMode, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
+use exo_ipc_types::{CommandKind, Controller, DaemonMode, EventKind, Fault, GainId, Reaction, ReasonCode, StateSample};
 
 #[path = "common/events.rs"]
 mod events;
@@ -154,12 +154,16 @@ fn every_gain_of_a_law_change_is_its_own_event() {
         .collect();
     let k = |id: GainId| u32::from(id.to_raw());
     let who = || "exoctl/root".to_owned();
+    // Then the record that the command was applied after this cycle, with its reply (replay's).
+    let (set_gains, cycle) = (u32::from(CommandKind::SetGains.to_raw()), lp.cycles() as f64);
+    let ok = f64::from(ReasonCode::Ok.to_raw());
     assert_eq!(
         got,
         [
             (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kp1), 32.0, 33.0, who()),
             (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kd1), 0.05, 0.06, who()),
             (Ok(EventKind::ParameterChanged), Some(0), k(GainId::Kp2), 100.0, 101.0, who()),
+            (Ok(EventKind::CommandApplied), Some(0), set_gains, cycle, ok, who()),
         ]
     );
     let seqs: Vec<u64> = ev.0[before..].iter().map(|e| e.sequence).collect();
@@ -170,7 +174,7 @@ fn every_gain_of_a_law_change_is_its_own_event() {
     let sw = request(RtCommand::SetLaw { joint: 0, law, gains: GainChanges::default() });
     assert_eq!(lp.apply(&sw, &mut ev).reason, ReasonCode::Ok);
     let kinds: Vec<_> = ev.0[before..].iter().map(|e| e.kind()).collect();
-    assert_eq!(kinds, [Ok(EventKind::ControllerChanged)]);
+    assert_eq!(kinds, [Ok(EventKind::ControllerChanged), Ok(EventKind::CommandApplied)]);
 }
 
 /// The audit trail: starting and stopping the reference trajectory (it moves the knee) is one

@@ -734,7 +734,7 @@ mod tests {
             }
         }
         let joint = &state_schema()["properties"]["joints"]["items"]["properties"];
-        assert_eq!(joint.as_object().unwrap().len(), 22, "every JointJson field: {joint}");
+        assert_eq!(joint.as_object().unwrap().len(), 23, "every JointJson field: {joint}");
     }
 
     #[test]
