@@ -103,6 +103,11 @@ fn record() -> Session {
     ok(Command::new(CommandKind::Stop));
     let last = sample_where(&state, GENEROUS, |x| x.mode() == Ok(DaemonMode::Disabled)).unwrap();
     assert_eq!(last.fault_bits, 0, "no fault in the session");
+    // Recording each command as applied allocates nothing on the control thread (exod counts
+    // only as root, where it runs real-time).
+    if common::is_root() {
+        assert_eq!(last.timing.allocations_in_loop, 0, "the control thread allocated");
+    }
     // What the logger has by now is a prefix of the session from cycle 1: replay replays it.
     sample_where(&state, GENEROUS, |x| x.cycle > last.cycle + 200).unwrap();
     stop.store(true, Ordering::SeqCst);
@@ -210,6 +215,9 @@ fn the_what_if_writes_the_simulate_report_with_the_loop_open() {
     assert_eq!(summary["controller"], "pd");
     assert!(summary["rms_error_deg"].as_f64().is_some_and(|e| e > 0.0));
     assert!(text.contains("the what-if departs from the log at"), "{text}");
+    // No plant truth in a log: the true disturbances are NaN.
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!((row[14], row[15]), ("NaN", "NaN"), "d1_true, d2_true");
 }
 
 /// `input` with joint 0's θ at `cycle` moved by 1e-6 rad (the rest as it was).
@@ -260,5 +268,43 @@ fn a_log_without_the_session_s_first_cycle_is_refused() {
     c.states.remove(100);
     let e = exo_daemon::replay::replay(&c, &cfg, true, |_| {}).unwrap_err().to_string();
     assert!(e.contains("cycles 101 to 101 are missing"), "{e}");
-    let _ = ReasonCode::Ok;
+    let c = exo_logger::verify::read(&s.log).unwrap();
+    let mut ideal = cfg.clone();
+    ideal.plant.drive.torque_quantum_nm = 0.0;
+    let e = exo_daemon::replay::replay(&c, &ideal, true, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("torque_quantum_nm = 0"), "{e}");
+    let mut can = cfg.clone();
+    can.rig.kind = exo_daemon::config::RigKind::Can;
+    let e = exo_daemon::replay::replay(&c, &can, true, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("a CAN rig's log"), "{e}");
+}
+
+/// A command's logged reply that the replayed loop does not give is a divergence at the cycle
+/// the command took effect; an experiment or exercise in the log stops the replay with a message.
+#[test]
+fn a_command_s_reply_is_compared_and_an_experiment_is_not_replayed() {
+    let s = session();
+    let cfg = exo_daemon::config::Config::load(&s.config).unwrap();
+    let mut c = exo_logger::verify::read(&s.log).unwrap();
+    let applied = |e: &exo_client_common::json::EventJson| e.kind == "command_applied";
+    let start = c
+        .event_records
+        .iter_mut()
+        .find(|e| applied(e) && e.code == u32::from(CommandKind::StartTrajectory.to_raw()))
+        .unwrap();
+    start.new_value.0 = f64::from(ReasonCode::WrongMode.to_raw());
+    let after = start.old_value.0 as u64;
+    let o = exo_daemon::replay::replay(&c, &cfg, true, |_| {}).unwrap();
+    let d = o.divergence.expect("the reply differs");
+    assert_eq!(
+        (d.cycle, d.term.as_str()),
+        (after + 1, format!("command (start_trajectory after cycle {after})").as_str())
+    );
+    assert_eq!((d.logged.as_str(), d.replayed.as_str()), ("wrong_mode", "ok"));
+    let mut c = exo_logger::verify::read(&s.log).unwrap();
+    let e =
+        c.event_records.iter_mut().find(|e| applied(e) && e.code == u32::from(CommandKind::StopTrajectory.to_raw()));
+    e.unwrap().code = u32::from(CommandKind::StartIdentification.to_raw());
+    let e = exo_daemon::replay::replay(&c, &cfg, true, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("a start_identification (its parameters are not in the log"), "{e}");
 }

@@ -733,6 +733,10 @@ mod tests {
                 assert!(schema["properties"].get(key).is_some(), "{name} lacks {key}");
             }
         }
+        // A state of log format 1 (no torque_steps) reads back with 0 there.
+        let mut old = serde_json::to_value(StateJson::from(&s)).unwrap();
+        old["joints"][0].as_object_mut().unwrap().remove("torque_steps").unwrap();
+        assert_eq!(serde_json::from_value::<StateJson>(old).unwrap().joints[0].torque_steps, 0);
         let joint = &state_schema()["properties"]["joints"]["items"]["properties"];
         assert_eq!(joint.as_object().unwrap().len(), 23, "every JointJson field: {joint}");
     }
