@@ -440,6 +440,7 @@ pub fn what_if(log: &Contents, config: &Config, joint: usize) -> Result<(Outcome
         variation: Variation::Nominal,
         law: Law::of(kind, jc),
         duration: samples.len() as f64 * dt,
+        start_after: 0.0,
     };
     let mut summary = summarise(&spec, 0.0, &samples, f64::INFINITY);
     summary.scenario = "replay (open loop)".into();
