@@ -18,9 +18,8 @@ use common::{connect, exod_run, open_state, sample_where, send, setup, Running};
 /// How long every wait may take before it is a failure (a loaded machine runs exod slowly).
 const GENEROUS: Duration = Duration::from_secs(60);
 
-/// The recorded session: its MCAP file, the config exod ran with, and the cycles after which
-/// the gains change and the two switches were applied (their replies' cycle is not known to
-/// the client: the samples' controller and gains say when they took effect).
+/// The recorded session: its MCAP file, the config exod ran with, the test's directory and the
+/// first enabled cycle.
 struct Session {
     log: PathBuf,
     config: PathBuf,
@@ -123,6 +122,15 @@ fn exod(args: &[&std::ffi::OsStr]) -> Output {
     out
 }
 
+/// The session's config with `from` replaced by `to`, as `name` beside it.
+fn edited(s: &Session, name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string(&s.config).unwrap();
+    assert!(text.contains(from), "the session's config has {from:?}");
+    let path = s.dir.join(name);
+    std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+    path
+}
+
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
@@ -169,10 +177,7 @@ fn a_tampered_theta_diverges_at_its_cycle_in_observer_2() {
 #[test]
 fn another_config_diverges_at_the_first_cycle_its_law_runs() {
     let s = session();
-    let other = s.dir.join("other.toml");
-    let text = std::fs::read_to_string(&s.config).unwrap();
-    assert!(text.contains("k2 = 1.0e5"), "the shipped config sets k2");
-    std::fs::write(&other, text.replace("k2 = 1.0e5", "k2 = 1.2e5")).unwrap();
+    let other = edited(s, "other.toml", "k2 = 1.0e5", "k2 = 1.2e5");
     let out = exod(&["replay".as_ref(), s.log.as_os_str(), "--config".as_ref(), other.as_os_str()]);
     let text = stdout(&out);
     assert_eq!(out.status.code(), Some(3), "{text}");
@@ -188,10 +193,7 @@ fn another_config_diverges_at_the_first_cycle_its_law_runs() {
 #[test]
 fn the_what_if_writes_the_simulate_report_with_the_loop_open() {
     let s = session();
-    let other = s.dir.join("pd.toml");
-    let text = std::fs::read_to_string(&s.config).unwrap();
-    assert!(text.contains("controller = \"sosmcc\""), "the shipped config runs sosmcc");
-    std::fs::write(&other, text.replace("controller = \"sosmcc\"", "controller = \"pd\"")).unwrap();
+    let other = edited(s, "pd.toml", "controller = \"sosmcc\"", "controller = \"pd\"");
     let dir = s.dir.join("what-if");
     let out = exod(&[
         "replay".as_ref(),
