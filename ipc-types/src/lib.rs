@@ -43,7 +43,8 @@ pub mod text;
 
 pub use codes::{
     CommandKind, Controller, DaemonMode, EventKind, ExercisePhase, ExerciseProfile, ExerciseState, Fault, GainId,
-    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue,
+    JointMode, LoggerHealth, ReasonCode, Role, SupervisorStatus, UnknownName, UnknownValue, APPLIED_PROTECTIVE_STOP,
+    APPLIED_SUPERVISOR_LOST, APPLIED_UNCLEAN_RESTART,
 };
 pub use command::{Command, CommandReply, GainSetting, GainsFull};
 pub use event::Event;

@@ -109,8 +109,12 @@ pub struct JointState {
     pub trajectory_active: u8,
     /// Bit set of `JOINT_FLAG_*` values.
     pub flags: u8,
-    /// Always zero.
-    pub reserved: [u8; 4],
+    /// The torque the drive reported for the law's input this cycle, as the drive gave it: an
+    /// integer on its torque grid (‰ of the rated torque on CAN; steps of the simulated
+    /// drive's `torque_quantum_nm`). With the config it rebuilds the reported torque bit for
+    /// bit, which `exod replay` feeds the law (docs/replay.md). Zero in logs of protocol 6
+    /// writers before replay (these bytes were reserved).
+    pub torque_steps: i32,
 }
 
 impl JointState {
@@ -133,7 +137,7 @@ impl JointState {
         mode: 0,
         trajectory_active: 0,
         flags: 0,
-        reserved: [0; 4],
+        torque_steps: 0,
     };
 
     /// The joint's controller.

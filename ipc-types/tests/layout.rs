@@ -134,7 +134,7 @@ fn joint_state_layout() {
             (mode, 137, 1),
             (trajectory_active, 138, 1),
             (flags, 139, 1),
-            (reserved, 140, 4),
+            (torque_steps, 140, 4),
         ]
     );
 }
@@ -387,7 +387,7 @@ fn constructors_carry_protocol_version_and_zero_reserved_bytes() {
     let s = StateSample::new();
     assert!(s.has_current_protocol());
     assert_eq!(s.supervisor(), Ok(SupervisorStatus::Absent));
-    assert!(s.joints.iter().all(|j| j.reserved == [0; 4]));
+    assert!(s.joints.iter().all(|j| j.torque_steps == 0));
     assert_eq!(s, StateSample::default());
     assert!(Event::new(EventKind::FaultRaised).has_current_protocol());
     assert!(Command::new(CommandKind::Stop).has_current_protocol());
@@ -427,10 +427,15 @@ fn code_values_are_pinned() {
             (9, "logger_recovered"),
             (10, "trajectory_changed"),
             (11, "exercise_changed"),
+            (12, "command_applied"),
             (14, "stop_taken"),
             (15, "exercise_session"),
         ]
     );
+
+    let applied = [APPLIED_PROTECTIVE_STOP, APPLIED_SUPERVISOR_LOST, APPLIED_UNCLEAN_RESTART];
+    assert_eq!(applied, [0x100, 0x101, 0x102]);
+    assert!(applied.iter().all(|&c| c > u32::from(u16::MAX) || CommandKind::try_from(c as u16).is_err()));
 
     let logger: Vec<(u8, &str)> = LoggerHealth::ALL.iter().map(|v| (v.to_raw(), v.name())).collect();
     assert_eq!(logger, [(1, "healthy"), (2, "degraded")]);
@@ -602,7 +607,7 @@ fn decoders_never_panic_and_round_trip() {
         }
     }
     for raw in 0..=u16::MAX {
-        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=11).contains(&raw) || (14..=15).contains(&raw));
+        assert_eq!(EventKind::try_from(raw).is_ok(), (1..=12).contains(&raw) || (14..=15).contains(&raw));
         assert_eq!(CommandKind::try_from(raw).is_ok(), (1..=16).contains(&raw));
         assert_eq!(GainId::try_from(raw).is_ok(), (1..=13).contains(&raw));
         assert_eq!(ReasonCode::try_from(raw).is_ok(), raw <= 15 || (20..=23).contains(&raw));

@@ -1042,6 +1042,7 @@ fn exercise_sessions_are_metadata_records_with_patient_protocol_and_outcome() {
 
     let files = mcap_files(&dir);
     let c = verify::read(&files[0]).unwrap();
+    assert_eq!(c.metadata["exo-logger"]["log_format"], "3", "the format that has session records");
     let first = &c.metadata["exercise-session-0001"];
     let get = |m: &std::collections::BTreeMap<String, String>, k: &str| m.get(k).cloned().unwrap_or_default();
     for (k, v) in [
