@@ -315,6 +315,9 @@ fn a_therapist_runs_a_session_in_chromium() {
     b.wait_text("exercise-progress", |t| t == "3/3");
     b.wait_text("exercise-state", |t| t.starts_with("completed"));
     b.screenshot("exercise-completed");
+    // The profile's pseudonymous id went with the exercise into exod's record of the session.
+    let session = rig.exod.stderr.wait_for(|l| l.contains("exercise session") && l.contains("P-0042 T=2 hold="));
+    assert!(session.is_some(), "exod's exercise_session event: {}", rig.exod.stderr.text());
     b.go(&format!("http://{}/api/summary", rig.addr));
     assert_eq!(b.wait_text("summary-repetitions", |t| !t.is_empty()), "3 of 3");
     assert_eq!(b.text("summary-outcome"), "completed");
