@@ -242,3 +242,65 @@ pub fn run(c: &Common, a: &Args) -> Result<()> {
     out.print();
     Ok(())
 }
+
+/// A client binary `name` beside exod, started with `args` (its stderr to `log`), and the
+/// address it prints on its first stdout line after `scheme` (e.g. `"ws://"`).
+pub fn client_beside_exod(
+    c: &Common,
+    name: &str,
+    args: &[std::ffi::OsString],
+    log: PathBuf,
+    scheme: &str,
+) -> Result<(std::process::Child, String)> {
+    use std::io::BufRead;
+    let bin = c.exod.with_file_name(name);
+    let mut child = Command::new(&bin)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log)?)
+        .spawn()
+        .with_context(|| format!("cannot start {} (cargo build -p {name})", bin.display()))?;
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().context("stdout")?).read_line(&mut line)?;
+    match line.split(scheme).nth(1).and_then(|r| r.split_whitespace().next()) {
+        Some(addr) => Ok((child, addr.to_owned())),
+        None => anyhow::bail!("{name} did not say where it listens: {line:?}"),
+    }
+}
+
+/// SIGTERM to a client of [`client_beside_exod`], waited for (5 s at most).
+pub fn stop_client(child: &mut std::process::Child) {
+    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM);
+    let _ = wait_timeout(child, Duration::from_secs(5));
+}
+
+/// A served-against-quiet comparison (`rounds` pairs of `seconds` each, see [`alternate`]) as
+/// `<out>/<name>.json` with the metric `metric`: the served runs' p99.9 over the quiet runs'.
+pub fn compare(
+    c: &Common,
+    name: &str,
+    metric: &str,
+    (seconds, rounds): (f64, usize),
+    run_one: impl FnMut(&str, bool) -> Result<Served>,
+) -> Result<()> {
+    let goal = Some("<= 1.05");
+    let mut env = Environment::capture(None);
+    let mut out = HarnessOutput::new(name, &env);
+    let alt = alternate(name, rounds, run_one);
+    env.finish();
+    out.env = serde_json::to_value(&env)?;
+    out.metrics.insert(metric.into(), alt.ratio_metric(goal));
+    out.details = json!({
+        "seconds_per_run": seconds,
+        "rounds": rounds,
+        "p999_off_ns": alt.off,
+        "p999_on_ns": alt.on,
+        "runs": alt.runs,
+        "errors": alt.errors,
+        "rt": have_rt(),
+    });
+    out.write(&c.out(&format!("{name}.json")))?;
+    out.print();
+    Ok(())
+}

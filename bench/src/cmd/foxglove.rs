@@ -6,15 +6,10 @@
 //! beside exod (`exo-foxglove`, clients/foxglove), started at `--max-rate-hz 0` once exod's
 //! warm-up is over; the reader counts what it got and the sequence gaps.
 
-use super::churn::{alternate, alternation_run, Served};
-use super::{have_rt, wait_timeout, Common};
-use anyhow::{bail, Context, Result};
-use exo_bench::env::Environment;
-use exo_bench::metric::HarnessOutput;
-use serde_json::json;
-use std::io::{BufRead, BufReader};
+use super::churn::{alternation_run, client_beside_exod, compare, stop_client, Served};
+use super::Common;
+use anyhow::Result;
 use std::net::TcpStream;
-use std::process::{Command, Stdio};
 use std::time::Duration;
 use tungstenite::client::IntoClientRequest;
 use tungstenite::{Message, WebSocket};
@@ -67,25 +62,19 @@ fn exod_run(c: &Common, a: &Args, label: &str, served: bool) -> Result<Served> {
     }
     // Let exod's warm-up (200 cycles) pass first.
     std::thread::sleep(Duration::from_millis(300));
-    let bin = c.exod.with_file_name("exo-foxglove");
-    let mut foxglove = Command::new(&bin)
-        .args(["--listen", "127.0.0.1:0", "--max-rate-hz", "0", "--prefix", domain.ns().prefix(), "--runtime-dir"])
-        .arg(domain.runtime_dir())
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(dir.join(format!("{label}.foxglove.log")))?)
-        .spawn()
-        .with_context(|| format!("cannot start {} (cargo build -p exo-foxglove)", bin.display()))?;
-    let mut line = String::new();
-    BufReader::new(foxglove.stdout.take().context("stdout")?).read_line(&mut line)?;
-    let Some(addr) = line.split("ws://").nth(1).and_then(|r| r.split_whitespace().next()) else {
-        bail!("exo-foxglove did not say where it listens: {line:?}");
-    };
+    let args: Vec<std::ffi::OsString> =
+        ["--listen", "127.0.0.1:0", "--max-rate-hz", "0", "--prefix", domain.ns().prefix(), "--runtime-dir"]
+            .map(Into::into)
+            .into_iter()
+            .chain([domain.runtime_dir().into()])
+            .collect();
+    let log = dir.join(format!("{label}.foxglove.log"));
+    let (mut foxglove, addr) = client_beside_exod(c, "exo-foxglove", &args, log, "ws://")?;
+    let addr = addr.as_str();
     let stalled = subscribed(addr)?;
     let reader = subscribed(addr).map(|ws| std::thread::spawn(move || read_state(ws)))?;
     let stats = run.finish(exod);
-    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(foxglove.id() as i32), nix::sys::signal::Signal::SIGTERM);
-    let _ = wait_timeout(&mut foxglove, Duration::from_secs(5));
+    stop_client(&mut foxglove);
     drop(stalled);
     let (n, gaps) = reader.join().unwrap_or_default();
     Ok((stats?, vec![format!("reader: {n} state messages, {gaps} sequence gaps; one client never read")]))
@@ -93,23 +82,5 @@ fn exod_run(c: &Common, a: &Args, label: &str, served: bool) -> Result<Served> {
 
 /// Run the comparison and write `<out>/foxglove.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
-    let goal = Some("<= 1.05");
-    let mut env = Environment::capture(None);
-    let mut out = HarnessOutput::new("foxglove", &env);
-    let alt = alternate("foxglove", a.rounds, |label, served| exod_run(c, a, label, served));
-    env.finish();
-    out.env = serde_json::to_value(&env)?;
-    out.metrics.insert("foxglove_ratio_p999".into(), alt.ratio_metric(goal));
-    out.details = json!({
-        "seconds_per_run": a.seconds,
-        "rounds": a.rounds,
-        "p999_off_ns": alt.off,
-        "p999_on_ns": alt.on,
-        "runs": alt.runs,
-        "errors": alt.errors,
-        "rt": have_rt(),
-    });
-    out.write(&c.out("foxglove.json"))?;
-    out.print();
-    Ok(())
+    compare(c, "foxglove", "foxglove_ratio_p999", (a.seconds, a.rounds), |label, served| exod_run(c, a, label, served))
 }

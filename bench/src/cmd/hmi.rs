@@ -6,15 +6,10 @@
 //! exod (`exo-hmi`, clients/hmi), started once exod's warm-up is over, on the run's own exod
 //! config; the reader counts the state messages it got (the page's stream, decimated to 50 Hz).
 
-use super::churn::{alternate, alternation_run, Served};
-use super::{have_rt, wait_timeout, Common};
-use anyhow::{bail, Context, Result};
-use exo_bench::env::Environment;
-use exo_bench::metric::HarnessOutput;
-use serde_json::json;
-use std::io::{BufRead, BufReader};
+use super::churn::{alternation_run, client_beside_exod, compare, stop_client, Served};
+use super::Common;
+use anyhow::Result;
 use std::net::TcpStream;
-use std::process::{Command, Stdio};
 use std::time::Duration;
 use tungstenite::client::IntoClientRequest;
 use tungstenite::{Message, WebSocket};
@@ -59,33 +54,29 @@ fn exod_run(c: &Common, a: &Args, label: &str, served: bool) -> Result<Served> {
     }
     // Let exod's warm-up (200 cycles) pass first.
     std::thread::sleep(Duration::from_millis(300));
-    let bin = c.exod.with_file_name("exo-hmi");
-    let mut hmi = Command::new(&bin)
-        .args(["--listen", "127.0.0.1:0", "--prefix", domain.ns().prefix(), "--runtime-dir"])
-        .arg(domain.runtime_dir())
-        .arg("--exod-config")
-        .arg(&run.config)
-        .arg("--data-dir")
-        .arg(dir.join(format!("{label}.patients")))
-        .arg("--users")
-        .arg(dir.join(format!("{label}.users")))
-        .arg("--audit")
-        .arg(dir.join(format!("{label}.audit.log")))
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(dir.join(format!("{label}.hmi.log")))?)
-        .spawn()
-        .with_context(|| format!("cannot start {} (cargo build -p exo-hmi)", bin.display()))?;
-    let mut line = String::new();
-    BufReader::new(hmi.stdout.take().context("stdout")?).read_line(&mut line)?;
-    let Some(addr) = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()) else {
-        bail!("exo-hmi did not say where it listens: {line:?}");
-    };
+    let file = |what: &str| dir.join(format!("{label}.{what}")).into_os_string();
+    let args: Vec<std::ffi::OsString> = vec![
+        "--listen".into(),
+        "127.0.0.1:0".into(),
+        "--prefix".into(),
+        domain.ns().prefix().into(),
+        "--runtime-dir".into(),
+        domain.runtime_dir().into(),
+        "--exod-config".into(),
+        run.config.clone().into_os_string(),
+        "--data-dir".into(),
+        file("patients"),
+        "--users".into(),
+        file("users"),
+        "--audit".into(),
+        file("audit.log"),
+    ];
+    let (mut hmi, addr) = client_beside_exod(c, "exo-hmi", &args, dir.join(format!("{label}.hmi.log")), "http://")?;
+    let addr = addr.as_str();
     let stalled = browser(addr)?;
     let reader = browser(addr).map(|ws| std::thread::spawn(move || read_state(ws)))?;
     let stats = run.finish(exod);
-    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(hmi.id() as i32), nix::sys::signal::Signal::SIGTERM);
-    let _ = wait_timeout(&mut hmi, Duration::from_secs(5));
+    stop_client(&mut hmi);
     drop(stalled);
     let n = reader.join().unwrap_or_default();
     Ok((stats?, vec![format!("reader: {n} state messages; one browser never read")]))
@@ -93,23 +84,5 @@ fn exod_run(c: &Common, a: &Args, label: &str, served: bool) -> Result<Served> {
 
 /// Run the comparison and write `<out>/hmi.json`.
 pub fn run(c: &Common, a: &Args) -> Result<()> {
-    let goal = Some("<= 1.05");
-    let mut env = Environment::capture(None);
-    let mut out = HarnessOutput::new("hmi", &env);
-    let alt = alternate("hmi", a.rounds, |label, served| exod_run(c, a, label, served));
-    env.finish();
-    out.env = serde_json::to_value(&env)?;
-    out.metrics.insert("hmi_ratio_p999".into(), alt.ratio_metric(goal));
-    out.details = json!({
-        "seconds_per_run": a.seconds,
-        "rounds": a.rounds,
-        "p999_off_ns": alt.off,
-        "p999_on_ns": alt.on,
-        "runs": alt.runs,
-        "errors": alt.errors,
-        "rt": have_rt(),
-    });
-    out.write(&c.out("hmi.json"))?;
-    out.print();
-    Ok(())
+    compare(c, "hmi", "hmi_ratio_p999", (a.seconds, a.rounds), |label, served| exod_run(c, a, label, served))
 }
