@@ -4,7 +4,7 @@
 //! The same alternation as `foxglove` (quiet, served, quiet, served, ...): the ratio is the
 //! geometric mean of the served runs' p99.9 over the quiet runs'. exo-hmi is the binary beside
 //! exod (`exo-hmi`, clients/hmi), started once exod's warm-up is over, on the run's own exod
-//! config; the reader counts the state messages it got (the page's stream, decimated to 50 Hz).
+//! config; the reader counts the state messages it got (the page's stream).
 
 use super::churn::{alternation_run, client_beside_exod, compare, stop_client, Served};
 use super::Common;
