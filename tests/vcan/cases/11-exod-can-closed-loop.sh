@@ -42,11 +42,16 @@ can_stop_sim
 # the largest error of the run, fell 54 samples apart in the two). The error being hundredths of
 # a degree, a start a few steps off changes simulate's own RMS by up to 9 %: the rig's run is
 # compared with simulate's for starts ENSEMBLE_STEPS either side (exod_check.py).
+# They run side by side (the guest's two CPUs: one after the other they took 30 s of the case).
+sims=()
 for start_after in $(exod_check start-after "$VCAN_OUT" "$CAN_DT"); do
     "$EXOD" simulate --nominal --config "$cfg" --scenario matched --controller sosmcc \
         --duration "$(awk -v s="$start_after" 'BEGIN { print 10 + s + 0.01 }')" --start-after "$start_after" \
-        --out "$VCAN_OUT/sim/$start_after" >/dev/null || vcan_fail "exod simulate --start-after $start_after failed"
+        --out "$VCAN_OUT/sim/$start_after" >/dev/null &
+    sims+=("$!")
 done
+[ "${#sims[@]}" -gt 0 ] || vcan_fail "no trajectory start in state.csv"
+for p in "${sims[@]}"; do wait "$p" || vcan_fail "exod simulate failed (see the starts in $VCAN_OUT/sim)"; done
 # A late period (a stall made a TPDO miss its deadline: exod flags the held reading) kicks the
 # knee onto another of the trajectories an error that small can take, so the comparison is over
 # the whole window, not any part of it (1000-sample blocks of one run: 0.62-2.34 of simulate's).
