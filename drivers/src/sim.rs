@@ -46,12 +46,16 @@ impl SimRig {
     /// The torque joint `i`'s drive reports: its current loop's output now, on its torque
     /// grid (CiA 402 0x6077 in ‰ of the rated torque), N·m.
     pub fn reported(&self, i: usize) -> f64 {
-        self.plants.get(i).map_or(0.0, |p| quantise(p.motor_torque(), p.params().drive.torque_quantum_nm))
+        self.report(i).0
     }
 
-    /// [`SimRig::reported`] as steps of the drive's torque grid (0 without a grid).
-    fn reported_steps(&self, i: usize) -> i32 {
-        self.plants.get(i).map_or(0, |p| grid_steps(p.motor_torque(), p.params().drive.torque_quantum_nm))
+    /// [`SimRig::reported`] and the same report as steps of the drive's torque grid (0 without
+    /// a grid).
+    fn report(&self, i: usize) -> (f64, i32) {
+        self.plants.get(i).map_or((0.0, 0), |p| {
+            let (tau, quantum) = (p.motor_torque(), p.params().drive.torque_quantum_nm);
+            (quantise(tau, quantum), grid_steps(tau, quantum))
+        })
     }
 }
 
@@ -72,7 +76,7 @@ impl Rig for SimRig {
     fn read(&mut self, readings: &mut [JointReading]) -> Result<(), RigFault> {
         for (i, (r, p)) in readings.iter_mut().zip(&self.plants).enumerate() {
             let (q, theta) = p.encoders();
-            let (torque_actual, torque_steps) = (self.reported(i), self.reported_steps(i));
+            let (torque_actual, torque_steps) = self.report(i);
             *r = JointReading { q, theta, torque_actual, torque_steps, fresh: true };
         }
         Ok(())
