@@ -148,8 +148,8 @@ struct Applied {
 }
 
 enum Recorded {
-    /// exod's own: the [`ipc::EventKind::CommandApplied`] code.
-    Exod(u32),
+    /// exod's own (an [`ipc::EventKind::CommandApplied`] of an `APPLIED_*` code).
+    Exod(Box<RtCommand>),
     Client(Box<ipc::Command>),
 }
 
@@ -166,7 +166,7 @@ fn exod_command(code: u32) -> Option<RtCommand> {
 impl Applied {
     fn label(&self) -> String {
         match &self.command {
-            Recorded::Exod(c) => exod_command(*c).map_or("?".into(), |c| format!("{c:?}")),
+            Recorded::Exod(c) => format!("{c:?}"),
             Recorded::Client(c) => c.kind().map_or("?", |k| k.name()).to_owned(),
         }
     }
@@ -206,9 +206,10 @@ fn commands(events: &[EventJson], session: &str) -> Result<Vec<Applied>, ReplayE
                 let after_cycle = e.old_value.0 as u64;
                 let joint = e.joint.unwrap_or(ipc::ALL_JOINTS);
                 let law = std::mem::take(&mut law_events);
-                let command = match e.code {
-                    code if exod_command(code).is_some() => Recorded::Exod(code),
-                    code => {
+                let command = match exod_command(e.code) {
+                    Some(own) => Recorded::Exod(Box::new(own)),
+                    None => {
+                        let code = e.code;
                         let kind =
                             u16::try_from(code).ok().and_then(|k| CommandKind::try_from(k).ok()).ok_or_else(|| {
                                 unreplayable(format!(
@@ -265,13 +266,11 @@ fn wire_command(kind: CommandKind, joint: u8, law: &[&EventJson], cycle: u64) ->
     Ok(cmd)
 }
 
-/// The reading the law stepped on in `logged`'s cycle: q and θ as logged, the drive's reported
-/// torque rebuilt from its grid steps exactly as the rig computed it, held or fresh.
+/// The reading the law stepped on in `logged`'s cycle: q and θ as logged, the simulated drive's
+/// reported torque rebuilt from its grid steps exactly as the rig computed it ([`check_rig`]:
+/// only its logs are replayed), held or fresh.
 fn reading(config: &Config, j: &JointJson) -> JointReading {
-    let torque_actual = match config.rig.kind {
-        RigKind::Sim => exo_drivers::sim::on_grid(j.torque_steps, config.plant.drive.torque_quantum_nm),
-        RigKind::Can => 0.0,
-    };
+    let torque_actual = exo_drivers::sim::on_grid(j.torque_steps, config.plant.drive.torque_quantum_nm);
     JointReading {
         q: j.q.0,
         theta: j.theta.0,
@@ -350,10 +349,7 @@ pub fn replay(
     for logged in states {
         while let Some(a) = next.next_if(|a| a.after_cycle < logged.cycle) {
             let (command, commit) = match &a.command {
-                Recorded::Exod(code) => match exod_command(*code) {
-                    Some(c) => (c, None),
-                    None => continue,
-                },
+                Recorded::Exod(own) => (**own, None),
                 Recorded::Client(cmd) => match desk.rebuild(cmd) {
                     Decision::Forward(c, commit) => (c, commit),
                     Decision::Reject(_, text) => {
