@@ -2,8 +2,9 @@
 # exod itself on the CAN rig: exod ↔ vcan0 ↔ exo-rig-sim (lockstep), the paper's matched
 # disturbance, SOSMCC, 10 s of the trajectory. exod brings the drive and encoder up, an operator
 # (exoctl) enables and starts the trajectory, exo-logger records. The RMS tracking error over
-# those 10 s is within 5 % of `exod simulate --scenario matched` on the same config with the
-# trajectory started as long after the enable as on the rig (natively; see below for TCG); the
+# those 10 s lies within the range of `exod simulate --scenario matched` on the same config with
+# the trajectory started as long after the enable as on the rig, give or take 4 steps, widened
+# by 5 % (natively; see below for TCG); the
 # capture shows one SYNC per cycle on exod's schedule at the configured period and exactly one
 # RPDO1 after each.
 source "$(dirname "$0")/exod-common.bash"

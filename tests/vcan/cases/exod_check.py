@@ -116,19 +116,20 @@ MAX_LATE_SHARE_VM = 0.02
 ENSEMBLE_STEPS = 4
 
 
-def trajectory_start(d):
-    """Control steps from the drive's first Operation enabled (the capture's SYNC n is exod's
-    cycle n) to exod's first tracking sample: the operator's round trip between `enable` and
-    `start-trajectory`. The emulated drive counts its disturbance from that enable."""
-    groups = frames_per_sync(loop_frames(d))
+def trajectory_start(frames, rows):
+    """Control steps from the drive's first Operation enabled in the capture's FRAMES (from
+    `loop_frames`: SYNC n is exod's cycle n) to exod's first tracking sample in ROWS: the
+    operator's round trip between `enable` and `start-trajectory`. The emulated drive counts its
+    disturbance from that enable."""
+    groups = frames_per_sync(frames)
     enabled = next((n for n, g in enumerate(groups, start=1) if any(operation_enabled(statusword(f)) for f in g)), None)
-    tracking = next((int(r["seq"]) for r in states(d) if r["j0_tracking"] == "1" and r["mode"] == "enabled"), None)
+    tracking = next((int(r["seq"]) for r in rows if r["j0_tracking"] == "1" and r["mode"] == "enabled"), None)
     return None if enabled is None or tracking is None else tracking - enabled
 
 
 def cmd_start_after(d, control_dt_s):
     """The `exod simulate --start-after` values of the ensemble, s, one per line."""
-    k = trajectory_start(d)
+    k = trajectory_start(loop_frames(d), states(d))
     if k is None:
         sys.exit(f"{d}: the drive never reported Operation enabled or exod never tracked: no trajectory start")
     for i in range(max(0, k - ENSEMBLE_STEPS), k + ENSEMBLE_STEPS + 1):
@@ -167,7 +168,7 @@ def cmd_closed_loop(d, period_s, seconds, control_dt_s, tolerance="0.05"):
     rms = lambda e: math.sqrt(sum(x * x for x in e) / len(e)) if e else None  # noqa: E731
     # The rig's own figures, measured whether or not they are compared.
     can_e = [math.degrees(float(r["j0_e1"])) for r in window]
-    rms_all, start = rms(can_e), trajectory_start(d)
+    rms_all, start = rms(can_e), trajectory_start(frames, rows)
     ratio, sim_all, ensemble = None, None, []
     if skipped:
         print(f"SKIP: the tracking comparison: {late_share:.1%} of the {len(window)} tracked periods were late "
